@@ -1,0 +1,53 @@
+// Every operator schema of the horizonstream namespace lives here, in one TORCH_LIBRARY.
+// Device files (csrc/cpu/*.cpp, csrc/cuda/*.cu) only register implementations;
+// horizonstream_kernels/*.py adds the fake (meta) kernels and the autograd formulas.
+#include <Python.h>
+#include <torch/library.h>
+
+#include "cpu/blas.h"
+
+#ifndef HS_WITH_CUDA
+#define HS_WITH_CUDA 0
+#endif
+
+TORCH_LIBRARY(horizonstream, m) {
+  // Gated linear attention, kernels.md §1. Layout [B, T, H, K] / [B, T, H, V]; with
+  // cu_seqlens B == 1 and the N = len(cu_seqlens) - 1 segments are independent sequences.
+  // final_state is always returned ([N, H, K, V]); the Python wrapper drops it when not
+  // asked for, so the schema has a fixed arity.
+  m.def(
+      "chunk_gla_fwd(Tensor q, Tensor k, Tensor v, Tensor g, float scale, "
+      "Tensor? initial_state, Tensor? cu_seqlens) -> (Tensor o, Tensor final_state)");
+  m.def(
+      "fused_recurrent_gla_fwd(Tensor q, Tensor k, Tensor v, Tensor g, float scale, "
+      "Tensor? initial_state, Tensor? cu_seqlens) -> (Tensor o, Tensor final_state)");
+  // Gradients of both forwards (they compute the same function). dht is the gradient of
+  // the final state (None = 0). dh0 is the gradient of the initial state (of a zero state
+  // when initial_state is None).
+  m.def(
+      "chunk_gla_bwd(Tensor q, Tensor k, Tensor v, Tensor g, Tensor do, Tensor? dht, "
+      "float scale, Tensor? initial_state, Tensor? cu_seqlens) "
+      "-> (Tensor dq, Tensor dk, Tensor dv, Tensor dg, Tensor dh0)");
+  // One streaming step of T <= 64 tokens; state [N, H, K, V] fp32 is updated in place.
+  m.def(
+      "gla_step_(Tensor q, Tensor k, Tensor v, Tensor g, Tensor(a!) state, float scale) "
+      "-> Tensor o");
+  // Test hook: turns the BLAS path of the CPU kernels off (loop fallback) or on; returns the
+  // previous setting.
+  m.def("_set_cpu_blas(bool enabled) -> bool", [](bool enabled) {
+    const bool previous = horizonstream::cpu::blas_enabled_flag();
+    horizonstream::cpu::blas_enabled_flag() = enabled;
+    return previous;
+  });
+}
+
+// The extension is loaded as the Python module horizonstream_kernels._C purely to run the
+// static registrations above; it has no Python functions of its own, only build facts.
+static struct PyModuleDef hs_module = {PyModuleDef_HEAD_INIT, "_C", nullptr, -1, nullptr};
+
+PyMODINIT_FUNC PyInit__C(void) {
+  PyObject* m = PyModule_Create(&hs_module);
+  if (m == nullptr) return nullptr;
+  PyModule_AddIntConstant(m, "built_with_cuda", HS_WITH_CUDA);
+  return m;
+}

@@ -1,0 +1,58 @@
+"""Loading of the compiled extension (horizonstream_kernels._C) and backend selection.
+
+Importing the package never requires the extension: the reference path is plain PyTorch.
+The compiled ops raise a clear error when the extension (or its CUDA part) is missing.
+"""
+from __future__ import annotations
+
+import torch
+
+try:
+    from . import _C  # noqa: F401  (loading it runs the TORCH_LIBRARY registrations)
+
+    _IMPORT_ERROR: Exception | None = None
+except ImportError as exc:  # not built: only backend="reference" works
+    _C = None
+    _IMPORT_ERROR = exc
+
+BACKENDS = ("auto", "reference")
+
+
+def extension_loaded() -> bool:
+    """True when the compiled C++ extension could be imported."""
+    return _C is not None
+
+
+def has_cuda_kernels() -> bool:
+    """True when the extension was compiled with its CUDA kernels."""
+    return _C is not None and bool(getattr(_C, "built_with_cuda", 0))
+
+
+def use_reference(op: str, backend: str, device: torch.device) -> bool:
+    """Decides between the compiled kernel and the reference path for one call.
+
+    backend="reference" forces the plain-PyTorch path. backend="auto" runs the compiled
+    kernel of the tensors' device and raises (never silently falls back) when this build
+    has none for that device.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"{op}: backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "reference":
+        return True
+    if _C is None:
+        raise RuntimeError(
+            f"{op}: the compiled extension horizonstream_kernels._C is not available "
+            f"({_IMPORT_ERROR}); build it with `pip install --no-build-isolation -e .` "
+            "or pass backend='reference'"
+        )
+    if device.type == "cuda" and not has_cuda_kernels():
+        raise RuntimeError(
+            f"{op}: this build of horizonstream_kernels has no CUDA kernels (it was built "
+            "without CUDA/nvcc, or with HORIZONSTREAM_FORCE_CPU=1); move the tensors to the "
+            "CPU or pass backend='reference'"
+        )
+    if device.type not in ("cpu", "cuda"):
+        raise RuntimeError(
+            f"{op}: no kernel for device type {device.type!r}; pass backend='reference'"
+        )
+    return False

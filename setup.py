@@ -1,0 +1,68 @@
+"""Build of horizonstream_kernels._C.
+
+Always a C++ extension from csrc/*.cpp and csrc/cpu/*.cpp. When the installed torch has
+CUDA (torch.version.cuda) and nvcc is found, csrc/cuda/*.cu are compiled into the same
+module as a CUDAExtension (no GPU is needed to build). HORIZONSTREAM_FORCE_CPU=1 forces
+the CPU-only build.
+"""
+import glob
+import os
+import shutil
+
+from setuptools import setup
+
+import torch
+from torch.utils import cpp_extension
+
+ROOT = os.path.dirname(os.path.abspath(__file__))
+
+
+def _nvcc_available() -> bool:
+    home = cpp_extension.CUDA_HOME
+    if home and os.path.exists(os.path.join(home, "bin", "nvcc")):
+        return True
+    return shutil.which("nvcc") is not None
+
+
+def _sources(pattern: str) -> list[str]:
+    # Relative paths: setuptools rejects absolute source paths in editable builds.
+    return sorted(os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, pattern)))
+
+
+def build_extension():
+    cpp_sources = _sources("csrc/*.cpp") + _sources("csrc/cpu/*.cpp")
+    cuda_sources = _sources("csrc/cuda/*.cu")
+    force_cpu = os.environ.get("HORIZONSTREAM_FORCE_CPU", "0") not in ("", "0")
+    with_cuda = (
+        not force_cpu
+        and torch.version.cuda is not None
+        and _nvcc_available()
+        and len(cuda_sources) > 0
+    )
+    cxx_flags = ["-O3", "-fno-math-errno", "-fno-trapping-math", "-Wall", "-Wno-unknown-pragmas"]
+    define_macros = [("HS_WITH_CUDA", "1" if with_cuda else "0")]
+    include_dirs = [os.path.join(ROOT, "csrc")]
+    if with_cuda:
+        return cpp_extension.CUDAExtension(
+            "horizonstream_kernels._C",
+            cpp_sources + cuda_sources,
+            include_dirs=include_dirs,
+            define_macros=define_macros,
+            extra_compile_args={
+                "cxx": cxx_flags,
+                "nvcc": ["-O3", "--use_fast_math", "-lineinfo", "--expt-relaxed-constexpr"],
+            },
+        )
+    return cpp_extension.CppExtension(
+        "horizonstream_kernels._C",
+        cpp_sources,
+        include_dirs=include_dirs,
+        define_macros=define_macros,
+        extra_compile_args={"cxx": cxx_flags},
+    )
+
+
+setup(
+    ext_modules=[build_extension()],
+    cmdclass={"build_ext": cpp_extension.BuildExtension},
+)
