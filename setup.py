@@ -8,6 +8,7 @@ the CPU-only build.
 import glob
 import os
 import shutil
+import sys
 
 from setuptools import setup
 
@@ -40,6 +41,12 @@ def build_extension():
         and len(cuda_sources) > 0
     )
     cxx_flags = ["-O3", "-fno-math-errno", "-fno-trapping-math", "-Wall", "-Wno-unknown-pragmas"]
+    link_flags = []
+    if sys.platform.startswith("linux"):
+        # at::parallel_for is header code built on `#pragma omp parallel`: without -fopenmp
+        # in *our* compile it silently runs on one thread. torch's own libgomp is reused.
+        cxx_flags.append("-fopenmp")
+        link_flags.append("-fopenmp")
     define_macros = [("HS_WITH_CUDA", "1" if with_cuda else "0")]
     include_dirs = [os.path.join(ROOT, "csrc")]
     if with_cuda:
@@ -48,6 +55,7 @@ def build_extension():
             cpp_sources + cuda_sources,
             include_dirs=include_dirs,
             define_macros=define_macros,
+            extra_link_args=link_flags,
             extra_compile_args={
                 "cxx": cxx_flags,
                 "nvcc": ["-O3", "--use_fast_math", "-lineinfo", "--expt-relaxed-constexpr"],
@@ -59,6 +67,7 @@ def build_extension():
         include_dirs=include_dirs,
         define_macros=define_macros,
         extra_compile_args={"cxx": cxx_flags},
+        extra_link_args=link_flags,
     )
 
 

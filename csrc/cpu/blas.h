@@ -81,3 +81,33 @@ inline void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t Kd, T
 }
 
 }  // namespace horizonstream::cpu
+
+extern "C" {
+// MKL's per-thread thread count (weak: absent without MKL). Returns the previous value.
+// (In torch's MKL the lower-case name is the Fortran entry, which takes a pointer.)
+int MKL_Set_Num_Threads_Local(int nt) __attribute__((weak));
+}
+
+namespace horizonstream::cpu {
+
+// Inside at::parallel_for every worker already owns a core: a GEMM of 64×64 tiles that
+// spawned its own OpenMP team would only spin (measured: ~30% of the time in libgomp).
+// This guard makes BLAS sequential on the calling thread for its lifetime.
+class SequentialBlasGuard {
+ public:
+  SequentialBlasGuard() {
+    if (MKL_Set_Num_Threads_Local != nullptr) previous_ = MKL_Set_Num_Threads_Local(1);
+  }
+  ~SequentialBlasGuard() {
+    // 0 restores the process-wide setting, which is what "previous" means for a thread
+    // that had no local setting.
+    if (MKL_Set_Num_Threads_Local != nullptr) MKL_Set_Num_Threads_Local(previous_);
+  }
+  SequentialBlasGuard(const SequentialBlasGuard&) = delete;
+  SequentialBlasGuard& operator=(const SequentialBlasGuard&) = delete;
+
+ private:
+  int previous_ = 0;
+};
+
+}  // namespace horizonstream::cpu

@@ -30,6 +30,7 @@
 
 #include "cpu/blas.h"
 #include "cpu/fast_math.h"
+#include "cpu/vec_math.h"
 
 namespace horizonstream::cpu {
 namespace {
@@ -95,6 +96,7 @@ struct ChunkScratch {
   std::vector<T> tmp;   // L×K
   std::vector<T> o;     // L×V
   int64_t L = 0;
+  bool chunk_factorised = false;  // the whole chunk is one factorised block (r = 0)
 
   ChunkScratch(int64_t K_, int64_t V_)
       : K(K_), V(V_), qs(kChunk * K_), k(kChunk * K_), v(kChunk * V_), b(kChunk * K_),
@@ -105,6 +107,7 @@ struct ChunkScratch {
   // Reads tokens [t0, t0 + L) of one head and derives every gate factor of the chunk.
   void load(const HeadView<T>& hv, int64_t t0, int64_t L_, T scale) {
     L = L_;
+    T max_abs_b = T(0);
     for (int64_t i = 0; i < L; ++i) {
       const T* qr = hv.q_row(t0 + i);
       const T* kr = hv.k_row(t0 + i);
@@ -118,28 +121,41 @@ struct ChunkScratch {
         qs_i[c] = scale * qr[c];
         k_i[c] = kr[c];
         b_i[c] = (b_prev ? b_prev[c] : T(0)) + gr[c];
+        max_abs_b = std::max(max_abs_b, std::abs(b_i[c]));
       }
       std::copy(vr, vr + V, &v[i * V]);
     }
-    const T* b_last = &b[(L - 1) * K];
-    for (int64_t i = 0; i < L; ++i) {
-      const T* b_i = &b[i * K];
-      for (int64_t c = 0; c < K; ++c) {
-        const T eb = exp_approx(b_i[c]);
-        e[i * K + c] = eb;
-        qe[i * K + c] = qs[i * K + c] * eb;
-        const T f = exp_approx(b_last[c] - b_i[c]);
-        fdec[i * K + c] = f;
-        kdec[i * K + c] = k[i * K + c] * f;
+    const int64_t n = L * K;
+    exp_array(b.data(), e.data(), n);
+    for (int64_t i = 0; i < n; ++i) qe[i] = qs[i] * e[i];
+    const T* e_last = &e[(L - 1) * K];
+    chunk_factorised = max_abs_b <= T(kMaxFactorExp);
+    if (chunk_factorised) {
+      // One block with r = 0: fq = exp(b) = e, fk = exp(−b) = 1/e, exp(b_L − b) = e_L/e.
+      // |b| ≤ 60 keeps e and 1/e normal, so these quotients lose nothing but rounding.
+      for (int64_t i = 0; i < L; ++i) {
+        for (int64_t c = 0; c < K; ++c) {
+          const int64_t x = i * K + c;
+          const T inv = T(1) / e[x];
+          fk[x] = inv;
+          kt[x] = k[x] * inv;
+          fdec[x] = e_last[c] * inv;
+          kdec[x] = k[x] * fdec[x];
+        }
       }
+      std::copy(e.begin(), e.begin() + n, fq.begin());
+      std::copy(qe.begin(), qe.begin() + n, qt.begin());
+    } else {
+      const T* b_last = &b[(L - 1) * K];
+      for (int64_t i = 0; i < L; ++i)
+        for (int64_t c = 0; c < K; ++c) fdec[i * K + c] = b_last[c] - b[i * K + c];
+      exp_array(fdec.data(), fdec.data(), n);
+      for (int64_t i = 0; i < n; ++i) kdec[i] = k[i] * fdec[i];
     }
   }
 
   // exp(b_L) for every key channel: the decay of the whole chunk.
-  void chunk_decay(T* out) const {
-    const T* b_last = &b[(L - 1) * K];
-    for (int64_t c = 0; c < K; ++c) out[c] = exp_approx(b_last[c]);
-  }
+  const T* chunk_decay() const { return &e[(L - 1) * K]; }
 
   // Largest positive exponent among exp(b_i − r) for rows [s0, s1) and exp(r − b_j) for
   // columns [0, s1); r = b_{s0−1} (0 at the chunk start).
@@ -152,6 +168,7 @@ struct ChunkScratch {
         const T d = b_i[c] - (r ? r[c] : T(0));
         // Column j = i always carries exp(r − b_j); a row i ≥ s0 also carries exp(b_i − r).
         worst = std::max(worst, i >= s0 ? std::max(d, -d) : -d);
+        if (d != d) return d;  // NaN gate: let the exact pairwise path propagate it
       }
     }
     return worst;
@@ -160,38 +177,28 @@ struct ChunkScratch {
   // Fills fq/qt for rows [s0, s1) and fk/kt for columns [0, s1) around r = b_{s0−1}.
   void factorise(int64_t s0, int64_t s1) {
     const T* r = s0 > 0 ? &b[(s0 - 1) * K] : nullptr;
-    for (int64_t i = 0; i < s1; ++i) {
-      const T* b_i = &b[i * K];
-      for (int64_t c = 0; c < K; ++c) {
-        const T rc = r ? r[c] : T(0);
-        const T f = exp_approx(rc - b_i[c]);
-        fk[i * K + c] = f;
-        kt[i * K + c] = k[i * K + c] * f;
-      }
-    }
-    for (int64_t i = s0; i < s1; ++i) {
-      const T* b_i = &b[i * K];
-      for (int64_t c = 0; c < K; ++c) {
-        const T rc = r ? r[c] : T(0);
-        const T f = exp_approx(b_i[c] - rc);
-        fq[(i - s0) * K + c] = f;
-        qt[(i - s0) * K + c] = qs[i * K + c] * f;
-      }
-    }
+    for (int64_t i = 0; i < s1; ++i)
+      for (int64_t c = 0; c < K; ++c) fk[i * K + c] = (r ? r[c] : T(0)) - b[i * K + c];
+    exp_array(fk.data(), fk.data(), s1 * K);
+    for (int64_t i = 0; i < s1 * K; ++i) kt[i] = k[i] * fk[i];
+    for (int64_t i = s0; i < s1; ++i)
+      for (int64_t c = 0; c < K; ++c) fq[(i - s0) * K + c] = b[i * K + c] - (r ? r[c] : T(0));
+    exp_array(fq.data(), fq.data(), (s1 - s0) * K);
+    for (int64_t i = 0; i < (s1 - s0) * K; ++i) qt[i] = qs[s0 * K + i] * fq[i];
   }
 
   // Calls visit(s0, s1, factorised) for the row blocks that cover the chunk; when
   // factorised, fq/qt/fk/kt hold that block's factors (see the file comment).
   template <typename Visit>
   void for_each_block(Visit&& visit) {
-    if (max_factor_exponent(0, L) <= T(kMaxFactorExp)) {
-      factorise(0, L);
+    if (chunk_factorised) {  // factors of the single block were set up by load()
       visit(int64_t(0), L, true);
       return;
     }
     for (int64_t s0 = 0; s0 < L; s0 += kRowBlock) {
       const int64_t s1 = std::min(s0 + kRowBlock, L);
-      const bool ok = max_factor_exponent(s0, s1) <= T(kMaxFactorExp);
+      const T worst = max_factor_exponent(s0, s1);
+      const bool ok = worst <= T(kMaxFactorExp);  // false for NaN
       if (ok) factorise(s0, s1);
       visit(s0, s1, ok);
     }
@@ -229,7 +236,6 @@ template <typename T>
 void forward_sequence(const HeadView<T>& hv, const Segment& seg, T scale, T* state, T* o_base,
                       T* chunk_states, ChunkScratch<T>& ws) {
   const int64_t K = hv.K, V = hv.V;
-  std::vector<T> decay(K);
   int64_t c = 0;
   for (int64_t t0 = 0; t0 < seg.len; t0 += kChunk, ++c) {
     const int64_t L = std::min(kChunk, seg.len - t0);
@@ -243,7 +249,7 @@ void forward_sequence(const HeadView<T>& hv, const Segment& seg, T scale, T* sta
         std::copy(&ws.o[i * V], &ws.o[i * V] + V,
                   o_base + ((seg.bos + t0 + i) * hv.H + hv.head) * V);
     }
-    ws.chunk_decay(decay.data());
+    const T* decay = ws.chunk_decay();
     for (int64_t r = 0; r < K; ++r)
       for (int64_t j = 0; j < V; ++j) state[r * V + j] *= decay[r];
     gemm<T>(true, false, K, V, L, T(1), ws.kdec.data(), K, ws.v.data(), V, T(1), state, V);
@@ -273,7 +279,6 @@ void backward_sequence(const HeadView<T>& hv, const Segment& seg, T scale, const
     dg_running[r] = acc;
   }
 
-  std::vector<T> decay(K);
   std::vector<T> dqs(kChunk * K), dk(kChunk * K), dv(kChunk * V), dob(kChunk * V);
   for (int64_t c = n_chunks - 1; c >= 0; --c) {
     const int64_t t0 = c * kChunk;
@@ -332,7 +337,7 @@ void backward_sequence(const HeadView<T>& hv, const Segment& seg, T scale, const
       }
     });
     // dS_in = diag(exp(b_L)) dS_out + (scale·q ⊙ exp(b))ᵀ do
-    ws.chunk_decay(decay.data());
+    const T* decay = ws.chunk_decay();
     for (int64_t r = 0; r < K; ++r)
       for (int64_t j = 0; j < V; ++j) dstate[r * V + j] *= decay[r];
     gemm<T>(true, false, K, V, L, T(1), ws.qe.data(), K, dob.data(), V, T(1), dstate, V);
@@ -450,6 +455,7 @@ std::tuple<at::Tensor, at::Tensor> gla_forward_impl(const char* op, const at::Te
     T* sp = state.data_ptr<T>();
     T* op_ = o.data_ptr<T>();
     at::parallel_for(0, N * s.H, 1, [&](int64_t begin, int64_t end) {
+      SequentialBlasGuard sequential_blas;
       ChunkScratch<T> ws(s.K, s.V);
       for (int64_t item = begin; item < end; ++item) {
         const int64_t n = item / s.H, h = item % s.H;
@@ -504,6 +510,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
   AT_DISPATCH_FLOATING_TYPES(acc, "chunk_gla_bwd", [&] {
     using T = scalar_t;
     at::parallel_for(0, N * s.H, 1, [&](int64_t begin, int64_t end) {
+      SequentialBlasGuard sequential_blas;
       ChunkScratch<T> ws(s.K, s.V);
       std::vector<T> states;
       for (int64_t item = begin; item < end; ++item) {
