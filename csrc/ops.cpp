@@ -1,14 +1,9 @@
 // Every operator schema of the horizonstream namespace lives here, in one TORCH_LIBRARY.
 // Device files (csrc/cpu/*.cpp, csrc/cuda/*.cu) only register implementations;
 // horizonstream_kernels/*.py adds the fake (meta) kernels and the autograd formulas.
-#include <Python.h>
 #include <torch/library.h>
 
 #include "cpu/blas.h"
-
-#ifndef HS_WITH_CUDA
-#define HS_WITH_CUDA 0
-#endif
 
 TORCH_LIBRARY(horizonstream, m) {
   // Gated linear attention, kernels.md §1. Layout [B, T, H, K] / [B, T, H, V]; with
@@ -39,15 +34,4 @@ TORCH_LIBRARY(horizonstream, m) {
     horizonstream::cpu::blas_enabled_flag() = enabled;
     return previous;
   });
-}
-
-// The extension is loaded as the Python module horizonstream_kernels._C purely to run the
-// static registrations above; it has no Python functions of its own, only build facts.
-static struct PyModuleDef hs_module = {PyModuleDef_HEAD_INIT, "_C", nullptr, -1, nullptr};
-
-PyMODINIT_FUNC PyInit__C(void) {
-  PyObject* m = PyModule_Create(&hs_module);
-  if (m == nullptr) return nullptr;
-  PyModule_AddIntConstant(m, "built_with_cuda", HS_WITH_CUDA);
-  return m;
 }

@@ -1,0 +1,322 @@
+"""State-update microbenchmark: `python -m horizonstream_kernels.bench` / `horizonstream-bench`.
+
+Times chunk_gla (forward, forward+backward), fused_recurrent_gla and gla_step on one device,
+beside the naive recurrence and the plain-PyTorch chunked form (and, on a GPU where it is
+importable, flash-linear-attention's chunk_gla / fused_recurrent_gla), all in one process.
+Every row reports the median time, tokens/s, the bytes the op must move at least (its
+inputs read and outputs written once) per second, and the fraction of the memory floor
+reached: floor = those bytes / the copy bandwidth measured in the same run.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Optional
+
+import torch
+import torch.nn.functional as F
+
+from . import _extension
+from .gla import chunk_gla, fused_recurrent_gla, gla_step
+from .reference.gla import chunk_gla_reference, naive_recurrent_gla
+
+# (B, T, H, K, V). The first CPU shape is the one of the package's CPU performance bar.
+CPU_SHAPES = [(1, 2048, 4, 64, 64), (4, 512, 4, 64, 64)]
+CPU_FULL_SHAPES = CPU_SHAPES + [(2, 4096, 8, 64, 64), (1, 8192, 4, 128, 128)]
+GPU_SHAPES = [(8, 2048, 16, 64, 64), (4, 4096, 16, 128, 128), (1, 28854, 16, 64, 64), (1, 16384, 8, 128, 128)]
+# gla_step: (B, T, H, K, V) of one streaming step
+CPU_STEP_SHAPES = [(16, 1, 4, 64, 64), (4, 16, 4, 64, 64)]
+GPU_STEP_SHAPES = [(64, 1, 16, 64, 64), (8, 21, 16, 64, 64)]
+# The naive recurrence is a Python loop over tokens: only timed up to this many tokens.
+NAIVE_MAX_TOKENS = 4096
+
+
+@dataclass
+class Row:
+    op: str
+    impl: str
+    pass_: str
+    shape: tuple
+    dtype: str
+    ms: float
+    tokens_per_s: float
+    gbytes_per_s: float
+    floor_fraction: float
+    note: str = ""
+
+
+@dataclass
+class Report:
+    device: str
+    device_name: str
+    dtype: str
+    threads: int
+    torch_version: str
+    date: str
+    copy_bandwidth_gbs: float
+    rows: list = field(default_factory=list)
+    speedups: dict = field(default_factory=dict)
+
+
+def _device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    name = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    name = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{name} ({torch.get_num_threads()} threads)"
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_ms(fn: Callable[[], object], device: torch.device, budget_s: float = 0.4,
+            min_reps: int = 3, max_reps: int = 100) -> float:
+    """Median wall time of fn in ms after one warm-up call (CUDA: do_bench when available)."""
+    if device.type == "cuda":
+        try:
+            from triton.testing import do_bench
+
+            return float(do_bench(fn, warmup=25, rep=100, return_mode="median"))
+        except ImportError:
+            pass
+    fn()
+    _sync(device)
+    times = []
+    start = time.perf_counter()
+    while len(times) < max_reps and (len(times) < min_reps or time.perf_counter() - start < budget_s):
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def copy_bandwidth_gbs(device: torch.device) -> float:
+    """Bytes read + written per second by a large tensor copy on this device."""
+    n = (256 if device.type == "cuda" else 64) * 2**20 // 4
+    src = torch.randn(n, device=device)
+    dst = torch.empty_like(src)
+    ms = time_ms(lambda: dst.copy_(src), device, budget_s=0.3)
+    return 2 * src.numel() * 4 / (ms * 1e-3) / 1e9
+
+
+def _gla_inputs(shape, dtype, device, requires_grad=False, seed=0):
+    B, T, H, K, V = shape
+    gen = torch.Generator(device=device).manual_seed(seed)
+    q = torch.randn(B, T, H, K, device=device, generator=gen).to(dtype)
+    k = torch.randn(B, T, H, K, device=device, generator=gen).to(dtype)
+    v = torch.randn(B, T, H, V, device=device, generator=gen).to(dtype)
+    # fla's benchmark gates: logsigmoid(x) / 16, a mild decay
+    g = (F.logsigmoid(torch.randn(B, T, H, K, device=device, generator=gen)) / 16).to(dtype)
+    xs = [q, k, v, g]
+    if requires_grad:
+        xs = [x.requires_grad_() for x in xs]
+    return xs
+
+
+def _fwd_bytes(shape, itemsize):
+    B, T, H, K, V = shape
+    return B * T * H * (3 * K + 2 * V) * itemsize  # q, k, g, v read; o written
+
+
+def _bwd_bytes(shape, itemsize):
+    B, T, H, K, V = shape
+    # forward bytes, then q, k, g, v, do read and dq, dk, dg, dv written
+    return _fwd_bytes(shape, itemsize) + B * T * H * (6 * K + 4 * V) * itemsize
+
+
+def _load_fla(device: torch.device):
+    if device.type != "cuda":
+        return None
+    try:
+        from fla.ops.gla import chunk_gla as fla_chunk_gla
+        from fla.ops.gla import fused_recurrent_gla as fla_fused_recurrent_gla
+    except Exception:  # fla absent or broken: the baseline is simply not shown
+        return None
+    return fla_chunk_gla, fla_fused_recurrent_gla
+
+
+def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print) -> Report:
+    on_gpu = device.type == "cuda"
+    ours = not _extension_unavailable(device)
+    shapes = GPU_SHAPES if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
+    step_shapes = GPU_STEP_SHAPES if on_gpu else CPU_STEP_SHAPES
+    fla = _load_fla(device)
+    bw = copy_bandwidth_gbs(device)
+    report = Report(str(device), _device_name(device), str(dtype).replace("torch.", ""),
+                    torch.get_num_threads(), torch.__version__,
+                    _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), bw)
+    itemsize = torch.empty((), dtype=dtype).element_size()
+
+    cases = []
+    for shape in shapes:
+        fb, bb = _fwd_bytes(shape, itemsize), _bwd_bytes(shape, itemsize)
+        fwd = lambda f: (lambda xs: (lambda: f(*xs)))  # noqa: E731
+        if ours:
+            cases.append(("chunk_gla", "horizonstream", "fwd", shape, fb, fwd(lambda *x: chunk_gla(*x))))
+            cases.append(("chunk_gla", "horizonstream", "fwd+bwd", shape, bb, _fwd_bwd(chunk_gla)))
+            cases.append(("fused_recurrent_gla", "horizonstream", "fwd", shape, fb,
+                          fwd(lambda *x: fused_recurrent_gla(*x))))
+        cases.append(("chunk_gla", "torch chunked (reference)", "fwd", shape, fb,
+                      fwd(lambda *x: chunk_gla_reference(*x))))
+        cases.append(("chunk_gla", "torch chunked (reference)", "fwd+bwd", shape, bb,
+                      _fwd_bwd(chunk_gla_reference)))
+        if shape[0] * shape[1] <= NAIVE_MAX_TOKENS:
+            cases.append(("chunk_gla", "naive recurrence", "fwd", shape, fb,
+                          fwd(lambda *x: naive_recurrent_gla(*x))))
+        if fla is not None:
+            cases.append(("chunk_gla", "fla", "fwd", shape, fb, fwd(lambda *x: fla[0](*x))))
+            cases.append(("chunk_gla", "fla", "fwd+bwd", shape, bb, _fwd_bwd(fla[0])))
+            cases.append(("fused_recurrent_gla", "fla", "fwd", shape, fb, fwd(lambda *x: fla[1](*x))))
+    for shape in step_shapes:
+        B, T, H, K, V = shape
+        step_bytes = _fwd_bytes(shape, itemsize) + 2 * B * H * K * V * 4  # + state read and written
+        if ours:
+            cases.append(("gla_step", "horizonstream", "step", shape, step_bytes, _step(gla_step)))
+        cases.append(("gla_step", "naive recurrence", "step", shape, step_bytes,
+                      _step(lambda *a: gla_step(*a, backend="reference"))))
+        if fla is not None:
+            cases.append(("gla_step", "fla fused_recurrent_gla", "step", shape, step_bytes,
+                          _step_fla(fla[1])))
+
+    for i, (op, impl, pass_, shape, nbytes, make) in enumerate(cases, 1):
+        progress(f"[{i}/{len(cases)}] {op} {pass_} {impl} {shape}")
+        needs_grad = pass_ == "fwd+bwd"
+        xs = _gla_inputs(shape, dtype, device, requires_grad=needs_grad)
+        fn = make(xs) if pass_ != "step" else make(xs, shape, device)
+        with torch.set_grad_enabled(needs_grad):
+            ms = time_ms(fn, device)
+        B, T = shape[0], shape[1]
+        gbs = nbytes / (ms * 1e-3) / 1e9
+        report.rows.append(asdict(Row(op, impl, pass_, tuple(shape), report.dtype, ms,
+                                      B * T / (ms * 1e-3), gbs, gbs / bw)))
+    report.speedups = _speedups(report.rows)
+    return report
+
+
+def _extension_unavailable(device: torch.device) -> bool:
+    try:
+        _extension.use_reference("bench", "auto", device)
+    except RuntimeError:
+        return True
+    return False
+
+
+def _fwd_bwd(fn):
+    def make(xs):
+        q, k, v, g = xs
+        do = torch.randn_like(v)
+
+        def step():
+            for x in xs:
+                x.grad = None
+            o, _ = fn(q, k, v, g)
+            o.backward(do)
+
+        return step
+
+    return make
+
+
+def _step(fn):
+    def make(xs, shape, device):
+        B, T, H, K, V = shape
+        state = torch.zeros(B, H, K, V, device=device)
+        return lambda: fn(*xs, state)
+
+    return make
+
+
+def _step_fla(fla_fused_recurrent_gla):
+    def make(xs, shape, device):
+        B, T, H, K, V = shape
+        state = torch.zeros(B, H, K, V, device=device)
+        return lambda: fla_fused_recurrent_gla(*xs, initial_state=state, output_final_state=True)
+
+    return make
+
+
+def _speedups(rows) -> dict:
+    """horizonstream's time against every other implementation of the same op, pass, shape."""
+    ours = {(r["op"], r["pass_"], tuple(r["shape"])): r["ms"] for r in rows if r["impl"] == "horizonstream"}
+    out = {}
+    for r in rows:
+        key = (r["op"], r["pass_"], tuple(r["shape"]))
+        if r["impl"] != "horizonstream" and key in ours:
+            out[f"{r['op']} {r['pass_']} {tuple(r['shape'])} vs {r['impl']}"] = r["ms"] / ours[key]
+    return out
+
+
+def format_table(report: Report) -> str:
+    head = f"{'op':<20} {'pass':<8} {'implementation':<26} {'(B, T, H, K, V)':<24} {'ms':>10} {'Mtok/s':>9} {'GB/s':>8} {'floor':>7}"
+    lines = [
+        f"device: {report.device_name} | dtype {report.dtype} | torch {report.torch_version} | "
+        f"copy bandwidth {report.copy_bandwidth_gbs:.1f} GB/s",
+        head,
+        "-" * len(head),
+    ]
+    for r in report.rows:
+        lines.append(
+            f"{r['op']:<20} {r['pass_']:<8} {r['impl']:<26} {str(tuple(r['shape'])):<24} "
+            f"{r['ms']:>10.3f} {r['tokens_per_s'] / 1e6:>9.3f} {r['gbytes_per_s']:>8.2f} "
+            f"{100 * r['floor_fraction']:>6.1f}%"
+        )
+    if report.speedups:
+        lines.append("")
+        lines.append("speed-up of horizonstream (other time / ours):")
+        for name, x in report.speedups.items():
+            lines.append(f"  {name}: {x:.2f}x")
+    return "\n".join(lines)
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="horizonstream-bench", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (cuda when this build has CUDA kernels)")
+    parser.add_argument("--dtype", default=None, choices=["float32", "bfloat16", "float16"],
+                        help="input dtype (default: float32 on CPU, bfloat16 on CUDA)")
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's setting)")
+    parser.add_argument("--full", action="store_true", help="also the large CPU shapes (minutes)")
+    parser.add_argument("--json", default="horizonstream-bench.json", help="where to write the results")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    args = parser.parse_args(argv)
+
+    if args.device == "auto":
+        device = torch.device("cuda" if torch.cuda.is_available() and _extension.has_cuda_kernels() else "cpu")
+    else:
+        device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: no CUDA device is available")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    dtype = getattr(torch, args.dtype) if args.dtype else (torch.bfloat16 if device.type == "cuda" else torch.float32)
+    if _extension_unavailable(device):
+        print(f"note: this build has no horizonstream kernel for {device}; timing the baselines only",
+              file=sys.stderr)
+    progress = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    report = run(device, dtype, args.full, progress)
+    print(format_table(report))
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+    with open(args.json, "w") as f:
+        json.dump(asdict(report), f, indent=2)
+    print(f"\nresults written to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
