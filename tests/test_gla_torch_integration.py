@@ -107,3 +107,15 @@ def test_torch_compile_varlen_and_step():
     xs = [x[:, :4] for x in (q, k, v, g)]
     torch.testing.assert_close(step(*xs, state), hk.gla_step(*xs, ref_state))
     torch.testing.assert_close(state, ref_state)
+
+
+def test_torch_compile_inductor_fullgraph():
+    """The default backend (Inductor) compiles a graph around the custom ops."""
+    q, k, v, g, h0 = make_inputs(1, 70, 2, 8, 6, strength=0.5, dtype=torch.float32, with_state=True)
+
+    def layer(q, k, v, g, h0):
+        o, ht = hk.chunk_gla(q * 2.0, k, v, g, initial_state=h0, output_final_state=True)
+        return o.relu().sum() + ht.sum()
+
+    compiled = torch.compile(layer, fullgraph=True)
+    torch.testing.assert_close(compiled(q, k, v, g, h0), layer(q, k, v, g, h0))

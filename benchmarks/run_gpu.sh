@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Build + tests + benchmarks on a GPU machine in one call; logs and JSON go to $OUT.
+# Baseline wheels (fla) are taken from .whl/ when present (../shared/tools/baseline-wheels.sh).
+set -uo pipefail
+OUT=${OUT:-/tmp/horizonstream-gpu}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+if ls .whl/*.whl > /dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl \
+    && export PYTHONPATH=/tmp/site
+fi
+start=$(date +%s)
+if ! MAX_JOBS=16 TORCH_CUDA_ARCH_LIST=9.0 python3 setup.py build_ext --inplace > "$OUT/build.log" 2>&1; then
+  tail -60 "$OUT/build.log"
+  exit 1
+fi
+echo "build: $(( $(date +%s) - start )) s"
+export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
+python3 -c "import horizonstream_kernels as hk, torch; print('cuda kernels built:', hk.has_cuda_kernels(), '| torch', torch.__version__)"
+python3 -m pytest -q -rs tests 2>&1 | tee "$OUT/tests.log" | tail -25
+python3 -m horizonstream_kernels.bench --device cuda --json "$OUT/gla_cuda.json" --quiet 2>&1 | tee "$OUT/bench_cuda.log"
+python3 -m horizonstream_kernels.bench --device cpu --threads 2 --json "$OUT/gla_cpu_2threads_gpuhost.json" --quiet 2>&1 | tail -12
