@@ -6,6 +6,7 @@ device) whose message names the op, the argument, what was expected and what was
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Optional, Sequence
 
 import torch
@@ -53,7 +54,7 @@ def expect_same_device(op: str, name: str, x: torch.Tensor, ref: torch.Tensor, r
 def resolve_scale(op: str, scale, head_dim: int) -> float:
     if scale is None:
         return head_dim ** -0.5
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)):
+    if isinstance(scale, bool) or not isinstance(scale, numbers.Real):
         raise TypeError(f"{op}: argument 'scale' must be a float or None, got {type(scale).__name__}")
     scale = float(scale)
     if not math.isfinite(scale):
@@ -101,8 +102,14 @@ def check_state(op: str, name: str, state, shape: Sequence[int], q: torch.Tensor
 
 
 def check_gates_nonpositive(op: str, name: str, g: torch.Tensor) -> None:
-    if bool((g > 0).any()):
-        worst = float(g.max())
+    """check_gates=True: every gate must be <= 0 (NaN fails too)."""
+    ok = (g <= 0).all()
+    if torch.compiler.is_compiling():
+        # A Python branch on tensor data cannot be traced; the assert runs inside the graph.
+        torch._assert_async(ok, f"{op}: argument '{name}' must be <= 0 (check_gates=True)")
+        return
+    if not bool(ok):
+        worst = float(g[~(g <= 0)].max())  # NaN if any gate is NaN
         raise ValueError(
             f"{op}: argument '{name}' must be <= 0 (log-space decay) when check_gates=True, "
             f"got max {worst:g}; positive gates make the state grow without bound"

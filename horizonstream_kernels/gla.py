@@ -56,11 +56,12 @@ if _extension.extension_loaded():
         V = v.shape[-1]
         N = _num_sequences(q, cu_seqlens)
         h0_dtype = initial_state.dtype if initial_state is not None else _state_dtype(q)
+        # The kernel returns contiguous gradients whatever the input strides.
         return (
-            torch.empty_like(q),
-            torch.empty_like(k),
-            torch.empty_like(v),
-            torch.empty_like(g),
+            q.new_empty(q.shape),
+            k.new_empty(k.shape),
+            v.new_empty(v.shape),
+            g.new_empty(g.shape),
             q.new_empty(N, H, K, V, dtype=h0_dtype),
         )
 

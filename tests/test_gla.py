@@ -290,3 +290,44 @@ def test_reference_backend_on_every_op(device):
     state = h0.clone()
     o = hk.gla_step(q, k, v, g, state, backend="reference")
     assert rel_err(o, ro) < 1e-10 and rel_err(state, rh) < 1e-10
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=str)
+def test_hard_reset_gate_minus_inf(dtype):
+    # g = -inf zeroes the state (γ = 0); the chunked kernel must not form -inf - (-inf).
+    q, k, v, g, h0 = make_inputs(1, 150, 2, 6, 5, strength=0.3, dtype=dtype, with_state=True)
+    g[0, 3, 0, :] = float("-inf")
+    g[0, 70, 1, 2] = float("-inf")
+    for fn in OPS.values():
+        o, ht = fn(q, k, v, g, initial_state=h0, output_final_state=True)
+        ro, rh = naive_recurrent_gla(q.double(), k.double(), v.double(), g.double(),
+                                     initial_state=h0.double(), output_final_state=True)
+        assert torch.isfinite(o).all() and torch.isfinite(ht).all()
+        assert rel_err(o, ro) < TOLERANCE[dtype] and rel_err(ht, rh) < TOLERANCE[dtype]
+
+
+@pytest.mark.parametrize("strong", [-10.0, -100.0, -1000.0])
+def test_fp32_weak_span_after_strong_decay_keeps_precision(strong):
+    # exp(b_i - b_j) of a weak span after a strong one is a difference of two large
+    # cumulative sums; the kernel sums in fp64 so fp32 inputs stay at fp32 accuracy.
+    q, k, v, g, _ = make_inputs(1, 64, 1, 4, 4, dtype=torch.float32)
+    g = torch.full_like(g, -0.01)
+    g[:, :32] = strong
+    leaves = [x.clone().requires_grad_() for x in (q, k, v, g)]
+    leaves64 = [x.detach().double().requires_grad_() for x in (q, k, v, g)]
+    o, ht = hk.chunk_gla(*leaves, output_final_state=True)
+    ro, rh = naive_recurrent_gla(*leaves64, output_final_state=True)
+    assert rel_err(o, ro) < 2e-5 and rel_err(ht, rh) < 2e-5
+    got = torch.autograd.grad(o.double().sum() + ht.double().sum(), leaves)
+    want = torch.autograd.grad(ro.sum() + rh.sum(), leaves64)
+    for name, a, b in zip("q k v g".split(), got, want):
+        assert grad_err(name, a, b, leaves64[0], leaves64[1], want) < 2e-5, name
+
+
+def test_direct_op_call_checks_cu_seqlens_values():
+    # Python validates in eager mode; the kernel itself must still refuse bad offsets
+    # (direct torch.ops callers, traced graphs) instead of reading out of bounds.
+    q, k, v, g, _ = make_inputs(1, 10, 2, 4, 3, dtype=torch.float32)
+    for cu in ([0, 4, 10_000_000], [0, 4, 40], [0, 6, 4, 10], [2, 10]):
+        with pytest.raises(RuntimeError, match="cu_seqlens"):
+            torch.ops.horizonstream.chunk_gla_fwd(q, k, v, g, 0.5, None, torch.tensor(cu))

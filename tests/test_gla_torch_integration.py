@@ -65,6 +65,9 @@ def test_opcheck_backward_and_step(device):
     do = torch.randn_like(v)
     torch.library.opcheck(torch.ops.horizonstream.chunk_gla_bwd, (q, k, v, g, do, h0.clone(), 0.3, h0, None))
     torch.library.opcheck(torch.ops.horizonstream.chunk_gla_bwd, (q, k, v, g, do, None, 0.3, None, None))
+    # strided inputs: the fake kernel must report the contiguous outputs the kernel returns
+    qt = q.transpose(1, 2).contiguous().transpose(1, 2)
+    torch.library.opcheck(torch.ops.horizonstream.chunk_gla_bwd, (qt, k, v, g, do, None, 0.3, None, None))
     q, k, v, g, h0 = make_inputs(2, 3, 2, 8, 6, dtype=torch.float32, device=device, with_state=True)
     torch.library.opcheck(torch.ops.horizonstream.gla_step_, (q, k, v, g, h0, 0.3))
 

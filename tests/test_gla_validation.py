@@ -112,3 +112,24 @@ def test_cuda_tensors_without_cuda_kernels_raise_clearly():
     q, k, v, g = (x.cuda() for x in _inputs())
     with pytest.raises(RuntimeError, match=r"no CUDA kernels"):
         hk.chunk_gla(q, k, v, g)
+
+
+def test_check_gates_rejects_nan_and_scale_accepts_numpy_scalars():
+    import numpy as np
+
+    q, k, v, g = _inputs()
+    g_nan = g.clone()
+    g_nan[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"must be <= 0 .* got max nan"):
+        hk.chunk_gla(q, k, v, g_nan, check_gates=True)
+    o32, _ = hk.chunk_gla(q, k, v, g, scale=np.float32(0.5))
+    o, _ = hk.chunk_gla(q, k, v, g, scale=0.5)
+    assert torch.equal(o, o32)
+
+
+def test_check_gates_under_torch_compile():
+    q, k, v, g = _inputs()
+    f = torch.compile(lambda *a: hk.chunk_gla(*a, check_gates=True)[0], fullgraph=True, backend="aot_eager")
+    torch.testing.assert_close(f(q, k, v, g), hk.chunk_gla(q, k, v, g)[0])
+    with pytest.raises(RuntimeError, match="must be <= 0"):
+        f(q, k, v, g.abs() + 0.1)

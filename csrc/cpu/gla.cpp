@@ -40,20 +40,39 @@ constexpr int64_t kRowBlock = 16;
 // Largest positive exponent a factor exp(b_i − r) or exp(r − b_j) may have: exp(60) ≈ 1e26
 // keeps the factor and its products with q and k far from fp32 overflow (≈ 3.4e38).
 constexpr double kMaxFactorExp = 60.0;
+// The cumulative gate b is summed in fp64 whatever the input precision: exp(b_i − b_j) of a
+// weak-decay span that follows a strong one is a difference of two large sums, and in fp32
+// it loses ~|b|·2^-24 of its exponent (measured: 3e-3 relative error after g = -1000).
+// Each gate is first clamped to kGateFloor, below which exp(g) is exactly 0 in T anyway;
+// this keeps b finite for g = -inf (a hard reset), where -inf − (-inf) would give NaN.
+template <typename T>
+constexpr double kGateFloor = -200.0;  // exp(-200) ≈ 1e-87 rounds to 0 in fp32
+template <>
+constexpr double kGateFloor<double> = -800.0;  // exp(-800) rounds to 0 in fp64
 
 struct Segment {
   int64_t bos;  // first token (row of the flattened [B·T] token axis)
   int64_t len;  // number of tokens
 };
 
+// Also the last line of defence for cu_seqlens: the Python wrapper checks the values in
+// eager mode, but a traced graph and direct torch.ops callers reach this unchecked.
 std::vector<Segment> make_segments(int64_t B, int64_t T, const std::optional<at::Tensor>& cu) {
   std::vector<Segment> segments;
   if (cu.has_value() && cu->defined()) {
+    TORCH_CHECK(!at::isFloatingType(cu->scalar_type()) && cu->scalar_type() != at::kBool,
+                "cu_seqlens must be an integer tensor, got ", cu->scalar_type());
     const at::Tensor offsets = cu->to(at::kCPU, at::kLong).contiguous();
     const int64_t* p = offsets.data_ptr<int64_t>();
     const int64_t n = offsets.numel() - 1;
+    TORCH_CHECK(p[0] == 0 && p[n] == T, "cu_seqlens must start at 0 and end at T = ", T,
+                ", got ", p[0], " ... ", p[n]);
     segments.reserve(n);
-    for (int64_t i = 0; i < n; ++i) segments.push_back({p[i], p[i + 1] - p[i]});
+    for (int64_t i = 0; i < n; ++i) {
+      TORCH_CHECK(p[i + 1] >= p[i], "cu_seqlens must be non-decreasing, got ", p[i], " then ",
+                  p[i + 1]);
+      segments.push_back({p[i], p[i + 1] - p[i]});
+    }
   } else {
     segments.reserve(B);
     for (int64_t b = 0; b < B; ++b) segments.push_back({b * T, T});
@@ -82,7 +101,7 @@ struct ChunkScratch {
   std::vector<T> qs;    // L×K  scale·q
   std::vector<T> k;     // L×K
   std::vector<T> v;     // L×V
-  std::vector<T> b;     // L×K  cumulative log-gate inside the chunk
+  std::vector<double> b;  // L×K  cumulative log-gate inside the chunk (see kGateFloor)
   std::vector<T> e;     // L×K  exp(b)
   std::vector<T> qe;    // L×K  scale·q ⊙ exp(b)         (reads the incoming state)
   std::vector<T> fdec;  // L×K  exp(b_L − b)
@@ -107,7 +126,7 @@ struct ChunkScratch {
   // Reads tokens [t0, t0 + L) of one head and derives every gate factor of the chunk.
   void load(const HeadView<T>& hv, int64_t t0, int64_t L_, T scale) {
     L = L_;
-    T max_abs_b = T(0);
+    double max_abs_b = 0.0;
     for (int64_t i = 0; i < L; ++i) {
       const T* qr = hv.q_row(t0 + i);
       const T* kr = hv.k_row(t0 + i);
@@ -115,21 +134,23 @@ struct ChunkScratch {
       const T* vr = hv.v_row(t0 + i);
       T* qs_i = &qs[i * K];
       T* k_i = &k[i * K];
-      T* b_i = &b[i * K];
-      const T* b_prev = i > 0 ? &b[(i - 1) * K] : nullptr;
+      double* b_i = &b[i * K];
+      const double* b_prev = i > 0 ? &b[(i - 1) * K] : nullptr;
       for (int64_t c = 0; c < K; ++c) {
         qs_i[c] = scale * qr[c];
         k_i[c] = kr[c];
-        b_i[c] = (b_prev ? b_prev[c] : T(0)) + gr[c];
+        const double gc = gr[c] < kGateFloor<T> ? kGateFloor<T> : double(gr[c]);  // NaN stays
+        b_i[c] = (b_prev ? b_prev[c] : 0.0) + gc;
         max_abs_b = std::max(max_abs_b, std::abs(b_i[c]));
       }
       std::copy(vr, vr + V, &v[i * V]);
     }
     const int64_t n = L * K;
-    exp_array(b.data(), e.data(), n);
+    for (int64_t i = 0; i < n; ++i) tmp[i] = static_cast<T>(b[i]);
+    exp_array(tmp.data(), e.data(), n);
     for (int64_t i = 0; i < n; ++i) qe[i] = qs[i] * e[i];
     const T* e_last = &e[(L - 1) * K];
-    chunk_factorised = max_abs_b <= T(kMaxFactorExp);
+    chunk_factorised = max_abs_b <= kMaxFactorExp;
     if (chunk_factorised) {
       // One block with r = 0: fq = exp(b) = e, fk = exp(−b) = 1/e, exp(b_L − b) = e_L/e.
       // |b| ≤ 60 keeps e and 1/e normal, so these quotients lose nothing but rounding.
@@ -146,9 +167,10 @@ struct ChunkScratch {
       std::copy(e.begin(), e.begin() + n, fq.begin());
       std::copy(qe.begin(), qe.begin() + n, qt.begin());
     } else {
-      const T* b_last = &b[(L - 1) * K];
+      const double* b_last = &b[(L - 1) * K];
       for (int64_t i = 0; i < L; ++i)
-        for (int64_t c = 0; c < K; ++c) fdec[i * K + c] = b_last[c] - b[i * K + c];
+        for (int64_t c = 0; c < K; ++c)
+          fdec[i * K + c] = static_cast<T>(b_last[c] - b[i * K + c]);
       exp_array(fdec.data(), fdec.data(), n);
       for (int64_t i = 0; i < n; ++i) kdec[i] = k[i] * fdec[i];
     }
@@ -159,13 +181,13 @@ struct ChunkScratch {
 
   // Largest positive exponent among exp(b_i − r) for rows [s0, s1) and exp(r − b_j) for
   // columns [0, s1); r = b_{s0−1} (0 at the chunk start).
-  T max_factor_exponent(int64_t s0, int64_t s1) const {
-    const T* r = s0 > 0 ? &b[(s0 - 1) * K] : nullptr;
-    T worst = T(0);
+  double max_factor_exponent(int64_t s0, int64_t s1) const {
+    const double* r = s0 > 0 ? &b[(s0 - 1) * K] : nullptr;
+    double worst = 0.0;
     for (int64_t i = 0; i < s1; ++i) {
-      const T* b_i = &b[i * K];
+      const double* b_i = &b[i * K];
       for (int64_t c = 0; c < K; ++c) {
-        const T d = b_i[c] - (r ? r[c] : T(0));
+        const double d = b_i[c] - (r ? r[c] : 0.0);
         // Column j = i always carries exp(r − b_j); a row i ≥ s0 also carries exp(b_i − r).
         worst = std::max(worst, i >= s0 ? std::max(d, -d) : -d);
         if (d != d) return d;  // NaN gate: let the exact pairwise path propagate it
@@ -176,13 +198,15 @@ struct ChunkScratch {
 
   // Fills fq/qt for rows [s0, s1) and fk/kt for columns [0, s1) around r = b_{s0−1}.
   void factorise(int64_t s0, int64_t s1) {
-    const T* r = s0 > 0 ? &b[(s0 - 1) * K] : nullptr;
+    const double* r = s0 > 0 ? &b[(s0 - 1) * K] : nullptr;
     for (int64_t i = 0; i < s1; ++i)
-      for (int64_t c = 0; c < K; ++c) fk[i * K + c] = (r ? r[c] : T(0)) - b[i * K + c];
+      for (int64_t c = 0; c < K; ++c)
+        fk[i * K + c] = static_cast<T>((r ? r[c] : 0.0) - b[i * K + c]);
     exp_array(fk.data(), fk.data(), s1 * K);
     for (int64_t i = 0; i < s1 * K; ++i) kt[i] = k[i] * fk[i];
     for (int64_t i = s0; i < s1; ++i)
-      for (int64_t c = 0; c < K; ++c) fq[(i - s0) * K + c] = b[i * K + c] - (r ? r[c] : T(0));
+      for (int64_t c = 0; c < K; ++c)
+        fq[(i - s0) * K + c] = static_cast<T>(b[i * K + c] - (r ? r[c] : 0.0));
     exp_array(fq.data(), fq.data(), (s1 - s0) * K);
     for (int64_t i = 0; i < (s1 - s0) * K; ++i) qt[i] = qs[s0 * K + i] * fq[i];
   }
@@ -197,8 +221,8 @@ struct ChunkScratch {
     }
     for (int64_t s0 = 0; s0 < L; s0 += kRowBlock) {
       const int64_t s1 = std::min(s0 + kRowBlock, L);
-      const T worst = max_factor_exponent(s0, s1);
-      const bool ok = worst <= T(kMaxFactorExp);  // false for NaN
+      const double worst = max_factor_exponent(s0, s1);
+      const bool ok = worst <= kMaxFactorExp;  // false for NaN
       if (ok) factorise(s0, s1);
       visit(s0, s1, ok);
     }
@@ -215,12 +239,12 @@ struct ChunkScratch {
           for (int64_t j = i + 1; j < s1; ++j) A[i * L + j] = T(0);
       } else {
         for (int64_t i = s0; i < s1; ++i) {
-          const T* b_i = &b[i * K];
+          const double* b_i = &b[i * K];
           for (int64_t j = 0; j <= i; ++j) {
-            const T* b_j = &b[j * K];
+            const double* b_j = &b[j * K];
             T acc = T(0);
             for (int64_t c = 0; c < K; ++c)
-              acc += qs[i * K + c] * k[j * K + c] * exp_approx(b_i[c] - b_j[c]);
+              acc += qs[i * K + c] * k[j * K + c] * exp_approx(static_cast<T>(b_i[c] - b_j[c]));
             A[i * L + j] = acc;
           }
         }
@@ -322,13 +346,13 @@ void backward_sequence(const HeadView<T>& hv, const Segment& seg, T scale, const
           for (int64_t r = 0; r < K; ++r) dk[j * K + r] += ws.tmp[j * K + r] * ws.fk[j * K + r];
       } else {
         for (int64_t i = s0; i < s1; ++i) {
-          const T* b_i = &ws.b[i * K];
+          const double* b_i = &ws.b[i * K];
           for (int64_t j = 0; j <= i; ++j) {
             const T w = ws.dA[i * L + j];
             if (w == T(0)) continue;
-            const T* b_j = &ws.b[j * K];
+            const double* b_j = &ws.b[j * K];
             for (int64_t r = 0; r < K; ++r) {
-              const T e = w * exp_approx(b_i[r] - b_j[r]);
+              const T e = w * exp_approx(static_cast<T>(b_i[r] - b_j[r]));
               dqs[i * K + r] += e * ws.k[j * K + r];
               dk[j * K + r] += e * ws.qs[i * K + r];
             }
@@ -524,15 +548,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
       }
     });
   });
-  // Tokens outside every segment (cu_seqlens[0] > 0 is rejected in Python, but direct
-  // callers may leave gaps) get zero gradients rather than uninitialised memory.
-  if (cu.has_value() && cu->defined()) {
-    const at::Tensor covered = at::zeros({s.T}, at::kBool);
-    for (const auto& seg : segments)
-      if (seg.len > 0) covered.slice(0, seg.bos, seg.bos + seg.len).fill_(true);
-    const at::Tensor gap = covered.logical_not().view({1, s.T, 1, 1});
-    for (at::Tensor* t : {&dq, &dk, &dv, &dg}) t->masked_fill_(gap, 0);
-  }
   const at::ScalarType state_type =
       h0.has_value() && h0->defined() ? h0->scalar_type() : acc;
   return {dq.to(q.scalar_type()), dk.to(k.scalar_type()), dv.to(v.scalar_type()),
