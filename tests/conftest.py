@@ -47,3 +47,22 @@ def require_kernel(device: str) -> None:
 @pytest.fixture(params=DEVICES)
 def device(request):
     return request.param
+
+
+def exact_dtype_and_tol(device: str):
+    """Input dtype and relative tolerance for "exact" comparisons with the fp64 recurrence:
+    fp64 on the CPU (rounding only); fp32 on CUDA, whose kernels take fp32/bf16/fp16."""
+    if device == "cuda":
+        return torch.float32, 1e-4
+    return torch.float64, 1e-10
+
+
+def poison_cuda_cache(device: str) -> None:
+    """Fills the CUDA caching allocator's free blocks with NaN so that an output element a
+    kernel forgets to write shows up as NaN instead of a stale correct value."""
+    if device != "cuda":
+        return
+    free, _ = torch.cuda.mem_get_info()
+    n = min(free // 4, 2**28) // 2  # a generous slab, well within the card
+    junk = torch.full((n,), float("nan"), device=device)
+    del junk

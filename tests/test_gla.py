@@ -6,7 +6,7 @@ from hypothesis import given, strategies as st
 import horizonstream_kernels as hk
 from horizonstream_kernels.reference import chunk_gla_reference, naive_recurrent_gla
 
-from .conftest import DEVICES, require_kernel
+from .conftest import DEVICES, exact_dtype_and_tol, poison_cuda_cache, require_kernel
 from .gla_inputs import make_inputs, rel_err
 
 # fp64 kernels are exact to rounding; fp32 accumulates ~1e-6; half precision inputs are
@@ -28,7 +28,7 @@ def grad_err(name, got, want, q, k, want_all):
     return float((got.double() - want.double()).norm().detach() / scale.detach().clamp_min(1e-30))
 
 
-def _fp64_reference(q, k, v, g, h0, cu=None):
+def _fp64_reference(q, k, v, g, h0=None, cu=None):
     return naive_recurrent_gla(
         q.double(), k.double(), v.double(), g.double(),
         initial_state=None if h0 is None else h0.double(), output_final_state=True, cu_seqlens=cu,
@@ -43,17 +43,22 @@ def _fp64_reference(q, k, v, g, h0, cu=None):
     strength=STRENGTHS, with_state=st.booleans(),
     use_scale=st.booleans(), seed=st.integers(0, 2**16),
 )
-def test_forward_matches_naive_fp64(device, op, B, T, H, K, V, strength, with_state, use_scale, seed):
+def test_forward_matches_naive(device, op, B, T, H, K, V, strength, with_state, use_scale, seed):
     require_kernel(device)
-    q, k, v, g, h0 = make_inputs(B, T, H, K, V, strength=strength, device=device, seed=seed,
-                                 with_state=with_state)
+    dtype, tol = exact_dtype_and_tol(device)
+    q, k, v, g, h0 = make_inputs(B, T, H, K, V, strength=strength, dtype=dtype, device=device,
+                                 seed=seed, with_state=with_state)
     scale = 0.37 if use_scale else None
+    poison_cuda_cache(device)
     o, ht = OPS[op](q, k, v, g, scale=scale, initial_state=h0, output_final_state=True)
-    ro, rh = naive_recurrent_gla(q, k, v, g, scale=scale, initial_state=h0, output_final_state=True)
+    ro, rh = naive_recurrent_gla(*(x.double() for x in (q, k, v, g)), scale=scale,
+                                 initial_state=None if h0 is None else h0.double(),
+                                 output_final_state=True)
     assert o.dtype == v.dtype and o.shape == (B, T, H, V)
-    assert ht.dtype == torch.float64 and ht.shape == (B, H, K, V)
-    assert rel_err(o, ro) < 1e-10
-    assert rel_err(ht, rh) < 1e-10
+    assert ht.dtype == (torch.float64 if dtype == torch.float64 else torch.float32)
+    assert ht.shape == (B, H, K, V)
+    assert rel_err(o, ro) < tol
+    assert rel_err(ht, rh) < tol
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -65,6 +70,7 @@ def test_forward_low_precision(device, dtype, op, T, K, V, strength, seed):
     require_kernel(device)
     q, k, v, g, h0 = make_inputs(2, T, 2, K, V, strength=strength, dtype=dtype, device=device,
                                  seed=seed, with_state=True)
+    poison_cuda_cache(device)
     o, ht = OPS[op](q, k, v, g, initial_state=h0, output_final_state=True)
     ro, rh = _fp64_reference(q, k, v, g, h0)
     assert o.dtype == dtype and ht.dtype == torch.float32
@@ -87,11 +93,12 @@ def test_gate_dtype_is_independent_of_q(device):
 def test_positive_gates_are_computed_not_assumed_away(device, strength, positive, seed):
     # g > 0 grows the state, but the kernels must still compute the recurrence exactly.
     require_kernel(device)
-    q, k, v, g, _ = make_inputs(1, 150, 2, 12, 10, strength=strength, device=device, seed=seed,
-                                positive=positive)
+    dtype, tol = exact_dtype_and_tol(device)
+    q, k, v, g, _ = make_inputs(1, 150, 2, 12, 10, strength=strength, dtype=dtype, device=device,
+                                seed=seed, positive=positive)
     o, ht = hk.chunk_gla(q, k, v, g, output_final_state=True)
-    ro, rh = naive_recurrent_gla(q, k, v, g, output_final_state=True)
-    assert rel_err(o, ro) < 1e-10 and rel_err(ht, rh) < 1e-10
+    ro, rh = _fp64_reference(q, k, v, g)
+    assert rel_err(o, ro) < tol and rel_err(ht, rh) < tol
 
 
 def test_strong_decay_takes_exact_paths():
@@ -111,15 +118,16 @@ def test_strong_decay_takes_exact_paths():
 def test_state_continuity(device, T1, T2, strength, seed):
     """Two calls chained through the final state equal one call over the concatenation."""
     require_kernel(device)
-    q, k, v, g, h0 = make_inputs(2, T1 + T2, 2, 24, 20, strength=strength, device=device,
-                                 seed=seed, with_state=True)
+    dtype, tol = exact_dtype_and_tol(device)
+    q, k, v, g, h0 = make_inputs(2, T1 + T2, 2, 24, 20, strength=strength, dtype=dtype,
+                                 device=device, seed=seed, with_state=True)
     o, ht = hk.chunk_gla(q, k, v, g, initial_state=h0, output_final_state=True)
     a = [x[:, :T1] for x in (q, k, v, g)]
     b = [x[:, T1:] for x in (q, k, v, g)]
     o1, h1 = hk.chunk_gla(*a, initial_state=h0, output_final_state=True)
     o2, h2 = hk.fused_recurrent_gla(*b, initial_state=h1, output_final_state=True)
-    assert rel_err(torch.cat([o1, o2], dim=1), o) < 1e-10
-    assert rel_err(h2, ht) < 1e-10
+    assert rel_err(torch.cat([o1, o2], dim=1), o) < tol
+    assert rel_err(h2, ht) < tol
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -128,22 +136,22 @@ def test_state_continuity(device, T1, T2, strength, seed):
        strength=STRENGTHS, with_state=st.booleans(), seed=st.integers(0, 2**16))
 def test_varlen_equals_separate_calls(device, op, lengths, strength, with_state, seed):
     require_kernel(device)
+    dtype, tol = exact_dtype_and_tol(device)
     T = sum(lengths)
     N = len(lengths)
-    q, k, v, g, h0 = make_inputs(1, T, 2, 16, 12, strength=strength, device=device, seed=seed,
-                                 with_state=with_state, n_states=N)
+    q, k, v, g, h0 = make_inputs(1, T, 2, 16, 12, strength=strength, dtype=dtype, device=device,
+                                 seed=seed, with_state=with_state, n_states=N)
     cu = torch.tensor([0] + list(torch.tensor(lengths).cumsum(0)), dtype=torch.int64, device=device)
     o, ht = OPS[op](q, k, v, g, initial_state=h0, output_final_state=True, cu_seqlens=cu)
     assert ht.shape == (N, 2, 16, 12)
     for n in range(N):
         s, e = int(cu[n]), int(cu[n + 1])
         h0_n = None if h0 is None else h0[n : n + 1]
-        on, hn = naive_recurrent_gla(*(x[:, s:e] for x in (q, k, v, g)), initial_state=h0_n,
-                                     output_final_state=True)
+        on, hn = _fp64_reference(*(x[:, s:e] for x in (q, k, v, g)), h0_n)
         if e > s:
-            assert rel_err(o[:, s:e], on) < 1e-10
-        expected_state = hn if e > s else (h0_n if h0_n is not None else torch.zeros_like(hn))
-        assert torch.allclose(ht[n : n + 1], expected_state, rtol=1e-10, atol=1e-12)
+            assert rel_err(o[:, s:e], on) < tol
+        expected_state = hn if e > s else (h0_n.double() if h0_n is not None else torch.zeros_like(hn))
+        assert torch.allclose(ht[n : n + 1].double(), expected_state, rtol=tol, atol=tol * 1e-2)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -151,34 +159,40 @@ def test_varlen_equals_separate_calls(device, op, lengths, strength, with_state,
        varlen=st.booleans(), seed=st.integers(0, 2**16))
 def test_backward_matches_autograd_of_naive(device, T, strength, with_state, varlen, seed):
     require_kernel(device)
+    dtype, tol = exact_dtype_and_tol(device)
     q, k, v, g, h0 = make_inputs(1 if varlen else 2, T, 2, 12, 10, strength=strength,
-                                 device=device, seed=seed, with_state=with_state,
+                                 dtype=dtype, device=device, seed=seed, with_state=with_state,
                                  n_states=2 if varlen else None)
     cu = torch.tensor([0, T // 3, T], device=device) if varlen else None
-    leaves = [x.requires_grad_() for x in (q, k, v, g)] + ([h0.requires_grad_()] if with_state else [])
+    tensors = [q, k, v, g] + ([h0] if with_state else [])
+    leaves = [x.clone().requires_grad_() for x in tensors]
+    leaves64 = [x.detach().double().requires_grad_() for x in tensors]
     gen = torch.Generator().manual_seed(seed + 1)
     do = torch.randn(v.shape, generator=gen, dtype=torch.float64).to(device)
     N = 2
     dht = torch.randn((N, 2, 12, 10), generator=gen, dtype=torch.float64).to(device)
     grads = []
-    for fn in (hk.chunk_gla, naive_recurrent_gla):
-        o, ht = fn(q, k, v, g, initial_state=h0, output_final_state=True, cu_seqlens=cu)
-        loss = (o * do).sum() + (ht * dht).sum()
-        grads.append(torch.autograd.grad(loss, leaves))
+    for fn, xs in ((hk.chunk_gla, leaves), (naive_recurrent_gla, leaves64)):
+        h0_arg = xs[4] if with_state else None
+        o, ht = fn(*xs[:4], initial_state=h0_arg, output_final_state=True, cu_seqlens=cu)
+        loss = (o.double() * do).sum() + (ht.double() * dht).sum()
+        grads.append(torch.autograd.grad(loss, xs))
     for name, got, want in zip("q k v g h0".split(), *grads):
-        assert grad_err(name, got, want, q, k, grads[1]) < 1e-9, name
+        assert grad_err(name, got, want, leaves64[0], leaves64[1], grads[1]) < 10 * tol, name
 
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_backward_without_final_state_and_recurrent_op(device):
     require_kernel(device)
-    q, k, v, g, _ = make_inputs(2, 90, 2, 8, 8, strength=1.0, device=device)
-    leaves = [x.requires_grad_() for x in (q, k, v, g)]
-    want = torch.autograd.grad(naive_recurrent_gla(q, k, v, g)[0].square().sum(), leaves)
+    dtype, tol = exact_dtype_and_tol(device)
+    q, k, v, g, _ = make_inputs(2, 90, 2, 8, 8, strength=1.0, dtype=dtype, device=device)
+    leaves64 = [x.double().requires_grad_() for x in (q, k, v, g)]
+    want = torch.autograd.grad(naive_recurrent_gla(*leaves64)[0].square().sum(), leaves64)
     for fn in (hk.chunk_gla, hk.fused_recurrent_gla):
-        got = torch.autograd.grad(fn(q, k, v, g)[0].square().sum(), leaves)
-        for a, b in zip(got, want):
-            assert rel_err(a, b) < 1e-10
+        leaves = [x.clone().requires_grad_() for x in (q, k, v, g)]
+        got = torch.autograd.grad(fn(*leaves)[0].double().square().sum(), leaves)
+        for name, a, b in zip("q k v g".split(), got, want):
+            assert grad_err(name, a, b, leaves64[0], leaves64[1], want) < 10 * tol, name
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -204,12 +218,14 @@ def test_backward_low_precision(device, dtype):
        seed=st.integers(0, 2**16), dtype=st.sampled_from([torch.float32, torch.float64]))
 def test_gla_step_updates_state_in_place(device, B, T, strength, seed, dtype):
     require_kernel(device)
+    if device == "cuda" and dtype == torch.float64:
+        dtype = torch.float32  # the CUDA kernels take fp32/bf16/fp16
     q, k, v, g, h0 = make_inputs(B, T, 2, 20, 12, strength=strength, dtype=dtype, device=device,
                                  seed=seed, with_state=True)
     state = h0.clone()
     ptr = state.data_ptr()
     o = hk.gla_step(q, k, v, g, state)
-    ro, rh = naive_recurrent_gla(q, k, v, g, initial_state=h0, output_final_state=True)
+    ro, rh = _fp64_reference(q, k, v, g, h0)
     tol = 1e-10 if dtype == torch.float64 else 2e-5
     assert state.data_ptr() == ptr
     assert rel_err(o, ro) < tol and rel_err(state, rh) < tol

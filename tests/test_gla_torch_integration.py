@@ -13,6 +13,9 @@ from .gla_inputs import make_inputs
 @pytest.mark.parametrize("T,strength", [(5, 0.5), (70, 0.2), (20, 90.0)])
 def test_gradcheck_fp64(device, op, T, strength):
     require_kernel(device)
+    if device == "cuda":
+        pytest.skip("the CUDA kernels take fp32/bf16/fp16: their gradients are checked against "
+                    "autograd of the fp64 recurrence in test_gla.py and test_gla_cuda.py")
     q, k, v, g, h0 = make_inputs(1, T, 2, 3, 4, strength=strength, device=device, with_state=True)
     inputs = [x.requires_grad_() for x in (q, k, v, g, h0)]
 
@@ -26,6 +29,8 @@ def test_gradcheck_fp64(device, op, T, strength):
 @pytest.mark.parametrize("device", DEVICES)
 def test_gradcheck_varlen(device):
     require_kernel(device)
+    if device == "cuda":
+        pytest.skip("fp64 gradcheck runs on the CPU kernels; CUDA varlen gradients are checked in test_gla.py")
     q, k, v, g, h0 = make_inputs(1, 23, 1, 3, 2, strength=0.5, device=device, with_state=True, n_states=3)
     cu = torch.tensor([0, 7, 7, 23], device=device)
     inputs = [x.requires_grad_() for x in (q, k, v, g, h0)]

@@ -1,0 +1,917 @@
+// CUDA kernels of gated linear attention with channel-wise decay (kernels.md §1).
+//
+// Same chunked algebra as csrc/cpu/gla.cpp (see its header comment), arranged so that a
+// single long sequence fills the GPU — a chunk-parallel state pass:
+//
+//   forward   1. chunk_decay_kernel    per (chunk, head): exp(b_L) and "can factorise?"
+//             2. chunk_state_kernel    per (chunk, head, K×V tile): ΔS_c = Σ_j k̂_j v_jᵀ
+//             3. state_scan_kernel     per (sequence, head, state element): S_c in order
+//             4. chunk_output_kernel   per (chunk, head, V tile): o from S_c and the chunk
+//   backward  1–3 again (states), then the mirror image for dS (reverse scan), then
+//             chunk_grad_kernel per (chunk, head) for dq, dk, dv and the in-chunk part of
+//             dg, and two small passes that add the suffix sums of later chunks to dg.
+//
+// Only steps 3 and the dg suffix pass walk chunks sequentially, over K·V (resp. K) threads
+// per (sequence, head) with one read and one write per element and chunk.
+//
+// Numerics: fp32 accumulation and state; cumulative gates in fp64 with gates clamped at
+// kGateFloor (as on the CPU); a chunk whose cumulative gate leaves [-60, 60] takes the
+// exact pairwise path inside the chunk instead of the factorised product. No atomics: the
+// backward is deterministic.
+//
+// This first CUDA version multiplies its 64×64 tiles with fp32 FMAs from shared memory
+// (no tensor cores yet); tile shapes are the constants below.
+#include <ATen/ATen.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAStream.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <torch/library.h>
+
+#include <cstdint>
+#include <vector>
+
+namespace horizonstream::cuda {
+namespace {
+
+constexpr int kChunk = 64;    // tokens per chunk
+constexpr int kTile = 64;     // K and V tile edge
+constexpr int kLd = kTile + 1;  // padded shared-memory row stride (fewer bank conflicts)
+constexpr int kThreads = 256;   // 16×16 threads, each owning a 4×4 block of a 64×64 tile
+constexpr float kMaxFactorExp = 60.f;
+constexpr double kGateFloor = -200.0;  // exp(-200) is 0 in fp32: clamping loses nothing
+constexpr int kTileFloats = kChunk * kLd;
+
+static_assert(kChunk == kTile, "tile helpers assume square 64×64 tiles");
+
+__device__ __forceinline__ double clamp_gate(float g) {
+  return g < kGateFloor ? kGateFloor : static_cast<double>(g);  // NaN passes through
+}
+
+// dst[i][j] = mul · src[token t0+i, head h, channel d0+j] for i < L, d0+j < D; else 0.
+template <typename T>
+__device__ void load_tile(const T* __restrict__ src, int64_t t0, int L, int H, int h, int D,
+                          int d0, float* dst, float mul = 1.f) {
+  for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
+    const int i = idx / kTile, j = idx % kTile;
+    float val = 0.f;
+    if (i < L && d0 + j < D) val = mul * static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]);
+    dst[i * kLd + j] = val;
+  }
+}
+
+// dst[r][c] = state[k0 + r][v0 + c] of one K×V matrix (row stride V); zero outside.
+__device__ void load_state_tile(const float* __restrict__ state, int K, int V, int k0, int v0,
+                                float* dst) {
+  for (int idx = threadIdx.x; idx < kTile * kTile; idx += blockDim.x) {
+    const int r = idx / kTile, c = idx % kTile;
+    dst[r * kLd + c] = (k0 + r < K && v0 + c < V) ? state[(k0 + r) * V + v0 + c] : 0.f;
+  }
+}
+
+// b[i][j] = Σ_{s ≤ i} max(g_s, floor) for channels k0..k0+63 (fp64). Rows i ≥ L repeat b_L,
+// columns past K are 0.
+__device__ void gate_cumsum_tile(const float* __restrict__ g, int64_t t0, int L, int H, int h,
+                                 int K, int k0, double* b) {
+  if (threadIdx.x < kTile) {
+    const int j = threadIdx.x;
+    double acc = 0.0;
+    for (int i = 0; i < kChunk; ++i) {
+      if (i < L && k0 + j < K) acc += clamp_gate(g[((t0 + i) * H + h) * K + k0 + j]);
+      b[i * kLd + j] = acc;
+    }
+  }
+}
+
+struct TileCoord {
+  int r0, c0;  // first row / column of this thread's 4×4 block
+};
+
+__device__ __forceinline__ TileCoord my_block() {
+  return {static_cast<int>(threadIdx.x / 16) * 4, static_cast<int>(threadIdx.x % 16) * 4};
+}
+
+// acc += op(A) · op(B) over `depth` with 64×64 shared tiles; op(A)[r][p] is A[r][p] or
+// (TA) A[p][r], op(B)[p][c] is B[p][c] or (TB) B[c][p].
+template <bool TA, bool TB>
+__device__ __forceinline__ void tile_mma(float (&acc)[4][4], const float* A, const float* B,
+                                         int depth = kTile) {
+  const TileCoord tc = my_block();
+#pragma unroll 4
+  for (int p = 0; p < depth; ++p) {
+    float a[4], b[4];
+#pragma unroll
+    for (int i = 0; i < 4; ++i) a[i] = TA ? A[p * kLd + tc.r0 + i] : A[(tc.r0 + i) * kLd + p];
+#pragma unroll
+    for (int j = 0; j < 4; ++j) b[j] = TB ? B[(tc.c0 + j) * kLd + p] : B[p * kLd + tc.c0 + j];
+#pragma unroll
+    for (int i = 0; i < 4; ++i)
+#pragma unroll
+      for (int j = 0; j < 4; ++j) acc[i][j] = fmaf(a[i], b[j], acc[i][j]);
+  }
+}
+
+__device__ __forceinline__ void zero(float (&acc)[4][4]) {
+#pragma unroll
+  for (int i = 0; i < 4; ++i)
+#pragma unroll
+    for (int j = 0; j < 4; ++j) acc[i][j] = 0.f;
+}
+
+__device__ __forceinline__ void store_block(const float (&acc)[4][4], float* dst) {
+  const TileCoord tc = my_block();
+#pragma unroll
+  for (int i = 0; i < 4; ++i)
+#pragma unroll
+    for (int j = 0; j < 4; ++j) dst[(tc.r0 + i) * kLd + tc.c0 + j] = acc[i][j];
+}
+
+// Keeps the causal part (column ≤ row) of a 64×64 block.
+__device__ __forceinline__ void mask_causal(float (&acc)[4][4]) {
+  const TileCoord tc = my_block();
+#pragma unroll
+  for (int i = 0; i < 4; ++i)
+#pragma unroll
+    for (int j = 0; j < 4; ++j)
+      if (tc.c0 + j > tc.r0 + i) acc[i][j] = 0.f;
+}
+
+// Exact intra-chunk attention for one 64-channel slice: acc[i][j] += Σ_c qs_ic k_jc
+// exp(b_ic − b_jc), j ≤ i, with the exponent formed in fp64 (used when factorising would
+// overflow).
+__device__ void pairwise_attention(float (&acc)[4][4], const float* qs, const float* k,
+                                   const double* b) {
+  const TileCoord tc = my_block();
+  for (int i = 0; i < 4; ++i) {
+    const int row = tc.r0 + i;
+    for (int j = 0; j < 4; ++j) {
+      const int col = tc.c0 + j;
+      if (col > row) continue;
+      float s = 0.f;
+      for (int c = 0; c < kTile; ++c)
+        s += qs[row * kLd + c] * k[col * kLd + c] *
+             __expf(static_cast<float>(b[row * kLd + c] - b[col * kLd + c]));
+      acc[i][j] += s;
+    }
+  }
+}
+
+// Chunk table row: {sequence, first token (row of the B·T axis), length, chunk in sequence}.
+struct ChunkRow {
+  int64_t seq, t0, len, index;
+};
+
+__device__ __forceinline__ ChunkRow chunk_row(const int64_t* chunks, int64_t c) {
+  return {chunks[c * 4], chunks[c * 4 + 1], chunks[c * 4 + 2], chunks[c * 4 + 3]};
+}
+
+// ---------------------------------------------------------------------------------------
+// Forward / state kernels
+
+__global__ void chunk_decay_kernel(const float* __restrict__ g, const int64_t* __restrict__ chunks,
+                                   int H, int K, float* __restrict__ decay,
+                                   uint8_t* __restrict__ unsafe) {
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const ChunkRow row = chunk_row(chunks, c);
+  bool bad = false;
+  for (int k = threadIdx.x; k < K; k += blockDim.x) {
+    double b = 0.0;
+    for (int64_t i = 0; i < row.len; ++i) {
+      b += clamp_gate(g[((row.t0 + i) * H + h) * K + k]);
+      if (!(fabs(b) <= kMaxFactorExp)) bad = true;  // also true for NaN
+    }
+    decay[(c * H + h) * K + k] = expf(static_cast<float>(b));
+  }
+  bad = __syncthreads_or(bad);
+  if (threadIdx.x == 0) unsafe[c * H + h] = bad ? 1 : 0;
+}
+
+// ΔS_c[k][v] = Σ_j k_j[k] exp(b_L − b_j)[k] v_j[v] for one 64×64 tile of the state.
+template <typename T>
+__global__ void chunk_state_kernel(const T* __restrict__ k, const T* __restrict__ v,
+                                   const float* __restrict__ g, const int64_t* __restrict__ chunks,
+                                   int H, int K, int V, float* __restrict__ states) {
+  extern __shared__ unsigned char smem_raw[];
+  double* sb = reinterpret_cast<double*>(smem_raw);
+  float* sk = reinterpret_cast<float*>(sb + kTileFloats);
+  float* sv = sk + kTileFloats;
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int n_vt = (V + kTile - 1) / kTile;
+  const int k0 = (blockIdx.z / n_vt) * kTile, v0 = (blockIdx.z % n_vt) * kTile;
+  const ChunkRow row = chunk_row(chunks, c);
+  const int L = static_cast<int>(row.len);
+  load_tile(k, row.t0, L, H, h, K, k0, sk);
+  load_tile(v, row.t0, L, H, h, V, v0, sv);
+  gate_cumsum_tile(g, row.t0, L, H, h, K, k0, sb);
+  __syncthreads();
+  for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
+    const int i = idx / kTile, j = idx % kTile;
+    sk[i * kLd + j] *= __expf(static_cast<float>(sb[(L - 1) * kLd + j] - sb[i * kLd + j]));
+  }
+  __syncthreads();
+  float acc[4][4];
+  zero(acc);
+  tile_mma<true, false>(acc, sk, sv);
+  const TileCoord tc = my_block();
+  float* out = states + (c * H + h) * static_cast<int64_t>(K) * V;
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j) {
+      const int r = k0 + tc.r0 + i, col = v0 + tc.c0 + j;
+      if (r < K && col < V) out[r * V + col] = acc[i][j];
+    }
+}
+
+// Walks the chunks of one (sequence, head) for each state element. Forward: on entry
+// states[c] holds ΔS_c, on exit the state entering chunk c; `running` starts at the initial
+// state and ends at the final one. Reverse: on entry ΔdS_c = (scale·q ⊙ e^b)ᵀ do, on exit
+// the gradient of the state leaving chunk c; `running` starts at d final and ends at
+// d initial.
+template <bool kReverse>
+__global__ void state_scan_kernel(float* __restrict__ states, const float* __restrict__ decay,
+                                  const int64_t* __restrict__ seqs, int H, int K, int V,
+                                  const float* __restrict__ start, float* __restrict__ finish) {
+  const int nh = blockIdx.x;
+  const int n = nh / H, h = nh % H;
+  const int64_t e = static_cast<int64_t>(blockIdx.y) * blockDim.x + threadIdx.x;
+  const int64_t KV = static_cast<int64_t>(K) * V;
+  if (e >= KV) return;
+  const int kk = static_cast<int>(e / V);
+  const int64_t first = seqs[n * 2], count = seqs[n * 2 + 1];
+  float s = start ? start[nh * KV + e] : 0.f;
+  for (int64_t i = 0; i < count; ++i) {
+    const int64_t c = kReverse ? first + count - 1 - i : first + i;
+    const int64_t idx = (c * H + h) * KV + e;
+    const float delta = states[idx];
+    states[idx] = s;
+    s = fmaf(decay[(c * H + h) * K + kk], s, delta);
+  }
+  finish[nh * KV + e] = s;
+}
+
+// o = (scale·q ⊙ e^b) S_c + A v for one 64-wide V tile of one chunk.
+template <typename T>
+__global__ void chunk_output_kernel(const T* __restrict__ q, const T* __restrict__ k,
+                                    const T* __restrict__ v, const float* __restrict__ g,
+                                    const int64_t* __restrict__ chunks,
+                                    const uint8_t* __restrict__ unsafe,
+                                    const float* __restrict__ states, int H, int K, int V,
+                                    float scale, T* __restrict__ o) {
+  extern __shared__ unsigned char smem_raw[];
+  double* sb = reinterpret_cast<double*>(smem_raw);
+  float* sq = reinterpret_cast<float*>(sb + kTileFloats);
+  float* sk = sq + kTileFloats;
+  float* sS = sk + kTileFloats;
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int v0 = blockIdx.z * kTile;
+  const ChunkRow row = chunk_row(chunks, c);
+  const int L = static_cast<int>(row.len);
+  const bool exact = unsafe[c * H + h] != 0;
+  const float* S = states + (c * H + h) * static_cast<int64_t>(K) * V;
+  float acc_o[4][4], acc_a[4][4];
+  zero(acc_o);
+  zero(acc_a);
+  for (int k0 = 0; k0 < K; k0 += kTile) {
+    load_tile(q, row.t0, L, H, h, K, k0, sq, scale);
+    load_tile(k, row.t0, L, H, h, K, k0, sk);
+    gate_cumsum_tile(g, row.t0, L, H, h, K, k0, sb);
+    load_state_tile(S, K, V, k0, v0, sS);
+    __syncthreads();
+    if (exact) pairwise_attention(acc_a, sq, sk, sb);
+    __syncthreads();
+    for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
+      const int i = idx / kTile, j = idx % kTile;
+      const float bij = static_cast<float>(sb[i * kLd + j]);
+      sq[i * kLd + j] *= __expf(bij);
+      if (!exact) sk[i * kLd + j] *= __expf(-bij);
+    }
+    __syncthreads();
+    tile_mma<false, false>(acc_o, sq, sS);
+    if (!exact) tile_mma<false, true>(acc_a, sq, sk);
+    __syncthreads();
+  }
+  mask_causal(acc_a);
+  store_block(acc_a, sk);
+  load_tile(v, row.t0, L, H, h, V, v0, sq);
+  __syncthreads();
+  tile_mma<false, false>(acc_o, sk, sq);
+  const TileCoord tc = my_block();
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j) {
+      const int t = tc.r0 + i, col = v0 + tc.c0 + j;
+      if (t < L && col < V) o[((row.t0 + t) * H + h) * V + col] = static_cast<T>(acc_o[i][j]);
+    }
+}
+
+// ΔdS_c[k][v] = Σ_i (scale·q_i ⊙ e^{b_i})[k] do_i[v] for one 64×64 tile.
+template <typename T>
+__global__ void chunk_dstate_kernel(const T* __restrict__ q, const T* __restrict__ dout,
+                                    const float* __restrict__ g, const int64_t* __restrict__ chunks,
+                                    int H, int K, int V, float scale, float* __restrict__ dstates) {
+  extern __shared__ unsigned char smem_raw[];
+  double* sb = reinterpret_cast<double*>(smem_raw);
+  float* sq = reinterpret_cast<float*>(sb + kTileFloats);
+  float* sd = sq + kTileFloats;
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int n_vt = (V + kTile - 1) / kTile;
+  const int k0 = (blockIdx.z / n_vt) * kTile, v0 = (blockIdx.z % n_vt) * kTile;
+  const ChunkRow row = chunk_row(chunks, c);
+  const int L = static_cast<int>(row.len);
+  load_tile(q, row.t0, L, H, h, K, k0, sq, scale);
+  load_tile(dout, row.t0, L, H, h, V, v0, sd);
+  gate_cumsum_tile(g, row.t0, L, H, h, K, k0, sb);
+  __syncthreads();
+  for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
+    const int i = idx / kTile, j = idx % kTile;
+    sq[i * kLd + j] *= __expf(static_cast<float>(sb[i * kLd + j]));
+  }
+  __syncthreads();
+  float acc[4][4];
+  zero(acc);
+  tile_mma<true, false>(acc, sq, sd);
+  const TileCoord tc = my_block();
+  float* out = dstates + (c * H + h) * static_cast<int64_t>(K) * V;
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j) {
+      const int r = k0 + tc.r0 + i, col = v0 + tc.c0 + j;
+      if (r < K && col < V) out[r * V + col] = acc[i][j];
+    }
+}
+
+// Everything of the backward that lives inside one chunk, for one head: dq, dk, dv and
+// dg_local (the reverse cumulative sum of q⊙dq − k⊙dk inside the chunk; its total per
+// channel goes to dg_total for the suffix pass). S = state entering the chunk, dH =
+// gradient of the state leaving it.
+template <typename T>
+__global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__ k,
+                                  const T* __restrict__ v, const float* __restrict__ g,
+                                  const T* __restrict__ dout, const int64_t* __restrict__ chunks,
+                                  const uint8_t* __restrict__ unsafe,
+                                  const float* __restrict__ states,
+                                  const float* __restrict__ dstates, int H, int K, int V,
+                                  float scale, T* __restrict__ dq, T* __restrict__ dk,
+                                  T* __restrict__ dv, float* __restrict__ dg_local,
+                                  float* __restrict__ dg_total) {
+  extern __shared__ unsigned char smem_raw[];
+  double* sb = reinterpret_cast<double*>(smem_raw);
+  float* sA = reinterpret_cast<float*>(sb + kTileFloats);
+  float* sdA = sA + kTileFloats;
+  float* t1 = sdA + kTileFloats;
+  float* t2 = t1 + kTileFloats;
+  float* t3 = t2 + kTileFloats;
+  float* t4 = t3 + kTileFloats;
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const ChunkRow row = chunk_row(chunks, c);
+  const int L = static_cast<int>(row.len);
+  const bool exact = unsafe[c * H + h] != 0;
+  const int64_t KV = static_cast<int64_t>(K) * V;
+  const float* S = states + (c * H + h) * KV;
+  const float* dH = dstates + (c * H + h) * KV;
+  const TileCoord tc = my_block();
+  float acc[4][4], acc2[4][4];
+
+  // dA = causal(do vᵀ)
+  zero(acc);
+  for (int v0 = 0; v0 < V; v0 += kTile) {
+    load_tile(dout, row.t0, L, H, h, V, v0, t1);
+    load_tile(v, row.t0, L, H, h, V, v0, t2);
+    __syncthreads();
+    tile_mma<false, true>(acc, t1, t2);
+    __syncthreads();
+  }
+  mask_causal(acc);
+  store_block(acc, sdA);
+
+  // A = causal(scale·q kᵀ ⊙ decay), as in the forward
+  zero(acc);
+  for (int k0 = 0; k0 < K; k0 += kTile) {
+    load_tile(q, row.t0, L, H, h, K, k0, t1, scale);
+    load_tile(k, row.t0, L, H, h, K, k0, t2);
+    gate_cumsum_tile(g, row.t0, L, H, h, K, k0, sb);
+    __syncthreads();
+    if (exact) {
+      pairwise_attention(acc, t1, t2, sb);
+    } else {
+      for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
+        const int i = idx / kTile, j = idx % kTile;
+        const float bij = static_cast<float>(sb[i * kLd + j]);
+        t1[i * kLd + j] *= __expf(bij);
+        t2[i * kLd + j] *= __expf(-bij);
+      }
+      __syncthreads();
+      tile_mma<false, true>(acc, t1, t2);
+    }
+    __syncthreads();
+  }
+  mask_causal(acc);
+  store_block(acc, sA);
+  __syncthreads();
+
+  // dq, dk and dg_local, one 64-channel slice of K at a time
+  for (int k0 = 0; k0 < K; k0 += kTile) {
+    // inter-chunk parts: do Sᵀ and v dHᵀ, summed over V
+    zero(acc);
+    zero(acc2);
+    for (int v0 = 0; v0 < V; v0 += kTile) {
+      load_tile(dout, row.t0, L, H, h, V, v0, t3);
+      load_state_tile(S, K, V, k0, v0, t4);
+      __syncthreads();
+      tile_mma<false, true>(acc, t3, t4);
+      __syncthreads();
+      load_tile(v, row.t0, L, H, h, V, v0, t3);
+      load_state_tile(dH, K, V, k0, v0, t4);
+      __syncthreads();
+      tile_mma<false, true>(acc2, t3, t4);
+      __syncthreads();
+    }
+    load_tile(q, row.t0, L, H, h, K, k0, t1, scale);  // scale·q
+    load_tile(k, row.t0, L, H, h, K, k0, t2);
+    gate_cumsum_tile(g, row.t0, L, H, h, K, k0, sb);
+    __syncthreads();
+    float dqs[4][4], dkk[4][4];
+    for (int i = 0; i < 4; ++i)
+      for (int j = 0; j < 4; ++j) {
+        const int r = tc.r0 + i, cc = tc.c0 + j;
+        const double b = sb[r * kLd + cc];
+        dqs[i][j] = acc[i][j] * __expf(static_cast<float>(b));
+        dkk[i][j] = acc2[i][j] * __expf(static_cast<float>(sb[(L - 1) * kLd + cc] - b));
+      }
+    if (exact) {
+      for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 4; ++j) {
+          const int r = tc.r0 + i, cc = tc.c0 + j;
+          float sq_ = 0.f, sk_ = 0.f;
+          for (int s = 0; s <= r; ++s)  // dq: keys s ≤ r
+            sq_ += sdA[r * kLd + s] * t2[s * kLd + cc] *
+                   __expf(static_cast<float>(sb[r * kLd + cc] - sb[s * kLd + cc]));
+          for (int s = r; s < kChunk; ++s)  // dk: queries s ≥ r
+            sk_ += sdA[s * kLd + r] * t1[s * kLd + cc] *
+                   __expf(static_cast<float>(sb[s * kLd + cc] - sb[r * kLd + cc]));
+          dqs[i][j] += sq_;
+          dkk[i][j] += sk_;
+        }
+    } else {
+      // K̃ = k e^{-b} into t3, Q̃ = scale·q e^{b} into t4
+      for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
+        const int i = idx / kTile, j = idx % kTile;
+        const float bij = static_cast<float>(sb[i * kLd + j]);
+        t3[i * kLd + j] = t2[i * kLd + j] * __expf(-bij);
+        t4[i * kLd + j] = t1[i * kLd + j] * __expf(bij);
+      }
+      __syncthreads();
+      zero(acc);
+      zero(acc2);
+      tile_mma<false, false>(acc, sdA, t3);  // dA K̃
+      tile_mma<true, false>(acc2, sdA, t4);  // dAᵀ Q̃
+      for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 4; ++j) {
+          const float bij = static_cast<float>(sb[(tc.r0 + i) * kLd + tc.c0 + j]);
+          dqs[i][j] += acc[i][j] * __expf(bij);
+          dkk[i][j] += acc2[i][j] * __expf(-bij);
+        }
+    }
+    __syncthreads();
+    // q⊙dq − k⊙dk = (scale·q)⊙d(scale·q) − k⊙dk, then its suffix sum over the chunk's rows
+    for (int i = 0; i < 4; ++i)
+      for (int j = 0; j < 4; ++j) {
+        const int r = tc.r0 + i, cc = tc.c0 + j;
+        t3[r * kLd + cc] = t1[r * kLd + cc] * dqs[i][j] - t2[r * kLd + cc] * dkk[i][j];
+        if (r < L && k0 + cc < K) {
+          const int64_t off = ((row.t0 + r) * H + h) * K + k0 + cc;
+          dq[off] = static_cast<T>(scale * dqs[i][j]);
+          dk[off] = static_cast<T>(dkk[i][j]);
+        }
+      }
+    __syncthreads();
+    if (threadIdx.x < kTile && k0 + static_cast<int>(threadIdx.x) < K) {
+      const int cc = threadIdx.x;
+      float run = 0.f;
+      for (int r = L - 1; r >= 0; --r) {
+        run += t3[r * kLd + cc];
+        dg_local[((row.t0 + r) * H + h) * K + k0 + cc] = run;
+      }
+      dg_total[(c * H + h) * K + k0 + cc] = run;
+    }
+    __syncthreads();
+  }
+
+  // dv = Aᵀ do + k̂ dH, one 64-wide slice of V at a time
+  for (int v0 = 0; v0 < V; v0 += kTile) {
+    zero(acc);
+    load_tile(dout, row.t0, L, H, h, V, v0, t1);
+    __syncthreads();
+    tile_mma<true, false>(acc, sA, t1);
+    __syncthreads();
+    for (int k0 = 0; k0 < K; k0 += kTile) {
+      load_tile(k, row.t0, L, H, h, K, k0, t2);
+      gate_cumsum_tile(g, row.t0, L, H, h, K, k0, sb);
+      load_state_tile(dH, K, V, k0, v0, t3);
+      __syncthreads();
+      for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
+        const int i = idx / kTile, j = idx % kTile;
+        t2[i * kLd + j] *= __expf(static_cast<float>(sb[(L - 1) * kLd + j] - sb[i * kLd + j]));
+      }
+      __syncthreads();
+      tile_mma<false, false>(acc, t2, t3);
+      __syncthreads();
+    }
+    for (int i = 0; i < 4; ++i)
+      for (int j = 0; j < 4; ++j) {
+        const int r = tc.r0 + i, col = v0 + tc.c0 + j;
+        if (r < L && col < V) dv[((row.t0 + r) * H + h) * V + col] = static_cast<T>(acc[i][j]);
+      }
+  }
+}
+
+// dg offsets: for each (sequence, head, channel), the suffix sum of the chunk totals of
+// later chunks plus Σ_v dS_T ⊙ S_T (the final-state term).
+__global__ void dg_offset_kernel(const float* __restrict__ dg_total, const int64_t* __restrict__ seqs,
+                                 const float* __restrict__ dht, const float* __restrict__ final_state,
+                                 int H, int K, int V, float* __restrict__ offsets) {
+  const int nh = blockIdx.x;
+  const int n = nh / H, h = nh % H;
+  const int kk = blockIdx.y * blockDim.x + threadIdx.x;
+  if (kk >= K) return;
+  float run = 0.f;
+  if (dht) {
+    const int64_t base = (static_cast<int64_t>(nh) * K + kk) * V;
+    for (int j = 0; j < V; ++j) run += dht[base + j] * final_state[base + j];
+  }
+  const int64_t first = seqs[n * 2], count = seqs[n * 2 + 1];
+  for (int64_t i = count - 1; i >= 0; --i) {
+    const int64_t c = first + i;
+    offsets[(c * H + h) * K + kk] = run;
+    run += dg_total[(c * H + h) * K + kk];
+  }
+}
+
+__global__ void dg_finish_kernel(float* __restrict__ dg, const float* __restrict__ offsets,
+                                 const int64_t* __restrict__ chunks, int H, int K) {
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const ChunkRow row = chunk_row(chunks, c);
+  for (int64_t idx = threadIdx.x; idx < row.len * K; idx += blockDim.x) {
+    const int64_t i = idx / K;
+    const int kk = static_cast<int>(idx % K);
+    dg[((row.t0 + i) * H + h) * K + kk] += offsets[(c * H + h) * K + kk];
+  }
+}
+
+// Token-by-token recurrence (fused_recurrent_gla, gla_step). Block = 32 value columns × 8
+// key groups; each thread keeps S[k][v] for its column and k ≡ group (mod 8) in registers
+// (K ≤ 256), so the state is read and written once per call.
+constexpr int kRecCols = 32, kRecGroups = 8, kRecMaxK = 256;
+
+template <typename T>
+__global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ k,
+                                 const T* __restrict__ v, const float* __restrict__ g,
+                                 const int64_t* __restrict__ seq_bounds, int H, int K, int V,
+                                 float scale, float* __restrict__ state, T* __restrict__ o) {
+  __shared__ float sq[kRecMaxK], sk[kRecMaxK], sdecay[kRecMaxK], sv[kRecCols];
+  __shared__ float partial[kRecGroups][kRecCols];
+  const int nh = blockIdx.x;
+  const int n = nh / H, h = nh % H;
+  const int tx = threadIdx.x, ty = threadIdx.y;
+  const int tid = ty * kRecCols + tx;
+  const int col = blockIdx.y * kRecCols + tx;
+  const int64_t bos = seq_bounds[n * 2], len = seq_bounds[n * 2 + 1];
+  float* S = state + static_cast<int64_t>(nh) * K * V;
+  constexpr int kPer = kRecMaxK / kRecGroups;
+  float s[kPer];
+#pragma unroll
+  for (int m = 0; m < kPer; ++m) {
+    const int kk = m * kRecGroups + ty;
+    s[m] = (kk < K && col < V) ? S[kk * V + col] : 0.f;
+  }
+  for (int64_t t = bos; t < bos + len; ++t) {
+    const int64_t row = t * H + h;
+    for (int i = tid; i < K; i += kRecCols * kRecGroups) {
+      sq[i] = scale * static_cast<float>(q[row * K + i]);
+      sk[i] = static_cast<float>(k[row * K + i]);
+      sdecay[i] = __expf(g[row * K + i]);
+    }
+    if (ty == 0) sv[tx] = col < V ? static_cast<float>(v[row * V + col]) : 0.f;
+    __syncthreads();
+    float acc = 0.f;
+#pragma unroll
+    for (int m = 0; m < kPer; ++m) {
+      const int kk = m * kRecGroups + ty;
+      if (kk < K) {
+        s[m] = fmaf(sdecay[kk], s[m], sk[kk] * sv[tx]);
+        acc = fmaf(sq[kk], s[m], acc);
+      }
+    }
+    partial[ty][tx] = acc;
+    __syncthreads();
+    if (ty == 0 && col < V) {
+      float total = 0.f;
+#pragma unroll
+      for (int r = 0; r < kRecGroups; ++r) total += partial[r][tx];
+      o[row * V + col] = static_cast<T>(total);
+    }
+    __syncthreads();
+  }
+#pragma unroll
+  for (int m = 0; m < kPer; ++m) {
+    const int kk = m * kRecGroups + ty;
+    if (kk < K && col < V) S[kk * V + col] = s[m];
+  }
+}
+
+// ---------------------------------------------------------------------------------------
+// Host side
+
+struct Plan {
+  at::Tensor chunks;  // int64 [C, 4] on the device
+  at::Tensor seqs;    // int64 [N, 2]: first chunk, number of chunks
+  at::Tensor bounds;  // int64 [N, 2]: first token, length
+  int64_t n_chunks = 0;
+  int64_t n_seqs = 0;
+};
+
+// Chunks never straddle a sequence boundary: each sequence is cut from its own start.
+Plan make_plan(int64_t B, int64_t T, const std::optional<at::Tensor>& cu, const at::Device& dev) {
+  std::vector<int64_t> bos_len;
+  if (cu.has_value() && cu->defined()) {
+    TORCH_CHECK(B == 1, "cu_seqlens requires B == 1");
+    const at::Tensor offsets = cu->to(at::kCPU, at::kLong).contiguous();  // synchronises
+    const int64_t* p = offsets.data_ptr<int64_t>();
+    const int64_t n = offsets.numel() - 1;
+    TORCH_CHECK(n >= 1 && p[0] == 0 && p[n] == T, "cu_seqlens must start at 0 and end at T = ", T);
+    for (int64_t i = 0; i < n; ++i) {
+      TORCH_CHECK(p[i + 1] >= p[i], "cu_seqlens must be non-decreasing");
+      bos_len.push_back(p[i]);
+      bos_len.push_back(p[i + 1] - p[i]);
+    }
+  } else {
+    for (int64_t b = 0; b < B; ++b) {
+      bos_len.push_back(b * T);
+      bos_len.push_back(T);
+    }
+  }
+  Plan plan;
+  plan.n_seqs = static_cast<int64_t>(bos_len.size() / 2);
+  std::vector<int64_t> chunks, seqs;
+  for (int64_t n = 0; n < plan.n_seqs; ++n) {
+    const int64_t bos = bos_len[2 * n], len = bos_len[2 * n + 1];
+    seqs.push_back(static_cast<int64_t>(chunks.size() / 4));
+    int64_t count = 0;
+    for (int64_t t = 0; t < len; t += kChunk, ++count) {
+      chunks.insert(chunks.end(), {n, bos + t, std::min<int64_t>(kChunk, len - t), count});
+    }
+    seqs.push_back(count);
+  }
+  plan.n_chunks = static_cast<int64_t>(chunks.size() / 4);
+  auto to_dev = [&](std::vector<int64_t>& xs, int64_t cols) {
+    if (xs.empty()) xs.assign(cols, 0);
+    return at::tensor(xs, at::kLong).view({-1, cols}).to(dev, /*non_blocking=*/false);
+  };
+  plan.chunks = to_dev(chunks, 4);
+  plan.seqs = to_dev(seqs, 2);
+  plan.bounds = to_dev(bos_len, 2);
+  return plan;
+}
+
+template <typename Kernel>
+void allow_smem(Kernel kernel, size_t bytes) {
+  if (bytes > 48 * 1024)
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                        static_cast<int>(bytes)));
+}
+
+constexpr size_t tile_bytes(int n_double, int n_float) {
+  return sizeof(double) * kTileFloats * n_double + sizeof(float) * kTileFloats * n_float;
+}
+
+struct GlaShapes {
+  int64_t B, T, H, K, V;
+};
+
+GlaShapes check_inputs(const char* op, const at::Tensor& q, const at::Tensor& k,
+                       const at::Tensor& v, const at::Tensor& g) {
+  TORCH_CHECK(q.dim() == 4 && k.dim() == 4 && v.dim() == 4 && g.dim() == 4, op,
+              ": q, k, v, g must be 4-D");
+  const GlaShapes s{q.size(0), q.size(1), q.size(2), q.size(3), v.size(3)};
+  TORCH_CHECK(k.sizes() == q.sizes() && g.sizes() == q.sizes(), op, ": k, g must match q");
+  TORCH_CHECK(v.size(0) == s.B && v.size(1) == s.T && v.size(2) == s.H, op, ": v must match q");
+  TORCH_CHECK(q.scalar_type() == k.scalar_type() && q.scalar_type() == v.scalar_type(), op,
+              ": q, k, v must share a dtype");
+  TORCH_CHECK(q.scalar_type() != at::kDouble, op,
+              ": fp64 is not supported by the CUDA kernels (use the CPU or backend='reference')");
+  TORCH_CHECK(s.K <= 256 && s.V <= 256, op, ": the CUDA kernels support K, V <= 256, got K=",
+              s.K, ", V=", s.V);
+  return s;
+}
+
+at::Tensor state_or_zeros(const std::optional<at::Tensor>& st, int64_t N, const GlaShapes& s,
+                          const at::TensorOptions& opts) {
+  if (st.has_value() && st->defined()) {
+    TORCH_CHECK(st->dim() == 4 && st->size(0) == N && st->size(1) == s.H &&
+                    st->size(2) == s.K && st->size(3) == s.V,
+                "state must be [N, H, K, V]");
+    return st->to(at::kFloat).contiguous().clone();
+  }
+  return at::zeros({N, s.H, s.K, s.V}, opts.dtype(at::kFloat));
+}
+
+// Steps 1–3: decay/flags, states entering every chunk, final state (in `running`).
+struct StatePass {
+  at::Tensor decay, unsafe, states;
+};
+
+template <typename T>
+StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
+                         const Plan& plan, const GlaShapes& s, at::Tensor& running) {
+  const auto stream = c10::cuda::getCurrentCUDAStream();
+  const auto fopts = k.options().dtype(at::kFloat);
+  StatePass sp;
+  sp.decay = at::empty({plan.n_chunks, s.H, s.K}, fopts);
+  sp.unsafe = at::empty({plan.n_chunks, s.H}, k.options().dtype(at::kByte));
+  sp.states = at::empty({plan.n_chunks, s.H, s.K, s.V}, fopts);
+  if (plan.n_chunks == 0) return sp;
+  const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
+  const dim3 grid_c(plan.n_chunks, s.H);
+  chunk_decay_kernel<<<grid_c, kThreads, 0, stream>>>(
+      g.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(), s.H, s.K, sp.decay.data_ptr<float>(),
+      sp.unsafe.data_ptr<uint8_t>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  const size_t smem = tile_bytes(1, 2);
+  allow_smem(chunk_state_kernel<T>, smem);
+  chunk_state_kernel<T><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem, stream>>>(
+      k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(),
+      s.H, s.K, s.V, sp.states.data_ptr<float>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  const int64_t KV = s.K * s.V;
+  const dim3 grid_s(plan.n_seqs * s.H, (KV + kThreads - 1) / kThreads);
+  at::Tensor start = running.clone();
+  state_scan_kernel<false><<<grid_s, kThreads, 0, stream>>>(
+      sp.states.data_ptr<float>(), sp.decay.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(),
+      s.H, s.K, s.V, start.data_ptr<float>(), running.data_ptr<float>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  return sp;
+}
+
+// Runs f(T{}) for the input dtypes the CUDA kernels are built for (fp32, fp16, bf16).
+template <typename F>
+void dispatch_inputs(at::ScalarType t, const char* op, F&& f) {
+  switch (t) {
+    case at::kFloat: f(float{}); break;
+    case at::kHalf: f(at::Half{}); break;
+    case at::kBFloat16: f(at::BFloat16{}); break;
+    default: TORCH_CHECK(false, op, ": unsupported dtype ", t);
+  }
+}
+
+std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, const at::Tensor& k_,
+                                                      const at::Tensor& v_, const at::Tensor& g_,
+                                                      double scale,
+                                                      const std::optional<at::Tensor>& h0,
+                                                      const std::optional<at::Tensor>& cu) {
+  const GlaShapes s = check_inputs("chunk_gla_fwd", q_, k_, v_, g_);
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
+  const at::Tensor g = g_.to(at::kFloat).contiguous();
+  const Plan plan = make_plan(s.B, s.T, cu, q.device());
+  at::Tensor state = state_or_zeros(h0, plan.n_seqs, s, q.options());
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
+  dispatch_inputs(q.scalar_type(), "chunk_gla_fwd", [&](auto tag) {
+    using T = decltype(tag);
+    if (plan.n_chunks == 0) return;
+    StatePass sp = run_state_pass<T>(k, v, g, plan, s, state);
+    const auto stream = c10::cuda::getCurrentCUDAStream();
+    const size_t smem = tile_bytes(1, 3);
+    allow_smem(chunk_output_kernel<T>, smem);
+    const int n_vt = (s.V + kTile - 1) / kTile;
+    chunk_output_kernel<T><<<dim3(plan.n_chunks, s.H, n_vt), kThreads, smem, stream>>>(
+        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
+        plan.chunks.data_ptr<int64_t>(), sp.unsafe.data_ptr<uint8_t>(),
+        sp.states.data_ptr<float>(), s.H, s.K, s.V, static_cast<float>(scale), o.data_ptr<T>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  return {o, state};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla_bwd_cuda(
+    const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
+    const at::Tensor& do_, const std::optional<at::Tensor>& dht, double scale,
+    const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu) {
+  const GlaShapes s = check_inputs("chunk_gla_bwd", q_, k_, v_, g_);
+  TORCH_CHECK(do_.sizes() == v_.sizes(), "chunk_gla_bwd: do must have the shape of v");
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
+  const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
+  const at::Tensor g = g_.to(at::kFloat).contiguous();
+  const Plan plan = make_plan(s.B, s.T, cu, q.device());
+  const auto fopts = q.options().dtype(at::kFloat);
+  at::Tensor final_state = state_or_zeros(h0, plan.n_seqs, s, q.options());
+  at::Tensor dstate = state_or_zeros(dht, plan.n_seqs, s, q.options());
+  const bool has_dht = dht.has_value() && dht->defined();
+  at::Tensor dq = at::zeros_like(q), dk = at::zeros_like(k), dv = at::zeros_like(v);
+  at::Tensor dg = at::zeros({s.B, s.T, s.H, s.K}, fopts);
+  dispatch_inputs(q.scalar_type(), "chunk_gla_bwd", [&](auto tag) {
+    using T = decltype(tag);
+    if (plan.n_chunks == 0) return;
+    StatePass sp = run_state_pass<T>(k, v, g, plan, s, final_state);
+    const auto stream = c10::cuda::getCurrentCUDAStream();
+    const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
+    at::Tensor dstates = at::empty({plan.n_chunks, s.H, s.K, s.V}, fopts);
+    const size_t smem_d = tile_bytes(1, 2);
+    allow_smem(chunk_dstate_kernel<T>, smem_d);
+    chunk_dstate_kernel<T><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem_d, stream>>>(
+        q.data_ptr<T>(), dout.data_ptr<T>(), g.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(),
+        s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    const int64_t KV = s.K * s.V;
+    at::Tensor d_final = dstate.clone();
+    state_scan_kernel<true><<<dim3(plan.n_seqs * s.H, (KV + kThreads - 1) / kThreads), kThreads, 0,
+                              stream>>>(dstates.data_ptr<float>(), sp.decay.data_ptr<float>(),
+                                        plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V,
+                                        d_final.data_ptr<float>(), dstate.data_ptr<float>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    at::Tensor dg_total = at::empty({plan.n_chunks, s.H, s.K}, fopts);
+    const size_t smem_g = tile_bytes(1, 6);
+    allow_smem(chunk_grad_kernel<T>, smem_g);
+    chunk_grad_kernel<T><<<dim3(plan.n_chunks, s.H), kThreads, smem_g, stream>>>(
+        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(), dout.data_ptr<T>(),
+        plan.chunks.data_ptr<int64_t>(), sp.unsafe.data_ptr<uint8_t>(), sp.states.data_ptr<float>(),
+        dstates.data_ptr<float>(), s.H, s.K, s.V, static_cast<float>(scale), dq.data_ptr<T>(),
+        dk.data_ptr<T>(), dv.data_ptr<T>(), dg.data_ptr<float>(), dg_total.data_ptr<float>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    at::Tensor offsets = at::empty({plan.n_chunks, s.H, s.K}, fopts);
+    const at::Tensor dht_f = has_dht ? d_final : at::Tensor();
+    dg_offset_kernel<<<dim3(plan.n_seqs * s.H, (s.K + 63) / 64), 64, 0, stream>>>(
+        dg_total.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(),
+        has_dht ? dht_f.data_ptr<float>() : nullptr, final_state.data_ptr<float>(), s.H, s.K, s.V,
+        offsets.data_ptr<float>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    dg_finish_kernel<<<dim3(plan.n_chunks, s.H), kThreads, 0, stream>>>(
+        dg.data_ptr<float>(), offsets.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(), s.H, s.K);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  const at::ScalarType state_type =
+      h0.has_value() && h0->defined() ? h0->scalar_type() : at::kFloat;
+  return {dq, dk, dv, dg.to(g_.scalar_type()), dstate.to(state_type)};
+}
+
+template <typename T>
+void launch_recurrent(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                      const at::Tensor& g, const at::Tensor& bounds, int64_t N, const GlaShapes& s,
+                      double scale, at::Tensor& state, at::Tensor& o) {
+  const dim3 grid(N * s.H, (s.V + kRecCols - 1) / kRecCols);
+  const dim3 block(kRecCols, kRecGroups);
+  recurrent_kernel<T><<<grid, block, 0, c10::cuda::getCurrentCUDAStream()>>>(
+      q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
+      bounds.data_ptr<int64_t>(), s.H, s.K, s.V, static_cast<float>(scale),
+      state.data_ptr<float>(), o.data_ptr<T>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+std::tuple<at::Tensor, at::Tensor> fused_recurrent_gla_fwd_cuda(
+    const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
+    double scale, const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu) {
+  const GlaShapes s = check_inputs("fused_recurrent_gla_fwd", q_, k_, v_, g_);
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
+  const at::Tensor g = g_.to(at::kFloat).contiguous();
+  const Plan plan = make_plan(s.B, s.T, cu, q.device());
+  at::Tensor state = state_or_zeros(h0, plan.n_seqs, s, q.options());
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
+  dispatch_inputs(q.scalar_type(), "fused_recurrent_gla_fwd", [&](auto tag) {
+    launch_recurrent<decltype(tag)>(q, k, v, g, plan.bounds, plan.n_seqs, s, scale, state, o);
+  });
+  return {o, state};
+}
+
+at::Tensor gla_step_cuda(const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_,
+                         const at::Tensor& g_, at::Tensor& state, double scale) {
+  const GlaShapes s = check_inputs("gla_step_", q_, k_, v_, g_);
+  TORCH_CHECK(state.scalar_type() == at::kFloat && state.is_contiguous() && state.dim() == 4 &&
+                  state.size(0) == s.B && state.size(1) == s.H && state.size(2) == s.K &&
+                  state.size(3) == s.V,
+              "gla_step_: state must be a contiguous fp32 [B, H, K, V] tensor");
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
+  const at::Tensor g = g_.to(at::kFloat).contiguous();
+  // Sequence b covers tokens [b·T, b·T + T): built on the device, no host round trip.
+  const at::Tensor starts = at::arange(s.B, q.options().dtype(at::kLong)) * s.T;
+  const at::Tensor bounds = at::stack({starts, at::full_like(starts, s.T)}, 1).contiguous();
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
+  dispatch_inputs(q.scalar_type(), "gla_step_", [&](auto tag) {
+    launch_recurrent<decltype(tag)>(q, k, v, g, bounds, s.B, s, scale, state, o);
+  });
+  return o;
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(horizonstream, CUDA, m) {
+  m.impl("chunk_gla_fwd", &chunk_gla_fwd_cuda);
+  m.impl("fused_recurrent_gla_fwd", &fused_recurrent_gla_fwd_cuda);
+  m.impl("chunk_gla_bwd", &chunk_gla_bwd_cuda);
+  m.impl("gla_step_", &gla_step_cuda);
+}
+
+}  // namespace horizonstream::cuda
