@@ -27,6 +27,23 @@ TORCH_LIBRARY(horizonstream, m) {
   m.def(
       "gla_step_(Tensor q, Tensor k, Tensor v, Tensor g, Tensor(a!) state, float scale) "
       "-> Tensor o");
+  // Geometric local attention, kernels.md §3: softmax over the keys of the last `window`
+  // frames, q/k rotated by 3D RoPE from integer (t, y, x) positions (none when q_pos is None),
+  // output multiplied by head_gate ([B, H] or [B, Nq, H]). lse [B, H, Nq] (fp32; fp64 for fp64 inputs) is saved for
+  // the backward (-inf for rows that see no key; those output 0).
+  m.def(
+      "local_attention_fwd(Tensor q, Tensor k, Tensor v, Tensor q_frame, Tensor k_frame, "
+      "int window, Tensor? q_pos, Tensor? k_pos, int[] sections, float base, Tensor? head_gate, "
+      "float scale) -> (Tensor o, Tensor lse)");
+  // dgate has head_gate's shape (an empty tensor when head_gate is None).
+  m.def(
+      "local_attention_bwd(Tensor do, Tensor q, Tensor k, Tensor v, Tensor o, Tensor lse, "
+      "Tensor q_frame, Tensor k_frame, int window, Tensor? q_pos, Tensor? k_pos, int[] sections, "
+      "float base, Tensor? head_gate, float scale) "
+      "-> (Tensor dq, Tensor dk, Tensor dv, Tensor dgate)");
+  // 3D RoPE alone, kernels.md §4: x [B, N, H, D], pos [N, 3]; inverse rotates back (its
+  // own adjoint, used for the backward).
+  m.def("rope3d(Tensor x, Tensor pos, int[] sections, float base, bool inverse) -> Tensor");
   // Test hook: turns the BLAS path of the CPU kernels off (loop fallback) or on; returns the
   // previous setting.
   m.def("_set_cpu_blas(bool enabled) -> bool", [](bool enabled) {

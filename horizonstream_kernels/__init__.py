@@ -1,10 +1,12 @@
 """horizonstream_kernels: fused CPU/CUDA kernels for gated linear attention.
 
-Public ops (see README and docs): `chunk_gla`, `fused_recurrent_gla`, `gla_step`.
+Public ops (see README and docs): `chunk_gla`, `fused_recurrent_gla`, `gla_step`,
+`local_attention`, `rope3d`.
 References (plain PyTorch): `horizonstream_kernels.reference`.
 """
 from ._extension import extension_loaded, has_cuda_kernels
 from .gla import chunk_gla, fused_recurrent_gla, gla_step
+from .local_attention import local_attention, rope3d
 from . import reference
 
 __version__ = "0.1.0"
@@ -13,6 +15,8 @@ __all__ = [
     "chunk_gla",
     "fused_recurrent_gla",
     "gla_step",
+    "local_attention",
+    "rope3d",
     "reference",
     "extension_loaded",
     "has_cuda_kernels",

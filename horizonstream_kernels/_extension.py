@@ -28,7 +28,13 @@ def has_cuda_kernels() -> bool:
     return _C is not None and bool(getattr(_C, "built_with_cuda", 0))
 
 
-def use_reference(op: str, backend: str, device: torch.device) -> bool:
+def has_kernel(qualname: str, dispatch_key: str) -> bool:
+    """True when the custom op `qualname` has an implementation for `dispatch_key`."""
+    return _C is not None and torch._C._dispatch_has_kernel_for_dispatch_key(qualname, dispatch_key)
+
+
+def use_reference(op: str, backend: str, device: torch.device,
+                  kernel: str = "horizonstream::chunk_gla_fwd") -> bool:
     """Decides between the compiled kernel and the reference path for one call.
 
     backend="reference" forces the plain-PyTorch path. backend="auto" runs the compiled
@@ -45,11 +51,12 @@ def use_reference(op: str, backend: str, device: torch.device) -> bool:
             f"({_IMPORT_ERROR}); build it with `pip install --no-build-isolation -e .` "
             "or pass backend='reference'"
         )
-    if device.type == "cuda" and not has_cuda_kernels():
+    if device.type == "cuda" and not has_kernel(kernel, "CUDA"):
+        why = ("it was built without CUDA/nvcc, or with HORIZONSTREAM_FORCE_CPU=1"
+               if not has_cuda_kernels() else "this op has no CUDA kernel yet")
         raise RuntimeError(
-            f"{op}: this build of horizonstream_kernels has no CUDA kernels (it was built "
-            "without CUDA/nvcc, or with HORIZONSTREAM_FORCE_CPU=1); move the tensors to the "
-            "CPU or pass backend='reference'"
+            f"{op}: this build of horizonstream_kernels has no CUDA kernels for it ({why}); "
+            "move the tensors to the CPU or pass backend='reference'"
         )
     if device.type not in ("cpu", "cuda"):
         raise RuntimeError(

@@ -31,11 +31,17 @@ from .reference.gla import chunk_gla_reference, naive_recurrent_gla
 CPU_SHAPES = [(1, 2048, 4, 64, 64), (4, 512, 4, 64, 64)]
 CPU_FULL_SHAPES = CPU_SHAPES + [(2, 4096, 8, 64, 64), (1, 8192, 4, 128, 128)]
 GPU_SHAPES = [(8, 2048, 16, 64, 64), (4, 4096, 16, 128, 128), (1, 28854, 16, 64, 64), (1, 16384, 8, 128, 128)]
+# B = 1 sweep over T: where a sequential state pass leaves the GPU idle
+GPU_SWEEP = [(1, T, 16, 64, 64) for T in (1024, 2048, 4096, 8192, 16384, 32768, 65536)]
 # gla_step: (B, T, H, K, V) of one streaming step
 CPU_STEP_SHAPES = [(16, 1, 4, 64, 64), (4, 16, 4, 64, 64)]
 GPU_STEP_SHAPES = [(64, 1, 16, 64, 64), (8, 21, 16, 64, 64)]
 # The naive recurrence is a Python loop over tokens: only timed up to this many tokens.
 NAIVE_MAX_TOKENS = 4096
+# The plain-PyTorch chunked form keeps [B, C, C, H, K] decay tensors per chunk for autograd:
+# on a GPU it is timed only up to this many token-heads.
+REFERENCE_MAX_TOKEN_HEADS = 2**19
+CHUNK = 64
 
 
 @dataclass
@@ -46,6 +52,7 @@ class Row:
     shape: tuple
     dtype: str
     ms: float
+    tflops: float
     tokens_per_s: float
     gbytes_per_s: float
     floor_fraction: float
@@ -141,6 +148,18 @@ def _bwd_bytes(shape, itemsize):
     return _fwd_bytes(shape, itemsize) + B * T * H * (6 * K + 4 * V) * itemsize
 
 
+def _flops(op: str, pass_: str, shape) -> float:
+    """Useful FLOPs of the chunked form (C = 64): per token and head 4·K·V for reading and
+    writing the state plus 2·C·(K + V) inside the chunk; the backward counts twice the
+    forward. The recurrent forms count 4·K·V per token and head."""
+    B, T, H, K, V = shape
+    if op == "chunk_gla":
+        fwd = B * T * H * (4 * K * V + 2 * CHUNK * (K + V))
+    else:
+        fwd = B * T * H * 4 * K * V
+    return fwd * (3 if pass_ == "fwd+bwd" else 1)
+
+
 def _load_fla(device: torch.device):
     if device.type != "cuda":
         return None
@@ -155,7 +174,7 @@ def _load_fla(device: torch.device):
 def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print) -> Report:
     on_gpu = device.type == "cuda"
     ours = not _extension_unavailable(device)
-    shapes = GPU_SHAPES if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
+    shapes = GPU_SHAPES + GPU_SWEEP if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
     step_shapes = GPU_STEP_SHAPES if on_gpu else CPU_STEP_SHAPES
     fla = _load_fla(device)
     bw = copy_bandwidth_gbs(device)
@@ -173,10 +192,11 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print) ->
             cases.append(("chunk_gla", "horizonstream", "fwd+bwd", shape, bb, _fwd_bwd(chunk_gla)))
             cases.append(("fused_recurrent_gla", "horizonstream", "fwd", shape, fb,
                           fwd(lambda *x: fused_recurrent_gla(*x))))
-        cases.append(("chunk_gla", "torch chunked (reference)", "fwd", shape, fb,
-                      fwd(lambda *x: chunk_gla_reference(*x))))
-        cases.append(("chunk_gla", "torch chunked (reference)", "fwd+bwd", shape, bb,
-                      _fwd_bwd(chunk_gla_reference)))
+        if not on_gpu or shape[0] * shape[1] * shape[2] <= REFERENCE_MAX_TOKEN_HEADS:
+            cases.append(("chunk_gla", "torch chunked (reference)", "fwd", shape, fb,
+                          fwd(lambda *x: chunk_gla_reference(*x))))
+            cases.append(("chunk_gla", "torch chunked (reference)", "fwd+bwd", shape, bb,
+                          _fwd_bwd(chunk_gla_reference)))
         if shape[0] * shape[1] <= NAIVE_MAX_TOKENS:
             cases.append(("chunk_gla", "naive recurrence", "fwd", shape, fb,
                           fwd(lambda *x: naive_recurrent_gla(*x))))
@@ -204,8 +224,12 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print) ->
             ms = time_ms(fn, device)
         B, T = shape[0], shape[1]
         gbs = nbytes / (ms * 1e-3) / 1e9
-        report.rows.append(asdict(Row(op, impl, pass_, tuple(shape), report.dtype, ms,
+        tflops = _flops(op, pass_, shape) / (ms * 1e-3) / 1e12
+        report.rows.append(asdict(Row(op, impl, pass_, tuple(shape), report.dtype, ms, tflops,
                                       B * T / (ms * 1e-3), gbs, gbs / bw)))
+        del xs, fn
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
     report.speedups = _speedups(report.rows)
     return report
 
@@ -264,7 +288,7 @@ def _speedups(rows) -> dict:
 
 
 def format_table(report: Report) -> str:
-    head = f"{'op':<20} {'pass':<8} {'implementation':<26} {'(B, T, H, K, V)':<24} {'ms':>10} {'Mtok/s':>9} {'GB/s':>8} {'floor':>7}"
+    head = f"{'op':<20} {'pass':<8} {'implementation':<26} {'(B, T, H, K, V)':<24} {'ms':>10} {'TFLOP/s':>8} {'Mtok/s':>9} {'GB/s':>8} {'floor':>7}"
     lines = [
         f"device: {report.device_name} | dtype {report.dtype} | torch {report.torch_version} | "
         f"copy bandwidth {report.copy_bandwidth_gbs:.1f} GB/s",
@@ -274,7 +298,7 @@ def format_table(report: Report) -> str:
     for r in report.rows:
         lines.append(
             f"{r['op']:<20} {r['pass_']:<8} {r['impl']:<26} {str(tuple(r['shape'])):<24} "
-            f"{r['ms']:>10.3f} {r['tokens_per_s'] / 1e6:>9.3f} {r['gbytes_per_s']:>8.2f} "
+            f"{r['ms']:>10.3f} {r['tflops']:>8.3f} {r['tokens_per_s'] / 1e6:>9.3f} {r['gbytes_per_s']:>8.2f} "
             f"{100 * r['floor_fraction']:>6.1f}%"
         )
     if report.speedups:
