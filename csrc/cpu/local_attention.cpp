@@ -7,8 +7,9 @@
 // Frames are non-decreasing, so the keys a block of 64 queries can see form one contiguous
 // range, found by binary search; only the 64-key blocks inside it are visited (blocked online
 // softmax, flash-attention style, GEMMs through BLAS). q and k are rotated while they are
-// copied into the per-head fp32 layout the GEMMs read, from the positions and the section
-// table (no cos/sin tensors are materialised per call beyond that pass). The backward
+// copied into the per-head fp32 layout the GEMMs read; the cos/sin of each token's angles
+// are computed once per token (a scratch table of N × D/2 pairs) and shared by all batch
+// rows and heads. The backward
 // recomputes the probabilities from the saved log-sum-exp.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -25,7 +26,8 @@
 namespace horizonstream::cpu {
 namespace {
 
-constexpr int64_t kBlock = 64;
+constexpr int64_t kBlock = 64;      // query rows per block
+constexpr int64_t kKeyBlock = 256;  // keys per block of the forward (fewer, larger GEMMs)
 
 // The rotary rule of one head dimension: per section its offset, rotating width r and the
 // inverse frequencies base^(−2j/r), j < r/2.
@@ -50,21 +52,38 @@ struct RopeTable {
     TORCH_CHECK(offset == D, "rope sections must sum to the head dimension ", D, ", got ", offset);
   }
 
-  // Rotates one row x[0..D) in place by position p (sign = −1 rotates back).
+  int64_t pairs() const {
+    int64_t n = 0;
+    for (const Section& sec : sections) n += sec.rotating / 2;
+    return n;
+  }
+
+  // cos and sin of every rotating pair of one token at position p: the table is built once
+  // per token and shared by all batch rows and heads (sign = −1 rotates back).
   template <typename T>
-  void rotate(T* x, const int32_t* p, double sign) const {
-    for (size_t axis = 0; axis < sections.size(); ++axis) {
-      const Section& sec = sections[axis];
+  void angles(const int32_t* p, double sign, T* cos_out, T* sin_out) const {
+    int64_t n = 0;
+    for (size_t axis = 0; axis < sections.size(); ++axis)
+      for (double f : sections[axis].inv_freq) {
+        const double angle = sign * double(p[axis]) * f;
+        cos_out[n] = static_cast<T>(std::cos(angle));
+        sin_out[n] = static_cast<T>(std::sin(angle));
+        ++n;
+      }
+  }
+
+  // Rotates one row x[0..D) in place with a token's cos/sin table.
+  template <typename T>
+  void rotate(T* x, const T* cos_t, const T* sin_t) const {
+    int64_t n = 0;
+    for (const Section& sec : sections) {
       const int64_t half = sec.rotating / 2;
-      if (half == 0 || p[axis] == 0) continue;
       T* a = x + sec.offset;
       T* b = a + half;
-      for (int64_t j = 0; j < half; ++j) {
-        const double angle = sign * double(p[axis]) * sec.inv_freq[j];
-        const T c = static_cast<T>(std::cos(angle)), s = static_cast<T>(std::sin(angle));
+      for (int64_t j = 0; j < half; ++j, ++n) {
         const T x1 = a[j], x2 = b[j];
-        a[j] = x1 * c - x2 * s;
-        b[j] = x2 * c + x1 * s;
+        a[j] = x1 * cos_t[n] - x2 * sin_t[n];
+        b[j] = x2 * cos_t[n] + x1 * sin_t[n];
       }
     }
   }
@@ -85,11 +104,21 @@ at::Tensor to_heads(const at::Tensor& x, const std::optional<at::Tensor>& pos,
   if (rope == nullptr || !pos.has_value() || !pos->defined()) return out;
   const at::Tensor p = pos->to(at::kCPU, at::kInt).contiguous();
   const int64_t B = out.size(0), H = out.size(1), N = out.size(2), D = out.size(3);
+  const int64_t n_pairs = rope->pairs();
   AT_DISPATCH_FLOATING_TYPES(acc, "rope_heads", [&] {
-    scalar_t* base = out.data_ptr<scalar_t>();
+    using T = scalar_t;
+    T* base = out.data_ptr<T>();
     const int32_t* pp = p.data_ptr<int32_t>();
+    std::vector<T> cos_t(N * n_pairs), sin_t(N * n_pairs);
+    at::parallel_for(0, N, 64, [&](int64_t begin, int64_t end) {
+      for (int64_t t = begin; t < end; ++t)
+        rope->angles(pp + t * 3, sign, &cos_t[t * n_pairs], &sin_t[t * n_pairs]);
+    });
     at::parallel_for(0, B * H * N, 256, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) rope->rotate(base + r * D, pp + (r % N) * 3, sign);
+      for (int64_t r = begin; r < end; ++r) {
+        const int64_t t = r % N;
+        rope->rotate(base + r * D, &cos_t[t * n_pairs], &sin_t[t * n_pairs]);
+      }
     });
   });
   return out;
@@ -176,7 +205,7 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cpu(
     T* lp = lse.data_ptr<T>();
     at::parallel_for(0, P.B * P.H * n_qblocks, 1, [&](int64_t begin, int64_t end) {
       SequentialBlasGuard sequential_blas;
-      std::vector<T> S(kBlock * kBlock), m(kBlock), l(kBlock), corr(kBlock);
+      std::vector<T> S(kBlock * kKeyBlock), m(kBlock), l(kBlock), corr(kBlock);
       for (int64_t item = begin; item < end; ++item) {
         const int64_t bh = item / n_qblocks, qb = item % n_qblocks;
         const int64_t b = bh / P.H, h = bh % P.H;
@@ -188,32 +217,42 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cpu(
         std::fill(m.begin(), m.end(), -std::numeric_limits<T>::infinity());
         std::fill(l.begin(), l.end(), T(0));
         const auto [lo, hi] = key_range(qfp, kfp, P.Nk, i0, i1, window);
-        for (int64_t j0 = lo; j0 < hi; j0 += kBlock) {
-          const int64_t cols = std::min(kBlock, hi - j0);
+        constexpr T kNegInf = -std::numeric_limits<T>::infinity();
+        for (int64_t j0 = lo; j0 < hi; j0 += kKeyBlock) {
+          const int64_t cols = std::min(kKeyBlock, hi - j0);
           gemm<T>(false, true, rows, cols, P.D, T(scale), Q, P.D, Kbh + j0 * P.D, P.D, T(0),
                   S.data(), cols);
+          // Most blocks lie wholly inside every row's window: test the corners once.
+          const bool all_visible = visible(qfp[i0], kfp[j0 + cols - 1], window) &&
+                                   visible(qfp[i1 - 1], kfp[j0], window);
           for (int64_t i = 0; i < rows; ++i) {
             T* s = &S[i * cols];
+            if (!all_visible)
+              for (int64_t j = 0; j < cols; ++j)
+                if (!visible(qfp[i0 + i], kfp[j0 + j], window)) s[j] = kNegInf;
             T row_max = m[i];
-            for (int64_t j = 0; j < cols; ++j) {
-              if (!visible(qfp[i0 + i], kfp[j0 + j], window)) s[j] = -std::numeric_limits<T>::infinity();
-              row_max = std::max(row_max, s[j]);
-            }
-            // corr = exp(m_old − m_new); rows that have seen nothing yet stay at −inf.
-            if (row_max == -std::numeric_limits<T>::infinity()) {
+            _Pragma("omp simd reduction(max : row_max)")
+            for (int64_t j = 0; j < cols; ++j) row_max = std::max(row_max, s[j]);
+            if (row_max == kNegInf) {  // nothing visible to this row yet
               corr[i] = T(1);
-              std::fill(s, s + cols, T(0));
+              std::fill(s, s + cols, kNegInf);  // exp → 0 below
               continue;
             }
-            corr[i] = m[i] == -std::numeric_limits<T>::infinity() ? T(0) : std::exp(m[i] - row_max);
+            corr[i] = m[i] == kNegInf ? T(0) : std::exp(m[i] - row_max);
             m[i] = row_max;
             for (int64_t j = 0; j < cols; ++j) s[j] -= row_max;
-            exp_array(s, s, cols);  // masked entries: exp(−inf) = 0
+          }
+          exp_array(S.data(), S.data(), rows * cols);  // masked entries: exp(−inf) = 0
+          for (int64_t i = 0; i < rows; ++i) {
+            const T* s = &S[i * cols];
             T sum = T(0);
+            _Pragma("omp simd reduction(+ : sum)")
             for (int64_t j = 0; j < cols; ++j) sum += s[j];
             l[i] = l[i] * corr[i] + sum;
-            T* o_row = O + i * P.D;
-            for (int64_t d = 0; d < P.D; ++d) o_row[d] *= corr[i];
+            if (corr[i] != T(1)) {
+              T* o_row = O + i * P.D;
+              for (int64_t d = 0; d < P.D; ++d) o_row[d] *= corr[i];
+            }
           }
           gemm<T>(false, false, rows, P.D, cols, T(1), S.data(), cols, Vbh + j0 * P.D, P.D, T(1),
                   O, P.D);
