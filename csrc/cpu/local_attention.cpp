@@ -27,7 +27,9 @@ namespace horizonstream::cpu {
 namespace {
 
 constexpr int64_t kBlock = 64;      // query rows per block
-constexpr int64_t kKeyBlock = 256;  // keys per block of the forward (fewer, larger GEMMs)
+// Keys per block of the forward: a frame window usually fits in one block, so a query block
+// takes one QKᵀ GEMM, one softmax pass and one PV GEMM, with no online rescaling.
+constexpr int64_t kKeyBlock = 2048;
 
 // The rotary rule of one head dimension: per section its offset, rotating width r and the
 // inverse frequencies base^(−2j/r), j < r/2.
