@@ -171,7 +171,8 @@ def _load_fla(device: torch.device):
     return fla_chunk_gla, fla_fused_recurrent_gla
 
 
-def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print) -> Report:
+def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
+        suites=("gla", "local_attention")) -> Report:
     on_gpu = device.type == "cuda"
     ours = not _extension_unavailable(device)
     shapes = GPU_SHAPES + GPU_SWEEP if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
@@ -184,7 +185,7 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print) ->
     itemsize = torch.empty((), dtype=dtype).element_size()
 
     cases = []
-    for shape in shapes:
+    for shape in (shapes if "gla" in suites else []):
         fb, bb = _fwd_bytes(shape, itemsize), _bwd_bytes(shape, itemsize)
         fwd = lambda f: (lambda xs: (lambda: f(*xs)))  # noqa: E731
         if ours:
@@ -204,7 +205,7 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print) ->
             cases.append(("chunk_gla", "fla", "fwd", shape, fb, fwd(lambda *x: fla[0](*x))))
             cases.append(("chunk_gla", "fla", "fwd+bwd", shape, bb, _fwd_bwd(fla[0])))
             cases.append(("fused_recurrent_gla", "fla", "fwd", shape, fb, fwd(lambda *x: fla[1](*x))))
-    for shape in step_shapes:
+    for shape in (step_shapes if "gla" in suites else []):
         B, T, H, K, V = shape
         step_bytes = _fwd_bytes(shape, itemsize) + 2 * B * H * K * V * 4  # + state read and written
         if ours:
@@ -230,8 +231,33 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print) ->
         del xs, fn
         if device.type == "cuda":
             torch.cuda.empty_cache()
+    if "local_attention" in suites:
+        _run_local_attention(report, device, dtype, bw, itemsize, progress)
     report.speedups = _speedups(report.rows)
     return report
+
+
+def _run_local_attention(report, device, dtype, bw, itemsize, progress):
+    from . import bench_local_attention as bla
+
+    cases = bla.cases(device, dtype)
+    for i, case in enumerate(cases, 1):
+        progress(f"[{i}/{len(cases)}] {case.name} {case.pass_} {case.impl} {case.shape}")
+        xs = bla.inputs_for(case, device, dtype)
+        fn = case.make(xs)
+        with torch.set_grad_enabled(case.pass_ == "fwd+bwd"):
+            ms = time_ms(fn, device)
+        q, k = xs[0], xs[1]
+        nbytes = (2 * q.numel() + 2 * k.numel()) * itemsize  # q, k, v read; o written
+        if case.pass_ == "fwd+bwd":
+            nbytes *= 3
+        gbs = nbytes / (ms * 1e-3) / 1e9
+        report.rows.append(asdict(Row(case.name, case.impl, case.pass_, tuple(case.shape), report.dtype,
+                                      ms, bla.flops(case) / (ms * 1e-3) / 1e12,
+                                      q.shape[1] / (ms * 1e-3), gbs, gbs / bw)))
+        del xs, fn
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
 
 
 def _extension_unavailable(device: torch.device) -> bool:
@@ -288,7 +314,7 @@ def _speedups(rows) -> dict:
 
 
 def format_table(report: Report) -> str:
-    head = f"{'op':<20} {'pass':<8} {'implementation':<26} {'(B, T, H, K, V)':<24} {'ms':>10} {'TFLOP/s':>8} {'Mtok/s':>9} {'GB/s':>8} {'floor':>7}"
+    head = f"{'op':<20} {'pass':<8} {'implementation':<30} {'shape':<24} {'ms':>10} {'TFLOP/s':>8} {'Mtok/s':>9} {'GB/s':>8} {'floor':>7}"
     lines = [
         f"device: {report.device_name} | dtype {report.dtype} | torch {report.torch_version} | "
         f"copy bandwidth {report.copy_bandwidth_gbs:.1f} GB/s",
@@ -297,7 +323,7 @@ def format_table(report: Report) -> str:
     ]
     for r in report.rows:
         lines.append(
-            f"{r['op']:<20} {r['pass_']:<8} {r['impl']:<26} {str(tuple(r['shape'])):<24} "
+            f"{r['op']:<20} {r['pass_']:<8} {r['impl']:<30} {str(tuple(r['shape'])):<24} "
             f"{r['ms']:>10.3f} {r['tflops']:>8.3f} {r['tokens_per_s'] / 1e6:>9.3f} {r['gbytes_per_s']:>8.2f} "
             f"{100 * r['floor_fraction']:>6.1f}%"
         )
@@ -318,6 +344,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--full", action="store_true", help="also the large CPU shapes (minutes)")
     parser.add_argument("--json", default="horizonstream-bench.json", help="where to write the results")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--suite", default="all", choices=["all", "gla", "local_attention"],
+                        help="which ops to time (local_attention shapes are (frames, tokens per frame, window, H, D))")
     args = parser.parse_args(argv)
 
     if args.device == "auto":
@@ -333,7 +361,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         print(f"note: this build has no horizonstream kernel for {device}; timing the baselines only",
               file=sys.stderr)
     progress = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    report = run(device, dtype, args.full, progress)
+    suites = ("gla", "local_attention") if args.suite == "all" else (args.suite,)
+    report = run(device, dtype, args.full, progress, suites)
     print(format_table(report))
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, "w") as f:

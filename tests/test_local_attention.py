@@ -258,3 +258,20 @@ def test_bad_inputs():
         la(q, k.double(), v, window=1, **kw)
     with pytest.raises(ValueError, match=r"'pos' must have shape \[N, 3\]"):
         hk.rope3d(q, kw["q_pos"][:3])
+
+
+def test_windows_longer_than_one_key_block_use_online_softmax():
+    # 3 frames × 1000 tokens, window 3: the last frame's queries see 3000 keys, more than one
+    # 2048-key block, so the running max / sum rescaling between blocks is exercised.
+    q, k, v, kw = make_case(1, 1, 8, [1000] * 3, [1000] * 3, dtype=torch.float64, device="cpu",
+                            seed=9, sections=(3, 3, 2))
+    leaves = [x.clone().requires_grad_() for x in (q, k, v)]
+    o = hk.local_attention(*leaves, window=3, **kw)
+    r = reference_local_attention(q, k, v, window=3, **kw)
+    assert rel_err(o, r) < 1e-10
+    do = torch.randn_like(o)
+    got = torch.autograd.grad((o * do).sum(), leaves)
+    ref_leaves = [x.clone().requires_grad_() for x in (q, k, v)]
+    want = torch.autograd.grad((reference_local_attention(*ref_leaves, window=3, **kw) * do).sum(), ref_leaves)
+    for a, b in zip(got, want):
+        assert rel_err(a, b) < 1e-10
