@@ -18,6 +18,7 @@ fi
 echo "build: $(( $(date +%s) - start )) s"
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 python3 -c "import horizonstream_kernels as hk, torch; print('cuda kernels built:', hk.has_cuda_kernels(), '| torch', torch.__version__)"
-python3 -m pytest -q -rs tests 2>&1 | tee "$OUT/tests.log" | tail -25
-python3 -m horizonstream_kernels.bench --device cuda --json "$OUT/gla_cuda.json" --quiet 2>&1 | tee "$OUT/bench_cuda.log"
-python3 -m horizonstream_kernels.bench --device cpu --threads 2 --json "$OUT/gla_cpu_2threads_gpuhost.json" --quiet 2>&1 | tail -12
+# HS_TESTS narrows the test run (default: the whole suite); HS_SUITE the benchmark suite.
+timeout "${HS_TEST_TIMEOUT:-400}" python3 -m pytest -q -rs -x ${HS_TESTS:-tests} 2>&1 | tee "$OUT/tests.log" | tail -30
+python3 -m horizonstream_kernels.bench --device cuda --suite "${HS_SUITE:-all}" --json "$OUT/bench_cuda.json" 2>&1 | tee "$OUT/bench_cuda.log" | grep -v '^\['
+
