@@ -64,7 +64,7 @@ def test_forward_and_backward_at_fla_shapes(dtype, T, D, gate):
         if name == "g":
             # dg is a reverse cumulative sum of q⊙dq − k⊙dk: measure against those terms
             scale = (leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm()
-            err = float((a.double() - b).norm() / scale)
+            err = float(((a.double() - b).norm() / scale).detach())
         else:
             err = rel_err(a, b)
         assert err < BWD_TOL[dtype], (name, err)
@@ -75,7 +75,8 @@ def test_recurrent_and_step_at_decode_shapes(dtype):
     require_kernel("cuda")
     q, k, v, g, h0 = _inputs(63, 64, "logsigmoid", dtype, seed=5, B=4, H=16)
     o, ht = hk.fused_recurrent_gla(q, k, v, g, initial_state=h0, output_final_state=True)
-    ro, rh = chunk_gla_reference(*(x.double() for x in (q, k, v, g, h0)), output_final_state=True)
+    ro, rh = chunk_gla_reference(*(x.double() for x in (q, k, v, g)), initial_state=h0.double(),
+                                 output_final_state=True)
     assert rel_err(o, ro) < FWD_TOL[dtype] and rel_err(ht, rh) < FWD_TOL[dtype]
     state = h0.clone()
     outs = [hk.gla_step(*(x[:, t : t + 1] for x in (q, k, v, g)), state) for t in range(63)]
@@ -86,7 +87,8 @@ def test_long_single_sequence_fills_the_chunk_parallel_pass():
     require_kernel("cuda")
     q, k, v, g, h0 = _inputs(9000, 64, "mild", torch.bfloat16, seed=11, B=1, H=2)
     o, ht = hk.chunk_gla(q, k, v, g, initial_state=h0, output_final_state=True)
-    ro, rh = chunk_gla_reference(*(x.double() for x in (q, k, v, g, h0)), output_final_state=True)
+    ro, rh = chunk_gla_reference(*(x.double() for x in (q, k, v, g)), initial_state=h0.double(),
+                                 output_final_state=True)
     assert rel_err(o, ro) < FWD_TOL[torch.bfloat16] and rel_err(ht, rh) < FWD_TOL[torch.bfloat16]
 
 
