@@ -69,14 +69,22 @@ __device__ void load_state_tile(const float* __restrict__ state, int K, int V, i
 }
 
 // b[i][j] = Σ_{s ≤ i} max(g_s, floor) for channels k0..k0+63 (fp64). Rows i ≥ L repeat b_L,
-// columns past K are 0.
+// columns past K are 0. All threads first stage the tile (coalesced loads, all in flight at
+// once); 64 threads then scan its columns in shared memory. Scanning straight from global
+// memory put 64 dependent loads on the critical path of every tile (measured on an H200:
+// it dominated the first version). Must be called by every thread of the block.
 __device__ void gate_cumsum_tile(const float* __restrict__ g, int64_t t0, int L, int H, int h,
                                  int K, int k0, double* b) {
+  for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
+    const int i = idx / kTile, j = idx % kTile;
+    b[i * kLd + j] = (i < L && k0 + j < K) ? clamp_gate(g[((t0 + i) * H + h) * K + k0 + j]) : 0.0;
+  }
+  __syncthreads();
   if (threadIdx.x < kTile) {
     const int j = threadIdx.x;
     double acc = 0.0;
     for (int i = 0; i < kChunk; ++i) {
-      if (i < L && k0 + j < K) acc += clamp_gate(g[((t0 + i) * H + h) * K + k0 + j]);
+      acc += b[i * kLd + j];
       b[i * kLd + j] = acc;
     }
   }
@@ -170,17 +178,29 @@ __device__ __forceinline__ ChunkRow chunk_row(const int64_t* chunks, int64_t c) 
 __global__ void chunk_decay_kernel(const float* __restrict__ g, const int64_t* __restrict__ chunks,
                                    int H, int K, float* __restrict__ decay,
                                    uint8_t* __restrict__ unsafe) {
+  __shared__ float tile[kChunk * kLd];
   const int64_t c = blockIdx.x;
   const int h = blockIdx.y;
   const ChunkRow row = chunk_row(chunks, c);
+  const int L = static_cast<int>(row.len);
   bool bad = false;
-  for (int k = threadIdx.x; k < K; k += blockDim.x) {
-    double b = 0.0;
-    for (int64_t i = 0; i < row.len; ++i) {
-      b += clamp_gate(g[((row.t0 + i) * H + h) * K + k]);
-      if (!(fabs(b) <= kMaxFactorExp)) bad = true;  // also true for NaN
+  for (int k0 = 0; k0 < K; k0 += kTile) {
+    // stage 64 channels of the chunk's gates (coalesced), then scan them per channel
+    for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
+      const int i = idx / kTile, j = idx % kTile;
+      tile[i * kLd + j] = (i < L && k0 + j < K) ? g[((row.t0 + i) * H + h) * K + k0 + j] : 0.f;
     }
-    decay[(c * H + h) * K + k] = expf(static_cast<float>(b));
+    __syncthreads();
+    const int k = k0 + static_cast<int>(threadIdx.x);
+    if (threadIdx.x < kTile && k < K) {
+      double b = 0.0;
+      for (int i = 0; i < L; ++i) {
+        b += clamp_gate(tile[i * kLd + threadIdx.x]);
+        if (!(fabs(b) <= kMaxFactorExp)) bad = true;  // also true for NaN
+      }
+      decay[(c * H + h) * K + k] = expf(static_cast<float>(b));
+    }
+    __syncthreads();
   }
   bad = __syncthreads_or(bad);
   if (threadIdx.x == 0) unsafe[c * H + h] = bad ? 1 : 0;
