@@ -170,27 +170,45 @@ Problem check_problem(const at::Tensor& q, const at::Tensor& k, const at::Tensor
   return p;
 }
 
+// What forward and backward both derive from their arguments: q, k (rotated) and v in the
+// per-head acc-dtype layout, the frame ids on the CPU, and the gate in acc dtype.
+struct AttentionOperands {
+  std::optional<RopeTable> rope;
+  at::Tensor qh, kh, vh, qf, kf, gate;
+  int64_t gate_dim = 0;
+  at::ScalarType acc;
+
+  AttentionOperands(const Problem& P, const at::Tensor& q, const at::Tensor& k,
+                    const at::Tensor& v, const at::Tensor& q_frame, const at::Tensor& k_frame,
+                    const std::optional<at::Tensor>& q_pos, const std::optional<at::Tensor>& k_pos,
+                    c10::IntArrayRef sections, double base,
+                    const std::optional<at::Tensor>& head_gate) {
+    if (q_pos.has_value() && q_pos->defined()) rope.emplace(sections, base, P.D);
+    qh = to_heads(q, q_pos, rope_ptr(), 1.0);
+    kh = to_heads(k, k_pos, rope_ptr(), 1.0);
+    vh = to_heads(v, std::nullopt, nullptr, 1.0);
+    qf = q_frame.to(at::kCPU, at::kInt).contiguous();
+    kf = k_frame.to(at::kCPU, at::kInt).contiguous();
+    acc = qh.scalar_type();
+    if (head_gate.has_value() && head_gate->defined()) {
+      gate = head_gate->to(acc).contiguous();
+      gate_dim = gate.dim();
+    }
+  }
+  const RopeTable* rope_ptr() const { return rope.has_value() ? &*rope : nullptr; }
+};
+
 std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cpu(
     const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& q_frame,
     const at::Tensor& k_frame, int64_t window, const std::optional<at::Tensor>& q_pos,
     const std::optional<at::Tensor>& k_pos, c10::IntArrayRef sections, double base,
     const std::optional<at::Tensor>& head_gate, double scale) {
   const Problem P = check_problem(q, k, v, q_frame, k_frame, window);
-  const bool rotary = q_pos.has_value() && q_pos->defined();
-  std::optional<RopeTable> rope;
-  if (rotary) rope.emplace(sections, base, P.D);
-  const at::Tensor qh = to_heads(q, q_pos, rotary ? &*rope : nullptr, 1.0);
-  const at::Tensor kh = to_heads(k, k_pos, rotary ? &*rope : nullptr, 1.0);
-  const at::Tensor vh = to_heads(v, std::nullopt, nullptr, 1.0);
-  const at::Tensor qf = q_frame.to(at::kCPU, at::kInt).contiguous();
-  const at::Tensor kf = k_frame.to(at::kCPU, at::kInt).contiguous();
-  const at::ScalarType acc = qh.scalar_type();
-  at::Tensor gate;
-  int64_t gate_dim = 0;
-  if (head_gate.has_value() && head_gate->defined()) {
-    gate = head_gate->to(acc).contiguous();
-    gate_dim = gate.dim();
-  }
+  const AttentionOperands ops(P, q, k, v, q_frame, k_frame, q_pos, k_pos, sections, base, head_gate);
+  const at::Tensor &qh = ops.qh, &kh = ops.kh, &vh = ops.vh, &qf = ops.qf, &kf = ops.kf;
+  const at::Tensor& gate = ops.gate;
+  const int64_t gate_dim = ops.gate_dim;
+  const at::ScalarType acc = ops.acc;
   at::Tensor oh = at::zeros({P.B, P.H, P.Nq, P.D}, qh.options());
   // lse in the accumulation dtype: an fp32 lse would cap fp64 gradients at ~1e-7.
   at::Tensor lse = at::empty({P.B, P.H, P.Nq}, qh.options());
@@ -280,25 +298,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
     const std::optional<at::Tensor>& k_pos, c10::IntArrayRef sections, double base,
     const std::optional<at::Tensor>& head_gate, double scale) {
   const Problem P = check_problem(q, k, v, q_frame, k_frame, window);
-  const bool rotary = q_pos.has_value() && q_pos->defined();
-  std::optional<RopeTable> rope;
-  if (rotary) rope.emplace(sections, base, P.D);
-  const RopeTable* rp = rotary ? &*rope : nullptr;
-  const at::Tensor qh = to_heads(q, q_pos, rp, 1.0);
-  const at::Tensor kh = to_heads(k, k_pos, rp, 1.0);
-  const at::Tensor vh = to_heads(v, std::nullopt, nullptr, 1.0);
+  const AttentionOperands ops(P, q, k, v, q_frame, k_frame, q_pos, k_pos, sections, base, head_gate);
+  const at::Tensor &qh = ops.qh, &kh = ops.kh, &vh = ops.vh, &qf = ops.qf, &kf = ops.kf;
+  const at::Tensor& gate = ops.gate;
+  const int64_t gate_dim = ops.gate_dim;
+  const at::ScalarType acc = ops.acc;
+  const RopeTable* rp = ops.rope_ptr();
   const at::Tensor doh = to_heads(dout, std::nullopt, nullptr, 1.0);
   const at::Tensor oh = to_heads(out, std::nullopt, nullptr, 1.0);
-  const at::Tensor lsec = lse.to(acc_type(q)).contiguous();
-  const at::Tensor qf = q_frame.to(at::kCPU, at::kInt).contiguous();
-  const at::Tensor kf = k_frame.to(at::kCPU, at::kInt).contiguous();
-  const at::ScalarType acc = qh.scalar_type();
-  at::Tensor gate;
-  int64_t gate_dim = 0;
-  if (head_gate.has_value() && head_gate->defined()) {
-    gate = head_gate->to(acc).contiguous();
-    gate_dim = gate.dim();
-  }
+  const at::Tensor lsec = lse.to(acc).contiguous();
   at::Tensor dqh = at::zeros_like(qh), dkh = at::zeros_like(kh), dvh = at::zeros_like(vh);
   // d gate per (b, i, h) row; summed over rows afterwards for a [B, H] gate
   at::Tensor dgate_rows = at::zeros({P.B, P.Nq, P.H}, qh.options());
