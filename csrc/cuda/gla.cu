@@ -4,7 +4,7 @@
 // single long sequence fills the GPU — a chunk-parallel state pass:
 //
 //   forward   1. chunk_decay_kernel    per (chunk, head): exp(b_L) and "can factorise?"
-//             2. chunk_state_kernel    per (chunk, head, K×V tile): ΔS_c = Σ_j k̂_j v_jᵀ
+//             2. chunk_outer_kernel    per (chunk, head, K×V tile): ΔS_c = Σ_j k̂_j v_jᵀ
 //             3. state_scan_kernel     per (sequence, head, state element): S_c in order
 //             4. chunk_output_kernel   per (chunk, head, V tile): o from S_c and the chunk
 //   backward  1–3 again (states), then the mirror image for dS (reverse scan), then
@@ -206,35 +206,38 @@ __global__ void chunk_decay_kernel(const float* __restrict__ g, const int64_t* _
   if (threadIdx.x == 0) unsafe[c * H + h] = bad ? 1 : 0;
 }
 
-// ΔS_c[k][v] = Σ_j k_j[k] exp(b_L − b_j)[k] v_j[v] for one 64×64 tile of the state.
-template <typename T>
-__global__ void chunk_state_kernel(const T* __restrict__ k, const T* __restrict__ v,
+// One 64×64 tile of a chunk's outer product Σ_i (x_i ⊙ f_i)[k] y_i[v], x ∈ {k, scale·q}:
+//   forward  ΔS_c  with x = k,       f_i = exp(b_L − b_i), y = v   (kDecayToEnd)
+//   backward ΔdS_c with x = scale·q, f_i = exp(b_i),       y = do
+template <typename T, bool kDecayToEnd>
+__global__ void chunk_outer_kernel(const T* __restrict__ x, const T* __restrict__ y,
                                    const float* __restrict__ g, const int64_t* __restrict__ chunks,
-                                   int H, int K, int V, float* __restrict__ states) {
+                                   int H, int K, int V, float x_scale, float* __restrict__ out_all) {
   extern __shared__ unsigned char smem_raw[];
   double* sb = reinterpret_cast<double*>(smem_raw);
-  float* sk = reinterpret_cast<float*>(sb + kTileFloats);
-  float* sv = sk + kTileFloats;
+  float* sx = reinterpret_cast<float*>(sb + kTileFloats);
+  float* sy = sx + kTileFloats;
   const int64_t c = blockIdx.x;
   const int h = blockIdx.y;
   const int n_vt = (V + kTile - 1) / kTile;
   const int k0 = (blockIdx.z / n_vt) * kTile, v0 = (blockIdx.z % n_vt) * kTile;
   const ChunkRow row = chunk_row(chunks, c);
   const int L = static_cast<int>(row.len);
-  load_tile(k, row.t0, L, H, h, K, k0, sk);
-  load_tile(v, row.t0, L, H, h, V, v0, sv);
+  load_tile(x, row.t0, L, H, h, K, k0, sx, x_scale);
+  load_tile(y, row.t0, L, H, h, V, v0, sy);
   gate_cumsum_tile(g, row.t0, L, H, h, K, k0, sb);
   __syncthreads();
   for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
     const int i = idx / kTile, j = idx % kTile;
-    sk[i * kLd + j] *= __expf(static_cast<float>(sb[(L - 1) * kLd + j] - sb[i * kLd + j]));
+    const double e = kDecayToEnd ? sb[(L - 1) * kLd + j] - sb[i * kLd + j] : sb[i * kLd + j];
+    sx[i * kLd + j] *= __expf(static_cast<float>(e));
   }
   __syncthreads();
   float acc[4][4];
   zero(acc);
-  tile_mma<true, false>(acc, sk, sv);
+  tile_mma<true, false>(acc, sx, sy);
   const TileCoord tc = my_block();
-  float* out = states + (c * H + h) * static_cast<int64_t>(K) * V;
+  float* out = out_all + (c * H + h) * static_cast<int64_t>(K) * V;
   for (int i = 0; i < 4; ++i)
     for (int j = 0; j < 4; ++j) {
       const int r = k0 + tc.r0 + i, col = v0 + tc.c0 + j;
@@ -321,42 +324,6 @@ __global__ void chunk_output_kernel(const T* __restrict__ q, const T* __restrict
     for (int j = 0; j < 4; ++j) {
       const int t = tc.r0 + i, col = v0 + tc.c0 + j;
       if (t < L && col < V) o[((row.t0 + t) * H + h) * V + col] = static_cast<T>(acc_o[i][j]);
-    }
-}
-
-// ΔdS_c[k][v] = Σ_i (scale·q_i ⊙ e^{b_i})[k] do_i[v] for one 64×64 tile.
-template <typename T>
-__global__ void chunk_dstate_kernel(const T* __restrict__ q, const T* __restrict__ dout,
-                                    const float* __restrict__ g, const int64_t* __restrict__ chunks,
-                                    int H, int K, int V, float scale, float* __restrict__ dstates) {
-  extern __shared__ unsigned char smem_raw[];
-  double* sb = reinterpret_cast<double*>(smem_raw);
-  float* sq = reinterpret_cast<float*>(sb + kTileFloats);
-  float* sd = sq + kTileFloats;
-  const int64_t c = blockIdx.x;
-  const int h = blockIdx.y;
-  const int n_vt = (V + kTile - 1) / kTile;
-  const int k0 = (blockIdx.z / n_vt) * kTile, v0 = (blockIdx.z % n_vt) * kTile;
-  const ChunkRow row = chunk_row(chunks, c);
-  const int L = static_cast<int>(row.len);
-  load_tile(q, row.t0, L, H, h, K, k0, sq, scale);
-  load_tile(dout, row.t0, L, H, h, V, v0, sd);
-  gate_cumsum_tile(g, row.t0, L, H, h, K, k0, sb);
-  __syncthreads();
-  for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
-    const int i = idx / kTile, j = idx % kTile;
-    sq[i * kLd + j] *= __expf(static_cast<float>(sb[i * kLd + j]));
-  }
-  __syncthreads();
-  float acc[4][4];
-  zero(acc);
-  tile_mma<true, false>(acc, sq, sd);
-  const TileCoord tc = my_block();
-  float* out = dstates + (c * H + h) * static_cast<int64_t>(K) * V;
-  for (int i = 0; i < 4; ++i)
-    for (int j = 0; j < 4; ++j) {
-      const int r = k0 + tc.r0 + i, col = v0 + tc.c0 + j;
-      if (r < K && col < V) out[r * V + col] = acc[i][j];
     }
 }
 
@@ -759,10 +726,10 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
       sp.unsafe.data_ptr<uint8_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   const size_t smem = tile_bytes(1, 2);
-  allow_smem(chunk_state_kernel<T>, smem);
-  chunk_state_kernel<T><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem, stream>>>(
+  allow_smem(chunk_outer_kernel<T, true>, smem);
+  chunk_outer_kernel<T, true><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem, stream>>>(
       k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(),
-      s.H, s.K, s.V, sp.states.data_ptr<float>());
+      s.H, s.K, s.V, 1.f, sp.states.data_ptr<float>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   const int64_t KV = s.K * s.V;
   const dim3 grid_s(plan.n_seqs * s.H, (KV + kThreads - 1) / kThreads);
@@ -839,8 +806,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
     const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
     at::Tensor dstates = at::empty({plan.n_chunks, s.H, s.K, s.V}, fopts);
     const size_t smem_d = tile_bytes(1, 2);
-    allow_smem(chunk_dstate_kernel<T>, smem_d);
-    chunk_dstate_kernel<T><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem_d, stream>>>(
+    allow_smem(chunk_outer_kernel<T, false>, smem_d);
+    chunk_outer_kernel<T, false><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem_d, stream>>>(
         q.data_ptr<T>(), dout.data_ptr<T>(), g.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(),
         s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
