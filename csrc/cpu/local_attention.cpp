@@ -225,7 +225,7 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cpu(
     T* lp = lse.data_ptr<T>();
     at::parallel_for(0, P.B * P.H * n_qblocks, 1, [&](int64_t begin, int64_t end) {
       SequentialBlasGuard sequential_blas;
-      std::vector<T> S(kBlock * kKeyBlock), m(kBlock), l(kBlock), corr(kBlock);
+      std::vector<T> S(kBlock * kKeyBlock), m(kBlock), l(kBlock);
       for (int64_t item = begin; item < end; ++item) {
         const int64_t bh = item / n_qblocks, qb = item % n_qblocks;
         const int64_t b = bh / P.H, h = bh % P.H;
@@ -250,28 +250,18 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cpu(
             if (!all_visible)
               for (int64_t j = 0; j < cols; ++j)
                 if (!visible(qfp[i0 + i], kfp[j0 + j], window)) s[j] = kNegInf;
-            T row_max = m[i];
-            _Pragma("omp simd reduction(max : row_max)")
-            for (int64_t j = 0; j < cols; ++j) row_max = std::max(row_max, s[j]);
+            const T row_max = max_array(s, cols, m[i]);
             if (row_max == kNegInf) {  // nothing visible to this row yet
-              corr[i] = T(1);
-              std::fill(s, s + cols, kNegInf);  // exp → 0 below
+              std::fill(s, s + cols, T(0));
               continue;
             }
-            corr[i] = m[i] == kNegInf ? T(0) : std::exp(m[i] - row_max);
+            const T corr = m[i] == kNegInf ? T(0) : std::exp(m[i] - row_max);
             m[i] = row_max;
-            for (int64_t j = 0; j < cols; ++j) s[j] -= row_max;
-          }
-          exp_array(S.data(), S.data(), rows * cols);  // masked entries: exp(−inf) = 0
-          for (int64_t i = 0; i < rows; ++i) {
-            const T* s = &S[i * cols];
-            T sum = T(0);
-            _Pragma("omp simd reduction(+ : sum)")
-            for (int64_t j = 0; j < cols; ++j) sum += s[j];
-            l[i] = l[i] * corr[i] + sum;
-            if (corr[i] != T(1)) {
+            // one pass: exp(s − max) (masked entries: exp(−inf) = 0) and the row sum
+            l[i] = l[i] * corr + exp_shift_sum(s, cols, row_max);
+            if (corr != T(1)) {
               T* o_row = O + i * P.D;
-              for (int64_t d = 0; d < P.D; ++d) o_row[d] *= corr[i];
+              for (int64_t d = 0; d < P.D; ++d) o_row[d] *= corr;
             }
           }
           gemm<T>(false, false, rows, P.D, cols, T(1), S.data(), cols, Vbh + j0 * P.D, P.D, T(1),

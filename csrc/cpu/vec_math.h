@@ -11,4 +11,12 @@ namespace horizonstream::cpu {
 void exp_array(const float* x, float* y, int64_t n);
 void exp_array(const double* x, double* y, int64_t n);
 
+// max(init, x[0..n)) (NaN-ignoring like std::max chains).
+float max_array(const float* x, int64_t n, float init);
+double max_array(const double* x, int64_t n, double init);
+
+// x[i] = exp(x[i] − shift) for i < n, returning Σ x[i] afterwards: the softmax row pass.
+float exp_shift_sum(float* x, int64_t n, float shift);
+double exp_shift_sum(double* x, int64_t n, double shift);
+
 }  // namespace horizonstream::cpu
