@@ -552,7 +552,10 @@ __global__ void dg_finish_kernel(float* __restrict__ dg, const float* __restrict
 // (K ≤ 256), so the state is read and written once per call.
 constexpr int kRecCols = 32, kRecGroups = 8, kRecMaxK = 256;
 
-template <typename T>
+// kPer state entries per thread: K ≤ 8·kPer. Sizing it to K keeps registers (and so
+// occupancy) where K is small: the H200 run showed 128 registers/thread for K = 64 with a
+// single size for K ≤ 256, and gla_step at 17% of the copy bandwidth.
+template <typename T, int kPer>
 __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ k,
                                  const T* __restrict__ v, const float* __restrict__ g,
                                  const int64_t* __restrict__ seq_bounds, int H, int K, int V,
@@ -566,7 +569,6 @@ __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ 
   const int col = blockIdx.y * kRecCols + tx;
   const int64_t bos = seq_bounds[n * 2], len = seq_bounds[n * 2 + 1];
   float* S = state + static_cast<int64_t>(nh) * K * V;
-  constexpr int kPer = kRecMaxK / kRecGroups;
   float s[kPer];
 #pragma unroll
   for (int m = 0; m < kPer; ++m) {
@@ -849,11 +851,21 @@ void launch_recurrent(const at::Tensor& q, const at::Tensor& k, const at::Tensor
                       double scale, at::Tensor& state, at::Tensor& o) {
   const dim3 grid(N * s.H, (s.V + kRecCols - 1) / kRecCols);
   const dim3 block(kRecCols, kRecGroups);
-  recurrent_kernel<T><<<grid, block, 0, c10::cuda::getCurrentCUDAStream()>>>(
-      q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
-      bounds.data_ptr<int64_t>(), s.H, s.K, s.V, static_cast<float>(scale),
-      state.data_ptr<float>(), o.data_ptr<T>());
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  auto launch = [&](auto kernel) {
+    kernel<<<grid, block, 0, c10::cuda::getCurrentCUDAStream()>>>(
+        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
+        bounds.data_ptr<int64_t>(), s.H, s.K, s.V, static_cast<float>(scale),
+        state.data_ptr<float>(), o.data_ptr<T>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  if (s.K <= 8 * kRecGroups) {
+    launch(recurrent_kernel<T, 8>);
+  } else if (s.K <= 16 * kRecGroups) {
+    launch(recurrent_kernel<T, 16>);
+  } else {
+    static_assert(kRecMaxK == 32 * kRecGroups, "the largest instantiation must cover K ≤ 256");
+    launch(recurrent_kernel<T, 32>);
+  }
 }
 
 std::tuple<at::Tensor, at::Tensor> fused_recurrent_gla_fwd_cuda(
