@@ -1,0 +1,99 @@
+// Shared by the CPU kernels of the recurrent-state ops (gated linear attention, gated delta
+// rule): the sequence table (dense batch or cu_seqlens), per-head views of [B·T, H, D]
+// inputs, and the checks every entry point repeats for direct torch.ops callers.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <optional>
+#include <vector>
+
+namespace horizonstream::cpu {
+
+struct Segment {
+  int64_t bos;  // first token (row of the flattened [B·T] token axis)
+  int64_t len;  // number of tokens
+};
+
+// Also the last line of defence for cu_seqlens: the Python wrapper checks the values in
+// eager mode, but a traced graph and direct torch.ops callers reach this unchecked.
+inline std::vector<Segment> make_segments(int64_t B, int64_t T, const std::optional<at::Tensor>& cu) {
+  std::vector<Segment> segments;
+  if (cu.has_value() && cu->defined()) {
+    TORCH_CHECK(!at::isFloatingType(cu->scalar_type()) && cu->scalar_type() != at::kBool,
+                "cu_seqlens must be an integer tensor, got ", cu->scalar_type());
+    const at::Tensor offsets = cu->to(at::kCPU, at::kLong).contiguous();
+    const int64_t* p = offsets.data_ptr<int64_t>();
+    const int64_t n = offsets.numel() - 1;
+    TORCH_CHECK(p[0] == 0 && p[n] == T, "cu_seqlens must start at 0 and end at T = ", T,
+                ", got ", p[0], " ... ", p[n]);
+    segments.reserve(n);
+    for (int64_t i = 0; i < n; ++i) {
+      TORCH_CHECK(p[i + 1] >= p[i], "cu_seqlens must be non-decreasing, got ", p[i], " then ",
+                  p[i + 1]);
+      segments.push_back({p[i], p[i + 1] - p[i]});
+    }
+  } else {
+    segments.reserve(B);
+    for (int64_t b = 0; b < B; ++b) segments.push_back({b * T, T});
+  }
+  return segments;
+}
+
+// Token-major views of the (acc-dtype, contiguous) inputs of one head.
+template <typename T>
+struct HeadView {
+  const T* q;
+  const T* k;
+  const T* v;
+  const T* g;
+  int64_t H, K, V, head;
+  const T* q_row(int64_t t) const { return q + (t * H + head) * K; }
+  const T* k_row(int64_t t) const { return k + (t * H + head) * K; }
+  const T* g_row(int64_t t) const { return g + (t * H + head) * K; }
+  const T* v_row(int64_t t) const { return v + (t * H + head) * V; }
+};
+
+struct GlaShapes {
+  int64_t B, T, H, K, V;
+};
+
+inline GlaShapes check_gla_inputs(const char* op, const at::Tensor& q, const at::Tensor& k,
+                           const at::Tensor& v, const at::Tensor& g) {
+  TORCH_CHECK(q.dim() == 4 && k.dim() == 4 && v.dim() == 4 && g.dim() == 4, op,
+              ": q, k, v, g must be 4-D [B, T, H, *]");
+  const GlaShapes s{q.size(0), q.size(1), q.size(2), q.size(3), v.size(3)};
+  TORCH_CHECK(k.sizes() == q.sizes() && g.sizes() == q.sizes(), op,
+              ": k and g must have the shape of q");
+  TORCH_CHECK(v.size(0) == s.B && v.size(1) == s.T && v.size(2) == s.H, op,
+              ": v must be [B, T, H, V] matching q");
+  TORCH_CHECK(q.scalar_type() == k.scalar_type() && q.scalar_type() == v.scalar_type(), op,
+              ": q, k, v must share a dtype");
+  return s;
+}
+
+inline at::ScalarType acc_type(const at::Tensor& q) {
+  return q.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
+}
+
+inline int64_t num_sequences(const GlaShapes& s, const std::optional<at::Tensor>& cu) {
+  if (cu.has_value() && cu->defined()) {
+    TORCH_CHECK(s.B == 1, "cu_seqlens requires B == 1");
+    TORCH_CHECK(cu->dim() == 1 && cu->numel() >= 2, "cu_seqlens must be 1-D with N + 1 entries");
+    return cu->numel() - 1;
+  }
+  return s.B;
+}
+
+inline at::Tensor state_or_zeros(const std::optional<at::Tensor>& state, int64_t N,
+                          const GlaShapes& s, at::ScalarType acc, const char* what) {
+  if (state.has_value() && state->defined()) {
+    TORCH_CHECK(state->dim() == 4 && state->size(0) == N && state->size(1) == s.H &&
+                    state->size(2) == s.K && state->size(3) == s.V,
+                what, " must be [N, H, K, V]");
+    return state->to(acc).contiguous().clone();
+  }
+  return at::zeros({N, s.H, s.K, s.V}, at::TensorOptions().dtype(acc));
+}
+
+}  // namespace horizonstream::cpu
