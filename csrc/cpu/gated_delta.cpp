@@ -1,0 +1,243 @@
+// CPU kernels of the gated delta rule with channel-wise decay (kernels.md §2):
+//
+//   S'_t = diag(exp(g_t)) S_{t-1},   u_t = β_t (v_t − S'_tᵀ k_t),   S_t = S'_t + k_t u_tᵀ,
+//   o_t = scale · S_tᵀ q_t
+//
+// This first CPU version runs the recurrence token by token with the K×V state of one
+// (sequence, head) in cache, parallel over (sequence, head) — not yet the chunked
+// UT-transform form (reference/gated_delta.py has that form in PyTorch). The backward walks
+// time in reverse; it stores the state every 64 tokens in a forward pass and recomputes the
+// 64 states of a chunk before walking it back, so memory stays O(T/64 · K·V) per head.
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+#include "cpu/sequences.h"
+
+namespace horizonstream::cpu {
+namespace {
+
+constexpr int64_t kCheckpoint = 64;
+
+// One step: state ← S_t from S_{t−1}; writes u_t (V) and p_t = S'ᵀk (V) when given.
+// `pred` is caller scratch of V entries.
+template <typename T>
+inline void delta_step(T* S, const T* q, const T* k, const T* v, const T* g, T beta, T scale,
+                       int64_t K, int64_t V, T* u, T* p, T* out, T* pred) {
+  std::fill(pred, pred + V, T(0));
+  for (int64_t r = 0; r < K; ++r) {
+    const T decay = std::exp(g[r]);
+    T* s = S + r * V;
+    for (int64_t j = 0; j < V; ++j) {
+      s[j] *= decay;
+      pred[j] += k[r] * s[j];
+    }
+  }
+  for (int64_t j = 0; j < V; ++j) {
+    const T uj = beta * (v[j] - pred[j]);
+    if (u) u[j] = uj;
+    if (p) p[j] = pred[j];
+    pred[j] = uj;  // reuse as u
+  }
+  if (out) std::fill(out, out + V, T(0));
+  for (int64_t r = 0; r < K; ++r) {
+    T* s = S + r * V;
+    const T qr = scale * q[r];
+    for (int64_t j = 0; j < V; ++j) {
+      s[j] += k[r] * pred[j];
+      if (out) out[j] += qr * s[j];
+    }
+  }
+}
+
+template <typename T>
+struct DeltaView {
+  HeadView<T> hv;
+  const T* beta;  // [tokens, H]
+  T beta_at(int64_t t) const { return beta[t * hv.H + hv.head]; }
+};
+
+template <typename T>
+void forward_sequence(const DeltaView<T>& dv, const Segment& seg, T scale, T* S, T* o_base) {
+  const HeadView<T>& hv = dv.hv;
+  std::vector<T> pred(hv.V);
+  for (int64_t t = seg.bos; t < seg.bos + seg.len; ++t)
+    delta_step(S, hv.q_row(t), hv.k_row(t), hv.v_row(t), hv.g_row(t), dv.beta_at(t), scale, hv.K,
+               hv.V, static_cast<T*>(nullptr), static_cast<T*>(nullptr),
+               o_base + (t * hv.H + hv.head) * hv.V, pred.data());
+}
+
+// Backward of one (sequence, head). dS holds dL/dS_T on entry and dL/dS_0 on exit.
+template <typename T>
+void backward_sequence(const DeltaView<T>& dv, const Segment& seg, T scale, const T* S0,
+                       const T* dout, T* dS, T* dq, T* dk, T* dvv, T* dg, T* dbeta) {
+  const HeadView<T>& hv = dv.hv;
+  const int64_t K = hv.K, V = hv.V, H = hv.H, h = hv.head, KV = K * V;
+  const int64_t n_chunks = (seg.len + kCheckpoint - 1) / kCheckpoint;
+  std::vector<T> checkpoints(std::max<int64_t>(n_chunks, 1) * KV);
+  std::vector<T> S(S0, S0 + KV), pred(V);
+  for (int64_t c = 0; c < n_chunks; ++c) {
+    std::copy(S.begin(), S.end(), checkpoints.begin() + c * KV);
+    const int64_t t1 = std::min(seg.len, (c + 1) * kCheckpoint);
+    for (int64_t t = seg.bos + c * kCheckpoint; t < seg.bos + t1; ++t)
+      delta_step(S.data(), hv.q_row(t), hv.k_row(t), hv.v_row(t), hv.g_row(t), dv.beta_at(t),
+                 scale, K, V, static_cast<T*>(nullptr), static_cast<T*>(nullptr),
+                 static_cast<T*>(nullptr), pred.data());
+  }
+  std::vector<T> states((kCheckpoint + 1) * KV), us(kCheckpoint * V), ps(kCheckpoint * V);
+  std::vector<T> du(V), dp(V);
+  for (int64_t c = n_chunks - 1; c >= 0; --c) {
+    const int64_t t0 = c * kCheckpoint, L = std::min(kCheckpoint, seg.len - t0);
+    // states[i] = S before token t0 + i (states[L] = after the chunk)
+    std::copy(checkpoints.begin() + c * KV, checkpoints.begin() + (c + 1) * KV, states.begin());
+    for (int64_t i = 0; i < L; ++i) {
+      const int64_t t = seg.bos + t0 + i;
+      std::copy(states.begin() + i * KV, states.begin() + (i + 1) * KV, states.begin() + (i + 1) * KV);
+      delta_step(states.data() + (i + 1) * KV, hv.q_row(t), hv.k_row(t), hv.v_row(t), hv.g_row(t),
+                 dv.beta_at(t), scale, K, V, us.data() + i * V, ps.data() + i * V,
+                 static_cast<T*>(nullptr), pred.data());
+    }
+    for (int64_t i = L - 1; i >= 0; --i) {
+      const int64_t t = seg.bos + t0 + i;
+      const int64_t row = t * H + h;
+      const T* q = hv.q_row(t);
+      const T* k = hv.k_row(t);
+      const T* v = hv.v_row(t);
+      const T* g = hv.g_row(t);
+      const T beta = dv.beta_at(t);
+      const T* St = states.data() + (i + 1) * KV;  // S_t
+      const T* Sprev = states.data() + i * KV;     // S_{t−1}
+      const T* u = us.data() + i * V;
+      const T* p = ps.data() + i * V;
+      const T* d_o = dout + row * V;
+      T* dq_t = dq + row * K;
+      T* dk_t = dk + row * K;
+      // o_t = scale · S_tᵀ q_t
+      for (int64_t r = 0; r < K; ++r) {
+        T acc = T(0);
+        for (int64_t j = 0; j < V; ++j) {
+          dS[r * V + j] += scale * q[r] * d_o[j];
+          acc += St[r * V + j] * d_o[j];
+        }
+        dq_t[r] = scale * acc;
+      }
+      // S_t = S' + k uᵀ
+      std::fill(du.begin(), du.end(), T(0));
+      for (int64_t r = 0; r < K; ++r) {
+        T acc = T(0);
+        for (int64_t j = 0; j < V; ++j) {
+          du[j] += dS[r * V + j] * k[r];
+          acc += dS[r * V + j] * u[j];
+        }
+        dk_t[r] = acc;
+      }
+      // u = β (v − p),  p = S'ᵀ k
+      T db = T(0);
+      for (int64_t j = 0; j < V; ++j) {
+        db += du[j] * (v[j] - p[j]);
+        dvv[row * V + j] = beta * du[j];
+        dp[j] = -beta * du[j];
+      }
+      dbeta[row] = db;
+      // dS' = dS + k dpᵀ; dk += S' dp with S' = diag(e^g) S_{t−1}; then S' = diag(e^g) S_{t−1}
+      for (int64_t r = 0; r < K; ++r) {
+        const T decay = std::exp(g[r]);
+        T acc_k = T(0), acc_g = T(0);
+        for (int64_t j = 0; j < V; ++j) {
+          const T sp = decay * Sprev[r * V + j];
+          acc_k += sp * dp[j];
+          const T d = dS[r * V + j] + k[r] * dp[j];
+          acc_g += d * sp;  // = decay · Σ_v dS' S_{t−1}
+          dS[r * V + j] = decay * d;
+        }
+        dk_t[r] += acc_k;
+        dg[row * K + r] = acc_g;
+      }
+    }
+  }
+}
+
+std::tuple<at::Tensor, at::Tensor> gated_delta_fwd_cpu(const at::Tensor& q, const at::Tensor& k,
+                                                       const at::Tensor& v, const at::Tensor& g,
+                                                       const at::Tensor& beta, double scale,
+                                                       const std::optional<at::Tensor>& h0,
+                                                       const std::optional<at::Tensor>& cu) {
+  const GlaShapes s = check_gla_inputs("gated_delta_fwd", q, k, v, g);
+  TORCH_CHECK(beta.dim() == 3 && beta.size(0) == s.B && beta.size(1) == s.T && beta.size(2) == s.H,
+              "gated_delta_fwd: beta must be [B, T, H]");
+  const at::ScalarType acc = acc_type(q);
+  const int64_t N = num_sequences(s, cu);
+  const auto segments = make_segments(s.B, s.T, cu);
+  const at::Tensor qa = q.to(acc).contiguous(), ka = k.to(acc).contiguous();
+  const at::Tensor va = v.to(acc).contiguous(), ga = g.to(acc).contiguous();
+  const at::Tensor ba = beta.to(acc).contiguous();
+  at::Tensor state = state_or_zeros(h0, N, s, acc, "initial_state");
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, q.options().dtype(acc));
+  AT_DISPATCH_FLOATING_TYPES(acc, "gated_delta_fwd", [&] {
+    using T = scalar_t;
+    at::parallel_for(0, N * s.H, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t item = begin; item < end; ++item) {
+        const int64_t n = item / s.H, h = item % s.H;
+        const DeltaView<T> dv{{qa.data_ptr<T>(), ka.data_ptr<T>(), va.data_ptr<T>(),
+                               ga.data_ptr<T>(), s.H, s.K, s.V, h},
+                              ba.data_ptr<T>()};
+        forward_sequence<T>(dv, segments[n], static_cast<T>(scale),
+                            state.data_ptr<T>() + item * s.K * s.V, o.data_ptr<T>());
+      }
+    });
+  });
+  return {o.to(v.scalar_type()), state};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
+gated_delta_bwd_cpu(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                    const at::Tensor& g, const at::Tensor& beta, const at::Tensor& dout,
+                    const std::optional<at::Tensor>& dht, double scale,
+                    const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu) {
+  const GlaShapes s = check_gla_inputs("gated_delta_bwd", q, k, v, g);
+  TORCH_CHECK(dout.sizes() == v.sizes(), "gated_delta_bwd: do must have the shape of v");
+  const at::ScalarType acc = acc_type(q);
+  const int64_t N = num_sequences(s, cu);
+  const auto segments = make_segments(s.B, s.T, cu);
+  const at::Tensor qa = q.to(acc).contiguous(), ka = k.to(acc).contiguous();
+  const at::Tensor va = v.to(acc).contiguous(), ga = g.to(acc).contiguous();
+  const at::Tensor ba = beta.to(acc).contiguous(), doa = dout.to(acc).contiguous();
+  const at::Tensor initial = state_or_zeros(h0, N, s, acc, "initial_state");
+  at::Tensor dstate = state_or_zeros(dht, N, s, acc, "dht");
+  const auto opts = q.options().dtype(acc);
+  at::Tensor dq = at::zeros({s.B, s.T, s.H, s.K}, opts), dk = at::zeros({s.B, s.T, s.H, s.K}, opts);
+  at::Tensor dv = at::zeros({s.B, s.T, s.H, s.V}, opts), dg = at::zeros({s.B, s.T, s.H, s.K}, opts);
+  at::Tensor dbeta = at::zeros({s.B, s.T, s.H}, opts);
+  AT_DISPATCH_FLOATING_TYPES(acc, "gated_delta_bwd", [&] {
+    using T = scalar_t;
+    at::parallel_for(0, N * s.H, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t item = begin; item < end; ++item) {
+        const int64_t n = item / s.H, h = item % s.H;
+        const DeltaView<T> dvw{{qa.data_ptr<T>(), ka.data_ptr<T>(), va.data_ptr<T>(),
+                                ga.data_ptr<T>(), s.H, s.K, s.V, h},
+                               ba.data_ptr<T>()};
+        backward_sequence<T>(dvw, segments[n], static_cast<T>(scale),
+                             initial.data_ptr<T>() + item * s.K * s.V, doa.data_ptr<T>(),
+                             dstate.data_ptr<T>() + item * s.K * s.V, dq.data_ptr<T>(),
+                             dk.data_ptr<T>(), dv.data_ptr<T>(), dg.data_ptr<T>(),
+                             dbeta.data_ptr<T>());
+      }
+    });
+  });
+  const at::ScalarType state_type = h0.has_value() && h0->defined() ? h0->scalar_type() : acc;
+  return {dq.to(q.scalar_type()), dk.to(k.scalar_type()), dv.to(v.scalar_type()),
+          dg.to(g.scalar_type()), dbeta.to(beta.scalar_type()), dstate.to(state_type)};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(horizonstream, CPU, m) {
+  m.impl("gated_delta_fwd", &gated_delta_fwd_cpu);
+  m.impl("gated_delta_bwd", &gated_delta_bwd_cpu);
+}
+
+}  // namespace horizonstream::cpu
