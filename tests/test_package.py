@@ -26,7 +26,8 @@ def test_import_needs_no_gpu_triton_or_fla():
 
 def test_every_op_is_registered_for_cpu():
     for name in ("chunk_gla_fwd", "fused_recurrent_gla_fwd", "chunk_gla_bwd", "gla_step_",
-                 "local_attention_fwd", "local_attention_bwd", "rope3d"):
+                 "local_attention_fwd", "local_attention_bwd", "rope3d",
+                 "gated_delta_fwd", "gated_delta_bwd"):
         op = getattr(torch.ops.horizonstream, name)
         assert torch._C._dispatch_has_kernel_for_dispatch_key(op._qualified_op_name, "CPU"), name
 

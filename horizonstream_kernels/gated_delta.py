@@ -1,0 +1,225 @@
+"""Gated delta rule with channel-wise decay (kernels.md §2), fla `chunk_kda` signatures.
+
+Per batch b and head h:
+
+    S'_t = diag(exp(g_t)) · S_{t-1}
+    S_t  = S'_t + β_t · k_t (v_t − S'_tᵀ k_t)ᵀ
+    o_t  = scale · S_tᵀ q_t
+
+With `A_log` the gate is computed from the raw input, g ← −exp(A_log[h]) · softplus(g +
+dt_bias[h, k]); `use_qk_l2norm_in_kernel` L2-normalises q and k per head (eps 1e-6). Both
+are applied inside the op (as differentiable PyTorch around the compiled recurrence).
+
+Status: the CPU kernel (torch.ops.horizonstream.gated_delta_fwd/bwd) runs the recurrence
+token by token with the state in cache and a checkpointed reverse pass for the backward;
+the chunked UT-transform kernel and CUDA come next. `chunk_gated_delta` therefore computes
+with the same kernel as `fused_recurrent_gated_delta` for now.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from . import _extension
+from ._validation import (
+    check_gla_inputs,
+    check_state,
+    expect_float_dtype,
+    expect_ndim,
+    expect_same_device,
+    expect_shape,
+    expect_tensor,
+)
+from .reference.gated_delta import (
+    chunk_gated_delta_reference,
+    gate_from_logits,
+    l2_normalize,
+    naive_recurrent_gated_delta,
+)
+
+__all__ = ["chunk_gated_delta", "fused_recurrent_gated_delta", "gated_delta_step"]
+
+KERNEL = "horizonstream::gated_delta_fwd"
+
+
+if _extension.extension_loaded():
+
+    @torch.library.register_fake("horizonstream::gated_delta_fwd")
+    def _fwd_fake(q, k, v, g, beta, scale, initial_state, cu_seqlens):
+        B, T, H, K = q.shape
+        N = B if cu_seqlens is None else cu_seqlens.shape[0] - 1
+        state_dtype = torch.float64 if q.dtype == torch.float64 else torch.float32
+        return v.new_empty(v.shape), q.new_empty(N, H, K, v.shape[-1], dtype=state_dtype)
+
+    @torch.library.register_fake("horizonstream::gated_delta_bwd")
+    def _bwd_fake(q, k, v, g, beta, do, dht, scale, initial_state, cu_seqlens):
+        B, T, H, K = q.shape
+        N = B if cu_seqlens is None else cu_seqlens.shape[0] - 1
+        h0_dtype = initial_state.dtype if initial_state is not None else (
+            torch.float64 if q.dtype == torch.float64 else torch.float32)
+        return (q.new_empty(q.shape), k.new_empty(k.shape), v.new_empty(v.shape),
+                g.new_empty(g.shape), beta.new_empty(beta.shape),
+                q.new_empty(N, H, K, v.shape[-1], dtype=h0_dtype))
+
+    def _setup(ctx, inputs, output):
+        q, k, v, g, beta, scale, initial_state, cu_seqlens = inputs
+        ctx.save_for_backward(q, k, v, g, beta, initial_state, cu_seqlens)
+        ctx.scale = scale
+
+    def _backward(ctx, do, dht):
+        q, k, v, g, beta, initial_state, cu_seqlens = ctx.saved_tensors
+        dq, dk, dv, dg, dbeta, dh0 = torch.ops.horizonstream.gated_delta_bwd(
+            q, k, v, g, beta, do.contiguous(), dht, ctx.scale, initial_state, cu_seqlens
+        )
+        return dq, dk, dv, dg, dbeta, None, (dh0 if initial_state is not None else None), None
+
+    torch.library.register_autograd("horizonstream::gated_delta_fwd", _backward, setup_context=_setup)
+
+
+def _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
+                       use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates):
+    q, k, v, g, scale, h0, cu = check_gla_inputs(op, q, k, v, g, scale, initial_state, cu_seqlens,
+                                                 check_gates and A_log is None)
+    B, T, H, K = q.shape
+    beta = expect_tensor(op, "beta", beta)
+    expect_ndim(op, "beta", beta, 3, "[B, T, H]")
+    expect_shape(op, "beta", beta, (B, T, H), "[B, T, H]")
+    expect_float_dtype(op, "beta", beta)
+    expect_same_device(op, "beta", beta, q, "q")
+    if A_log is not None:
+        A_log = expect_tensor(op, "A_log", A_log)
+        expect_shape(op, "A_log", A_log, (H,), "[H]")
+        expect_float_dtype(op, "A_log", A_log)
+        expect_same_device(op, "A_log", A_log, q, "q")
+        if dt_bias is not None:
+            dt_bias = expect_tensor(op, "dt_bias", dt_bias)
+            expect_shape(op, "dt_bias", dt_bias, (H * K,), "[H·K]")
+            expect_float_dtype(op, "dt_bias", dt_bias)
+            expect_same_device(op, "dt_bias", dt_bias, q, "q")
+        g = gate_from_logits(g, A_log, dt_bias).to(g.dtype if g.dtype == torch.float64 else torch.float32)
+    elif dt_bias is not None:
+        raise ValueError(f"{op}: argument 'dt_bias' needs A_log (the in-op gate)")
+    if use_qk_l2norm_in_kernel:
+        # normalise in fp32 (fp64 stays fp64), then hand the kernel its input dtype again
+        wide = torch.float64 if q.dtype == torch.float64 else torch.float32
+        q, k = l2_normalize(q.to(wide)).to(q.dtype), l2_normalize(k.to(wide)).to(k.dtype)
+    return q.contiguous(), k.contiguous(), v, g.contiguous(), beta.contiguous(), scale, h0, cu
+
+
+def chunk_gated_delta(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    g: torch.Tensor,
+    beta: torch.Tensor,
+    scale: Optional[float] = None,
+    initial_state: Optional[torch.Tensor] = None,
+    output_final_state: bool = False,
+    use_qk_l2norm_in_kernel: bool = False,
+    A_log: Optional[torch.Tensor] = None,
+    dt_bias: Optional[torch.Tensor] = None,
+    cu_seqlens: Optional[torch.Tensor] = None,
+    *,
+    backend: str = "auto",
+    check_gates: bool = False,
+):
+    """Gated delta rule over a sequence (fla `chunk_kda` arguments).
+
+    Args:
+        q, k: [B, T, H, K]; v: [B, T, H, V] (dtype of q: fp32, bf16, fp16; fp64 on the CPU).
+        g: [B, T, H, K] log-space decay, or the raw gate input when A_log is given.
+        beta: [B, T, H] write strengths (usually in [0, 1]).
+        scale: defaults to K ** -0.5.
+        initial_state: [N, H, K, V] fp32. output_final_state: also return the final state.
+        use_qk_l2norm_in_kernel: L2-normalise q and k per head (eps 1e-6).
+        A_log: [H]; dt_bias: [H·K] (optional): g ← −exp(A_log) · softplus(g + dt_bias).
+        cu_seqlens: int64 [N + 1] packed sequences (B == 1).
+        backend: "auto" (compiled kernel) or "reference" (plain-PyTorch chunked form).
+        check_gates: reject g > 0 (only without A_log, whose gate is ≤ 0 by construction).
+    Returns:
+        (o [B, T, H, V] in v.dtype, final_state [N, H, K, V] fp32 or None).
+    """
+    op = "chunk_gated_delta"
+    if backend == "reference":
+        # the reference applies the gate and norm itself, from the raw arguments
+        _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
+                           use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
+        return chunk_gated_delta_reference(q, k, v, g, beta, scale, initial_state, output_final_state,
+                                           use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
+    q, k, v, g, beta, scale, h0, cu = _check_and_prepare(
+        op, q, k, v, g, beta, scale, initial_state, cu_seqlens, use_qk_l2norm_in_kernel, A_log,
+        dt_bias, check_gates)
+    _extension.use_reference(op, backend, q.device, KERNEL)
+    o, ht = torch.ops.horizonstream.gated_delta_fwd(q, k, v, g, beta, scale, h0, cu)
+    return o, (ht if output_final_state else None)
+
+
+def fused_recurrent_gated_delta(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    g: torch.Tensor,
+    beta: torch.Tensor,
+    scale: Optional[float] = None,
+    initial_state: Optional[torch.Tensor] = None,
+    output_final_state: bool = False,
+    use_qk_l2norm_in_kernel: bool = False,
+    A_log: Optional[torch.Tensor] = None,
+    dt_bias: Optional[torch.Tensor] = None,
+    cu_seqlens: Optional[torch.Tensor] = None,
+    *,
+    backend: str = "auto",
+    check_gates: bool = False,
+):
+    """Token-by-token form of `chunk_gated_delta` (same arguments and returns);
+    backend="reference" runs the naive recurrence."""
+    op = "fused_recurrent_gated_delta"
+    if backend == "reference":
+        _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
+                           use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
+        return naive_recurrent_gated_delta(q, k, v, g, beta, scale, initial_state, output_final_state,
+                                           use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
+    q, k, v, g, beta, scale, h0, cu = _check_and_prepare(
+        op, q, k, v, g, beta, scale, initial_state, cu_seqlens, use_qk_l2norm_in_kernel, A_log,
+        dt_bias, check_gates)
+    _extension.use_reference(op, backend, q.device, KERNEL)
+    o, ht = torch.ops.horizonstream.gated_delta_fwd(q, k, v, g, beta, scale, h0, cu)
+    return o, (ht if output_final_state else None)
+
+
+def gated_delta_step(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    g: torch.Tensor,
+    beta: torch.Tensor,
+    state: torch.Tensor,
+    scale: Optional[float] = None,
+    use_qk_l2norm_in_kernel: bool = False,
+    A_log: Optional[torch.Tensor] = None,
+    dt_bias: Optional[torch.Tensor] = None,
+    *,
+    backend: str = "auto",
+) -> torch.Tensor:
+    """One streaming step: advances `state` [B, H, K, V] (fp32, contiguous) in place by the
+    T tokens given and returns o [B, T, H, V]. Inference only (no autograd)."""
+    op = "gated_delta_step"
+    for name, x in (("q", q), ("v", v), ("state", state)):
+        expect_tensor(op, name, x)
+    expect_ndim(op, "q", q, 4, "[B, T, H, K]")
+    expect_ndim(op, "v", v, 4, "[B, T, H, V]")
+    B, T, H, K = q.shape
+    check_state(op, "state", state, (B, H, K, v.shape[-1]), q)
+    if not state.is_contiguous():
+        raise ValueError(f"{op}: argument 'state' must be contiguous (it is updated in place)")
+    if torch.is_grad_enabled() and any(
+        isinstance(x, torch.Tensor) and x.requires_grad for x in (q, k, v, g, beta, state)
+    ):
+        raise RuntimeError(f"{op}: updates the state in place and has no autograd; use "
+                           "fused_recurrent_gated_delta(..., initial_state=state, output_final_state=True)")
+    fn = chunk_gated_delta if backend == "auto" else fused_recurrent_gated_delta
+    o, ht = fn(q, k, v, g, beta, scale, state, True, use_qk_l2norm_in_kernel, A_log, dt_bias,
+               backend=backend)
+    state.copy_(ht)
+    return o

@@ -1,0 +1,138 @@
+"""chunk_gated_delta & co. against the naive gated delta recurrence (kernels.md §2)."""
+import pytest
+import torch
+import torch.nn.functional as F
+from hypothesis import given, strategies as st
+
+import horizonstream_kernels as hk
+from horizonstream_kernels.reference import naive_recurrent_gated_delta
+
+from .conftest import DEVICES
+from .gla_inputs import rel_err
+
+
+def require_delta_kernel(device):
+    if device == "cuda" and not hk._extension.has_kernel("horizonstream::gated_delta_fwd", "CUDA"):
+        pytest.skip("this build has no CUDA kernel for the gated delta rule")
+
+
+def _inputs(B, T, H, K, V, strength, seed, dtype=torch.float64, device="cpu", n_states=None):
+    gen = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.randn(s, generator=gen, dtype=torch.float64)  # noqa: E731
+    q, k, v = r(B, T, H, K), r(B, T, H, K), r(B, T, H, V)
+    k = k / k.norm(dim=-1, keepdim=True)
+    g = F.logsigmoid(r(B, T, H, K)) * strength
+    beta = torch.rand(B, T, H, generator=gen, dtype=torch.float64)
+    h0 = r(n_states or B, H, K, V)
+    cast = lambda x: x.to(dtype=dtype, device=device)  # noqa: E731
+    return [cast(x) for x in (q, k, v, g, beta)] + [h0.to(device=device, dtype=torch.float64 if dtype == torch.float64 else torch.float32)]
+
+
+OPS = {"chunk": hk.chunk_gated_delta, "recurrent": hk.fused_recurrent_gated_delta}
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("op", sorted(OPS))
+@given(T=st.sampled_from([1, 17, 64, 65, 130]), K=st.integers(1, 20), V=st.integers(1, 20),
+       strength=st.sampled_from([1e-4, 0.5, 5.0]), l2=st.booleans(), in_op_gate=st.booleans(),
+       with_state=st.booleans(), seed=st.integers(0, 2**16))
+def test_forward_and_backward_match_recurrence(device, op, T, K, V, strength, l2, in_op_gate,
+                                               with_state, seed):
+    require_delta_kernel(device)
+    q, k, v, g, beta, h0 = _inputs(2, T, 2, K, V, strength, seed, device=device)
+    gen = torch.Generator().manual_seed(seed + 7)
+    A_log = torch.randn(2, generator=gen, dtype=torch.float64).to(device) if in_op_gate else None
+    dt_bias = torch.randn(2 * K, generator=gen, dtype=torch.float64).to(device) if in_op_gate else None
+    tensors = [q, k, v, g, beta] + ([h0] if with_state else []) + ([A_log, dt_bias] if in_op_gate else [])
+    grads = []
+    for fn in (OPS[op], naive_recurrent_gated_delta):
+        xs = [x.clone().requires_grad_() for x in tensors]
+        it = iter(xs[5:])
+        h0_ = next(it) if with_state else None
+        a_, d_ = (next(it), next(it)) if in_op_gate else (None, None)
+        o, ht = fn(*xs[:5], scale=0.4, initial_state=h0_, output_final_state=True,
+                   use_qk_l2norm_in_kernel=l2, A_log=a_, dt_bias=d_)
+        grads.append((o, ht, torch.autograd.grad(o.square().sum() + ht.sum(), xs)))
+    (o, ht, got), (ro, rh, want) = grads
+    assert rel_err(o, ro) < 1e-10 and rel_err(ht, rh) < 1e-10
+    for a, b in zip(got, want):
+        assert rel_err(a, b) < 1e-9
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@given(lengths=st.lists(st.integers(0, 70), min_size=1, max_size=4).filter(lambda l: sum(l) > 0),
+       seed=st.integers(0, 2**16))
+def test_varlen_and_continuity(device, lengths, seed):
+    require_delta_kernel(device)
+    T, N = sum(lengths), len(lengths)
+    q, k, v, g, beta, h0 = _inputs(1, T, 2, 6, 5, 1.0, seed, device=device, n_states=N)
+    cu = torch.tensor([0] + torch.tensor(lengths).cumsum(0).tolist(), device=device)
+    o, ht = hk.chunk_gated_delta(q, k, v, g, beta, initial_state=h0, output_final_state=True, cu_seqlens=cu)
+    ro, rh = naive_recurrent_gated_delta(q, k, v, g, beta, initial_state=h0, output_final_state=True,
+                                         cu_seqlens=cu)
+    assert rel_err(o, ro) < 1e-10 and rel_err(ht, rh) < 1e-10
+    # two calls chained through the state equal one call
+    qq, kk, vv, gg, bb, hh = _inputs(2, 90, 2, 6, 5, 1.0, seed, device=device)
+    full, hf = hk.chunk_gated_delta(qq, kk, vv, gg, bb, initial_state=hh, output_final_state=True)
+    a, ha = hk.chunk_gated_delta(*(x[:, :37] for x in (qq, kk, vv, gg, bb)), initial_state=hh,
+                                 output_final_state=True)
+    b, hb = hk.chunk_gated_delta(*(x[:, 37:] for x in (qq, kk, vv, gg, bb)), initial_state=ha,
+                                 output_final_state=True)
+    assert rel_err(torch.cat([a, b], 1), full) < 1e-10 and rel_err(hb, hf) < 1e-10
+
+
+def test_low_precision_and_step():
+    q, k, v, g, beta, h0 = _inputs(2, 50, 2, 16, 16, 1.0, 1, dtype=torch.bfloat16)
+    o, ht = hk.chunk_gated_delta(q, k, v, g, beta, initial_state=h0, output_final_state=True)
+    ro, rh = naive_recurrent_gated_delta(*(x.double() for x in (q, k, v, g, beta)),
+                                         initial_state=h0.double(), output_final_state=True)
+    assert o.dtype == torch.bfloat16 and ht.dtype == torch.float32
+    assert rel_err(o, ro) < 2e-2 and rel_err(ht, rh) < 1e-2
+    state = h0.clone()
+    outs = [hk.gated_delta_step(*(x[:, t : t + 5] for x in (q, k, v, g, beta)), state) for t in range(0, 50, 5)]
+    assert rel_err(torch.cat(outs, 1), ro) < 2e-2 and rel_err(state, rh) < 1e-2
+
+
+def test_gradcheck_opcheck_compile():
+    q, k, v, g, beta, h0 = _inputs(1, 9, 2, 3, 2, 1.0, 2)
+    xs = [x.clone().requires_grad_() for x in (q, k, v, g, beta, h0)]
+    f = lambda q, k, v, g, b, h: hk.chunk_gated_delta(q, k, v, g, b, initial_state=h, output_final_state=True)  # noqa: E731
+    assert torch.autograd.gradcheck(f, xs)
+    q, k, v, g, beta, h0 = _inputs(2, 70, 2, 8, 6, 1.0, 3, dtype=torch.float32)
+    op = torch.ops.horizonstream.gated_delta_fwd
+    torch.library.opcheck(op, (q, k, v, g, beta, 0.3, h0, None))
+    torch.library.opcheck(op, tuple(x.clone().requires_grad_() if i in (0, 1, 2, 3, 4, 6) else x
+                                    for i, x in enumerate((q, k, v, g, beta, 0.3, h0, None))))
+    torch.library.opcheck(torch.ops.horizonstream.gated_delta_bwd,
+                          (q, k, v, g, beta, torch.randn_like(v), h0.clone(), 0.3, h0, None))
+    A_log, dt_bias = torch.randn(2), torch.randn(16)
+    fn = lambda *a: hk.chunk_gated_delta(*a, use_qk_l2norm_in_kernel=True, A_log=A_log, dt_bias=dt_bias)[0]  # noqa: E731
+    compiled = torch.compile(fn, fullgraph=True, backend="aot_eager")
+    torch.testing.assert_close(compiled(q, k, v, g, beta), fn(q, k, v, g, beta))
+
+
+def test_bad_inputs():
+    q, k, v, g, beta, h0 = _inputs(1, 10, 2, 4, 3, 1.0, 0, dtype=torch.float32)
+    with pytest.raises(ValueError, match=r"'beta' must have shape \[B, T, H\] = \[1, 10, 2\]"):
+        hk.chunk_gated_delta(q, k, v, g, beta[:, :5])
+    with pytest.raises(ValueError, match=r"'A_log' must have shape \[H\] = \[2\]"):
+        hk.chunk_gated_delta(q, k, v, g, beta, A_log=torch.zeros(3))
+    with pytest.raises(ValueError, match=r"'dt_bias' needs A_log"):
+        hk.chunk_gated_delta(q, k, v, g, beta, dt_bias=torch.zeros(8))
+    with pytest.raises(ValueError, match=r"'dt_bias' must have shape \[H·K\] = \[8\]"):
+        hk.chunk_gated_delta(q, k, v, g, beta, A_log=torch.zeros(2), dt_bias=torch.zeros(4))
+    with pytest.raises(ValueError, match=r"'initial_state' must have shape"):
+        hk.chunk_gated_delta(q, k, v, g, beta, initial_state=torch.zeros(1, 2, 3, 4))
+    with pytest.raises(RuntimeError, match=r"has no autograd"):
+        hk.gated_delta_step(q.requires_grad_(), k, v, g, beta, h0)
+
+
+def test_reference_backend_matches_kernel():
+    q, k, v, g, beta, h0 = _inputs(1, 80, 2, 8, 6, 1.0, 4)
+    A_log, dt_bias = torch.randn(2, dtype=torch.float64), torch.randn(16, dtype=torch.float64)
+    kw = dict(initial_state=h0, output_final_state=True, use_qk_l2norm_in_kernel=True,
+              A_log=A_log, dt_bias=dt_bias)
+    for fn in (hk.chunk_gated_delta, hk.fused_recurrent_gated_delta):
+        o, ht = fn(q, k, v, g, beta, **kw)
+        ro, rh = fn(q, k, v, g, beta, backend="reference", **kw)
+        assert rel_err(o, ro) < 1e-10 and rel_err(ht, rh) < 1e-10
