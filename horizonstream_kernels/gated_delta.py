@@ -140,17 +140,21 @@ def chunk_gated_delta(
     Returns:
         (o [B, T, H, V] in v.dtype, final_state [N, H, K, V] fp32 or None).
     """
-    op = "chunk_gated_delta"
-    if backend == "reference":
-        # the reference applies the gate and norm itself, from the raw arguments
-        _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
-                           use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
-        return chunk_gated_delta_reference(q, k, v, g, beta, scale, initial_state, output_final_state,
-                                           use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
-    q, k, v, g, beta, scale, h0, cu = _check_and_prepare(
-        op, q, k, v, g, beta, scale, initial_state, cu_seqlens, use_qk_l2norm_in_kernel, A_log,
-        dt_bias, check_gates)
-    _extension.use_reference(op, backend, q.device, KERNEL)
+    return _gated_delta("chunk_gated_delta", chunk_gated_delta_reference, q, k, v, g, beta, scale,
+                        initial_state, output_final_state, use_qk_l2norm_in_kernel, A_log, dt_bias,
+                        cu_seqlens, backend, check_gates)
+
+
+def _gated_delta(op, reference_fn, q, k, v, g, beta, scale, initial_state, output_final_state,
+                 use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens, backend, check_gates):
+    """Validates, then runs `reference_fn` (on the raw arguments: it applies the gate and
+    the norm itself) or the compiled kernel (on the prepared ones)."""
+    prepared = _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
+                                  use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
+    if _extension.use_reference(op, backend, prepared[0].device, KERNEL):
+        return reference_fn(q, k, v, g, beta, scale, initial_state, output_final_state,
+                            use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
+    q, k, v, g, beta, scale, h0, cu = prepared
     o, ht = torch.ops.horizonstream.gated_delta_fwd(q, k, v, g, beta, scale, h0, cu)
     return o, (ht if output_final_state else None)
 
@@ -174,18 +178,9 @@ def fused_recurrent_gated_delta(
 ):
     """Token-by-token form of `chunk_gated_delta` (same arguments and returns);
     backend="reference" runs the naive recurrence."""
-    op = "fused_recurrent_gated_delta"
-    if backend == "reference":
-        _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
-                           use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
-        return naive_recurrent_gated_delta(q, k, v, g, beta, scale, initial_state, output_final_state,
-                                           use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
-    q, k, v, g, beta, scale, h0, cu = _check_and_prepare(
-        op, q, k, v, g, beta, scale, initial_state, cu_seqlens, use_qk_l2norm_in_kernel, A_log,
-        dt_bias, check_gates)
-    _extension.use_reference(op, backend, q.device, KERNEL)
-    o, ht = torch.ops.horizonstream.gated_delta_fwd(q, k, v, g, beta, scale, h0, cu)
-    return o, (ht if output_final_state else None)
+    return _gated_delta("fused_recurrent_gated_delta", naive_recurrent_gated_delta, q, k, v, g, beta,
+                        scale, initial_state, output_final_state, use_qk_l2norm_in_kernel, A_log,
+                        dt_bias, cu_seqlens, backend, check_gates)
 
 
 def gated_delta_step(
