@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-import horizonstream_kernels as hk
+import horizonstream_kernels  # noqa: F401  (importing it registers the ops)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -109,7 +109,8 @@ struct ChunkScratch {
     const T* e_last = &e[(L - 1) * K];
     chunk_factorised = max_abs_b <= kMaxFactorExp;
     if (chunk_factorised) {
-      // One block with r = 0: fq = exp(b) = e, fk = exp(−b) = 1/e, exp(b_L − b) = e_L/e.
+      // One block with r = 0: fq = exp(b) = e and qt = qe (see block_fq / block_qt),
+      // fk = exp(−b) = 1/e, exp(b_L − b) = e_L/e.
       // |b| ≤ 60 keeps e and 1/e normal, so these quotients lose nothing but rounding.
       for (int64_t i = 0; i < L; ++i) {
         for (int64_t c = 0; c < K; ++c) {
@@ -121,8 +122,6 @@ struct ChunkScratch {
           kdec[x] = k[x] * fdec[x];
         }
       }
-      std::copy(e.begin(), e.begin() + n, fq.begin());
-      std::copy(qe.begin(), qe.begin() + n, qt.begin());
     } else {
       const double* b_last = &b[(L - 1) * K];
       for (int64_t i = 0; i < L; ++i)
@@ -168,6 +167,11 @@ struct ChunkScratch {
     for (int64_t i = 0; i < (s1 - s0) * K; ++i) qt[i] = qs[s0 * K + i] * fq[i];
   }
 
+  // Row factors of the current factorised block: for the whole-chunk block they are e and
+  // qe, which load() already holds, so they are not copied.
+  const T* block_fq() const { return chunk_factorised ? e.data() : fq.data(); }
+  const T* block_qt() const { return chunk_factorised ? qe.data() : qt.data(); }
+
   // Calls visit(s0, s1, factorised) for the row blocks that cover the chunk; when
   // factorised, fq/qt/fk/kt hold that block's factors (see the file comment).
   template <typename Visit>
@@ -190,7 +194,7 @@ struct ChunkScratch {
     std::fill(A.begin(), A.begin() + L * L, T(0));
     for_each_block([&](int64_t s0, int64_t s1, bool factorised) {
       if (factorised) {
-        gemm<T>(false, true, s1 - s0, s1, K, T(1), qt.data(), K, kt.data(), K, T(0),
+        gemm<T>(false, true, s1 - s0, s1, K, T(1), block_qt(), K, kt.data(), K, T(0),
                 &A[s0 * L], L);
         for (int64_t i = s0; i < s1; ++i)
           for (int64_t j = i + 1; j < s1; ++j) A[i * L + j] = T(0);
@@ -293,11 +297,11 @@ void backward_sequence(const HeadView<T>& hv, const Segment& seg, T scale, const
         // rows of dqs: (dA[s0:s1, :s1] kt) ⊙ fq
         gemm<T>(false, false, rows, K, s1, T(1), &ws.dA[s0 * L], L, ws.kt.data(), K, T(0),
                 ws.tmp.data(), K);
+        const T* fq = ws.block_fq();
         for (int64_t i = 0; i < rows; ++i)
-          for (int64_t r = 0; r < K; ++r)
-            dqs[(s0 + i) * K + r] += ws.tmp[i * K + r] * ws.fq[i * K + r];
+          for (int64_t r = 0; r < K; ++r) dqs[(s0 + i) * K + r] += ws.tmp[i * K + r] * fq[i * K + r];
         // columns [0, s1) of dk: (dA[s0:s1, :s1]ᵀ qt) ⊙ fk
-        gemm<T>(true, false, s1, K, rows, T(1), &ws.dA[s0 * L], L, ws.qt.data(), K, T(0),
+        gemm<T>(true, false, s1, K, rows, T(1), &ws.dA[s0 * L], L, ws.block_qt(), K, T(0),
                 ws.tmp.data(), K);
         for (int64_t j = 0; j < s1; ++j)
           for (int64_t r = 0; r < K; ++r) dk[j * K + r] += ws.tmp[j * K + r] * ws.fk[j * K + r];
