@@ -33,6 +33,12 @@ def has_kernel(qualname: str, dispatch_key: str) -> bool:
     return _C is not None and torch._C._dispatch_has_kernel_for_dispatch_key(qualname, dispatch_key)
 
 
+def kernel_for(qualname: str, device: torch.device) -> bool:
+    """True when this build has a compiled kernel of `qualname` for `device`."""
+    key = {"cpu": "CPU", "cuda": "CUDA"}.get(device.type)
+    return key is not None and has_kernel(qualname, key)
+
+
 def use_reference(op: str, backend: str, device: torch.device,
                   kernel: str = "horizonstream::chunk_gla_fwd") -> bool:
     """Decides between the compiled kernel and the reference path for one call.

@@ -174,7 +174,7 @@ def _load_fla(device: torch.device):
 def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         suites=("gla", "local_attention")) -> Report:
     on_gpu = device.type == "cuda"
-    ours = not _extension_unavailable(device)
+    ours = _extension.kernel_for("horizonstream::chunk_gla_fwd", device)
     shapes = GPU_SHAPES + GPU_SWEEP if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
     step_shapes = GPU_STEP_SHAPES if on_gpu else CPU_STEP_SHAPES
     fla = _load_fla(device)
@@ -258,14 +258,6 @@ def _run_local_attention(report, device, dtype, bw, itemsize, progress):
         del xs, fn
         if device.type == "cuda":
             torch.cuda.empty_cache()
-
-
-def _extension_unavailable(device: torch.device) -> bool:
-    try:
-        _extension.use_reference("bench", "auto", device)
-    except RuntimeError:
-        return True
-    return False
 
 
 def _fwd_bwd(fn):
@@ -357,7 +349,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     dtype = getattr(torch, args.dtype) if args.dtype else (torch.bfloat16 if device.type == "cuda" else torch.float32)
-    if _extension_unavailable(device):
+    if not _extension.kernel_for("horizonstream::chunk_gla_fwd", device):
         print(f"note: this build has no horizonstream kernel for {device}; timing the baselines only",
               file=sys.stderr)
     progress = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))

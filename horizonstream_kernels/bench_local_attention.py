@@ -102,7 +102,7 @@ def _flex(kw, device):
 
 def cases(device: torch.device, dtype: torch.dtype) -> list:
     on_gpu = device.type == "cuda"
-    ours = not _unavailable(device)
+    ours = _extension.kernel_for("horizonstream::local_attention_fwd", device)
     out = []
     for shape in (GPU_SHAPES if on_gpu else CPU_SHAPES):
         _, kw, mask = _layout(shape, device, dtype)
@@ -138,14 +138,6 @@ def _backward(forward, xs):
         forward().float().sum().backward()
 
     return step
-
-
-def _unavailable(device: torch.device) -> bool:
-    try:
-        _extension.use_reference("bench", "auto", device, "horizonstream::local_attention_fwd")
-    except RuntimeError:
-        return True
-    return False
 
 
 def flops(case: Case) -> float:
