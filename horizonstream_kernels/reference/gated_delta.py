@@ -23,7 +23,7 @@ from typing import Optional
 import torch
 import torch.nn.functional as F
 
-from .gla import _compute_dtype
+from .gla import _compute_dtype, run_sequences
 
 
 def l2_normalize(x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
@@ -97,8 +97,7 @@ def naive_recurrent_gated_delta(
     if scale is None:
         scale = q.shape[-1] ** -0.5
     q, k, g = _prepare(q, k, g, use_qk_l2norm_in_kernel, A_log, dt_bias)
-    fn = lambda q_, k_, v_, g_, s_, h_, b_: _naive_dense(q_, k_, v_, g_, b_, s_, h_)  # noqa: E731
-    o, ht = _dispatch(fn, q, k, v, g, beta, scale, initial_state, cu_seqlens)
+    o, ht = run_sequences(_naive_dense, (q, k, v, g, beta), scale, initial_state, cu_seqlens)
     return o.to(v.dtype), (ht if output_final_state else None)
 
 
@@ -156,19 +155,6 @@ def chunk_gated_delta_reference(
     if scale is None:
         scale = q.shape[-1] ** -0.5
     q, k, g = _prepare(q, k, g, use_qk_l2norm_in_kernel, A_log, dt_bias)
-    fn = lambda q_, k_, v_, g_, s_, h_, b_: _chunk_dense(q_, k_, v_, g_, b_, s_, h_, chunk_size)  # noqa: E731
-    o, ht = _dispatch(fn, q, k, v, g, beta, scale, initial_state, cu_seqlens)
+    fn = lambda *a: _chunk_dense(*a, chunk_size)  # noqa: E731
+    o, ht = run_sequences(fn, (q, k, v, g, beta), scale, initial_state, cu_seqlens)
     return o.to(v.dtype), (ht if output_final_state else None)
-
-
-def _dispatch(fn, q, k, v, g, beta, scale, initial_state, cu_seqlens):
-    if cu_seqlens is None:
-        return fn(q, k, v, g, scale, initial_state, beta)
-    outs, states = [], []
-    bounds = [int(x) for x in cu_seqlens.tolist()]
-    for n, (bos, eos) in enumerate(zip(bounds[:-1], bounds[1:])):
-        h0 = None if initial_state is None else initial_state[n : n + 1]
-        o, ht = fn(*(x[:, bos:eos] for x in (q, k, v, g)), scale, h0, beta[:, bos:eos])
-        outs.append(o)
-        states.append(ht)
-    return torch.cat(outs, dim=1), torch.cat(states, dim=0)

@@ -22,19 +22,16 @@ def _compute_dtype(*tensors: Optional[torch.Tensor]) -> torch.dtype:
     return torch.float32
 
 
-def _segments(q: torch.Tensor, cu_seqlens: Optional[torch.Tensor]) -> list[tuple[int, int]]:
+def run_sequences(fn, tensors, scale, initial_state, cu_seqlens):
+    """fn(*tensors, scale, initial_state) -> (o, final state) over a dense batch, or over each
+    packed sequence of a varlen call (tensors sliced along T, states concatenated)."""
     if cu_seqlens is None:
-        return []
+        return fn(*tensors, scale, initial_state)
     bounds = [int(x) for x in cu_seqlens.tolist()]
-    return list(zip(bounds[:-1], bounds[1:]))
-
-
-def _run_varlen(fn, q, k, v, g, scale, initial_state, cu_seqlens):
-    """Applies a dense-batch implementation to each packed segment of a varlen call."""
     outs, states = [], []
-    for n, (bos, eos) in enumerate(_segments(q, cu_seqlens)):
+    for n, (bos, eos) in enumerate(zip(bounds[:-1], bounds[1:])):
         h0 = None if initial_state is None else initial_state[n : n + 1]
-        o, ht = fn(q[:, bos:eos], k[:, bos:eos], v[:, bos:eos], g[:, bos:eos], scale, h0)
+        o, ht = fn(*(x[:, bos:eos] for x in tensors), scale, h0)
         outs.append(o)
         states.append(ht)
     return torch.cat(outs, dim=1), torch.cat(states, dim=0)
@@ -77,10 +74,7 @@ def naive_recurrent_gla(
     """
     if scale is None:
         scale = q.shape[-1] ** -0.5
-    if cu_seqlens is None:
-        o, ht = _naive_dense(q, k, v, g, scale, initial_state)
-    else:
-        o, ht = _run_varlen(_naive_dense, q, k, v, g, scale, initial_state, cu_seqlens)
+    o, ht = run_sequences(_naive_dense, (q, k, v, g), scale, initial_state, cu_seqlens)
     return o.to(v.dtype), (ht if output_final_state else None)
 
 
@@ -131,9 +125,6 @@ def chunk_gla_reference(
     """
     if scale is None:
         scale = q.shape[-1] ** -0.5
-    if cu_seqlens is None:
-        o, ht = _chunk_dense(q, k, v, g, scale, initial_state, chunk_size)
-    else:
-        fn = lambda *a: _chunk_dense(*a, chunk_size)  # noqa: E731
-        o, ht = _run_varlen(fn, q, k, v, g, scale, initial_state, cu_seqlens)
+    fn = lambda *a: _chunk_dense(*a, chunk_size)  # noqa: E731
+    o, ht = run_sequences(fn, (q, k, v, g), scale, initial_state, cu_seqlens)
     return o.to(v.dtype), (ht if output_final_state else None)
