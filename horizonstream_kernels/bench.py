@@ -114,6 +114,28 @@ def time_ms(fn: Callable[[], object], device: torch.device, budget_s: float = 0.
     return statistics.median(times)
 
 
+def time_ms_graph(fn: Callable[[], object], device: torch.device) -> Optional[float]:
+    """Median time in ms of fn replayed from a CUDA graph (kernel time without the Python and
+    launch overhead of an eager call), or None when fn cannot be captured. Used for the
+    decode-sized step cases, whose kernels run for microseconds: eager timing there measures
+    the host, not the kernel. Both ours and the baselines are timed this way."""
+    if device.type != "cuda":
+        return None
+    try:
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                fn()
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            fn()
+    except Exception:  # noqa: BLE001 - a baseline that cannot be captured is reported as such
+        return None
+    return time_ms(graph.replay, device)
+
+
 def copy_bandwidth_gbs(device: torch.device) -> float:
     """Bytes read + written per second by a large tensor copy on this device."""
     n = (256 if device.type == "cuda" else 64) * 2**20 // 4
@@ -208,21 +230,26 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
     for shape in (step_shapes if "gla" in suites else []):
         B, T, H, K, V = shape
         step_bytes = _fwd_bytes(shape, itemsize) + 2 * B * H * K * V * 4  # + state read and written
-        if ours:
-            cases.append(("gla_step", "horizonstream", "step", shape, step_bytes, _step(gla_step)))
-        cases.append(("gla_step", "naive recurrence", "step", shape, step_bytes,
-                      _step(lambda *a: gla_step(*a, backend="reference"))))
-        if fla is not None:
-            cases.append(("gla_step", "fla fused_recurrent_gla", "step", shape, step_bytes,
-                          _step_fla(fla[1])))
+        for pass_ in (("step", "step graph") if on_gpu else ("step",)):
+            if ours:
+                cases.append(("gla_step", "horizonstream", pass_, shape, step_bytes, _step(gla_step)))
+            if pass_ == "step":
+                cases.append(("gla_step", "naive recurrence", pass_, shape, step_bytes,
+                              _step(lambda *a: gla_step(*a, backend="reference"))))
+            if fla is not None:
+                cases.append(("gla_step", "fla fused_recurrent_gla", pass_, shape, step_bytes,
+                              _step_fla(fla[1])))
 
     for i, (op, impl, pass_, shape, nbytes, make) in enumerate(cases, 1):
         progress(f"[{i}/{len(cases)}] {op} {pass_} {impl} {shape}")
         needs_grad = pass_ == "fwd+bwd"
         xs = _gla_inputs(shape, dtype, device, requires_grad=needs_grad)
-        fn = make(xs) if pass_ != "step" else make(xs, shape, device)
+        fn = make(xs) if not pass_.startswith("step") else make(xs, shape, device)
         with torch.set_grad_enabled(needs_grad):
-            ms = time_ms(fn, device)
+            ms = time_ms_graph(fn, device) if pass_ == "step graph" else time_ms(fn, device)
+        if ms is None:
+            progress(f"    skipped: {impl} cannot be captured in a CUDA graph")
+            continue
         B, T = shape[0], shape[1]
         gbs = nbytes / (ms * 1e-3) / 1e9
         tflops = _flops(op, pass_, shape) / (ms * 1e-3) / 1e12

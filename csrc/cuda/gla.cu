@@ -3,15 +3,15 @@
 // Same chunked algebra as csrc/cpu/gla.cpp (see its header comment), arranged so that a
 // single long sequence fills the GPU — a chunk-parallel state pass:
 //
-//   forward   1. chunk_decay_kernel    per (chunk, head): exp(b_L) and "can factorise?"
-//             2. chunk_outer_kernel    per (chunk, head, K×V tile): ΔS_c = Σ_j k̂_j v_jᵀ
-//             3. state_scan_kernel     per (sequence, head, state element): S_c in order
-//             4. chunk_output_kernel   per (chunk, head, V tile): o from S_c and the chunk
-//   backward  1–3 again (states), then the mirror image for dS (reverse scan), then
+//   forward   1. chunk_outer_kernel    per (chunk, head, K×V tile): ΔS_c = Σ_j k̂_j v_jᵀ,
+//                                      and per chunk exp(b_L) and "can factorise?"
+//             2. state_scan_kernel     per (sequence, head, state element): S_c in order
+//             3. chunk_output_kernel   per (chunk, head, V tile): o from S_c and the chunk
+//   backward  1–2 again (states), then the mirror image for dS (reverse scan), then
 //             chunk_grad_kernel per (chunk, head) for dq, dk, dv and the in-chunk part of
 //             dg, and two small passes that add the suffix sums of later chunks to dg.
 //
-// Only steps 3 and the dg suffix pass walk chunks sequentially, over K·V (resp. K) threads
+// Only step 2 and the dg suffix pass walk chunks sequentially, over K·V (resp. K) threads
 // per (sequence, head) with one read and one write per element and chunk.
 //
 // Numerics: fp32 accumulation and state; cumulative gates in fp64 with gates clamped at
@@ -19,8 +19,9 @@
 // exact pairwise path inside the chunk instead of the factorised product. No atomics: the
 // backward is deterministic.
 //
-// This first CUDA version multiplies its 64×64 tiles with fp32 FMAs from shared memory
-// (no tensor cores yet); tile shapes are the constants below.
+// Tiles: 64×64 fp32 in shared memory, multiplied on the tensor cores with mma.sync TF32
+// (m16n8k8, fp32 accumulate): one TF32 product for bf16/fp16 inputs, three (hi/lo split)
+// for fp32 inputs, which keeps fp32 results at fp32-level error (see tile_mma).
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAStream.h>
@@ -28,6 +29,7 @@
 #include <torch/library.h>
 
 #include <cstdint>
+#include <type_traits>
 #include <vector>
 
 namespace horizonstream::cuda {
@@ -35,8 +37,10 @@ namespace {
 
 constexpr int kChunk = 64;    // tokens per chunk
 constexpr int kTile = 64;     // K and V tile edge
-constexpr int kLd = kTile + 1;  // padded shared-memory row stride (fewer bank conflicts)
-constexpr int kThreads = 256;   // 16×16 threads, each owning a 4×4 block of a 64×64 tile
+// Padded shared-memory row stride: with 68 = 4 (mod 32) the eight row groups of an mma
+// fragment read (4·group + lane-in-group) → 32 distinct banks for row-major operands.
+constexpr int kLd = kTile + 4;
+constexpr int kThreads = 256;   // 8 warps; warp w owns rows 16·(w/2)… and columns 32·(w%2)…
 constexpr float kMaxFactorExp = 60.f;
 constexpr double kGateFloor = -200.0;  // exp(-200) is 0 in fp32: clamping loses nothing
 constexpr int kTileFloats = kChunk * kLd;
@@ -73,11 +77,13 @@ __device__ void load_state_tile(const float* __restrict__ state, int K, int V, i
 // once); 64 threads then scan its columns in shared memory. Scanning straight from global
 // memory put 64 dependent loads on the critical path of every tile (measured on an H200:
 // it dominated the first version). Must be called by every thread of the block.
-__device__ void gate_cumsum_tile(const float* __restrict__ g, int64_t t0, int L, int H, int h,
+template <typename G>
+__device__ void gate_cumsum_tile(const G* __restrict__ g, int64_t t0, int L, int H, int h,
                                  int K, int k0, double* b) {
   for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
     const int i = idx / kTile, j = idx % kTile;
-    b[i * kLd + j] = (i < L && k0 + j < K) ? clamp_gate(g[((t0 + i) * H + h) * K + k0 + j]) : 0.0;
+    b[i * kLd + j] =
+        (i < L && k0 + j < K) ? clamp_gate(static_cast<float>(g[((t0 + i) * H + h) * K + k0 + j])) : 0.0;
   }
   __syncthreads();
   if (threadIdx.x < kTile) {
@@ -90,33 +96,79 @@ __device__ void gate_cumsum_tile(const float* __restrict__ g, int64_t t0, int L,
   }
 }
 
+// Ownership of a 64×64 accumulator tile: the 8 warps split it into 16×32 strips, each strip
+// is four m16n8 mma tiles. acc[i][j] of a thread is element (row(i, j), col(i, j)): i picks
+// the 8-column mma tile, j the accumulator register (PTX m16n8 layout: c0/c1 at row
+// group, c2/c3 at group + 8, columns 2·lane_in_group + (j & 1)).
 struct TileCoord {
-  int r0, c0;  // first row / column of this thread's 4×4 block
+  int r0, c0;  // first row / column of this warp's strip, offset by the lane's group
+  __device__ __forceinline__ int row(int /*i*/, int j) const { return r0 + ((j >> 1) << 3); }
+  __device__ __forceinline__ int col(int i, int j) const { return c0 + 8 * i + (j & 1); }
 };
 
 __device__ __forceinline__ TileCoord my_block() {
-  return {static_cast<int>(threadIdx.x / 16) * 4, static_cast<int>(threadIdx.x % 16) * 4};
+  const int warp = static_cast<int>(threadIdx.x) >> 5, lane = static_cast<int>(threadIdx.x) & 31;
+  return {(warp >> 1) * 16 + (lane >> 2), (warp & 1) * 32 + 2 * (lane & 3)};
 }
 
-// acc += op(A) · op(B) over `depth` with 64×64 shared tiles; op(A)[r][p] is A[r][p] or
-// (TA) A[p][r], op(B)[p][c] is B[p][c] or (TB) B[c][p].
-template <bool TA, bool TB>
+__device__ __forceinline__ uint32_t to_tf32(float x) {
+  uint32_t r;
+  asm("cvt.rna.tf32.f32 %0, %1;" : "=r"(r) : "f"(x));
+  return r;
+}
+
+// d += a·b on one m16n8k8 TF32 tile (fp32 accumulate).
+__device__ __forceinline__ void mma_tf32(float (&d)[4], const uint32_t (&a)[4],
+                                         const uint32_t (&b)[2]) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k8.row.col.f32.tf32.tf32.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, "
+      "{%8,%9}, {%0,%1,%2,%3};"
+      : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]));
+}
+
+// acc += op(A) · op(B) over `depth` (a multiple of 8) with 64×64 fp32 shared tiles on the
+// tensor cores; op(A)[r][p] is A[r][p] or (TA) A[p][r], op(B)[p][c] is B[p][c] or (TB)
+// B[c][p]. Operands are rounded to TF32 (10-bit mantissa). kPrecise (fp32 inputs) splits
+// each operand into hi + lo TF32 parts and adds the three significant products, which
+// gives about fp32 accuracy (the lo·lo term is below fp32 rounding); bf16/fp16 inputs carry
+// fewer mantissa bits than TF32 already, so one product suffices there.
+template <bool TA, bool TB, bool kPrecise>
 __device__ __forceinline__ void tile_mma(float (&acc)[4][4], const float* A, const float* B,
                                          int depth = kTile) {
-  const TileCoord tc = my_block();
-#pragma unroll 4
-  for (int p = 0; p < depth; ++p) {
-    float a[4], b[4];
+  const int warp = static_cast<int>(threadIdx.x) >> 5, lane = static_cast<int>(threadIdx.x) & 31;
+  const int grp = lane >> 2, tig = lane & 3;
+  const int r0 = (warp >> 1) * 16, c0 = (warp & 1) * 32;
+  auto opA = [&](int r, int p) { return TA ? A[p * kLd + r] : A[r * kLd + p]; };
+  auto opB = [&](int p, int c) { return TB ? B[c * kLd + p] : B[p * kLd + c]; };
+#pragma unroll 2
+  for (int p = 0; p < depth; p += 8) {
+    const float af[4] = {opA(r0 + grp, p + tig), opA(r0 + grp + 8, p + tig),
+                         opA(r0 + grp, p + tig + 4), opA(r0 + grp + 8, p + tig + 4)};
+    uint32_t a_hi[4], a_lo[4];
 #pragma unroll
-    for (int i = 0; i < 4; ++i) a[i] = TA ? A[p * kLd + tc.r0 + i] : A[(tc.r0 + i) * kLd + p];
+    for (int x = 0; x < 4; ++x) {
+      a_hi[x] = to_tf32(af[x]);
+      if (kPrecise) a_lo[x] = to_tf32(af[x] - __uint_as_float(a_hi[x]));
+    }
 #pragma unroll
-    for (int j = 0; j < 4; ++j) b[j] = TB ? B[(tc.c0 + j) * kLd + p] : B[p * kLd + tc.c0 + j];
-#pragma unroll
-    for (int i = 0; i < 4; ++i)
-#pragma unroll
-      for (int j = 0; j < 4; ++j) acc[i][j] = fmaf(a[i], b[j], acc[i][j]);
+    for (int i = 0; i < 4; ++i) {
+      const float bf[2] = {opB(p + tig, c0 + 8 * i + grp), opB(p + tig + 4, c0 + 8 * i + grp)};
+      uint32_t b_hi[2] = {to_tf32(bf[0]), to_tf32(bf[1])};
+      if (kPrecise) {
+        const uint32_t b_lo[2] = {to_tf32(bf[0] - __uint_as_float(b_hi[0])),
+                                  to_tf32(bf[1] - __uint_as_float(b_hi[1]))};
+        mma_tf32(acc[i], a_lo, b_hi);  // small terms first
+        mma_tf32(acc[i], a_hi, b_lo);
+      }
+      mma_tf32(acc[i], a_hi, b_hi);
+    }
   }
 }
+
+// fp32 inputs get the split-precision products, bf16 / fp16 plain TF32 (see tile_mma).
+template <typename T>
+constexpr bool kPreciseFor = std::is_same<T, float>::value;
 
 __device__ __forceinline__ void zero(float (&acc)[4][4]) {
 #pragma unroll
@@ -130,7 +182,7 @@ __device__ __forceinline__ void store_block(const float (&acc)[4][4], float* dst
 #pragma unroll
   for (int i = 0; i < 4; ++i)
 #pragma unroll
-    for (int j = 0; j < 4; ++j) dst[(tc.r0 + i) * kLd + tc.c0 + j] = acc[i][j];
+    for (int j = 0; j < 4; ++j) dst[tc.row(i, j) * kLd + tc.col(i, j)] = acc[i][j];
 }
 
 // Keeps the causal part (column ≤ row) of a 64×64 block.
@@ -140,7 +192,7 @@ __device__ __forceinline__ void mask_causal(float (&acc)[4][4]) {
   for (int i = 0; i < 4; ++i)
 #pragma unroll
     for (int j = 0; j < 4; ++j)
-      if (tc.c0 + j > tc.r0 + i) acc[i][j] = 0.f;
+      if (tc.col(i, j) > tc.row(i, j)) acc[i][j] = 0.f;
 }
 
 // Exact intra-chunk attention for one 64-channel slice: acc[i][j] += Σ_c qs_ic k_jc
@@ -150,9 +202,8 @@ __device__ void pairwise_attention(float (&acc)[4][4], const float* qs, const fl
                                    const double* b) {
   const TileCoord tc = my_block();
   for (int i = 0; i < 4; ++i) {
-    const int row = tc.r0 + i;
     for (int j = 0; j < 4; ++j) {
-      const int col = tc.c0 + j;
+      const int row = tc.row(i, j), col = tc.col(i, j);
       if (col > row) continue;
       float s = 0.f;
       for (int c = 0; c < kTile; ++c)
@@ -175,44 +226,28 @@ __device__ __forceinline__ ChunkRow chunk_row(const int64_t* chunks, int64_t c) 
 // ---------------------------------------------------------------------------------------
 // Forward / state kernels
 
-__global__ void chunk_decay_kernel(const float* __restrict__ g, const int64_t* __restrict__ chunks,
-                                   int H, int K, float* __restrict__ decay,
-                                   uint8_t* __restrict__ unsafe) {
-  __shared__ float tile[kChunk * kLd];
-  const int64_t c = blockIdx.x;
-  const int h = blockIdx.y;
-  const ChunkRow row = chunk_row(chunks, c);
-  const int L = static_cast<int>(row.len);
+// Whether any K tile of chunk c, head h flagged a cumulative gate outside [-60, 60].
+__device__ __forceinline__ bool chunk_is_unsafe(const uint8_t* unsafe, int64_t c, int H, int h,
+                                                int K) {
+  const int n_kt = (K + kTile - 1) / kTile;
   bool bad = false;
-  for (int k0 = 0; k0 < K; k0 += kTile) {
-    // stage 64 channels of the chunk's gates (coalesced), then scan them per channel
-    for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
-      const int i = idx / kTile, j = idx % kTile;
-      tile[i * kLd + j] = (i < L && k0 + j < K) ? g[((row.t0 + i) * H + h) * K + k0 + j] : 0.f;
-    }
-    __syncthreads();
-    const int k = k0 + static_cast<int>(threadIdx.x);
-    if (threadIdx.x < kTile && k < K) {
-      double b = 0.0;
-      for (int i = 0; i < L; ++i) {
-        b += clamp_gate(tile[i * kLd + threadIdx.x]);
-        if (!(fabs(b) <= kMaxFactorExp)) bad = true;  // also true for NaN
-      }
-      decay[(c * H + h) * K + k] = expf(static_cast<float>(b));
-    }
-    __syncthreads();
-  }
-  bad = __syncthreads_or(bad);
-  if (threadIdx.x == 0) unsafe[c * H + h] = bad ? 1 : 0;
+  for (int t = 0; t < n_kt; ++t) bad |= unsafe[(c * H + h) * n_kt + t] != 0;
+  return bad;
 }
 
 // One 64×64 tile of a chunk's outer product Σ_i (x_i ⊙ f_i)[k] y_i[v], x ∈ {k, scale·q}:
 //   forward  ΔS_c  with x = k,       f_i = exp(b_L − b_i), y = v   (kDecayToEnd)
 //   backward ΔdS_c with x = scale·q, f_i = exp(b_i),       y = do
-template <typename T, bool kDecayToEnd>
+// In the forward, the tiles of the first V tile (v0 = 0) also write the chunk's decay
+// exp(b_L) for their 64 channels and the flag unsafe[c, h, k-tile] — set when some
+// cumulative gate of the tile leaves [-60, 60] (or is NaN), i.e. when the factorised
+// products of the output/gradient kernels could overflow and the chunk must take the exact
+// pairwise path. (This was a separate kernel that read g once more.)
+template <typename T, typename G, bool kDecayToEnd>
 __global__ void chunk_outer_kernel(const T* __restrict__ x, const T* __restrict__ y,
-                                   const float* __restrict__ g, const int64_t* __restrict__ chunks,
-                                   int H, int K, int V, float x_scale, float* __restrict__ out_all) {
+                                   const G* __restrict__ g, const int64_t* __restrict__ chunks,
+                                   int H, int K, int V, float x_scale, float* __restrict__ out_all,
+                                   float* __restrict__ decay, uint8_t* __restrict__ unsafe) {
   extern __shared__ unsigned char smem_raw[];
   double* sb = reinterpret_cast<double*>(smem_raw);
   float* sx = reinterpret_cast<float*>(sb + kTileFloats);
@@ -227,6 +262,17 @@ __global__ void chunk_outer_kernel(const T* __restrict__ x, const T* __restrict_
   load_tile(y, row.t0, L, H, h, V, v0, sy);
   gate_cumsum_tile(g, row.t0, L, H, h, K, k0, sb);
   __syncthreads();
+  if (kDecayToEnd && v0 == 0) {
+    bool bad = false;
+    for (int idx = threadIdx.x; idx < L * kTile; idx += blockDim.x) {
+      if (!(fabs(sb[idx / kTile * kLd + idx % kTile]) <= kMaxFactorExp)) bad = true;  // NaN too
+    }
+    bad = __syncthreads_or(bad);
+    if (threadIdx.x < kTile && k0 + static_cast<int>(threadIdx.x) < K)
+      decay[(c * H + h) * K + k0 + threadIdx.x] = expf(static_cast<float>(sb[(L - 1) * kLd + threadIdx.x]));
+    const int n_kt = (K + kTile - 1) / kTile;
+    if (threadIdx.x == 0) unsafe[(c * H + h) * n_kt + k0 / kTile] = bad ? 1 : 0;
+  }
   for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
     const int i = idx / kTile, j = idx % kTile;
     const double e = kDecayToEnd ? sb[(L - 1) * kLd + j] - sb[i * kLd + j] : sb[i * kLd + j];
@@ -235,12 +281,12 @@ __global__ void chunk_outer_kernel(const T* __restrict__ x, const T* __restrict_
   __syncthreads();
   float acc[4][4];
   zero(acc);
-  tile_mma<true, false>(acc, sx, sy);
+  tile_mma<true, false, kPreciseFor<T>>(acc, sx, sy);
   const TileCoord tc = my_block();
   float* out = out_all + (c * H + h) * static_cast<int64_t>(K) * V;
   for (int i = 0; i < 4; ++i)
     for (int j = 0; j < 4; ++j) {
-      const int r = k0 + tc.r0 + i, col = v0 + tc.c0 + j;
+      const int r = k0 + tc.row(i, j), col = v0 + tc.col(i, j);
       if (r < K && col < V) out[r * V + col] = acc[i][j];
     }
 }
@@ -262,20 +308,37 @@ __global__ void state_scan_kernel(float* __restrict__ states, const float* __res
   const int kk = static_cast<int>(e / V);
   const int64_t first = seqs[n * 2], count = seqs[n * 2 + 1];
   float s = start ? start[nh * KV + e] : 0.f;
-  for (int64_t i = 0; i < count; ++i) {
-    const int64_t c = kReverse ? first + count - 1 - i : first + i;
-    const int64_t idx = (c * H + h) * KV + e;
-    const float delta = states[idx];
-    states[idx] = s;
-    s = fmaf(decay[(c * H + h) * K + kk], s, delta);
+  // The walk is serial in s only: the ΔS_c and decay loads of the next kAhead chunks do not
+  // depend on it, so they are issued together before the FMAs. One dependent load per chunk
+  // (~0.6 µs of DRAM latency × 451 chunks at T = 28854) was the first version's cost.
+  constexpr int kAhead = 8;
+  for (int64_t i0 = 0; i0 < count; i0 += kAhead) {
+    float delta[kAhead], dec[kAhead];
+#pragma unroll
+    for (int u = 0; u < kAhead; ++u) {
+      const int64_t i = i0 + u;
+      const int64_t c = kReverse ? first + count - 1 - i : first + i;
+      const bool live = i < count;
+      delta[u] = live ? states[(c * H + h) * KV + e] : 0.f;
+      dec[u] = live ? decay[(c * H + h) * K + kk] : 1.f;
+    }
+#pragma unroll
+    for (int u = 0; u < kAhead; ++u) {
+      const int64_t i = i0 + u;
+      if (i < count) {
+        const int64_t c = kReverse ? first + count - 1 - i : first + i;
+        states[(c * H + h) * KV + e] = s;
+        s = fmaf(dec[u], s, delta[u]);
+      }
+    }
   }
   finish[nh * KV + e] = s;
 }
 
 // o = (scale·q ⊙ e^b) S_c + A v for one 64-wide V tile of one chunk.
-template <typename T>
+template <typename T, typename G>
 __global__ void chunk_output_kernel(const T* __restrict__ q, const T* __restrict__ k,
-                                    const T* __restrict__ v, const float* __restrict__ g,
+                                    const T* __restrict__ v, const G* __restrict__ g,
                                     const int64_t* __restrict__ chunks,
                                     const uint8_t* __restrict__ unsafe,
                                     const float* __restrict__ states, int H, int K, int V,
@@ -290,7 +353,7 @@ __global__ void chunk_output_kernel(const T* __restrict__ q, const T* __restrict
   const int v0 = blockIdx.z * kTile;
   const ChunkRow row = chunk_row(chunks, c);
   const int L = static_cast<int>(row.len);
-  const bool exact = unsafe[c * H + h] != 0;
+  const bool exact = chunk_is_unsafe(unsafe, c, H, h, K);
   const float* S = states + (c * H + h) * static_cast<int64_t>(K) * V;
   float acc_o[4][4], acc_a[4][4];
   zero(acc_o);
@@ -310,19 +373,19 @@ __global__ void chunk_output_kernel(const T* __restrict__ q, const T* __restrict
       if (!exact) sk[i * kLd + j] *= __expf(-bij);
     }
     __syncthreads();
-    tile_mma<false, false>(acc_o, sq, sS);
-    if (!exact) tile_mma<false, true>(acc_a, sq, sk);
+    tile_mma<false, false, kPreciseFor<T>>(acc_o, sq, sS);
+    if (!exact) tile_mma<false, true, kPreciseFor<T>>(acc_a, sq, sk);
     __syncthreads();
   }
   mask_causal(acc_a);
   store_block(acc_a, sk);
   load_tile(v, row.t0, L, H, h, V, v0, sq);
   __syncthreads();
-  tile_mma<false, false>(acc_o, sk, sq);
+  tile_mma<false, false, kPreciseFor<T>>(acc_o, sk, sq);
   const TileCoord tc = my_block();
   for (int i = 0; i < 4; ++i)
     for (int j = 0; j < 4; ++j) {
-      const int t = tc.r0 + i, col = v0 + tc.c0 + j;
+      const int t = tc.row(i, j), col = v0 + tc.col(i, j);
       if (t < L && col < V) o[((row.t0 + t) * H + h) * V + col] = static_cast<T>(acc_o[i][j]);
     }
 }
@@ -331,9 +394,9 @@ __global__ void chunk_output_kernel(const T* __restrict__ q, const T* __restrict
 // dg_local (the reverse cumulative sum of q⊙dq − k⊙dk inside the chunk; its total per
 // channel goes to dg_total for the suffix pass). S = state entering the chunk, dH =
 // gradient of the state leaving it.
-template <typename T>
+template <typename T, typename G>
 __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__ k,
-                                  const T* __restrict__ v, const float* __restrict__ g,
+                                  const T* __restrict__ v, const G* __restrict__ g,
                                   const T* __restrict__ dout, const int64_t* __restrict__ chunks,
                                   const uint8_t* __restrict__ unsafe,
                                   const float* __restrict__ states,
@@ -353,7 +416,7 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
   const int h = blockIdx.y;
   const ChunkRow row = chunk_row(chunks, c);
   const int L = static_cast<int>(row.len);
-  const bool exact = unsafe[c * H + h] != 0;
+  const bool exact = chunk_is_unsafe(unsafe, c, H, h, K);
   const int64_t KV = static_cast<int64_t>(K) * V;
   const float* S = states + (c * H + h) * KV;
   const float* dH = dstates + (c * H + h) * KV;
@@ -366,7 +429,7 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
     load_tile(dout, row.t0, L, H, h, V, v0, t1);
     load_tile(v, row.t0, L, H, h, V, v0, t2);
     __syncthreads();
-    tile_mma<false, true>(acc, t1, t2);
+    tile_mma<false, true, kPreciseFor<T>>(acc, t1, t2);
     __syncthreads();
   }
   mask_causal(acc);
@@ -389,7 +452,7 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
         t2[i * kLd + j] *= __expf(-bij);
       }
       __syncthreads();
-      tile_mma<false, true>(acc, t1, t2);
+      tile_mma<false, true, kPreciseFor<T>>(acc, t1, t2);
     }
     __syncthreads();
   }
@@ -406,12 +469,12 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
       load_tile(dout, row.t0, L, H, h, V, v0, t3);
       load_state_tile(S, K, V, k0, v0, t4);
       __syncthreads();
-      tile_mma<false, true>(acc, t3, t4);
+      tile_mma<false, true, kPreciseFor<T>>(acc, t3, t4);
       __syncthreads();
       load_tile(v, row.t0, L, H, h, V, v0, t3);
       load_state_tile(dH, K, V, k0, v0, t4);
       __syncthreads();
-      tile_mma<false, true>(acc2, t3, t4);
+      tile_mma<false, true, kPreciseFor<T>>(acc2, t3, t4);
       __syncthreads();
     }
     load_tile(q, row.t0, L, H, h, K, k0, t1, scale);  // scale·q
@@ -421,7 +484,7 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
     float dqs[4][4], dkk[4][4];
     for (int i = 0; i < 4; ++i)
       for (int j = 0; j < 4; ++j) {
-        const int r = tc.r0 + i, cc = tc.c0 + j;
+        const int r = tc.row(i, j), cc = tc.col(i, j);
         const double b = sb[r * kLd + cc];
         dqs[i][j] = acc[i][j] * __expf(static_cast<float>(b));
         dkk[i][j] = acc2[i][j] * __expf(static_cast<float>(sb[(L - 1) * kLd + cc] - b));
@@ -429,7 +492,7 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
     if (exact) {
       for (int i = 0; i < 4; ++i)
         for (int j = 0; j < 4; ++j) {
-          const int r = tc.r0 + i, cc = tc.c0 + j;
+          const int r = tc.row(i, j), cc = tc.col(i, j);
           float sq_ = 0.f, sk_ = 0.f;
           for (int s = 0; s <= r; ++s)  // dq: keys s ≤ r
             sq_ += sdA[r * kLd + s] * t2[s * kLd + cc] *
@@ -451,11 +514,11 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
       __syncthreads();
       zero(acc);
       zero(acc2);
-      tile_mma<false, false>(acc, sdA, t3);  // dA K̃
-      tile_mma<true, false>(acc2, sdA, t4);  // dAᵀ Q̃
+      tile_mma<false, false, kPreciseFor<T>>(acc, sdA, t3);  // dA K̃
+      tile_mma<true, false, kPreciseFor<T>>(acc2, sdA, t4);  // dAᵀ Q̃
       for (int i = 0; i < 4; ++i)
         for (int j = 0; j < 4; ++j) {
-          const float bij = static_cast<float>(sb[(tc.r0 + i) * kLd + tc.c0 + j]);
+          const float bij = static_cast<float>(sb[tc.row(i, j) * kLd + tc.col(i, j)]);
           dqs[i][j] += acc[i][j] * __expf(bij);
           dkk[i][j] += acc2[i][j] * __expf(-bij);
         }
@@ -464,7 +527,7 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
     // q⊙dq − k⊙dk = (scale·q)⊙d(scale·q) − k⊙dk, then its suffix sum over the chunk's rows
     for (int i = 0; i < 4; ++i)
       for (int j = 0; j < 4; ++j) {
-        const int r = tc.r0 + i, cc = tc.c0 + j;
+        const int r = tc.row(i, j), cc = tc.col(i, j);
         t3[r * kLd + cc] = t1[r * kLd + cc] * dqs[i][j] - t2[r * kLd + cc] * dkk[i][j];
         if (r < L && k0 + cc < K) {
           const int64_t off = ((row.t0 + r) * H + h) * K + k0 + cc;
@@ -490,7 +553,7 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
     zero(acc);
     load_tile(dout, row.t0, L, H, h, V, v0, t1);
     __syncthreads();
-    tile_mma<true, false>(acc, sA, t1);
+    tile_mma<true, false, kPreciseFor<T>>(acc, sA, t1);
     __syncthreads();
     for (int k0 = 0; k0 < K; k0 += kTile) {
       load_tile(k, row.t0, L, H, h, K, k0, t2);
@@ -502,12 +565,12 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
         t2[i * kLd + j] *= __expf(static_cast<float>(sb[(L - 1) * kLd + j] - sb[i * kLd + j]));
       }
       __syncthreads();
-      tile_mma<false, false>(acc, t2, t3);
+      tile_mma<false, false, kPreciseFor<T>>(acc, t2, t3);
       __syncthreads();
     }
     for (int i = 0; i < 4; ++i)
       for (int j = 0; j < 4; ++j) {
-        const int r = tc.r0 + i, col = v0 + tc.c0 + j;
+        const int r = tc.row(i, j), col = v0 + tc.col(i, j);
         if (r < L && col < V) dv[((row.t0 + r) * H + h) * V + col] = static_cast<T>(acc[i][j]);
       }
   }
@@ -555,11 +618,15 @@ constexpr int kRecCols = 32, kRecGroups = 8, kRecMaxK = 256;
 // kPer state entries per thread: K ≤ 8·kPer. Sizing it to K keeps registers (and so
 // occupancy) where K is small: the H200 run showed 128 registers/thread for K = 64 with a
 // single size for K ≤ 256, and gla_step at 17% of the copy bandwidth.
-template <typename T, int kPer>
+// G is the gate's storage type (T, or fp32 when g's dtype differs from q's). seq_bounds
+// [N, 2] = {first token, length} per sequence, or nullptr for N sequences of uniform_len
+// tokens each (gla_step: no bounds tensor to build, so one kernel launch per call).
+template <typename T, typename G, int kPer>
 __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ k,
-                                 const T* __restrict__ v, const float* __restrict__ g,
-                                 const int64_t* __restrict__ seq_bounds, int H, int K, int V,
-                                 float scale, float* __restrict__ state, T* __restrict__ o) {
+                                 const T* __restrict__ v, const G* __restrict__ g,
+                                 const int64_t* __restrict__ seq_bounds, int64_t uniform_len,
+                                 int H, int K, int V, float scale, float* __restrict__ state,
+                                 T* __restrict__ o) {
   __shared__ float sq[kRecMaxK], sk[kRecMaxK], sdecay[kRecMaxK], sv[kRecCols];
   __shared__ float partial[kRecGroups][kRecCols];
   const int nh = blockIdx.x;
@@ -567,7 +634,8 @@ __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ 
   const int tx = threadIdx.x, ty = threadIdx.y;
   const int tid = ty * kRecCols + tx;
   const int col = blockIdx.y * kRecCols + tx;
-  const int64_t bos = seq_bounds[n * 2], len = seq_bounds[n * 2 + 1];
+  const int64_t bos = seq_bounds ? seq_bounds[n * 2] : n * uniform_len;
+  const int64_t len = seq_bounds ? seq_bounds[n * 2 + 1] : uniform_len;
   float* S = state + static_cast<int64_t>(nh) * K * V;
   float s[kPer];
 #pragma unroll
@@ -580,7 +648,7 @@ __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ 
     for (int i = tid; i < K; i += kRecCols * kRecGroups) {
       sq[i] = scale * static_cast<float>(q[row * K + i]);
       sk[i] = static_cast<float>(k[row * K + i]);
-      sdecay[i] = __expf(g[row * K + i]);
+      sdecay[i] = __expf(static_cast<float>(g[row * K + i]));
     }
     if (ty == 0) sv[tx] = col < V ? static_cast<float>(v[row * V + col]) : 0.f;
     __syncthreads();
@@ -711,27 +779,23 @@ struct StatePass {
   at::Tensor decay, unsafe, states;
 };
 
-template <typename T>
+template <typename T, typename G>
 StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
                          const Plan& plan, const GlaShapes& s, at::Tensor& running) {
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fopts = k.options().dtype(at::kFloat);
+  const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
   StatePass sp;
   sp.decay = at::empty({plan.n_chunks, s.H, s.K}, fopts);
-  sp.unsafe = at::empty({plan.n_chunks, s.H}, k.options().dtype(at::kByte));
+  sp.unsafe = at::empty({plan.n_chunks, s.H, n_kt}, k.options().dtype(at::kByte));
   sp.states = at::empty({plan.n_chunks, s.H, s.K, s.V}, fopts);
   if (plan.n_chunks == 0) return sp;
-  const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
-  const dim3 grid_c(plan.n_chunks, s.H);
-  chunk_decay_kernel<<<grid_c, kThreads, 0, stream>>>(
-      g.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(), s.H, s.K, sp.decay.data_ptr<float>(),
-      sp.unsafe.data_ptr<uint8_t>());
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
   const size_t smem = tile_bytes(1, 2);
-  allow_smem(chunk_outer_kernel<T, true>, smem);
-  chunk_outer_kernel<T, true><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem, stream>>>(
-      k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(),
-      s.H, s.K, s.V, 1.f, sp.states.data_ptr<float>());
+  allow_smem(chunk_outer_kernel<T, G, true>, smem);
+  chunk_outer_kernel<T, G, true><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem, stream>>>(
+      k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(), plan.chunks.data_ptr<int64_t>(),
+      s.H, s.K, s.V, 1.f, sp.states.data_ptr<float>(), sp.decay.data_ptr<float>(),
+      sp.unsafe.data_ptr<uint8_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   const int64_t KV = s.K * s.V;
   const dim3 grid_s(plan.n_seqs * s.H, (KV + kThreads - 1) / kThreads);
@@ -754,6 +818,24 @@ void dispatch_inputs(at::ScalarType t, const char* op, F&& f) {
   }
 }
 
+// Runs f(T{}, G{}) for input dtype T and gate storage G, setting `g`: a gate already in
+// q's dtype is read as it is (bf16 gates are half the bytes of fp32 ones, and the chunk
+// kernels read g twice), any other gate is converted to fp32 once here.
+template <typename F>
+void dispatch_inputs_and_gate(const at::Tensor& q, const at::Tensor& g_in, at::Tensor& g,
+                              const char* op, F&& f) {
+  dispatch_inputs(q.scalar_type(), op, [&](auto tag) {
+    using T = decltype(tag);
+    if (g_in.scalar_type() == q.scalar_type()) {
+      g = g_in.contiguous();
+      f(T{}, T{});
+    } else {
+      g = g_in.to(at::kFloat).contiguous();
+      f(T{}, float{});
+    }
+  });
+}
+
 std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, const at::Tensor& k_,
                                                       const at::Tensor& v_, const at::Tensor& g_,
                                                       double scale,
@@ -762,20 +844,21 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
   const GlaShapes s = check_inputs("chunk_gla_fwd", q_, k_, v_, g_);
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
-  const at::Tensor g = g_.to(at::kFloat).contiguous();
   const Plan plan = make_plan(s.B, s.T, cu, q.device());
   at::Tensor state = state_or_zeros(h0, plan.n_seqs, s, q.options());
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
-  dispatch_inputs(q.scalar_type(), "chunk_gla_fwd", [&](auto tag) {
+  at::Tensor g;
+  dispatch_inputs_and_gate(q, g_, g, "chunk_gla_fwd", [&](auto tag, auto gate_tag) {
     using T = decltype(tag);
+    using G = decltype(gate_tag);
     if (plan.n_chunks == 0) return;
-    StatePass sp = run_state_pass<T>(k, v, g, plan, s, state);
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const size_t smem = tile_bytes(1, 3);
-    allow_smem(chunk_output_kernel<T>, smem);
+    allow_smem(chunk_output_kernel<T, G>, smem);
     const int n_vt = (s.V + kTile - 1) / kTile;
-    chunk_output_kernel<T><<<dim3(plan.n_chunks, s.H, n_vt), kThreads, smem, stream>>>(
-        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
+    chunk_output_kernel<T, G><<<dim3(plan.n_chunks, s.H, n_vt), kThreads, smem, stream>>>(
+        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(),
         plan.chunks.data_ptr<int64_t>(), sp.unsafe.data_ptr<uint8_t>(),
         sp.states.data_ptr<float>(), s.H, s.K, s.V, static_cast<float>(scale), o.data_ptr<T>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -792,7 +875,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
-  const at::Tensor g = g_.to(at::kFloat).contiguous();
   const Plan plan = make_plan(s.B, s.T, cu, q.device());
   const auto fopts = q.options().dtype(at::kFloat);
   at::Tensor final_state = state_or_zeros(h0, plan.n_seqs, s, q.options());
@@ -800,18 +882,20 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
   const bool has_dht = dht.has_value() && dht->defined();
   at::Tensor dq = at::zeros_like(q), dk = at::zeros_like(k), dv = at::zeros_like(v);
   at::Tensor dg = at::zeros({s.B, s.T, s.H, s.K}, fopts);
-  dispatch_inputs(q.scalar_type(), "chunk_gla_bwd", [&](auto tag) {
+  at::Tensor g;
+  dispatch_inputs_and_gate(q, g_, g, "chunk_gla_bwd", [&](auto tag, auto gate_tag) {
     using T = decltype(tag);
+    using G = decltype(gate_tag);
     if (plan.n_chunks == 0) return;
-    StatePass sp = run_state_pass<T>(k, v, g, plan, s, final_state);
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
     at::Tensor dstates = at::empty({plan.n_chunks, s.H, s.K, s.V}, fopts);
     const size_t smem_d = tile_bytes(1, 2);
-    allow_smem(chunk_outer_kernel<T, false>, smem_d);
-    chunk_outer_kernel<T, false><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem_d, stream>>>(
-        q.data_ptr<T>(), dout.data_ptr<T>(), g.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(),
-        s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>());
+    allow_smem(chunk_outer_kernel<T, G, false>, smem_d);
+    chunk_outer_kernel<T, G, false><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem_d, stream>>>(
+        q.data_ptr<T>(), dout.data_ptr<T>(), g.data_ptr<G>(), plan.chunks.data_ptr<int64_t>(),
+        s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>(), nullptr, nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
     const int64_t KV = s.K * s.V;
     at::Tensor d_final = dstate.clone();
@@ -822,9 +906,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
     C10_CUDA_KERNEL_LAUNCH_CHECK();
     at::Tensor dg_total = at::empty({plan.n_chunks, s.H, s.K}, fopts);
     const size_t smem_g = tile_bytes(1, 6);
-    allow_smem(chunk_grad_kernel<T>, smem_g);
-    chunk_grad_kernel<T><<<dim3(plan.n_chunks, s.H), kThreads, smem_g, stream>>>(
-        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(), dout.data_ptr<T>(),
+    allow_smem(chunk_grad_kernel<T, G>, smem_g);
+    chunk_grad_kernel<T, G><<<dim3(plan.n_chunks, s.H), kThreads, smem_g, stream>>>(
+        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(), dout.data_ptr<T>(),
         plan.chunks.data_ptr<int64_t>(), sp.unsafe.data_ptr<uint8_t>(), sp.states.data_ptr<float>(),
         dstates.data_ptr<float>(), s.H, s.K, s.V, static_cast<float>(scale), dq.data_ptr<T>(),
         dk.data_ptr<T>(), dv.data_ptr<T>(), dg.data_ptr<float>(), dg_total.data_ptr<float>());
@@ -845,26 +929,39 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
   return {dq, dk, dv, dg.to(g_.scalar_type()), dstate.to(state_type)};
 }
 
+// g may stay in q's dtype (read as such by the kernel) or be anything else (then converted
+// to fp32 once here). bounds: see recurrent_kernel.
 template <typename T>
 void launch_recurrent(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-                      const at::Tensor& g, const at::Tensor& bounds, int64_t N, const GlaShapes& s,
-                      double scale, at::Tensor& state, at::Tensor& o) {
+                      const at::Tensor& g_in, const int64_t* bounds, int64_t uniform_len,
+                      int64_t N, const GlaShapes& s, double scale, at::Tensor& state,
+                      at::Tensor& o) {
   const dim3 grid(N * s.H, (s.V + kRecCols - 1) / kRecCols);
   const dim3 block(kRecCols, kRecGroups);
-  auto launch = [&](auto kernel) {
+  const bool native_gate = g_in.scalar_type() == q.scalar_type();
+  const at::Tensor g = native_gate ? g_in.contiguous() : g_in.to(at::kFloat).contiguous();
+  auto launch = [&](auto kernel, auto gate_tag) {
+    using G = decltype(gate_tag);
     kernel<<<grid, block, 0, c10::cuda::getCurrentCUDAStream()>>>(
-        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
-        bounds.data_ptr<int64_t>(), s.H, s.K, s.V, static_cast<float>(scale),
-        state.data_ptr<float>(), o.data_ptr<T>());
+        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(), bounds, uniform_len,
+        s.H, s.K, s.V, static_cast<float>(scale), state.data_ptr<float>(), o.data_ptr<T>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
-  if (s.K <= 8 * kRecGroups) {
-    launch(recurrent_kernel<T, 8>);
-  } else if (s.K <= 16 * kRecGroups) {
-    launch(recurrent_kernel<T, 16>);
+  auto by_k = [&](auto gate_tag) {
+    using G = decltype(gate_tag);
+    if (s.K <= 8 * kRecGroups) {
+      launch(recurrent_kernel<T, G, 8>, gate_tag);
+    } else if (s.K <= 16 * kRecGroups) {
+      launch(recurrent_kernel<T, G, 16>, gate_tag);
+    } else {
+      static_assert(kRecMaxK == 32 * kRecGroups, "the largest instantiation must cover K ≤ 256");
+      launch(recurrent_kernel<T, G, 32>, gate_tag);
+    }
+  };
+  if (native_gate) {
+    by_k(T{});
   } else {
-    static_assert(kRecMaxK == 32 * kRecGroups, "the largest instantiation must cover K ≤ 256");
-    launch(recurrent_kernel<T, 32>);
+    by_k(float{});
   }
 }
 
@@ -874,12 +971,12 @@ std::tuple<at::Tensor, at::Tensor> fused_recurrent_gla_fwd_cuda(
   const GlaShapes s = check_inputs("fused_recurrent_gla_fwd", q_, k_, v_, g_);
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
-  const at::Tensor g = g_.to(at::kFloat).contiguous();
   const Plan plan = make_plan(s.B, s.T, cu, q.device());
   at::Tensor state = state_or_zeros(h0, plan.n_seqs, s, q.options());
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
   dispatch_inputs(q.scalar_type(), "fused_recurrent_gla_fwd", [&](auto tag) {
-    launch_recurrent<decltype(tag)>(q, k, v, g, plan.bounds, plan.n_seqs, s, scale, state, o);
+    launch_recurrent<decltype(tag)>(q, k, v, g_, plan.bounds.data_ptr<int64_t>(), 0,
+                                    plan.n_seqs, s, scale, state, o);
   });
   return {o, state};
 }
@@ -893,13 +990,10 @@ at::Tensor gla_step_cuda(const at::Tensor& q_, const at::Tensor& k_, const at::T
               "gla_step_: state must be a contiguous fp32 [B, H, K, V] tensor");
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
-  const at::Tensor g = g_.to(at::kFloat).contiguous();
-  // Sequence b covers tokens [b·T, b·T + T): built on the device, no host round trip.
-  const at::Tensor starts = at::arange(s.B, q.options().dtype(at::kLong)) * s.T;
-  const at::Tensor bounds = at::stack({starts, at::full_like(starts, s.T)}, 1).contiguous();
+  // Sequence b covers tokens [b·T, b·T + T) (uniform bounds, computed in the kernel).
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
   dispatch_inputs(q.scalar_type(), "gla_step_", [&](auto tag) {
-    launch_recurrent<decltype(tag)>(q, k, v, g, bounds, s.B, s, scale, state, o);
+    launch_recurrent<decltype(tag)>(q, k, v, g_, nullptr, s.T, s.B, s, scale, state, o);
   });
   return o;
 }
