@@ -74,26 +74,36 @@ __device__ void load_state_tile(const float* __restrict__ state, int K, int V, i
 
 // b[i][j] = Σ_{s ≤ i} max(g_s, floor) for channels k0..k0+63 (fp64). Rows i ≥ L repeat b_L,
 // columns past K are 0. All threads first stage the tile (coalesced loads, all in flight at
-// once); 64 threads then scan its columns in shared memory. Scanning straight from global
+// once), then scan it in shared memory: each of the 4 × 64 threads walks 16 rows of one
+// column, and adds the totals of the segments above it. Scanning straight from global
 // memory put 64 dependent loads on the critical path of every tile (measured on an H200:
-// it dominated the first version). Must be called by every thread of the block.
+// it dominated the first version); 64 threads × 64 serial steps would still leave three
+// quarters of the block idle. Must be called by all kThreads threads of the block.
 template <typename G>
 __device__ void gate_cumsum_tile(const G* __restrict__ g, int64_t t0, int L, int H, int h,
                                  int K, int k0, double* b) {
+  constexpr int kSegments = kThreads / kTile, kSegRows = kChunk / kSegments;
+  static_assert(kSegments * kTile == kThreads && kSegRows * kSegments == kChunk,
+                "the scan splits the 64 rows evenly over the block");
   for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
     const int i = idx / kTile, j = idx % kTile;
     b[i * kLd + j] =
         (i < L && k0 + j < K) ? clamp_gate(static_cast<float>(g[((t0 + i) * H + h) * K + k0 + j])) : 0.0;
   }
   __syncthreads();
-  if (threadIdx.x < kTile) {
-    const int j = threadIdx.x;
-    double acc = 0.0;
-    for (int i = 0; i < kChunk; ++i) {
-      acc += b[i * kLd + j];
-      b[i * kLd + j] = acc;
-    }
+  const int j = static_cast<int>(threadIdx.x) % kTile, seg = static_cast<int>(threadIdx.x) / kTile;
+  const int first = seg * kSegRows;
+  double acc = 0.0;
+  for (int i = first; i < first + kSegRows; ++i) {
+    acc += b[i * kLd + j];
+    b[i * kLd + j] = acc;
   }
+  __syncthreads();
+  double offset = 0.0;
+  for (int s = 0; s < seg; ++s) offset += b[(s * kSegRows + kSegRows - 1) * kLd + j];
+  __syncthreads();  // every segment's total is read before any row is shifted
+  if (seg > 0)
+    for (int i = first; i < first + kSegRows; ++i) b[i * kLd + j] += offset;
 }
 
 // Ownership of a 64×64 accumulator tile: the 8 warps split it into 16×32 strips, each strip
