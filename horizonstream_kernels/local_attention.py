@@ -118,6 +118,25 @@ if _extension.extension_loaded():
     torch.library.register_autograd("horizonstream::rope3d", _rope_backward, setup_context=_rope_setup)
 
 
+# What the CUDA kernel takes (csrc/cuda/local_attention.cu): tensor-core tiles of 64 or 128
+# channels (smaller D is zero-padded), fp32 through a bf16 hi/lo split.
+CUDA_MAX_HEAD_DIM = 128
+CUDA_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+
+
+def _check_cuda_kernel_limits(op: str, q: torch.Tensor) -> None:
+    if q.dtype not in CUDA_DTYPES:
+        raise TypeError(
+            f"{op}: the CUDA kernel takes fp32, bf16 or fp16, got {q.dtype}; "
+            "run fp64 on the CPU or pass backend='reference'"
+        )
+    if q.shape[3] > CUDA_MAX_HEAD_DIM:
+        raise ValueError(
+            f"{op}: the CUDA kernel takes head dimensions D <= {CUDA_MAX_HEAD_DIM}, got D = {q.shape[3]}; "
+            "pass backend='reference'"
+        )
+
+
 def rope3d(
     x: torch.Tensor,
     pos: torch.Tensor,
@@ -225,6 +244,8 @@ def local_attention(
         head_gate = head_gate.contiguous()
     scale = resolve_scale(op, scale, D)
     q, k, v = q.contiguous(), k.contiguous(), v.contiguous()
+    if backend != "reference" and q.device.type == "cuda":
+        _check_cuda_kernel_limits(op, q)
     if _extension.use_reference(op, backend, q.device, "horizonstream::local_attention_fwd"):
         return reference_local_attention(
             q, k, v, q_frame=q_frame, k_frame=k_frame, window=window, q_pos=q_pos, k_pos=k_pos,

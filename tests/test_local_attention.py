@@ -14,6 +14,9 @@ from .conftest import DEVICES, exact_dtype_and_tol, poison_cuda_cache
 from .gla_inputs import rel_err
 
 TOL = {torch.float32: 1e-5, torch.bfloat16: 2e-2, torch.float16: 3e-3}
+# CUDA fp32 runs on bf16 tensor cores as hi/lo pairs (three products): ~6e-6 relative error
+# in a CPU emulation of its rounding, so 1e-5 would leave too little margin.
+CUDA_TOL = {**TOL, torch.float32: 2e-5}
 
 
 def require_attention_kernel(device):
@@ -149,7 +152,7 @@ def test_low_precision(device, dtype):
     o = hk.local_attention(q, k, v, window=3, **kw)
     r = reference_local_attention(q.double(), k.double(), v.double(), window=3,
                                   **{n: (x.double() if n == "head_gate" else x) for n, x in kw.items()})
-    assert o.dtype == dtype and rel_err(o, r) < TOL[dtype]
+    assert o.dtype == dtype and rel_err(o, r) < (CUDA_TOL if device == "cuda" else TOL)[dtype]
 
 
 @pytest.mark.parametrize("device", DEVICES)

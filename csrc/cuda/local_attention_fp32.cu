@@ -1,0 +1,8 @@
+// The fp32 instantiation of the local-attention tensor-core kernels (one file per dtype so
+// that they compile in parallel; see local_attention_kernels.cuh).
+#include "cuda/local_attention_kernels.cuh"
+
+namespace horizonstream::cuda::la {
+template void launch_forward<float>(const FwdArgs&, int, int, cudaStream_t);
+template void launch_backward<float>(const BwdArgs&, int, cudaStream_t);
+}  // namespace horizonstream::cuda::la

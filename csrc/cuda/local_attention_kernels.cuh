@@ -1,0 +1,806 @@
+// Tensor-core kernels of geometric local attention (kernels.md §3): flash-attention style,
+// mma.sync m16n8k16 (bf16 or fp16 operands, fp32 accumulators), 4 warps per block.
+//
+//   forward   fwd_kernel     per (query block of 64·kMT rows, head, batch): loops over the
+//                            64-key tiles of the block's key range, online softmax in fp32
+//                            (exp2 domain), gate and 1/l in the epilogue, lse saved.
+//   backward  dkdv_kernel    per (64-key block, head, batch): loops over the query tiles
+//                            that see the block; recomputes P from lse, dV += Pᵀ dO',
+//                            dK += dSᵀ q, rotates dK back.
+//             dq_kernel      per (64-query block, head, batch): loops over its key tiles;
+//                            dQ += dS K (rotated back), and with a gate o_attn = P V for
+//                            d head_gate. Two kernels instead of atomics: deterministic.
+//
+// Operands arrive prepared (local_attention.cu): q and k rotated, fp32 split into bf16
+// hi/lo planes, rows padded to kD ∈ {64, 128}, so every tile is a plain cp.async copy.
+// Frames are non-decreasing, so a block's visible partners form one range (computed on the
+// device by plan_kernel); only tiles inside it are visited. A tile where every row sees
+// every column (checked at its corners, valid because frames are sorted) skips the
+// per-element mask.
+//
+// Fragment layouts (PTX ISA, mma.m16n8k16): lane = 4·g + t. A (16×16, row-major): a0 (g,
+// 2t..2t+1), a1 (g+8, 2t..), a2 (g, 2t+8..), a3 (g+8, 2t+8..). B (16×8): b0 (k = 2t..2t+1,
+// n = g), b1 (k = 2t+8.., n = g). C (16×8): c0,c1 (g, 2t..2t+1), c2,c3 (g+8, 2t..2t+1). The
+// C layout of two adjacent n-tiles is the A layout of one k-step, so P and dS feed the next
+// product straight from registers. Shared tiles have rows of kD + 8 elements: the 16-byte
+// shift per row makes every ldmatrix phase hit 32 distinct banks.
+#pragma once
+
+#include <c10/cuda/CUDAException.h>
+
+#include <cstdint>
+#include <type_traits>
+
+#include "cuda/local_attention.cuh"
+
+namespace horizonstream::cuda::la {
+namespace kernels {
+
+constexpr int kThreads = 128;
+constexpr int kBN = kBlockKeys;  // keys per tile
+constexpr float kLog2e = 1.4426950408889634f;
+constexpr float kLn2 = 0.6931471805599453f;
+
+// ---------------------------------------------------------------------------------------
+// PTX wrappers
+
+__device__ __forceinline__ uint32_t smem_addr(const void* p) {
+  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
+}
+
+// 16-byte asynchronous copy; `valid` false fills zeros (src is not read).
+__device__ __forceinline__ void cp_async16(void* dst, const void* src, bool valid) {
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem_addr(dst)), "l"(src),
+               "r"(valid ? 16 : 0));
+}
+__device__ __forceinline__ void cp_async4(void* dst, const void* src, bool valid) {
+  asm volatile("cp.async.ca.shared.global [%0], [%1], 4, %2;\n" ::"r"(smem_addr(dst)), "l"(src),
+               "r"(valid ? 4 : 0));
+}
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+template <int N>
+__device__ __forceinline__ void cp_async_wait() {
+  asm volatile("cp.async.wait_group %0;\n" ::"n"(N));
+}
+
+__device__ __forceinline__ void ldsm_x4(uint32_t (&r)[4], const void* p) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0, %1, %2, %3}, [%4];\n"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(smem_addr(p)));
+}
+__device__ __forceinline__ void ldsm_x4_trans(uint32_t (&r)[4], const void* p) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(smem_addr(p)));
+}
+
+template <typename E>
+__device__ __forceinline__ void mma(float (&d)[4], const uint32_t (&a)[4], uint32_t b0, uint32_t b1);
+template <>
+__device__ __forceinline__ void mma<__nv_bfloat16>(float (&d)[4], const uint32_t (&a)[4], uint32_t b0,
+                                                   uint32_t b1) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, "
+      "{%8, %9}, {%0, %1, %2, %3};\n"
+      : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+}
+template <>
+__device__ __forceinline__ void mma<__half>(float (&d)[4], const uint32_t (&a)[4], uint32_t b0,
+                                            uint32_t b1) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k16.row.col.f32.f16.f16.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, "
+      "{%8, %9}, {%0, %1, %2, %3};\n"
+      : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+}
+
+// Two floats as a packed pair of E (x in the low half: the lower column), and back.
+template <typename E>
+__device__ __forceinline__ uint32_t pack2(float x, float y);
+template <>
+__device__ __forceinline__ uint32_t pack2<__nv_bfloat16>(float x, float y) {
+  const __nv_bfloat162 v = __floats2bfloat162_rn(x, y);
+  return *reinterpret_cast<const uint32_t*>(&v);
+}
+template <>
+__device__ __forceinline__ uint32_t pack2<__half>(float x, float y) {
+  const __half2 v = __floats2half2_rn(x, y);
+  return *reinterpret_cast<const uint32_t*>(&v);
+}
+template <typename E>
+__device__ __forceinline__ float2 unpack2(uint32_t u);
+template <>
+__device__ __forceinline__ float2 unpack2<__nv_bfloat16>(uint32_t u) {
+  return __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(&u));
+}
+template <>
+__device__ __forceinline__ float2 unpack2<__half>(uint32_t u) {
+  return __half22float2(*reinterpret_cast<const __half2*>(&u));
+}
+
+// hi (and, for kP = 2, lo = the rounding residual) of a pair of floats.
+template <typename E, int kP>
+__device__ __forceinline__ void split2(float x, float y, uint32_t& hi, uint32_t& lo) {
+  hi = pack2<E>(x, y);
+  if constexpr (kP == 2) {
+    const float2 h = unpack2<E>(hi);
+    lo = pack2<E>(x - h.x, y - h.y);
+  } else {
+    lo = 0u;
+  }
+}
+
+__device__ __forceinline__ bool visible(int qf, int kf, int64_t window) {
+  return kf <= qf && static_cast<int64_t>(qf) - kf < window;
+}
+
+// ---------------------------------------------------------------------------------------
+// Tiles
+
+template <int kD>
+struct Geom {
+  static constexpr int kLd = kD + 8;    // shared row stride, elements of E
+  static constexpr int kLdF = kD + 8;   // fp32 staging row stride (conflict-free float2 stores)
+  static constexpr int kDT = kD / 8;    // 8-column n-tiles across the head dimension
+  static constexpr int kKS = kD / 16;   // 16-deep k-steps across the head dimension
+};
+
+// cp.async of rows [row0, row0 + kRows) ∩ [.., row_end) of one (b, h) of an operand into a
+// shared tile [kP][kRows][kLd]; rows past row_end are zero-filled (their products must be 0,
+// not stale shared memory, which may hold NaN).
+template <typename E, int kP, int kD, int kRows>
+__device__ __forceinline__ void load_tile(E* dst, const Operand& op, int b, int h, int row0, int row_end) {
+  constexpr int kLd = Geom<kD>::kLd;
+  constexpr int kChunks = kD / 8;  // 16-byte chunks per row
+  constexpr int kTotal = kP * kRows * kChunks;
+  static_assert(kTotal % kThreads == 0, "every thread copies the same number of chunks");
+  const E* base = static_cast<const E*>(op.ptr) + b * op.batch + h * op.head;
+#pragma unroll
+  for (int it = 0; it < kTotal / kThreads; ++it) {
+    const int idx = it * kThreads + static_cast<int>(threadIdx.x);
+    const int p = idx / (kRows * kChunks);
+    const int r = (idx / kChunks) % kRows;
+    const int c = idx % kChunks;
+    const int row = row0 + r;
+    const bool ok = row < row_end;
+    const E* src = ok ? base + p * op.part + static_cast<int64_t>(row) * op.row + c * 8 : base;
+    cp_async16(dst + (p * kRows + r) * kLd + c * 8, src, ok);
+  }
+}
+
+// n int32/fp32 values src[first .. first + n) ∩ [.., end) into shared memory (zero past end).
+template <typename V>
+__device__ __forceinline__ void load_vector(V* dst, const V* src, int first, int end, int n) {
+  for (int r = threadIdx.x; r < n; r += kThreads) {
+    const bool ok = first + r < end;
+    cp_async4(dst + r, ok ? src + first + r : src, ok);
+  }
+}
+
+// acc[mt][nt] += A[16·mt + ·][0..kD) · B[8·nt + ·][0..kD)ᵀ for mt < kMT, nt < 8: A is the
+// warp's rows of a [kP][·][kLd] tile (a_plane elements between planes), B a 64-row tile.
+template <typename E, int kP, int kMT, int kD>
+__device__ __forceinline__ void gemm_abt(float (&acc)[kMT][8][4], const E* a, int a_plane, const E* b,
+                                         int b_plane) {
+  constexpr int kLd = Geom<kD>::kLd;
+  const int lane = threadIdx.x % 32;
+  const int a_row = lane & 15, a_col = (lane >> 4) << 3;
+  const int b_row = (lane & 7) + ((lane >> 4) << 3), b_col = ((lane >> 3) & 1) << 3;
+#pragma unroll
+  for (int ks = 0; ks < Geom<kD>::kKS; ++ks) {
+    uint32_t af[kP][kMT][4];
+#pragma unroll
+    for (int p = 0; p < kP; ++p)
+#pragma unroll
+      for (int mt = 0; mt < kMT; ++mt)
+        ldsm_x4(af[p][mt], a + p * a_plane + (mt * 16 + a_row) * kLd + ks * 16 + a_col);
+#pragma unroll
+    for (int ntp = 0; ntp < 4; ++ntp) {
+      uint32_t bf[kP][4];
+#pragma unroll
+      for (int p = 0; p < kP; ++p)
+        ldsm_x4(bf[p], b + p * b_plane + (ntp * 16 + b_row) * kLd + ks * 16 + b_col);
+#pragma unroll
+      for (int mt = 0; mt < kMT; ++mt)
+#pragma unroll
+        for (int pa = 0; pa < kP; ++pa)
+#pragma unroll
+          for (int pb = 0; pb + pa < kP; ++pb) {  // kP = 2: hi·hi, hi·lo, lo·hi
+            mma<E>(acc[mt][2 * ntp], af[pa][mt], bf[pb][0], bf[pb][1]);
+            mma<E>(acc[mt][2 * ntp + 1], af[pa][mt], bf[pb][2], bf[pb][3]);
+          }
+    }
+  }
+}
+
+// acc[mt][dt] += P[mt] (16 × 64, fp32 C fragments) · B (64 × kD, row-major [key][channel]
+// tile, read transposed by ldmatrix).
+template <typename E, int kP, int kMT, int kD>
+__device__ __forceinline__ void gemm_pv(float (&acc)[kMT][Geom<kD>::kDT][4], const float (&p)[kMT][8][4],
+                                        const E* b, int b_plane) {
+  constexpr int kLd = Geom<kD>::kLd;
+  const int lane = threadIdx.x % 32;
+  const int b_row = lane & 15, b_col = (lane >> 4) << 3;
+#pragma unroll
+  for (int kk = 0; kk < kBN / 16; ++kk) {
+    uint32_t af[kP][kMT][4];
+#pragma unroll
+    for (int mt = 0; mt < kMT; ++mt) {
+      uint32_t lo[4];
+      split2<E, kP>(p[mt][2 * kk][0], p[mt][2 * kk][1], af[0][mt][0], lo[0]);
+      split2<E, kP>(p[mt][2 * kk][2], p[mt][2 * kk][3], af[0][mt][1], lo[1]);
+      split2<E, kP>(p[mt][2 * kk + 1][0], p[mt][2 * kk + 1][1], af[0][mt][2], lo[2]);
+      split2<E, kP>(p[mt][2 * kk + 1][2], p[mt][2 * kk + 1][3], af[0][mt][3], lo[3]);
+      if constexpr (kP == 2) {
+#pragma unroll
+        for (int i = 0; i < 4; ++i) af[kP - 1][mt][i] = lo[i];
+      }
+    }
+#pragma unroll
+    for (int dtp = 0; dtp < Geom<kD>::kDT / 2; ++dtp) {
+      uint32_t bf[kP][4];
+#pragma unroll
+      for (int q = 0; q < kP; ++q)
+        ldsm_x4_trans(bf[q], b + q * b_plane + (kk * 16 + b_row) * kLd + dtp * 16 + b_col);
+#pragma unroll
+      for (int mt = 0; mt < kMT; ++mt)
+#pragma unroll
+        for (int pa = 0; pa < kP; ++pa)
+#pragma unroll
+          for (int pb = 0; pb + pa < kP; ++pb) {
+            mma<E>(acc[mt][2 * dtp], af[pa][mt], bf[pb][0], bf[pb][1]);
+            mma<E>(acc[mt][2 * dtp + 1], af[pa][mt], bf[pb][2], bf[pb][3]);
+          }
+    }
+  }
+}
+
+// Writes C fragments acc[mt][dt] (rows 16·mt + ·, scaled per row by row_mul[mt][half]) into
+// a fp32 staging tile [rows][kLdF] at the warp's first row.
+template <int kMT, int kD>
+__device__ __forceinline__ void stage_rows(float* dst, const float (&acc)[kMT][Geom<kD>::kDT][4],
+                                           const float (&row_mul)[kMT][2]) {
+  constexpr int kLdF = Geom<kD>::kLdF;
+  const int lane = threadIdx.x % 32, g = lane >> 2, t = lane & 3;
+#pragma unroll
+  for (int mt = 0; mt < kMT; ++mt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      float* row = dst + (mt * 16 + g + 8 * half) * kLdF + 2 * t;
+#pragma unroll
+      for (int dt = 0; dt < Geom<kD>::kDT; ++dt)
+        *reinterpret_cast<float2*>(row + dt * 8) =
+            make_float2(acc[mt][dt][2 * half] * row_mul[mt][half], acc[mt][dt][2 * half + 1] * row_mul[mt][half]);
+    }
+}
+
+// Rows [0, rows) of a staged fp32 tile → out[((b·N + n0 + r)·H + h)·D + c] in T, rotated
+// back by `rope` (direction −1) when rope.pos is set. One warp per row, lanes over
+// channels (coalesced stores). freq: per-channel frequencies (shared, kD entries).
+template <typename T, int kD>
+__device__ __forceinline__ void write_rows(T* out, const float* staged, int rows, int b, int n0, int h,
+                                           int N, int H, int D, const Rope& rope, const double* freq) {
+  constexpr int kLdF = Geom<kD>::kLdF;
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
+  for (int r = warp; r < rows; r += kThreads / 32) {
+    const int n = n0 + r;
+    T* dst = out + ((static_cast<int64_t>(b) * N + n) * H + h) * D;
+    const float* src = staged + r * kLdF;
+    for (int c = lane; c < D; c += 32) {
+      float x = src[c];
+      if (rope.pos != nullptr) {
+        const ChannelRule rule = channel_rule(c, rope.sections);
+        if (rule.axis >= 0) {
+          float cs, sn;
+          rope_sincos(rope.pos[static_cast<int64_t>(n) * 3 + rule.axis], freq[c], -1.f, cs, sn);
+          x = x * cs + rule.sign * src[rule.partner] * sn;
+        }
+      }
+      dst[c] = from_float<T>(x);
+    }
+  }
+}
+
+__device__ __forceinline__ void fill_freq(double* freq, const Rope& rope, int D) {
+  if (rope.pos == nullptr) return;
+  for (int c = threadIdx.x; c < D; c += kThreads) freq[c] = rope_freq(channel_rule(c, rope.sections), rope.base);
+}
+
+__device__ __forceinline__ float quad_sum(float x) {
+  x += __shfl_xor_sync(0xffffffffu, x, 1);
+  return x + __shfl_xor_sync(0xffffffffu, x, 2);
+}
+__device__ __forceinline__ float quad_max(float x) {
+  x = fmaxf(x, __shfl_xor_sync(0xffffffffu, x, 1));
+  return fmaxf(x, __shfl_xor_sync(0xffffffffu, x, 2));
+}
+
+// ---------------------------------------------------------------------------------------
+// Forward
+
+template <typename T, int kD, int kMT>
+struct FwdConfig {
+  using E = typename MmaType<T>::E;
+  static constexpr int kP = MmaType<T>::kParts;
+  static constexpr int kBM = 16 * kMT * (kThreads / 32);
+  static constexpr int kLd = Geom<kD>::kLd;
+  static constexpr int kQElems = kP * kBM * kLd;
+  static constexpr int kKVElems = kP * kBN * kLd;  // one stage of K (or V)
+  static constexpr size_t kTileBytes =
+      sizeof(E) * (kQElems + 4 * kKVElems) + sizeof(int) * (2 * kBN + kBM);
+  static constexpr size_t kStageBytes = sizeof(float) * kBM * Geom<kD>::kLdF;
+  static constexpr size_t kSmem = kTileBytes > kStageBytes ? kTileBytes : kStageBytes;
+};
+
+template <typename T, int kD, int kMT>
+__global__ void __launch_bounds__(kThreads) fwd_kernel(const FwdArgs args) {
+  using C = FwdConfig<T, kD, kMT>;
+  using E = typename C::E;
+  constexpr int kP = C::kP, kBM = C::kBM, kLd = C::kLd, kDT = Geom<kD>::kDT;
+  extern __shared__ __align__(16) unsigned char smem[];
+  E* sQ = reinterpret_cast<E*>(smem);
+  E* sK = sQ + C::kQElems;        // [2 stages][kP][64][kLd]
+  E* sV = sK + 2 * C::kKVElems;   // [2 stages][kP][64][kLd]
+  int* sKf = reinterpret_cast<int*>(sV + 2 * C::kKVElems);  // [2][64] key frames
+  int* sQf = sKf + 2 * kBN;                                 // [kBM] query frames
+
+  const int qb = blockIdx.x, h = blockIdx.y, b = blockIdx.z;
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32, g = lane >> 2, t = lane & 3;
+  const int i0 = qb * kBM, rows = min(kBM, args.Nq - i0);
+  const int2 range = args.ranges[qb];
+  const int lo = range.x, hi = range.y;
+  const int n_tiles = hi > lo ? (hi - lo + kBN - 1) / kBN : 0;
+
+  auto load_kv = [&](int tile, int stage) {
+    const int j0 = lo + tile * kBN;
+    load_tile<E, kP, kD, kBN>(sK + stage * C::kKVElems, args.k, b, h, j0, hi);
+    load_tile<E, kP, kD, kBN>(sV + stage * C::kKVElems, args.v, b, h, j0, hi);
+    load_vector(sKf + stage * kBN, args.k_frame, j0, hi, kBN);
+  };
+  load_tile<E, kP, kD, kBM>(sQ, args.q, b, h, i0, args.Nq);
+  load_vector(sQf, args.q_frame, i0, args.Nq, kBM);
+  if (n_tiles > 0) load_kv(0, 0);
+  cp_async_commit();
+
+  float o[kMT][kDT][4];
+  float m[kMT][2], l[kMT][2];
+#pragma unroll
+  for (int mt = 0; mt < kMT; ++mt) {
+#pragma unroll
+    for (int dt = 0; dt < kDT; ++dt)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) o[mt][dt][e] = 0.f;
+    m[mt][0] = m[mt][1] = -INFINITY;
+    l[mt][0] = l[mt][1] = 0.f;
+  }
+  const int warp_row = warp * 16 * kMT;
+  const float es = args.exp_scale;
+
+  for (int it = 0; it < n_tiles; ++it) {
+    const int stage = it & 1;
+    const int j0 = lo + it * kBN, cols = min(kBN, hi - j0);
+    if (it + 1 < n_tiles) {
+      load_kv(it + 1, stage ^ 1);  // the other stage was released by the last __syncthreads
+      cp_async_commit();
+      cp_async_wait<1>();
+    } else {
+      cp_async_wait<0>();
+    }
+    __syncthreads();
+
+    float s[kMT][8][4];
+#pragma unroll
+    for (int mt = 0; mt < kMT; ++mt)
+#pragma unroll
+      for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) s[mt][nt][e] = 0.f;
+    gemm_abt<E, kP, kMT, kD>(s, sQ + warp_row * kLd, kBM * kLd, sK + stage * C::kKVElems, kBN * kLd);
+
+    const int* kf = sKf + stage * kBN;
+    const bool full = rows == kBM && cols == kBN && visible(sQf[0], kf[kBN - 1], args.window) &&
+                      visible(sQf[kBM - 1], kf[0], args.window);
+    if (!full) {
+#pragma unroll
+      for (int mt = 0; mt < kMT; ++mt)
+#pragma unroll
+        for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+          for (int e = 0; e < 4; ++e) {
+            const int r = warp_row + mt * 16 + g + 8 * (e >> 1);
+            const int c = nt * 8 + 2 * t + (e & 1);
+            if (!(r < rows && c < cols && visible(sQf[r], kf[c], args.window))) s[mt][nt][e] = -INFINITY;
+          }
+    }
+
+    // Online softmax, exp2 domain: t = s·|scale|·log2e; rows g and g + 8 of each m-tile are
+    // shared by the 4 lanes of a quad.
+#pragma unroll
+    for (int mt = 0; mt < kMT; ++mt)
+#pragma unroll
+      for (int half = 0; half < 2; ++half) {
+        float mx = -INFINITY;
+#pragma unroll
+        for (int nt = 0; nt < 8; ++nt) mx = fmaxf(mx, fmaxf(s[mt][nt][2 * half], s[mt][nt][2 * half + 1]));
+        mx = quad_max(mx);
+        const float m_new = fmaxf(m[mt][half], mx * es);
+        // A row with nothing visible yet keeps m = −inf; exponents then use 0, giving
+        // p = exp2(−inf) = 0 instead of NaN.
+        const float m_use = m_new == -INFINITY ? 0.f : m_new;
+        const float corr = exp2f(m[mt][half] - m_use);
+        m[mt][half] = m_new;
+        float sum = 0.f;
+#pragma unroll
+        for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+          for (int e = 2 * half; e < 2 * half + 2; ++e) {
+            const float p = exp2f(fmaf(s[mt][nt][e], es, -m_use));
+            s[mt][nt][e] = p;
+            sum += p;
+          }
+        l[mt][half] = l[mt][half] * corr + sum;  // per-lane partial sums; quad-reduced at the end
+#pragma unroll
+        for (int dt = 0; dt < kDT; ++dt) {
+          o[mt][dt][2 * half] *= corr;
+          o[mt][dt][2 * half + 1] *= corr;
+        }
+      }
+    gemm_pv<E, kP, kMT, kD>(o, s, sV + stage * C::kKVElems, kBN * kLd);
+    __syncthreads();  // releases this stage for the load issued at the top of it + 2
+  }
+  cp_async_wait<0>();
+  __syncthreads();  // with no tile, the Q copy may still be landing in what becomes sO
+
+  // Epilogue: o · gate / l, staged through shared memory for coalesced stores.
+  float* sO = reinterpret_cast<float*>(smem);
+  float row_mul[kMT][2];
+#pragma unroll
+  for (int mt = 0; mt < kMT; ++mt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const float lsum = quad_sum(l[mt][half]);
+      const int r = warp_row + mt * 16 + g + 8 * half;
+      const int i = i0 + r;
+      float gate = 1.f;
+      if (args.gate != nullptr && r < rows)
+        gate = args.gate_mode == 1 ? args.gate[b * args.H + h]
+                                   : args.gate[(static_cast<int64_t>(b) * args.Nq + i) * args.H + h];
+      row_mul[mt][half] = lsum > 0.f ? gate / lsum : 0.f;  // rows that see no key output 0
+      if (t == 0 && r < rows)
+        args.lse[(static_cast<int64_t>(b) * args.H + h) * args.Nq + i] =
+            lsum > 0.f ? (m[mt][half] + log2f(lsum)) * kLn2 : -INFINITY;
+    }
+  stage_rows<kMT, kD>(sO + warp_row * Geom<kD>::kLdF, o, row_mul);
+  __syncthreads();
+  const Rope none{nullptr, {0, 0, 0}, 0.0};
+  write_rows<T, kD>(static_cast<T*>(args.o), sO, rows, b, i0, h, args.Nq, args.H, args.D, none, nullptr);
+}
+
+// ---------------------------------------------------------------------------------------
+// Backward: dK, dV per key block
+
+template <typename T, int kD>
+struct BwdConfig {
+  using E = typename MmaType<T>::E;
+  static constexpr int kP = MmaType<T>::kParts;
+  static constexpr int kLd = Geom<kD>::kLd;
+  static constexpr int kTile = kP * 64 * kLd;  // elements of one 64-row operand tile
+  // dkdv: K, V fixed + 2 stages of (q, dO); dq: q, dO fixed + 2 stages of (K, V). Same size.
+  static constexpr size_t kTileBytes = sizeof(E) * 6 * kTile + sizeof(float) * 2 * 64 * 2 + sizeof(int) * 3 * 64;
+  static constexpr size_t kStageBytes = sizeof(float) * 2 * 64 * Geom<kD>::kLdF;
+  static constexpr size_t kSmem = kTileBytes > kStageBytes ? kTileBytes : kStageBytes;
+};
+
+template <typename T, int kD>
+__global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
+  using C = BwdConfig<T, kD>;
+  using E = typename C::E;
+  constexpr int kP = C::kP, kLd = C::kLd, kDT = Geom<kD>::kDT, kTile = C::kTile;
+  extern __shared__ __align__(16) unsigned char smem[];
+  E* sK = reinterpret_cast<E*>(smem);
+  E* sV = sK + kTile;
+  E* sQ = sV + kTile;        // [2 stages][kP][64][kLd]
+  E* sdO = sQ + 2 * kTile;   // [2 stages][kP][64][kLd]
+  float* sLse = reinterpret_cast<float*>(sdO + 2 * kTile);  // [2][64]
+  float* sDelta = sLse + 2 * 64;                            // [2][64]
+  int* sQf = reinterpret_cast<int*>(sDelta + 2 * 64);       // [2][64]
+  int* sKf = sQf + 2 * 64;                                  // [64]
+  __shared__ double freq[kD];
+
+  const int kb = blockIdx.x, h = blockIdx.y, b = blockIdx.z;
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32, g = lane >> 2, t = lane & 3;
+  const int j0 = kb * kBN, kcols = min(kBN, args.Nk - j0);
+  const int2 range = args.k_ranges[kb];
+  const int q_lo = range.x, q_hi = range.y;
+  const int n_tiles = q_hi > q_lo ? (q_hi - q_lo + 63) / 64 : 0;
+  const int64_t bh = static_cast<int64_t>(b) * args.H + h;
+
+  auto load_q = [&](int tile, int stage) {
+    const int i0 = q_lo + tile * 64;
+    load_tile<E, kP, kD, 64>(sQ + stage * kTile, args.q, b, h, i0, q_hi);
+    load_tile<E, kP, kD, 64>(sdO + stage * kTile, args.dout, b, h, i0, q_hi);
+    load_vector(sLse + stage * 64, args.lse + bh * args.Nq, i0, q_hi, 64);
+    load_vector(sDelta + stage * 64, args.delta + bh * args.Nq, i0, q_hi, 64);
+    load_vector(sQf + stage * 64, args.q_frame, i0, q_hi, 64);
+  };
+  load_tile<E, kP, kD, 64>(sK, args.k, b, h, j0, args.Nk);
+  load_tile<E, kP, kD, 64>(sV, args.v, b, h, j0, args.Nk);
+  load_vector(sKf, args.k_frame, j0, args.Nk, 64);
+  if (n_tiles > 0) load_q(0, 0);
+  cp_async_commit();
+  fill_freq(freq, args.k_rope, kD < args.D ? kD : args.D);
+
+  float dk[1][kDT][4], dv[1][kDT][4];
+#pragma unroll
+  for (int dt = 0; dt < kDT; ++dt)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) dk[0][dt][e] = dv[0][dt][e] = 0.f;
+  const int warp_row = warp * 16;  // this warp's 16 keys
+  const float es = args.exp_scale;
+
+  for (int it = 0; it < n_tiles; ++it) {
+    const int stage = it & 1;
+    const int i0 = q_lo + it * 64, qrows = min(64, q_hi - i0);
+    if (it + 1 < n_tiles) {
+      load_q(it + 1, stage ^ 1);
+      cp_async_commit();
+      cp_async_wait<1>();
+    } else {
+      cp_async_wait<0>();
+    }
+    __syncthreads();
+    const E* q_s = sQ + stage * kTile;
+    const E* do_s = sdO + stage * kTile;
+    const float* lse_s = sLse + stage * 64;
+    const float* delta_s = sDelta + stage * 64;
+    const int* qf = sQf + stage * 64;
+
+    // Sᵀ = K qᵀ: rows are this warp's keys, columns the tile's 64 queries.
+    float s[1][8][4];
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) s[0][nt][e] = 0.f;
+    gemm_abt<E, kP, 1, kD>(s, sK + warp_row * kLd, 64 * kLd, q_s, 64 * kLd);
+    const bool full = qrows == 64 && kcols == kBN && visible(qf[0], sKf[kBN - 1], args.window) &&
+                      visible(qf[63], sKf[0], args.window);
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        const int jr = warp_row + g + 8 * (e >> 1);
+        const int ic = nt * 8 + 2 * t + (e & 1);
+        float p = exp2f(fmaf(s[0][nt][e], es, -lse_s[ic] * kLog2e));
+        // masked entries may have overflowed (lse = −inf rows): select, don't multiply
+        if (!full && !(jr < kcols && ic < qrows && visible(qf[ic], sKf[jr], args.window))) p = 0.f;
+        s[0][nt][e] = p;
+      }
+    gemm_pv<E, kP, 1, kD>(dv, s, do_s, 64 * kLd);  // dV += Pᵀ dO'
+    float dp[1][8][4];
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) dp[0][nt][e] = 0.f;
+    gemm_abt<E, kP, 1, kD>(dp, sV + warp_row * kLd, 64 * kLd, do_s, 64 * kLd);  // dPᵀ = V dO'ᵀ
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        const int ic = nt * 8 + 2 * t + (e & 1);
+        dp[0][nt][e] = s[0][nt][e] * (dp[0][nt][e] - delta_s[ic]);  // dSᵀ
+      }
+    gemm_pv<E, kP, 1, kD>(dk, dp, q_s, 64 * kLd);  // dK += dSᵀ q
+    __syncthreads();
+  }
+  cp_async_wait<0>();
+  __syncthreads();
+
+  float* sDK = reinterpret_cast<float*>(smem);
+  float* sDV = sDK + 64 * Geom<kD>::kLdF;
+  const float kmul[1][2] = {{args.dk_scale, args.dk_scale}};
+  const float one[1][2] = {{1.f, 1.f}};
+  stage_rows<1, kD>(sDK + warp_row * Geom<kD>::kLdF, dk, kmul);
+  stage_rows<1, kD>(sDV + warp_row * Geom<kD>::kLdF, dv, one);
+  __syncthreads();
+  const Rope none{nullptr, {0, 0, 0}, 0.0};
+  write_rows<T, kD>(static_cast<T*>(args.dk), sDK, kcols, b, j0, h, args.Nk, args.H, args.D, args.k_rope, freq);
+  write_rows<T, kD>(static_cast<T*>(args.dv), sDV, kcols, b, j0, h, args.Nk, args.H, args.D, none, nullptr);
+}
+
+// ---------------------------------------------------------------------------------------
+// Backward: dQ (and o_attn for d head_gate) per query block
+
+template <typename T, int kD>
+__global__ void __launch_bounds__(kThreads) dq_kernel(const BwdArgs args) {
+  using C = BwdConfig<T, kD>;
+  using E = typename C::E;
+  constexpr int kP = C::kP, kLd = C::kLd, kDT = Geom<kD>::kDT, kTile = C::kTile;
+  extern __shared__ __align__(16) unsigned char smem[];
+  E* sQ = reinterpret_cast<E*>(smem);
+  E* sdO = sQ + kTile;
+  E* sK = sdO + kTile;      // [2 stages][kP][64][kLd]
+  E* sV = sK + 2 * kTile;   // [2 stages][kP][64][kLd]
+  int* sKf = reinterpret_cast<int*>(sV + 2 * kTile);  // [2][64]
+  int* sQf = sKf + 2 * 64;                            // [64]
+  __shared__ double freq[kD];
+
+  const int qb = blockIdx.x, h = blockIdx.y, b = blockIdx.z;
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32, g = lane >> 2, t = lane & 3;
+  const int i0 = qb * 64, rows = min(64, args.Nq - i0);
+  const int2 range = args.q_ranges[qb];
+  const int lo = range.x, hi = range.y;
+  const int n_tiles = hi > lo ? (hi - lo + kBN - 1) / kBN : 0;
+  const int64_t bh = static_cast<int64_t>(b) * args.H + h;
+  const bool with_gate = args.dgate_rows != nullptr;
+
+  auto load_kv = [&](int tile, int stage) {
+    const int j0 = lo + tile * kBN;
+    load_tile<E, kP, kD, kBN>(sK + stage * kTile, args.k, b, h, j0, hi);
+    load_tile<E, kP, kD, kBN>(sV + stage * kTile, args.v, b, h, j0, hi);
+    load_vector(sKf + stage * kBN, args.k_frame, j0, hi, kBN);
+  };
+  load_tile<E, kP, kD, 64>(sQ, args.q, b, h, i0, args.Nq);
+  load_tile<E, kP, kD, 64>(sdO, args.dout, b, h, i0, args.Nq);
+  load_vector(sQf, args.q_frame, i0, args.Nq, 64);
+  if (n_tiles > 0) load_kv(0, 0);
+  cp_async_commit();
+  fill_freq(freq, args.q_rope, kD < args.D ? kD : args.D);
+
+  const int warp_row = warp * 16;
+  float lse2[2], delta[2];
+#pragma unroll
+  for (int half = 0; half < 2; ++half) {
+    const int r = warp_row + g + 8 * half;
+    lse2[half] = r < rows ? args.lse[bh * args.Nq + i0 + r] * kLog2e : 0.f;
+    delta[half] = r < rows ? args.delta[bh * args.Nq + i0 + r] : 0.f;
+  }
+  float dq[1][kDT][4], oa[1][kDT][4];
+#pragma unroll
+  for (int dt = 0; dt < kDT; ++dt)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) dq[0][dt][e] = oa[0][dt][e] = 0.f;
+  const float es = args.exp_scale;
+
+  for (int it = 0; it < n_tiles; ++it) {
+    const int stage = it & 1;
+    const int j0 = lo + it * kBN, cols = min(kBN, hi - j0);
+    if (it + 1 < n_tiles) {
+      load_kv(it + 1, stage ^ 1);
+      cp_async_commit();
+      cp_async_wait<1>();
+    } else {
+      cp_async_wait<0>();
+    }
+    __syncthreads();
+    const E* k_s = sK + stage * kTile;
+    const E* v_s = sV + stage * kTile;
+    const int* kf = sKf + stage * kBN;
+
+    float s[1][8][4];
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) s[0][nt][e] = 0.f;
+    gemm_abt<E, kP, 1, kD>(s, sQ + warp_row * kLd, 64 * kLd, k_s, 64 * kLd);
+    const bool full = rows == 64 && cols == kBN && visible(sQf[0], kf[kBN - 1], args.window) &&
+                      visible(sQf[63], kf[0], args.window);
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        const int r = warp_row + g + 8 * (e >> 1);
+        const int c = nt * 8 + 2 * t + (e & 1);
+        float p = exp2f(fmaf(s[0][nt][e], es, -lse2[e >> 1]));
+        if (!full && !(r < rows && c < cols && visible(sQf[r], kf[c], args.window))) p = 0.f;
+        s[0][nt][e] = p;
+      }
+    if (with_gate) gemm_pv<E, kP, 1, kD>(oa, s, v_s, 64 * kLd);  // o_attn = P V
+    float dp[1][8][4];
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) dp[0][nt][e] = 0.f;
+    gemm_abt<E, kP, 1, kD>(dp, sdO + warp_row * kLd, 64 * kLd, v_s, 64 * kLd);  // dP = dO' Vᵀ
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) dp[0][nt][e] = s[0][nt][e] * (dp[0][nt][e] - delta[e >> 1]);  // dS
+    gemm_pv<E, kP, 1, kD>(dq, dp, k_s, 64 * kLd);  // dQ += dS K
+    __syncthreads();
+  }
+  cp_async_wait<0>();
+  __syncthreads();
+
+  if (with_gate) {
+    // d gate(b, i, h) = Σ_c dO[i, c] · o_attn[i, c], with the incoming dO in full precision.
+    const T* dO = static_cast<const T*>(args.dout_raw);
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = warp_row + g + 8 * half;
+      float acc = 0.f;
+      if (r < rows) {
+        const T* row = dO + ((static_cast<int64_t>(b) * args.Nq + i0 + r) * args.H + h) * args.D;
+#pragma unroll
+        for (int dt = 0; dt < kDT; ++dt)
+#pragma unroll
+          for (int e = 0; e < 2; ++e) {
+            const int c = dt * 8 + 2 * t + e;
+            if (c < args.D) acc += to_float(row[c]) * oa[0][dt][2 * half + e];
+          }
+      }
+      acc = quad_sum(acc);
+      if (t == 0 && r < rows) args.dgate_rows[(static_cast<int64_t>(b) * args.Nq + i0 + r) * args.H + h] = acc;
+    }
+  }
+  float* sDQ = reinterpret_cast<float*>(smem);
+  const float qmul[1][2] = {{args.dq_scale, args.dq_scale}};
+  stage_rows<1, kD>(sDQ + warp_row * Geom<kD>::kLdF, dq, qmul);
+  __syncthreads();
+  write_rows<T, kD>(static_cast<T*>(args.dq), sDQ, rows, b, i0, h, args.Nq, args.H, args.D, args.q_rope, freq);
+}
+
+// ---------------------------------------------------------------------------------------
+// Launchers
+
+template <typename Kernel>
+void set_smem(Kernel kernel, size_t bytes) {
+  if (bytes > 48 * 1024)
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                        static_cast<int>(bytes)));
+}
+
+template <typename T, int kD, int kMT>
+void forward_for(const FwdArgs& args, cudaStream_t stream) {
+  using C = FwdConfig<T, kD, kMT>;
+  auto kernel = fwd_kernel<T, kD, kMT>;
+  set_smem(kernel, C::kSmem);
+  const dim3 grid((args.Nq + C::kBM - 1) / C::kBM, args.H, args.B);
+  kernel<<<grid, kThreads, C::kSmem, stream>>>(args);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+template <typename T, int kD>
+void backward_for(const BwdArgs& args, cudaStream_t stream) {
+  using C = BwdConfig<T, kD>;
+  if (args.Nk > 0) {
+    auto kernel = dkdv_kernel<T, kD>;
+    set_smem(kernel, C::kSmem);
+    const dim3 grid((args.Nk + kBN - 1) / kBN, args.H, args.B);
+    kernel<<<grid, kThreads, C::kSmem, stream>>>(args);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  if (args.Nq > 0) {
+    auto kernel = dq_kernel<T, kD>;
+    set_smem(kernel, C::kSmem);
+    const dim3 grid((args.Nq + 63) / 64, args.H, args.B);
+    kernel<<<grid, kThreads, C::kSmem, stream>>>(args);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+}
+
+}  // namespace kernels
+
+// Entry points, explicitly instantiated once per dtype (local_attention_{bf16,fp16,fp32}.cu).
+// Two m-tiles per warp (128-row blocks) only for bf16/fp16 with D = 64: at D = 128 the
+// 16×128 output accumulators of two m-tiles do not fit the 255 registers (ptxas spilled
+// 212 bytes), and fp32's split operands double the shared memory (not a fast path).
+template <typename T>
+void launch_forward(const FwdArgs& args, int head_dim_pad, int m_tiles, cudaStream_t stream) {
+  constexpr int kTwo = std::is_same_v<T, float> ? 1 : 2;
+  if (head_dim_pad == 64) {
+    if (kTwo == 2 && m_tiles == 2) kernels::forward_for<T, 64, kTwo>(args, stream);
+    else kernels::forward_for<T, 64, 1>(args, stream);
+  } else {
+    kernels::forward_for<T, 128, 1>(args, stream);
+  }
+}
+
+
+template <typename T>
+void launch_backward(const BwdArgs& args, int head_dim_pad, cudaStream_t stream) {
+  if (head_dim_pad == 64) kernels::backward_for<T, 64>(args, stream);
+  else kernels::backward_for<T, 128>(args, stream);
+}
+
+}  // namespace horizonstream::cuda::la
