@@ -189,7 +189,9 @@ def local_attention(
     """Frame-window softmax attention with in-kernel 3D RoPE and a per-head output gate.
 
     Args:
-        q: [B, Nq, H, D] queries (fp32, bf16, fp16; fp64 for gradient checks).
+        q: [B, Nq, H, D] queries (fp32, bf16, fp16; fp64 for gradient checks, CPU and
+            reference only). On CUDA D <= 128 (64 and 128 are the fast paths, smaller D is
+            zero-padded) and fp32 runs on bf16 tensor cores as hi/lo pairs (~1e-5 relative).
         k, v: [B, Nk, H, D], dtype of q.
         q_frame, k_frame: int [Nq], [Nk] frame index of every token, non-decreasing.
         window: key j is visible to query i iff q_frame[i] − window < k_frame[j] ≤ q_frame[i].

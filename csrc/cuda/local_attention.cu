@@ -211,12 +211,19 @@ __global__ void rope3d_kernel(const T* __restrict__ x, T* __restrict__ out, cons
 // ---------------------------------------------------------------------------------------
 // Host side
 
+// A type carried as a value into generic lambdas (std::type_identity is C++20; the GPU
+// machine's torch may build with C++17).
+template <typename T>
+struct Tag {
+  using type = T;
+};
+
 template <typename F>
 void dispatch(at::ScalarType t, const char* op, F&& f) {
   switch (t) {
-    case at::kFloat: f(std::type_identity<float>{}); break;
-    case at::kBFloat16: f(std::type_identity<__nv_bfloat16>{}); break;
-    case at::kHalf: f(std::type_identity<__half>{}); break;
+    case at::kFloat: f(Tag<float>{}); break;
+    case at::kBFloat16: f(Tag<__nv_bfloat16>{}); break;
+    case at::kHalf: f(Tag<__half>{}); break;
     default:
       TORCH_CHECK(false, op, ": the CUDA kernel takes fp32, bf16 or fp16 inputs, got ", t,
                   " (fp64 runs on the CPU or with backend='reference')");
@@ -456,7 +463,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
   at::Tensor dq = at::empty_like(q), dk = at::empty_like(k), dv = at::empty_like(v);
   at::Tensor delta = at::empty({P.B, P.H, P.Nq}, q.options().dtype(at::kFloat));
   at::Tensor dgate_rows = P.gate_mode ? at::empty({P.B, P.Nq, P.H}, q.options().dtype(at::kFloat)) : at::Tensor();
-  const auto [q_ranges, k_ranges] = plan(q_frame, k_frame, window, kBackwardBlock, kBackwardBlock, stream);
+  const std::pair<at::Tensor, at::Tensor> ranges = plan(q_frame, k_frame, window, kBackwardBlock, kBackwardBlock, stream);
+  const at::Tensor& q_ranges = ranges.first;  // (not a structured binding: lambdas capture it)
+  const at::Tensor& k_ranges = ranges.second;
   dispatch(dt, op, [&](auto tag) {
     using T = typename decltype(tag)::type;
     PrepOptions qo, ko, vo, doo;
@@ -531,10 +540,10 @@ at::Tensor rope3d_cuda(const at::Tensor& x_, const at::Tensor& pos_, c10::IntArr
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   switch (x.scalar_type()) {
-    case at::kDouble: launch(std::type_identity<double>{}); break;
-    case at::kFloat: launch(std::type_identity<float>{}); break;
-    case at::kBFloat16: launch(std::type_identity<__nv_bfloat16>{}); break;
-    case at::kHalf: launch(std::type_identity<__half>{}); break;
+    case at::kDouble: launch(Tag<double>{}); break;
+    case at::kFloat: launch(Tag<float>{}); break;
+    case at::kBFloat16: launch(Tag<__nv_bfloat16>{}); break;
+    case at::kHalf: launch(Tag<__half>{}); break;
     default: TORCH_CHECK(false, op, ": x must be a float tensor, got ", x.scalar_type());
   }
   return out;
