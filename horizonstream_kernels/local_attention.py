@@ -60,11 +60,17 @@ def _check_base(op: str, base) -> float:
     return float(base)
 
 
-def _check_non_decreasing(op: str, name: str, frames: torch.Tensor) -> None:
-    if torch.compiler.is_compiling() or frames.numel() < 2:
+def _check_non_decreasing(op: str, named_frames: dict) -> None:
+    """Raises unless every frame-id vector is sorted. On CUDA this reads one flag back to the
+    host for all vectors together (a single synchronisation per call, not one per vector)."""
+    if torch.compiler.is_compiling():
         return
-    if bool((frames[1:] < frames[:-1]).any()):
-        raise ValueError(f"{op}: argument '{name}' must be non-decreasing (frames in stream order)")
+    flags = [(f[1:] < f[:-1]).any() for f in named_frames.values() if f.numel() >= 2]
+    if flags and bool(torch.stack(flags).any()):
+        for name, f in named_frames.items():
+            if f.numel() >= 2 and bool((f[1:] < f[:-1]).any()):
+                raise ValueError(
+                    f"{op}: argument '{name}' must be non-decreasing (frames in stream order)")
 
 
 if _extension.extension_loaded():
@@ -221,8 +227,7 @@ def local_attention(
         expect_same_device(op, name, x, q, "q")
     q_frame = _check_int(op, "q_frame", q_frame, (Nq,), "[Nq]", q)
     k_frame = _check_int(op, "k_frame", k_frame, (Nk,), "[Nk]", q)
-    _check_non_decreasing(op, "q_frame", q_frame)
-    _check_non_decreasing(op, "k_frame", k_frame)
+    _check_non_decreasing(op, {"q_frame": q_frame, "k_frame": k_frame})
     if isinstance(window, bool) or not isinstance(window, int):
         raise TypeError(f"{op}: argument 'window' must be an int, got {type(window).__name__}")
     if window < 1:
