@@ -18,7 +18,20 @@ fi
 echo "build: $(( $(date +%s) - start )) s"
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 python3 -c "import horizonstream_kernels as hk, torch; print('cuda kernels built:', hk.has_cuda_kernels(), '| torch', torch.__version__)"
-# HS_TESTS narrows the test run (default: the whole suite); HS_SUITE the benchmark suite.
-timeout "${HS_TEST_TIMEOUT:-400}" python3 -m pytest -q -rs -x ${HS_TESTS:-tests} 2>&1 | tee "$OUT/tests.log" | tail -30
-python3 -m horizonstream_kernels.bench --device cuda --suite "${HS_SUITE:-all}" --json "$OUT/bench_cuda.json" 2>&1 | tee "$OUT/bench_cuda.log" | grep -v '^\['
+# HS_TESTS narrows the test run (default: the whole suite); groups separated by ';' run as
+# separate pytest calls (each stops at its first failure, each under HS_TEST_TIMEOUT).
+IFS=';' read -ra groups <<< "${HS_TESTS:-tests}"
+n=0
+for group in "${groups[@]}"; do
+  n=$((n + 1))
+  echo "== tests [$n]: $group"
+  timeout "${HS_TEST_TIMEOUT:-400}" python3 -m pytest -q -rs -x $group 2>&1 | tee "$OUT/tests_$n.log" | tail -15
+done
+# HS_SUITE: space-separated benchmark suites, each run on its own (own JSON, own time limit
+# HS_BENCH_TIMEOUT) so that one slow suite cannot take the others' results with it.
+for suite in ${HS_SUITE:-gla local_attention}; do
+  echo "== bench $suite"
+  timeout "${HS_BENCH_TIMEOUT:-300}" python3 -m horizonstream_kernels.bench --device cuda --suite "$suite" \
+    --json "$OUT/bench_cuda_$suite.json" 2>&1 | tee "$OUT/bench_cuda_$suite.log" | grep -v '^\['
+done
 
