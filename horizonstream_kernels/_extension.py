@@ -28,6 +28,9 @@ def has_cuda_kernels() -> bool:
     return _C is not None and bool(getattr(_C, "built_with_cuda", 0))
 
 
+# Registrations are fixed once _C is imported, so torch.compile may evaluate this once while
+# tracing and keep the answer (dynamo cannot put the dispatcher query itself in a graph).
+@torch.compiler.assume_constant_result
 def has_kernel(qualname: str, dispatch_key: str) -> bool:
     """True when the custom op `qualname` has an implementation for `dispatch_key`."""
     return _C is not None and torch._C._dispatch_has_kernel_for_dispatch_key(qualname, dispatch_key)

@@ -38,9 +38,6 @@ CPU_STEP_SHAPES = [(16, 1, 4, 64, 64), (4, 16, 4, 64, 64)]
 GPU_STEP_SHAPES = [(64, 1, 16, 64, 64), (8, 21, 16, 64, 64)]
 # The naive recurrence is a Python loop over tokens: only timed up to this many tokens.
 NAIVE_MAX_TOKENS = 4096
-# The plain-PyTorch chunked form keeps [B, C, C, H, K] decay tensors per chunk for autograd:
-# on a GPU it is timed only up to this many token-heads.
-REFERENCE_MAX_TOKEN_HEADS = 2**19
 CHUNK = 64
 
 
@@ -194,7 +191,9 @@ def _load_fla(device: torch.device):
 
 
 def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
-        suites=("gla", "local_attention")) -> Report:
+        suites=("gla", "local_attention"), checkpoint: Optional[Callable[[Report], None]] = None) -> Report:
+    """Times every case of `suites`; `checkpoint(report)` is called after each row, so a run
+    cut short (a time limit on a GPU machine) still leaves the rows it finished."""
     on_gpu = device.type == "cuda"
     ours = _extension.kernel_for("horizonstream::chunk_gla_fwd", device)
     shapes = GPU_SHAPES + GPU_SWEEP if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
@@ -213,20 +212,24 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         if ours:
             cases.append(("chunk_gla", "horizonstream", "fwd", shape, fb, fwd(lambda *x: chunk_gla(*x))))
             cases.append(("chunk_gla", "horizonstream", "fwd+bwd", shape, bb, _fwd_bwd(chunk_gla)))
-            cases.append(("fused_recurrent_gla", "horizonstream", "fwd", shape, fb,
-                          fwd(lambda *x: fused_recurrent_gla(*x))))
-        if not on_gpu or shape[0] * shape[1] * shape[2] <= REFERENCE_MAX_TOKEN_HEADS:
+            if not on_gpu or shape in GPU_SHAPES:
+                cases.append(("fused_recurrent_gla", "horizonstream", "fwd", shape, fb,
+                              fwd(lambda *x: fused_recurrent_gla(*x))))
+        # the plain-PyTorch chunked form is the CPU baseline of the issue; on a GPU it only
+        # costs minutes of autograd at these sizes
+        if not on_gpu:
             cases.append(("chunk_gla", "torch chunked (reference)", "fwd", shape, fb,
                           fwd(lambda *x: chunk_gla_reference(*x))))
             cases.append(("chunk_gla", "torch chunked (reference)", "fwd+bwd", shape, bb,
                           _fwd_bwd(chunk_gla_reference)))
-        if shape[0] * shape[1] <= NAIVE_MAX_TOKENS:
+        if not on_gpu and shape[0] * shape[1] <= NAIVE_MAX_TOKENS:
             cases.append(("chunk_gla", "naive recurrence", "fwd", shape, fb,
                           fwd(lambda *x: naive_recurrent_gla(*x))))
         if fla is not None:
             cases.append(("chunk_gla", "fla", "fwd", shape, fb, fwd(lambda *x: fla[0](*x))))
             cases.append(("chunk_gla", "fla", "fwd+bwd", shape, bb, _fwd_bwd(fla[0])))
-            cases.append(("fused_recurrent_gla", "fla", "fwd", shape, fb, fwd(lambda *x: fla[1](*x))))
+            if not on_gpu or shape in GPU_SHAPES:
+                cases.append(("fused_recurrent_gla", "fla", "fwd", shape, fb, fwd(lambda *x: fla[1](*x))))
     for shape in (step_shapes if "gla" in suites else []):
         B, T, H, K, V = shape
         step_bytes = _fwd_bytes(shape, itemsize) + 2 * B * H * K * V * 4  # + state read and written
@@ -255,16 +258,19 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         tflops = _flops(op, pass_, shape) / (ms * 1e-3) / 1e12
         report.rows.append(asdict(Row(op, impl, pass_, tuple(shape), report.dtype, ms, tflops,
                                       B * T / (ms * 1e-3), gbs, gbs / bw)))
+        progress(f"    {ms:.4f} ms  {tflops:.2f} TFLOP/s  {gbs:.0f} GB/s")
+        if checkpoint is not None:
+            checkpoint(report)
         del xs, fn
         if device.type == "cuda":
             torch.cuda.empty_cache()
     if "local_attention" in suites:
-        _run_local_attention(report, device, dtype, bw, itemsize, progress)
+        _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint)
     report.speedups = _speedups(report.rows)
     return report
 
 
-def _run_local_attention(report, device, dtype, bw, itemsize, progress):
+def _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint=None):
     from . import bench_local_attention as bla
 
     cases = bla.cases(device, dtype)
@@ -282,6 +288,9 @@ def _run_local_attention(report, device, dtype, bw, itemsize, progress):
         report.rows.append(asdict(Row(case.name, case.impl, case.pass_, tuple(case.shape), report.dtype,
                                       ms, bla.flops(case) / (ms * 1e-3) / 1e12,
                                       q.shape[1] / (ms * 1e-3), gbs, gbs / bw)))
+        progress(f"    {ms:.4f} ms  {report.rows[-1]['tflops']:.2f} TFLOP/s")
+        if checkpoint is not None:
+            checkpoint(report)
         del xs, fn
         if device.type == "cuda":
             torch.cuda.empty_cache()
@@ -381,11 +390,16 @@ def main(argv: Optional[list[str]] = None) -> int:
               file=sys.stderr)
     progress = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     suites = ("gla", "local_attention") if args.suite == "all" else (args.suite,)
-    report = run(device, dtype, args.full, progress, suites)
-    print(format_table(report))
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-    with open(args.json, "w") as f:
-        json.dump(asdict(report), f, indent=2)
+
+    def write(rep: Report) -> None:
+        rep.speedups = _speedups(rep.rows)
+        with open(args.json, "w") as f:
+            json.dump(asdict(rep), f, indent=2)
+
+    report = run(device, dtype, args.full, progress, suites, checkpoint=write)
+    print(format_table(report))
+    write(report)
     print(f"\nresults written to {args.json}")
     return 0
 

@@ -176,9 +176,12 @@ __device__ __forceinline__ void tile_mma(float (&acc)[4][4], const float* A, con
   }
 }
 
-// fp32 inputs get the split-precision products, bf16 / fp16 plain TF32 (see tile_mma).
+// fp32 and fp16 inputs get the split-precision products, bf16 plain TF32 (see tile_mma).
+// fp16 carries as many mantissa bits as TF32, so one TF32 rounding of the gated operands
+// doubled its error: the H100 run put dg at (2048, 64, mild gate) at 5.1e-3 against the
+// 5e-3 bound; bf16's 8-bit mantissa leaves TF32's rounding well below its own.
 template <typename T>
-constexpr bool kPreciseFor = std::is_same<T, float>::value;
+constexpr bool kPreciseFor = std::is_same<T, float>::value || std::is_same<T, at::Half>::value;
 
 __device__ __forceinline__ void zero(float (&acc)[4][4]) {
 #pragma unroll
