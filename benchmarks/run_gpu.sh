@@ -31,7 +31,7 @@ done
 # HS_BENCH_TIMEOUT) so that one slow suite cannot take the others' results with it.
 for suite in ${HS_SUITE:-gla local_attention}; do
   echo "== bench $suite"
-  timeout "${HS_BENCH_TIMEOUT:-300}" python3 -m horizonstream_kernels.bench --device cuda --suite "$suite" \
+  timeout "${HS_BENCH_TIMEOUT:-300}" python3 -m horizonstream_kernels.bench --device cuda --suite "$suite" ${HS_BENCH_ARGS:-} \
     --json "$OUT/bench_cuda_$suite.json" 2>&1 | tee "$OUT/bench_cuda_$suite.log" | grep -v '^\['
 done
 

@@ -191,12 +191,13 @@ def _load_fla(device: torch.device):
 
 
 def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
-        suites=("gla", "local_attention"), checkpoint: Optional[Callable[[Report], None]] = None) -> Report:
+        suites=("gla", "local_attention"), checkpoint: Optional[Callable[[Report], None]] = None,
+        sweep: bool = True) -> Report:
     """Times every case of `suites`; `checkpoint(report)` is called after each row, so a run
     cut short (a time limit on a GPU machine) still leaves the rows it finished."""
     on_gpu = device.type == "cuda"
     ours = _extension.kernel_for("horizonstream::chunk_gla_fwd", device)
-    shapes = GPU_SHAPES + GPU_SWEEP if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
+    shapes = GPU_SHAPES + (GPU_SWEEP if sweep else []) if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
     step_shapes = GPU_STEP_SHAPES if on_gpu else CPU_STEP_SHAPES
     fla = _load_fla(device)
     bw = copy_bandwidth_gbs(device)
@@ -372,6 +373,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--full", action="store_true", help="also the large CPU shapes (minutes)")
     parser.add_argument("--json", default="horizonstream-bench.json", help="where to write the results")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--no-sweep", action="store_true",
+                        help="GPU: only the four shapes of kernels.md §8, not the B=1 T sweep")
     parser.add_argument("--suite", default="all", choices=["all", "gla", "local_attention"],
                         help="which ops to time (local_attention shapes are (frames, tokens per frame, window, H, D))")
     args = parser.parse_args(argv)
@@ -397,7 +400,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         with open(args.json, "w") as f:
             json.dump(asdict(rep), f, indent=2)
 
-    report = run(device, dtype, args.full, progress, suites, checkpoint=write)
+    report = run(device, dtype, args.full, progress, suites, checkpoint=write, sweep=not args.no_sweep)
     print(format_table(report))
     write(report)
     print(f"\nresults written to {args.json}")
