@@ -36,6 +36,15 @@ TORCH_LIBRARY(horizonstream, m) {
       "gated_delta_bwd(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, Tensor do, "
       "Tensor? dht, float scale, Tensor? initial_state, Tensor? cu_seqlens) "
       "-> (Tensor dq, Tensor dk, Tensor dv, Tensor dg, Tensor dbeta, Tensor dh0)");
+  // The same function and gradients by the chunked (UT-transform) kernels, for
+  // chunk_gated_delta; gated_delta_fwd/bwd above stay the token recurrence (recurrent op, step).
+  m.def(
+      "chunk_gated_delta_fwd(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, float scale, "
+      "Tensor? initial_state, Tensor? cu_seqlens) -> (Tensor o, Tensor final_state)");
+  m.def(
+      "chunk_gated_delta_bwd(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, Tensor do, "
+      "Tensor? dht, float scale, Tensor? initial_state, Tensor? cu_seqlens) "
+      "-> (Tensor dq, Tensor dk, Tensor dv, Tensor dg, Tensor dbeta, Tensor dh0)");
   // Geometric local attention, kernels.md §3: softmax over the keys of the last `window`
   // frames, q/k rotated by 3D RoPE from integer (t, y, x) positions (none when q_pos is None),
   // output multiplied by head_gate ([B, H] or [B, Nq, H]). lse [B, H, Nq] (fp32; fp64 for fp64 inputs) is saved for

@@ -10,10 +10,11 @@ With `A_log` the gate is computed from the raw input, g ← −exp(A_log[h]) · 
 dt_bias[h, k]); `use_qk_l2norm_in_kernel` L2-normalises q and k per head (eps 1e-6). Both
 are applied inside the op (as differentiable PyTorch around the compiled recurrence).
 
-Status: the CPU kernel (torch.ops.horizonstream.gated_delta_fwd/bwd) runs the recurrence
-token by token with the state in cache and a checkpointed reverse pass for the backward;
-the chunked UT-transform kernel and CUDA come next. `chunk_gated_delta` therefore computes
-with the same kernel as `fused_recurrent_gated_delta` for now.
+CPU kernels: `chunk_gated_delta` runs the chunked UT-transform kernel
+(torch.ops.horizonstream.chunk_gated_delta_fwd/bwd: 64-token chunks, GEMMs, exact for
+strong gates); `fused_recurrent_gated_delta` and `gated_delta_step` run the token recurrence
+(gated_delta_fwd/bwd: the state in cache, a checkpointed reverse pass for the backward).
+No CUDA kernel yet.
 """
 from __future__ import annotations
 
@@ -40,19 +41,25 @@ from .reference.gated_delta import (
 
 __all__ = ["chunk_gated_delta", "fused_recurrent_gated_delta", "gated_delta_step"]
 
-KERNEL = "horizonstream::gated_delta_fwd"
+# chunk_gated_delta runs the chunked (UT-transform) kernel; fused_recurrent_gated_delta and
+# gated_delta_step the token recurrence. Both compute the same function and gradients.
+CHUNK_KERNEL = "horizonstream::chunk_gated_delta_fwd"
+RECURRENT_KERNEL = "horizonstream::gated_delta_fwd"
 
 
-if _extension.extension_loaded():
+def _register(fwd_name: str, bwd_name: str) -> None:
+    """Fake (meta) kernels and the autograd formula of one forward/backward op pair."""
+    fwd_qualname, bwd_qualname = f"horizonstream::{fwd_name}", f"horizonstream::{bwd_name}"
+    bwd_op = getattr(torch.ops.horizonstream, bwd_name)
 
-    @torch.library.register_fake("horizonstream::gated_delta_fwd")
+    @torch.library.register_fake(fwd_qualname)
     def _fwd_fake(q, k, v, g, beta, scale, initial_state, cu_seqlens):
         B, T, H, K = q.shape
         N = B if cu_seqlens is None else cu_seqlens.shape[0] - 1
         state_dtype = torch.float64 if q.dtype == torch.float64 else torch.float32
         return v.new_empty(v.shape), q.new_empty(N, H, K, v.shape[-1], dtype=state_dtype)
 
-    @torch.library.register_fake("horizonstream::gated_delta_bwd")
+    @torch.library.register_fake(bwd_qualname)
     def _bwd_fake(q, k, v, g, beta, do, dht, scale, initial_state, cu_seqlens):
         B, T, H, K = q.shape
         N = B if cu_seqlens is None else cu_seqlens.shape[0] - 1
@@ -69,12 +76,17 @@ if _extension.extension_loaded():
 
     def _backward(ctx, do, dht):
         q, k, v, g, beta, initial_state, cu_seqlens = ctx.saved_tensors
-        dq, dk, dv, dg, dbeta, dh0 = torch.ops.horizonstream.gated_delta_bwd(
+        dq, dk, dv, dg, dbeta, dh0 = bwd_op(
             q, k, v, g, beta, do.contiguous(), dht, ctx.scale, initial_state, cu_seqlens
         )
         return dq, dk, dv, dg, dbeta, None, (dh0 if initial_state is not None else None), None
 
-    torch.library.register_autograd("horizonstream::gated_delta_fwd", _backward, setup_context=_setup)
+    torch.library.register_autograd(fwd_qualname, _backward, setup_context=_setup)
+
+
+if _extension.extension_loaded():
+    _register("gated_delta_fwd", "gated_delta_bwd")
+    _register("chunk_gated_delta_fwd", "chunk_gated_delta_bwd")
 
 
 def _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
@@ -140,22 +152,23 @@ def chunk_gated_delta(
     Returns:
         (o [B, T, H, V] in v.dtype, final_state [N, H, K, V] fp32 or None).
     """
-    return _gated_delta("chunk_gated_delta", chunk_gated_delta_reference, q, k, v, g, beta, scale,
-                        initial_state, output_final_state, use_qk_l2norm_in_kernel, A_log, dt_bias,
-                        cu_seqlens, backend, check_gates)
+    return _gated_delta("chunk_gated_delta", CHUNK_KERNEL, chunk_gated_delta_reference, q, k, v, g,
+                        beta, scale, initial_state, output_final_state, use_qk_l2norm_in_kernel,
+                        A_log, dt_bias, cu_seqlens, backend, check_gates)
 
 
-def _gated_delta(op, reference_fn, q, k, v, g, beta, scale, initial_state, output_final_state,
+def _gated_delta(op, kernel, reference_fn, q, k, v, g, beta, scale, initial_state, output_final_state,
                  use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens, backend, check_gates):
     """Validates, then runs `reference_fn` (on the raw arguments: it applies the gate and
-    the norm itself) or the compiled kernel (on the prepared ones)."""
+    the norm itself) or the compiled `kernel` (on the prepared ones)."""
     prepared = _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
                                   use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
-    if _extension.use_reference(op, backend, prepared[0].device, KERNEL):
+    if _extension.use_reference(op, backend, prepared[0].device, kernel):
         return reference_fn(q, k, v, g, beta, scale, initial_state, output_final_state,
                             use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
     q, k, v, g, beta, scale, h0, cu = prepared
-    o, ht = torch.ops.horizonstream.gated_delta_fwd(q, k, v, g, beta, scale, h0, cu)
+    kernel_op = getattr(torch.ops.horizonstream, kernel.split("::")[1])
+    o, ht = kernel_op(q, k, v, g, beta, scale, h0, cu)
     return o, (ht if output_final_state else None)
 
 
@@ -178,8 +191,8 @@ def fused_recurrent_gated_delta(
 ):
     """Token-by-token form of `chunk_gated_delta` (same arguments and returns);
     backend="reference" runs the naive recurrence."""
-    return _gated_delta("fused_recurrent_gated_delta", naive_recurrent_gated_delta, q, k, v, g, beta,
-                        scale, initial_state, output_final_state, use_qk_l2norm_in_kernel, A_log,
+    return _gated_delta("fused_recurrent_gated_delta", RECURRENT_KERNEL, naive_recurrent_gated_delta,
+                        q, k, v, g, beta, scale, initial_state, output_final_state, use_qk_l2norm_in_kernel, A_log,
                         dt_bias, cu_seqlens, backend, check_gates)
 
 
@@ -213,8 +226,8 @@ def gated_delta_step(
     ):
         raise RuntimeError(f"{op}: updates the state in place and has no autograd; use "
                            "fused_recurrent_gated_delta(..., initial_state=state, output_final_state=True)")
-    fn = chunk_gated_delta if backend == "auto" else fused_recurrent_gated_delta
-    o, ht = fn(q, k, v, g, beta, scale, state, True, use_qk_l2norm_in_kernel, A_log, dt_bias,
-               backend=backend)
+    # a step is a few tokens: the token recurrence beats the chunk form's setup there
+    o, ht = fused_recurrent_gated_delta(q, k, v, g, beta, scale, state, True,
+                                        use_qk_l2norm_in_kernel, A_log, dt_bias, backend=backend)
     state.copy_(ht)
     return o
