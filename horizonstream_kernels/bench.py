@@ -1,6 +1,8 @@
 """State-update microbenchmark: `python -m horizonstream_kernels.bench` / `horizonstream-bench`.
 
-Times chunk_gla (forward, forward+backward), fused_recurrent_gla and gla_step on one device,
+Times chunk_gla (forward, forward+backward), fused_recurrent_gla and gla_step on one device
+(suite gla; suite local_attention and suite gated_delta — chunk_gated_delta against fla's
+chunk_kda — likewise),
 beside the naive recurrence and the plain-PyTorch chunked form (and, on a GPU where it is
 importable, flash-linear-attention's chunk_gla / fused_recurrent_gla), all in one process.
 Every row reports the median time, tokens/s, the bytes the op must move at least (its
@@ -233,6 +235,8 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
             torch.cuda.empty_cache()
     if "local_attention" in suites:
         _run_local_attention(report, device, dtype, bw, itemsize, progress)
+    if "gated_delta" in suites:
+        _run_gated_delta(report, device, dtype, bw, itemsize, full, progress)
     report.speedups = _speedups(report.rows)
     return report
 
@@ -257,6 +261,127 @@ def _run_local_attention(report, device, dtype, bw, itemsize, progress):
                                       q.shape[1] / (ms * 1e-3), gbs, gbs / bw)))
         del xs, fn
         if device.type == "cuda":
+            torch.cuda.empty_cache()
+
+
+# --- gated delta rule (kernels.md §2): ours against fla's chunk_kda --------------------------
+# (B, T, H, K, V). On the GPU: the release's stream shape (one sequence of 35490 tokens) and
+# a training batch; on the CPU the shapes of the CPU notes.
+GD_GPU_SHAPES = [(1, 35490, 16, 64, 64), (8, 2048, 16, 64, 64)]
+GD_CPU_SHAPES = [(1, 2048, 4, 64, 64), (1, 8192, 4, 64, 64)]
+# The plain-PyTorch chunked form takes seconds per call on the CPU: without --full it is
+# only timed up to this many tokens (with --full at every CPU shape).
+GD_CPU_REFERENCE_MAX_TOKENS = 2048
+
+
+def _gated_delta_inputs(shape, dtype, device, requires_grad=False, seed=0):
+    """q, k, v, raw gate input g, β ∈ (0, 1) in `dtype`; A_log, dt_bias in fp32 with the usual
+    KDA initialisation (exp(A_log) ∈ [1, 16], softplus(dt_bias) log-uniform in [1e-3, 1e-1]),
+    so that the in-op gate −exp(A_log)·softplus(g + dt_bias) spans weak to strong decay."""
+    B, T, H, K, V = shape
+    gen = torch.Generator(device=device).manual_seed(seed)
+    r = lambda *s: torch.randn(*s, device=device, generator=gen)  # noqa: E731
+    q, k, v, g = r(B, T, H, K).to(dtype), r(B, T, H, K).to(dtype), r(B, T, H, V).to(dtype), r(B, T, H, K).to(dtype)
+    beta = torch.sigmoid(r(B, T, H)).to(dtype)
+    A_log = torch.empty(H, device=device).uniform_(1, 16, generator=gen).log()
+    dt = torch.exp(torch.empty(H * K, device=device).uniform_(0, 1, generator=gen) * (2 * 2.302585) - 3 * 2.302585)
+    dt_bias = dt + torch.log(-torch.expm1(-dt))  # softplus⁻¹(dt)
+    xs = [q, k, v, g, beta, A_log, dt_bias]
+    if requires_grad:
+        xs = [x.requires_grad_() for x in xs]
+    return xs
+
+
+def _gd_flops(pass_: str, shape) -> float:
+    """Useful FLOPs of the chunked form (C = 64) per token and head: 6·K·V for reading the
+    state twice (W, O) and writing it, 4·C·K for the two decayed pair products (K Kᵀ, Q Kᵀ),
+    4·C·V for the triangular solve U = P⁻¹R and A·U; the backward counts twice the forward."""
+    B, T, H, K, V = shape
+    fwd = B * T * H * (6 * K * V + 4 * CHUNK * K + 4 * CHUNK * V)
+    return fwd * (3 if pass_ == "fwd+bwd" else 1)
+
+
+def _gd_bytes(pass_: str, shape, itemsize) -> int:
+    B, T, H, K, V = shape
+    fwd = B * T * H * (3 * K + 2 * V + 1) * itemsize  # q, k, g, v, β read; o written
+    if pass_ == "fwd":
+        return fwd
+    return fwd + B * T * H * (6 * K + 4 * V + 2) * itemsize  # + inputs, do read; grads written
+
+
+def _load_fla_kda(device: torch.device):
+    if device.type != "cuda":
+        return None
+    try:
+        from fla.ops.kda import chunk_kda
+    except Exception:  # fla absent, too old for KDA, or broken: its rows are skipped
+        return None
+    return chunk_kda
+
+
+def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress):
+    from .gated_delta import chunk_gated_delta, fused_recurrent_gated_delta
+    from .reference.gated_delta import chunk_gated_delta_reference, naive_recurrent_gated_delta
+
+    on_gpu = device.type == "cuda"
+    shapes = GD_GPU_SHAPES if on_gpu else GD_CPU_SHAPES
+    ours = _extension.kernel_for("horizonstream::chunk_gated_delta_fwd", device)
+    token = _extension.kernel_for("horizonstream::gated_delta_fwd", device)
+    fla_kda = _load_fla_kda(device)
+    if not ours:
+        progress(f"note: this build has no chunk_gated_delta kernel for {device}: its rows are skipped")
+    if on_gpu and fla_kda is None:
+        progress("note: fla.ops.kda.chunk_kda is not importable here: the fla rows are skipped")
+    # every implementation gets the same in-op work: q/k L2 norm and the A_log/dt_bias gate
+    ours_kw = dict(use_qk_l2norm_in_kernel=True)
+    fla_kw = dict(use_qk_l2norm_in_kernel=True, use_gate_in_kernel=True)
+
+    def call(fn, kw):
+        return lambda q, k, v, g, b, A_log, dt_bias: fn(q, k, v, g, b, A_log=A_log, dt_bias=dt_bias, **kw)
+
+    impls = []  # (impl name, callable, fits(shape), min_reps)
+    if ours:
+        impls.append(("horizonstream", call(chunk_gated_delta, ours_kw), lambda s: True, 3))
+    if token:
+        impls.append(("horizonstream token recurrence", call(fused_recurrent_gated_delta, ours_kw),
+                      lambda s: True, 3))
+    if fla_kda is not None:
+        impls.append(("fla chunk_kda", call(fla_kda, fla_kw), lambda s: True, 3))
+    if on_gpu:
+        ref_fits = lambda s: s[0] * s[1] * s[2] <= REFERENCE_MAX_TOKEN_HEADS  # noqa: E731
+    else:
+        ref_fits = lambda s: full or s[0] * s[1] <= GD_CPU_REFERENCE_MAX_TOKENS  # noqa: E731
+    impls.append(("torch chunked (reference)", call(chunk_gated_delta_reference, ours_kw), ref_fits, 1))
+    cases = []
+    for shape in shapes:
+        for name, fn, fits, reps in impls:
+            if fits(shape):
+                cases += [(name, fn, "fwd", shape, reps), (name, fn, "fwd+bwd", shape, reps)]
+        if shape[0] * shape[1] <= NAIVE_MAX_TOKENS and not on_gpu:
+            cases.append(("naive recurrence", call(naive_recurrent_gated_delta, ours_kw), "fwd", shape, 1))
+    for i, (impl, fn, pass_, shape, reps) in enumerate(cases, 1):
+        progress(f"[{i}/{len(cases)}] chunk_gated_delta {pass_} {impl} {shape}")
+        needs_grad = pass_ == "fwd+bwd"
+        xs = _gated_delta_inputs(shape, dtype, device, requires_grad=needs_grad)
+        if needs_grad:
+            do = torch.randn_like(xs[2])
+
+            def run_once(fn=fn, xs=xs, do=do):
+                for x in xs:
+                    x.grad = None
+                o, _ = fn(*xs)
+                o.backward(do)
+        else:
+            run_once = lambda fn=fn, xs=xs: fn(*xs)  # noqa: E731
+        with torch.set_grad_enabled(needs_grad):
+            ms = time_ms(run_once, device, min_reps=reps)
+        B, T = shape[0], shape[1]
+        gbs = _gd_bytes(pass_, shape, itemsize) / (ms * 1e-3) / 1e9
+        report.rows.append(asdict(Row("chunk_gated_delta", impl, pass_, tuple(shape), report.dtype, ms,
+                                      _gd_flops(pass_, shape) / (ms * 1e-3) / 1e12,
+                                      B * T / (ms * 1e-3), gbs, gbs / bw)))
+        del xs, run_once
+        if on_gpu:
             torch.cuda.empty_cache()
 
 
@@ -336,8 +461,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--full", action="store_true", help="also the large CPU shapes (minutes)")
     parser.add_argument("--json", default="horizonstream-bench.json", help="where to write the results")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    parser.add_argument("--suite", default="all", choices=["all", "gla", "local_attention"],
-                        help="which ops to time (local_attention shapes are (frames, tokens per frame, window, H, D))")
+    parser.add_argument("--suite", default="all", choices=["all", "gla", "local_attention", "gated_delta"],
+                        help="which ops to time (local_attention shapes are (frames, tokens per frame, window, H, D); "
+                             "gated_delta times the report's one dtype: run it with --dtype float32 and bfloat16)")
     args = parser.parse_args(argv)
 
     if args.device == "auto":
@@ -353,7 +479,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         print(f"note: this build has no horizonstream kernel for {device}; timing the baselines only",
               file=sys.stderr)
     progress = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    suites = ("gla", "local_attention") if args.suite == "all" else (args.suite,)
+    suites = ("gla", "local_attention", "gated_delta") if args.suite == "all" else (args.suite,)
     report = run(device, dtype, args.full, progress, suites)
     print(format_table(report))
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
