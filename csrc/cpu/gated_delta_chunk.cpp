@@ -45,6 +45,8 @@
 // and dg is its reverse cumulative sum inside the chunk (b restarts at every chunk).
 //
 // Parallel over (sequence, head) with at::parallel_for; BLAS runs sequentially inside.
+// A NaN input poisons its token's whole 64-token chunk (the triangular GEMMs multiply it by
+// the zeros above the diagonal) and everything after it, never other heads or sequences.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
