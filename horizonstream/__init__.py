@@ -1,7 +1,18 @@
 """horizonstream: the HorizonStream streaming 3D reconstruction model.
 
-The model (presets, streaming session, checkpoint loading, outputs, evaluation) is built
-from the ops of `horizonstream_kernels`; it is not part of this release yet, so this
-package only reserves the name and exposes nothing.
+Built from the ops of `horizonstream_kernels` (no fla / flash-attn / xformers):
+
+- `HorizonStreamConfig`, `get_preset` — presets "release", "paper", "tiny";
+- `HorizonStream` — the network; `from_preset(name)`, `from_checkpoint(path)` (strict);
+- `StreamSession` — bounded-state streaming: `push`, `flush`, `reset`, `state_bytes`;
+- `training_step`, `horizonstream_losses` — the paper's losses and one optimiser step.
 """
-__all__: list[str] = []
+from .config import HorizonStreamConfig, PRESETS, get_preset
+from .model import CheckpointMismatchError, ChunkOutput, HorizonStream, chunk_schedule
+from .session import PoseConsensus, StreamOutput, StreamSession
+
+__all__ = [
+    "HorizonStreamConfig", "PRESETS", "get_preset",
+    "HorizonStream", "ChunkOutput", "CheckpointMismatchError", "chunk_schedule",
+    "StreamSession", "StreamOutput", "PoseConsensus",
+]

@@ -1,0 +1,372 @@
+"""Tests of the horizonstream model (tiny preset on the CPU, release layout on meta)."""
+import ast
+import io
+import math
+import os
+import pathlib
+
+import pytest
+import torch
+
+import horizonstream_kernels as hk
+from horizonstream import (CheckpointMismatchError, HorizonStream, StreamOutput, StreamSession,
+                           chunk_schedule, get_preset)
+from horizonstream.geometry import (geodesic_median, matrix_to_quaternion, quaternion_to_matrix,
+                                    so3_exp, so3_log)
+from horizonstream.reference import evaluate_definition
+
+TSV = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "release_state_dict.tsv"
+if not TSV.exists():
+    TSV = pathlib.Path("/work/shared/data/release_state_dict.tsv")
+
+H, W = 28, 42  # 2 × 3 patches
+
+
+def rich(model: HorizonStream, seed: int = 0) -> HorizonStream:
+    """Moves a freshly initialised model out of its near-identity start (LayerScale 0.01,
+    closed gates, tiny heads) so that every path changes the outputs by O(1): comparisons
+    then have power."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith(".gamma"):
+                p.copy_(torch.rand(p.shape, generator=g) * 0.7 + 0.3)
+            elif "gate_proj.weight" in name or name.startswith("metric_readout_head") and name.endswith("weight"):
+                p.copy_(torch.randn(p.shape, generator=g) * 0.3)
+            elif name.endswith("pose_token") or name.endswith("metric_readout_token"):
+                p.copy_(torch.randn(p.shape, generator=g))
+    return model
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """The tiny model's ops are far too small to split over threads; one thread also keeps
+    the timings steady on a CI machine whose cores are shared."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    return rich(HorizonStream.from_preset("tiny"))
+
+
+def frames(n, seed=0, h=H, w=W):
+    return torch.rand(n, 3, h, w, generator=torch.Generator().manual_seed(seed))
+
+
+def run_session(model, x, chunk, pieces=(7, 13), **kw):
+    s = StreamSession(model, window=10, chunk=chunk, **kw)
+    outs, i = [], 0
+    for p in pieces:
+        outs.append(s.push(x[i:i + p]))
+        i += p
+    outs.append(s.push(x[i:]))
+    outs.append(s.flush())
+    return StreamOutput.cat(outs), s
+
+
+def rel(a, b):
+    a, b = a.double(), b.double()
+    return float((a - b).abs().max() / b.abs().max().clamp_min(1e-30))
+
+
+# ------------------------------------------------------------------ layout and loading
+
+def _tsv():
+    rows = [l.rstrip("\n").split("\t") for l in TSV.read_text().splitlines() if l and not l.startswith("#")]
+    return {k: tuple(ast.literal_eval(s)) for k, s, _ in rows}
+
+
+def test_release_on_meta_has_exactly_the_checkpoint_layout():
+    model = HorizonStream.from_preset("release", device="meta")
+    sd = model.state_dict()
+    ref = _tsv()
+    assert len(ref) == 1549
+    assert sorted(sd) == sorted(ref)
+    assert {k: tuple(v.shape) for k, v in sd.items()} == ref
+    assert sum(v.numel() for v in sd.values()) == 1_210_901_301
+    assert all(v.device.type == "meta" for v in sd.values())
+
+
+def test_paper_preset_shares_the_layout_except_its_temporal_mixer():
+    rel_keys = set(HorizonStream.from_preset("release", device="meta").state_dict())
+    pap = HorizonStream.from_preset("paper", device="meta").state_dict()
+    diff = {k for k in rel_keys ^ set(pap)}
+    assert diff and all(".attn.gla." in k for k in diff)
+    assert any(k.endswith("gla.gamma_proj.bias") for k in pap)
+
+
+def test_state_dict_round_trip_is_strict_and_gives_identical_outputs(tiny, tmp_path):
+    x = frames(12)[None]
+    path = tmp_path / "tiny.pt"
+    torch.save({"model": {"module." + k: v for k, v in tiny.state_dict().items()}}, path)
+    other = HorizonStream.from_checkpoint(path, preset="tiny")
+    with torch.no_grad():
+        a, b = tiny(x), other(x)
+    assert torch.equal(a.depth, b.depth) and torch.equal(a.pose_enc[-1], b.pose_enc[-1])
+    assert torch.equal(a.confidence, b.confidence) and torch.equal(a.scale, b.scale)
+    # the other wrappers and prefixes
+    sd = tiny.state_dict()
+    for obj in ({"state_dict": {"model." + k: v for k, v in sd.items()}},
+                {"horizonstream." + k: v for k, v in sd.items()}, sd):
+        m = HorizonStream.from_checkpoint(obj, preset="tiny")
+        assert torch.equal(m.state_dict()["cam_decoder.pose_branch.fc2.weight"],
+                           sd["cam_decoder.pose_branch.fc2.weight"])
+
+
+def test_from_preset_builds_an_initialised_model():
+    m = HorizonStream.from_preset("tiny")
+    p = dict(m.named_parameters())
+    assert torch.all(p["agg_regator.frame_blocks.0.attn.gate_proj.bias"] == 2.0)
+    assert torch.all(p["agg_regator.frame_blocks.0.attn.gate_proj.weight"] == 0)
+    assert torch.allclose(p["agg_regator.frame_blocks.0.ls1.gamma"], torch.full((64,), 0.01))
+    A = p["agg_regator.global_gla_blocks.1.attn.gla.A_log"].exp()
+    assert torch.all((A >= 1) & (A <= 16))
+    assert all(torch.isfinite(v).all() for v in m.state_dict().values())
+    g = HorizonStream.from_preset("tiny", temporal="gla")
+    assert torch.all(dict(g.named_parameters())["agg_regator.global_gla_blocks.1.attn.gla.gamma_proj.bias"] == 6.0)
+    with pytest.raises(ValueError, match="unknown preset"):
+        HorizonStream.from_preset("huge")
+
+
+def test_strict_load_lists_missing_unexpected_and_misshaped_keys(tiny):
+    sd = dict(tiny.state_dict())
+    del sd["cam_decoder.embed_pose.bias"]
+    sd["agg_regator.extra.weight"] = torch.zeros(3)
+    sd["dpt_decoder.norm.weight"] = torch.zeros(7)
+    with pytest.raises(CheckpointMismatchError) as err:
+        HorizonStream.from_checkpoint({"model": sd}, preset="tiny")
+    msg = str(err.value)
+    assert "missing keys (1)" in msg and "cam_decoder.embed_pose.bias" in msg
+    assert "unexpected keys (1)" in msg and "agg_regator.extra.weight" in msg
+    assert "mis-shaped keys (1)" in msg and "dpt_decoder.norm.weight: model (128,), checkpoint (7,)" in msg
+    # the tiny checkpoint does not fit the release layout, and says so
+    with pytest.raises(CheckpointMismatchError, match="'release' layout"):
+        HorizonStream.from_checkpoint(tiny.state_dict(), preset="release")
+    with pytest.raises(FileNotFoundError):
+        HorizonStream.from_checkpoint("/nonexistent/HorizonStream.pt")
+    with pytest.raises(TypeError, match="file path or a dict"):
+        HorizonStream.from_checkpoint([1, 2], preset="tiny")
+
+
+# ------------------------------------------------------------------ streaming
+
+def test_chunk_schedule():
+    assert chunk_schedule(40, 10, 21) == [10, 21, 9]
+    assert chunk_schedule(12, 10, 1) == [10, 1, 1]
+    assert chunk_schedule(4, 10, 21) == [4]
+    assert chunk_schedule(0, 10, 21) == []
+
+
+@pytest.mark.parametrize("chunk", [1, 21])
+def test_session_matches_the_direct_evaluation_of_its_definition(tiny, chunk):
+    x = frames(40, seed=1)
+    got, _ = run_session(tiny, x, chunk)
+    want = evaluate_definition(tiny, x, window=10, chunk=chunk)
+    assert got.frame_index.tolist() == list(range(40))
+    assert rel(got.depth, want.depth) < 1e-4
+    assert rel(got.confidence, want.confidence) < 1e-4
+    assert rel(got.scale, want.scale) < 1e-4
+    assert rel(got.camera_to_world, want.camera_to_world) < 1e-4
+    assert rel(got.intrinsics, want.intrinsics) < 1e-4
+
+
+def test_the_two_schedules_are_different_functions(tiny):
+    """Guards the comparison above: the chunk schedule changes the outputs by far more than
+    the tolerance (temporal RoPE offsets, per-chunk scale), so a session that ignored its
+    schedule would fail."""
+    x = frames(40, seed=1)
+    a = evaluate_definition(tiny, x, 10, 1)
+    b = evaluate_definition(tiny, x, 10, 21)
+    assert rel(a.depth[10:], b.depth[10:]) > 1e-2
+    assert rel(a.camera_to_world[10:], b.camera_to_world[10:]) > 1e-2
+    assert torch.equal(a.depth[:10], b.depth[:10])  # same first chunk
+
+
+def test_state_bytes_constant_after_the_first_window(tiny):
+    s = StreamSession(tiny, window=10, chunk=1)
+    x = frames(40, seed=2)
+    sizes = []
+    for i in range(40):
+        out = s.push(x[i])
+        sizes.append(s.state_bytes())
+        assert len(out) == (10 if i == 9 else (1 if i > 9 else 0))
+    assert len(set(sizes[9:])) == 1 and sizes[9] > 0
+    # what it holds: 2 rings per layer, W − 1 frames of (1 + P) tokens, k and v; temporal states
+    cfg = tiny.config
+    ring = 2 * cfg.depth * 2 * 9 * (1 + 6) * cfg.dim * 4
+    temporal = len(cfg.temporal_layers) * (cfg.heads * cfg.head_dim ** 2 + 3 * 3 * cfg.dim) * 4
+    assert sizes[-1] == ring + temporal + 9 * 16 * 8
+
+
+def test_chunked_session_state_is_bounded(tiny):
+    s = StreamSession(tiny, window=10, chunk=21)
+    x = frames(60, seed=3)
+    s.push(x[:10])
+    first = s.state_bytes()
+    for i in range(10, 60, 5):
+        s.push(x[i:i + 5])
+        assert s.state_bytes() == first
+
+
+def test_long_stream_has_no_nan_short(tiny):
+    s = StreamSession(tiny, window=10, chunk=1)
+    x = frames(200, seed=4)
+    n = 0
+    for i in range(0, 200, 10):
+        out = s.push(x[i:i + 10])
+        for f in ("camera_to_world", "intrinsics", "depth", "confidence", "scale"):
+            assert torch.isfinite(getattr(out, f)).all(), f
+        n += len(out)
+    assert n == 200
+
+
+@pytest.mark.slow
+def test_long_stream_has_no_nan_2000_frames(tiny):
+    s = StreamSession(tiny, window=10, chunk=1)
+    g = torch.Generator().manual_seed(5)
+    n, size0 = 0, None
+    for i in range(0, 2000, 50):
+        out = s.push(torch.rand(50, 3, H, W, generator=g))
+        for f in ("camera_to_world", "intrinsics", "depth", "confidence", "scale"):
+            assert torch.isfinite(getattr(out, f)).all(), (f, i)
+        n += len(out)
+        size0 = size0 or s.state_bytes()
+        assert s.state_bytes() == size0
+    assert n == 2000
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_low_precision_autocast_runs_and_stays_close(tiny, dtype):
+    x = frames(14, seed=6)
+    ref, _ = run_session(tiny, x, 1, pieces=(10,))
+    got, s = run_session(tiny, x, 1, pieces=(10,), dtype=dtype)
+    assert len(got) == 14
+    for f in ("depth", "confidence", "scale", "camera_to_world"):
+        assert torch.isfinite(getattr(got, f)).all()
+    assert rel(got.depth, ref.depth) < 0.1
+    ring = s.state.global_rings[0]
+    assert ring.k.dtype == dtype
+    assert s.state.temporal[1].recurrent.dtype == torch.float32
+
+
+def test_gla_preset_streams_and_matches_its_definition():
+    torch.manual_seed(1)
+    m = rich(HorizonStream.from_preset("tiny", temporal="gla"), seed=1)
+    x = frames(24, seed=7)
+    got, _ = run_session(m, x, 1)
+    want = evaluate_definition(m, x, 10, 1)
+    assert rel(got.depth, want.depth) < 1e-4
+    assert rel(got.camera_to_world, want.camera_to_world) < 1e-4
+
+
+def test_session_reset_flush_and_outputs(tiny):
+    s = StreamSession(tiny, window=10, chunk=21)
+    x = frames(13, seed=8)
+    assert len(s.push(x[:5])) == 0
+    out = s.flush()
+    assert out.frame_index.tolist() == [0, 1, 2, 3, 4]
+    assert out.depth.shape == (5, H, W) and out.camera_to_world.shape == (5, 4, 4)
+    assert torch.equal(out.camera_to_world[0], torch.eye(4, dtype=torch.float64))
+    R = out.camera_to_world[:, :3, :3]
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(5, 3, 3), atol=1e-9)
+    assert torch.all(out.depth > 0) and torch.all(out.confidence > 1)
+    with pytest.raises(RuntimeError, match="reset"):
+        s.push(x[:1])
+    s.reset()
+    assert s.state_bytes() == 9 * 16 * 8 and s.frames_seen == 0
+    again = s.push(x[:10])
+    direct = evaluate_definition(tiny, x[:10], 10, 21)
+    assert rel(again.depth, direct.depth) < 1e-4
+
+
+def test_bad_input_gets_a_clear_error(tiny):
+    s = StreamSession(tiny)
+    with pytest.raises(ValueError, match="3 \\(RGB\\) channels"):
+        s.push(torch.rand(2, 4, H, W))
+    with pytest.raises(ValueError, match="multiples of the patch size 14"):
+        s.push(torch.rand(2, 3, 30, W))
+    with pytest.raises(TypeError, match="uint8.*frames.float\\(\\) / 255"):
+        s.push(torch.zeros(2, 3, H, W, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="shape"):
+        s.push(torch.rand(1, 2, 3, H, W))
+    with pytest.raises(TypeError, match="torch.Tensor"):
+        s.push([[0.0]])
+    s.push(torch.rand(2, 3, H, W))
+    with pytest.raises(ValueError, match="frame size changed"):
+        s.push(torch.rand(1, 3, 42, 42))
+    with pytest.raises(ValueError, match="window"):
+        StreamSession(tiny, window=0)
+    with pytest.raises(ValueError, match="chunk"):
+        StreamSession(tiny, chunk=0)
+    with pytest.raises(TypeError, match="dtype"):
+        StreamSession(tiny, dtype=torch.float64)
+    with pytest.raises(ValueError, match="meta"):
+        StreamSession(HorizonStream.from_preset("tiny", device="meta"))
+    with pytest.raises(ValueError, match="\\[B, F, 3, H, W\\]"):
+        tiny(torch.rand(3, 3, H, W))
+
+
+def test_any_multiple_of_14_size_interpolates_the_position_embedding(tiny):
+    for h, w in ((14, 14), (56, 56), (42, 28)):  # 56 = the tiny grid itself: identity
+        out = tiny(frames(3, h=h, w=w)[None])
+        assert out.depth.shape == (1, 3, h, w) and torch.isfinite(out.depth).all()
+    enc = tiny.agg_regator.patch_embed
+    assert torch.equal(enc.position_embedding(4, 4, torch.float32), enc.pos_embed)
+
+
+def test_reference_backend_gives_the_same_stream(tiny):
+    x = frames(12, seed=9)
+    a, _ = run_session(tiny, x, 1)
+    tiny.backend = "reference"
+    try:
+        b, _ = run_session(tiny, x, 1)
+    finally:
+        tiny.backend = "auto"
+    assert rel(a.depth, b.depth) < 1e-4
+
+
+def test_no_third_party_attention_imports():
+    root = pathlib.Path(__file__).resolve().parents[1] / "horizonstream"
+    for path in root.glob("*.py"):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            for n in names:
+                assert n.split(".")[0] not in ("fla", "flash_attn", "xformers"), (path, n)
+
+
+# ------------------------------------------------------------------ geometry
+
+def test_rotation_helpers_round_trip():
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(200, 4, generator=g, dtype=torch.float64)
+    R = quaternion_to_matrix(q)
+    assert torch.allclose(quaternion_to_matrix(matrix_to_quaternion(R)), R, atol=1e-12)
+    r = torch.randn(200, 3, generator=g, dtype=torch.float64)
+    r = r / r.norm(dim=-1, keepdim=True) * torch.rand(200, 1, generator=g, dtype=torch.float64) * (math.pi - 1e-3)
+    assert torch.allclose(so3_log(so3_exp(r)), r, atol=1e-9)
+    # rotation by π about x: the quaternion pivot keeps it exact
+    Rpi = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+    assert torch.allclose(so3_log(Rpi).abs(), torch.tensor([math.pi, 0, 0], dtype=torch.float64))
+
+
+def test_geodesic_median_is_robust_to_outliers():
+    g = torch.Generator().manual_seed(1)
+    base = so3_exp(torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64))
+    noise = so3_exp(torch.randn(7, 3, generator=g, dtype=torch.float64) * 1e-3)
+    inliers = base @ noise
+    outliers = so3_exp(torch.randn(4, 3, generator=g, dtype=torch.float64) * 2)
+    M = geodesic_median(torch.cat([inliers, outliers]))
+    assert so3_log(M.T @ base).norm() < 5e-3
+    mean_chordal = torch.linalg.svd(torch.cat([inliers, outliers]).sum(0))
+    same = geodesic_median(base.expand(5, 3, 3))
+    assert torch.allclose(same, base, atol=1e-9)
