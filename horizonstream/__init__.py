@@ -10,9 +10,11 @@ Built from the ops of `horizonstream_kernels` (no fla / flash-attn / xformers):
 from .config import HorizonStreamConfig, PRESETS, get_preset
 from .model import CheckpointMismatchError, ChunkOutput, HorizonStream, chunk_schedule
 from .session import PoseConsensus, StreamOutput, StreamSession
+from .train import LossWeights, TrainingTargets, horizonstream_losses, training_step
 
 __all__ = [
     "HorizonStreamConfig", "PRESETS", "get_preset",
     "HorizonStream", "ChunkOutput", "CheckpointMismatchError", "chunk_schedule",
     "StreamSession", "StreamOutput", "PoseConsensus",
+    "TrainingTargets", "LossWeights", "horizonstream_losses", "training_step",
 ]

@@ -370,3 +370,59 @@ def test_geodesic_median_is_robust_to_outliers():
     mean_chordal = torch.linalg.svd(torch.cat([inliers, outliers]).sum(0))
     same = geodesic_median(base.expand(5, 3, 3))
     assert torch.allclose(same, base, atol=1e-9)
+
+
+# ------------------------------------------------------------------ training
+
+def _targets(B, n, seed=0):
+    from horizonstream.train import TrainingTargets
+    g = torch.Generator().manual_seed(seed)
+    c2w = torch.eye(4).repeat(B, n, 1, 1)
+    c2w[:, :, :3, :3] = so3_exp(torch.randn(B, n, 3, generator=g, dtype=torch.float64) * 0.1).float()
+    c2w[:, :, :3, 3] = torch.cumsum(torch.randn(B, n, 3, generator=g) * 0.1, dim=1)
+    depth = torch.rand(B, n, H, W, generator=g) * 2 + 0.5
+    depth[:, :, :2] = 0  # invalid rows
+    fov = torch.full((B, n, 2), 1.0)
+    return TrainingTargets(c2w, fov, depth, torch.tensor([3.0, 1.0]), torch.tensor([True, False]))
+
+
+def test_training_step_lowers_the_loss_and_reaches_every_op():
+    from horizonstream.train import horizonstream_losses, training_step
+    torch.manual_seed(3)
+    model = rich(HorizonStream.from_preset("tiny"), seed=3)
+    images = torch.rand(2, 12, 3, H, W, generator=torch.Generator().manual_seed(11))
+    tgt = _targets(2, 12)
+    # chunks [10, 2]: gradients cross a chunk boundary through the caches and states
+    out = model(images, window=10, chunk=2)
+    losses = horizonstream_losses(out, tgt)
+    losses["total"].backward()
+    unused = {"agg_regator.camera_token", "agg_regator.register_token", "agg_regator.patch_embed.mask_token"}
+    for name, p in model.named_parameters():
+        if name in unused:
+            assert p.grad is None, name
+        else:
+            assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    # gradients of the carried state reach the first chunk's temporal layers and caches
+    mix = model.agg_regator.global_gla_blocks["3"].attn.gla
+    assert mix.A_log.grad.abs().sum() > 0 and mix.dt_bias.grad.abs().sum() > 0
+    model.zero_grad()
+
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    hist = [training_step(model, opt, images, tgt, window=10, chunk=2) for _ in range(8)]
+    assert all(math.isfinite(h["total"]) for h in hist)
+    assert hist[-1]["total"] < 0.8 * hist[0]["total"], [h["total"] for h in hist]
+    assert hist[-1]["scale"] < hist[0]["scale"]
+
+
+def test_scale_loss_uses_metric_samples_only():
+    from horizonstream.train import horizonstream_losses
+    torch.manual_seed(4)
+    model = HorizonStream.from_preset("tiny")
+    images = torch.rand(2, 4, 3, H, W)
+    tgt = _targets(2, 4)
+    out = model(images)
+    a = horizonstream_losses(out, tgt)["scale"]
+    tgt.metric_scale = torch.tensor([3.0, 123.0])  # sample 1 is not metric: no effect
+    assert torch.equal(horizonstream_losses(out, tgt)["scale"], a)
+    tgt.is_metric = torch.tensor([False, False])
+    assert float(horizonstream_losses(out, tgt)["scale"].detach()) == 0.0
