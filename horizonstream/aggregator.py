@@ -26,6 +26,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -231,6 +232,7 @@ class Aggregator(nn.Module):
         self.global_gla_blocks = nn.ModuleDict({str(i): TemporalBlock(cfg) for i in cfg.temporal_layers})
         self.backend = "auto"
         self.frames_per_call: Optional[int] = None  # None: a whole chunk per call (1 with backend="reference")
+        self._layout_cache: Dict[tuple, tuple] = {}
 
     def reset_parameters(self) -> None:
         for p in (self.camera_token, self.register_token, self.metric_readout_token):
@@ -239,83 +241,97 @@ class Aggregator(nn.Module):
 
     # ---------------------------------------------------------------- layout and indices
 
-    def _image_positions(self, t: int, h: int, w: int, device) -> torch.Tensor:
-        """[1 + h·w, 3] int32: the metric token at (0, 0, 0), patches at (t+1, y+1, x+1)."""
-        ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
-        patch = torch.stack([torch.full((h * w,), t + 1), ys.reshape(-1) + 1, xs.reshape(-1) + 1], 1)
-        return torch.cat([torch.zeros(1, 3, dtype=torch.long), patch]).to(device=device, dtype=torch.int32)
-
     def layout(self, state: AggregatorState, F: int, chunk_len: int, h: int, w: int, device) -> ChunkLayout:
-        cfg, W, S = self.cfg, state.window, self.cfg.pose_tokens_per_slot
+        """The chunk's slot table and gather indices. The indices depend only on relative
+        quantities (cached frames, chunk length, grid, the pool frames' RoPE t), so they
+        are cached: a stream reuses a handful of layouts (chunk=1 cycles through
+        `rope_period` temporal offsets)."""
+        cfg, W = self.cfg, state.window
         first = state.chunks_seen == 0
         start, nc = state.frames_seen, len(state.times)
         off = temporal_offset(state.chunks_seen, chunk_len, cfg.rope_period)
         times = list(state.times) + [off + j for j in range(F)]
         first_len = F if first else state.first_len
-        src = torch.full((F, W), -1, dtype=torch.long)
-        current = []
+        src = np.full((F, W), -1, dtype=np.int64)
         for j in range(F):
-            f = start + j
-            for s in range(W):
-                a = s if first else f - (W - 1) + s
-                if first and a >= first_len:
-                    continue
-                src[j, s] = a
-            current.append(f if first else W - 1)
-        lay = ChunkLayout(start, F, nc, first, W, times, src, current)
-
-        Ni = 1 + h * w
-        pool_frames = nc + F
-        pose_base = pool_frames * Ni
-        img_pos = [self._image_positions(t, h, w, "cpu") for t in times]
-        pose_pos = torch.zeros(W * S, 3, dtype=torch.int32)
+            if first:
+                src[j, :first_len] = np.arange(min(W, first_len))
+            else:
+                src[j] = start + j - (W - 1) + np.arange(W)
+        current = [start + j if first else W - 1 for j in range(F)]
+        lay = ChunkLayout(start, F, nc, first, W, times, torch.from_numpy(src), current)
         per_call = self.frames_per_call or (1 if self.backend == "reference" else F)
-        ar_img = torch.arange(Ni)
+        if not first and nc != W - 1:
+            raise RuntimeError(f"a stream whose first chunk had {nc} < window = {W} frames cannot go on "
+                               "(its slots would stand for frames before the stream); start a new state")
+        key = (first, F, nc, h, w, W, tuple(times), per_call, str(device))
+        calls = self._layout_cache.get(key)
+        if calls is None:
+            calls = self._build_calls(src - start + nc, src >= 0, nc, F, W, h, w, times, per_call, device)
+            if len(self._layout_cache) >= 64:
+                self._layout_cache.pop(next(iter(self._layout_cache)))
+            self._layout_cache[key] = calls
+        lay.frame_calls, lay.global_calls = calls
+        return lay
 
-        def img_keys(b):  # pool indices of the image tokens of pool frame b
-            return ar_img + b * Ni
+    def _build_calls(self, src_pool, src_ok, nc, F, W, h, w, times, per_call, device):
+        """Gather indices of every local_attention call of a chunk (numpy, then one copy to
+        the device per tensor). src_pool [F, W]: pool frame of each slot (src_ok: exists)."""
+        S = self.cfg.pose_tokens_per_slot
+        Ni = 1 + h * w
+        pose_base = (nc + F) * Ni
+        ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+        grid = np.stack([ys.reshape(-1) + 1, xs.reshape(-1) + 1], 1)
 
+        def img_pos(b):  # [Ni, 3]: metric token at (0, 0, 0), patches at (t+1, y+1, x+1)
+            p = np.zeros((Ni, 3), dtype=np.int64)
+            p[1:, 0] = times[b] + 1
+            p[1:, 1:] = grid
+            return p
+
+        pos_cache = [img_pos(b) for b in range(nc + F)]
+        zeros_pose = np.zeros((W * S, 3), dtype=np.int64)
+        ar_img, ar_s, ar_ws = np.arange(Ni), np.arange(S), np.arange(W * S)
+        slot_of_pose = np.repeat(np.arange(W), S)
+
+        def tensor(parts, dtype):
+            return torch.from_numpy(np.concatenate(parts)).to(device=device, dtype=dtype)
+
+        frame_calls, global_calls = [], []
         for g0 in range(0, F, per_call):
             g1 = min(F, g0 + per_call)
-            fq_ids, fq_pos, fk_idx, fk_ids, fk_pos = [], [], [], [], []
-            gq_ids, gq_pos, gk_idx, gk_ids, gk_pos = [], [], [], [], []
+            fq = ([], [], [], [], [])  # q ids, q pos, k index, k ids, k pos
+            gq = ([], [], [], [], [])
             for j in range(g0, g1):
                 b = nc + j
-                jl = j - g0
-                qpos = torch.cat([img_pos[b], pose_pos])
-                # frame block: group 0 = the frame's image tokens, group 1 + s = slot s;
-                # ids jl·(W + 1) + group keep the frames of one call apart (window 1)
-                base = jl * (W + 1)
-                fq_ids.append(torch.cat([torch.full((Ni,), base), base + 1 + torch.arange(W).repeat_interleave(S)]))
-                fq_pos.append(qpos)
-                fk_idx.append(img_keys(b)); fk_ids.append(torch.full((Ni,), base)); fk_pos.append(img_pos[b])
+                # ids (j − g0)·(W + 1) + group keep the frames of one call apart
+                base = (j - g0) * (W + 1)
+                qpos = np.concatenate([pos_cache[b], zeros_pose])
+                # frame block: group 0 = the frame's image tokens, group 1 + s = slot s
+                fq[0].append(np.concatenate([np.full(Ni, base), base + 1 + slot_of_pose]))
+                fq[1].append(qpos)
+                k_idx, k_ids, k_pos = [b * Ni + ar_img], [np.full(Ni, base)], [pos_cache[b]]
                 for s in range(W):
-                    a = int(src[j, s])
-                    if a >= 0:
-                        bs = a - start + nc
-                        fk_idx.append(img_keys(bs)); fk_ids.append(torch.full((Ni,), base + 1 + s))
-                        fk_pos.append(img_pos[bs])
-                    fk_idx.append(pose_base + (j * W + s) * S + torch.arange(S))
-                    fk_ids.append(torch.full((S,), base + 1 + s)); fk_pos.append(pose_pos[:S])
+                    if src_ok[j, s]:
+                        bs = int(src_pool[j, s])
+                        k_idx.append(bs * Ni + ar_img); k_ids.append(np.full(Ni, base + 1 + s))
+                        k_pos.append(pos_cache[bs])
+                    k_idx.append(pose_base + (j * W + s) * S + ar_s)
+                    k_ids.append(np.full(S, base + 1 + s)); k_pos.append(zeros_pose[:S])
+                fq[2].extend(k_idx); fq[3].extend(k_ids); fq[4].extend(k_pos)
                 # global block: query id base + W sees ids base + 1 … base + W (window W)
-                gq_ids.append(torch.full((Ni + W * S,), base + W))
-                gq_pos.append(qpos)
-                lo = max(0, b - W + 1)
-                for bb in range(lo, b + 1):
-                    gk_idx.append(img_keys(bb)); gk_ids.append(torch.full((Ni,), base + W - (b - bb)))
-                    gk_pos.append(img_pos[bb])
-                gk_idx.append(pose_base + j * W * S + torch.arange(W * S))
-                gk_ids.append(torch.full((W * S,), base + W)); gk_pos.append(pose_pos)
-
-            def make(q_ids, q_pos, k_idx, k_ids, k_pos):
-                i32 = dict(device=device, dtype=torch.int32)
-                return _CallIndex(slice(g0, g1), torch.cat(q_ids).to(**i32), torch.cat(q_pos).to(**i32),
-                                  torch.cat(k_idx).to(device), torch.cat(k_ids).to(**i32),
-                                  torch.cat(k_pos).to(**i32))
-
-            lay.frame_calls.append(make(fq_ids, fq_pos, fk_idx, fk_ids, fk_pos))
-            lay.global_calls.append(make(gq_ids, gq_pos, gk_idx, gk_ids, gk_pos))
-        return lay
+                gq[0].append(np.full(Ni + W * S, base + W))
+                gq[1].append(qpos)
+                for bb in range(max(0, b - W + 1), b + 1):
+                    gq[2].append(bb * Ni + ar_img); gq[3].append(np.full(Ni, base + W - (b - bb)))
+                    gq[4].append(pos_cache[bb])
+                gq[2].append(pose_base + j * W * S + ar_ws)
+                gq[3].append(np.full(W * S, base + W)); gq[4].append(zeros_pose)
+            for parts, out in ((fq, frame_calls), (gq, global_calls)):
+                out.append(_CallIndex(slice(g0, g1), tensor(parts[0], torch.int32), tensor(parts[1], torch.int32),
+                                      tensor(parts[2], torch.long), tensor(parts[3], torch.int32),
+                                      tensor(parts[4], torch.int32)))
+        return frame_calls, global_calls
 
     # ---------------------------------------------------------------- blocks
 

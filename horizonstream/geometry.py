@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from typing import Optional
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -98,26 +99,58 @@ def fov_to_intrinsics(fov_h: torch.Tensor, fov_w: torch.Tensor, H: int, W: int) 
     return K
 
 
-def geodesic_median(R: torch.Tensor, iters: int = 50, tol: float = 1e-12) -> torch.Tensor:
+def _np_log(R: np.ndarray) -> np.ndarray:
+    """numpy twin of so3_log for [n, 3, 3] float64 (the consensus runs on a few 3×3
+    matrices per frame, where numpy's per-call cost is a tenth of torch's)."""
+    m = R
+    t = np.stack([1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], 1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
+                  1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2], 1 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]], -1)
+    a = np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1)
+    sym = np.stack([m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]], -1)
+    cand = np.stack([
+        np.stack([t[:, 0], sym[:, 0], sym[:, 1], a[:, 0]], -1),
+        np.stack([sym[:, 0], t[:, 1], sym[:, 2], a[:, 1]], -1),
+        np.stack([sym[:, 1], sym[:, 2], t[:, 2], a[:, 2]], -1),
+        np.stack([a[:, 0], a[:, 1], a[:, 2], t[:, 3]], -1),
+    ], 1)
+    q = cand[np.arange(len(m)), t.argmax(-1)]
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    q *= np.where(q[:, 3:] < 0, -1.0, 1.0)
+    v, w = q[:, :3], q[:, 3]
+    sn = np.linalg.norm(v, axis=-1)
+    angle = 2 * np.arctan2(sn, w)
+    factor = np.where(sn > 1e-12, angle / np.maximum(sn, 1e-300), 2.0)
+    return v * factor[:, None]
+
+
+def _np_exp(r: np.ndarray) -> np.ndarray:
+    """Rotation vector [3] → R [3, 3] (Rodrigues)."""
+    th = float(np.linalg.norm(r))
+    K = np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + (np.sin(th) / th) * K + ((1 - np.cos(th)) / th ** 2) * (K @ K)
+
+
+def geodesic_median(R: torch.Tensor, iters: int = 100, tol: float = 1e-12) -> torch.Tensor:
     """The rotation minimising the sum of geodesic distances to R [n, 3, 3] (Weiszfeld's
-    algorithm on SO(3), started at the chordal mean). Robust: with a majority of
+    algorithm on SO(3), started at the chordal mean; float64). Robust: with a majority of
     identical rotations it returns that rotation whatever the outliers."""
     if R.shape[0] == 1:
-        return R[0]
-    U, _, Vh = torch.linalg.svd(R.sum(0))
-    d = torch.sign(torch.linalg.det(U @ Vh))
-    M = U @ torch.diag(torch.stack([torch.ones_like(d), torch.ones_like(d), d])) @ Vh
+        return R[0].clone()
+    Rn = R.detach().cpu().double().numpy()
+    U, _, Vh = np.linalg.svd(Rn.sum(0))
+    M = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vh))]) @ Vh
     for _ in range(iters):
-        v = so3_log(M.transpose(-1, -2) @ R)  # [n, 3] tangent vectors at M
-        dist = v.norm(dim=-1)
-        # a data point at the current estimate: Weiszfeld's weight 1/0; clamping it keeps the
-        # iteration at that point when it is the median (the usual fix)
-        wgt = 1.0 / dist.clamp_min(1e-9)
-        step = (wgt.unsqueeze(-1) * v).sum(0) / wgt.sum()
-        M = M @ so3_exp(step)
-        if float(step.norm()) < tol:
+        v = _np_log(np.swapaxes(M, -1, -2)[None] @ Rn)  # [n, 3] tangent vectors at M
+        # a data point at the current estimate has Weiszfeld weight 1/0; clamping it keeps
+        # the iteration at that point when it is the median (the usual fix)
+        wgt = 1.0 / np.maximum(np.linalg.norm(v, axis=-1), 1e-9)
+        step = (wgt[:, None] * v).sum(0) / wgt.sum()
+        M = M @ _np_exp(step)
+        if np.linalg.norm(step) < tol:
             break
-    return M
+    return torch.from_numpy(M).to(R.dtype)
 
 
 def consensus_pose(candidates_c2w: torch.Tensor) -> torch.Tensor:

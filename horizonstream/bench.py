@@ -1,0 +1,229 @@
+"""Memory and time of a StreamSession against stream length.
+
+    python -m horizonstream.bench --device cpu --preset tiny --size 126x70 --frames 200,1000,2000 \
+        --dtype fp32,bf16 --json benchmarks/results/model_tiny_cpu.json
+    python -m horizonstream.bench --device cuda --preset release --size 518x154 \
+        --frames 200,1000,5000 --dtype fp32,bf16 --json benchmarks/results/model_release_h100.json
+
+Random weights (`HorizonStream.from_preset`). Frames are drawn once (a pool of 16 random
+frames on the device, cycled) and pushed `chunk` at a time; outputs are dropped as they
+come, as a caller that streams them to disk would. Per run: frames/s, ms per frame (all
+frames, the steady state after the first chunk, the first and last 10 % of the steady
+state) and peak memory — on CUDA `torch.cuda.max_memory_allocated` (reset before each
+run), on the CPU the process's peak resident set (VmHWM, reset through
+/proc/self/clear_refs before each run; it includes the weights, the allocator's cache and
+the Python heap) — plus the session's `state_bytes()`. CUDA timings synchronise the
+device before every clock read.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import sys
+import time
+from typing import Dict, List
+
+import torch
+
+from .model import HorizonStream
+from .session import StreamSession
+
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def _parse_size(text: str):
+    m = re.fullmatch(r"(\d+)x(\d+)", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"--size must be WIDTHxHEIGHT (e.g. 518x154), got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _ints(text: str) -> List[int]:
+    try:
+        out = [int(x) for x in text.split(",") if x]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ints, got {text!r}") from None
+    if not out or min(out) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive ints, got {text!r}")
+    return out
+
+
+def _rss_reset() -> bool:
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _rss_peak() -> int:
+    with open("/proc/self/status") as f:
+        return int(re.search(r"VmHWM:\s+(\d+)", f.read()).group(1)) * 1024
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def run_stream(model, device, n_frames, size, dtype, window, chunk, pool) -> Dict:
+    """Streams n_frames through a fresh session; returns the run's measurements."""
+    W, H = size
+    session = StreamSession(model, window=window, chunk=chunk, dtype=dtype)
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(device)
+        mem_kind = "torch.cuda.max_memory_allocated"
+    else:
+        mem_kind = "VmHWM (peak RSS) after clear_refs" if _rss_reset() else "ru_maxrss (not resettable)"
+    marks = []  # (frames completed, seconds since start)
+    done = 0
+    _sync(device)
+    t0 = time.perf_counter()
+    pushed = 0
+    while pushed < n_frames:
+        n = min(window if pushed == 0 else chunk, n_frames - pushed)
+        idx = torch.arange(pushed, pushed + n, device=device) % pool.shape[0]
+        out = session.push(pool[idx])
+        pushed += n
+        done += len(out)
+        del out
+        _sync(device)
+        marks.append((done, time.perf_counter() - t0))
+    out = session.flush()
+    done += len(out)
+    del out
+    _sync(device)
+    marks.append((done, time.perf_counter() - t0))
+    total = marks[-1][1]
+    if device.type == "cuda":
+        peak = torch.cuda.max_memory_allocated(device)
+    elif mem_kind.startswith("VmHWM"):
+        peak = _rss_peak()
+    else:
+        import resource
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+    # steady state: after the first chunk; first / last 10 % of it by completed frames
+    first_done, first_t = marks[0]
+    steady = [(f - first_done, t - first_t) for f, t in marks[1:]]
+
+    def rate(lo_frac, hi_frac):
+        if not steady or steady[-1][0] == 0:
+            return None
+        n_st = steady[-1][0]
+        lo = max([m for m in [(0, 0.0)] + steady if m[0] <= lo_frac * n_st], key=lambda m: m[0])
+        hi = min([m for m in steady if m[0] >= hi_frac * n_st], key=lambda m: m[0])
+        return 1e3 * (hi[1] - lo[1]) / max(1, hi[0] - lo[0])
+
+    return {
+        "frames": n_frames, "frames_completed": done, "seconds": total,
+        "fps": done / total, "ms_per_frame": 1e3 * total / done,
+        "ms_per_frame_first_chunk": 1e3 * first_t / max(1, first_done),
+        "ms_per_frame_steady": rate(0.0, 1.0),
+        "ms_per_frame_steady_first_10pct": rate(0.0, 0.1),
+        "ms_per_frame_steady_last_10pct": rate(0.9, 1.0),
+        "peak_memory_bytes": peak, "memory_measure": mem_kind,
+        "state_bytes": session.state_bytes(),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m horizonstream.bench", description=__doc__.split("\n")[0])
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "release", "paper"])
+    p.add_argument("--size", type=_parse_size, default=(126, 70), help="WIDTHxHEIGHT, multiples of 14")
+    p.add_argument("--dtype", default="fp32", help="comma list of fp32, bf16, fp16 (autocast)")
+    p.add_argument("--frames", type=_ints, default=[200, 1000, 2000], help="comma list of stream lengths")
+    p.add_argument("--window", type=int, default=10)
+    p.add_argument("--chunk", type=int, default=21, help="frames per chunk after the first (1: frame by frame)")
+    p.add_argument("--backend", default="auto", choices=["auto", "reference"],
+                   help="op implementation: compiled kernels (auto) or the plain-PyTorch references")
+    p.add_argument("--frames-per-call", type=int, default=None,
+                   help="query frames per local_attention call (default: a whole chunk; 1 with --backend reference)")
+    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (CPU)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, help="write the results here")
+    args = p.parse_args(argv)
+
+    dtypes = []
+    for name in args.dtype.split(","):
+        if name not in DTYPES:
+            p.error(f"--dtype: unknown {name!r}; choose from {sorted(DTYPES)}")
+        dtypes.append(name)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda: no CUDA device is available")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    model = HorizonStream.from_preset(args.preset, device=device, backend=args.backend)
+    model.agg_regator.frames_per_call = args.frames_per_call
+    model.eval()
+    W, H = args.size
+    g = torch.Generator(device="cpu").manual_seed(args.seed)
+    pool = torch.rand(16, 3, H, W, generator=g).to(device)
+
+    machine = {
+        "platform": platform.platform(), "python": sys.version.split()[0], "torch": torch.__version__,
+        "cpu_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "processor": platform.processor(),
+    }
+    if device.type == "cuda":
+        machine["gpu"] = torch.cuda.get_device_name(device)
+    result = {
+        "benchmark": "horizonstream.bench", "preset": args.preset, "size_wxh": [W, H], "device": str(device),
+        "backend": args.backend, "window": args.window, "chunk": args.chunk,
+        "parameters": sum(t.numel() for t in model.parameters()), "machine": machine, "runs": [],
+    }
+    print(f"# {args.preset} on {device} ({machine.get('gpu', machine['processor'] or 'cpu')}, "
+          f"{machine['cpu_threads']} threads), {W}x{H}, window {args.window}, chunk {args.chunk}, "
+          f"backend {args.backend}", flush=True)
+    print(f"{'dtype':>5} {'frames':>6} {'fps':>8} {'ms/frame':>9} {'steady':>8} {'first10%':>9} "
+          f"{'last10%':>8} {'peak MiB':>9} {'state MiB':>9}", flush=True)
+    for name in dtypes:
+        dt = DTYPES[name]
+        # warm-up: kernel loading, allocator growth, cuDNN / oneDNN choices
+        run_stream(model, device, args.window + 2 * args.chunk, args.size, dt, args.window, args.chunk, pool)
+        rows = []
+        for n in args.frames:
+            r = run_stream(model, device, n, args.size, dt, args.window, args.chunk, pool)
+            r["dtype"] = name
+            rows.append(r)
+            result["runs"].append(r)
+            fmt = lambda v: f"{v:.2f}" if v is not None else "-"
+            print(f"{name:>5} {n:>6} {r['fps']:>8.2f} {r['ms_per_frame']:>9.2f} "
+                  f"{fmt(r['ms_per_frame_steady']):>8} {fmt(r['ms_per_frame_steady_first_10pct']):>9} "
+                  f"{fmt(r['ms_per_frame_steady_last_10pct']):>8} {r['peak_memory_bytes'] / 2**20:>9.1f} "
+                  f"{r['state_bytes'] / 2**20:>9.2f}", flush=True)
+        short, longest = rows[0], rows[-1]
+        bars = {
+            "peak_memory_ratio_longest_vs_first": longest["peak_memory_bytes"] / short["peak_memory_bytes"],
+            "steady_ms_per_frame_ratio_longest_vs_first":
+                (longest["ms_per_frame_steady"] / short["ms_per_frame_steady"])
+                if longest["ms_per_frame_steady"] and short["ms_per_frame_steady"] else None,
+            "longest_last_vs_first_10pct":
+                (longest["ms_per_frame_steady_last_10pct"] / longest["ms_per_frame_steady_first_10pct"])
+                if longest["ms_per_frame_steady_first_10pct"] else None,
+        }
+        bars["memory_bar_met (<= 1.05)"] = bars["peak_memory_ratio_longest_vs_first"] <= 1.05
+        ratios = [v for k, v in bars.items() if "ms_per_frame" in k or "10pct" in k]
+        bars["time_bar_met (within 10%)"] = all(v is not None and abs(v - 1) <= 0.10 for v in ratios)
+        result.setdefault("bars", {})[name] = bars
+        print(f"# {name}: peak memory {short['frames']}→{longest['frames']} frames ×"
+              f"{bars['peak_memory_ratio_longest_vs_first']:.3f}; steady ms/frame ×"
+              f"{bars['steady_ms_per_frame_ratio_longest_vs_first']:.3f}; last/first 10% of the longest ×"
+              f"{bars['longest_last_vs_first_10pct']:.3f}", flush=True)
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+        print(f"# wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
