@@ -10,9 +10,9 @@ frames on the device, cycled) and pushed `chunk` at a time; outputs are dropped 
 come, as a caller that streams them to disk would. Per run: frames/s, ms per frame (all
 frames, the steady state after the first chunk, the first and last 10 % of the steady
 state) and peak memory — on CUDA `torch.cuda.max_memory_allocated` (reset before each
-run), on the CPU the process's peak resident set (VmHWM, reset through
-/proc/self/clear_refs before each run; it includes the weights, the allocator's cache and
-the Python heap) — plus the session's `state_bytes()`. CUDA timings synchronise the
+run), on the CPU the peak resident set (VmHWM, reset through /proc/self/clear_refs) of a
+fresh process per run (warm-up included; it counts the weights, the allocator's cache,
+the Python heap and the torch runtime) — plus the session's `state_bytes()`. CUDA timings synchronise the
 device before every clock read.
 """
 from __future__ import annotations
@@ -132,6 +132,31 @@ def run_stream(model, device, n_frames, size, dtype, window, chunk, pool) -> Dic
     }
 
 
+def _build(args, device):
+    """The random-weight model and a pool of 16 random frames on `device`."""
+    torch.manual_seed(args.seed)
+    model = HorizonStream.from_preset(args.preset, device=device, backend=args.backend)
+    model.set_backend(attention=args.attention_backend, temporal=args.temporal_backend)
+    model.agg_regator.frames_per_call = args.frames_per_call
+    model.eval()
+    W, H = args.size
+    g = torch.Generator(device="cpu").manual_seed(args.seed)
+    pool = torch.rand(16, 3, H, W, generator=g).to(device)
+    return model, pool
+
+
+def _isolated_run(args, n_frames: int, dtype_name: str) -> Dict:
+    """One CPU measurement in a fresh process: the peak RSS of a process that ran an earlier,
+    different run would otherwise carry that run's allocator high-water mark."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    model, pool = _build(args, device)
+    dt = DTYPES[dtype_name]
+    run_stream(model, device, args.window + 2 * args.chunk, args.size, dt, args.window, args.chunk, pool)
+    return run_stream(model, device, n_frames, args.size, dt, args.window, args.chunk, pool)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m horizonstream.bench", description=__doc__.split("\n")[0])
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
@@ -143,10 +168,16 @@ def main(argv=None) -> int:
     p.add_argument("--chunk", type=int, default=21, help="frames per chunk after the first (1: frame by frame)")
     p.add_argument("--backend", default="auto", choices=["auto", "reference"],
                    help="op implementation: compiled kernels (auto) or the plain-PyTorch references")
+    p.add_argument("--attention-backend", default=None, choices=["auto", "reference"],
+                   help="override --backend for the local_attention calls")
+    p.add_argument("--temporal-backend", default=None, choices=["auto", "reference"],
+                   help="override --backend for the temporal recurrences")
     p.add_argument("--frames-per-call", type=int, default=None,
                    help="query frames per local_attention call (default: a whole chunk; 1 with --backend reference)")
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (CPU)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--in-process", action="store_true",
+                   help="CPU: run every measurement in this process (default: a fresh process each)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
 
@@ -160,13 +191,9 @@ def main(argv=None) -> int:
         p.error("--device cuda: no CUDA device is available")
     if args.threads:
         torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    model = HorizonStream.from_preset(args.preset, device=device, backend=args.backend)
-    model.agg_regator.frames_per_call = args.frames_per_call
-    model.eval()
+    model, pool = _build(args, device)
     W, H = args.size
-    g = torch.Generator(device="cpu").manual_seed(args.seed)
-    pool = torch.rand(16, 3, H, W, generator=g).to(device)
+    isolate = device.type == "cpu" and not args.in_process
 
     machine = {
         "platform": platform.platform(), "python": sys.version.split()[0], "torch": torch.__version__,
@@ -176,21 +203,28 @@ def main(argv=None) -> int:
         machine["gpu"] = torch.cuda.get_device_name(device)
     result = {
         "benchmark": "horizonstream.bench", "preset": args.preset, "size_wxh": [W, H], "device": str(device),
-        "backend": args.backend, "window": args.window, "chunk": args.chunk,
-        "parameters": sum(t.numel() for t in model.parameters()), "machine": machine, "runs": [],
+        "backend": model.backend, "window": args.window, "chunk": args.chunk,
+        "parameters": sum(t.numel() for t in model.parameters()), "machine": machine,
+        "cpu_runs_in_fresh_processes": isolate, "runs": [],
     }
     print(f"# {args.preset} on {device} ({machine.get('gpu', machine['processor'] or 'cpu')}, "
           f"{machine['cpu_threads']} threads), {W}x{H}, window {args.window}, chunk {args.chunk}, "
-          f"backend {args.backend}", flush=True)
+          f"backend {model.backend}", flush=True)
     print(f"{'dtype':>5} {'frames':>6} {'fps':>8} {'ms/frame':>9} {'steady':>8} {'first10%':>9} "
           f"{'last10%':>8} {'peak MiB':>9} {'state MiB':>9}", flush=True)
     for name in dtypes:
         dt = DTYPES[name]
         # warm-up: kernel loading, allocator growth, cuDNN / oneDNN choices
-        run_stream(model, device, args.window + 2 * args.chunk, args.size, dt, args.window, args.chunk, pool)
+        if not isolate:
+            run_stream(model, device, args.window + 2 * args.chunk, args.size, dt, args.window, args.chunk, pool)
         rows = []
         for n in args.frames:
-            r = run_stream(model, device, n, args.size, dt, args.window, args.chunk, pool)
+            if isolate:
+                import multiprocessing as mp
+                with mp.get_context("spawn").Pool(1) as workers:
+                    r = workers.apply(_isolated_run, (args, n, name))
+            else:
+                r = run_stream(model, device, n, args.size, dt, args.window, args.chunk, pool)
             r["dtype"] = name
             rows.append(r)
             result["runs"].append(r)

@@ -11,7 +11,7 @@ from torch import nn
 from .aggregator import Aggregator, AggregatorState
 from .config import HorizonStreamConfig, get_preset
 from .heads import CameraHead, DPTHead, metric_head
-from .layers import LayerScale
+from .temporal import MixerBase
 
 __all__ = ["HorizonStream", "ChunkOutput", "CheckpointMismatchError", "chunk_schedule",
            "normalize_state_dict", "check_images"]
@@ -164,16 +164,28 @@ class HorizonStream(nn.Module):
 
     @property
     def backend(self) -> str:
-        return self._backend
+        """"auto" or "reference" when both op families use it, else "attention=…,temporal=…"."""
+        a, t = self._backends
+        return a if a == t else f"attention={a},temporal={t}"
 
     @backend.setter
     def backend(self, value: str) -> None:
-        if value not in ("auto", "reference"):
-            raise ValueError(f"backend must be 'auto' or 'reference', got {value!r}")
-        self._backend = value
+        self.set_backend(attention=value, temporal=value)
+
+    def set_backend(self, attention: Optional[str] = None, temporal: Optional[str] = None) -> None:
+        """Chooses the implementation per op family: `attention` for every local_attention
+        call (encoder, frame/global blocks, camera trunk), `temporal` for the temporal
+        mixers' recurrences. "auto": the compiled kernel of the tensors' device (raises where
+        the build has none); "reference": the plain-PyTorch path."""
+        current = getattr(self, "_backends", ("auto", "auto"))
+        chosen = (current[0] if attention is None else attention, current[1] if temporal is None else temporal)
+        for v in chosen:
+            if v not in ("auto", "reference"):
+                raise ValueError(f"backend must be 'auto' or 'reference', got {v!r}")
+        self._backends = chosen
         for m in self.modules():
             if m is not self and hasattr(m, "backend"):
-                m.backend = value
+                m.backend = chosen[1] if isinstance(m, MixerBase) else chosen[0]
 
     def reset_parameters(self) -> None:
         """Random initialisation: truncated-normal(0.02) Linear weights, zero biases, then the

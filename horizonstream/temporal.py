@@ -57,7 +57,7 @@ def _conv_layer(dim: int, size: int) -> nn.Conv1d:
     return nn.Conv1d(dim, dim, size, groups=dim, bias=False)
 
 
-class _MixerBase(nn.Module):
+class MixerBase(nn.Module):
     """Shared projections: q/k/v = SiLU(conv(W x)), the output RMSNorm over each head
     (one weight for all heads) times σ(g_proj x), then o_proj."""
 
@@ -93,19 +93,24 @@ class _MixerBase(nn.Module):
         o = self.o_norm(o) * gate
         return self.o_proj(o.reshape(B, T, C))
 
-    def _advance(self, fn, args, kwargs, state: Optional[TemporalState]):
-        """Runs the chunk op from `state` and returns (o, final state). Without autograd the
-        carried state is overwritten in place (its storage never changes size or moves);
-        with autograd the new state is a fresh tensor so that gradients reach the old one."""
+    def _advance(self, fn, args, kwargs, state: Optional[TemporalState], step_fn=None):
+        """Runs the recurrence over the chunk from `state`; returns (o, final state).
+
+        Without autograd the carried state is advanced in place (its storage never changes
+        size or moves): by `step_fn` (the op's streaming step) when given, else by the chunk
+        op followed by a copy. With autograd the new state is a fresh tensor, so that
+        gradients reach the previous chunk through it."""
         h0 = state.recurrent if state is not None else None
-        o, ht = fn(*args, initial_state=h0, output_final_state=True, **kwargs)
         if h0 is not None and not torch.is_grad_enabled():
+            if step_fn is not None:
+                return step_fn(*args, h0, **kwargs), h0
+            o, ht = fn(*args, initial_state=h0, output_final_state=True, **kwargs)
             h0.copy_(ht)
             return o, h0
-        return o, ht
+        return fn(*args, initial_state=h0, output_final_state=True, **kwargs)
 
 
-class GatedDeltaMixer(_MixerBase):
+class GatedDeltaMixer(MixerBase):
     """Release temporal mixer: gated delta rule with channel-wise decay.
 
     g = −exp(A_log[h]) · softplus(f_proj(x) + dt_bias) (in the op), β = σ(b_proj(x)),
@@ -138,12 +143,12 @@ class GatedDeltaMixer(_MixerBase):
             hk.chunk_gated_delta, (q, k, v, g, beta),
             dict(scale=self.head_dim ** -0.5, use_qk_l2norm_in_kernel=True, A_log=self.A_log,
                  dt_bias=self.dt_bias, backend=self.backend),
-            state,
+            state, step_fn=hk.gated_delta_step,
         )
         return self.output(x, o), TemporalState(ht, conv)
 
 
-class GLAMixer(_MixerBase):
+class GLAMixer(MixerBase):
     """Paper temporal mixer (eq. 5): S_t = diag(γ_t) S_{t−1} + k_t v_tᵀ with
     γ_t = σ(gamma_proj(x_t)), b_γ initialised high (γ ≈ 1).
 
@@ -166,6 +171,8 @@ class GLAMixer(_MixerBase):
         k = F.normalize(k.float(), dim=-1, eps=1e-6)
         g = F.logsigmoid(self.gamma_proj(x).float()).view(B, T, self.heads, self.head_dim)
         q, k, v = match_dtype(q, k, v)
+        # streaming uses chunk_gla + an in-place copy, not gla_step: gla_step takes at most
+        # 64 tokens and one frame is 1 + P + W·S tokens (65 to 1100 here)
         o, ht = self._advance(hk.chunk_gla, (q, k, v, g),
                               dict(scale=self.head_dim ** -0.5, backend=self.backend), state)
         return self.output(x, o), TemporalState(ht, conv)

@@ -426,3 +426,15 @@ def test_scale_loss_uses_metric_samples_only():
     assert torch.equal(horizonstream_losses(out, tgt)["scale"], a)
     tgt.is_metric = torch.tensor([False, False])
     assert float(horizonstream_losses(out, tgt)["scale"].detach()) == 0.0
+
+
+def test_backend_per_op_family():
+    m = HorizonStream.from_preset("tiny")
+    m.set_backend(temporal="reference")
+    assert m.backend == "attention=auto,temporal=reference"
+    assert m.agg_regator.global_gla_blocks["1"].attn.gla.backend == "reference"
+    assert m.agg_regator.backend == "auto" and m.cam_decoder.trunk[0].attn.backend == "auto"
+    m.backend = "reference"
+    assert m.backend == "reference" and m.agg_regator.patch_embed.blocks[0].attn.backend == "reference"
+    with pytest.raises(ValueError, match="backend"):
+        m.set_backend(attention="cuda")
