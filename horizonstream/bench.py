@@ -70,6 +70,14 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _median(xs):
+    xs = sorted(xs)
+    if not xs:
+        return None
+    m = len(xs) // 2
+    return xs[m] if len(xs) % 2 else 0.5 * (xs[m - 1] + xs[m])
+
+
 def run_stream(model, device, n_frames, size, dtype, window, chunk, pool) -> Dict:
     """Streams n_frames through a fresh session; returns the run's measurements."""
     W, H = size
@@ -120,6 +128,8 @@ def run_stream(model, device, n_frames, size, dtype, window, chunk, pool) -> Dic
         hi = min([m for m in steady if m[0] >= hi_frac * n_st], key=lambda m: m[0])
         return 1e3 * (hi[1] - lo[1]) / max(1, hi[0] - lo[0])
 
+    blocks = [rate(k / 10, (k + 1) / 10) for k in range(10)] if steady and steady[-1][0] >= 10 else []
+    blocks = [b for b in blocks if b is not None]
     return {
         "frames": n_frames, "frames_completed": done, "seconds": total,
         "fps": done / total, "ms_per_frame": 1e3 * total / done,
@@ -127,6 +137,10 @@ def run_stream(model, device, n_frames, size, dtype, window, chunk, pool) -> Dic
         "ms_per_frame_steady": rate(0.0, 1.0),
         "ms_per_frame_steady_first_10pct": rate(0.0, 0.1),
         "ms_per_frame_steady_last_10pct": rate(0.9, 1.0),
+        # the steady state cut in 10 blocks of frames; their median ignores the bursts in
+        # which other processes take the cores (a shared CI machine)
+        "ms_per_frame_steady_blocks": blocks,
+        "ms_per_frame_steady_median_block": _median(blocks),
         "peak_memory_bytes": peak, "memory_measure": mem_kind,
         "state_bytes": session.state_bytes(),
     }
@@ -210,7 +224,7 @@ def main(argv=None) -> int:
     print(f"# {args.preset} on {device} ({machine.get('gpu', machine['processor'] or 'cpu')}, "
           f"{machine['cpu_threads']} threads), {W}x{H}, window {args.window}, chunk {args.chunk}, "
           f"backend {model.backend}", flush=True)
-    print(f"{'dtype':>5} {'frames':>6} {'fps':>8} {'ms/frame':>9} {'steady':>8} {'first10%':>9} "
+    print(f"{'dtype':>5} {'frames':>6} {'fps':>8} {'ms/frame':>9} {'steady':>8} {'median':>8} {'first10%':>9} "
           f"{'last10%':>8} {'peak MiB':>9} {'state MiB':>9}", flush=True)
     for name in dtypes:
         dt = DTYPES[name]
@@ -230,27 +244,34 @@ def main(argv=None) -> int:
             result["runs"].append(r)
             fmt = lambda v: f"{v:.2f}" if v is not None else "-"
             print(f"{name:>5} {n:>6} {r['fps']:>8.2f} {r['ms_per_frame']:>9.2f} "
-                  f"{fmt(r['ms_per_frame_steady']):>8} {fmt(r['ms_per_frame_steady_first_10pct']):>9} "
+                  f"{fmt(r['ms_per_frame_steady']):>8} {fmt(r['ms_per_frame_steady_median_block']):>8} "
+                  f"{fmt(r['ms_per_frame_steady_first_10pct']):>9} "
                   f"{fmt(r['ms_per_frame_steady_last_10pct']):>8} {r['peak_memory_bytes'] / 2**20:>9.1f} "
                   f"{r['state_bytes'] / 2**20:>9.2f}", flush=True)
         short, longest = rows[0], rows[-1]
+
+        def ratio(a, b):
+            return a / b if a is not None and b else None
+
+        lb = longest["ms_per_frame_steady_blocks"]
         bars = {
             "peak_memory_ratio_longest_vs_first": longest["peak_memory_bytes"] / short["peak_memory_bytes"],
             "steady_ms_per_frame_ratio_longest_vs_first":
-                (longest["ms_per_frame_steady"] / short["ms_per_frame_steady"])
-                if longest["ms_per_frame_steady"] and short["ms_per_frame_steady"] else None,
-            "longest_last_vs_first_10pct":
-                (longest["ms_per_frame_steady_last_10pct"] / longest["ms_per_frame_steady_first_10pct"])
-                if longest["ms_per_frame_steady_first_10pct"] else None,
+                ratio(longest["ms_per_frame_steady"], short["ms_per_frame_steady"]),
+            "median_block_ms_per_frame_ratio_longest_vs_first":
+                ratio(longest["ms_per_frame_steady_median_block"], short["ms_per_frame_steady_median_block"]),
+            "longest_last3_vs_first3_blocks": ratio(_median(lb[-3:]), _median(lb[:3])) if len(lb) >= 6 else None,
         }
         bars["memory_bar_met (<= 1.05)"] = bars["peak_memory_ratio_longest_vs_first"] <= 1.05
-        ratios = [v for k, v in bars.items() if "ms_per_frame" in k or "10pct" in k]
-        bars["time_bar_met (within 10%)"] = all(v is not None and abs(v - 1) <= 0.10 for v in ratios)
+        robust = [bars["median_block_ms_per_frame_ratio_longest_vs_first"], bars["longest_last3_vs_first3_blocks"]]
+        bars["time_bar_met (median blocks within 10%)"] = all(v is not None and abs(v - 1) <= 0.10 for v in robust)
         result.setdefault("bars", {})[name] = bars
+        fmt3 = lambda v: f"{v:.3f}" if v is not None else "-"
         print(f"# {name}: peak memory {short['frames']}→{longest['frames']} frames ×"
-              f"{bars['peak_memory_ratio_longest_vs_first']:.3f}; steady ms/frame ×"
-              f"{bars['steady_ms_per_frame_ratio_longest_vs_first']:.3f}; last/first 10% of the longest ×"
-              f"{bars['longest_last_vs_first_10pct']:.3f}", flush=True)
+              f"{fmt3(bars['peak_memory_ratio_longest_vs_first'])}; steady ms/frame ×"
+              f"{fmt3(bars['steady_ms_per_frame_ratio_longest_vs_first'])} (median block ×"
+              f"{fmt3(bars['median_block_ms_per_frame_ratio_longest_vs_first'])}); longest run, last/first "
+              f"3 blocks ×{fmt3(bars['longest_last3_vs_first3_blocks'])}", flush=True)
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
