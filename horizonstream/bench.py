@@ -12,7 +12,8 @@ frames, the steady state after the first chunk, the first and last 10 % of the s
 state) and peak memory — on CUDA `torch.cuda.max_memory_allocated` (reset before each
 run), on the CPU the peak resident set (VmHWM, reset through /proc/self/clear_refs) of a
 fresh process per run (warm-up included; it counts the weights, the allocator's cache,
-the Python heap and the torch runtime) — plus the session's `state_bytes()`. CUDA timings synchronise the
+the Python heap and the torch runtime; glibc's mmap threshold is fixed at 64 KiB in that
+process so that its RSS follows live memory) — plus the session's `state_bytes()`. CUDA timings synchronise the
 device before every clock read.
 """
 from __future__ import annotations
@@ -219,7 +220,8 @@ def main(argv=None) -> int:
         "benchmark": "horizonstream.bench", "preset": args.preset, "size_wxh": [W, H], "device": str(device),
         "backend": model.backend, "window": args.window, "chunk": args.chunk,
         "parameters": sum(t.numel() for t in model.parameters()), "machine": machine,
-        "cpu_runs_in_fresh_processes": isolate, "runs": [],
+        "cpu_runs_in_fresh_processes": isolate,
+        "cpu_malloc_mmap_threshold": "65536" if isolate else None, "runs": [],
     }
     print(f"# {args.preset} on {device} ({machine.get('gpu', machine['processor'] or 'cpu')}, "
           f"{machine['cpu_threads']} threads), {W}x{H}, window {args.window}, chunk {args.chunk}, "
@@ -235,6 +237,12 @@ def main(argv=None) -> int:
         for n in args.frames:
             if isolate:
                 import multiprocessing as mp
+                # glibc's dynamic mmap threshold lets large freed blocks stay in the heap, at
+                # addresses that shift from chunk to chunk, so the peak RSS would keep creeping
+                # up with the number of chunks although live memory is flat; a fixed threshold
+                # maps and unmaps every large block, so the RSS follows live memory (and the
+                # tiny model runs ~20 % slower). The spawned worker reads it at start.
+                os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "65536")
                 with mp.get_context("spawn").Pool(1) as workers:
                     r = workers.apply(_isolated_run, (args, n, name))
             else:

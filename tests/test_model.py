@@ -438,3 +438,18 @@ def test_backend_per_op_family():
     assert m.backend == "reference" and m.agg_regator.patch_embed.blocks[0].attn.backend == "reference"
     with pytest.raises(ValueError, match="backend"):
         m.set_backend(attention="cuda")
+
+
+def test_benchmark_cli_runs_and_writes_its_json(tmp_path):
+    import json
+    from horizonstream.bench import main
+    path = tmp_path / "b.json"
+    assert main(["--device", "cpu", "--preset", "tiny", "--size", "28x28", "--frames", "12,20",
+                 "--chunk", "4", "--dtype", "fp32,bf16", "--in-process", "--json", str(path)]) == 0
+    res = json.loads(path.read_text())
+    assert [r["frames"] for r in res["runs"]] == [12, 20, 12, 20]
+    assert all(r["frames_completed"] == r["frames"] and r["fps"] > 0 for r in res["runs"])
+    assert res["bars"]["fp32"]["peak_memory_ratio_longest_vs_first"] > 0
+    assert res["runs"][0]["state_bytes"] > 0
+    with pytest.raises(SystemExit):
+        main(["--size", "518by154"])
