@@ -14,7 +14,9 @@ CPU kernels: `chunk_gated_delta` runs the chunked UT-transform kernel
 (torch.ops.horizonstream.chunk_gated_delta_fwd/bwd: 64-token chunks, GEMMs, exact for
 strong gates); `fused_recurrent_gated_delta` and `gated_delta_step` run the token recurrence
 (gated_delta_fwd/bwd: the state in cache, a checkpointed reverse pass for the backward).
-No CUDA kernel yet.
+CUDA kernels (csrc/cuda/gated_delta.cu): chunk_gated_delta_fwd/bwd only (fp32/bf16/fp16
+inputs, K, V ≤ 256); the token-recurrence ops have none yet, so fused_recurrent_gated_delta
+and gated_delta_step on CUDA tensors raise unless backend="reference".
 """
 from __future__ import annotations
 

@@ -1,0 +1,1082 @@
+// CUDA kernels of the chunked gated delta rule with channel-wise decay (kernels.md §2):
+//
+//   S'_t = diag(exp(g_t)) S_{t-1},   u_t = β_t (v_t − S'_tᵀ k_t),   S_t = S'_t + k_t u_tᵀ,
+//   o_t = scale · S_tᵀ q_t
+//
+// Chunk form (as csrc/cpu/gated_delta_chunk.cpp; reference/gated_delta.py is the ground
+// truth). In a chunk of L ≤ 64 tokens with entering state S and b = the cumulative log gate
+// from the chunk start (so no exponent grows with the sequence):
+//
+//   M_ij = Σ_c k_ic k_jc e^{b_ic − b_jc} (j < i),  A_ij = Σ_c scale·q_ic k_jc e^{b_ic − b_jc} (j ≤ i)
+//   Tinv = (I + diag(β) M)⁻¹,  W = Tinv diag(β) (K ⊙ e^b),  U = Tinv diag(β) V
+//   new_v = U − W S,   O = (scale·Q ⊙ e^b) S + A new_v,
+//   S_out = diag(e^{b_L}) S + (K ⊙ e^{b_L − b})ᵀ new_v
+//
+// Forward kernels:
+//   1. gd_prep_kernel    per (chunk, head), chunk-parallel: b, M and A on the tensor cores,
+//                        Tinv by forward substitution, W and U; the gated operands
+//                        qe = scale·q ⊙ e^b and kdec = k ⊙ e^{b_L − b}, and γ = e^{b_L}.
+//   2. gd_state_kernel   per (sequence, head, 64-wide V tile), sequential over the chunks:
+//                        the K×64 state in shared memory; new_v = U − W S (written over U),
+//                        the entering states S_c, S ← γ S + kdecᵀ new_v.
+//   3. gd_output_kernel  per (chunk, head, V tile), chunk-parallel: O = qe S_c + A new_v.
+// The delta rule's state update depends on the state (new_v needs W S), so unlike GLA the
+// state pass cannot be a scan of precomputed increments: step 2 carries two 64×K×64 GEMMs
+// per chunk on its serial path, everything else is chunk-parallel.
+//
+// Backward (the adjoint of the above, see the CPU file for the derivation of each term):
+//   1–2 again (keeping M, Tinv, K ⊙ e^b), then
+//   4. gd_bwd_pre_kernel per (chunk, head, V tile): G = Aᵀ dO, C = qeᵀ dO.
+//   5. gd_dstate_kernel  reverse over the chunks: dU = G + kdec dS', dS ← γ dS' + C − Wᵀ dU
+//                        (the exact mirror of step 2), keeping every dS'.
+//   6. gd_grad_kernel    per (chunk, head): dR = Tinvᵀ dU, dv = β dR, dβ, dM = −β dR new_vᵀ,
+//                        dA = dO new_vᵀ, the adjoints of the pair products, dq, dk, dg.
+//
+// Decay factorisation of the pair products (M, A and their adjoints). exp(b_i − b_j) is
+// split as exp(b_i − r)·exp(r − b_j) with one reference r per 16-row block of i: r = b at
+// the token before the block (0 for the first block). For gates ≤ 0 the row factor is ≤ 1
+// and, for columns before the block, the column factor too, so only the 16×16 diagonal
+// blocks can grow (to e^{span of 16 tokens}). A chunk's 64-channel tile whose factors would
+// leave e^{60} (strong decay inside 16 tokens, large positive gates, NaN) takes the exact
+// pairwise path (an exp per pair and channel) instead. Weak and moderate decays, including
+// the release's A_log/dt_bias gates, stay on the tensor cores.
+//
+// Numerics: cumulative gates in fp64 (gates clamped at −200, below which exp is 0 in fp32
+// anyway, so −inf resets stay finite); fp32 state, accumulation and intermediates; TF32
+// tensor-core products, split into hi + lo (3 products, ≈ fp32 accuracy) for fp32 and fp16
+// inputs, one product for bf16. No atomics: results are deterministic.
+#include <ATen/ATen.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cstdint>
+#include <type_traits>
+#include <vector>
+
+#include "cuda/gated_delta_tiles.cuh"
+
+namespace horizonstream::cuda::gd {
+namespace {
+
+constexpr double kMaxFactorExp = 60.0;  // e^60 ≈ 1e26: factors × q, k stay far from overflow
+constexpr double kGateFloor = -200.0;
+constexpr int kMaxDim = 256;            // K, V ≤ 256 (state tiles of the sequential passes)
+constexpr int kTileBytes = kTF * sizeof(float);
+
+template <typename T>
+constexpr bool kPreciseFor = !std::is_same<T, at::BFloat16>::value;
+
+// Chunk table row: {sequence, first token (row of the B·T axis), length, chunk in sequence}.
+struct ChunkRow {
+  int64_t seq, t0, len;
+};
+__device__ __forceinline__ ChunkRow chunk_row(const int64_t* chunks, int64_t c) {
+  return {chunks[c * 4], chunks[c * 4 + 1], chunks[c * 4 + 2]};
+}
+
+// dst[i][j] = mul · src[token t0+i, head h, channel d0+j] for i < L, d0+j < D; else 0.
+template <typename T>
+__device__ void load_input(const T* __restrict__ src, int64_t t0, int L, int H, int h, int D,
+                           int d0, float* dst, float mul = 1.f) {
+  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+    const int i = idx / kC, j = idx % kC;
+    float x = 0.f;
+    if (i < L && d0 + j < D) x = mul * static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]);
+    dst[i * kLd + j] = x;
+  }
+}
+
+// dst[i][j] = (row_mul ? row_mul[i] : 1) · src[i·ld + d0 + j] for d0 + j < D (64 rows).
+// Plain loads (no read-only path): several sources are written earlier by the same block.
+__device__ void load_scratch(const float* src, int ld, int d0, int D, float* dst,
+                             const float* row_mul = nullptr) {
+  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+    const int i = idx / kC, j = idx % kC;
+    float x = d0 + j < D ? src[static_cast<int64_t>(i) * ld + d0 + j] : 0.f;
+    if (row_mul) x *= row_mul[i];
+    dst[i * kLd + j] = x;
+  }
+}
+
+// The 64×64 tile at rows r0.., columns c0.. of a rows×cols row-major matrix (zero outside).
+__device__ void load_block(const float* src, int rows, int cols, int r0, int c0, float* dst) {
+  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+    const int i = idx / kC, j = idx % kC;
+    dst[i * kLd + j] = (r0 + i < rows && c0 + j < cols)
+                           ? src[static_cast<int64_t>(r0 + i) * cols + c0 + j] : 0.f;
+  }
+}
+
+__device__ void store_block(const float* tile, int rows, int cols, int r0, int c0, float* dst) {
+  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+    const int i = idx / kC, j = idx % kC;
+    if (r0 + i < rows && c0 + j < cols)
+      dst[static_cast<int64_t>(r0 + i) * cols + c0 + j] = tile[i * kLd + j];
+  }
+}
+
+// b[i][j] = Σ_{s ≤ i} max(g_s, floor) (fp64) for channels k0.. of the chunk; rows ≥ L repeat
+// b_{L−1}, channels ≥ K are 0. All inputs are staged first (loads in flight together), then
+// each column is scanned in 4 segments of 16 rows by 4 × 64 threads. Ends with a barrier.
+__device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int H, int h, int K,
+                            int k0, double* b) {
+  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+    const int i = idx / kC, j = idx % kC;
+    double x = 0.0;
+    if (i < L && k0 + j < K) {
+      const float gi = g[((t0 + i) * H + h) * K + k0 + j];
+      x = gi < kGateFloor ? kGateFloor : static_cast<double>(gi);  // NaN passes through
+    }
+    b[i * kLd + j] = x;
+  }
+  __syncthreads();
+  const int j = threadIdx.x % kC, seg = threadIdx.x / kC, first = seg * 16;
+  double run = 0.0;
+  for (int i = first; i < first + 16; ++i) {
+    run += b[i * kLd + j];
+    b[i * kLd + j] = run;
+  }
+  __syncthreads();
+  double offset = 0.0;
+  for (int s = 0; s < seg; ++s) offset += b[(s * 16 + 15) * kLd + j];
+  __syncthreads();  // all segment totals read before any row moves
+  if (seg > 0)
+    for (int i = first; i < first + 16; ++i) b[i * kLd + j] += offset;
+  __syncthreads();
+}
+
+// rref[blk·64 + c] = reference of row block blk (see the file comment). Ends with a barrier.
+__device__ void make_refs(const double* b, double* rref) {
+  for (int idx = threadIdx.x; idx < 4 * kC; idx += kThreads) {
+    const int blk = idx / kC, c = idx % kC;
+    rref[idx] = blk == 0 ? 0.0 : b[(16 * blk - 1) * kLd + c];
+  }
+  __syncthreads();
+}
+
+// Whether some factor of the blocked factorisation leaves e^{±60} (or is NaN): row factors
+// exp(b_i − r_blk(i)) and, for every block blk ≥ blk(j), column factors exp(r_blk − b_j).
+// Block-wide (a barrier).
+__device__ bool needs_exact(const double* b, const double* rref) {
+  bool bad = false;
+  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+    const int i = idx / kC, c = idx % kC, blk = i / 16;
+    const double x = b[i * kLd + c];
+    if (!(x - rref[blk * kC + c] <= kMaxFactorExp)) bad = true;
+    for (int r = blk; r < 4; ++r)
+      if (!(rref[r * kC + c] - x <= kMaxFactorExp)) bad = true;
+  }
+  return __syncthreads_or(bad) != 0;
+}
+
+__device__ __forceinline__ float fexp(double x) { return __expf(static_cast<float>(x)); }
+
+// Forward pair products on the tensor cores: am += Σ_c xk_ic y_jc e^{b_ic − b_jc}, aa the
+// same with xq, where xk, xq already carry the row factor exp(b_i − r_blk(i)) and the column
+// factor exp(r_blk − b_j) of this warp's row block is applied to y while forming the B
+// fragments. n-tiles entirely right of the warp's diagonal block are skipped (their
+// factors are unchecked and the results masked anyway).
+template <bool kP>
+__device__ void pair_fwd_mma(Acc& am, Acc& aa, const float* xk, const float* xq, const float* y,
+                             const double* b, const double* rref) {
+  const Frag f = frag();
+  const int blk = f.warp >> 1, last = 16 * blk + 15;
+  const double* r = rref + blk * kC;
+  for (int p = 0; p < kC; p += 8) {
+    const int p0 = p + f.tig, p1 = p + f.tig + 4;
+    const float fk[4] = {xk[(f.r0 + f.grp) * kLd + p0], xk[(f.r0 + f.grp + 8) * kLd + p0],
+                         xk[(f.r0 + f.grp) * kLd + p1], xk[(f.r0 + f.grp + 8) * kLd + p1]};
+    const float fq[4] = {xq[(f.r0 + f.grp) * kLd + p0], xq[(f.r0 + f.grp + 8) * kLd + p0],
+                         xq[(f.r0 + f.grp) * kLd + p1], xq[(f.r0 + f.grp + 8) * kLd + p1]};
+#pragma unroll
+    for (int n = 0; n < 4; ++n) {
+      if (f.c0 + 8 * n > last) continue;  // warp-uniform
+      const int j = f.c0 + 8 * n + f.grp;
+      const float bf[2] = {y[j * kLd + p0] * fexp(r[p0] - b[j * kLd + p0]),
+                           y[j * kLd + p1] * fexp(r[p1] - b[j * kLd + p1])};
+      mma_split<kP>(am[n], fk, bf);
+      mma_split<kP>(aa[n], fq, bf);
+    }
+  }
+}
+
+// Exact pairwise version (one exp per pair and channel, exponent formed in fp64).
+__device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs, const double* b) {
+  const Frag f = frag();
+  #pragma unroll
+  for (int n = 0; n < 4; ++n)
+    #pragma unroll
+    for (int r = 0; r < 4; ++r) {
+      const int i = acc_row(f, r), j = acc_col(f, n, r);
+      if (j > i) continue;
+      float sm = 0.f, sa = 0.f;
+      for (int c = 0; c < kC; ++c) {
+        const float kj = k[j * kLd + c] * fexp(b[i * kLd + c] - b[j * kLd + c]);
+        sm += k[i * kLd + c] * kj;
+        sa += qs[i * kLd + c] * kj;
+      }
+      if (j < i) am[n][r] += sm;
+      aa[n][r] += sa;
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// 1. Per-chunk preparation. Scratch layout per (chunk c, head h), ch = c·H + h:
+//   qe, kdec, w: [ch][64][K]; u: [ch][64][V]; A, M, Tinv: [ch][64][64]; gamma: [ch][K].
+// Rows ≥ L of every scratch matrix are 0 (or e_i for Tinv), so the later kernels need no
+// masks on the token axis. `w` first receives K ⊙ e^b, then W in place. M, Tinv and ke are
+// written only when given (the backward).
+template <typename T, bool kP>
+__global__ void __launch_bounds__(kThreads) gd_prep_kernel(
+    const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
+    const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
+    int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
+    float* gamma, float* M_out, float* Tinv_out, float* ke_out) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  double* sb = reinterpret_cast<double*>(smem);
+  double* rref = sb + kTF;
+  float* sx = reinterpret_cast<float*>(rref + 4 * kC);
+  float* sy = sx + kTF;
+  float* sxr = sy + kTF;
+  float* sT = sxr + kTF;
+  float* sbeta = sT + kTF;
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int64_t ch = c * H + h;
+  const ChunkRow row = chunk_row(chunks, c);
+  const int L = static_cast<int>(row.len);
+  const Frag f = frag();
+  if (threadIdx.x < kC)
+    sbeta[threadIdx.x] = threadIdx.x < L ? beta[(row.t0 + threadIdx.x) * H + h] : 0.f;
+  float* qe_c = qe + ch * kC * K;
+  float* kdec_c = kdec + ch * kC * K;
+  float* w_c = w + ch * kC * K;
+  Acc am, aa;
+  zero(am);
+  zero(aa);
+  for (int k0 = 0; k0 < K; k0 += kC) {
+    load_input(k, row.t0, L, H, h, K, k0, sy);
+    load_input(q, row.t0, L, H, h, K, k0, sx, scale);
+    gate_cumsum(g, row.t0, L, H, h, K, k0, sb);
+    make_refs(sb, rref);
+    const bool exact = needs_exact(sb, rref);
+    for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+      const int i = idx / kC, j = idx % kC;
+      if (k0 + j >= K) continue;
+      const double bij = sb[i * kLd + j], bl = sb[(L - 1) * kLd + j];
+      const float e = fexp(bij), kv = sy[i * kLd + j];
+      qe_c[i * K + k0 + j] = sx[i * kLd + j] * e;
+      w_c[i * K + k0 + j] = kv * e;
+      if (ke_out) ke_out[ch * kC * K + i * K + k0 + j] = kv * e;
+      kdec_c[i * K + k0 + j] = kv * fexp(bl - bij);
+      if (i == 0) gamma[ch * K + k0 + j] = fexp(bl);
+      if (!exact) {
+        const float fr = fexp(bij - rref[(i / 16) * kC + j]);
+        sxr[i * kLd + j] = kv * fr;
+        sx[i * kLd + j] *= fr;
+      }
+    }
+    __syncthreads();
+    if (exact) {
+      pair_fwd_exact(am, aa, sy, sx, sb);
+    } else {
+      pair_fwd_mma<kP>(am, aa, sxr, sx, sy, sb, rref);
+    }
+    __syncthreads();
+  }
+  mask_lower(am, true);
+  mask_lower(aa, false);
+  #pragma unroll
+  for (int n = 0; n < 4; ++n)
+    #pragma unroll
+    for (int r = 0; r < 4; ++r) {
+      const int i = acc_row(f, r), j = acc_col(f, n, r);
+      A_out[ch * kC * kC + i * kC + j] = aa[n][r];
+      if (M_out) M_out[ch * kC * kC + i * kC + j] = am[n][r];
+      sxr[i * kLd + j] = sbeta[i] * am[n][r];  // P − I = diag(β) M (strict lower)
+    }
+  // Tinv = (I + P')⁻¹ column by column: Tinv[i][j] = δ_ij − Σ_{j ≤ m < i} P'_im Tinv[m][j].
+  // Each column is independent; 4 lanes share one (m split mod 4, summed by shuffles), and
+  // the loop over i is uniform across the warp so that the shuffles see every lane.
+  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+    const int i = idx / kC, j = idx % kC;
+    sT[i * kLd + j] = i == j ? 1.f : 0.f;
+  }
+  __syncthreads();
+  {
+    const int j = threadIdx.x >> 2, part = threadIdx.x & 3;
+    for (int i = 1; i < kC; ++i) {
+      float s = 0.f;
+      if (i > j)
+        for (int m = j + part; m < i; m += 4) s += sxr[i * kLd + m] * sT[m * kLd + j];
+      s += __shfl_xor_sync(0xffffffffu, s, 1);
+      s += __shfl_xor_sync(0xffffffffu, s, 2);
+      if (i > j && part == 0) sT[i * kLd + j] = -s;
+      __syncwarp();
+    }
+  }
+  __syncthreads();
+  if (Tinv_out)
+    for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads)
+      Tinv_out[ch * kC * kC + idx] = sT[(idx / kC) * kLd + idx % kC];
+  // W = Tinv · diag(β) (K ⊙ e^b), in place over the staged K ⊙ e^b
+  for (int k0 = 0; k0 < K; k0 += kC) {
+    load_scratch(w_c, K, k0, K, sx, sbeta);
+    __syncthreads();
+    Acc acc;
+    zero(acc);
+    mma_tile<false, false, kP>(acc, sT, sx);
+    #pragma unroll
+    for (int n = 0; n < 4; ++n)
+      #pragma unroll
+      for (int r = 0; r < 4; ++r) {
+        const int i = acc_row(f, r), j = acc_col(f, n, r);
+        if (k0 + j < K) w_c[i * K + k0 + j] = acc[n][r];
+      }
+    __syncthreads();
+  }
+  // U = Tinv · diag(β) V
+  float* u_c = u + ch * kC * V;
+  for (int v0 = 0; v0 < V; v0 += kC) {
+    load_input(v, row.t0, L, H, h, V, v0, sx);
+    __syncthreads();
+    for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) sx[(idx / kC) * kLd + idx % kC] *= sbeta[idx / kC];
+    __syncthreads();
+    Acc acc;
+    zero(acc);
+    mma_tile<false, false, kP>(acc, sT, sx);
+    #pragma unroll
+    for (int n = 0; n < 4; ++n)
+      #pragma unroll
+      for (int r = 0; r < 4; ++r) {
+        const int i = acc_row(f, r), j = acc_col(f, n, r);
+        if (v0 + j < V) u_c[i * V + v0 + j] = acc[n][r];
+      }
+    __syncthreads();
+  }
+}
+
+// ---------------------------------------------------------------------------------------
+// 2 / 5. Sequential passes over the chunks of one (sequence, head), one 64-wide V tile per
+// block, the K×64 state in shared memory (K/64 tiles).
+//
+// Forward (kReverse = false): P = W, Q = kdec, X = U (out: new_v), Y unused:
+//   states[c] = S;  X ← X − P S;  S ← γ S + Qᵀ X.
+// Reverse (kReverse = true): P = kdec, Q = W, X = G (out: dU), Y = C = qeᵀ dO:
+//   dstates[c] = dS;  X ← X + P dS;  dS ← γ dS + Y − Qᵀ X.
+template <bool kReverse, bool kP>
+__global__ void __launch_bounds__(kThreads) gd_state_kernel(
+    const float* P, const float* Qm, float* X, const float* Y, const float* gamma,
+    const int64_t* __restrict__ seqs, int H, int K, int V, const float* start, float* saved,
+    float* finish) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  float* sW = reinterpret_cast<float*>(smem);
+  float* sX = sW + kTF;
+  float* sg = sX + kTF;
+  float* sS = sg + kC;
+  const int nh = blockIdx.x;
+  const int n = nh / H, h = nh % H;
+  const int v0 = blockIdx.y * kC;
+  const int n_kt = (K + kC - 1) / kC;
+  const int64_t KV = static_cast<int64_t>(K) * V;
+  const Frag f = frag();
+  for (int kt = 0; kt < n_kt; ++kt) {
+    if (start) {
+      load_block(start + nh * KV, K, V, kt * kC, v0, sS + kt * kTF);
+    } else {
+      for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) sS[kt * kTF + (idx / kC) * kLd + idx % kC] = 0.f;
+    }
+  }
+  __syncthreads();
+  const int64_t first = seqs[2 * n], count = seqs[2 * n + 1];
+  for (int64_t it = 0; it < count; ++it) {
+    const int64_t c = kReverse ? first + count - 1 - it : first + it;
+    const int64_t ch = c * H + h;
+    for (int kt = 0; kt < n_kt; ++kt) store_block(sS + kt * kTF, K, V, kt * kC, v0, saved + ch * KV);
+    Acc acc;
+    zero(acc);
+    for (int kt = 0; kt < n_kt; ++kt) {
+      load_scratch(P + ch * kC * K, K, kt * kC, K, sW);
+      __syncthreads();
+      mma_tile<false, false, kP>(acc, sW, sS + kt * kTF);
+      __syncthreads();
+    }
+    float* Xc = X + ch * kC * V;
+    #pragma unroll
+    for (int nn = 0; nn < 4; ++nn)
+      #pragma unroll
+      for (int r = 0; r < 4; ++r) {
+        const int i = acc_row(f, r), j = acc_col(f, nn, r);
+        float x = 0.f;
+        if (v0 + j < V) {
+          x = kReverse ? Xc[i * V + v0 + j] + acc[nn][r] : Xc[i * V + v0 + j] - acc[nn][r];
+          Xc[i * V + v0 + j] = x;
+        }
+        sX[i * kLd + j] = kReverse ? -x : x;
+      }
+    for (int kt = 0; kt < n_kt; ++kt) {
+      load_scratch(Qm + ch * kC * K, K, kt * kC, K, sW);
+      if (threadIdx.x < kC)
+        sg[threadIdx.x] = kt * kC + threadIdx.x < K ? gamma[ch * K + kt * kC + threadIdx.x] : 0.f;
+      __syncthreads();
+      float* St = sS + kt * kTF;
+      Acc a2;
+      #pragma unroll
+      for (int nn = 0; nn < 4; ++nn)
+        #pragma unroll
+        for (int r = 0; r < 4; ++r) {
+          const int i = acc_row(f, r), j = acc_col(f, nn, r);
+          float s = sg[i] * St[i * kLd + j];
+          if (kReverse && kt * kC + i < K && v0 + j < V) s += Y[ch * KV + (kt * kC + i) * V + v0 + j];
+          a2[nn][r] = s;
+        }
+      mma_tile<true, false, kP>(a2, sW, sX);  // (kdec or W)ᵀ · (new_v or −dU)
+      store_acc(a2, St);  // only this thread reads / writes these elements in this phase
+      __syncthreads();
+    }
+  }
+  for (int kt = 0; kt < n_kt; ++kt) store_block(sS + kt * kTF, K, V, kt * kC, v0, finish + nh * KV);
+}
+
+// 3. O = qe S_c + A new_v for one V tile of one chunk.
+template <typename T, bool kP>
+__global__ void __launch_bounds__(kThreads) gd_output_kernel(
+    const float* __restrict__ qe, const float* __restrict__ A, const float* __restrict__ nv,
+    const float* __restrict__ states, const int64_t* __restrict__ chunks, int H, int K, int V,
+    T* __restrict__ o) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  float* sX = reinterpret_cast<float*>(smem);
+  float* sY = sX + kTF;
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int v0 = blockIdx.z * kC;
+  const int64_t ch = c * H + h;
+  const ChunkRow row = chunk_row(chunks, c);
+  const Frag f = frag();
+  Acc acc;
+  zero(acc);
+  for (int k0 = 0; k0 < K; k0 += kC) {
+    load_scratch(qe + ch * kC * K, K, k0, K, sX);
+    load_block(states + ch * K * V, K, V, k0, v0, sY);
+    __syncthreads();
+    mma_tile<false, false, kP>(acc, sX, sY);
+    __syncthreads();
+  }
+  load_scratch(A + ch * kC * kC, kC, 0, kC, sX);
+  load_scratch(nv + ch * kC * V, V, v0, V, sY);
+  __syncthreads();
+  mma_tile<false, false, kP>(acc, sX, sY);
+  #pragma unroll
+  for (int n = 0; n < 4; ++n)
+    #pragma unroll
+    for (int r = 0; r < 4; ++r) {
+      const int i = acc_row(f, r), j = acc_col(f, n, r);
+      if (i < row.len && v0 + j < V) o[((row.t0 + i) * H + h) * V + v0 + j] = static_cast<T>(acc[n][r]);
+    }
+}
+
+// 4. G = Aᵀ dO ([ch][64][V]) and C = qeᵀ dO ([ch][K][V]) for one V tile of one chunk.
+template <typename T, bool kP>
+__global__ void __launch_bounds__(kThreads) gd_bwd_pre_kernel(
+    const T* __restrict__ dout, const float* __restrict__ A, const float* __restrict__ qe,
+    const int64_t* __restrict__ chunks, int H, int K, int V, float* __restrict__ G,
+    float* __restrict__ Cq) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  float* sX = reinterpret_cast<float*>(smem);
+  float* sY = sX + kTF;
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int v0 = blockIdx.z * kC;
+  const int64_t ch = c * H + h;
+  const ChunkRow row = chunk_row(chunks, c);
+  const Frag f = frag();
+  load_input(dout, row.t0, static_cast<int>(row.len), H, h, V, v0, sY);
+  load_scratch(A + ch * kC * kC, kC, 0, kC, sX);
+  __syncthreads();
+  Acc acc;
+  zero(acc);
+  mma_tile<true, false, kP>(acc, sX, sY);
+  #pragma unroll
+  for (int n = 0; n < 4; ++n)
+    #pragma unroll
+    for (int r = 0; r < 4; ++r) {
+      const int i = acc_row(f, r), j = acc_col(f, n, r);
+      if (v0 + j < V) G[ch * kC * V + i * V + v0 + j] = acc[n][r];
+    }
+  __syncthreads();
+  for (int k0 = 0; k0 < K; k0 += kC) {
+    load_scratch(qe + ch * kC * K, K, k0, K, sX);
+    __syncthreads();
+    zero(acc);
+    mma_tile<true, false, kP>(acc, sX, sY);
+    #pragma unroll
+    for (int n = 0; n < 4; ++n)
+      #pragma unroll
+      for (int r = 0; r < 4; ++r) {
+        const int i = acc_row(f, r), j = acc_col(f, n, r);
+        if (k0 + i < K && v0 + j < V) Cq[ch * K * V + (k0 + i) * V + v0 + j] = acc[n][r];
+      }
+    __syncthreads();
+  }
+}
+
+// Row-side adjoint of the factorised pair products: dk_i += Σ_j dM_ij k_j e^{r − b_j},
+// dq_i += Σ_j dA_ij k_j e^{r − b_j} (r of row i's block; the row factor e^{b_i − r} is applied
+// by the caller). Only columns j < 16·(blk + 1) can be non-zero (dM, dA are lower).
+template <bool kP>
+__device__ void pair_bwd_rows(Acc& dk, Acc& dq, const float* dM, const float* dA, const float* y,
+                              const double* b, const double* rref) {
+  const Frag f = frag();
+  const int blk = f.warp >> 1, depth = 16 * (blk + 1);
+  const double* r = rref + blk * kC;
+  for (int p = 0; p < depth; p += 8) {
+    const int p0 = p + f.tig, p1 = p + f.tig + 4;
+    const float fm[4] = {dM[(f.r0 + f.grp) * kLd + p0], dM[(f.r0 + f.grp + 8) * kLd + p0],
+                         dM[(f.r0 + f.grp) * kLd + p1], dM[(f.r0 + f.grp + 8) * kLd + p1]};
+    const float fa[4] = {dA[(f.r0 + f.grp) * kLd + p0], dA[(f.r0 + f.grp + 8) * kLd + p0],
+                         dA[(f.r0 + f.grp) * kLd + p1], dA[(f.r0 + f.grp + 8) * kLd + p1]};
+#pragma unroll
+    for (int n = 0; n < 4; ++n) {
+      const int c = f.c0 + 8 * n + f.grp;  // channel
+      const float bf[2] = {y[p0 * kLd + c] * fexp(r[c] - b[p0 * kLd + c]),
+                           y[p1 * kLd + c] * fexp(r[c] - b[p1 * kLd + c])};
+      mma_split<kP>(dk[n], fm, bf);
+      mma_split<kP>(dq[n], fa, bf);
+    }
+  }
+}
+
+// Column-side adjoint: dk_j += Σ_blk e^{r_blk − b_j} Σ_{i ∈ blk} (dM_ij xk_i + dA_ij xq_i), xk, xq
+// carrying the row factors. Blocks before j's own contribute nothing (i < j there).
+template <bool kP>
+__device__ void pair_bwd_cols(Acc& dk, const float* dM, const float* dA, const float* xk,
+                              const float* xq, const double* b, const double* rref) {
+  const Frag f = frag();
+  for (int blk = f.warp >> 1; blk < 4; ++blk) {
+    Acc t;
+    zero(t);
+    mma_tile<true, false, kP>(t, dM + 16 * blk * kLd, xk + 16 * blk * kLd, 16);
+    mma_tile<true, false, kP>(t, dA + 16 * blk * kLd, xq + 16 * blk * kLd, 16);
+    #pragma unroll
+    for (int n = 0; n < 4; ++n)
+      #pragma unroll
+      for (int r = 0; r < 4; ++r) {
+        const int j = acc_row(f, r), c = acc_col(f, n, r);
+        dk[n][r] += t[n][r] * fexp(rref[blk * kC + c] - b[j * kLd + c]);
+      }
+  }
+}
+
+// Exact pairwise adjoints (tiles that need_exact).
+__device__ void pair_bwd_exact(Acc& dkr, Acc& dqr, Acc& dkc, const float* dM, const float* dA,
+                               const float* k, const float* qs, const double* b) {
+  const Frag f = frag();
+  #pragma unroll
+  for (int n = 0; n < 4; ++n)
+    #pragma unroll
+    for (int r = 0; r < 4; ++r) {
+      const int i = acc_row(f, r), c = acc_col(f, n, r);
+      const double bi = b[i * kLd + c];
+      float sk = 0.f, sq = 0.f, sc = 0.f;
+      for (int j = 0; j < i; ++j) {
+        const float kj = k[j * kLd + c] * fexp(bi - b[j * kLd + c]);
+        sk += dM[i * kLd + j] * kj;
+        sq += dA[i * kLd + j] * kj;
+      }
+      for (int s = i + 1; s < kC; ++s)
+        sc += (dM[s * kLd + i] * k[s * kLd + c] + dA[s * kLd + i] * qs[s * kLd + c]) *
+              fexp(b[s * kLd + c] - bi);
+      dkr[n][r] += sk;
+      dqr[n][r] += sq;
+      dkc[n][r] += sc;
+    }
+}
+
+// 6. Per-chunk gradients. dU_buf holds dU on entry and dR = Tinvᵀ dU on exit. dg receives the
+// in-chunk part of the log-gate gradient (b restarts at every chunk, so that is all of it).
+template <typename T, bool kP>
+__global__ void __launch_bounds__(kThreads) gd_grad_kernel(
+    const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
+    const float* __restrict__ g, const float* __restrict__ beta, const T* __restrict__ dout,
+    const int64_t* __restrict__ chunks, int H, int K, int V, float scale,
+    const float* __restrict__ A, const float* __restrict__ M, const float* __restrict__ Tinv,
+    const float* __restrict__ ke, const float* __restrict__ nv, float* dU_buf,
+    const float* __restrict__ states, const float* __restrict__ dstates, T* __restrict__ dq,
+    T* __restrict__ dk, T* __restrict__ dv, float* dg, float* __restrict__ dbeta) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  double* sb = reinterpret_cast<double*>(smem);
+  double* rref = sb + kTF;
+  float* tA = reinterpret_cast<float*>(rref + 4 * kC);
+  float* tM = tA + kTF;
+  float* t1 = tM + kTF;
+  float* t2 = t1 + kTF;
+  float* t3 = t2 + kTF;
+  float* t4 = t3 + kTF;
+  float* t5 = t4 + kTF;
+  float* sbeta = t5 + kTF;
+  float* sdb = sbeta + kC;
+  float* sdiag = sdb + kC;
+  float* sgam = sdiag + kC;
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int64_t ch = c * H + h;
+  const ChunkRow row = chunk_row(chunks, c);
+  const int L = static_cast<int>(row.len);
+  const int64_t KV = static_cast<int64_t>(K) * V;
+  const float* S = states + ch * KV;
+  const float* dS = dstates + ch * KV;
+  const float* U = nv + ch * kC * V;
+  float* dR = dU_buf + ch * kC * V;
+  const Frag f = frag();
+  if (threadIdx.x < kC) {
+    sbeta[threadIdx.x] = threadIdx.x < L ? beta[(row.t0 + threadIdx.x) * H + h] : 0.f;
+    sdb[threadIdx.x] = 0.f;
+  }
+  load_scratch(Tinv + ch * kC * kC, kC, 0, kC, t5);
+  // (a) per V tile: dR = Tinvᵀ dU, dv = β dR, dA = dO Uᵀ, G2 = dR Uᵀ, dβ_i += dR_i · (V − ke S)_i
+  Acc aA, aG;
+  zero(aA);
+  zero(aG);
+  for (int v0 = 0; v0 < V; v0 += kC) {
+    load_scratch(dR, V, v0, V, t1);  // still dU
+    load_scratch(U, V, v0, V, t2);
+    load_input(dout, row.t0, L, H, h, V, v0, t3);
+    __syncthreads();
+    Acc aR;
+    zero(aR);
+    mma_tile<true, false, kP>(aR, t5, t1);
+    mma_tile<false, true, kP>(aA, t3, t2);
+    __syncthreads();
+    store_acc(aR, t1);
+    #pragma unroll
+    for (int n = 0; n < 4; ++n)
+      #pragma unroll
+      for (int r = 0; r < 4; ++r) {
+        const int i = acc_row(f, r), j = acc_col(f, n, r);
+        if (v0 + j < V) {
+          dR[i * V + v0 + j] = aR[n][r];
+          if (i < L) dv[((row.t0 + i) * H + h) * V + v0 + j] = static_cast<T>(sbeta[i] * aR[n][r]);
+        }
+      }
+    __syncthreads();
+    mma_tile<false, true, kP>(aG, t1, t2);
+    Acc aW;
+    zero(aW);
+    for (int k0 = 0; k0 < K; k0 += kC) {
+      load_scratch(ke + ch * kC * K, K, k0, K, t3);
+      load_block(S, K, V, k0, v0, t4);
+      __syncthreads();
+      mma_tile<false, false, kP>(aW, t3, t4);
+      __syncthreads();
+    }
+    #pragma unroll
+    for (int n = 0; n < 4; ++n)
+      #pragma unroll
+      for (int r = 0; r < 4; ++r) {
+        const int i = acc_row(f, r), j = acc_col(f, n, r);
+        const float vv = (i < L && v0 + j < V) ? static_cast<float>(v[((row.t0 + i) * H + h) * V + v0 + j]) : 0.f;
+        t4[i * kLd + j] = vv - aW[n][r];
+      }
+    __syncthreads();
+    if (threadIdx.x < kC) {
+      float s = 0.f;
+      for (int j = 0; j < kC; ++j) s += t1[threadIdx.x * kLd + j] * t4[threadIdx.x * kLd + j];
+      sdb[threadIdx.x] += s;
+    }
+    __syncthreads();
+  }
+  // dA (lower, its diagonal set aside: the pair (i, i) has no decay and adds nothing to db),
+  // dM = −β_i G2_ij (strict lower), dβ_i −= Σ_j M_ij G2_ij.
+  mask_lower(aA, false);
+  mask_lower(aG, true);
+  store_acc(aA, tA);
+  store_acc(aG, tM);
+  __syncthreads();
+  if (threadIdx.x < kC) {
+    const int i = threadIdx.x;
+    sdiag[i] = tA[i * kLd + i];
+    tA[i * kLd + i] = 0.f;
+    float s = 0.f;
+    for (int j = 0; j < i; ++j) {
+      s += M[ch * kC * kC + i * kC + j] * tM[i * kLd + j];
+      tM[i * kLd + j] *= -sbeta[i];
+    }
+    if (i < L) dbeta[(row.t0 + i) * H + h] = sdb[i] - s;
+  }
+  __syncthreads();
+  // (b) per K tile: dqe = dO Sᵀ, dkdec = U dS'ᵀ, dR Sᵀ; the pair adjoints; dq, dk, dg
+  for (int k0 = 0; k0 < K; k0 += kC) {
+    Acc aQ, aK, aE;
+    zero(aQ);
+    zero(aK);
+    zero(aE);
+    if (threadIdx.x < kC) sgam[threadIdx.x] = 0.f;
+    for (int v0 = 0; v0 < V; v0 += kC) {
+      load_input(dout, row.t0, L, H, h, V, v0, t1);
+      load_scratch(U, V, v0, V, t2);
+      load_scratch(dR, V, v0, V, t3);
+      load_block(S, K, V, k0, v0, t4);
+      load_block(dS, K, V, k0, v0, t5);
+      __syncthreads();
+      mma_tile<false, true, kP>(aQ, t1, t4);
+      mma_tile<false, true, kP>(aK, t2, t5);
+      mma_tile<false, true, kP>(aE, t3, t4);
+      if (threadIdx.x < kC) {
+        float s = 0.f;
+        for (int j = 0; j < kC; ++j) s += t5[threadIdx.x * kLd + j] * t4[threadIdx.x * kLd + j];
+        sgam[threadIdx.x] += s;
+      }
+      __syncthreads();
+    }
+    load_input(k, row.t0, L, H, h, K, k0, t1);
+    load_input(q, row.t0, L, H, h, K, k0, t2, scale);
+    gate_cumsum(g, row.t0, L, H, h, K, k0, sb);
+    make_refs(sb, rref);
+    const bool exact = needs_exact(sb, rref);
+    if (!exact) {
+      for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+        const int i = idx / kC, j = idx % kC;
+        const float fr = fexp(sb[i * kLd + j] - rref[(i / 16) * kC + j]);
+        t3[i * kLd + j] = t1[i * kLd + j] * fr;
+        t4[i * kLd + j] = t2[i * kLd + j] * fr;
+      }
+    }
+    __syncthreads();
+    Acc dkr, dqr, dkc;
+    zero(dkr);
+    zero(dqr);
+    zero(dkc);
+    if (exact) {
+      pair_bwd_exact(dkr, dqr, dkc, tM, tA, t1, t2, sb);
+    } else {
+      pair_bwd_rows<kP>(dkr, dqr, tM, tA, t1, sb, rref);
+      #pragma unroll
+      for (int n = 0; n < 4; ++n)
+        #pragma unroll
+        for (int r = 0; r < 4; ++r) {
+          const int i = acc_row(f, r), cc = acc_col(f, n, r);
+          const float fr = fexp(sb[i * kLd + cc] - rref[(i / 16) * kC + cc]);
+          dkr[n][r] *= fr;
+          dqr[n][r] *= fr;
+        }
+      pair_bwd_cols<kP>(dkc, tM, tA, t3, t4, sb, rref);
+    }
+    float kd[4][4];
+    #pragma unroll
+    for (int n = 0; n < 4; ++n)
+      #pragma unroll
+      for (int r = 0; r < 4; ++r) {
+        const int i = acc_row(f, r), cc = acc_col(f, n, r);
+        const double bi = sb[i * kLd + cc];
+        const float e = fexp(bi), fdec = fexp(sb[(L - 1) * kLd + cc] - bi);
+        const float kk = t1[i * kLd + cc], qs = t2[i * kLd + cc];
+        const float dqs_e = aQ[n][r] * e + dqr[n][r];
+        const float dke_e = -sbeta[i] * aE[n][r] * e;
+        const float dqs = dqs_e + sdiag[i] * kk;
+        const float dkk = dke_e + aK[n][r] * fdec + dkr[n][r] + dkc[n][r] + sdiag[i] * qs;
+        // db_i: q carries e^{+b_i}; k carries e^{+b_i} in ke and the row factors, e^{−b_j}
+        // in the column factors; kdec's share is added below as a prefix sum
+        t5[i * kLd + cc] = qs * dqs_e + kk * (dke_e + dkr[n][r] - dkc[n][r]);
+        kd[n][r] = kk * fdec * aK[n][r];
+        if (i < L && k0 + cc < K) {
+          const int64_t off = ((row.t0 + i) * H + h) * K + k0 + cc;
+          dq[off] = static_cast<T>(scale * dqs);
+          dk[off] = static_cast<T>(dkk);
+        }
+      }
+    __syncthreads();  // t3 (row operand) is read by other warps' pair_bwd_cols until here
+    store_acc(kd, t3);
+    __syncthreads();
+    // dg_t = Σ_{i ≥ t} db_i + Σ_{j < t} kdec_j ⊙ dkdec_j + e^{b_L} Σ_v dS' ⊙ S, in fp64
+    if (threadIdx.x < kC && k0 + static_cast<int>(threadIdx.x) < K) {
+      const int cc = threadIdx.x;
+      const double tail = static_cast<double>(fexp(sb[(L - 1) * kLd + cc])) * sgam[cc];
+      double suffix = 0.0;
+      for (int i = L - 1; i >= 0; --i) suffix += t5[i * kLd + cc];
+      double prefix = 0.0;
+      for (int i = 0; i < L; ++i) {
+        dg[((row.t0 + i) * H + h) * K + k0 + cc] = static_cast<float>(suffix + prefix + tail);
+        suffix -= t5[i * kLd + cc];
+        prefix += t3[i * kLd + cc];
+      }
+    }
+    __syncthreads();
+  }
+}
+
+// ---------------------------------------------------------------------------------------
+// Host side
+
+struct Plan {
+  at::Tensor chunks;  // int64 [C, 4] on the device: sequence, first token, length, index
+  at::Tensor seqs;    // int64 [N, 2]: first chunk, number of chunks
+  int64_t n_chunks = 0, n_seqs = 0;
+};
+
+// Chunks never straddle a sequence boundary: each sequence is cut from its own start.
+Plan make_plan(const char* op, int64_t B, int64_t T, const std::optional<at::Tensor>& cu,
+               const at::Device& dev) {
+  std::vector<int64_t> bos_len;
+  if (cu.has_value() && cu->defined()) {
+    TORCH_CHECK(B == 1, op, ": cu_seqlens requires B == 1, got B = ", B);
+    TORCH_CHECK(!at::isFloatingType(cu->scalar_type()) && cu->scalar_type() != at::kBool,
+                op, ": cu_seqlens must be an integer tensor, got ", cu->scalar_type());
+    TORCH_CHECK(cu->dim() == 1 && cu->numel() >= 2, op, ": cu_seqlens must be 1-D with N + 1 entries");
+    const at::Tensor offsets = cu->to(at::kCPU, at::kLong).contiguous();  // synchronises
+    const int64_t* p = offsets.data_ptr<int64_t>();
+    const int64_t n = offsets.numel() - 1;
+    TORCH_CHECK(p[0] == 0 && p[n] == T, op, ": cu_seqlens must start at 0 and end at T = ", T,
+                ", got ", p[0], " ... ", p[n]);
+    for (int64_t i = 0; i < n; ++i) {
+      TORCH_CHECK(p[i + 1] >= p[i], op, ": cu_seqlens must be non-decreasing, got ", p[i],
+                  " then ", p[i + 1]);
+      bos_len.push_back(p[i]);
+      bos_len.push_back(p[i + 1] - p[i]);
+    }
+  } else {
+    for (int64_t b = 0; b < B; ++b) {
+      bos_len.push_back(b * T);
+      bos_len.push_back(T);
+    }
+  }
+  Plan plan;
+  plan.n_seqs = static_cast<int64_t>(bos_len.size() / 2);
+  std::vector<int64_t> chunks, seqs;
+  for (int64_t n = 0; n < plan.n_seqs; ++n) {
+    const int64_t bos = bos_len[2 * n], len = bos_len[2 * n + 1];
+    seqs.push_back(static_cast<int64_t>(chunks.size() / 4));
+    int64_t count = 0;
+    for (int64_t t = 0; t < len; t += kC, ++count)
+      chunks.insert(chunks.end(), {n, bos + t, std::min<int64_t>(kC, len - t), count});
+    seqs.push_back(count);
+  }
+  plan.n_chunks = static_cast<int64_t>(chunks.size() / 4);
+  auto to_dev = [&](std::vector<int64_t>& xs, int64_t cols) {
+    if (xs.empty()) xs.assign(cols, 0);
+    return at::tensor(xs, at::kLong).view({-1, cols}).to(dev);
+  };
+  plan.chunks = to_dev(chunks, 4);
+  plan.seqs = to_dev(seqs, 2);
+  return plan;
+}
+
+struct Shapes {
+  int64_t B, T, H, K, V;
+};
+
+Shapes check_inputs(const char* op, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                    const at::Tensor& g, const at::Tensor& beta) {
+  TORCH_CHECK(q.dim() == 4 && k.dim() == 4 && v.dim() == 4 && g.dim() == 4, op,
+              ": q, k, v, g must be 4-D [B, T, H, *]");
+  const Shapes s{q.size(0), q.size(1), q.size(2), q.size(3), v.size(3)};
+  TORCH_CHECK(k.sizes() == q.sizes() && g.sizes() == q.sizes(), op, ": k and g must have the shape of q");
+  TORCH_CHECK(v.size(0) == s.B && v.size(1) == s.T && v.size(2) == s.H, op,
+              ": v must be [B, T, H, V] matching q");
+  TORCH_CHECK(beta.dim() == 3 && beta.size(0) == s.B && beta.size(1) == s.T && beta.size(2) == s.H,
+              op, ": beta must be [B, T, H]");
+  TORCH_CHECK(q.scalar_type() == k.scalar_type() && q.scalar_type() == v.scalar_type(), op,
+              ": q, k, v must share a dtype");
+  TORCH_CHECK(q.scalar_type() == at::kFloat || q.scalar_type() == at::kHalf ||
+                  q.scalar_type() == at::kBFloat16,
+              op, ": the CUDA kernels take float32, float16 or bfloat16 inputs, got ",
+              q.scalar_type(), " (fp64 runs on the CPU or with backend='reference')");
+  TORCH_CHECK(at::isFloatingType(g.scalar_type()) && at::isFloatingType(beta.scalar_type()), op,
+              ": g and beta must be floating point");
+  TORCH_CHECK(s.K >= 1 && s.V >= 1 && s.K <= kMaxDim && s.V <= kMaxDim, op,
+              ": the CUDA kernels support 1 <= K, V <= 256, got K=", s.K, ", V=", s.V);
+  for (const at::Tensor* x : {&k, &v, &g, &beta})
+    TORCH_CHECK(x->device() == q.device(), op, ": all inputs must be on ", q.device());
+  return s;
+}
+
+at::Tensor state_or_zeros(const char* op, const char* what, const std::optional<at::Tensor>& st,
+                          int64_t N, const Shapes& s, const at::Tensor& like) {
+  if (st.has_value() && st->defined()) {
+    TORCH_CHECK(st->dim() == 4 && st->size(0) == N && st->size(1) == s.H && st->size(2) == s.K &&
+                    st->size(3) == s.V,
+                op, ": ", what, " must be [N, H, K, V] = [", N, ", ", s.H, ", ", s.K, ", ", s.V, "]");
+    TORCH_CHECK(st->device() == like.device(), op, ": ", what, " must be on ", like.device());
+    return st->to(at::kFloat).contiguous();
+  }
+  return at::Tensor();
+}
+
+template <typename Kernel>
+void allow_smem(Kernel kernel, size_t bytes) {
+  if (bytes > 48 * 1024)
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                        static_cast<int>(bytes)));
+}
+
+constexpr size_t kPrepSmem = (kTF + 4 * kC) * sizeof(double) + 4 * kTileBytes + kC * sizeof(float);
+constexpr size_t kGradSmem = (kTF + 4 * kC) * sizeof(double) + 7 * kTileBytes + 4 * kC * sizeof(float);
+constexpr size_t kPairSmem = 2 * kTileBytes;
+size_t state_smem(int64_t K) {
+  return (2 + (K + kC - 1) / kC) * kTileBytes + kC * sizeof(float);
+}
+static_assert(kGradSmem <= 227 * 1024, "the gradient kernel must fit one SM's shared memory");
+
+template <typename F>
+void dispatch(at::ScalarType t, F&& f) {
+  switch (t) {
+    case at::kFloat: f(float{}); break;
+    case at::kHalf: f(at::Half{}); break;
+    case at::kBFloat16: f(at::BFloat16{}); break;
+    default: TORCH_CHECK(false, "unsupported dtype ", t);
+  }
+}
+
+// Forward scratch, per (chunk, head) (see gd_prep_kernel).
+struct Scratch {
+  at::Tensor qe, kdec, w, u, A, gamma, states, M, Tinv, ke;
+};
+
+template <typename T>
+void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                        const at::Tensor& g, const at::Tensor& beta, double scale, const Plan& plan,
+                        const Shapes& s, const at::Tensor& h0, at::Tensor& final_state,
+                        Scratch& sc, bool for_backward) {
+  constexpr bool kP = kPreciseFor<T>;
+  const auto stream = c10::cuda::getCurrentCUDAStream();
+  const auto fo = q.options().dtype(at::kFloat);
+  const int64_t C = plan.n_chunks, H = s.H, K = s.K, V = s.V;
+  sc.qe = at::empty({C, H, kC, K}, fo);
+  sc.kdec = at::empty({C, H, kC, K}, fo);
+  sc.w = at::empty({C, H, kC, K}, fo);
+  sc.u = at::empty({C, H, kC, V}, fo);
+  sc.A = at::empty({C, H, kC, kC}, fo);
+  sc.gamma = at::empty({C, H, K}, fo);
+  sc.states = at::empty({C, H, K, V}, fo);
+  if (for_backward) {
+    sc.M = at::empty({C, H, kC, kC}, fo);
+    sc.Tinv = at::empty({C, H, kC, kC}, fo);
+    sc.ke = at::empty({C, H, kC, K}, fo);
+  }
+  if (C > 0) {
+    allow_smem(gd_prep_kernel<T, kP>, kPrepSmem);
+    gd_prep_kernel<T, kP><<<dim3(C, H), kThreads, kPrepSmem, stream>>>(
+        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
+        beta.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(), H, K, V, static_cast<float>(scale),
+        sc.qe.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(),
+        sc.u.data_ptr<float>(), sc.A.data_ptr<float>(), sc.gamma.data_ptr<float>(),
+        for_backward ? sc.M.data_ptr<float>() : nullptr,
+        for_backward ? sc.Tinv.data_ptr<float>() : nullptr,
+        for_backward ? sc.ke.data_ptr<float>() : nullptr);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  const size_t smem = state_smem(K);
+  allow_smem(gd_state_kernel<false, kP>, smem);
+  gd_state_kernel<false, kP><<<dim3(plan.n_seqs * H, (V + kC - 1) / kC), kThreads, smem, stream>>>(
+      sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.u.data_ptr<float>(), nullptr,
+      sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V,
+      h0.defined() ? h0.data_ptr<float>() : nullptr, sc.states.data_ptr<float>(),
+      final_state.data_ptr<float>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cuda(
+    const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
+    const at::Tensor& beta_, double scale, const std::optional<at::Tensor>& h0_,
+    const std::optional<at::Tensor>& cu) {
+  constexpr const char* op = "chunk_gated_delta_fwd";
+  const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
+  const at::Tensor g = g_.to(at::kFloat).contiguous(), beta = beta_.to(at::kFloat).contiguous();
+  const Plan plan = make_plan(op, s.B, s.T, cu, q.device());
+  const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
+  at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
+  if (plan.n_seqs * s.H == 0) return {o, final_state};
+  dispatch(q.scalar_type(), [&](auto tag) {
+    using T = decltype(tag);
+    constexpr bool kP = kPreciseFor<T>;
+    Scratch sc;
+    run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, false);
+    if (plan.n_chunks == 0) return;
+    gd_output_kernel<T, kP><<<dim3(plan.n_chunks, s.H, (s.V + kC - 1) / kC), kThreads, kPairSmem,
+                              c10::cuda::getCurrentCUDAStream()>>>(
+        sc.qe.data_ptr<float>(), sc.A.data_ptr<float>(), sc.u.data_ptr<float>(),
+        sc.states.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, o.data_ptr<T>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  return {o, final_state};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
+chunk_gated_delta_bwd_cuda(const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_,
+                           const at::Tensor& g_, const at::Tensor& beta_, const at::Tensor& do_,
+                           const std::optional<at::Tensor>& dht_, double scale,
+                           const std::optional<at::Tensor>& h0_,
+                           const std::optional<at::Tensor>& cu) {
+  constexpr const char* op = "chunk_gated_delta_bwd";
+  const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
+  TORCH_CHECK(do_.sizes() == v_.sizes(), op, ": do must have the shape of v");
+  TORCH_CHECK(do_.device() == q_.device(), op, ": do must be on ", q_.device());
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
+  const at::Tensor g = g_.to(at::kFloat).contiguous(), beta = beta_.to(at::kFloat).contiguous();
+  const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
+  const Plan plan = make_plan(op, s.B, s.T, cu, q.device());
+  const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
+  const at::Tensor dht = state_or_zeros(op, "dht", dht_, plan.n_seqs, s, q);
+  const auto fo = q.options().dtype(at::kFloat);
+  // Every token belongs to exactly one chunk and every row of a chunk is written.
+  at::Tensor dq = at::empty_like(q), dk = at::empty_like(k), dv = at::empty_like(v);
+  at::Tensor dg = at::empty({s.B, s.T, s.H, s.K}, fo);
+  at::Tensor dbeta = at::empty({s.B, s.T, s.H}, fo);
+  at::Tensor dh0 = at::empty({plan.n_seqs, s.H, s.K, s.V}, fo);
+  if (plan.n_seqs * s.H > 0) {
+    dispatch(q.scalar_type(), [&](auto tag) {
+      using T = decltype(tag);
+      constexpr bool kP = kPreciseFor<T>;
+      const auto stream = c10::cuda::getCurrentCUDAStream();
+      const int64_t C = plan.n_chunks, H = s.H, K = s.K, V = s.V;
+      const int n_vt = static_cast<int>((V + kC - 1) / kC);
+      Scratch sc;
+      at::Tensor final_state = at::empty({plan.n_seqs, H, K, V}, fo);
+      run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, true);
+      at::Tensor G = at::empty({C, H, kC, V}, fo), Cq = at::empty({C, H, K, V}, fo);
+      at::Tensor dstates = at::empty({C, H, K, V}, fo);
+      if (C > 0) {
+        gd_bwd_pre_kernel<T, kP><<<dim3(C, H, n_vt), kThreads, kPairSmem, stream>>>(
+            dout.data_ptr<T>(), sc.A.data_ptr<float>(), sc.qe.data_ptr<float>(),
+            plan.chunks.data_ptr<int64_t>(), H, K, V, G.data_ptr<float>(), Cq.data_ptr<float>());
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      }
+      const size_t smem = state_smem(K);
+      allow_smem(gd_state_kernel<true, kP>, smem);
+      gd_state_kernel<true, kP><<<dim3(plan.n_seqs * H, n_vt), kThreads, smem, stream>>>(
+          sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
+          sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V,
+          dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(),
+          dh0.data_ptr<float>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      if (C > 0) {
+        allow_smem(gd_grad_kernel<T, kP>, kGradSmem);
+        gd_grad_kernel<T, kP><<<dim3(C, H), kThreads, kGradSmem, stream>>>(
+            q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
+            beta.data_ptr<float>(), dout.data_ptr<T>(), plan.chunks.data_ptr<int64_t>(), H, K, V,
+            static_cast<float>(scale), sc.A.data_ptr<float>(), sc.M.data_ptr<float>(),
+            sc.Tinv.data_ptr<float>(), sc.ke.data_ptr<float>(), sc.u.data_ptr<float>(),
+            G.data_ptr<float>(), sc.states.data_ptr<float>(), dstates.data_ptr<float>(),
+            dq.data_ptr<T>(), dk.data_ptr<T>(), dv.data_ptr<T>(), dg.data_ptr<float>(),
+            dbeta.data_ptr<float>());
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      }
+    });
+  }
+  const at::ScalarType state_type = h0_.has_value() && h0_->defined() ? h0_->scalar_type() : at::kFloat;
+  return {dq, dk, dv, dg.to(g_.scalar_type()), dbeta.to(beta_.scalar_type()), dh0.to(state_type)};
+}
+
+}  // namespace
+}  // namespace horizonstream::cuda::gd
+
+TORCH_LIBRARY_IMPL(horizonstream, CUDA, m) {
+  m.impl("chunk_gated_delta_fwd", &horizonstream::cuda::gd::chunk_gated_delta_fwd_cuda);
+  m.impl("chunk_gated_delta_bwd", &horizonstream::cuda::gd::chunk_gated_delta_bwd_cuda);
+}

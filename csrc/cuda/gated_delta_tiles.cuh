@@ -1,0 +1,127 @@
+// Tile helpers of the chunked gated-delta CUDA kernels (gated_delta.cu): 64×64 fp32 tiles in
+// shared memory, multiplied on the tensor cores with mma.sync m16n8k8 TF32 by a block of
+// 256 threads, plus the fp64 cumulative gate of one chunk.
+//
+// Accumulator ownership (the same for every product here): the 8 warps split a 64×64 output
+// into 16×32 strips, warp w owning rows 16·(w/2)… and columns 32·(w%2)…; a thread holds
+// acc[n][r] for n-tile n (8 columns) and register r of the PTX m16n8 C fragment
+// (r = 0, 1: row `grp`; r = 2, 3: row grp + 8; column 2·tig + (r & 1)).
+#pragma once
+
+#include <cstdint>
+
+namespace horizonstream::cuda::gd {
+
+constexpr int kC = 64;         // tokens per chunk, and the K / V tile edge
+constexpr int kLd = kC + 4;    // padded row stride: 68 ≡ 4 (mod 32) spreads fragment reads
+constexpr int kTF = kC * kLd;  // floats (or doubles) of one padded tile
+constexpr int kThreads = 256;
+
+struct Frag {
+  int warp, lane, grp, tig, r0, c0;
+};
+
+__device__ __forceinline__ Frag frag() {
+  Frag f;
+  f.warp = static_cast<int>(threadIdx.x) >> 5;
+  f.lane = static_cast<int>(threadIdx.x) & 31;
+  f.grp = f.lane >> 2;
+  f.tig = f.lane & 3;
+  f.r0 = (f.warp >> 1) * 16;
+  f.c0 = (f.warp & 1) * 32;
+  return f;
+}
+
+// Row / column of accumulator element (n, r) of this thread.
+__device__ __forceinline__ int acc_row(const Frag& f, int r) { return f.r0 + f.grp + ((r >> 1) << 3); }
+__device__ __forceinline__ int acc_col(const Frag& f, int n, int r) {
+  return f.c0 + 8 * n + 2 * f.tig + (r & 1);
+}
+
+using Acc = float[4][4];
+
+__device__ __forceinline__ void zero(Acc& a) {
+#pragma unroll
+  for (int n = 0; n < 4; ++n)
+#pragma unroll
+    for (int r = 0; r < 4; ++r) a[n][r] = 0.f;
+}
+
+__device__ __forceinline__ uint32_t tf32(float x) {
+  uint32_t u;
+  asm("cvt.rna.tf32.f32 %0, %1;" : "=r"(u) : "f"(x));
+  return u;
+}
+
+__device__ __forceinline__ void mma8(float (&d)[4], const uint32_t (&a)[4], const uint32_t (&b)[2]) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k8.row.col.f32.tf32.tf32.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, "
+      "{%8,%9}, {%0,%1,%2,%3};"
+      : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]));
+}
+
+// d += a·b with operands given in fp32. kPrecise splits both into TF32 hi + lo and adds the
+// three significant products (≈ fp32 accuracy; lo·lo is below fp32 rounding) — used for fp32
+// and fp16 inputs, whose 11+ mantissa bits one TF32 rounding would halve; bf16 inputs carry
+// fewer bits than TF32 and take a single product.
+template <bool kPrecise>
+__device__ __forceinline__ void mma_split(float (&d)[4], const float (&af)[4], const float (&bf)[2]) {
+  uint32_t ah[4], bh[2];
+#pragma unroll
+  for (int x = 0; x < 4; ++x) ah[x] = tf32(af[x]);
+  bh[0] = tf32(bf[0]);
+  bh[1] = tf32(bf[1]);
+  if (kPrecise) {
+    uint32_t al[4], bl[2];
+#pragma unroll
+    for (int x = 0; x < 4; ++x) al[x] = tf32(af[x] - __uint_as_float(ah[x]));
+    bl[0] = tf32(bf[0] - __uint_as_float(bh[0]));
+    bl[1] = tf32(bf[1] - __uint_as_float(bh[1]));
+    mma8(d, al, bh);  // small terms first
+    mma8(d, ah, bl);
+  }
+  mma8(d, ah, bh);
+}
+
+// acc += op(A)·op(B) over p ∈ [0, depth) (a multiple of 8): op(A)[r][p] = A[r][p] or (TA)
+// A[p][r]; op(B)[p][c] = B[p][c] or (TB) B[c][p]. All tiles have row stride kLd.
+template <bool TA, bool TB, bool kPrecise>
+__device__ __forceinline__ void mma_tile(Acc& acc, const float* A, const float* B, int depth = kC) {
+  const Frag f = frag();
+  auto a_at = [&](int r, int p) { return TA ? A[p * kLd + r] : A[r * kLd + p]; };
+  auto b_at = [&](int p, int c) { return TB ? B[c * kLd + p] : B[p * kLd + c]; };
+#pragma unroll 2
+  for (int p = 0; p < depth; p += 8) {
+    const float af[4] = {a_at(f.r0 + f.grp, p + f.tig), a_at(f.r0 + f.grp + 8, p + f.tig),
+                         a_at(f.r0 + f.grp, p + f.tig + 4), a_at(f.r0 + f.grp + 8, p + f.tig + 4)};
+#pragma unroll
+    for (int n = 0; n < 4; ++n) {
+      const int c = f.c0 + 8 * n + f.grp;
+      const float bf[2] = {b_at(p + f.tig, c), b_at(p + f.tig + 4, c)};
+      mma_split<kPrecise>(acc[n], af, bf);
+    }
+  }
+}
+
+__device__ __forceinline__ void store_acc(const Acc& acc, float* dst) {
+  const Frag f = frag();
+#pragma unroll
+  for (int n = 0; n < 4; ++n)
+#pragma unroll
+    for (int r = 0; r < 4; ++r) dst[acc_row(f, r) * kLd + acc_col(f, n, r)] = acc[n][r];
+}
+
+// Keeps column < row (strict) or column ≤ row.
+__device__ __forceinline__ void mask_lower(Acc& acc, bool strict) {
+  const Frag f = frag();
+#pragma unroll
+  for (int n = 0; n < 4; ++n)
+#pragma unroll
+    for (int r = 0; r < 4; ++r) {
+      const int row = acc_row(f, r), col = acc_col(f, n, r);
+      if (strict ? col >= row : col > row) acc[n][r] = 0.f;
+    }
+}
+
+}  // namespace horizonstream::cuda::gd

@@ -1,0 +1,212 @@
+"""CUDA kernels of chunk_gated_delta (csrc/cuda/gated_delta.cu) against the fp64 token
+recurrence (horizonstream_kernels.reference.naive_recurrent_gated_delta).
+
+Every case runs only on a GPU with this build's CUDA kernels and skips cleanly elsewhere.
+Errors are ‖out − ref‖ / ‖ref‖ with the reference in fp64 on the inputs rounded to the
+kernel's dtype; outputs come from a NaN-poisoned allocator cache, so an element a kernel
+forgets to write fails the comparison.
+
+Gate strengths (per-token log decay ≈ 0.8·strength) reach both paths of the kernels'
+decay factorisation: 16-row blocks on the tensor cores (weak to moderate, 1e-4 … 3) and
+the exact pairwise fallback for tiles whose 16-token span leaves e^60 (8, 30, resets).
+"""
+import pytest
+import torch
+import torch.nn.functional as F
+
+import horizonstream_kernels as hk
+from horizonstream_kernels.reference import naive_recurrent_gated_delta
+
+from .conftest import poison_cuda_cache, require_kernel
+from .gla_inputs import rel_err
+
+pytestmark = [
+    pytest.mark.cuda,
+    pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device"),
+]
+
+DTYPES = [torch.float32, torch.bfloat16, torch.float16]
+FWD_TOL = {torch.float32: 2e-4, torch.bfloat16: 1.5e-2, torch.float16: 3e-3}
+BWD_TOL = {torch.float32: 1e-3, torch.bfloat16: 3e-2, torch.float16: 8e-3}
+
+
+def _inputs(B, T, H, K, V, strength, dtype, seed, n_states=None, gate_mode="plain"):
+    gen = torch.Generator(device="cuda").manual_seed(seed)
+    r = lambda *s: torch.randn(*s, device="cuda", generator=gen)  # noqa: E731
+    q, k, v = r(B, T, H, K), r(B, T, H, K), r(B, T, H, V)
+    k = F.normalize(k, dim=-1)  # keeps the delta rule contractive without the in-op norm
+    g = F.logsigmoid(r(B, T, H, K)) * strength
+    if gate_mode == "resets":  # hard forgets: −inf, −1000 and −60 gates on some tokens
+        u = torch.rand(B, T, H, 1, device="cuda", generator=gen).expand_as(g)
+        g = torch.where(u < 0.05, torch.full_like(g, float("-inf")), g)
+        g = torch.where((u > 0.05) & (u < 0.08), torch.full_like(g, -1000.0), g)
+        g = torch.where((u > 0.08) & (u < 0.12), torch.full_like(g, -60.0), g)
+    beta = torch.rand(B, T, H, device="cuda", generator=gen)
+    h0 = r(n_states or B, H, K, V) * 0.5
+    return [x.to(dtype) for x in (q, k, v)] + [g, beta, h0]
+
+
+def _check(dtype, q, k, v, g, beta, h0, cu=None, with_state=True, dht_too=True, **kw):
+    """Forward and all gradients of the kernel vs the fp64 recurrence."""
+    tensors = [q, k, v, g, beta] + ([h0] if with_state else [])
+    leaves = [x.clone().requires_grad_() for x in tensors]
+    leaves64 = [x.detach().double().requires_grad_() for x in tensors]
+
+    def run(fn, xs):
+        return fn(*xs[:5], scale=0.3, initial_state=xs[5] if with_state else None,
+                  output_final_state=True, cu_seqlens=cu, **kw)
+
+    poison_cuda_cache("cuda")
+    o, ht = run(hk.chunk_gated_delta, leaves)
+    ro, rh = run(naive_recurrent_gated_delta, leaves64)
+    assert o.dtype == v.dtype and ht.dtype == torch.float32
+    assert torch.isfinite(o).all() and torch.isfinite(ht).all()
+    assert rel_err(o, ro) < FWD_TOL[dtype], ("o", rel_err(o, ro))
+    assert rel_err(ht, rh) < FWD_TOL[dtype], ("ht", rel_err(ht, rh))
+    gen = torch.Generator(device="cuda").manual_seed(1)
+    do = torch.randn(ro.shape, device="cuda", generator=gen, dtype=torch.float64)
+    dht = torch.randn(rh.shape, device="cuda", generator=gen, dtype=torch.float64)
+    loss = lambda o_, h_: (o_.double() * do).sum() + ((h_.double() * dht).sum() if dht_too else 0)  # noqa: E731
+    poison_cuda_cache("cuda")
+    got = torch.autograd.grad(loss(o, ht), leaves)
+    want = torch.autograd.grad(loss(ro, rh), leaves64)
+    names = ["q", "k", "v", "g", "beta", "h0"]
+    for name, x, a, b in zip(names, leaves, got, want):
+        assert a.dtype == x.dtype, name
+        assert torch.isfinite(a).all(), name
+        if name == "g":
+            # dg is a reverse cumulative sum of q⊙dq − k⊙dk terms: measure against them
+            ref = (leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm()
+            err = float(((a.double() - b).norm() / ref).detach())
+        else:
+            err = rel_err(a, b)
+        assert err < BWD_TOL[dtype], (name, err)
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("T", [1, 63, 64, 65, 200])
+@pytest.mark.parametrize("strength", [1e-4, 1.5, 8.0])
+def test_matches_recurrence(dtype, T, strength):
+    require_kernel("cuda")
+    _check(dtype, *_inputs(2, T, 3, 64, 64, strength, dtype, seed=T * 13 + int(strength * 10)))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
+@pytest.mark.parametrize("K,V", [(32, 48), (100, 64), (128, 128), (64, 200), (256, 256)])
+def test_head_dims(dtype, K, V):
+    require_kernel("cuda")
+    _check(dtype, *_inputs(1, 150, 2, K, V, 1.0, dtype, seed=K + V))
+
+
+@pytest.mark.parametrize("strength,mode", [(3.0, "plain"), (30.0, "plain"), (0.5, "resets")])
+def test_strong_decay_and_resets(strength, mode):
+    require_kernel("cuda")
+    _check(torch.float32, *_inputs(2, 300, 2, 64, 64, strength, torch.float32, seed=7, gate_mode=mode))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
+def test_varlen(dtype):
+    require_kernel("cuda")
+    lens = [70, 0, 1, 128, 63, 200]
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    q, k, v, g, beta, h0 = _inputs(1, sum(lens), 2, 64, 64, 1.0, dtype, seed=3, n_states=len(lens))
+    _check(dtype, q, k, v, g, beta, h0, cu=cu)
+
+
+@pytest.mark.parametrize("with_state", [False, True])
+def test_without_state_or_final_gradient(with_state):
+    require_kernel("cuda")
+    _check(torch.float32, *_inputs(2, 130, 2, 64, 64, 1.0, torch.float32, seed=5),
+           with_state=with_state, dht_too=with_state)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
+def test_in_op_norm_and_gate(dtype):
+    """use_qk_l2norm_in_kernel and the A_log/dt_bias gate (applied in PyTorch around the op)
+    with the benchmark's KDA initialisation: weak to strong decay per channel."""
+    require_kernel("cuda")
+    B, T, H, K = 1, 333, 4, 64
+    gen = torch.Generator(device="cuda").manual_seed(9)
+    r = lambda *s: torch.randn(*s, device="cuda", generator=gen)  # noqa: E731
+    q, k, v = (r(B, T, H, K).to(dtype) for _ in range(3))
+    graw = r(B, T, H, K)
+    beta = torch.sigmoid(r(B, T, H))
+    A_log = torch.empty(H, device="cuda").uniform_(1, 16, generator=gen).log()
+    dt = torch.exp(torch.empty(H * K, device="cuda").uniform_(0, 1, generator=gen) * 4.6 - 6.9)
+    dt_bias = dt + torch.log(-torch.expm1(-dt))
+    leaves = [x.clone().requires_grad_() for x in (q, k, v, graw, beta, A_log, dt_bias)]
+    leaves64 = [x.detach().double().requires_grad_() for x in (q, k, v, graw, beta, A_log, dt_bias)]
+    kw = dict(scale=None, output_final_state=True, use_qk_l2norm_in_kernel=True)
+    poison_cuda_cache("cuda")
+    o, ht = hk.chunk_gated_delta(*leaves[:5], A_log=leaves[5], dt_bias=leaves[6], **kw)
+    ro, rh = naive_recurrent_gated_delta(*leaves64[:5], A_log=leaves64[5], dt_bias=leaves64[6], **kw)
+    assert rel_err(o, ro) < FWD_TOL[dtype] and rel_err(ht, rh) < FWD_TOL[dtype]
+    do = torch.randn_like(ro)
+    got = torch.autograd.grad((o.double() * do).sum(), leaves)
+    want = torch.autograd.grad((ro * do).sum(), leaves64)
+    for name, a, b in zip(["q", "k", "v", "g", "beta", "A_log", "dt_bias"], got, want):
+        assert rel_err(a, b) < BWD_TOL[dtype], (name, rel_err(a, b))
+
+
+def test_long_sequence_state_pass():
+    require_kernel("cuda")
+    q, k, v, g, beta, h0 = _inputs(1, 5000, 2, 64, 64, 0.3, torch.bfloat16, seed=11)
+    o, ht = hk.chunk_gated_delta(q, k, v, g, beta, initial_state=h0, output_final_state=True)
+    ro, rh = naive_recurrent_gated_delta(*(x.double() for x in (q, k, v, g, beta)),
+                                         initial_state=h0.double(), output_final_state=True)
+    assert rel_err(o, ro) < FWD_TOL[torch.bfloat16] and rel_err(ht, rh) < FWD_TOL[torch.bfloat16]
+
+
+def test_matches_cpu_kernel():
+    require_kernel("cuda")
+    xs = _inputs(2, 190, 2, 64, 64, 2.0, torch.float32, seed=21)
+    o, ht = hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True)
+    co, cht = hk.chunk_gated_delta(*(x.cpu() for x in xs[:5]), initial_state=xs[5].cpu(),
+                                   output_final_state=True)
+    assert rel_err(o.cpu(), co) < 1e-4 and rel_err(ht.cpu(), cht) < 1e-4
+
+
+def test_nan_stays_in_its_sequence():
+    require_kernel("cuda")
+    lens = [100, 100]
+    cu = torch.tensor([0, 100, 200], device="cuda")
+    q, k, v, g, beta, h0 = _inputs(1, 200, 2, 64, 64, 1.0, torch.float32, seed=2, n_states=2)
+    v[0, 30, 1, 5] = float("nan")
+    o, ht = hk.chunk_gated_delta(q, k, v, g, beta, initial_state=h0, output_final_state=True,
+                                 cu_seqlens=cu)
+    assert torch.isfinite(o[:, :, 0]).all() and torch.isfinite(o[:, 100:]).all()
+    # (the NaN may poison its whole 64-token chunk of head 1 and everything after it there)
+    assert not torch.isfinite(ht[0, 1]).all() and torch.isfinite(ht[1]).all()
+
+
+def test_deterministic_backward():
+    require_kernel("cuda")
+    xs = _inputs(2, 300, 2, 64, 64, 1.0, torch.bfloat16, seed=4)
+    results = []
+    for _ in range(2):
+        leaves = [x.clone().requires_grad_() for x in xs]
+        o, ht = hk.chunk_gated_delta(*leaves[:5], initial_state=leaves[5], output_final_state=True)
+        results.append(torch.autograd.grad(o.float().sum() + ht.sum(), leaves))
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
+def test_rejects_fp64_on_cuda():
+    require_kernel("cuda")
+    xs = [x.double() for x in _inputs(1, 10, 1, 64, 64, 1.0, torch.float32, seed=0)]
+    with pytest.raises(RuntimeError, match="float32, float16 or bfloat16"):
+        torch.ops.horizonstream.chunk_gated_delta_fwd(*xs[:5], 0.125, xs[5], None)
+
+
+def test_opcheck():
+    require_kernel("cuda")
+    q, k, v, g, beta, h0 = _inputs(1, 70, 2, 64, 64, 1.0, torch.float32, seed=8)
+    args = [x.requires_grad_() for x in (q, k, v, g, beta)]
+    torch.library.opcheck(torch.ops.horizonstream.chunk_gated_delta_fwd,
+                          (*args, 0.125, h0.requires_grad_(), None),
+                          test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    do = torch.randn_like(v)
+    torch.library.opcheck(torch.ops.horizonstream.chunk_gated_delta_bwd,
+                          (q.detach(), k.detach(), v.detach(), g.detach(), beta.detach(), do, None,
+                           0.125, h0.detach(), None),
+                          test_utils=("test_schema", "test_faketensor"))
