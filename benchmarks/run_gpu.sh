@@ -18,6 +18,7 @@ fi
 echo "build: $(( $(date +%s) - start )) s"
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 python3 -c "import horizonstream_kernels as hk, torch; print('cuda kernels built:', hk.has_cuda_kernels(), '| torch', torch.__version__)"
+run_tests() {
 # HS_TESTS narrows the test run (default: the whole suite); groups separated by ';' run as
 # separate pytest calls (each stops at its first failure, each under HS_TEST_TIMEOUT).
 IFS=';' read -ra groups <<< "${HS_TESTS:-tests}"
@@ -27,6 +28,9 @@ for group in "${groups[@]}"; do
   echo "== tests [$n]: $group"
   timeout "${HS_TEST_TIMEOUT:-400}" python3 -m pytest -q -rs -x $group 2>&1 | tee "$OUT/tests_$n.log" | tail -15
 done
+}
+
+run_benchmarks() {
 # HS_SUITE: space-separated benchmark suites, each run on its own (own JSON, own time limit
 # HS_BENCH_TIMEOUT) so that one slow suite cannot take the others' results with it.
 for suite in ${HS_SUITE:-gla local_attention}; do
@@ -35,3 +39,7 @@ for suite in ${HS_SUITE:-gla local_attention}; do
     --json "$OUT/bench_cuda_$suite.json" 2>&1 | tee "$OUT/bench_cuda_$suite.log" | grep -v '^\['
 done
 
+}
+
+# HS_BENCH_FIRST=1 times before testing (when device time is short and timings matter most).
+if [ "${HS_BENCH_FIRST:-0}" = 1 ]; then run_benchmarks; run_tests; else run_tests; run_benchmarks; fi
