@@ -34,7 +34,7 @@ import horizonstream_kernels as hk
 
 from .config import HorizonStreamConfig
 from .encoder import DinoEncoder
-from .layers import LayerScale, Mlp, match_dtype
+from .layers import LayerScale, Mlp, match_dtype, storage_nbytes
 from .temporal import TemporalBlock, TemporalState
 
 __all__ = ["FrameRing", "AggregatorState", "ChunkLayout", "Aggregator", "temporal_offset"]
@@ -72,10 +72,19 @@ class FrameRing:
         order = order.to(self.k.device)
         return self.k.index_select(1, order), self.v.index_select(1, order)
 
+    def check_dtype(self, k: torch.Tensor) -> None:
+        """Raises if the new keys' dtype differs from the cached ones. Called before the
+        cached and new keys meet in torch.cat, which would silently promote them."""
+        if self.k is not None and k.dtype != self.k.dtype:
+            raise RuntimeError(f"FrameRing: cached keys are {self.k.dtype} but the new keys are "
+                               f"{k.dtype}; keep one dtype (autocast setting) per stream, or reset() "
+                               "the session to change it")
+
     def append(self, k: torch.Tensor, v: torch.Tensor) -> None:
         """k, v: [B, F, Ni, H, D]: the newest F frames (only the last `capacity` are kept)."""
         if self.capacity == 0:
             return
+        self.check_dtype(k)
         k, v = k[:, -self.capacity:], v[:, -self.capacity:]
         n = k.shape[1]
         if torch.is_grad_enabled() and (k.requires_grad or v.requires_grad):
@@ -93,9 +102,6 @@ class FrameRing:
                 m = old_k.shape[1]
                 self.k[:, :m], self.v[:, :m] = old_k.detach(), old_v.detach()
                 self.count = m
-        if k.dtype != self.k.dtype:
-            raise RuntimeError(f"FrameRing: cached keys are {self.k.dtype} but the new keys are "
-                               f"{k.dtype}; keep one dtype (autocast setting) per stream")
         write = (self.start + self.count) % self.capacity
         slots = (torch.arange(n) + write) % self.capacity
         slots = slots.to(self.k.device)
@@ -105,8 +111,12 @@ class FrameRing:
         self.start = (write + n - new_count) % self.capacity
         self.count = new_count
 
+    def tensors(self):
+        return (self.k, self.v)
+
     def nbytes(self) -> int:
-        return 0 if self.k is None else self.k.nbytes + self.v.nbytes
+        """Bytes of storage kept alive (see `storage_nbytes`)."""
+        return storage_nbytes(self.tensors())
 
 
 @dataclass
@@ -131,9 +141,14 @@ class AggregatorState:
                    [FrameRing(cap) for _ in range(cfg.depth)],
                    {i: None for i in cfg.temporal_layers}, deque(maxlen=cap))
 
+    def tensors(self) -> list:
+        """Every tensor carried to the next chunk."""
+        out = [t for r in self.frame_rings + self.global_rings for t in r.tensors()]
+        return out + [t for s in self.temporal.values() if s is not None for t in s.tensors()]
+
     def nbytes(self) -> int:
-        n = sum(r.nbytes() for r in self.frame_rings + self.global_rings)
-        return n + sum(s.nbytes() for s in self.temporal.values() if s is not None)
+        """Bytes of storage the carried tensors keep alive, each storage counted once."""
+        return storage_nbytes(self.tensors())
 
 
 @dataclass
@@ -342,6 +357,7 @@ class Aggregator(nn.Module):
         B, F, N, C = x.shape
         cfg = self.cfg
         q, k, v, gate = blk.attn.project(blk.norm1(x))
+        ring.check_dtype(k)
         ck, cv = ring.ordered()
         pieces_k = [k[:, :, :Ni].flatten(1, 2), k[:, :, Ni:].flatten(1, 2)]
         pieces_v = [v[:, :, :Ni].flatten(1, 2), v[:, :, Ni:].flatten(1, 2)]

@@ -54,6 +54,9 @@ class CameraHead(nn.Module):
         out = []
         for _ in range(self.iters):
             cond = self.empty_pose_tokens.expand(G, W, -1) if pred is None else pred.detach()
+            # pred accumulates in fp32; without autocast a bf16/fp16 model's Linear needs
+            # its own dtype (under autocast this cast is a no-op for the matmul)
+            cond = cond.to(self.embed_pose.weight.dtype)
             shift, scale, gate = self.poseLN_modulation(self.embed_pose(cond)).chunk(3, dim=-1)
             x = gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
             for blk in self.trunk:

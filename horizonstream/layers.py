@@ -13,7 +13,8 @@ from torch import nn
 
 import horizonstream_kernels as hk
 
-__all__ = ["LayerScale", "Mlp", "RMSNorm", "SelfAttention", "Block", "group_attention", "match_dtype"]
+__all__ = ["LayerScale", "Mlp", "RMSNorm", "SelfAttention", "Block", "group_attention", "match_dtype",
+           "storage_nbytes"]
 
 
 def match_dtype(*tensors: torch.Tensor):
@@ -22,6 +23,21 @@ def match_dtype(*tensors: torch.Tensor):
     one dtype."""
     dt = tensors[-1].dtype
     return tuple(t if t.dtype == dt else t.to(dt) for t in tensors)
+
+
+def storage_nbytes(tensors) -> int:
+    """Bytes of the storages behind `tensors` (None entries skipped), each storage counted
+    once. This is what the tensors keep alive, not their logical size: a small view of a
+    big buffer counts the whole buffer, so a cache that aliases its chunk shows up."""
+    seen, total = set(), 0
+    for t in tensors:
+        if t is None:
+            continue
+        st = t.untyped_storage()
+        if st.data_ptr() not in seen:
+            seen.add(st.data_ptr())
+            total += st.nbytes()
+    return total
 
 
 class LayerScale(nn.Module):

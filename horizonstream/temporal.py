@@ -23,7 +23,7 @@ from torch import nn
 import horizonstream_kernels as hk
 
 from .config import HorizonStreamConfig
-from .layers import LayerScale, Mlp, RMSNorm, match_dtype
+from .layers import LayerScale, Mlp, RMSNorm, match_dtype, storage_nbytes
 
 __all__ = ["TemporalState", "causal_conv", "GatedDeltaMixer", "GLAMixer", "TemporalBlock"]
 
@@ -35,8 +35,12 @@ class TemporalState:
     recurrent: torch.Tensor  # [B, H, K, V] fp32
     conv: Tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # q, k, v: [B, conv_size − 1, C]
 
+    def tensors(self):
+        return (self.recurrent,) + tuple(self.conv)
+
     def nbytes(self) -> int:
-        return self.recurrent.nbytes + sum(c.nbytes for c in self.conv)
+        """Bytes of storage kept alive (see `storage_nbytes`)."""
+        return storage_nbytes(self.tensors())
 
 
 def causal_conv(x: torch.Tensor, weight: torch.Tensor, cache: Optional[torch.Tensor]):
@@ -44,13 +48,23 @@ def causal_conv(x: torch.Tensor, weight: torch.Tensor, cache: Optional[torch.Ten
 
     x: [B, T, C]; weight: [C, 1, K]; cache: [B, K − 1, C] (the previous chunk's last inputs)
     or None (zeros: the stream starts here). Returns (y [B, T, C], new cache [B, K − 1, C]).
+
+    The new cache never aliases the chunk: a slice of the padded input would be a view that
+    keeps the whole [B, T + K − 1, C] storage alive between chunks (≈ 35k tokens × 1024 per
+    q/k/v per temporal layer at the release size). Without autograd the tail is copied into
+    the given cache (fixed storage, advanced in place); otherwise it is cloned.
     """
     K = weight.shape[-1]
+    given = cache
     if cache is None:
         cache = x.new_zeros(x.shape[0], K - 1, x.shape[2])
     xp = torch.cat([cache.to(x.dtype), x], dim=1)
     y = F.conv1d(xp.transpose(1, 2), weight, groups=x.shape[2]).transpose(1, 2)
-    return y, xp[:, xp.shape[1] - (K - 1):]
+    tail = xp[:, xp.shape[1] - (K - 1):]
+    if given is not None and not torch.is_grad_enabled() and given.is_contiguous():
+        given.copy_(tail)  # xp holds its own copy of the old cache, so overwriting is safe
+        return y, given
+    return y, tail.clone(memory_format=torch.contiguous_format)
 
 
 def _conv_layer(dim: int, size: int) -> nn.Conv1d:
@@ -93,21 +107,21 @@ class MixerBase(nn.Module):
         o = self.o_norm(o) * gate
         return self.o_proj(o.reshape(B, T, C))
 
-    def _advance(self, fn, args, kwargs, state: Optional[TemporalState], step_fn=None):
-        """Runs the recurrence over the chunk from `state`; returns (o, final state).
+    def _advance(self, fn, args, kwargs, state: Optional[TemporalState]):
+        """Runs the chunk op `fn` over the chunk from `state`; returns (o, final state).
 
-        Without autograd the carried state is advanced in place (its storage never changes
-        size or moves): by `step_fn` (the op's streaming step) when given, else by the chunk
-        op followed by a copy. With autograd the new state is a fresh tensor, so that
-        gradients reach the previous chunk through it."""
+        Always the chunk form, also when streaming: a chunk is 1 + P + W·S tokens per frame
+        (≈ 1.7k per frame, ≈ 35k per 21-frame chunk at the release size), where a token loop
+        is the wrong algorithm, and the step ops run the token recurrence, which has no CUDA
+        kernel. Without autograd the final state is copied into the carried buffer, so its
+        storage never changes size or moves; with autograd the new state is the op's fresh
+        output, so that gradients reach the previous chunk through it."""
         h0 = state.recurrent if state is not None else None
+        o, ht = fn(*args, initial_state=h0, output_final_state=True, **kwargs)
         if h0 is not None and not torch.is_grad_enabled():
-            if step_fn is not None:
-                return step_fn(*args, h0, **kwargs), h0
-            o, ht = fn(*args, initial_state=h0, output_final_state=True, **kwargs)
             h0.copy_(ht)
             return o, h0
-        return fn(*args, initial_state=h0, output_final_state=True, **kwargs)
+        return o, ht
 
 
 class GatedDeltaMixer(MixerBase):
@@ -143,7 +157,7 @@ class GatedDeltaMixer(MixerBase):
             hk.chunk_gated_delta, (q, k, v, g, beta),
             dict(scale=self.head_dim ** -0.5, use_qk_l2norm_in_kernel=True, A_log=self.A_log,
                  dt_bias=self.dt_bias, backend=self.backend),
-            state, step_fn=hk.gated_delta_step,
+            state,
         )
         return self.output(x, o), TemporalState(ht, conv)
 
@@ -171,8 +185,6 @@ class GLAMixer(MixerBase):
         k = F.normalize(k.float(), dim=-1, eps=1e-6)
         g = F.logsigmoid(self.gamma_proj(x).float()).view(B, T, self.heads, self.head_dim)
         q, k, v = match_dtype(q, k, v)
-        # streaming uses chunk_gla + an in-place copy, not gla_step: gla_step takes at most
-        # 64 tokens and one frame is 1 + P + W·S tokens (65 to 1100 here)
         o, ht = self._advance(hk.chunk_gla, (q, k, v, g),
                               dict(scale=self.head_dim ** -0.5, backend=self.backend), state)
         return self.output(x, o), TemporalState(ht, conv)

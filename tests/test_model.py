@@ -187,6 +187,32 @@ def test_the_two_schedules_are_different_functions(tiny):
     assert torch.equal(a.depth[:10], b.depth[:10])  # same first chunk
 
 
+def carried_storage_bytes(session) -> int:
+    """Bytes of the storages that the session's carried tensors keep alive, each storage
+    once: walks the state's fields itself (not the package's own accounting), so a cache
+    that is a view of a whole chunk's buffer counts that buffer."""
+    st = session.state
+    tensors = [t for r in st.frame_rings + st.global_rings for t in (r.k, r.v)]
+    for ts in st.temporal.values():
+        if ts is not None:
+            tensors += [ts.recurrent, *ts.conv]
+    seen, n = set(), 0
+    for t in tensors:
+        if t is not None and t.untyped_storage().data_ptr() not in seen:
+            seen.add(t.untyped_storage().data_ptr())
+            n += t.untyped_storage().nbytes()
+    return n
+
+
+def expected_state_bytes(cfg, window=10, patches=6, itemsize=4):
+    """2 rings per layer of W − 1 frames × (1 + P) tokens, k and v; per temporal layer the
+    fp32 recurrent state and 3 conv caches of (conv_size − 1) rows; W − 1 fp64 poses."""
+    ring = 2 * cfg.depth * 2 * (window - 1) * (1 + patches) * cfg.dim * itemsize
+    temporal = len(cfg.temporal_layers) * (cfg.heads * cfg.head_dim ** 2 * 4
+                                           + 3 * (cfg.conv_size - 1) * cfg.dim * itemsize)
+    return ring + temporal + (window - 1) * 16 * 8
+
+
 def test_state_bytes_constant_after_the_first_window(tiny):
     s = StreamSession(tiny, window=10, chunk=1)
     x = frames(40, seed=2)
@@ -195,12 +221,10 @@ def test_state_bytes_constant_after_the_first_window(tiny):
         out = s.push(x[i])
         sizes.append(s.state_bytes())
         assert len(out) == (10 if i == 9 else (1 if i > 9 else 0))
+        if i >= 9:
+            assert carried_storage_bytes(s) + 9 * 16 * 8 == sizes[-1], i
     assert len(set(sizes[9:])) == 1 and sizes[9] > 0
-    # what it holds: 2 rings per layer, W − 1 frames of (1 + P) tokens, k and v; temporal states
-    cfg = tiny.config
-    ring = 2 * cfg.depth * 2 * 9 * (1 + 6) * cfg.dim * 4
-    temporal = len(cfg.temporal_layers) * (cfg.heads * cfg.head_dim ** 2 + 3 * 3 * cfg.dim) * 4
-    assert sizes[-1] == ring + temporal + 9 * 16 * 8
+    assert sizes[-1] == expected_state_bytes(tiny.config)
 
 
 def test_chunked_session_state_is_bounded(tiny):
@@ -208,9 +232,63 @@ def test_chunked_session_state_is_bounded(tiny):
     x = frames(60, seed=3)
     s.push(x[:10])
     first = s.state_bytes()
+    assert first == expected_state_bytes(tiny.config) == carried_storage_bytes(s) + 9 * 16 * 8
     for i in range(10, 60, 5):
         s.push(x[i:i + 5])
         assert s.state_bytes() == first
+        assert carried_storage_bytes(s) + 9 * 16 * 8 == first
+
+
+def test_conv_cache_never_aliases_the_chunk():
+    from horizonstream.temporal import causal_conv
+    g = torch.Generator().manual_seed(0)
+    x1, x2 = torch.randn(2, 50, 8, generator=g), torch.randn(2, 30, 8, generator=g)
+    w = torch.randn(8, 1, 4, generator=g)
+    with torch.no_grad():
+        y1, c1 = causal_conv(x1, w, None)
+        assert c1.untyped_storage().nbytes() == 2 * 3 * 8 * 4 and torch.equal(c1, x1[:, -3:])
+        y2, c2 = causal_conv(x2, w, c1)
+        assert c2 is c1 and torch.equal(c2, x2[:, -3:])  # advanced in place
+    # the two halves equal the conv over the whole sequence
+    y, _ = causal_conv(torch.cat([x1, x2], 1), w, None)
+    assert torch.allclose(torch.cat([y1, y2], 1), y, atol=1e-6)
+    xg = x1.clone().requires_grad_()
+    _, cg = causal_conv(xg, w, None)
+    assert cg.untyped_storage().nbytes() == 2 * 3 * 8 * 4 and cg.requires_grad
+
+
+def test_release_mixer_streams_with_the_chunk_op_only(tiny, monkeypatch):
+    """Every chunk goes through chunk_gated_delta (the op with a CUDA kernel): the token
+    recurrence is never called, so a CUDA stream does not fail on its second chunk."""
+    def no_token_loop(*a, **k):
+        raise AssertionError("the streaming path called the token recurrence")
+    monkeypatch.setattr(hk, "gated_delta_step", no_token_loop)
+    monkeypatch.setattr(hk, "fused_recurrent_gated_delta", no_token_loop)
+    calls = []
+    real = hk.chunk_gated_delta
+    monkeypatch.setattr(hk, "chunk_gated_delta", lambda *a, **k: calls.append(k["initial_state"]) or real(*a, **k))
+    out, _ = run_session(tiny, frames(12, seed=12), 1, pieces=(10,))
+    assert len(out) == 12
+    n = len(tiny.config.temporal_layers)
+    assert len(calls) == 3 * n and all(h is None for h in calls[:n]) and all(h is not None for h in calls[n:])
+
+
+def test_bf16_weights_stream_without_autocast():
+    torch.manual_seed(0)
+    m32 = rich(HorizonStream.from_preset("tiny"))
+    m16 = HorizonStream.from_preset("tiny")
+    m16.load_state_dict(m32.state_dict())
+    m16 = m16.to(torch.bfloat16)
+    x = frames(12, seed=13)
+    ref, _ = run_session(m32, x, 1, pieces=(10,))
+    got, s = run_session(m16, x, 1, pieces=(10,))
+    assert len(got) == 12
+    for f in ("depth", "confidence", "scale", "camera_to_world", "intrinsics"):
+        assert torch.isfinite(getattr(got, f)).all(), f
+    assert got.depth.dtype == torch.float32
+    assert rel(got.depth, ref.depth) < 0.1
+    assert s.state.global_rings[0].k.dtype == torch.bfloat16
+    assert s.state.temporal[1].recurrent.dtype == torch.float32
 
 
 def test_long_stream_has_no_nan_short(tiny):
@@ -252,6 +330,15 @@ def test_low_precision_autocast_runs_and_stays_close(tiny, dtype):
     ring = s.state.global_rings[0]
     assert ring.k.dtype == dtype
     assert s.state.temporal[1].recurrent.dtype == torch.float32
+
+
+def test_changing_the_dtype_mid_stream_is_a_clear_error(tiny):
+    s = StreamSession(tiny, window=10, chunk=1)
+    s.push(frames(10, seed=14))
+    s.dtype = torch.bfloat16  # autocast from now on: the new keys are bf16, the cache fp32
+    with pytest.raises(RuntimeError, match="FrameRing: cached keys are torch.float32 but the new keys are "
+                                           "torch.bfloat16.*reset"):
+        s.push(frames(1, seed=15))
 
 
 def test_gla_preset_streams_and_matches_its_definition():
