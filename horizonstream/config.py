@@ -36,6 +36,11 @@ class HorizonStreamConfig:
     enc_pos_grid: int = 37  # pos_embed covers a 37×37 patch grid (518 px) + the cls token
     enc_norm_eps: float = 1e-6
     enc_layerscale_init: float = 1e-5
+    # position-embedding resize (DINOv2's interpolate_pos_encoding): the release builds its
+    # DINOv2 as VGGT does, with interpolate_offset=0.0 (resize to the exact grid size) and
+    # interpolate_antialias=True; DINOv2's class defaults would be 0.1 and False
+    enc_interp_offset: float = 0.0
+    enc_interp_antialias: bool = True
 
     # aggregator
     dim: int = 1024
@@ -79,6 +84,8 @@ class HorizonStreamConfig:
                      "cam_iters", "dpt_features", "rope_period", "enc_pos_grid"):
             if int(getattr(self, name)) < 1:
                 bad(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.enc_interp_offset >= 0:
+            bad(f"enc_interp_offset must be >= 0, got {self.enc_interp_offset}")
         if self.dim % self.heads:
             bad(f"dim {self.dim} is not divisible by heads {self.heads}")
         if self.dim % self.enc_heads:

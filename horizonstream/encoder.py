@@ -39,6 +39,7 @@ class DinoEncoder(nn.Module):
         C = cfg.dim
         self.patch = cfg.patch_size
         self.grid = cfg.enc_pos_grid
+        self.interp_offset, self.interp_antialias = cfg.enc_interp_offset, cfg.enc_interp_antialias
         self.patch_embed = PatchEmbed(cfg.patch_size, C)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, C))
         self.register_tokens = nn.Parameter(torch.zeros(1, cfg.enc_registers, C))
@@ -59,15 +60,36 @@ class DinoEncoder(nn.Module):
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
 
     def position_embedding(self, h: int, w: int, dtype: torch.dtype) -> torch.Tensor:
-        """[1, 1 + h·w, C]: the cls embedding and the patch grid resized to h×w (identity
-        when the grid already is h×w)."""
+        """[1, 1 + h·w, C]: the cls embedding and the learned M×M patch grid resized to h×w
+        (h rows, w columns of patches), DINOv2's `interpolate_pos_encoding`:
+
+        - the grid is returned unchanged when h = w = M (DINOv2 tests "as many patches as
+          trained and a square image", the same thing for sides that are multiples of 14);
+        - otherwise bicubic resizing in fp32 (align_corners=False), anti-aliased when
+          `enc_interp_antialias` (it matters when a side shrinks, e.g. 518×378 → 37×27).
+          With `enc_interp_offset` = 0 (the release) the output size is given directly;
+          with an offset o > 0 (DINOv2's class default 0.1) the resize is by the scale
+          factors ((h + o)/M, (w + o)/M), so that the sampling positions are those of the
+          scale, not of the size, and the output must come out h×w.
+        """
         cls_pos, grid_pos = self.pos_embed[:, :1], self.pos_embed[:, 1:]
-        if (h, w) != (self.grid, self.grid):
-            C = grid_pos.shape[-1]
-            g = grid_pos.float().reshape(1, self.grid, self.grid, C).permute(0, 3, 1, 2)
-            g = F.interpolate(g, size=(h, w), mode="bicubic", align_corners=False)
-            grid_pos = g.permute(0, 2, 3, 1).reshape(1, h * w, C)
-        return torch.cat([cls_pos.float(), grid_pos.float()], dim=1).to(dtype)
+        M = self.grid
+        if (h, w) == (M, M):
+            return self.pos_embed.to(dtype)
+        C = grid_pos.shape[-1]
+        g = grid_pos.float().reshape(1, M, M, C).permute(0, 3, 1, 2)
+        if self.interp_offset:
+            o = self.interp_offset
+            g = F.interpolate(g, scale_factor=((h + o) / M, (w + o) / M), mode="bicubic",
+                              align_corners=False, antialias=self.interp_antialias)
+            if tuple(g.shape[-2:]) != (h, w):
+                raise RuntimeError(f"position embedding resized to {tuple(g.shape[-2:])} instead of "
+                                   f"{(h, w)} (interpolation offset {o})")
+        else:
+            g = F.interpolate(g, size=(h, w), mode="bicubic", align_corners=False,
+                              antialias=self.interp_antialias)
+        grid_pos = g.permute(0, 2, 3, 1).reshape(1, h * w, C)
+        return torch.cat([cls_pos.float(), grid_pos], dim=1).to(dtype)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         N, _, H, W = images.shape

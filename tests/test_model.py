@@ -406,6 +406,61 @@ def test_any_multiple_of_14_size_interpolates_the_position_embedding(tiny):
     assert torch.equal(enc.position_embedding(4, 4, torch.float32), enc.pos_embed)
 
 
+def _ramp_encoder(offset, antialias, M=8):
+    """A DinoEncoder whose M×M position grid is the linear ramp 2·row + 3·col in channel 0.
+    Antialiased bicubic resizing (PyTorch's a = −0.5 kernel) reproduces linear functions
+    exactly away from the borders, so every interior output is the ramp at the source
+    coordinate the resize samples: this tests where it samples."""
+    from horizonstream.encoder import DinoEncoder
+    enc = DinoEncoder(get_preset("tiny", enc_pos_grid=M, enc_interp_offset=offset,
+                                 enc_interp_antialias=antialias))
+    i = torch.arange(M).view(M, 1).expand(M, M)
+    j = torch.arange(M).view(1, M).expand(M, M)
+    with torch.no_grad():
+        enc.pos_embed.zero_()
+        enc.pos_embed[0, 1:, 0] = (2 * i + 3 * j).reshape(-1).float()
+    return enc
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.1])
+def test_position_embedding_samples_where_dinov2_does(offset):
+    M, h, w = 8, 12, 20
+    enc = _ramp_encoder(offset, True, M)
+    with torch.no_grad():
+        pe = enc.position_embedding(h, w, torch.float64)[0]
+    grid = pe[1:, 0].view(h, w)
+    # align_corners=False: output pixel r samples source (r + ½)/s − ½, with s = (h + o)/M
+    # (DINOv2's scale-factor rule for an offset o > 0) or s = h/M (the size rule, o = 0)
+    xr = (torch.arange(h, dtype=torch.float64) + 0.5) * M / (h + offset) - 0.5
+    yc = (torch.arange(w, dtype=torch.float64) + 0.5) * M / (w + offset) - 0.5
+    want = 2 * xr.view(h, 1) + 3 * yc.view(1, w)
+    rows, cols = (xr >= 1) & (xr < M - 3), (yc >= 1) & (yc < M - 3)  # 4-tap support inside
+    assert rows.sum() >= 4 and cols.sum() >= 8
+    assert (grid - want)[rows][:, cols].abs().max() < 1e-4
+    # the two rules sample > 200× the tolerance apart here, so the check above tells them apart
+    other = 0.1 - offset
+    xo = (torch.arange(h, dtype=torch.float64) + 0.5) * M / (h + other) - 0.5
+    assert (2 * (xo - xr)).abs()[rows].min() > 0.02
+    assert torch.equal(pe[0], enc.pos_embed[0, 0].double())  # the cls embedding is not resized
+
+
+def test_position_embedding_is_the_identity_at_the_trained_grid_and_antialiased_when_shrinking():
+    for offset in (0.0, 0.1):
+        enc = _ramp_encoder(offset, True)
+        with torch.no_grad():
+            enc.pos_embed.normal_()
+            assert torch.equal(enc.position_embedding(8, 8, torch.float32), enc.pos_embed)
+    cfg = get_preset("release")
+    assert cfg.enc_interp_offset == 0.0 and cfg.enc_interp_antialias is True  # VGGT's DINOv2
+    # shrinking a side (518×378 → 37×27 at the release size): antialiasing changes the result
+    aa, plain = _ramp_encoder(0.0, True), _ramp_encoder(0.0, False)
+    with torch.no_grad():
+        aa.pos_embed.normal_()
+        plain.pos_embed.copy_(aa.pos_embed)
+        a, b = aa.position_embedding(5, 8, torch.float32), plain.position_embedding(5, 8, torch.float32)
+    assert a.shape == (1, 41, 64) and (a - b).abs().max() > 1e-2
+
+
 def test_reference_backend_gives_the_same_stream(tiny):
     x = frames(12, seed=9)
     a, _ = run_session(tiny, x, 1)
