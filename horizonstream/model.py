@@ -55,8 +55,9 @@ def check_images(images, patch: int, ndim: int, layout: str, device: torch.devic
     if H < patch or W < patch or H % patch or W % patch:
         raise ValueError(
             f"frame height and width must be positive multiples of the patch size {patch}, got "
-            f"{H}×{W}; resize/centre-crop first, e.g. to {max(patch, H // patch * patch)}×"
-            f"{max(patch, W // patch * patch)}")
+            f"{H}×{W}; prepare frames with horizonstream.preprocess(frames) (long edge to 518, "
+            f"centre crop to multiples of {patch}), or crop them yourself, e.g. to "
+            f"{max(patch, H // patch * patch)}×{max(patch, W // patch * patch)}")
     if images.device != device:
         raise ValueError(f"frames are on {images.device} but the model is on {device}")
     return images

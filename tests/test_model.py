@@ -461,6 +461,48 @@ def test_position_embedding_is_the_identity_at_the_trained_grid_and_antialiased_
     assert a.shape == (1, 41, 64) and (a - b).abs().max() > 1e-2
 
 
+def test_preprocess_resizes_the_long_edge_and_centre_crops_to_multiples_of_14(tiny):
+    from horizonstream import preprocess, preprocessed_size
+    assert preprocessed_size(480, 640) == ((388, 518), (378, 518))
+    assert preprocessed_size(640, 480) == ((518, 388), (518, 378))
+    assert preprocessed_size(1080, 1920) == ((291, 518), (280, 518))
+    assert preprocessed_size(518, 518) == ((518, 518), (518, 518))
+    g = torch.Generator().manual_seed(0)
+    # long edge already 518: no resize, only the centre crop 400 → 392 (4 rows off each end)
+    x = torch.rand(2, 3, 400, 518, generator=g)
+    assert torch.equal(preprocess(x), x[:, :, 4:396])
+    # odd excess: 405 → 392 keeps rows 6 … 397
+    x = torch.rand(3, 405, 518, generator=g)
+    assert torch.equal(preprocess(x), x[None, :, 6:398])
+    # uint8 is scaled to [0, 1]; a list of frames is stacked
+    u = torch.randint(0, 256, (3, 392, 518), dtype=torch.uint8, generator=g)
+    out = preprocess([u, u])
+    assert out.dtype == torch.float32 and out.shape == (2, 3, 392, 518)
+    assert torch.equal(out[1], u.float() / 255)
+    # resizing: a smooth image keeps its content, values stay in [0, 1]
+    yy = torch.linspace(0, 1, 480).view(480, 1).expand(480, 640)
+    img = torch.stack([yy, 1 - yy, torch.full_like(yy, 0.5)])
+    out = preprocess(img)
+    assert out.shape == (1, 3, 378, 518) and out.min() >= 0 and out.max() <= 1
+    rows = (torch.arange(378) + 5 + 0.5) * 480 / 388 - 0.5  # crop offset 5, then back to source rows
+    assert (out[0, 0, :, 200] - rows / 479).abs().max() < 2e-3
+    assert torch.allclose(out[0, 2], torch.full((378, 518), 0.5), atol=1e-6)
+    # what it returns is what the model takes
+    small = preprocess(torch.rand(2, 3, 60, 90, generator=g), long_edge=42)
+    assert small.shape == (2, 3, 28, 42)
+    assert tiny(small[None]).depth.shape == (1, 2, 28, 42)
+    with pytest.raises(ValueError, match="aspect ratio"):
+        preprocess(torch.rand(3, 4, 2000))
+    with pytest.raises(ValueError, match="shape"):
+        preprocess(torch.rand(2, 4, 30, 30))
+    with pytest.raises(TypeError, match="uint8 or floating"):
+        preprocess(torch.zeros(3, 30, 30, dtype=torch.int32))
+    with pytest.raises(ValueError, match="one size"):
+        preprocess([torch.rand(3, 30, 30), torch.rand(3, 30, 31)])
+    with pytest.raises(ValueError, match="horizonstream.preprocess"):
+        StreamSession(tiny).push(torch.rand(1, 3, 30, 40))
+
+
 def test_reference_backend_gives_the_same_stream(tiny):
     x = frames(12, seed=9)
     a, _ = run_session(tiny, x, 1)
