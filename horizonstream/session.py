@@ -20,11 +20,13 @@ SESSION_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 
 @dataclass
 class StreamOutput:
-    """Outputs for n completed frames.
+    """Outputs for n completed frames, all on the model's device (the device of `depth`).
 
-    frame_index int64 [n]; camera_to_world float64 [n, 4, 4] and intrinsics float64
-    [n, 3, 3] (OpenCV axes, pixels; on the CPU, where the consensus runs); depth and
-    confidence float32 [n, H, W] and scale float32 [n] on the model's device.
+    frame_index int64 [n]; camera_to_world float32 [n, 4, 4] (OpenCV axes, world = camera
+    of frame 0) and intrinsics float32 [n, 3, 3] (pixels of the input frames); depth and
+    confidence float32 [n, H, W]; scale float32 [n]. The pose consensus runs on the CPU in
+    float64 (one device→host copy of a chunk's pose estimates, one copy back of its
+    results), so chaining poses over a long stream does not accumulate fp32 rounding.
     """
 
     frame_index: torch.Tensor
@@ -49,8 +51,8 @@ class StreamOutput:
     @staticmethod
     def empty() -> "StreamOutput":
         z = torch.zeros(0)
-        return StreamOutput(torch.zeros(0, dtype=torch.long), torch.zeros(0, 4, 4, dtype=torch.float64),
-                            torch.zeros(0, 3, 3, dtype=torch.float64), z.view(0, 0, 0), z.view(0, 0, 0), z)
+        return StreamOutput(torch.zeros(0, dtype=torch.long), torch.zeros(0, 4, 4), torch.zeros(0, 3, 3),
+                            z.view(0, 0, 0), z.view(0, 0, 0), z)
 
 
 class PoseConsensus:
@@ -76,11 +78,15 @@ class PoseConsensus:
     def nbytes(self) -> int:
         return (self.window - 1) * 16 * 8  # at most W − 1 poses of 4×4 float64
 
-    def update(self, frame: int, pose_enc: torch.Tensor, slot_frame: torch.Tensor, H: int, W: int):
-        """pose_enc [W, 9] (t already metric-scaled), slot_frame int [W] → (c2w [4, 4],
-        K [3, 3]) float64 for frame `frame`."""
+    def update(self, frame: int, pose_enc: torch.Tensor, slot_frame, H: int, W: int):
+        """pose_enc [W, 9] (t already metric-scaled), slot_frame [W] (ints, −1: no frame) →
+        (c2w [4, 4], K [3, 3]) float64 on the CPU for frame `frame`.
+
+        Pass pose_enc as a CPU float64 tensor and slot_frame as a list (as
+        `StreamSession.finish` does for a whole chunk at once): a device tensor here costs
+        one synchronising copy per frame."""
         enc = pose_enc.detach().to("cpu", torch.float64)
-        slots = slot_frame.tolist()
+        slots = slot_frame.tolist() if isinstance(slot_frame, torch.Tensor) else list(slot_frame)
         E = pose_encoding_to_extrinsics(enc)
         known = dict(self.history)
         if frame == 0:
@@ -199,13 +205,22 @@ class StreamSession:
 
     @staticmethod
     def finish(out: ChunkOutput, consensus: PoseConsensus) -> StreamOutput:
-        """ChunkOutput of one stream (B = 1) → StreamOutput (runs the pose consensus)."""
+        """ChunkOutput of one stream (B = 1) → StreamOutput (runs the pose consensus).
+
+        One device→host transfer for the chunk's pose estimates (not one per frame: each
+        would synchronise with the device), the consensus in float64 on the CPU, one
+        host→device transfer of the poses and intrinsics, returned in float32."""
         H, W = out.depth_unscaled.shape[-2:]
-        enc = out.pose_enc_scaled[0]
+        depth = out.depth[0].float()
+        dev = depth.device
+        enc = out.pose_enc_scaled[0].detach().to("cpu", torch.float64)  # [F, W, 9]
+        slots = out.slot_frame.cpu().tolist()
+        frames = out.frame_index.cpu()
         poses, Ks = [], []
-        for j, frame in enumerate(out.frame_index.tolist()):
-            P, K = consensus.update(frame, enc[j], out.slot_frame[j], H, W)
+        for j, frame in enumerate(frames.tolist()):
+            P, K = consensus.update(frame, enc[j], slots[j], H, W)
             poses.append(P)
             Ks.append(K)
-        return StreamOutput(out.frame_index.clone(), torch.stack(poses), torch.stack(Ks),
-                            out.depth[0].float(), out.confidence[0].float(), out.scale[0].float())
+        return StreamOutput(frames.to(dev), torch.stack(poses).to(dev, torch.float32),
+                            torch.stack(Ks).to(dev, torch.float32), depth,
+                            out.confidence[0].float(), out.scale[0].float())

@@ -358,9 +358,10 @@ def test_session_reset_flush_and_outputs(tiny):
     out = s.flush()
     assert out.frame_index.tolist() == [0, 1, 2, 3, 4]
     assert out.depth.shape == (5, H, W) and out.camera_to_world.shape == (5, 4, 4)
-    assert torch.equal(out.camera_to_world[0], torch.eye(4, dtype=torch.float64))
-    R = out.camera_to_world[:, :3, :3]
-    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(5, 3, 3), atol=1e-9)
+    assert torch.equal(out.camera_to_world[0], torch.eye(4))
+    assert out.camera_to_world.dtype == out.intrinsics.dtype == torch.float32
+    R = out.camera_to_world[:, :3, :3].double()
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(5, 3, 3), atol=1e-6)
     assert torch.all(out.depth > 0) and torch.all(out.confidence > 1)
     with pytest.raises(RuntimeError, match="reset"):
         s.push(x[:1])
@@ -551,9 +552,88 @@ def test_geodesic_median_is_robust_to_outliers():
     outliers = so3_exp(torch.randn(4, 3, generator=g, dtype=torch.float64) * 2)
     M = geodesic_median(torch.cat([inliers, outliers]))
     assert so3_log(M.T @ base).norm() < 5e-3
-    mean_chordal = torch.linalg.svd(torch.cat([inliers, outliers]).sum(0))
+    # the chordal mean (the median's starting point) is pulled far off by the same outliers
+    U, _, Vh = torch.linalg.svd(torch.cat([inliers, outliers]).sum(0))
+    mean_chordal = U @ torch.diag(torch.tensor([1.0, 1.0, float(torch.det(U @ Vh))], dtype=torch.float64)) @ Vh
+    assert so3_log(mean_chordal.T @ base).norm() > 10 * so3_log(M.T @ base).norm()
     same = geodesic_median(base.expand(5, 3, 3))
     assert torch.allclose(same, base, atol=1e-9)
+
+
+def _synthetic_windows(n=30, window=10, noise=0.0, seed=0):
+    """A random trajectory (c2w P_f, P_0 = I), one focal, and for every frame c the window
+    estimates the network would give: slot w stands for s = c − W + 1 + w (frame w in the
+    first window) and holds E_s = P_s⁻¹ P_c (so that P_s E_s = P_c) as a pose encoding; in
+    every window a minority of the earlier slots are gross outliers (rotation, centre and
+    focal), the rest exact up to `noise`."""
+    from horizonstream.geometry import matrix_to_quaternion
+    g = torch.Generator().manual_seed(seed)
+    P = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    P[1:, :3, :3] = so3_exp(torch.randn(n - 1, 3, generator=g, dtype=torch.float64))
+    P[1:, :3, 3] = torch.randn(n - 1, 3, generator=g, dtype=torch.float64) * 3
+    fov_h, fov_w = 0.6 + 0.6 * torch.rand(2, generator=g, dtype=torch.float64)
+    encs, slot_lists = [], []
+    for c in range(n):
+        first = c < window
+        slots = [(w if w <= c else -1) if first else c - window + 1 + w for w in range(window)]
+        earlier = [w for w, s in enumerate(slots) if 0 <= s < c]
+        bad = set(torch.randperm(len(earlier), generator=g)[: (len(earlier) - 1) // 3].tolist())
+        enc = torch.zeros(window, 9, dtype=torch.float64)
+        for w, s in enumerate(slots):
+            if s < 0:
+                continue
+            E = torch.linalg.inv(P[s]) @ P[c]
+            fov = torch.stack([fov_h, fov_w])
+            if w in [earlier[i] for i in bad]:
+                E = E.clone()
+                E[:3, :3] = so3_exp(torch.randn(3, generator=g, dtype=torch.float64) * 2) @ E[:3, :3]
+                E[:3, 3] += torch.randn(3, generator=g, dtype=torch.float64) * 10
+                fov = fov * (1.5 + torch.rand(2, generator=g, dtype=torch.float64))
+            elif noise:
+                E = E.clone()
+                E[:3, :3] = so3_exp(torch.randn(3, generator=g, dtype=torch.float64) * noise) @ E[:3, :3]
+                E[:3, 3] += torch.randn(3, generator=g, dtype=torch.float64) * noise
+            q = matrix_to_quaternion(E[:3, :3])
+            if torch.rand((), generator=g) < 0.5:
+                q = -q * 3.0  # any sign and norm encodes the same rotation
+            enc[w] = torch.cat([E[:3, 3], q, fov])
+        encs.append(enc)
+        slot_lists.append(slots)
+    return P, (fov_h, fov_w), encs, slot_lists
+
+
+@pytest.mark.parametrize("noise", [0.0, 1e-4])
+def test_pose_consensus_recovers_a_known_trajectory_despite_outliers(noise):
+    from horizonstream import PoseConsensus
+    n, Hi, Wi = 30, 28, 42
+    P, (fov_h, fov_w), encs, slots = _synthetic_windows(n, noise=noise)
+    cons = PoseConsensus(10)
+    tol = 1e-6 if noise == 0 else 5e-3
+    for c in range(n):
+        got, K = cons.update(c, encs[c], slots[c], Hi, Wi)
+        assert got.dtype == torch.float64
+        rot_err = so3_log(got[:3, :3].T @ P[c, :3, :3]).norm()
+        assert rot_err < tol and (got[:3, 3] - P[c, :3, 3]).abs().max() < 10 * tol, (c, rot_err)
+        assert torch.equal(got[3], torch.tensor([0, 0, 0, 1], dtype=torch.float64))
+        # the median focal ignores the outlier slots (a minority of every window)
+        assert math.isclose(K[0, 0], (Wi / 2) / math.tan(fov_w / 2), rel_tol=1e-12)
+        assert math.isclose(K[1, 1], (Hi / 2) / math.tan(fov_h / 2), rel_tol=1e-12)
+        assert K[0, 2] == Wi / 2 and K[1, 2] == Hi / 2
+    assert len(cons.history) == 9  # only the last window − 1 poses are kept
+
+
+def test_pose_consensus_through_finish_returns_fp32_on_the_depth_device():
+    from horizonstream import PoseConsensus
+    from horizonstream.model import ChunkOutput
+    P, _, encs, slots = _synthetic_windows(12)
+    F = 12
+    out = ChunkOutput(torch.arange(F), torch.tensor(slots), [torch.stack(encs).float()[None]],
+                      torch.zeros(1, F), torch.ones(1, F, 28, 42), torch.ones(1, F, 28, 42))
+    res = StreamSession.finish(out, PoseConsensus(10))
+    assert res.camera_to_world.dtype == res.intrinsics.dtype == torch.float32
+    assert res.camera_to_world.device == res.depth.device
+    # fp32 encodings, fp64 consensus: the trajectory to fp32 accuracy
+    assert (res.camera_to_world.double() - P).abs().max() < 1e-4
 
 
 # ------------------------------------------------------------------ training
