@@ -666,9 +666,6 @@ def test_training_step_lowers_the_loss_and_reaches_every_op():
             assert p.grad is None, name
         else:
             assert p.grad is not None and torch.isfinite(p.grad).all(), name
-    # gradients of the carried state reach the first chunk's temporal layers and caches
-    mix = model.agg_regator.global_gla_blocks["3"].attn.gla
-    assert mix.A_log.grad.abs().sum() > 0 and mix.dt_bias.grad.abs().sum() > 0
     model.zero_grad()
 
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
@@ -676,6 +673,46 @@ def test_training_step_lowers_the_loss_and_reaches_every_op():
     assert all(math.isfinite(h["total"]) for h in hist)
     assert hist[-1]["total"] < 0.8 * hist[0]["total"], [h["total"] for h in hist]
     assert hist[-1]["scale"] < hist[0]["scale"]
+
+
+@pytest.mark.parametrize("temporal", ["gated_delta", "gla"])
+def test_gradients_reach_the_first_chunk_through_the_carried_temporal_state(temporal):
+    """Loss on chunk-2 outputs only; the key/value rings are cut between the chunks, so the
+    only path back to chunk 1 is the temporal layers' carried recurrent and conv states.
+    Control: cutting those too leaves chunk 1's inputs without gradient."""
+    torch.manual_seed(5)
+    model = rich(HorizonStream.from_preset("tiny", temporal=temporal), seed=5)
+    grads = {}
+    for cut_temporal in (False, True):
+        model.zero_grad()
+        images = torch.rand(1, 12, 3, H, W, generator=torch.Generator().manual_seed(12)).requires_grad_()
+        state = model.new_state(10)
+        model.forward_chunk(images[:, :10], state, 2)  # chunk 1: its outputs are not used
+        for r in state.frame_rings + state.global_rings:
+            r.k, r.v = r.k.detach(), r.v.detach()
+        carried = {i: st for i, st in state.temporal.items()}
+        assert all(st.recurrent.requires_grad and all(c.requires_grad for c in st.conv) for st in carried.values())
+        if cut_temporal:
+            from horizonstream.temporal import TemporalState
+            state.temporal = {i: TemporalState(st.recurrent.detach(), tuple(c.detach() for c in st.conv))
+                              for i, st in carried.items()}
+        else:
+            for st in carried.values():
+                st.recurrent.retain_grad()
+                for c in st.conv:
+                    c.retain_grad()
+        out = model.forward_chunk(images[:, 10:], state, 2)
+        loss = out.depth.log().mean() + out.pose_enc[-1].square().mean()
+        loss.backward()
+        g1 = images.grad[:, :10]
+        grads[cut_temporal] = float(g1.abs().sum())
+        assert images.grad[:, 10:].abs().sum() > 0
+        if not cut_temporal:
+            for st in carried.values():
+                assert st.recurrent.grad.abs().sum() > 0 and all(c.grad.abs().sum() > 0 for c in st.conv)
+            assert torch.isfinite(g1).all()
+    assert grads[False] > 0, "no gradient reached chunk 1 through the carried temporal state"
+    assert grads[True] == 0.0
 
 
 def test_scale_loss_uses_metric_samples_only():
