@@ -529,6 +529,67 @@ def test_no_third_party_attention_imports():
                 assert n.split(".")[0] not in ("fla", "flash_attn", "xformers"), (path, n)
 
 
+# ------------------------------------------------------------------ CUDA (skipped without a GPU)
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+
+
+def _tiny_on_cuda(tiny, dtype=torch.float32):
+    import copy
+    from .conftest import require_kernel
+    require_kernel("cuda")
+    return copy.deepcopy(tiny).to("cuda", dtype)
+
+
+@pytest.mark.cuda
+@needs_cuda
+@pytest.mark.parametrize("chunk", [1, 21])
+def test_cuda_stream_with_backend_auto_matches_the_cpu(tiny, chunk):
+    """The release architecture (gated-delta temporal layers, 3 chunks: the 2nd and 3rd
+    start from carried states) streams on CUDA through the CUDA kernels and agrees with the
+    CPU run. Tolerances allow TF32 (the gated-delta kernel's UT transform, cuDNN convs)."""
+    m = _tiny_on_cuda(tiny)
+    assert m.config.temporal == "gated_delta" and m.backend == "auto"
+    x = frames(36, seed=16)
+    ref, s_cpu = run_session(tiny, x, chunk)
+    got, s = run_session(m, x.cuda(), chunk)
+    assert got.frame_index.tolist() == list(range(36))
+    for f in ("camera_to_world", "intrinsics", "depth", "confidence", "scale", "frame_index"):
+        assert getattr(got, f).device.type == "cuda", f
+    assert rel(got.depth.cpu(), ref.depth) < 2e-2
+    assert rel(got.camera_to_world.cpu(), ref.camera_to_world) < 2e-2
+    assert s.state_bytes() == s_cpu.state_bytes() == carried_storage_bytes(s) + 9 * 16 * 8
+
+
+@pytest.mark.cuda
+@needs_cuda
+def test_cuda_bf16_autocast_stream(tiny):
+    m = _tiny_on_cuda(tiny)
+    x = frames(14, seed=17).cuda()
+    ref, _ = run_session(m, x, 1, pieces=(10,))
+    got, s = run_session(m, x, 1, pieces=(10,), dtype=torch.bfloat16)
+    assert len(got) == 14
+    for f in ("depth", "confidence", "scale", "camera_to_world", "intrinsics"):
+        assert torch.isfinite(getattr(got, f)).all(), f
+    assert rel(got.depth, ref.depth) < 0.1
+    assert s.state.global_rings[0].k.dtype == torch.bfloat16
+    assert s.state.temporal[1].recurrent.dtype == torch.float32
+
+
+@pytest.mark.cuda
+@needs_cuda
+def test_cuda_bf16_weights_without_autocast(tiny):
+    m32, m16 = _tiny_on_cuda(tiny), _tiny_on_cuda(tiny, torch.bfloat16)
+    x = frames(14, seed=18).cuda()
+    ref, _ = run_session(m32, x, 1, pieces=(10,))
+    got, s = run_session(m16, x, 1, pieces=(10,))
+    assert len(got) == 14 and got.depth.dtype == torch.float32
+    for f in ("depth", "confidence", "scale", "camera_to_world", "intrinsics"):
+        assert torch.isfinite(getattr(got, f)).all(), f
+    assert rel(got.depth, ref.depth) < 0.1
+    assert s.state.temporal[1].recurrent.dtype == torch.float32
+
+
 # ------------------------------------------------------------------ geometry
 
 def test_rotation_helpers_round_trip():
