@@ -12,8 +12,10 @@ from .gla_inputs import rel_err
 
 
 def require_delta_kernel(device):
-    if device == "cuda" and not hk._extension.has_kernel("horizonstream::gated_delta_fwd", "CUDA"):
-        pytest.skip("this build has no CUDA kernel for the gated delta rule")
+    # These cases compare fp64 runs at 1e-10; the CUDA kernels take fp32/bf16/fp16 only, so
+    # their CUDA counterparts (dtype tolerances) live in test_gated_delta_cuda.py.
+    if device == "cuda":
+        pytest.skip("fp64 cases: the CUDA kernels are tested in test_gated_delta_cuda.py")
 
 
 def _inputs(B, T, H, K, V, strength, seed, dtype=torch.float64, device="cpu", n_states=None):
