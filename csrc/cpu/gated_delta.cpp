@@ -55,13 +55,6 @@ inline void delta_step(T* S, const T* q, const T* k, const T* v, const T* g, T b
 }
 
 template <typename T>
-struct DeltaView {
-  HeadView<T> hv;
-  const T* beta;  // [tokens, H]
-  T beta_at(int64_t t) const { return beta[t * hv.H + hv.head]; }
-};
-
-template <typename T>
 void forward_sequence(const DeltaView<T>& dv, const Segment& seg, T scale, T* S, T* o_base) {
   const HeadView<T>& hv = dv.hv;
   std::vector<T> pred(hv.V);
@@ -166,15 +159,10 @@ std::tuple<at::Tensor, at::Tensor> gated_delta_fwd_cpu(const at::Tensor& q, cons
                                                        const at::Tensor& beta, double scale,
                                                        const std::optional<at::Tensor>& h0,
                                                        const std::optional<at::Tensor>& cu) {
-  const GlaShapes s = check_gla_inputs("gated_delta_fwd", q, k, v, g);
-  TORCH_CHECK(beta.dim() == 3 && beta.size(0) == s.B && beta.size(1) == s.T && beta.size(2) == s.H,
-              "gated_delta_fwd: beta must be [B, T, H]");
-  const at::ScalarType acc = acc_type(q);
-  const int64_t N = num_sequences(s, cu);
-  const auto segments = make_segments(s.B, s.T, cu);
-  const at::Tensor qa = q.to(acc).contiguous(), ka = k.to(acc).contiguous();
-  const at::Tensor va = v.to(acc).contiguous(), ga = g.to(acc).contiguous();
-  const at::Tensor ba = beta.to(acc).contiguous();
+  const DeltaInputs inputs = delta_inputs("gated_delta_fwd", q, k, v, g, beta, cu);
+  const GlaShapes& s = inputs.s;
+  const at::ScalarType acc = inputs.acc;
+  const int64_t N = inputs.N;
   at::Tensor state = state_or_zeros(h0, N, s, acc, "initial_state");
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, q.options().dtype(acc));
   AT_DISPATCH_FLOATING_TYPES(acc, "gated_delta_fwd", [&] {
@@ -182,10 +170,8 @@ std::tuple<at::Tensor, at::Tensor> gated_delta_fwd_cpu(const at::Tensor& q, cons
     at::parallel_for(0, N * s.H, 1, [&](int64_t begin, int64_t end) {
       for (int64_t item = begin; item < end; ++item) {
         const int64_t n = item / s.H, h = item % s.H;
-        const DeltaView<T> dv{{qa.data_ptr<T>(), ka.data_ptr<T>(), va.data_ptr<T>(),
-                               ga.data_ptr<T>(), s.H, s.K, s.V, h},
-                              ba.data_ptr<T>()};
-        forward_sequence<T>(dv, segments[n], static_cast<T>(scale),
+        const DeltaView<T> dv = inputs.head<T>(h);
+        forward_sequence<T>(dv, inputs.segments[n], static_cast<T>(scale),
                             state.data_ptr<T>() + item * s.K * s.V, o.data_ptr<T>());
       }
     });
@@ -198,14 +184,10 @@ gated_delta_bwd_cpu(const at::Tensor& q, const at::Tensor& k, const at::Tensor& 
                     const at::Tensor& g, const at::Tensor& beta, const at::Tensor& dout,
                     const std::optional<at::Tensor>& dht, double scale,
                     const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu) {
-  const GlaShapes s = check_gla_inputs("gated_delta_bwd", q, k, v, g);
-  TORCH_CHECK(dout.sizes() == v.sizes(), "gated_delta_bwd: do must have the shape of v");
-  const at::ScalarType acc = acc_type(q);
-  const int64_t N = num_sequences(s, cu);
-  const auto segments = make_segments(s.B, s.T, cu);
-  const at::Tensor qa = q.to(acc).contiguous(), ka = k.to(acc).contiguous();
-  const at::Tensor va = v.to(acc).contiguous(), ga = g.to(acc).contiguous();
-  const at::Tensor ba = beta.to(acc).contiguous(), doa = dout.to(acc).contiguous();
+  const DeltaInputs inputs = delta_inputs("gated_delta_bwd", q, k, v, g, beta, cu, &dout);
+  const GlaShapes& s = inputs.s;
+  const at::ScalarType acc = inputs.acc;
+  const int64_t N = inputs.N;
   const at::Tensor initial = state_or_zeros(h0, N, s, acc, "initial_state");
   at::Tensor dstate = state_or_zeros(dht, N, s, acc, "dht");
   const auto opts = q.options().dtype(acc);
@@ -217,11 +199,9 @@ gated_delta_bwd_cpu(const at::Tensor& q, const at::Tensor& k, const at::Tensor& 
     at::parallel_for(0, N * s.H, 1, [&](int64_t begin, int64_t end) {
       for (int64_t item = begin; item < end; ++item) {
         const int64_t n = item / s.H, h = item % s.H;
-        const DeltaView<T> dvw{{qa.data_ptr<T>(), ka.data_ptr<T>(), va.data_ptr<T>(),
-                                ga.data_ptr<T>(), s.H, s.K, s.V, h},
-                               ba.data_ptr<T>()};
-        backward_sequence<T>(dvw, segments[n], static_cast<T>(scale),
-                             initial.data_ptr<T>() + item * s.K * s.V, doa.data_ptr<T>(),
+        const DeltaView<T> dvw = inputs.head<T>(h);
+        backward_sequence<T>(dvw, inputs.segments[n], static_cast<T>(scale),
+                             initial.data_ptr<T>() + item * s.K * s.V, inputs.dout.data_ptr<T>(),
                              dstate.data_ptr<T>() + item * s.K * s.V, dq.data_ptr<T>(),
                              dk.data_ptr<T>(), dv.data_ptr<T>(), dg.data_ptr<T>(),
                              dbeta.data_ptr<T>());

@@ -621,15 +621,9 @@ void chunk_forward(Chunk<T>& ch, const HeadView<T>& hv, int64_t t0, T* S, ChunkO
   gemm<T>(true, false, K, V, L, T(1), ch.kdec.data(), K, out.U, V, T(1), S, V);
 }
 
-template <typename T>
-struct Inputs {
-  HeadView<T> hv;
-  const T* beta;  // [tokens, H]
-};
-
 // Forward of one (sequence, head): S holds the initial state on entry, the final on exit.
 template <typename T>
-void forward_sequence(const Inputs<T>& in, const Segment& seg, T scale, T* S, T* o, Chunk<T>& ch) {
+void forward_sequence(const DeltaView<T>& in, const Segment& seg, T scale, T* S, T* o, Chunk<T>& ch) {
   const int64_t V = in.hv.V, H = in.hv.H;
   std::vector<T> MA(2 * kChunk * kChunk), Tinv(kChunk * kChunk), VW(kChunk * V), U(kChunk * V);
   std::vector<T> R(kChunk * V);
@@ -656,7 +650,7 @@ struct BackwardScratch {
 
 // Backward of one (sequence, head). dS holds dL/dS_T on entry and dL/dS_0 on exit.
 template <typename T>
-void backward_sequence(const Inputs<T>& in, const Segment& seg, T scale, const T* S0,
+void backward_sequence(const DeltaView<T>& in, const Segment& seg, T scale, const T* S0,
                        const T* dout, T* dS, T* dq, T* dk, T* dv, T* dg, T* dbeta, Chunk<T>& ch,
                        BackwardScratch<T>& w) {
   const HeadView<T>& hv = in.hv;
@@ -760,15 +754,10 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cpu(
     const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
     const at::Tensor& beta, double scale, const std::optional<at::Tensor>& h0,
     const std::optional<at::Tensor>& cu) {
-  const GlaShapes s = check_gla_inputs("chunk_gated_delta_fwd", q, k, v, g);
-  TORCH_CHECK(beta.dim() == 3 && beta.size(0) == s.B && beta.size(1) == s.T && beta.size(2) == s.H,
-              "chunk_gated_delta_fwd: beta must be [B, T, H]");
-  const at::ScalarType acc = acc_type(q);
-  const int64_t N = num_sequences(s, cu);
-  const auto segments = make_segments(s.B, s.T, cu);
-  const at::Tensor qa = q.to(acc).contiguous(), ka = k.to(acc).contiguous();
-  const at::Tensor va = v.to(acc).contiguous(), ga = g.to(acc).contiguous();
-  const at::Tensor ba = beta.to(acc).contiguous();
+  const DeltaInputs inputs = delta_inputs("chunk_gated_delta_fwd", q, k, v, g, beta, cu);
+  const GlaShapes& s = inputs.s;
+  const at::ScalarType acc = inputs.acc;
+  const int64_t N = inputs.N;
   at::Tensor state = state_or_zeros(h0, N, s, acc, "initial_state");
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, q.options().dtype(acc));
   AT_DISPATCH_FLOATING_TYPES(acc, "chunk_gated_delta_fwd", [&] {
@@ -779,10 +768,8 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cpu(
       Chunk<T> ch(s.K, s.V);
       for (int64_t item = begin; item < end; ++item) {
         const int64_t n = item / s.H, h = item % s.H;
-        const Inputs<T> in{{qa.data_ptr<T>(), ka.data_ptr<T>(), va.data_ptr<T>(),
-                            ga.data_ptr<T>(), s.H, s.K, s.V, h},
-                           ba.data_ptr<T>()};
-        forward_sequence<T>(in, segments[n], static_cast<T>(scale),
+        const DeltaView<T> in = inputs.head<T>(h);
+        forward_sequence<T>(in, inputs.segments[n], static_cast<T>(scale),
                             state.data_ptr<T>() + item * s.K * s.V, o.data_ptr<T>(), ch);
       }
     });
@@ -796,16 +783,10 @@ chunk_gated_delta_bwd_cpu(const at::Tensor& q, const at::Tensor& k, const at::Te
                           const std::optional<at::Tensor>& dht, double scale,
                           const std::optional<at::Tensor>& h0,
                           const std::optional<at::Tensor>& cu) {
-  const GlaShapes s = check_gla_inputs("chunk_gated_delta_bwd", q, k, v, g);
-  TORCH_CHECK(beta.dim() == 3 && beta.size(0) == s.B && beta.size(1) == s.T && beta.size(2) == s.H,
-              "chunk_gated_delta_bwd: beta must be [B, T, H]");
-  TORCH_CHECK(dout.sizes() == v.sizes(), "chunk_gated_delta_bwd: do must have the shape of v");
-  const at::ScalarType acc = acc_type(q);
-  const int64_t N = num_sequences(s, cu);
-  const auto segments = make_segments(s.B, s.T, cu);
-  const at::Tensor qa = q.to(acc).contiguous(), ka = k.to(acc).contiguous();
-  const at::Tensor va = v.to(acc).contiguous(), ga = g.to(acc).contiguous();
-  const at::Tensor ba = beta.to(acc).contiguous(), doa = dout.to(acc).contiguous();
+  const DeltaInputs inputs = delta_inputs("chunk_gated_delta_bwd", q, k, v, g, beta, cu, &dout);
+  const GlaShapes& s = inputs.s;
+  const at::ScalarType acc = inputs.acc;
+  const int64_t N = inputs.N;
   const at::Tensor initial = state_or_zeros(h0, N, s, acc, "initial_state");
   at::Tensor dstate = state_or_zeros(dht, N, s, acc, "dht");
   const auto opts = q.options().dtype(acc);
@@ -823,12 +804,10 @@ chunk_gated_delta_bwd_cpu(const at::Tensor& q, const at::Tensor& k, const at::Te
       BackwardScratch<T> w(s.K, s.V);
       for (int64_t item = begin; item < end; ++item) {
         const int64_t n = item / s.H, h = item % s.H;
-        if (segments[n].len == 0) continue;  // dS₀ = dS_T, nothing else
-        const Inputs<T> in{{qa.data_ptr<T>(), ka.data_ptr<T>(), va.data_ptr<T>(),
-                            ga.data_ptr<T>(), s.H, s.K, s.V, h},
-                           ba.data_ptr<T>()};
-        backward_sequence<T>(in, segments[n], static_cast<T>(scale),
-                             initial.data_ptr<T>() + item * s.K * s.V, doa.data_ptr<T>(),
+        if (inputs.segments[n].len == 0) continue;  // dS₀ = dS_T, nothing else
+        const DeltaView<T> in = inputs.head<T>(h);
+        backward_sequence<T>(in, inputs.segments[n], static_cast<T>(scale),
+                             initial.data_ptr<T>() + item * s.K * s.V, inputs.dout.data_ptr<T>(),
                              dstate.data_ptr<T>() + item * s.K * s.V, dq.data_ptr<T>(),
                              dk.data_ptr<T>(), dv.data_ptr<T>(), dg.data_ptr<T>(),
                              dbeta.data_ptr<T>(), ch, w);

@@ -96,4 +96,50 @@ inline at::Tensor state_or_zeros(const std::optional<at::Tensor>& state, int64_t
   return at::zeros({N, s.H, s.K, s.V}, at::TensorOptions().dtype(acc));
 }
 
+// A head's view of the gated-delta inputs: the GLA view plus β [tokens, H].
+template <typename T>
+struct DeltaView {
+  HeadView<T> hv;
+  const T* beta;
+  T beta_at(int64_t t) const { return beta[t * hv.H + hv.head]; }
+};
+
+// The inputs of a gated-delta entry point (token recurrence and chunked kernel alike) after
+// the shared checks, converted to the accumulation dtype and made contiguous; `dout` only
+// for the backward.
+struct DeltaInputs {
+  GlaShapes s;
+  at::ScalarType acc;
+  int64_t N;  // sequences
+  std::vector<Segment> segments;
+  at::Tensor q, k, v, g, beta, dout;
+  template <typename T>
+  DeltaView<T> head(int64_t h) const {
+    return {{q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<T>(), s.H, s.K, s.V, h},
+            beta.data_ptr<T>()};
+  }
+};
+
+inline DeltaInputs delta_inputs(const char* op, const at::Tensor& q, const at::Tensor& k,
+                                const at::Tensor& v, const at::Tensor& g, const at::Tensor& beta,
+                                const std::optional<at::Tensor>& cu,
+                                const at::Tensor* dout = nullptr) {
+  DeltaInputs in;
+  in.s = check_gla_inputs(op, q, k, v, g);
+  const GlaShapes& s = in.s;
+  TORCH_CHECK(beta.dim() == 3 && beta.size(0) == s.B && beta.size(1) == s.T && beta.size(2) == s.H,
+              op, ": beta must be [B, T, H]");
+  if (dout) TORCH_CHECK(dout->sizes() == v.sizes(), op, ": do must have the shape of v");
+  in.acc = acc_type(q);
+  in.N = num_sequences(s, cu);
+  in.segments = make_segments(s.B, s.T, cu);
+  in.q = q.to(in.acc).contiguous();
+  in.k = k.to(in.acc).contiguous();
+  in.v = v.to(in.acc).contiguous();
+  in.g = g.to(in.acc).contiguous();
+  in.beta = beta.to(in.acc).contiguous();
+  if (dout) in.dout = dout->to(in.acc).contiguous();
+  return in;
+}
+
 }  // namespace horizonstream::cpu
