@@ -56,6 +56,7 @@
 #include <type_traits>
 #include <vector>
 
+#include "cuda/chunk_plan.h"
 #include "cuda/gated_delta_tiles.cuh"
 
 namespace horizonstream::cuda::gd {
@@ -810,59 +811,6 @@ __global__ void __launch_bounds__(kThreads) gd_grad_kernel(
 // ---------------------------------------------------------------------------------------
 // Host side
 
-struct Plan {
-  at::Tensor chunks;  // int64 [C, 4] on the device: sequence, first token, length, index
-  at::Tensor seqs;    // int64 [N, 2]: first chunk, number of chunks
-  int64_t n_chunks = 0, n_seqs = 0;
-};
-
-// Chunks never straddle a sequence boundary: each sequence is cut from its own start.
-Plan make_plan(const char* op, int64_t B, int64_t T, const std::optional<at::Tensor>& cu,
-               const at::Device& dev) {
-  std::vector<int64_t> bos_len;
-  if (cu.has_value() && cu->defined()) {
-    TORCH_CHECK(B == 1, op, ": cu_seqlens requires B == 1, got B = ", B);
-    TORCH_CHECK(!at::isFloatingType(cu->scalar_type()) && cu->scalar_type() != at::kBool,
-                op, ": cu_seqlens must be an integer tensor, got ", cu->scalar_type());
-    TORCH_CHECK(cu->dim() == 1 && cu->numel() >= 2, op, ": cu_seqlens must be 1-D with N + 1 entries");
-    const at::Tensor offsets = cu->to(at::kCPU, at::kLong).contiguous();  // synchronises
-    const int64_t* p = offsets.data_ptr<int64_t>();
-    const int64_t n = offsets.numel() - 1;
-    TORCH_CHECK(p[0] == 0 && p[n] == T, op, ": cu_seqlens must start at 0 and end at T = ", T,
-                ", got ", p[0], " ... ", p[n]);
-    for (int64_t i = 0; i < n; ++i) {
-      TORCH_CHECK(p[i + 1] >= p[i], op, ": cu_seqlens must be non-decreasing, got ", p[i],
-                  " then ", p[i + 1]);
-      bos_len.push_back(p[i]);
-      bos_len.push_back(p[i + 1] - p[i]);
-    }
-  } else {
-    for (int64_t b = 0; b < B; ++b) {
-      bos_len.push_back(b * T);
-      bos_len.push_back(T);
-    }
-  }
-  Plan plan;
-  plan.n_seqs = static_cast<int64_t>(bos_len.size() / 2);
-  std::vector<int64_t> chunks, seqs;
-  for (int64_t n = 0; n < plan.n_seqs; ++n) {
-    const int64_t bos = bos_len[2 * n], len = bos_len[2 * n + 1];
-    seqs.push_back(static_cast<int64_t>(chunks.size() / 4));
-    int64_t count = 0;
-    for (int64_t t = 0; t < len; t += kC, ++count)
-      chunks.insert(chunks.end(), {n, bos + t, std::min<int64_t>(kC, len - t), count});
-    seqs.push_back(count);
-  }
-  plan.n_chunks = static_cast<int64_t>(chunks.size() / 4);
-  auto to_dev = [&](std::vector<int64_t>& xs, int64_t cols) {
-    if (xs.empty()) xs.assign(cols, 0);
-    return at::tensor(xs, at::kLong).view({-1, cols}).to(dev);
-  };
-  plan.chunks = to_dev(chunks, 4);
-  plan.seqs = to_dev(seqs, 2);
-  return plan;
-}
-
 struct Shapes {
   int64_t B, T, H, K, V;
 };
@@ -902,13 +850,6 @@ at::Tensor state_or_zeros(const char* op, const char* what, const std::optional<
     return st->to(at::kFloat).contiguous();
   }
   return at::Tensor();
-}
-
-template <typename Kernel>
-void allow_smem(Kernel kernel, size_t bytes) {
-  if (bytes > 48 * 1024)
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                        static_cast<int>(bytes)));
 }
 
 constexpr size_t kPrepSmem = (kTF + 4 * kC) * sizeof(double) + 4 * kTileBytes + kC * sizeof(float);
@@ -986,7 +927,7 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cuda(
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const at::Tensor g = g_.to(at::kFloat).contiguous(), beta = beta_.to(at::kFloat).contiguous();
-  const Plan plan = make_plan(op, s.B, s.T, cu, q.device());
+  const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
   const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
   at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
@@ -1020,7 +961,7 @@ chunk_gated_delta_bwd_cuda(const at::Tensor& q_, const at::Tensor& k_, const at:
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const at::Tensor g = g_.to(at::kFloat).contiguous(), beta = beta_.to(at::kFloat).contiguous();
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
-  const Plan plan = make_plan(op, s.B, s.T, cu, q.device());
+  const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
   const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
   const at::Tensor dht = state_or_zeros(op, "dht", dht_, plan.n_seqs, s, q);
   const auto fo = q.options().dtype(at::kFloat);

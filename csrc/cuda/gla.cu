@@ -32,6 +32,8 @@
 #include <type_traits>
 #include <vector>
 
+#include "cuda/chunk_plan.h"
+
 namespace horizonstream::cuda {
 namespace {
 
@@ -694,64 +696,6 @@ __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ 
 // ---------------------------------------------------------------------------------------
 // Host side
 
-struct Plan {
-  at::Tensor chunks;  // int64 [C, 4] on the device
-  at::Tensor seqs;    // int64 [N, 2]: first chunk, number of chunks
-  at::Tensor bounds;  // int64 [N, 2]: first token, length
-  int64_t n_chunks = 0;
-  int64_t n_seqs = 0;
-};
-
-// Chunks never straddle a sequence boundary: each sequence is cut from its own start.
-Plan make_plan(int64_t B, int64_t T, const std::optional<at::Tensor>& cu, const at::Device& dev) {
-  std::vector<int64_t> bos_len;
-  if (cu.has_value() && cu->defined()) {
-    TORCH_CHECK(B == 1, "cu_seqlens requires B == 1");
-    const at::Tensor offsets = cu->to(at::kCPU, at::kLong).contiguous();  // synchronises
-    const int64_t* p = offsets.data_ptr<int64_t>();
-    const int64_t n = offsets.numel() - 1;
-    TORCH_CHECK(n >= 1 && p[0] == 0 && p[n] == T, "cu_seqlens must start at 0 and end at T = ", T);
-    for (int64_t i = 0; i < n; ++i) {
-      TORCH_CHECK(p[i + 1] >= p[i], "cu_seqlens must be non-decreasing");
-      bos_len.push_back(p[i]);
-      bos_len.push_back(p[i + 1] - p[i]);
-    }
-  } else {
-    for (int64_t b = 0; b < B; ++b) {
-      bos_len.push_back(b * T);
-      bos_len.push_back(T);
-    }
-  }
-  Plan plan;
-  plan.n_seqs = static_cast<int64_t>(bos_len.size() / 2);
-  std::vector<int64_t> chunks, seqs;
-  for (int64_t n = 0; n < plan.n_seqs; ++n) {
-    const int64_t bos = bos_len[2 * n], len = bos_len[2 * n + 1];
-    seqs.push_back(static_cast<int64_t>(chunks.size() / 4));
-    int64_t count = 0;
-    for (int64_t t = 0; t < len; t += kChunk, ++count) {
-      chunks.insert(chunks.end(), {n, bos + t, std::min<int64_t>(kChunk, len - t), count});
-    }
-    seqs.push_back(count);
-  }
-  plan.n_chunks = static_cast<int64_t>(chunks.size() / 4);
-  auto to_dev = [&](std::vector<int64_t>& xs, int64_t cols) {
-    if (xs.empty()) xs.assign(cols, 0);
-    return at::tensor(xs, at::kLong).view({-1, cols}).to(dev, /*non_blocking=*/false);
-  };
-  plan.chunks = to_dev(chunks, 4);
-  plan.seqs = to_dev(seqs, 2);
-  plan.bounds = to_dev(bos_len, 2);
-  return plan;
-}
-
-template <typename Kernel>
-void allow_smem(Kernel kernel, size_t bytes) {
-  if (bytes > 48 * 1024)
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                        static_cast<int>(bytes)));
-}
-
 constexpr size_t tile_bytes(int n_double, int n_float) {
   return sizeof(double) * kTileFloats * n_double + sizeof(float) * kTileFloats * n_float;
 }
@@ -857,7 +801,7 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
   const GlaShapes s = check_inputs("chunk_gla_fwd", q_, k_, v_, g_);
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
-  const Plan plan = make_plan(s.B, s.T, cu, q.device());
+  const Plan plan = make_plan("chunk_gla_fwd", s.B, s.T, cu, q.device(), kChunk);
   at::Tensor state = state_or_zeros(h0, plan.n_seqs, s, q.options());
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
   at::Tensor g;
@@ -888,7 +832,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
-  const Plan plan = make_plan(s.B, s.T, cu, q.device());
+  const Plan plan = make_plan("chunk_gla_bwd", s.B, s.T, cu, q.device(), kChunk);
   const auto fopts = q.options().dtype(at::kFloat);
   at::Tensor final_state = state_or_zeros(h0, plan.n_seqs, s, q.options());
   at::Tensor dstate = state_or_zeros(dht, plan.n_seqs, s, q.options());
@@ -984,7 +928,7 @@ std::tuple<at::Tensor, at::Tensor> fused_recurrent_gla_fwd_cuda(
   const GlaShapes s = check_inputs("fused_recurrent_gla_fwd", q_, k_, v_, g_);
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
-  const Plan plan = make_plan(s.B, s.T, cu, q.device());
+  const Plan plan = make_plan("fused_recurrent_gla_fwd", s.B, s.T, cu, q.device(), kChunk);
   at::Tensor state = state_or_zeros(h0, plan.n_seqs, s, q.options());
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
   dispatch_inputs(q.scalar_type(), "fused_recurrent_gla_fwd", [&](auto tag) {
