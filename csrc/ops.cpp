@@ -36,6 +36,11 @@ TORCH_LIBRARY(horizonstream, m) {
       "gated_delta_bwd(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, Tensor do, "
       "Tensor? dht, float scale, Tensor? initial_state, Tensor? cu_seqlens) "
       "-> (Tensor dq, Tensor dk, Tensor dv, Tensor dg, Tensor dbeta, Tensor dh0)");
+  // One streaming step of the token recurrence; state [N, H, K, V] is updated in place
+  // (fp32; fp64 for fp64 inputs on the CPU).
+  m.def(
+      "gated_delta_step_(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, Tensor(a!) state, "
+      "float scale) -> Tensor o");
   // The same function and gradients by the chunked (UT-transform) kernels, for
   // chunk_gated_delta; gated_delta_fwd/bwd above stay the token recurrence (recurrent op, step).
   m.def(

@@ -385,7 +385,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress):
     if fla_kda is not None:
         impls.append(("fla chunk_kda", call(fla_kda, fla_kw), lambda s: True, 3))
     if on_gpu:
-        ref_fits = lambda s: s[0] * s[1] * s[2] <= REFERENCE_MAX_TOKEN_HEADS  # noqa: E731
+        ref_fits = lambda s: False  # noqa: E731  (as in the gla suite: device time goes to the peers)
     else:
         ref_fits = lambda s: full or s[0] * s[1] <= GD_CPU_REFERENCE_MAX_TOKENS  # noqa: E731
     impls.append(("torch chunked (reference)", call(chunk_gated_delta_reference, ours_kw), ref_fits, 1))

@@ -14,9 +14,10 @@ CPU kernels: `chunk_gated_delta` runs the chunked UT-transform kernel
 (torch.ops.horizonstream.chunk_gated_delta_fwd/bwd: 64-token chunks, GEMMs, exact for
 strong gates); `fused_recurrent_gated_delta` and `gated_delta_step` run the token recurrence
 (gated_delta_fwd/bwd: the state in cache, a checkpointed reverse pass for the backward).
-CUDA kernels (csrc/cuda/gated_delta.cu): chunk_gated_delta_fwd/bwd only (fp32/bf16/fp16
-inputs, K, V ≤ 256); the token-recurrence ops have none yet, so fused_recurrent_gated_delta
-and gated_delta_step on CUDA tensors raise unless backend="reference".
+CUDA kernels (csrc/cuda/gated_delta.cu, fp32/bf16/fp16 inputs, K, V ≤ 256): the chunked
+forward and backward; the token recurrence's forward and the in-place step
+(gated_delta_step_, one launch), whose backward is the chunked one (same function, same
+gradients).
 """
 from __future__ import annotations
 
@@ -47,6 +48,7 @@ __all__ = ["chunk_gated_delta", "fused_recurrent_gated_delta", "gated_delta_step
 # gated_delta_step the token recurrence. Both compute the same function and gradients.
 CHUNK_KERNEL = "horizonstream::chunk_gated_delta_fwd"
 RECURRENT_KERNEL = "horizonstream::gated_delta_fwd"
+STEP_KERNEL = "horizonstream::gated_delta_step_"
 
 
 def _register(fwd_name: str, bwd_name: str) -> None:
@@ -89,6 +91,10 @@ def _register(fwd_name: str, bwd_name: str) -> None:
 if _extension.extension_loaded():
     _register("gated_delta_fwd", "gated_delta_bwd")
     _register("chunk_gated_delta_fwd", "chunk_gated_delta_bwd")
+
+    @torch.library.register_fake("horizonstream::gated_delta_step_")
+    def _step_fake(q, k, v, g, beta, state, scale):
+        return v.new_empty(v.shape)
 
 
 def _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
@@ -228,8 +234,16 @@ def gated_delta_step(
     ):
         raise RuntimeError(f"{op}: updates the state in place and has no autograd; use "
                            "fused_recurrent_gated_delta(..., initial_state=state, output_final_state=True)")
-    # a step is a few tokens: the token recurrence beats the chunk form's setup there
-    o, ht = fused_recurrent_gated_delta(q, k, v, g, beta, scale, state, True,
-                                        use_qk_l2norm_in_kernel, A_log, dt_bias, backend=backend)
-    state.copy_(ht)
-    return o
+    want = torch.float64 if q.dtype == torch.float64 else torch.float32
+    if state.dtype != want:
+        raise TypeError(f"{op}: argument 'state' must be {want} for {q.dtype} inputs, got {state.dtype}")
+    prepared = _check_and_prepare(op, q, k, v, g, beta, scale, state, None,
+                                  use_qk_l2norm_in_kernel, A_log, dt_bias, False)
+    if _extension.use_reference(op, backend, prepared[0].device, STEP_KERNEL):
+        o, ht = naive_recurrent_gated_delta(q, k, v, g, beta, scale, state, True,
+                                            use_qk_l2norm_in_kernel, A_log, dt_bias)
+        state.copy_(ht)
+        return o
+    # a step is a few tokens: the token recurrence, in place (one kernel launch on CUDA)
+    q, k, v, g, beta, scale, _, _ = prepared
+    return torch.ops.horizonstream.gated_delta_step_(q, k, v.contiguous(), g, beta, state, scale)

@@ -107,6 +107,13 @@ def test_gradcheck_opcheck_compile():
                                     for i, x in enumerate((q, k, v, g, beta, 0.3, h0, None))))
     torch.library.opcheck(torch.ops.horizonstream.gated_delta_bwd,
                           (q, k, v, g, beta, torch.randn_like(v), h0.clone(), 0.3, h0, None))
+    torch.library.opcheck(torch.ops.horizonstream.gated_delta_step_,
+                          (q, k, v, g, beta, h0.clone(), 0.3), test_utils=("test_schema", "test_faketensor"))
+    state, state_ref = h0.clone(), h0.clone()
+    step = torch.compile(lambda *a: hk.gated_delta_step(*a), fullgraph=True, backend="aot_eager")
+    torch.testing.assert_close(step(q, k, v, g, beta, state),
+                               hk.gated_delta_step(q, k, v, g, beta, state_ref, backend="reference"))
+    torch.testing.assert_close(state, state_ref)
     A_log, dt_bias = torch.randn(2), torch.randn(16)
     fn = lambda *a: hk.chunk_gated_delta(*a, use_qk_l2norm_in_kernel=True, A_log=A_log, dt_bias=dt_bias)[0]  # noqa: E731
     compiled = torch.compile(fn, fullgraph=True, backend="aot_eager")
@@ -125,6 +132,10 @@ def test_bad_inputs():
         hk.chunk_gated_delta(q, k, v, g, beta, A_log=torch.zeros(2), dt_bias=torch.zeros(4))
     with pytest.raises(ValueError, match=r"'initial_state' must have shape"):
         hk.chunk_gated_delta(q, k, v, g, beta, initial_state=torch.zeros(1, 2, 3, 4))
+    with pytest.raises(TypeError, match=r"'state' must have dtype in \(float32\)"):
+        hk.gated_delta_step(q, k, v, g, beta, h0.double())
+    with pytest.raises(ValueError, match=r"must be contiguous"):
+        hk.gated_delta_step(q, k, v, g, beta, h0.transpose(2, 3).contiguous().transpose(2, 3))
     with pytest.raises(RuntimeError, match=r"has no autograd"):
         hk.gated_delta_step(q.requires_grad_(), k, v, g, beta, h0)
 

@@ -1,5 +1,6 @@
-"""CUDA kernels of chunk_gated_delta (csrc/cuda/gated_delta.cu) against the fp64 token
-recurrence (horizonstream_kernels.reference.naive_recurrent_gated_delta).
+"""CUDA kernels of chunk_gated_delta, fused_recurrent_gated_delta and gated_delta_step
+(csrc/cuda/gated_delta.cu) against the fp64 token recurrence
+(horizonstream_kernels.reference.naive_recurrent_gated_delta).
 
 Every case runs only on a GPU with this build's CUDA kernels and skips cleanly elsewhere.
 Errors are ‖out − ref‖ / ‖ref‖ with the reference in fp64 on the inputs rounded to the
@@ -46,8 +47,10 @@ def _inputs(B, T, H, K, V, strength, dtype, seed, n_states=None, gate_mode="plai
     return [x.to(dtype) for x in (q, k, v)] + [g, beta, h0]
 
 
-def _check(dtype, q, k, v, g, beta, h0, cu=None, with_state=True, dht_too=True, **kw):
-    """Forward and all gradients of the kernel vs the fp64 recurrence."""
+def _check(dtype, q, k, v, g, beta, h0, cu=None, with_state=True, dht_too=True,
+           op=hk.chunk_gated_delta, **kw):
+    """Forward and all gradients of `op` (the chunked or the token kernel) vs the fp64
+    recurrence."""
     tensors = [q, k, v, g, beta] + ([h0] if with_state else [])
     leaves = [x.clone().requires_grad_() for x in tensors]
     leaves64 = [x.detach().double().requires_grad_() for x in tensors]
@@ -57,7 +60,7 @@ def _check(dtype, q, k, v, g, beta, h0, cu=None, with_state=True, dht_too=True, 
                   output_final_state=True, cu_seqlens=cu, **kw)
 
     poison_cuda_cache("cuda")
-    o, ht = run(hk.chunk_gated_delta, leaves)
+    o, ht = run(op, leaves)
     ro, rh = run(naive_recurrent_gated_delta, leaves64)
     assert o.dtype == v.dtype and ht.dtype == torch.float32
     assert torch.isfinite(o).all() and torch.isfinite(ht).all()
@@ -209,4 +212,73 @@ def test_opcheck():
     torch.library.opcheck(torch.ops.horizonstream.chunk_gated_delta_bwd,
                           (q.detach(), k.detach(), v.detach(), g.detach(), beta.detach(), do, None,
                            0.125, h0.detach(), None),
+                          test_utils=("test_schema", "test_faketensor"))
+
+
+# ---- token recurrence (gated_delta_fwd: own forward kernel, the chunked backward) and step
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("T,K,V", [(1, 64, 64), (63, 64, 64), (200, 128, 128), (90, 100, 40),
+                                   (40, 256, 256)])
+def test_recurrent_kernel_matches_recurrence(dtype, T, K, V):
+    require_kernel("cuda")
+    _check(dtype, *_inputs(2, T, 3, K, V, 1.0, dtype, seed=T + K), op=hk.fused_recurrent_gated_delta)
+
+
+def test_recurrent_kernel_varlen_and_strong_gates():
+    require_kernel("cuda")
+    lens = [70, 0, 1, 128, 63]
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    xs = _inputs(1, sum(lens), 2, 64, 64, 0.5, torch.float32, seed=6, n_states=len(lens),
+                 gate_mode="resets")
+    _check(torch.float32, *xs, cu=cu, op=hk.fused_recurrent_gated_delta)
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("B,T,K", [(64, 1, 64), (3, 7, 64), (2, 64, 128)])
+def test_step_continues_the_stream(dtype, B, T, K):
+    """Steps of T tokens, in place on one state, equal one recurrence over the whole stream."""
+    require_kernel("cuda")
+    steps = 4
+    q, k, v, g, beta, h0 = _inputs(B, steps * T, 4, K, 64, 1.0, dtype, seed=B * T)
+    state = h0.clone()
+    poison_cuda_cache("cuda")
+    with torch.no_grad():
+        outs = [hk.gated_delta_step(*(x[:, i * T:(i + 1) * T] for x in (q, k, v, g, beta)), state)
+                for i in range(steps)]
+    ro, rh = naive_recurrent_gated_delta(*(x.double() for x in (q, k, v, g, beta)),
+                                         initial_state=h0.double(), output_final_state=True)
+    o = torch.cat(outs, dim=1)
+    assert o.dtype == dtype and state.dtype == torch.float32
+    assert rel_err(o, ro) < FWD_TOL[dtype], rel_err(o, ro)
+    assert rel_err(state, rh) < FWD_TOL[dtype], rel_err(state, rh)
+
+
+def test_step_with_in_op_norm_and_gate_matches_cpu():
+    require_kernel("cuda")
+    B, T, H, K = 5, 3, 4, 64
+    gen = torch.Generator(device="cuda").manual_seed(12)
+    r = lambda *s: torch.randn(*s, device="cuda", generator=gen)  # noqa: E731
+    q, k, v, graw = r(B, T, H, K), r(B, T, H, K), r(B, T, H, K), r(B, T, H, K)
+    beta = torch.sigmoid(r(B, T, H))
+    A_log, dt_bias = r(H) * 0.5, r(H * K) * 0.5
+    state = r(B, H, K, K) * 0.3
+    state_cpu = state.cpu()
+    o = hk.gated_delta_step(q, k, v, graw, beta, state, use_qk_l2norm_in_kernel=True,
+                            A_log=A_log, dt_bias=dt_bias)
+    co = hk.gated_delta_step(*(x.cpu() for x in (q, k, v, graw, beta)), state_cpu,
+                             use_qk_l2norm_in_kernel=True, A_log=A_log.cpu(), dt_bias=dt_bias.cpu())
+    assert rel_err(o.cpu(), co) < 1e-5 and rel_err(state.cpu(), state_cpu) < 1e-5
+
+
+def test_opcheck_recurrent_and_step():
+    require_kernel("cuda")
+    q, k, v, g, beta, h0 = _inputs(2, 5, 2, 64, 64, 1.0, torch.float32, seed=10)
+    torch.library.opcheck(torch.ops.horizonstream.gated_delta_fwd,
+                          (*(x.requires_grad_() for x in (q, k, v, g, beta)), 0.125,
+                           h0.requires_grad_(), None),
+                          test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    torch.library.opcheck(torch.ops.horizonstream.gated_delta_step_,
+                          (*(x.detach() for x in (q, k, v, g, beta)), h0.detach().clone(), 0.125),
                           test_utils=("test_schema", "test_faketensor"))

@@ -213,11 +213,40 @@ gated_delta_bwd_cpu(const at::Tensor& q, const at::Tensor& k, const at::Tensor& 
           dg.to(g.scalar_type()), dbeta.to(beta.scalar_type()), dstate.to(state_type)};
 }
 
+// One streaming step: sequence b is tokens [b·T, (b + 1)·T); `state` [B, H, K, V] in the
+// accumulation dtype (fp32, fp64 for fp64 inputs) is advanced in place.
+at::Tensor gated_delta_step_cpu(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                const at::Tensor& g, const at::Tensor& beta, at::Tensor& state,
+                                double scale) {
+  const DeltaInputs inputs = delta_inputs("gated_delta_step_", q, k, v, g, beta, std::nullopt);
+  const GlaShapes& s = inputs.s;
+  const at::ScalarType acc = inputs.acc;
+  TORCH_CHECK(state.scalar_type() == acc, "gated_delta_step_: state must be ", acc, ", got ",
+              state.scalar_type());
+  TORCH_CHECK(state.is_contiguous(), "gated_delta_step_: state must be contiguous (updated in place)");
+  TORCH_CHECK(state.dim() == 4 && state.size(0) == s.B && state.size(1) == s.H &&
+                  state.size(2) == s.K && state.size(3) == s.V,
+              "gated_delta_step_: state must be [B, H, K, V]");
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, q.options().dtype(acc));
+  AT_DISPATCH_FLOATING_TYPES(acc, "gated_delta_step_", [&] {
+    using T = scalar_t;
+    at::parallel_for(0, s.B * s.H, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t item = begin; item < end; ++item) {
+        const int64_t n = item / s.H, h = item % s.H;
+        forward_sequence<T>(inputs.head<T>(h), inputs.segments[n], static_cast<T>(scale),
+                            state.data_ptr<T>() + item * s.K * s.V, o.data_ptr<T>());
+      }
+    });
+  });
+  return o.to(v.scalar_type());
+}
+
 }  // namespace
 
 TORCH_LIBRARY_IMPL(horizonstream, CPU, m) {
   m.impl("gated_delta_fwd", &gated_delta_fwd_cpu);
   m.impl("gated_delta_bwd", &gated_delta_bwd_cpu);
+  m.impl("gated_delta_step_", &gated_delta_step_cpu);
 }
 
 }  // namespace horizonstream::cpu

@@ -809,6 +809,99 @@ __global__ void __launch_bounds__(kThreads) gd_grad_kernel(
 }
 
 // ---------------------------------------------------------------------------------------
+// Token-by-token recurrence (fused_recurrent_gated_delta, gated_delta_step): the form for a
+// few tokens per call, where the chunk passes' setup would dominate. Block = 32 value
+// columns × 8 key groups (GLA's recurrent layout); each thread keeps S[k][v] for its column
+// and k ≡ group (mod 8) in registers, so the state is read once and written once per call.
+// Per token two reductions over k go through shared memory: the prediction p = S'ᵀk (needed
+// before the write u = β(v − p)) and the output o = scale·S_tᵀq.
+constexpr int kRecCols = 32, kRecGroups = 8;
+
+// kPer state entries per thread (K ≤ 8·kPer), sized to K to keep registers low for K = 64.
+// seq_bounds [N, 2] = {first token, length}, or nullptr for N sequences of uniform_len tokens
+// (the step: no bounds tensor to build). state_in may alias state_out (the in-place step):
+// each thread reads its entries before the loop and writes the same entries after it.
+template <typename T, int kPer>
+__global__ void gd_recurrent_kernel(const T* __restrict__ q, const T* __restrict__ k,
+                                    const T* __restrict__ v, const float* __restrict__ g,
+                                    const float* __restrict__ beta,
+                                    const int64_t* __restrict__ seq_bounds, int64_t uniform_len,
+                                    int H, int K, int V, float scale, const float* state_in,
+                                    float* state_out, T* __restrict__ o) {
+  __shared__ float sq[kMaxDim], sk[kMaxDim], sdecay[kMaxDim], sv[kRecCols], su[kRecCols];
+  __shared__ float pred_part[kRecGroups][kRecCols], out_part[kRecGroups][kRecCols];
+  __shared__ float sbeta;
+  const int nh = blockIdx.x;
+  const int n = nh / H, h = nh % H;
+  const int tx = threadIdx.x, ty = threadIdx.y;
+  const int tid = ty * kRecCols + tx;
+  const int col = blockIdx.y * kRecCols + tx;
+  const int64_t bos = seq_bounds ? seq_bounds[n * 2] : n * uniform_len;
+  const int64_t len = seq_bounds ? seq_bounds[n * 2 + 1] : uniform_len;
+  const int64_t base = static_cast<int64_t>(nh) * K * V;
+  float s[kPer];
+#pragma unroll
+  for (int m = 0; m < kPer; ++m) {
+    const int kk = m * kRecGroups + ty;
+    s[m] = (state_in && kk < K && col < V) ? state_in[base + kk * V + col] : 0.f;
+  }
+  for (int64_t t = bos; t < bos + len; ++t) {
+    const int64_t row = t * H + h;
+    for (int i = tid; i < K; i += kRecCols * kRecGroups) {
+      sq[i] = scale * static_cast<float>(q[row * K + i]);
+      sk[i] = static_cast<float>(k[row * K + i]);
+      sdecay[i] = expf(g[row * K + i]);
+    }
+    if (ty == 0) sv[tx] = col < V ? static_cast<float>(v[row * V + col]) : 0.f;
+    if (tid == 0) sbeta = beta[row];
+    __syncthreads();
+    float p = 0.f;
+#pragma unroll
+    for (int m = 0; m < kPer; ++m) {
+      const int kk = m * kRecGroups + ty;
+      if (kk < K) {
+        s[m] *= sdecay[kk];
+        p = fmaf(sk[kk], s[m], p);
+      }
+    }
+    pred_part[ty][tx] = p;
+    __syncthreads();
+    if (ty == 0) {
+      float total = 0.f;
+#pragma unroll
+      for (int r = 0; r < kRecGroups; ++r) total += pred_part[r][tx];
+      su[tx] = sbeta * (sv[tx] - total);
+    }
+    __syncthreads();
+    const float u = su[tx];
+    float acc = 0.f;
+#pragma unroll
+    for (int m = 0; m < kPer; ++m) {
+      const int kk = m * kRecGroups + ty;
+      if (kk < K) {
+        s[m] = fmaf(sk[kk], u, s[m]);
+        acc = fmaf(sq[kk], s[m], acc);
+      }
+    }
+    out_part[ty][tx] = acc;
+    // After this barrier every thread is done with sq/sk/sdecay/su of token t, so the next
+    // token's loads may overwrite them; out_part is next written two barriers later.
+    __syncthreads();
+    if (ty == 0 && col < V) {
+      float total = 0.f;
+#pragma unroll
+      for (int r = 0; r < kRecGroups; ++r) total += out_part[r][tx];
+      o[row * V + col] = static_cast<T>(total);
+    }
+  }
+#pragma unroll
+  for (int m = 0; m < kPer; ++m) {
+    const int kk = m * kRecGroups + ty;
+    if (kk < K && col < V) state_out[base + kk * V + col] = s[m];
+  }
+}
+
+// ---------------------------------------------------------------------------------------
 // Host side
 
 struct Shapes {
@@ -1014,10 +1107,89 @@ chunk_gated_delta_bwd_cuda(const at::Tensor& q_, const at::Tensor& k_, const at:
   return {dq, dk, dv, dg.to(g_.scalar_type()), dbeta.to(beta_.scalar_type()), dh0.to(state_type)};
 }
 
+// g and beta arrive as fp32 (converted by the caller); state_in may be nullptr (zeros) or
+// alias state_out (the in-place step).
+template <typename T>
+void launch_recurrent(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                      const at::Tensor& g, const at::Tensor& beta, const int64_t* bounds,
+                      int64_t uniform_len, int64_t N, const Shapes& s, double scale,
+                      const float* state_in, float* state_out, at::Tensor& o) {
+  if (N * s.H == 0) return;
+  const dim3 grid(N * s.H, (s.V + kRecCols - 1) / kRecCols);
+  const dim3 block(kRecCols, kRecGroups);
+  auto launch = [&](auto kernel) {
+    kernel<<<grid, block, 0, c10::cuda::getCurrentCUDAStream()>>>(
+        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
+        beta.data_ptr<float>(), bounds, uniform_len, s.H, s.K, s.V, static_cast<float>(scale),
+        state_in, state_out, o.data_ptr<T>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  if (s.K <= 8 * kRecGroups) {
+    launch(gd_recurrent_kernel<T, 8>);
+  } else if (s.K <= 16 * kRecGroups) {
+    launch(gd_recurrent_kernel<T, 16>);
+  } else {
+    static_assert(kMaxDim == 32 * kRecGroups, "the largest instantiation must cover K ≤ 256");
+    launch(gd_recurrent_kernel<T, 32>);
+  }
+}
+
+std::tuple<at::Tensor, at::Tensor> gated_delta_fwd_cuda(
+    const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
+    const at::Tensor& beta_, double scale, const std::optional<at::Tensor>& h0_,
+    const std::optional<at::Tensor>& cu) {
+  constexpr const char* op = "gated_delta_fwd";
+  const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
+  const at::Tensor g = g_.to(at::kFloat).contiguous(), beta = beta_.to(at::kFloat).contiguous();
+  const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
+  const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
+  at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
+  dispatch(q.scalar_type(), [&](auto tag) {
+    launch_recurrent<decltype(tag)>(q, k, v, g, beta, plan.bounds.data_ptr<int64_t>(), 0,
+                                    plan.n_seqs, s, scale,
+                                    h0.defined() ? h0.data_ptr<float>() : nullptr,
+                                    final_state.data_ptr<float>(), o);
+  });
+  return {o, final_state};
+}
+
+// One streaming step, in place: sequence b is tokens [b·T, (b + 1)·T) of the batch, so the
+// bounds are computed in the kernel and the call is one launch (plus dtype conversions of g
+// and β when they are not fp32).
+at::Tensor gated_delta_step_cuda(const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_,
+                                 const at::Tensor& g_, const at::Tensor& beta_, at::Tensor& state,
+                                 double scale) {
+  constexpr const char* op = "gated_delta_step_";
+  const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
+  TORCH_CHECK(state.scalar_type() == at::kFloat && state.is_contiguous() && state.dim() == 4 &&
+                  state.size(0) == s.B && state.size(1) == s.H && state.size(2) == s.K &&
+                  state.size(3) == s.V,
+              op, ": state must be a contiguous fp32 [B, H, K, V] tensor");
+  TORCH_CHECK(state.device() == q_.device(), op, ": state must be on ", q_.device());
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
+  const at::Tensor g = g_.to(at::kFloat).contiguous(), beta = beta_.to(at::kFloat).contiguous();
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
+  dispatch(q.scalar_type(), [&](auto tag) {
+    launch_recurrent<decltype(tag)>(q, k, v, g, beta, nullptr, s.T, s.B, s, scale,
+                                    state.data_ptr<float>(), state.data_ptr<float>(), o);
+  });
+  return o;
+}
+
 }  // namespace
 }  // namespace horizonstream::cuda::gd
 
 TORCH_LIBRARY_IMPL(horizonstream, CUDA, m) {
   m.impl("chunk_gated_delta_fwd", &horizonstream::cuda::gd::chunk_gated_delta_fwd_cuda);
   m.impl("chunk_gated_delta_bwd", &horizonstream::cuda::gd::chunk_gated_delta_bwd_cuda);
+  // The token recurrence's forward has its own kernel (above). Its backward is the chunked
+  // backward: the same function of the same inputs, so the same gradients, at the chunk
+  // form's parallelism (a token-serial backward would be far slower on a GPU).
+  m.impl("gated_delta_fwd", &horizonstream::cuda::gd::gated_delta_fwd_cuda);
+  m.impl("gated_delta_bwd", &horizonstream::cuda::gd::chunk_gated_delta_bwd_cuda);
+  m.impl("gated_delta_step_", &horizonstream::cuda::gd::gated_delta_step_cuda);
 }
