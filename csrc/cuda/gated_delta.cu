@@ -368,22 +368,91 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
 //   states[c] = S;  X ← X − P S;  S ← γ S + Qᵀ X.
 // Reverse (kReverse = true): P = kdec, Q = W, X = G (out: dU), Y = C = qeᵀ dO:
 //   dstates[c] = dS;  X ← X + P dS;  dS ← γ dS + Y − Qᵀ X.
+//
+// This pass is the serial critical path (one sequence × 16 heads = 16 blocks walk 555
+// chunks at the release shape), so what bounds it is latency, not bandwidth: a chunk's
+// inputs (P, Q, X, γ and Y: 3–4 tiles) are copied into shared memory with cp.async one
+// chunk ahead (stages = 2), while the current chunk's two products run. Where two stages
+// do not fit (K > 128, or K = 128 in reverse) or the grid has enough blocks to hide the
+// latency by occupancy, one stage is used (copy, wait, compute).
+struct StateLayout {
+  int n_kt, stages, tiles_per_stage;
+  size_t bytes;
+};
+
+__host__ __device__ inline StateLayout state_layout(int K, bool reverse, int stages) {
+  StateLayout l;
+  l.n_kt = (K + kC - 1) / kC;
+  l.stages = stages;
+  l.tiles_per_stage = 2 * l.n_kt + 1 + (reverse ? l.n_kt : 0);  // P, Q tiles, X, (Y tiles)
+  l.bytes = static_cast<size_t>(l.n_kt + stages * l.tiles_per_stage) * kTileBytes +
+            static_cast<size_t>(stages) * l.n_kt * kC * sizeof(float);  // + γ
+  return l;
+}
+
+__device__ __forceinline__ uint32_t smem_u32(const void* p) {
+  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
+}
+// 4-byte asynchronous copy; `valid` false writes a zero (the source is not read).
+__device__ __forceinline__ void cp_async4(float* dst, const float* src, bool valid) {
+  asm volatile("cp.async.ca.shared.global [%0], [%1], 4, %2;\n" ::"r"(smem_u32(dst)), "l"(src),
+               "r"(valid ? 4 : 0));
+}
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+template <int N>
+__device__ __forceinline__ void cp_async_wait() {
+  asm volatile("cp.async.wait_group %0;\n" ::"n"(N));
+}
+
+// dst[i][j] = src[i·ld + d0 + j] for 64 rows and d0 + j < D, else 0 (asynchronous).
+__device__ __forceinline__ void async_tile(const float* src, int64_t ld, int d0, int D, float* dst) {
+  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+    const int i = idx / kC, j = idx % kC;
+    const bool ok = d0 + j < D;
+    cp_async4(dst + i * kLd + j, ok ? src + i * ld + d0 + j : src, ok);
+  }
+}
+
 template <bool kReverse, bool kP>
 __global__ void __launch_bounds__(kThreads) gd_state_kernel(
     const float* P, const float* Qm, float* X, const float* Y, const float* gamma,
-    const int64_t* __restrict__ seqs, int H, int K, int V, const float* start, float* saved,
-    float* finish) {
+    const int64_t* __restrict__ seqs, int H, int K, int V, int stages, const float* start,
+    float* saved, float* finish) {
   extern __shared__ __align__(16) unsigned char smem[];
-  float* sW = reinterpret_cast<float*>(smem);
-  float* sX = sW + kTF;
-  float* sg = sX + kTF;
-  float* sS = sg + kC;
+  const StateLayout lay = state_layout(K, kReverse, stages);
+  const int n_kt = lay.n_kt;
+  float* sS = reinterpret_cast<float*>(smem);
+  float* stage_base = sS + n_kt * kTF;
+  float* gamma_base = stage_base + stages * lay.tiles_per_stage * kTF;
+  // stage st: P tiles [0, n_kt), Q tiles [n_kt, 2 n_kt), X tile 2 n_kt, Y tiles after it
+  auto stage_tile = [&](int st, int t) { return stage_base + (st * lay.tiles_per_stage + t) * kTF; };
+  auto stage_gamma = [&](int st) { return gamma_base + st * n_kt * kC; };
   const int nh = blockIdx.x;
   const int n = nh / H, h = nh % H;
   const int v0 = blockIdx.y * kC;
-  const int n_kt = (K + kC - 1) / kC;
   const int64_t KV = static_cast<int64_t>(K) * V;
   const Frag f = frag();
+  const int64_t first = seqs[2 * n], count = seqs[2 * n + 1];
+  auto chunk_of = [&](int64_t it) { return kReverse ? first + count - 1 - it : first + it; };
+  // Issues the copies of one chunk's inputs into stage st (one commit group).
+  auto prefetch = [&](int64_t it, int st) {
+    const int64_t ch = chunk_of(it) * H + h;
+    for (int kt = 0; kt < n_kt; ++kt) {
+      async_tile(P + ch * kC * K, K, kt * kC, K, stage_tile(st, kt));
+      async_tile(Qm + ch * kC * K, K, kt * kC, K, stage_tile(st, n_kt + kt));
+      if (kReverse)  // Y tile kt: rows kt·64.. of the K×V matrix, columns v0..
+        for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+          const int i = idx / kC, j = idx % kC;
+          const bool ok = kt * kC + i < K && v0 + j < V;
+          const float* src = Y + ch * KV + static_cast<int64_t>(kt * kC + i) * V + v0 + j;
+          cp_async4(stage_tile(st, 2 * n_kt + 1 + kt) + i * kLd + j, ok ? src : Y, ok);
+        }
+    }
+    async_tile(X + ch * kC * V, V, v0, V, stage_tile(st, 2 * n_kt));
+    for (int c = threadIdx.x; c < n_kt * kC; c += kThreads)
+      cp_async4(stage_gamma(st) + c, c < K ? gamma + ch * K + c : gamma, c < K);
+    cp_async_commit();
+  };
   for (int kt = 0; kt < n_kt; ++kt) {
     if (start) {
       load_block(start + nh * KV, K, V, kt * kC, v0, sS + kt * kTF);
@@ -391,21 +460,30 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
       for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) sS[kt * kTF + (idx / kC) * kLd + idx % kC] = 0.f;
     }
   }
-  __syncthreads();
-  const int64_t first = seqs[2 * n], count = seqs[2 * n + 1];
+  if (count > 0) prefetch(0, 0);
   for (int64_t it = 0; it < count; ++it) {
-    const int64_t c = kReverse ? first + count - 1 - it : first + it;
-    const int64_t ch = c * H + h;
+    int cur = 0;
+    if (stages == 2) {
+      cur = static_cast<int>(it & 1);
+      if (it + 1 < count) {
+        // Stage cur ^ 1 was last read in iteration it − 1, which ended with a barrier.
+        prefetch(it + 1, cur ^ 1);
+        cp_async_wait<1>();  // this chunk's group is complete; the next one stays in flight
+      } else {
+        cp_async_wait<0>();
+      }
+    } else {
+      if (it > 0) prefetch(it, 0);  // the one stage was freed by the last iteration's barrier
+      cp_async_wait<0>();
+    }
+    __syncthreads();  // this chunk's tiles (and the state of the last chunk) visible to all
+    const int64_t ch = chunk_of(it) * H + h;
     for (int kt = 0; kt < n_kt; ++kt) store_block(sS + kt * kTF, K, V, kt * kC, v0, saved + ch * KV);
     Acc acc;
     zero(acc);
-    for (int kt = 0; kt < n_kt; ++kt) {
-      load_scratch(P + ch * kC * K, K, kt * kC, K, sW);
-      __syncthreads();
-      mma_tile<false, false, kP>(acc, sW, sS + kt * kTF);
-      __syncthreads();
-    }
+    for (int kt = 0; kt < n_kt; ++kt) mma_tile<false, false, kP>(acc, stage_tile(cur, kt), sS + kt * kTF);
     float* Xc = X + ch * kC * V;
+    float* sX = stage_tile(cur, 2 * n_kt);  // X in; new_v (or −dU) written over it, per element
     #pragma unroll
     for (int nn = 0; nn < 4; ++nn)
       #pragma unroll
@@ -413,31 +491,30 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
         const int i = acc_row(f, r), j = acc_col(f, nn, r);
         float x = 0.f;
         if (v0 + j < V) {
-          x = kReverse ? Xc[i * V + v0 + j] + acc[nn][r] : Xc[i * V + v0 + j] - acc[nn][r];
+          x = kReverse ? sX[i * kLd + j] + acc[nn][r] : sX[i * kLd + j] - acc[nn][r];
           Xc[i * V + v0 + j] = x;
         }
         sX[i * kLd + j] = kReverse ? -x : x;
       }
+    __syncthreads();  // sX complete, and every read of S by the first product done
+    const float* sg = stage_gamma(cur);
     for (int kt = 0; kt < n_kt; ++kt) {
-      load_scratch(Qm + ch * kC * K, K, kt * kC, K, sW);
-      if (threadIdx.x < kC)
-        sg[threadIdx.x] = kt * kC + threadIdx.x < K ? gamma[ch * K + kt * kC + threadIdx.x] : 0.f;
-      __syncthreads();
       float* St = sS + kt * kTF;
+      const float* sY = kReverse ? stage_tile(cur, 2 * n_kt + 1 + kt) : nullptr;
       Acc a2;
       #pragma unroll
       for (int nn = 0; nn < 4; ++nn)
         #pragma unroll
         for (int r = 0; r < 4; ++r) {
           const int i = acc_row(f, r), j = acc_col(f, nn, r);
-          float s = sg[i] * St[i * kLd + j];
-          if (kReverse && kt * kC + i < K && v0 + j < V) s += Y[ch * KV + (kt * kC + i) * V + v0 + j];
+          float s = sg[kt * kC + i] * St[i * kLd + j];
+          if (kReverse) s += sY[i * kLd + j];  // zero outside K × V
           a2[nn][r] = s;
         }
-      mma_tile<true, false, kP>(a2, sW, sX);  // (kdec or W)ᵀ · (new_v or −dU)
-      store_acc(a2, St);  // only this thread reads / writes these elements in this phase
-      __syncthreads();
+      mma_tile<true, false, kP>(a2, stage_tile(cur, n_kt + kt), sX);  // (kdec or W)ᵀ · (new_v or −dU)
+      store_acc(a2, St);  // only this thread reads / writes these elements of S
     }
+    __syncthreads();  // S final for this chunk; stage cur free for the copies of chunk it + 2
   }
   for (int kt = 0; kt < n_kt; ++kt) store_block(sS + kt * kTF, K, V, kt * kC, v0, finish + nh * KV);
 }
@@ -948,8 +1025,14 @@ at::Tensor state_or_zeros(const char* op, const char* what, const std::optional<
 constexpr size_t kPrepSmem = (kTF + 4 * kC) * sizeof(double) + 4 * kTileBytes + kC * sizeof(float);
 constexpr size_t kGradSmem = (kTF + 4 * kC) * sizeof(double) + 7 * kTileBytes + 4 * kC * sizeof(float);
 constexpr size_t kPairSmem = 2 * kTileBytes;
-size_t state_smem(int64_t K) {
-  return (2 + (K + kC - 1) / kC) * kTileBytes + kC * sizeof(float);
+// Two stages (prefetch) when they fit and the grid is too small to hide the copies' latency
+// by occupancy (fewer blocks than 2 per SM), else one.
+StateLayout choose_state_layout(int64_t K, bool reverse, int64_t blocks, const at::Device& dev) {
+  int sms = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev.index()));
+  const StateLayout two = state_layout(static_cast<int>(K), reverse, 2);
+  if (two.bytes <= 227 * 1024 && blocks < 2 * sms) return two;
+  return state_layout(static_cast<int>(K), reverse, 1);
 }
 static_assert(kGradSmem <= 227 * 1024, "the gradient kernel must fit one SM's shared memory");
 
@@ -1001,11 +1084,12 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         for_backward ? sc.ke.data_ptr<float>() : nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
-  const size_t smem = state_smem(K);
-  allow_smem(gd_state_kernel<false, kP>, smem);
-  gd_state_kernel<false, kP><<<dim3(plan.n_seqs * H, (V + kC - 1) / kC), kThreads, smem, stream>>>(
+  const dim3 grid_s(plan.n_seqs * H, (V + kC - 1) / kC);
+  const StateLayout lay = choose_state_layout(K, false, grid_s.x * grid_s.y, q.device());
+  allow_smem(gd_state_kernel<false, kP>, lay.bytes);
+  gd_state_kernel<false, kP><<<grid_s, kThreads, lay.bytes, stream>>>(
       sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.u.data_ptr<float>(), nullptr,
-      sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V,
+      sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V, lay.stages,
       h0.defined() ? h0.data_ptr<float>() : nullptr, sc.states.data_ptr<float>(),
       final_state.data_ptr<float>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -1081,11 +1165,11 @@ chunk_gated_delta_bwd_cuda(const at::Tensor& q_, const at::Tensor& k_, const at:
             plan.chunks.data_ptr<int64_t>(), H, K, V, G.data_ptr<float>(), Cq.data_ptr<float>());
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       }
-      const size_t smem = state_smem(K);
-      allow_smem(gd_state_kernel<true, kP>, smem);
-      gd_state_kernel<true, kP><<<dim3(plan.n_seqs * H, n_vt), kThreads, smem, stream>>>(
+      const StateLayout lay = choose_state_layout(K, true, plan.n_seqs * H * n_vt, q.device());
+      allow_smem(gd_state_kernel<true, kP>, lay.bytes);
+      gd_state_kernel<true, kP><<<dim3(plan.n_seqs * H, n_vt), kThreads, lay.bytes, stream>>>(
           sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
-          sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V,
+          sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V, lay.stages,
           dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(),
           dh0.data_ptr<float>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
