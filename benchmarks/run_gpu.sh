@@ -33,10 +33,15 @@ done
 run_benchmarks() {
 # HS_SUITE: space-separated benchmark suites, each run on its own (own JSON, own time limit
 # HS_BENCH_TIMEOUT) so that one slow suite cannot take the others' results with it.
-for suite in ${HS_SUITE:-gla local_attention}; do
-  echo "== bench $suite"
-  timeout "${HS_BENCH_TIMEOUT:-300}" python3 -m horizonstream_kernels.bench --device cuda --suite "$suite" ${HS_BENCH_ARGS:-} \
-    --json "$OUT/bench_cuda_$suite.json" 2>&1 | tee "$OUT/bench_cuda_$suite.log" | grep -v '^\['
+# An entry may name a dtype: "gated_delta:float32" runs that suite with --dtype float32.
+for entry in ${HS_SUITE:-gla local_attention}; do
+  suite=${entry%%:*}
+  dtype_args=() tag=$suite
+  if [ "$entry" != "$suite" ]; then dtype_args=(--dtype "${entry#*:}"); tag="${suite}_${entry#*:}"; fi
+  echo "== bench $entry"
+  timeout "${HS_BENCH_TIMEOUT:-300}" python3 -m horizonstream_kernels.bench --device cuda --suite "$suite" \
+    "${dtype_args[@]}" ${HS_BENCH_ARGS:-} --json "$OUT/bench_cuda_$tag.json" 2>&1 \
+    | tee "$OUT/bench_cuda_$tag.log" | grep -v '^\['
 done
 
 }
