@@ -40,7 +40,7 @@ for entry in ${HS_SUITE:-gla local_attention}; do
   if [ "$entry" != "$suite" ]; then dtype_args=(--dtype "${entry#*:}"); tag="${suite}_${entry#*:}"; fi
   echo "== bench $entry"
   timeout "${HS_BENCH_TIMEOUT:-300}" python3 -m horizonstream_kernels.bench --device cuda --suite "$suite" \
-    "${dtype_args[@]}" ${HS_BENCH_ARGS:-} --json "$OUT/bench_cuda_$tag.json" 2>&1 \
+    ${dtype_args[@]+"${dtype_args[@]}"} ${HS_BENCH_ARGS:-} --json "$OUT/bench_cuda_$tag.json" 2>&1 \
     | tee "$OUT/bench_cuda_$tag.log" | grep -v '^\['
 done
 
