@@ -54,7 +54,10 @@ def _layout(shape, device, dtype, stream=False, requires_grad=False):
     if requires_grad:
         xs = [x.requires_grad_() for x in xs]
     mask = local_attention_mask(q_frame, frames, W)
-    return xs, dict(q_frame=q_frame, k_frame=frames, window=W, q_pos=q_pos, k_pos=pos), mask
+    # the model's (21, 21, 22) split of D = 64, scaled to other head dims (42, 42, 44 for 128)
+    sections = (D // 3, D // 3, D - 2 * (D // 3))
+    return xs, dict(q_frame=q_frame, k_frame=frames, window=W, q_pos=q_pos, k_pos=pos,
+                    rope_sections=sections), mask
 
 
 def _ours(xs, kw):
@@ -64,8 +67,8 @@ def _ours(xs, kw):
 
 def _sdpa(xs, kw, mask):
     q, k, v, gate = xs
-    qr = rope3d_reference(q, kw["q_pos"]).transpose(1, 2)
-    kr = rope3d_reference(k, kw["k_pos"]).transpose(1, 2)
+    qr = rope3d_reference(q, kw["q_pos"], kw["rope_sections"]).transpose(1, 2)
+    kr = rope3d_reference(k, kw["k_pos"], kw["rope_sections"]).transpose(1, 2)
     o = F.scaled_dot_product_attention(qr, kr, v.transpose(1, 2), attn_mask=mask)
     return o.transpose(1, 2) * gate[:, None, :, None]
 
@@ -73,8 +76,8 @@ def _sdpa(xs, kw, mask):
 def _sdpa_stream(xs, kw):
     # streaming: every cached key is visible, so flash SDPA runs without a mask
     q, k, v, gate = xs
-    qr = rope3d_reference(q, kw["q_pos"]).transpose(1, 2)
-    kr = rope3d_reference(k, kw["k_pos"]).transpose(1, 2)
+    qr = rope3d_reference(q, kw["q_pos"], kw["rope_sections"]).transpose(1, 2)
+    kr = rope3d_reference(k, kw["k_pos"], kw["rope_sections"]).transpose(1, 2)
     o = F.scaled_dot_product_attention(qr, kr, v.transpose(1, 2))
     return o.transpose(1, 2) * gate[:, None, :, None]
 
@@ -92,8 +95,8 @@ def _flex(kw, device):
 
     def run(xs):
         q, k, v, gate = xs
-        qr = rope3d_reference(q, kw["q_pos"]).transpose(1, 2)
-        kr = rope3d_reference(k, kw["k_pos"]).transpose(1, 2)
+        qr = rope3d_reference(q, kw["q_pos"], kw["rope_sections"]).transpose(1, 2)
+        kr = rope3d_reference(k, kw["k_pos"], kw["rope_sections"]).transpose(1, 2)
         o = compiled(qr, kr, v.transpose(1, 2), block_mask=block_mask)
         return o.transpose(1, 2) * gate[:, None, :, None]
 
