@@ -266,7 +266,12 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     const bool exact = needs_exact(sb, rref);
     for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
       const int i = idx / kC, j = idx % kC;
-      if (k0 + j >= K) continue;
+      if (k0 + j >= K) {
+        // channels past K: the staged k and q are 0, and the scaled copy must be too (the
+        // tile is read whole by the products; shared memory holds whatever was there)
+        sxr[i * kLd + j] = 0.f;
+        continue;
+      }
       const double bij = sb[i * kLd + j], bl = sb[(L - 1) * kLd + j];
       const float e = fexp(bij), kv = sy[i * kLd + j];
       qe_c[i * K + k0 + j] = sx[i * kLd + j] * e;
