@@ -389,7 +389,9 @@ __host__ __device__ inline StateLayout state_layout(int K, bool reverse, int sta
   StateLayout l;
   l.n_kt = (K + kC - 1) / kC;
   l.stages = stages;
-  l.tiles_per_stage = 2 * l.n_kt + 1 + (reverse ? l.n_kt : 0);  // P, Q tiles, X, (Y tiles)
+  // P, Q tiles, X, and in reverse with two stages the Y tiles (one stage reads Y from global
+  // memory: staged, K = 256 would need 296 KB)
+  l.tiles_per_stage = 2 * l.n_kt + 1 + (reverse && stages == 2 ? l.n_kt : 0);
   l.bytes = static_cast<size_t>(l.n_kt + stages * l.tiles_per_stage) * kTileBytes +
             static_cast<size_t>(stages) * l.n_kt * kC * sizeof(float);  // + γ
   return l;
@@ -445,7 +447,7 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
     for (int kt = 0; kt < n_kt; ++kt) {
       async_tile(P + ch * kC * K, K, kt * kC, K, stage_tile(st, kt));
       async_tile(Qm + ch * kC * K, K, kt * kC, K, stage_tile(st, n_kt + kt));
-      if (kReverse)  // Y tile kt: rows kt·64.. of the K×V matrix, columns v0..
+      if (kReverse && stages == 2)  // Y tile kt: rows kt·64.. of the K×V matrix, columns v0..
         for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
           const int i = idx / kC, j = idx % kC;
           const bool ok = kt * kC + i < K && v0 + j < V;
@@ -505,7 +507,7 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
     const float* sg = stage_gamma(cur);
     for (int kt = 0; kt < n_kt; ++kt) {
       float* St = sS + kt * kTF;
-      const float* sY = kReverse ? stage_tile(cur, 2 * n_kt + 1 + kt) : nullptr;
+      const float* sY = kReverse && stages == 2 ? stage_tile(cur, 2 * n_kt + 1 + kt) : nullptr;
       Acc a2;
       #pragma unroll
       for (int nn = 0; nn < 4; ++nn)
@@ -513,7 +515,11 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
         for (int r = 0; r < 4; ++r) {
           const int i = acc_row(f, r), j = acc_col(f, nn, r);
           float s = sg[kt * kC + i] * St[i * kLd + j];
-          if (kReverse) s += sY[i * kLd + j];  // zero outside K × V
+          if (kReverse && sY) {
+            s += sY[i * kLd + j];  // zero outside K × V
+          } else if (kReverse && kt * kC + i < K && v0 + j < V) {
+            s += Y[ch * KV + static_cast<int64_t>(kt * kC + i) * V + v0 + j];
+          }
           a2[nn][r] = s;
         }
       mma_tile<true, false, kP>(a2, stage_tile(cur, n_kt + kt), sX);  // (kdec or W)ᵀ · (new_v or −dU)
