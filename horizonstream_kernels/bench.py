@@ -270,7 +270,7 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
     if "local_attention" in suites:
         _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint)
     if "gated_delta" in suites:
-        _run_gated_delta(report, device, dtype, bw, itemsize, full, progress)
+        _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkpoint)
     report.speedups = _speedups(report.rows)
     return report
 
@@ -356,7 +356,7 @@ def _load_fla_kda(device: torch.device):
     return chunk_kda
 
 
-def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress):
+def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkpoint=None):
     from .gated_delta import chunk_gated_delta, fused_recurrent_gated_delta
     from .reference.gated_delta import chunk_gated_delta_reference, naive_recurrent_gated_delta
 
@@ -417,6 +417,9 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress):
         report.rows.append(asdict(Row("chunk_gated_delta", impl, pass_, tuple(shape), report.dtype, ms,
                                       _gd_flops(pass_, shape) / (ms * 1e-3) / 1e12,
                                       B * T / (ms * 1e-3), gbs, gbs / bw)))
+        progress(f"    {ms:.4f} ms  {report.rows[-1]['tflops']:.2f} TFLOP/s  {gbs:.0f} GB/s")
+        if checkpoint is not None:
+            checkpoint(report)
         del xs, run_once
         if on_gpu:
             torch.cuda.empty_cache()
