@@ -1,50 +1,134 @@
 #!/usr/bin/env bash
 # Build + tests + benchmarks on a GPU machine in one call; logs and JSON go to $OUT.
+#
+# Everything a step writes is bundled into $OUT/results.tar.gz (folder horizonstream-gpu-logs)
+# after every step (the device
+# tool returns at most 8 files, and a call cut by its time limit returns only what is
+# already there), with $OUT/summary.txt beside it (the lines worth reading first).
+#
+# Environment:
+#   HS_TESTS         test groups separated by ';' (default: the whole suite); each group is one
+#                    pytest call under HS_TEST_TIMEOUT (default 400 s); HS_PYTEST_ARGS
+#                    (default "-q -rfs --tb=line") replaces the options of every group.
+#   HS_SUITE         benchmark suites separated by spaces, each "suite" or "suite:dtype"
+#                    (gated_delta:float32), each under HS_BENCH_TIMEOUT (default 300 s);
+#                    HS_BENCH_ARGS are added to every suite (e.g. --no-sweep).
+#   HS_MODEL         model benchmark runs separated by ';', each the arguments of
+#                    `python -m horizonstream.bench --device cuda` (e.g. "--preset release
+#                    --size 518x154 --dtype bf16 --frames 200,1000"), each under
+#                    HS_MODEL_TIMEOUT (default 300 s).
+#   HS_BENCH_FIRST=1 runs the benchmarks before the tests (when timings matter most).
+#   HS_SKIP_TESTS=1  runs no tests.
 # Baseline wheels (fla) are taken from .whl/ when present (../shared/tools/baseline-wheels.sh).
+# Triton's compiled kernels and autotuning results and Inductor's cache (FlexAttention) are
+# kept in .triton_cache/ and .inductor_cache/ and returned as $OUT/gpu_caches.tar.gz: unpack
+# it in the repository root and name both folders in the next call's carry, so that fla's
+# autotuning and FlexAttention's compile are not paid again.
 set -uo pipefail
 OUT=${OUT:-/tmp/horizonstream-gpu}
 mkdir -p "$OUT"
+# logs live outside $OUT (every file under $OUT comes back and counts towards the 8) and
+# travel as one archive
+LOGS=/tmp/horizonstream-gpu-logs
+rm -rf "$LOGS"
+mkdir -p "$LOGS"
+SUMMARY="$OUT/summary.txt"
+: > "$SUMMARY"
 export PYTHONUNBUFFERED=1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+export TRITON_CACHE_DIR="$PWD/.triton_cache" TRITON_CACHE_AUTOTUNING=1
+export TORCHINDUCTOR_CACHE_DIR="$PWD/.inductor_cache"
+mkdir -p "$TRITON_CACHE_DIR" "$TORCHINDUCTOR_CACHE_DIR"
+
+say() { echo "$@" | tee -a "$SUMMARY"; }
+bundle() {
+  tar -czf "$OUT/results.tar.gz.part" -C "$(dirname "$LOGS")" "$(basename "$LOGS")" && mv "$OUT/results.tar.gz.part" "$OUT/results.tar.gz"
+}
+bundle_caches() {
+  tar -czf "$OUT/gpu_caches.tar.gz.part" .triton_cache .inductor_cache 2> /dev/null \
+    && mv "$OUT/gpu_caches.tar.gz.part" "$OUT/gpu_caches.tar.gz"
+  # the device tool returns files up to 16 MiB
+  if [ -f "$OUT/gpu_caches.tar.gz" ] && [ "$(stat -c %s "$OUT/gpu_caches.tar.gz")" -gt 16000000 ]; then
+    rm -f "$OUT/gpu_caches.tar.gz"
+    say "caches: over 16 MB, not returned"
+  fi
+}
+
+say "$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader)"
+say "commit $(git rev-parse --short HEAD 2> /dev/null || echo '?') $(git status --porcelain 2> /dev/null | wc -l | tr -d ' ') changed files"
 if ls .whl/*.whl > /dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl \
     && export PYTHONPATH=/tmp/site
 fi
 start=$(date +%s)
-if ! MAX_JOBS=16 TORCH_CUDA_ARCH_LIST=9.0 python3 setup.py build_ext --inplace > "$OUT/build.log" 2>&1; then
-  tail -60 "$OUT/build.log"
+if ! MAX_JOBS=16 TORCH_CUDA_ARCH_LIST=9.0 python3 setup.py build_ext --inplace > "$LOGS/build.log" 2>&1; then
+  tail -60 "$LOGS/build.log" | tee -a "$SUMMARY"
+  bundle
   exit 1
 fi
-echo "build: $(( $(date +%s) - start )) s"
+say "build: $(( $(date +%s) - start )) s"
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
-python3 -c "import horizonstream_kernels as hk, torch; print('cuda kernels built:', hk.has_cuda_kernels(), '| torch', torch.__version__)"
+say "$(python3 -c "import horizonstream_kernels as hk, torch; print('cuda kernels built:', hk.has_cuda_kernels(), '| torch', torch.__version__)" 2>&1)"
+bundle
+
 run_tests() {
-# HS_TESTS narrows the test run (default: the whole suite); groups separated by ';' run as
-# separate pytest calls (each stops at its first failure, each under HS_TEST_TIMEOUT).
-IFS=';' read -ra groups <<< "${HS_TESTS:-tests}"
-n=0
-for group in "${groups[@]}"; do
-  n=$((n + 1))
-  echo "== tests [$n]: $group"
-  timeout "${HS_TEST_TIMEOUT:-400}" python3 -m pytest -q -rs -x $group 2>&1 | tee "$OUT/tests_$n.log" | tail -15
-done
+  IFS=';' read -ra groups <<< "${HS_TESTS:-tests}"
+  local n=0
+  for group in "${groups[@]}"; do
+    n=$((n + 1))
+    say "== tests [$n]: $group"
+    # shellcheck disable=SC2086
+    timeout "${HS_TEST_TIMEOUT:-400}" python3 -m pytest -p no:cacheprovider ${HS_PYTEST_ARGS:--q -rfs --tb=line} \
+      $group > "$LOGS/tests_$n.log" 2>&1
+    local rc=$?
+    [ $rc = 124 ] && say "   (cut by HS_TEST_TIMEOUT)"
+    grep -E "^(FAILED|ERROR)|passed|failed|error" "$LOGS/tests_$n.log" | tail -25 | tee -a "$SUMMARY"
+    bundle
+  done
 }
 
 run_benchmarks() {
-# HS_SUITE: space-separated benchmark suites, each run on its own (own JSON, own time limit
-# HS_BENCH_TIMEOUT) so that one slow suite cannot take the others' results with it.
-# An entry may name a dtype: "gated_delta:float32" runs that suite with --dtype float32.
-for entry in ${HS_SUITE:-gla local_attention}; do
-  suite=${entry%%:*}
-  dtype_args=() tag=$suite
-  if [ "$entry" != "$suite" ]; then dtype_args=(--dtype "${entry#*:}"); tag="${suite}_${entry#*:}"; fi
-  echo "== bench $entry"
-  timeout "${HS_BENCH_TIMEOUT:-300}" python3 -m horizonstream_kernels.bench --device cuda --suite "$suite" \
-    ${dtype_args[@]+"${dtype_args[@]}"} ${HS_BENCH_ARGS:-} --json "$OUT/bench_cuda_$tag.json" 2>&1 \
-    | tee "$OUT/bench_cuda_$tag.log" | grep -v '^\['
-done
-
+  for entry in ${HS_SUITE:-gla local_attention}; do
+    local suite=${entry%%:*}
+    local dtype_args=() tag=$suite
+    if [ "$entry" != "$suite" ]; then dtype_args=(--dtype "${entry#*:}"); tag="${suite}_${entry#*:}"; fi
+    say "== bench $entry"
+    # shellcheck disable=SC2086
+    timeout "${HS_BENCH_TIMEOUT:-300}" python3 -m horizonstream_kernels.bench --device cuda --suite "$suite" \
+      ${dtype_args[@]+"${dtype_args[@]}"} ${HS_BENCH_ARGS:-} --json "$LOGS/bench_cuda_$tag.json" \
+      > "$LOGS/bench_cuda_$tag.log" 2>&1
+    [ $? = 124 ] && say "   (cut by HS_BENCH_TIMEOUT)"
+    # each row is a progress line "[i/n] op pass impl shape" followed by its timing line
+    awk '/^\[/ { if (p != "") print p " | (no timing)"; p = $0; next }
+         /^    [0-9]/ { print p " |" $0; p = "" }
+         END { if (p != "") print p " | (unfinished)" }' "$LOGS/bench_cuda_$tag.log" >> "$SUMMARY"
+    grep -E 'x$|Error|error' "$LOGS/bench_cuda_$tag.log" | tail -30 | tee -a "$SUMMARY" > /dev/null
+    bundle
+    bundle_caches
+  done
 }
 
-# HS_BENCH_FIRST=1 times before testing (when device time is short and timings matter most).
-if [ "${HS_BENCH_FIRST:-0}" = 1 ]; then run_benchmarks; run_tests; else run_tests; run_benchmarks; fi
+run_model() {
+  [ -z "${HS_MODEL:-}" ] && return
+  IFS=';' read -ra runs <<< "$HS_MODEL"
+  local n=0
+  for args in "${runs[@]}"; do
+    n=$((n + 1))
+    say "== model [$n]: $args"
+    # shellcheck disable=SC2086
+    timeout "${HS_MODEL_TIMEOUT:-300}" python3 -m horizonstream.bench --device cuda $args \
+      --json "$LOGS/model_$n.json" > "$LOGS/model_$n.log" 2>&1
+    [ $? = 124 ] && say "   (cut by HS_MODEL_TIMEOUT)"
+    tail -12 "$LOGS/model_$n.log" | tee -a "$SUMMARY" > /dev/null
+    bundle
+  done
+}
+
+if [ "${HS_BENCH_FIRST:-0}" = 1 ]; then
+  run_benchmarks
+  [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests
+else
+  [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests
+  run_benchmarks
+fi
+run_model
+bundle_caches
