@@ -111,9 +111,9 @@ class MixerBase(nn.Module):
         """Runs the chunk op `fn` over the chunk from `state`; returns (o, final state).
 
         Always the chunk form, also when streaming: a chunk is 1 + P + W·S tokens per frame
-        (≈ 1.7k per frame, ≈ 35k per 21-frame chunk at the release size), where a token loop
-        is the wrong algorithm, and the step ops run the token recurrence, which has no CUDA
-        kernel. Without autograd the final state is copied into the carried buffer, so its
+        (≈ 1.7k per frame, ≈ 35k per 21-frame chunk at the release size), where the step
+        ops' token recurrence (serial over every token) is the wrong algorithm even with
+        its CUDA kernel. Without autograd the final state is copied into the carried buffer, so its
         storage never changes size or moves; with autograd the new state is the op's fresh
         output, so that gradients reach the previous chunk through it."""
         h0 = state.recurrent if state is not None else None
