@@ -17,6 +17,9 @@
 #                    `python -m horizonstream.bench --device cuda` (e.g. "--preset release
 #                    --size 518x154 --dtype bf16 --frames 200,1000"), each under
 #                    HS_MODEL_TIMEOUT (default 300 s).
+#   HS_PROFILE=1     per-kernel device time of each op at its bar shapes
+#                    (`python -m horizonstream_kernels.profile`), under HS_PROFILE_TIMEOUT
+#                    (default 240 s); HS_PROFILE_ARGS are added (e.g. "--only chunk_gla").
 #   HS_BENCH_FIRST=1 runs the benchmarks before the tests (when timings matter most).
 #   HS_SKIP_TESTS=1  runs no tests.
 # Baseline wheels (fla) are taken from .whl/ when present (../shared/tools/baseline-wheels.sh).
@@ -123,6 +126,17 @@ run_model() {
   done
 }
 
+run_profile() {
+  [ "${HS_PROFILE:-0}" = 1 ] || return
+  say "== profile ${HS_PROFILE_ARGS:-}"
+  # shellcheck disable=SC2086
+  timeout "${HS_PROFILE_TIMEOUT:-240}" python3 -m horizonstream_kernels.profile --device cuda ${HS_PROFILE_ARGS:-} \
+    --json "$LOGS/profile.json" > "$LOGS/profile.log" 2>&1
+  [ $? = 124 ] && say "   (cut by HS_PROFILE_TIMEOUT)"
+  grep -v "USDT\|^$" "$LOGS/profile.log" >> "$SUMMARY"
+  bundle
+}
+
 if [ "${HS_BENCH_FIRST:-0}" = 1 ]; then
   run_benchmarks
   [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests
@@ -131,4 +145,5 @@ else
   run_benchmarks
 fi
 run_model
+run_profile
 bundle_caches
