@@ -57,9 +57,14 @@ inline Plan make_plan(const char* op, int64_t B, int64_t T, const std::optional<
     seqs.push_back(count);
   }
   plan.n_chunks = static_cast<int64_t>(chunks.size() / 4);
+  // Pinned staging + an asynchronous copy: a copy from pageable memory makes the host wait
+  // for all work already queued on the stream, so every call would drain the GPU before it
+  // could launch its own kernels. (The caching host allocator keeps the pinned block alive
+  // until the copy has run.)
   auto to_dev = [&](std::vector<int64_t>& xs, int64_t cols) {
     if (xs.empty()) xs.assign(cols, 0);
-    return at::tensor(xs, at::kLong).view({-1, cols}).to(dev);
+    return at::tensor(xs, at::kLong).view({-1, cols}).pin_memory().to(
+        at::TensorOptions().device(dev), /*non_blocking=*/true);
   };
   plan.chunks = to_dev(chunks, 4);
   plan.seqs = to_dev(seqs, 2);
