@@ -90,7 +90,7 @@ run_tests() {
 }
 
 run_benchmarks() {
-  for entry in ${HS_SUITE:-gla local_attention}; do
+  for entry in ${HS_SUITE-gla local_attention}; do  # HS_SUITE="" runs none
     local suite=${entry%%:*}
     local dtype_args=() tag=$suite
     if [ "$entry" != "$suite" ]; then dtype_args=(--dtype "${entry#*:}"); tag="${suite}_${entry#*:}"; fi
