@@ -72,11 +72,27 @@ inline Plan make_plan(const char* op, int64_t B, int64_t T, const std::optional<
   return plan;
 }
 
+// The opt-in maximum of dynamic shared memory per block on the current device (227 KB on
+// an H100/H200).
+inline size_t max_smem_optin() {
+  int dev = 0, bytes = 0;
+  C10_CUDA_CHECK(cudaGetDevice(&dev));
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&bytes, cudaDevAttrMaxSharedMemoryPerBlockOptin, dev));
+  return static_cast<size_t>(bytes);
+}
+
+// Lets `kernel` launch with `bytes` of dynamic shared memory. The attribute is set to the
+// device's maximum rather than to `bytes`: a kernel whose size depends on its arguments
+// would otherwise race between host threads (one thread lowering the limit under
+// another's launch).
 template <typename Kernel>
 void allow_smem(Kernel kernel, size_t bytes) {
-  if (bytes > 48 * 1024)
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                        static_cast<int>(bytes)));
+  if (bytes <= 48 * 1024) return;
+  const size_t limit = max_smem_optin();
+  TORCH_CHECK(bytes <= limit, "a kernel needs ", bytes, " bytes of shared memory; this GPU allows ",
+              limit, " per block (the CUDA kernels are built and tuned for H100/H200)");
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                      static_cast<int>(limit)));
 }
 
 }  // namespace horizonstream::cuda

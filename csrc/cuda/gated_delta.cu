@@ -385,8 +385,8 @@ struct StateLayout {
   size_t bytes;
 };
 
-__host__ __device__ inline StateLayout state_layout(int K, bool reverse, int stages) {
-  StateLayout l;
+__host__ __device__ constexpr StateLayout state_layout(int K, bool reverse, int stages) {
+  StateLayout l{};
   l.n_kt = (K + kC - 1) / kC;
   l.stages = stages;
   // P, Q tiles, X, and in reverse with two stages the Y tiles (one stage reads Y from global
@@ -403,12 +403,14 @@ __device__ __forceinline__ uint32_t smem_u32(const void* p) {
 // 4-byte asynchronous copy; `valid` false writes a zero (the source is not read).
 __device__ __forceinline__ void cp_async4(float* dst, const float* src, bool valid) {
   asm volatile("cp.async.ca.shared.global [%0], [%1], 4, %2;\n" ::"r"(smem_u32(dst)), "l"(src),
-               "r"(valid ? 4 : 0));
+               "r"(valid ? 4 : 0)
+               : "memory");
 }
-__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+// "memory" clobbers: the compiler must not move shared-memory accesses across these.
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
 template <int N>
 __device__ __forceinline__ void cp_async_wait() {
-  asm volatile("cp.async.wait_group %0;\n" ::"n"(N));
+  asm volatile("cp.async.wait_group %0;\n" ::"n"(N) : "memory");
 }
 
 // dst[i][j] = src[i·ld + d0 + j] for 64 rows and d0 + j < D, else 0 (asynchronous).
@@ -973,7 +975,7 @@ __global__ void gd_recurrent_kernel(const T* __restrict__ q, const T* __restrict
     }
     out_part[ty][tx] = acc;
     // After this barrier every thread is done with sq/sk/sdecay/su of token t, so the next
-    // token's loads may overwrite them; out_part is next written two barriers later.
+    // token's loads may overwrite them; out_part is next written three barriers later.
     __syncthreads();
     if (ty == 0 && col < V) {
       float total = 0.f;
@@ -1038,12 +1040,16 @@ constexpr size_t kGradSmem = (kTF + 4 * kC) * sizeof(double) + 7 * kTileBytes + 
 constexpr size_t kPairSmem = 2 * kTileBytes;
 // Two stages (prefetch) when they fit and the grid is too small to hide the copies' latency
 // by occupancy (fewer blocks than 2 per SM), else one.
+static_assert(state_layout(kMaxDim, true, 1).bytes <= 227 * 1024 &&
+                  state_layout(kMaxDim, false, 1).bytes <= 227 * 1024,
+              "the one-stage state pass must fit an H100's shared memory at K = 256");
 StateLayout choose_state_layout(int64_t K, bool reverse, int64_t blocks, const at::Device& dev) {
   int sms = 0;
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev.index()));
+  const size_t limit = max_smem_optin();
   const StateLayout two = state_layout(static_cast<int>(K), reverse, 2);
-  if (two.bytes <= 227 * 1024 && blocks < 2 * sms) return two;
-  return state_layout(static_cast<int>(K), reverse, 1);
+  if (two.bytes <= limit && blocks < 2 * sms) return two;
+  return state_layout(static_cast<int>(K), reverse, 1);  // allow_smem checks it fits
 }
 static_assert(kGradSmem <= 227 * 1024, "the gradient kernel must fit one SM's shared memory");
 
@@ -1135,13 +1141,13 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cuda(
   return {o, final_state};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
-chunk_gated_delta_bwd_cuda(const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_,
-                           const at::Tensor& g_, const at::Tensor& beta_, const at::Tensor& do_,
-                           const std::optional<at::Tensor>& dht_, double scale,
-                           const std::optional<at::Tensor>& h0_,
-                           const std::optional<at::Tensor>& cu) {
-  constexpr const char* op = "chunk_gated_delta_bwd";
+using Grads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
+
+// The chunked backward, for chunk_gated_delta_bwd and gated_delta_bwd (`op` names errors).
+Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k_,
+                       const at::Tensor& v_, const at::Tensor& g_, const at::Tensor& beta_,
+                       const at::Tensor& do_, const std::optional<at::Tensor>& dht_, double scale,
+                       const std::optional<at::Tensor>& h0_, const std::optional<at::Tensor>& cu) {
   const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
   TORCH_CHECK(do_.sizes() == v_.sizes(), op, ": do must have the shape of v");
   TORCH_CHECK(do_.device() == q_.device(), op, ": do must be on ", q_.device());
@@ -1200,6 +1206,24 @@ chunk_gated_delta_bwd_cuda(const at::Tensor& q_, const at::Tensor& k_, const at:
   }
   const at::ScalarType state_type = h0_.has_value() && h0_->defined() ? h0_->scalar_type() : at::kFloat;
   return {dq, dk, dv, dg.to(g_.scalar_type()), dbeta.to(beta_.scalar_type()), dh0.to(state_type)};
+}
+
+Grads chunk_gated_delta_bwd_cuda(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                 const at::Tensor& g, const at::Tensor& beta, const at::Tensor& dout,
+                                 const std::optional<at::Tensor>& dht, double scale,
+                                 const std::optional<at::Tensor>& h0,
+                                 const std::optional<at::Tensor>& cu) {
+  return chunked_backward("chunk_gated_delta_bwd", q, k, v, g, beta, dout, dht, scale, h0, cu);
+}
+
+// The token recurrence's backward on CUDA is the chunked one: the same function of the same
+// inputs, so the same gradients, at the chunk form's parallelism (a token-serial backward
+// would be far slower on a GPU).
+Grads gated_delta_bwd_cuda(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                           const at::Tensor& g, const at::Tensor& beta, const at::Tensor& dout,
+                           const std::optional<at::Tensor>& dht, double scale,
+                           const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu) {
+  return chunked_backward("gated_delta_bwd", q, k, v, g, beta, dout, dht, scale, h0, cu);
 }
 
 // g and beta arrive as fp32 (converted by the caller); state_in may be nullptr (zeros) or
@@ -1281,10 +1305,7 @@ at::Tensor gated_delta_step_cuda(const at::Tensor& q_, const at::Tensor& k_, con
 TORCH_LIBRARY_IMPL(horizonstream, CUDA, m) {
   m.impl("chunk_gated_delta_fwd", &horizonstream::cuda::gd::chunk_gated_delta_fwd_cuda);
   m.impl("chunk_gated_delta_bwd", &horizonstream::cuda::gd::chunk_gated_delta_bwd_cuda);
-  // The token recurrence's forward has its own kernel (above). Its backward is the chunked
-  // backward: the same function of the same inputs, so the same gradients, at the chunk
-  // form's parallelism (a token-serial backward would be far slower on a GPU).
   m.impl("gated_delta_fwd", &horizonstream::cuda::gd::gated_delta_fwd_cuda);
-  m.impl("gated_delta_bwd", &horizonstream::cuda::gd::chunk_gated_delta_bwd_cuda);
+  m.impl("gated_delta_bwd", &horizonstream::cuda::gd::gated_delta_bwd_cuda);
   m.impl("gated_delta_step_", &horizonstream::cuda::gd::gated_delta_step_cuda);
 }
