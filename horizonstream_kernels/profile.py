@@ -3,7 +3,10 @@
 The benchmark CLI (`horizonstream_kernels.bench`) says how fast an op is; this says where its
 time goes. torch.profiler records every kernel that one call of an op launches (after a
 warm-up), and the table lists each kernel's device time per call, its share of the op, and
-the count of launches. On the CPU the same table lists the op's top-level CPU events.
+the count of launches. On the CPU the same table lists the op's top-level CPU events. The
+header line of each case also gives the wall time per call of back-to-back calls. A wall
+time well above the summed kernel time means the host side (Python checks, plan building,
+launches) is what the op waits on.
 
     python -m horizonstream_kernels.profile --device cuda --json profile.json
     python -m horizonstream_kernels.profile --device cuda --only chunk_gla --dtype float32
@@ -70,6 +73,22 @@ CPU_CASES: List[Tuple[str, tuple, Callable]] = [
     ("chunk_gated_delta", (1, 2048, 4, 64, 64), _gated_delta_case),
     ("local_attention", (8, 256, 3, 4, 64), _local_attention_case),
 ]
+
+
+def wall_ms(fn: Callable[[], None], device: torch.device, reps: int = 5) -> float:
+    """Wall-clock ms per call, synchronised: above the summed kernel time when the host
+    (Python, argument checks, plan building, launches) is slower than the GPU."""
+    import time
+
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    start = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return (time.perf_counter() - start) / reps * 1e3
 
 
 def profile_call(fn: Callable[[], None], device: torch.device, reps: int = 3) -> Dict[str, dict]:
@@ -145,14 +164,17 @@ def main(argv=None) -> int:
         for pass_, call in (("fwd", lambda: fn()), ("fwd+bwd", fwd_bwd)):
             with torch.set_grad_enabled(pass_ == "fwd+bwd"):
                 kernels = profile_call(call, device)
+                wall = wall_ms(call, device)
             total = sum(v["us"] for v in kernels.values())
             ranked = sorted(kernels.items(), key=lambda kv: -kv[1]["us"])
             print(f"\n{op} {pass_} {shape} {out['dtype']}: {total / 1000:.3f} ms of "
-                  f"{'device' if device.type == 'cuda' else 'CPU'} time per call", flush=True)
+                  f"{'device' if device.type == 'cuda' else 'CPU'} time per call, "
+                  f"{wall:.3f} ms wall per call back to back", flush=True)
             for name, v in ranked[: args.top]:
                 share = v["us"] / total if total else 0.0
                 print(f"  {v['us'] / 1000:9.3f} ms {share:6.1%} ×{v['count']:<3d} {_short(name)}", flush=True)
             out["cases"].append({"op": op, "pass": pass_, "shape": list(shape), "total_ms": total / 1000,
+                                 "wall_ms": wall,
                                  "kernels": [{"name": n, "ms": v["us"] / 1000, "count": v["count"]} for n, v in ranked]})
             if args.json:
                 with open(args.json, "w") as f:

@@ -151,6 +151,14 @@ def test_in_op_norm_and_gate(dtype):
         assert rel_err(a, b) < BWD_TOL[dtype], (name, rel_err(a, b))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
+def test_many_sequences_take_the_one_stage_state_pass(dtype):
+    """B·H = 320 blocks (≥ 2 per SM on an H100/H200): the state pass runs its one-stage
+    layout (copy, wait, compute) instead of the prefetching two-stage one."""
+    require_kernel("cuda")
+    _check(dtype, *_inputs(40, 130, 8, 64, 64, 1.0, dtype, seed=17))
+
+
 def test_long_sequence_state_pass():
     require_kernel("cuda")
     q, k, v, g, beta, h0 = _inputs(1, 5000, 2, 64, 64, 0.3, torch.bfloat16, seed=11)
