@@ -370,8 +370,9 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
     if on_gpu and fla_kda is None:
         progress("note: fla.ops.kda.chunk_kda is not importable here: the fla rows are skipped")
     # every implementation gets the same in-op work: q/k L2 norm and the A_log/dt_bias gate
-    ours_kw = dict(use_qk_l2norm_in_kernel=True)
+    # (fla's keywords, which ours accepts too: the same call for both)
     fla_kw = dict(use_qk_l2norm_in_kernel=True, use_gate_in_kernel=True)
+    ours_kw = fla_kw
 
     def call(fn, kw):
         return lambda q, k, v, g, b, A_log, dt_bias: fn(q, k, v, g, b, A_log=A_log, dt_bias=dt_bias, **kw)

@@ -36,6 +36,7 @@ from ._validation import (
     expect_tensor,
 )
 from .reference.gated_delta import (
+    bounded_gate_from_logits,
     chunk_gated_delta_reference,
     gate_from_logits,
     l2_normalize,
@@ -97,6 +98,68 @@ if _extension.extension_loaded():
         return v.new_empty(v.shape)
 
 
+# fla's chunk_kda / fused_recurrent_kda keywords beyond the core ones. Accepted with no effect
+# on the result: performance hints of fla's kernels. Rejected unless left at their defaults:
+# layouts and modes this op does not have.
+_FLA_NO_EFFECT = ("disable_recompute", "cu_seqlens_cpu")
+_FLA_UNSUPPORTED = {"state_v_first": False, "transpose_state_layout": False,
+                    "return_intermediate_states": False, "cp_context": None, "use_graph": False,
+                    "max_num_seqs": None, "ssm_state_indices": None, "num_accepted_tokens": None}
+
+
+def _fla_options(op, q, g, beta, A_log, dt_bias, use_gate_in_kernel, use_beta_sigmoid_in_kernel,
+                 allow_neg_eigval, safe_gate, lower_bound, chunk_size, extra):
+    """Maps fla chunk_kda's gate and β options onto this op's canonical arguments, with fla's
+    meanings and checks. Returns (g, beta, A_log, dt_bias): a bounded gate (lower_bound) is
+    applied here, so it comes back as a log decay with A_log = dt_bias = None."""
+    for name, value in extra.items():
+        if name in _FLA_NO_EFFECT:
+            continue
+        if name in _FLA_UNSUPPORTED:
+            if value is not _FLA_UNSUPPORTED[name] and value != _FLA_UNSUPPORTED[name]:
+                raise NotImplementedError(f"{op}: fla's option {name}={value!r} is not supported")
+            continue
+        raise TypeError(f"{op}() got an unexpected keyword argument {name!r}")
+    if chunk_size != 64:
+        raise ValueError(f"{op}: the kernels use 64-token chunks, got chunk_size={chunk_size}")
+    gate_args = A_log is not None or dt_bias is not None or lower_bound is not None
+    if use_gate_in_kernel is False and gate_args:
+        # fla would ignore them; a result computed without the gate the caller passed would be
+        # a silent surprise
+        raise ValueError(f"{op}: A_log / dt_bias / lower_bound are the in-op gate's parameters and "
+                         "need use_gate_in_kernel=True (or leave use_gate_in_kernel unset)")
+    gate_in_op = gate_args if use_gate_in_kernel is None else bool(use_gate_in_kernel)
+    if gate_in_op and A_log is None and lower_bound is None:
+        if use_gate_in_kernel is None:  # only dt_bias was given
+            raise ValueError(f"{op}: argument 'dt_bias' needs A_log (the in-op gate)")
+        raise ValueError(f"{op}: use_gate_in_kernel=True needs A_log (or lower_bound)")
+    if safe_gate and gate_in_op:
+        if lower_bound is None:
+            raise ValueError(f"{op}: safe_gate=True with the in-op gate needs lower_bound")
+        if not -5 <= lower_bound < 0:
+            raise ValueError(f"{op}: lower_bound must be in [-5, 0), got {lower_bound}")
+    if allow_neg_eigval and not use_beta_sigmoid_in_kernel:
+        raise ValueError(f"{op}: allow_neg_eigval=True needs use_beta_sigmoid_in_kernel=True")
+    wide = torch.float64 if q.dtype == torch.float64 else torch.float32
+    if use_beta_sigmoid_in_kernel:
+        beta = expect_tensor(op, "beta", beta)
+        expect_float_dtype(op, "beta", beta)
+        beta = torch.sigmoid(beta.to(wide)) * (2.0 if allow_neg_eigval else 1.0)
+    if lower_bound is not None:
+        g = expect_tensor(op, "g", g)
+        expect_ndim(op, "g", g, 4, "[B, T, H, K]")
+        H, K = g.shape[-2], g.shape[-1]
+        for name, x, shape, text in (("A_log", A_log, (H,), "[H]"), ("dt_bias", dt_bias, (H * K,), "[H·K]")):
+            if x is not None:
+                expect_tensor(op, name, x)
+                expect_shape(op, name, x, shape, text)
+                expect_float_dtype(op, name, x)
+                expect_same_device(op, name, x, g, "g")
+        g = bounded_gate_from_logits(g, A_log, dt_bias, float(lower_bound))
+        A_log = dt_bias = None
+    return g, beta, A_log, dt_bias
+
+
 def _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
                        use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates):
     q, k, v, g, scale, h0, cu = check_gla_inputs(op, q, k, v, g, scale, initial_state, cu_seqlens,
@@ -141,8 +204,15 @@ def chunk_gated_delta(
     dt_bias: Optional[torch.Tensor] = None,
     cu_seqlens: Optional[torch.Tensor] = None,
     *,
+    use_gate_in_kernel: Optional[bool] = None,
+    use_beta_sigmoid_in_kernel: bool = False,
+    allow_neg_eigval: bool = False,
+    safe_gate: bool = False,
+    lower_bound: Optional[float] = None,
+    chunk_size: int = 64,
     backend: str = "auto",
     check_gates: bool = False,
+    **fla_kwargs,
 ):
     """Gated delta rule over a sequence (fla `chunk_kda` arguments).
 
@@ -157,9 +227,23 @@ def chunk_gated_delta(
         cu_seqlens: int64 [N + 1] packed sequences (B == 1).
         backend: "auto" (compiled kernel) or "reference" (plain-PyTorch chunked form).
         check_gates: reject g > 0 (only without A_log, whose gate is ≤ 0 by construction).
+
+    fla `chunk_kda` keywords, with fla's meanings, so that a call written for fla runs as is:
+        use_gate_in_kernel: True → g is the raw gate input (needs A_log or lower_bound);
+            False → g is the log decay (A_log / dt_bias / lower_bound are then an error: fla
+            would ignore them); None (default) → the in-op gate exactly when they are given.
+        use_beta_sigmoid_in_kernel: β ← sigmoid(β) (and × 2 with allow_neg_eigval).
+        lower_bound: the bounded gate g ← lower_bound · sigmoid(exp(A_log) · (g + dt_bias))
+            (A_log optional); safe_gate=True checks lower_bound ∈ [-5, 0).
+        chunk_size: 64 only. disable_recompute, cu_seqlens_cpu: accepted, no effect.
+        state_v_first, return_intermediate_states, cp_context, use_graph, max_num_seqs:
+            only at their defaults (NotImplementedError otherwise).
     Returns:
         (o [B, T, H, V] in v.dtype, final_state [N, H, K, V] fp32 or None).
     """
+    g, beta, A_log, dt_bias = _fla_options(
+        "chunk_gated_delta", q, g, beta, A_log, dt_bias, use_gate_in_kernel, use_beta_sigmoid_in_kernel,
+        allow_neg_eigval, safe_gate, lower_bound, chunk_size, fla_kwargs)
     return _gated_delta("chunk_gated_delta", CHUNK_KERNEL, chunk_gated_delta_reference, q, k, v, g,
                         beta, scale, initial_state, output_final_state, use_qk_l2norm_in_kernel,
                         A_log, dt_bias, cu_seqlens, backend, check_gates)
@@ -194,11 +278,21 @@ def fused_recurrent_gated_delta(
     dt_bias: Optional[torch.Tensor] = None,
     cu_seqlens: Optional[torch.Tensor] = None,
     *,
+    use_gate_in_kernel: Optional[bool] = None,
+    use_beta_sigmoid_in_kernel: bool = False,
+    allow_neg_eigval: bool = False,
+    safe_gate: bool = False,
+    lower_bound: Optional[float] = None,
+    chunk_size: int = 64,
     backend: str = "auto",
     check_gates: bool = False,
+    **fla_kwargs,
 ):
-    """Token-by-token form of `chunk_gated_delta` (same arguments and returns);
-    backend="reference" runs the naive recurrence."""
+    """Token-by-token form of `chunk_gated_delta` (same arguments, fla keywords included, and
+    returns); backend="reference" runs the naive recurrence."""
+    g, beta, A_log, dt_bias = _fla_options(
+        "fused_recurrent_gated_delta", q, g, beta, A_log, dt_bias, use_gate_in_kernel,
+        use_beta_sigmoid_in_kernel, allow_neg_eigval, safe_gate, lower_bound, chunk_size, fla_kwargs)
     return _gated_delta("fused_recurrent_gated_delta", RECURRENT_KERNEL, naive_recurrent_gated_delta,
                         q, k, v, g, beta, scale, initial_state, output_final_state, use_qk_l2norm_in_kernel, A_log,
                         dt_bias, cu_seqlens, backend, check_gates)

@@ -149,3 +149,72 @@ def test_reference_backend_matches_kernel():
         o, ht = fn(q, k, v, g, beta, **kw)
         ro, rh = fn(q, k, v, g, beta, backend="reference", **kw)
         assert rel_err(o, ro) < 1e-10 and rel_err(ht, rh) < 1e-10
+
+
+# ---- fla chunk_kda keywords (swap by import)
+
+
+@pytest.mark.parametrize("op", sorted(OPS))
+def test_fla_keywords_of_the_documented_call(op):
+    """fla's documented chunk_kda call (keywords only, use_gate_in_kernel=True) runs and equals
+    this op's own spelling of the same gate."""
+    q, k, v, g, beta, h0 = _inputs(2, 70, 2, 8, 5, 1.0, 4)
+    A_log, dt_bias = torch.randn(2, dtype=torch.float64), torch.randn(16, dtype=torch.float64)
+    fn = OPS[op]
+    o, ht = fn(q=q, k=k, v=v, g=g, beta=beta, initial_state=h0, output_final_state=True,
+               use_qk_l2norm_in_kernel=True, use_gate_in_kernel=True, A_log=A_log, dt_bias=dt_bias,
+               disable_recompute=True, chunk_size=64)
+    ro, rh = naive_recurrent_gated_delta(q, k, v, g, beta, initial_state=h0, output_final_state=True,
+                                         use_qk_l2norm_in_kernel=True, A_log=A_log, dt_bias=dt_bias)
+    assert rel_err(o, ro) < 1e-10 and rel_err(ht, rh) < 1e-10
+
+
+def test_fla_beta_sigmoid_and_negative_eigenvalues():
+    q, k, v, g, beta, h0 = _inputs(1, 40, 2, 6, 4, 1.0, 5)
+    logits = torch.randn_like(beta)
+    for neg, mul in ((False, 1.0), (True, 2.0)):
+        o, _ = hk.chunk_gated_delta(q, k, v, g, logits, use_beta_sigmoid_in_kernel=True, allow_neg_eigval=neg)
+        ro, _ = naive_recurrent_gated_delta(q, k, v, g, torch.sigmoid(logits) * mul)
+        assert rel_err(o, ro) < 1e-10
+    with pytest.raises(ValueError, match="allow_neg_eigval=True needs use_beta_sigmoid_in_kernel=True"):
+        hk.chunk_gated_delta(q, k, v, g, beta, allow_neg_eigval=True)
+
+
+@pytest.mark.parametrize("with_A_log", [False, True])
+def test_fla_bounded_gate(with_A_log):
+    """lower_bound: g ← lower_bound · sigmoid(exp(A_log) · (g + dt_bias)), gradients included."""
+    q, k, v, graw, beta, h0 = _inputs(1, 30, 2, 4, 3, 1.0, 6)
+    A_log = torch.randn(2, dtype=torch.float64) * 0.3 if with_A_log else None
+    dt_bias = torch.randn(8, dtype=torch.float64)
+    x = graw + dt_bias.view(2, 4)
+    if with_A_log:
+        x = A_log.exp().view(2, 1) * x
+    want, _ = naive_recurrent_gated_delta(q, k, v, -3.0 * torch.sigmoid(x), beta)
+    got, _ = hk.chunk_gated_delta(q, k, v, graw, beta, use_gate_in_kernel=True, A_log=A_log,
+                                  dt_bias=dt_bias, safe_gate=True, lower_bound=-3.0)
+    assert rel_err(got, want) < 1e-10
+    leaves = [x.clone().requires_grad_() for x in (q, k, v, graw, beta, dt_bias)]
+    f = lambda q, k, v, g, b, dt: hk.chunk_gated_delta(  # noqa: E731
+        q, k, v, g, b, use_gate_in_kernel=True, A_log=A_log, dt_bias=dt, lower_bound=-3.0)[0]
+    assert torch.autograd.gradcheck(f, leaves)
+
+
+def test_fla_keyword_errors():
+    q, k, v, g, beta, h0 = _inputs(1, 10, 2, 4, 3, 1.0, 7)
+    A_log = torch.zeros(2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="need use_gate_in_kernel=True"):
+        hk.chunk_gated_delta(q, k, v, g, beta, use_gate_in_kernel=False, A_log=A_log)
+    with pytest.raises(ValueError, match="use_gate_in_kernel=True needs A_log"):
+        hk.chunk_gated_delta(q, k, v, g, beta, use_gate_in_kernel=True)
+    with pytest.raises(ValueError, match=r"lower_bound must be in \[-5, 0\)"):
+        hk.chunk_gated_delta(q, k, v, g, beta, use_gate_in_kernel=True, safe_gate=True, lower_bound=-7.0)
+    with pytest.raises(ValueError, match="safe_gate=True with the in-op gate needs lower_bound"):
+        hk.chunk_gated_delta(q, k, v, g, beta, use_gate_in_kernel=True, A_log=A_log, safe_gate=True)
+    with pytest.raises(ValueError, match="64-token chunks"):
+        hk.chunk_gated_delta(q, k, v, g, beta, chunk_size=32)
+    with pytest.raises(NotImplementedError, match="state_v_first=True"):
+        hk.fused_recurrent_gated_delta(q, k, v, g, beta, state_v_first=True)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'not_an_option'"):
+        hk.chunk_gated_delta(q, k, v, g, beta, not_an_option=1)
+    # defaults of the unsupported ones are fine
+    hk.chunk_gated_delta(q, k, v, g, beta, state_v_first=False, use_graph=False, cp_context=None)

@@ -290,3 +290,34 @@ def test_opcheck_recurrent_and_step():
     torch.library.opcheck(torch.ops.horizonstream.gated_delta_step_,
                           (*(x.detach() for x in (q, k, v, g, beta)), h0.detach().clone(), 0.125),
                           test_utils=("test_schema", "test_faketensor"))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
+def test_matches_fla_chunk_kda(dtype):
+    """The drop-in claim: fla's chunk_kda and ours, called with the same keywords (release
+    flags, initial state, varlen), give the same outputs and states (both against fp64)."""
+    require_kernel("cuda")
+    chunk_kda = pytest.importorskip("fla.ops.kda").chunk_kda
+    lens = [300, 77, 150]
+    T, H, K = sum(lens), 4, 64
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    gen = torch.Generator(device="cuda").manual_seed(31)
+    r = lambda *s: torch.randn(*s, device="cuda", generator=gen)  # noqa: E731
+    q, k, v, graw = (r(1, T, H, K).to(dtype) for _ in range(4))
+    beta = torch.sigmoid(r(1, T, H)).to(dtype)
+    A_log = torch.empty(H, device="cuda").uniform_(1, 16, generator=gen).log()
+    dt = torch.exp(torch.empty(H * K, device="cuda").uniform_(0, 1, generator=gen) * 4.6 - 6.9)
+    dt_bias = dt + torch.log(-torch.expm1(-dt))
+    h0 = r(len(lens), H, K, K) * 0.1
+    kw = dict(initial_state=h0, output_final_state=True, use_qk_l2norm_in_kernel=True,
+              use_gate_in_kernel=True, A_log=A_log, dt_bias=dt_bias, cu_seqlens=cu)
+    o, ht = hk.chunk_gated_delta(q=q, k=k, v=v, g=graw, beta=beta, **kw)
+    fo, fht = chunk_kda(q=q, k=k, v=v, g=graw, beta=beta, **kw)
+    ro, rh = naive_recurrent_gated_delta(*(x.double() for x in (q, k, v, graw, beta)),
+                                         initial_state=h0.double(), output_final_state=True,
+                                         use_qk_l2norm_in_kernel=True, A_log=A_log.double(),
+                                         dt_bias=dt_bias.double(), cu_seqlens=cu)
+    ours, theirs = rel_err(o, ro), rel_err(fo, ro)
+    assert ours < FWD_TOL[dtype] and rel_err(ht, rh) < FWD_TOL[dtype], (ours, rel_err(ht, rh))
+    # fla as a sanity check of the comparison itself (its own error at this dtype)
+    assert theirs < 5 * FWD_TOL[dtype] and rel_err(fht, rh) < 5 * FWD_TOL[dtype], (theirs, rel_err(fht, rh))

@@ -43,6 +43,23 @@ def gate_from_logits(g: torch.Tensor, A_log: torch.Tensor, dt_bias: Optional[tor
     return -A_log.to(dt).exp().view(H, 1) * F.softplus(x)
 
 
+def bounded_gate_from_logits(g: torch.Tensor, A_log: Optional[torch.Tensor], dt_bias: Optional[torch.Tensor],
+                             lower_bound: float) -> torch.Tensor:
+    """fla chunk_kda's bounded in-op decay (its `lower_bound` option):
+    lower_bound · sigmoid(exp(A_log[h]) · (g + dt_bias[h, k])), or lower_bound · sigmoid(g +
+    dt_bias[h, k]) without A_log; every value lies in (lower_bound, 0).
+
+    g [B, T, H, K] raw gate input, A_log [H] or None, dt_bias [H·K] or None. Returns fp32 (fp64)."""
+    dt = torch.float64 if g.dtype == torch.float64 else torch.float32
+    H, K = g.shape[-2], g.shape[-1]
+    x = g.to(dt)
+    if dt_bias is not None:
+        x = x + dt_bias.to(dt).view(H, K)
+    if A_log is not None:
+        x = A_log.to(dt).exp().view(H, 1) * x
+    return lower_bound * torch.sigmoid(x)
+
+
 def _prepare(q, k, g, use_qk_l2norm_in_kernel, A_log, dt_bias):
     if use_qk_l2norm_in_kernel:
         q, k = l2_normalize(q.to(_compute_dtype(q))), l2_normalize(k.to(_compute_dtype(k)))
