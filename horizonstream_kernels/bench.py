@@ -373,6 +373,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
     # (fla's keywords, which ours accepts too: the same call for both)
     fla_kw = dict(use_qk_l2norm_in_kernel=True, use_gate_in_kernel=True)
     ours_kw = fla_kw
+    reference_kw = dict(use_qk_l2norm_in_kernel=True)  # the references apply A_log when given
 
     def call(fn, kw):
         return lambda q, k, v, g, b, A_log, dt_bias: fn(q, k, v, g, b, A_log=A_log, dt_bias=dt_bias, **kw)
@@ -389,14 +390,14 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
         ref_fits = lambda s: False  # noqa: E731  (as in the gla suite: device time goes to the peers)
     else:
         ref_fits = lambda s: full or s[0] * s[1] <= GD_CPU_REFERENCE_MAX_TOKENS  # noqa: E731
-    impls.append(("torch chunked (reference)", call(chunk_gated_delta_reference, ours_kw), ref_fits, 1))
+    impls.append(("torch chunked (reference)", call(chunk_gated_delta_reference, reference_kw), ref_fits, 1))
     cases = []
     for shape in shapes:
         for name, fn, fits, reps in impls:
             if fits(shape):
                 cases += [(name, fn, "fwd", shape, reps), (name, fn, "fwd+bwd", shape, reps)]
         if shape[0] * shape[1] <= NAIVE_MAX_TOKENS and not on_gpu:
-            cases.append(("naive recurrence", call(naive_recurrent_gated_delta, ours_kw), "fwd", shape, 1))
+            cases.append(("naive recurrence", call(naive_recurrent_gated_delta, reference_kw), "fwd", shape, 1))
     for i, (impl, fn, pass_, shape, reps) in enumerate(cases, 1):
         progress(f"[{i}/{len(cases)}] chunk_gated_delta {pass_} {impl} {shape}")
         needs_grad = pass_ == "fwd+bwd"

@@ -86,6 +86,13 @@ if _extension.extension_loaded():
         torch.library.register_autograd(_name, _gla_backward, setup_context=_gla_setup_context)
 
 
+def _reject_fla_layouts(op: str, **options) -> None:
+    """fla keywords this op accepts only at their defaults (None / False)."""
+    for name, value in options.items():
+        if value is not None and value is not False:
+            raise NotImplementedError(f"{op}: fla's option {name} is not supported (got {value!r})")
+
+
 def chunk_gla(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -96,6 +103,8 @@ def chunk_gla(
     output_final_state: bool = False,
     cu_seqlens: Optional[torch.Tensor] = None,
     *,
+    state_v_first: bool = False,
+    cu_seqlens_cpu: Optional[torch.Tensor] = None,
     backend: str = "auto",
     check_gates: bool = False,
 ):
@@ -116,10 +125,14 @@ def chunk_gla(
         backend: "auto" runs the compiled kernel of the tensors' device (error if this build
             has none); "reference" runs the plain-PyTorch chunked form.
         check_gates: raise ValueError if any g > 0.
+        state_v_first, cu_seqlens_cpu: fla's keywords, so that fla calls run unchanged;
+            the [V, K] state layout is not supported (True raises), cu_seqlens_cpu has no
+            effect.
     Returns:
         (o, final_state): o [B, T, H, V] in v.dtype; final_state [N, H, K, V] fp32 (fp64 for
         fp64 inputs) or None.
     """
+    _reject_fla_layouts("chunk_gla", state_v_first=state_v_first)
     q, k, v, g, scale, h0, cu = check_gla_inputs(
         "chunk_gla", q, k, v, g, scale, initial_state, cu_seqlens, check_gates
     )
@@ -139,14 +152,20 @@ def fused_recurrent_gla(
     output_final_state: bool = False,
     cu_seqlens: Optional[torch.Tensor] = None,
     *,
+    gv: Optional[torch.Tensor] = None,
+    reverse: bool = False,
+    state_v_first: bool = False,
     backend: str = "auto",
     check_gates: bool = False,
 ):
     """Token-by-token gated linear attention: the function of `chunk_gla`, for decoding and
     short sequences. Arguments and returns as in `chunk_gla`, with the decay named `gk`
     (fla's name). backend="reference" runs the naive recurrence. Its gradient is the
-    chunked backward kernel (the same function, so the same gradient).
+    chunked backward kernel (the same function, so the same gradient). fla's `gv` (a
+    value-side decay), `reverse` and `state_v_first` are accepted as keywords at their
+    defaults only.
     """
+    _reject_fla_layouts("fused_recurrent_gla", gv=gv, reverse=reverse, state_v_first=state_v_first)
     q, k, v, gk, scale, h0, cu = check_gla_inputs(
         "fused_recurrent_gla", q, k, v, gk, scale, initial_state, cu_seqlens, check_gates, "gk"
     )

@@ -133,3 +133,19 @@ def test_check_gates_under_torch_compile():
     torch.testing.assert_close(f(q, k, v, g), hk.chunk_gla(q, k, v, g)[0])
     with pytest.raises(RuntimeError, match="must be <= 0"):
         f(q, k, v, g.abs() + 0.1)
+
+
+def test_fla_keywords_run_unchanged_or_refuse_clearly():
+    """fla's chunk_gla / fused_recurrent_gla keywords: accepted at their defaults (so fla calls
+    run as written), refused with NotImplementedError where they would change the layout."""
+    q = torch.randn(1, 9, 2, 4)
+    g = -torch.rand(1, 9, 2, 4)
+    o, _ = hk.chunk_gla(q=q, k=q, v=q, g=g, state_v_first=False, cu_seqlens_cpu=None)
+    o2, _ = hk.fused_recurrent_gla(q=q, k=q, v=q, gk=g, gv=None, reverse=False, state_v_first=False)
+    torch.testing.assert_close(o, o2)
+    with pytest.raises(NotImplementedError, match="state_v_first"):
+        hk.chunk_gla(q, q, q, g, state_v_first=True)
+    with pytest.raises(NotImplementedError, match="gv"):
+        hk.fused_recurrent_gla(q, q, q, g, gv=g)
+    with pytest.raises(NotImplementedError, match="reverse"):
+        hk.fused_recurrent_gla(q, q, q, g, reverse=True)
