@@ -78,37 +78,60 @@ __device__ __forceinline__ ChunkRow chunk_row(const int64_t* chunks, int64_t c) 
   return {chunks[c * 4], chunks[c * 4 + 1], chunks[c * 4 + 2]};
 }
 
+// Tile staging: thread x of the kThreads owns column x % 64 of rows x / 64 + 4·r, r < 16.
+// All 16 loads are issued before the first shared-memory store (two unrolled phases with
+// predicated loads): a loop of load → store pairs keeps one load in flight per thread, so
+// a tile cost 16 dependent DRAM round trips. (The GLA kernels, written that way, ran at
+// 4.6% of their memory floor on an H100.)
+constexpr int kPerThread = kC * kC / kThreads;
+constexpr int kRowStep = kThreads / kC;
+static_assert(kPerThread * kThreads == kC * kC, "threads must divide the tile");
+
 // dst[i][j] = mul · src[token t0+i, head h, channel d0+j] for i < L, d0+j < D; else 0.
 template <typename T>
 __device__ void load_input(const T* __restrict__ src, int64_t t0, int L, int H, int h, int D,
                            int d0, float* dst, float mul = 1.f) {
-  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
-    const int i = idx / kC, j = idx % kC;
-    float x = 0.f;
-    if (i < L && d0 + j < D) x = mul * static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]);
-    dst[i * kLd + j] = x;
+  const int j = static_cast<int>(threadIdx.x) % kC, i0 = static_cast<int>(threadIdx.x) / kC;
+  const bool col_ok = d0 + j < D;
+  float x[kPerThread];
+  #pragma unroll
+  for (int r = 0; r < kPerThread; ++r) {
+    const int i = i0 + r * kRowStep;
+    x[r] = (i < L && col_ok) ? static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]) : 0.f;
   }
+  #pragma unroll
+  for (int r = 0; r < kPerThread; ++r) dst[(i0 + r * kRowStep) * kLd + j] = mul * x[r];
 }
 
 // dst[i][j] = (row_mul ? row_mul[i] : 1) · src[i·ld + d0 + j] for d0 + j < D (64 rows).
 // Plain loads (no read-only path): several sources are written earlier by the same block.
 __device__ void load_scratch(const float* src, int ld, int d0, int D, float* dst,
                              const float* row_mul = nullptr) {
-  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
-    const int i = idx / kC, j = idx % kC;
-    float x = d0 + j < D ? src[static_cast<int64_t>(i) * ld + d0 + j] : 0.f;
-    if (row_mul) x *= row_mul[i];
-    dst[i * kLd + j] = x;
+  const int j = static_cast<int>(threadIdx.x) % kC, i0 = static_cast<int>(threadIdx.x) / kC;
+  const bool col_ok = d0 + j < D;
+  float x[kPerThread];
+  #pragma unroll
+  for (int r = 0; r < kPerThread; ++r)
+    x[r] = col_ok ? src[static_cast<int64_t>(i0 + r * kRowStep) * ld + d0 + j] : 0.f;
+  #pragma unroll
+  for (int r = 0; r < kPerThread; ++r) {
+    const int i = i0 + r * kRowStep;
+    dst[i * kLd + j] = row_mul ? x[r] * row_mul[i] : x[r];
   }
 }
 
 // The 64×64 tile at rows r0.., columns c0.. of a rows×cols row-major matrix (zero outside).
 __device__ void load_block(const float* src, int rows, int cols, int r0, int c0, float* dst) {
-  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
-    const int i = idx / kC, j = idx % kC;
-    dst[i * kLd + j] = (r0 + i < rows && c0 + j < cols)
-                           ? src[static_cast<int64_t>(r0 + i) * cols + c0 + j] : 0.f;
+  const int j = static_cast<int>(threadIdx.x) % kC, i0 = static_cast<int>(threadIdx.x) / kC;
+  const bool col_ok = c0 + j < cols;
+  float x[kPerThread];
+  #pragma unroll
+  for (int r = 0; r < kPerThread; ++r) {
+    const int i = i0 + r * kRowStep;
+    x[r] = (r0 + i < rows && col_ok) ? src[static_cast<int64_t>(r0 + i) * cols + c0 + j] : 0.f;
   }
+  #pragma unroll
+  for (int r = 0; r < kPerThread; ++r) dst[(i0 + r * kRowStep) * kLd + j] = x[r];
 }
 
 __device__ void store_block(const float* tile, int rows, int cols, int r0, int c0, float* dst) {
@@ -124,14 +147,18 @@ __device__ void store_block(const float* tile, int rows, int cols, int r0, int c
 // each column is scanned in 4 segments of 16 rows by 4 × 64 threads. Ends with a barrier.
 __device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int H, int h, int K,
                             int k0, double* b) {
-  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
-    const int i = idx / kC, j = idx % kC;
-    double x = 0.0;
-    if (i < L && k0 + j < K) {
-      const float gi = g[((t0 + i) * H + h) * K + k0 + j];
-      x = gi < kGateFloor ? kGateFloor : static_cast<double>(gi);  // NaN passes through
+  {
+    const int jj = static_cast<int>(threadIdx.x) % kC, i0 = static_cast<int>(threadIdx.x) / kC;
+    const bool col_ok = k0 + jj < K;
+    float x[kPerThread];
+    #pragma unroll
+    for (int r = 0; r < kPerThread; ++r) {
+      const int i = i0 + r * kRowStep;
+      x[r] = (i < L && col_ok) ? g[((t0 + i) * H + h) * K + k0 + jj] : 0.f;
     }
-    b[i * kLd + j] = x;
+    #pragma unroll
+    for (int r = 0; r < kPerThread; ++r)  // NaN passes the clamp
+      b[(i0 + r * kRowStep) * kLd + jj] = x[r] < kGateFloor ? kGateFloor : static_cast<double>(x[r]);
   }
   __syncthreads();
   const int j = threadIdx.x % kC, seg = threadIdx.x / kC, first = seg * 16;

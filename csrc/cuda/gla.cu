@@ -53,25 +53,46 @@ __device__ __forceinline__ double clamp_gate(float g) {
   return g < kGateFloor ? kGateFloor : static_cast<double>(g);  // NaN passes through
 }
 
+// Tile staging. Every block of the chunk kernels has kThreads threads, so each thread moves
+// kPerThread elements of a 64×64 tile: thread x owns column x % 64 of rows x / 64 + 4·r. The
+// loads are all issued before the first shared-memory store (two unrolled phases): a
+// loop of load → store pairs keeps one load in flight per thread, and 16 dependent DRAM
+// round trips per tile were what the first H100 timings (chunk_gla at 4.6% of its
+// memory floor) paid for.
+constexpr int kPerThread = kChunk * kTile / kThreads;
+static_assert(kPerThread * kThreads == kChunk * kTile, "threads must divide the tile");
+
 // dst[i][j] = mul · src[token t0+i, head h, channel d0+j] for i < L, d0+j < D; else 0.
 template <typename T>
 __device__ void load_tile(const T* __restrict__ src, int64_t t0, int L, int H, int h, int D,
                           int d0, float* dst, float mul = 1.f) {
-  for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
-    const int i = idx / kTile, j = idx % kTile;
-    float val = 0.f;
-    if (i < L && d0 + j < D) val = mul * static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]);
-    dst[i * kLd + j] = val;
+  const int j = static_cast<int>(threadIdx.x) % kTile, i0 = static_cast<int>(threadIdx.x) / kTile;
+  constexpr int kRowStep = kThreads / kTile;
+  const bool col_ok = d0 + j < D;
+  float val[kPerThread];
+#pragma unroll
+  for (int r = 0; r < kPerThread; ++r) {
+    const int i = i0 + r * kRowStep;
+    val[r] = (i < L && col_ok) ? static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]) : 0.f;
   }
+#pragma unroll
+  for (int r = 0; r < kPerThread; ++r) dst[(i0 + r * kRowStep) * kLd + j] = mul * val[r];
 }
 
 // dst[r][c] = state[k0 + r][v0 + c] of one K×V matrix (row stride V); zero outside.
 __device__ void load_state_tile(const float* __restrict__ state, int K, int V, int k0, int v0,
                                 float* dst) {
-  for (int idx = threadIdx.x; idx < kTile * kTile; idx += blockDim.x) {
-    const int r = idx / kTile, c = idx % kTile;
-    dst[r * kLd + c] = (k0 + r < K && v0 + c < V) ? state[(k0 + r) * V + v0 + c] : 0.f;
+  const int c = static_cast<int>(threadIdx.x) % kTile, r0 = static_cast<int>(threadIdx.x) / kTile;
+  constexpr int kRowStep = kThreads / kTile;
+  const bool col_ok = v0 + c < V;
+  float val[kPerThread];
+#pragma unroll
+  for (int u = 0; u < kPerThread; ++u) {
+    const int r = r0 + u * kRowStep;
+    val[u] = (k0 + r < K && col_ok) ? state[static_cast<int64_t>(k0 + r) * V + v0 + c] : 0.f;
   }
+#pragma unroll
+  for (int u = 0; u < kPerThread; ++u) dst[(r0 + u * kRowStep) * kLd + c] = val[u];
 }
 
 // b[i][j] = Σ_{s ≤ i} max(g_s, floor) for channels k0..k0+63 (fp64). Rows i ≥ L repeat b_L,
@@ -87,10 +108,19 @@ __device__ void gate_cumsum_tile(const G* __restrict__ g, int64_t t0, int L, int
   constexpr int kSegments = kThreads / kTile, kSegRows = kChunk / kSegments;
   static_assert(kSegments * kTile == kThreads && kSegRows * kSegments == kChunk,
                 "the scan splits the 64 rows evenly over the block");
-  for (int idx = threadIdx.x; idx < kChunk * kTile; idx += blockDim.x) {
-    const int i = idx / kTile, j = idx % kTile;
-    b[i * kLd + j] =
-        (i < L && k0 + j < K) ? clamp_gate(static_cast<float>(g[((t0 + i) * H + h) * K + k0 + j])) : 0.0;
+  {
+    // staged as load_tile does: all loads in flight before the first store
+    const int jj = static_cast<int>(threadIdx.x) % kTile, i0 = static_cast<int>(threadIdx.x) / kTile;
+    constexpr int kRowStep = kThreads / kTile;
+    const bool col_ok = k0 + jj < K;
+    float val[kPerThread];
+#pragma unroll
+    for (int r = 0; r < kPerThread; ++r) {
+      const int i = i0 + r * kRowStep;
+      val[r] = (i < L && col_ok) ? static_cast<float>(g[((t0 + i) * H + h) * K + k0 + jj]) : 0.f;
+    }
+#pragma unroll
+    for (int r = 0; r < kPerThread; ++r) b[(i0 + r * kRowStep) * kLd + jj] = clamp_gate(val[r]);
   }
   __syncthreads();
   const int j = static_cast<int>(threadIdx.x) % kTile, seg = static_cast<int>(threadIdx.x) / kTile;
@@ -216,11 +246,17 @@ __device__ __forceinline__ void mask_causal(float (&acc)[4][4]) {
 __device__ void pairwise_attention(float (&acc)[4][4], const float* qs, const float* k,
                                    const double* b) {
   const TileCoord tc = my_block();
+  // i, j unrolled so that acc stays in registers (a dynamically indexed acc lives in local
+  // memory for the whole kernel, fast path included); the channel loop stays rolled, which
+  // keeps the 16 copies small.
+#pragma unroll
   for (int i = 0; i < 4; ++i) {
+#pragma unroll
     for (int j = 0; j < 4; ++j) {
       const int row = tc.row(i, j), col = tc.col(i, j);
       if (col > row) continue;
       float s = 0.f;
+#pragma unroll 1
       for (int c = 0; c < kTile; ++c)
         s += qs[row * kLd + c] * k[col * kLd + c] *
              __expf(static_cast<float>(b[row * kLd + c] - b[col * kLd + c]));
@@ -299,7 +335,9 @@ __global__ void chunk_outer_kernel(const T* __restrict__ x, const T* __restrict_
   tile_mma<true, false, kPreciseFor<T>>(acc, sx, sy);
   const TileCoord tc = my_block();
   float* out = out_all + (c * H + h) * static_cast<int64_t>(K) * V;
+#pragma unroll
   for (int i = 0; i < 4; ++i)
+#pragma unroll
     for (int j = 0; j < 4; ++j) {
       const int r = k0 + tc.row(i, j), col = v0 + tc.col(i, j);
       if (r < K && col < V) out[r * V + col] = acc[i][j];
@@ -350,9 +388,11 @@ __global__ void state_scan_kernel(float* __restrict__ states, const float* __res
   finish[nh * KV + e] = s;
 }
 
-// o = (scale·q ⊙ e^b) S_c + A v for one 64-wide V tile of one chunk.
+// o = (scale·q ⊙ e^b) S_c + A v for one 64-wide V tile of one chunk. Two blocks per SM
+// (its shared memory allows two): the launch bound caps the registers at 128, which the
+// staged tile loads would otherwise take past (139).
 template <typename T, typename G>
-__global__ void chunk_output_kernel(const T* __restrict__ q, const T* __restrict__ k,
+__global__ void __launch_bounds__(kThreads, 2) chunk_output_kernel(const T* __restrict__ q, const T* __restrict__ k,
                                     const T* __restrict__ v, const G* __restrict__ g,
                                     const int64_t* __restrict__ chunks,
                                     const uint8_t* __restrict__ unsafe,
@@ -398,7 +438,9 @@ __global__ void chunk_output_kernel(const T* __restrict__ q, const T* __restrict
   __syncthreads();
   tile_mma<false, false, kPreciseFor<T>>(acc_o, sk, sq);
   const TileCoord tc = my_block();
+#pragma unroll
   for (int i = 0; i < 4; ++i)
+#pragma unroll
     for (int j = 0; j < 4; ++j) {
       const int t = tc.row(i, j), col = v0 + tc.col(i, j);
       if (t < L && col < V) o[((row.t0 + t) * H + h) * V + col] = static_cast<T>(acc_o[i][j]);
@@ -497,21 +539,27 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
     gate_cumsum_tile(g, row.t0, L, H, h, K, k0, sb);
     __syncthreads();
     float dqs[4][4], dkk[4][4];
+#pragma unroll
     for (int i = 0; i < 4; ++i)
+#pragma unroll
       for (int j = 0; j < 4; ++j) {
         const int r = tc.row(i, j), cc = tc.col(i, j);
         const double b = sb[r * kLd + cc];
         dqs[i][j] = acc[i][j] * __expf(static_cast<float>(b));
         dkk[i][j] = acc2[i][j] * __expf(static_cast<float>(sb[(L - 1) * kLd + cc] - b));
       }
-    if (exact) {
+    if (exact) {  // i, j unrolled, token loops rolled (see pairwise_attention)
+#pragma unroll
       for (int i = 0; i < 4; ++i)
+#pragma unroll
         for (int j = 0; j < 4; ++j) {
           const int r = tc.row(i, j), cc = tc.col(i, j);
           float sq_ = 0.f, sk_ = 0.f;
+#pragma unroll 1
           for (int s = 0; s <= r; ++s)  // dq: keys s ≤ r
             sq_ += sdA[r * kLd + s] * t2[s * kLd + cc] *
                    __expf(static_cast<float>(sb[r * kLd + cc] - sb[s * kLd + cc]));
+#pragma unroll 1
           for (int s = r; s < kChunk; ++s)  // dk: queries s ≥ r
             sk_ += sdA[s * kLd + r] * t1[s * kLd + cc] *
                    __expf(static_cast<float>(sb[s * kLd + cc] - sb[r * kLd + cc]));
@@ -531,7 +579,9 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
       zero(acc2);
       tile_mma<false, false, kPreciseFor<T>>(acc, sdA, t3);  // dA K̃
       tile_mma<true, false, kPreciseFor<T>>(acc2, sdA, t4);  // dAᵀ Q̃
+#pragma unroll
       for (int i = 0; i < 4; ++i)
+#pragma unroll
         for (int j = 0; j < 4; ++j) {
           const float bij = static_cast<float>(sb[tc.row(i, j) * kLd + tc.col(i, j)]);
           dqs[i][j] += acc[i][j] * __expf(bij);
@@ -540,7 +590,9 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
     }
     __syncthreads();
     // q⊙dq − k⊙dk = (scale·q)⊙d(scale·q) − k⊙dk, then its suffix sum over the chunk's rows
+#pragma unroll
     for (int i = 0; i < 4; ++i)
+#pragma unroll
       for (int j = 0; j < 4; ++j) {
         const int r = tc.row(i, j), cc = tc.col(i, j);
         t3[r * kLd + cc] = t1[r * kLd + cc] * dqs[i][j] - t2[r * kLd + cc] * dkk[i][j];
@@ -583,7 +635,9 @@ __global__ void chunk_grad_kernel(const T* __restrict__ q, const T* __restrict__
       tile_mma<false, false, kPreciseFor<T>>(acc, t2, t3);
       __syncthreads();
     }
+#pragma unroll
     for (int i = 0; i < 4; ++i)
+#pragma unroll
       for (int j = 0; j < 4; ++j) {
         const int r = tc.row(i, j), col = v0 + tc.col(i, j);
         if (r < L && col < V) dv[((row.t0 + r) * H + h) * V + col] = static_cast<T>(acc[i][j]);
@@ -606,10 +660,24 @@ __global__ void dg_offset_kernel(const float* __restrict__ dg_total, const int64
     for (int j = 0; j < V; ++j) run += dht[base + j] * final_state[base + j];
   }
   const int64_t first = seqs[n * 2], count = seqs[n * 2 + 1];
-  for (int64_t i = count - 1; i >= 0; --i) {
-    const int64_t c = first + i;
-    offsets[(c * H + h) * K + kk] = run;
-    run += dg_total[(c * H + h) * K + kk];
+  // Serial in `run` only: the totals of the next kAhead chunks are loaded together (as in
+  // state_scan_kernel), not one dependent load per chunk (451 chunks at T = 28854).
+  constexpr int kAhead = 8;
+  for (int64_t i0 = count - 1; i0 >= 0; i0 -= kAhead) {
+    float total[kAhead];
+#pragma unroll
+    for (int u = 0; u < kAhead; ++u) {
+      const int64_t i = i0 - u;
+      total[u] = i >= 0 ? dg_total[((first + i) * H + h) * K + kk] : 0.f;
+    }
+#pragma unroll
+    for (int u = 0; u < kAhead; ++u) {
+      const int64_t i = i0 - u;
+      if (i >= 0) {
+        offsets[((first + i) * H + h) * K + kk] = run;
+        run += total[u];
+      }
+    }
   }
 }
 
