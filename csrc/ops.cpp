@@ -41,6 +41,12 @@ TORCH_LIBRARY(horizonstream, m) {
   m.def(
       "gated_delta_step_(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, Tensor(a!) state, "
       "float scale) -> Tensor o");
+  // The in-op preparation of q, k (per-head L2 norm) and g (the A_log / dt_bias decay) in
+  // one pass (CUDA; the CPU kernel and the backward are in gated_delta.py). Outputs not
+  // asked for (l2norm / gate false) are empty.
+  m.def(
+      "gated_delta_prepare(Tensor q, Tensor k, Tensor g, Tensor? A_log, Tensor? dt_bias, "
+      "bool l2norm, bool gate) -> (Tensor qn, Tensor kn, Tensor g_eff)");
   // The same function and gradients by the chunked (UT-transform) kernels, for
   // chunk_gated_delta; gated_delta_fwd/bwd above stay the token recurrence (recurrent op, step).
   m.def(

@@ -50,6 +50,7 @@ __all__ = ["chunk_gated_delta", "fused_recurrent_gated_delta", "gated_delta_step
 CHUNK_KERNEL = "horizonstream::chunk_gated_delta_fwd"
 RECURRENT_KERNEL = "horizonstream::gated_delta_fwd"
 STEP_KERNEL = "horizonstream::gated_delta_step_"
+PREPARE_KERNEL = "horizonstream::gated_delta_prepare"
 
 
 def _register(fwd_name: str, bwd_name: str) -> None:
@@ -96,6 +97,78 @@ if _extension.extension_loaded():
     @torch.library.register_fake("horizonstream::gated_delta_step_")
     def _step_fake(q, k, v, g, beta, state, scale):
         return v.new_empty(v.shape)
+
+
+def _prepare_reference(q, k, g, A_log, dt_bias, l2norm, gate):
+    """gated_delta_prepare in PyTorch: its CPU kernel, and the definition the CUDA kernel
+    follows (q̂, k̂ in q's dtype, g_eff in fp32 — fp64 for fp64 inputs; empty when not asked)."""
+    wide = torch.float64 if q.dtype == torch.float64 else torch.float32
+    if l2norm:
+        qn, kn = l2_normalize(q.to(wide)).to(q.dtype), l2_normalize(k.to(wide)).to(k.dtype)
+    else:
+        qn, kn = q.new_empty(0), k.new_empty(0)
+    g_eff = gate_from_logits(g, A_log, dt_bias).to(wide) if gate else q.new_empty(0, dtype=wide)
+    return qn, kn, g_eff
+
+
+def _register_prepare() -> None:
+    """CPU kernel, fake kernel and autograd of horizonstream::gated_delta_prepare (the fused
+    in-op norm and gate; its CUDA kernel is csrc/cuda/gated_delta_prepare.cu)."""
+    name = "horizonstream::gated_delta_prepare"
+    torch.library.impl(name, "CPU")(_prepare_reference)
+
+    @torch.library.register_fake(name)
+    def _prepare_fake(q, k, g, A_log, dt_bias, l2norm, gate):
+        wide = torch.float64 if q.dtype == torch.float64 else torch.float32
+        return (q.new_empty(q.shape if l2norm else (0,)), k.new_empty(k.shape if l2norm else (0,)),
+                q.new_empty(q.shape if gate else (0,), dtype=wide))
+
+    def _setup(ctx, inputs, output):
+        q, k, g, A_log, dt_bias, l2norm, gate = inputs
+        ctx.save_for_backward(q, k, g, A_log, dt_bias)
+        ctx.l2norm, ctx.gate = l2norm, gate
+
+    def _backward(ctx, dqn, dkn, dg_eff):
+        # Recomputed from the inputs in the wide dtype:
+        #   x̂ = x·r, r = (Σx² + eps)^−½  →  dx = r·(dx̂ − x̂·Σ(x̂·dx̂))
+        #   g_eff = −e^A·softplus(u), u = g + dt  →  dg = dg_eff·(−e^A)·σ(u), dA = Σ dg_eff·g_eff,
+        #   d dt = Σ_(B,T) dg
+        q, k, g, A_log, dt_bias = ctx.saved_tensors
+        needs = ctx.needs_input_grad
+        wide = torch.float64 if q.dtype == torch.float64 else torch.float32
+        dq = dk = dg = dA = ddt = None
+
+        def norm_grad(x, dy):
+            xw, dyw = x.to(wide), dy.to(wide)
+            r = torch.rsqrt((xw * xw).sum(-1, keepdim=True) + 1e-6)
+            y = xw * r
+            return (r * (dyw - y * (y * dyw).sum(-1, keepdim=True))).to(x.dtype)
+
+        if ctx.l2norm:
+            if needs[0] and dqn is not None:
+                dq = norm_grad(q, dqn)
+            if needs[1] and dkn is not None:
+                dk = norm_grad(k, dkn)
+        if ctx.gate and dg_eff is not None and any(needs[2:5]):
+            H, K = g.shape[-2], g.shape[-1]
+            u = g.to(wide)
+            if dt_bias is not None:
+                u = u + dt_bias.to(wide).view(H, K)
+            neg_a = -A_log.to(wide).exp().view(H, 1)
+            d = dg_eff.to(wide)
+            dg_w = d * neg_a * torch.sigmoid(u)
+            dg = dg_w.to(g.dtype)
+            if needs[3]:
+                dA = (d * neg_a * torch.nn.functional.softplus(u)).sum(dim=(0, 1, 3)).to(A_log.dtype)
+            if dt_bias is not None and needs[4]:
+                ddt = dg_w.sum(dim=(0, 1)).reshape(H * K).to(dt_bias.dtype)
+        return dq, dk, dg, dA, ddt, None, None
+
+    torch.library.register_autograd(name, _backward, setup_context=_setup)
+
+
+if _extension.extension_loaded():
+    _register_prepare()
 
 
 # fla's chunk_kda / fused_recurrent_kda keywords beyond the core ones. Accepted with no effect
@@ -180,13 +253,21 @@ def _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
             expect_shape(op, "dt_bias", dt_bias, (H * K,), "[H·K]")
             expect_float_dtype(op, "dt_bias", dt_bias)
             expect_same_device(op, "dt_bias", dt_bias, q, "q")
-        g = gate_from_logits(g, A_log, dt_bias).to(g.dtype if g.dtype == torch.float64 else torch.float32)
     elif dt_bias is not None:
         raise ValueError(f"{op}: argument 'dt_bias' needs A_log (the in-op gate)")
-    if use_qk_l2norm_in_kernel:
-        # normalise in fp32 (fp64 stays fp64), then hand the kernel its input dtype again
-        wide = torch.float64 if q.dtype == torch.float64 else torch.float32
-        q, k = l2_normalize(q.to(wide)).to(q.dtype), l2_normalize(k.to(wide)).to(k.dtype)
+    gate = A_log is not None
+    if gate or use_qk_l2norm_in_kernel:
+        if q.device.type == "cuda" and _extension.has_kernel(PREPARE_KERNEL, "CUDA"):
+            # one fused pass on the GPU (csrc/cuda/gated_delta_prepare.cu)
+            qn, kn, g_eff = torch.ops.horizonstream.gated_delta_prepare(
+                q, k, g, A_log, dt_bias, bool(use_qk_l2norm_in_kernel), gate)
+        else:
+            # normalise in fp32 (fp64 stays fp64), then hand the kernel its input dtype again
+            qn, kn, g_eff = _prepare_reference(q, k, g, A_log, dt_bias, bool(use_qk_l2norm_in_kernel), gate)
+        if use_qk_l2norm_in_kernel:
+            q, k = qn, kn
+        if gate:
+            g = g_eff
     return q.contiguous(), k.contiguous(), v, g.contiguous(), beta.contiguous(), scale, h0, cu
 
 

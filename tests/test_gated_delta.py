@@ -218,3 +218,22 @@ def test_fla_keyword_errors():
         hk.chunk_gated_delta(q, k, v, g, beta, not_an_option=1)
     # defaults of the unsupported ones are fine
     hk.chunk_gated_delta(q, k, v, g, beta, state_v_first=False, use_graph=False, cp_context=None)
+
+
+def test_prepare_op_gradients_and_registration():
+    """horizonstream::gated_delta_prepare (the fused in-op norm and gate; CUDA kernel in
+    csrc/cuda/gated_delta_prepare.cu): its backward formula by fp64 gradcheck on the CPU
+    kernel, and opcheck of schema, fake kernel and autograd registration."""
+    op = torch.ops.horizonstream.gated_delta_prepare
+    gen = torch.Generator().manual_seed(3)
+    q, k, g = (torch.randn(2, 5, 3, 4, generator=gen, dtype=torch.float64, requires_grad=True) for _ in range(3))
+    A_log = torch.randn(3, generator=gen, dtype=torch.float64, requires_grad=True)
+    dt_bias = torch.randn(12, generator=gen, dtype=torch.float64, requires_grad=True)
+    for l2, gate in ((True, True), (True, False), (False, True)):
+        def f(q, k, g, A, dt, l2=l2, gate=gate):
+            outs = op(q, k, g, A if gate else None, dt if gate else None, l2, gate)
+            return tuple(t for t in outs if t.numel())
+        assert torch.autograd.gradcheck(f, (q, k, g, A_log, dt_bias))
+    torch.library.opcheck(op, (q, k, g, A_log, dt_bias, True, True))
+    torch.library.opcheck(op, (q.detach().float(), k.detach().float(), g.detach().float(),
+                               A_log.detach().float(), None, True, True))

@@ -321,3 +321,33 @@ def test_matches_fla_chunk_kda(dtype):
     assert ours < FWD_TOL[dtype] and rel_err(ht, rh) < FWD_TOL[dtype], (ours, rel_err(ht, rh))
     # fla as a sanity check of the comparison itself (its own error at this dtype)
     assert theirs < 5 * FWD_TOL[dtype] and rel_err(fht, rh) < 5 * FWD_TOL[dtype], (theirs, rel_err(fht, rh))
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("K", [64, 100, 256])
+def test_fused_prepare_matches_the_cpu_definition(dtype, K):
+    """The fused norm + gate kernel (gated_delta_prepare) against its CPU definition, outputs
+    and gradients, with g in q's dtype and in fp32."""
+    require_kernel("cuda")
+    op = torch.ops.horizonstream.gated_delta_prepare
+    gen = torch.Generator(device="cuda").manual_seed(K)
+    r = lambda *s: torch.randn(*s, device="cuda", generator=gen)  # noqa: E731
+    H = 3
+    q, k = r(2, 37, H, K).to(dtype), r(2, 37, H, K).to(dtype)
+    for g in (r(2, 37, H, K).to(dtype), r(2, 37, H, K)):
+        A_log, dt_bias = r(H) * 0.5, r(H * K) * 0.5
+        leaves = [x.clone().requires_grad_() for x in (q, k, g, A_log, dt_bias)]
+        cpu_leaves = [x.detach().cpu().requires_grad_() for x in (q, k, g, A_log, dt_bias)]
+        poison_cuda_cache("cuda")
+        outs = op(*leaves, True, True)
+        ref = op(*cpu_leaves, True, True)
+        tol = 1e-5 if dtype == torch.float32 else 1e-2
+        for a, b in zip(outs, ref):
+            assert a.dtype == b.dtype and rel_err(a.cpu(), b) < tol
+        ws = [torch.randn(o.shape, generator=torch.Generator().manual_seed(1)) for o in ref]
+        got = torch.autograd.grad(sum((o.float().cpu() * w).sum() for o, w in zip(outs, ws)), leaves)
+        want = torch.autograd.grad(sum((o.float() * w).sum() for o, w in zip(ref, ws)), cpu_leaves)
+        for a, b in zip(got, want):
+            assert rel_err(a.cpu(), b) < (1e-5 if dtype == torch.float32 else 2e-2)
+    torch.library.opcheck(op, (q.float(), k.float(), g, A_log, dt_bias, True, True),
+                          test_utils=("test_schema", "test_faketensor", "test_autograd_registration"))
