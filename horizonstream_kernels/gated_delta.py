@@ -107,7 +107,9 @@ def _prepare_reference(q, k, g, A_log, dt_bias, l2norm, gate):
         qn, kn = l2_normalize(q.to(wide)).to(q.dtype), l2_normalize(k.to(wide)).to(k.dtype)
     else:
         qn, kn = q.new_empty(0), k.new_empty(0)
-    g_eff = gate_from_logits(g, A_log, dt_bias).to(wide) if gate else q.new_empty(0, dtype=wide)
+    # the gate's precision follows g (fp64 g stays fp64), as gate_from_logits does
+    g_wide = torch.float64 if g.dtype == torch.float64 else torch.float32
+    g_eff = gate_from_logits(g, A_log, dt_bias) if gate else q.new_empty(0, dtype=g_wide)
     return qn, kn, g_eff
 
 
@@ -119,9 +121,9 @@ def _register_prepare() -> None:
 
     @torch.library.register_fake(name)
     def _prepare_fake(q, k, g, A_log, dt_bias, l2norm, gate):
-        wide = torch.float64 if q.dtype == torch.float64 else torch.float32
+        g_wide = torch.float64 if g.dtype == torch.float64 else torch.float32
         return (q.new_empty(q.shape if l2norm else (0,)), k.new_empty(k.shape if l2norm else (0,)),
-                q.new_empty(q.shape if gate else (0,), dtype=wide))
+                q.new_empty(q.shape if gate else (0,), dtype=g_wide))
 
     def _setup(ctx, inputs, output):
         q, k, g, A_log, dt_bias, l2norm, gate = inputs
@@ -151,11 +153,12 @@ def _register_prepare() -> None:
                 dk = norm_grad(k, dkn)
         if ctx.gate and dg_eff is not None and any(needs[2:5]):
             H, K = g.shape[-2], g.shape[-1]
-            u = g.to(wide)
+            g_wide = torch.float64 if g.dtype == torch.float64 else torch.float32
+            u = g.to(g_wide)
             if dt_bias is not None:
-                u = u + dt_bias.to(wide).view(H, K)
-            neg_a = -A_log.to(wide).exp().view(H, 1)
-            d = dg_eff.to(wide)
+                u = u + dt_bias.to(g_wide).view(H, K)
+            neg_a = -A_log.to(g_wide).exp().view(H, 1)
+            d = dg_eff.to(g_wide)
             dg_w = d * neg_a * torch.sigmoid(u)
             dg = dg_w.to(g.dtype)
             if needs[3]:
@@ -235,6 +238,8 @@ def _fla_options(op, q, g, beta, A_log, dt_bias, use_gate_in_kernel, use_beta_si
 
 def _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
                        use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates):
+    """Validates every argument; returns (q, k, v, g, beta, scale, h0, cu, A_log, dt_bias)
+    checked (the norm and gate are applied later, by `_prepare_inputs`, on the kernel path)."""
     q, k, v, g, scale, h0, cu = check_gla_inputs(op, q, k, v, g, scale, initial_state, cu_seqlens,
                                                  check_gates and A_log is None)
     B, T, H, K = q.shape
@@ -255,20 +260,28 @@ def _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
             expect_same_device(op, "dt_bias", dt_bias, q, "q")
     elif dt_bias is not None:
         raise ValueError(f"{op}: argument 'dt_bias' needs A_log (the in-op gate)")
+    return q, k, v, g, beta, scale, h0, cu, A_log, dt_bias
+
+
+_FUSED_PREPARE_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+
+
+def _prepare_inputs(q, k, g, A_log, dt_bias, l2norm: bool):
+    """The in-op norm and gate for the compiled kernels (the reference paths apply them
+    themselves). On CUDA one fused pass (csrc/cuda/gated_delta_prepare.cu) where its kernel
+    applies (fp32/fp16/bf16 q and g, K ≤ 256); elsewhere the same arithmetic in PyTorch."""
     gate = A_log is not None
-    if gate or use_qk_l2norm_in_kernel:
-        if q.device.type == "cuda" and _extension.has_kernel(PREPARE_KERNEL, "CUDA"):
-            # one fused pass on the GPU (csrc/cuda/gated_delta_prepare.cu)
-            qn, kn, g_eff = torch.ops.horizonstream.gated_delta_prepare(
-                q, k, g, A_log, dt_bias, bool(use_qk_l2norm_in_kernel), gate)
-        else:
-            # normalise in fp32 (fp64 stays fp64), then hand the kernel its input dtype again
-            qn, kn, g_eff = _prepare_reference(q, k, g, A_log, dt_bias, bool(use_qk_l2norm_in_kernel), gate)
-        if use_qk_l2norm_in_kernel:
+    if gate or l2norm:
+        fused = (q.device.type == "cuda" and _extension.has_kernel(PREPARE_KERNEL, "CUDA")
+                 and q.dtype in _FUSED_PREPARE_DTYPES and q.shape[-1] <= 256
+                 and (not gate or g.dtype in _FUSED_PREPARE_DTYPES))
+        prepare = torch.ops.horizonstream.gated_delta_prepare if fused else _prepare_reference
+        qn, kn, g_eff = prepare(q, k, g, A_log, dt_bias, bool(l2norm), gate)
+        if l2norm:
             q, k = qn, kn
         if gate:
             g = g_eff
-    return q.contiguous(), k.contiguous(), v, g.contiguous(), beta.contiguous(), scale, h0, cu
+    return q.contiguous(), k.contiguous(), g.contiguous()
 
 
 def chunk_gated_delta(
@@ -334,12 +347,14 @@ def _gated_delta(op, kernel, reference_fn, q, k, v, g, beta, scale, initial_stat
                  use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens, backend, check_gates):
     """Validates, then runs `reference_fn` (on the raw arguments: it applies the gate and
     the norm itself) or the compiled `kernel` (on the prepared ones)."""
-    prepared = _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
-                                  use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
-    if _extension.use_reference(op, backend, prepared[0].device, kernel):
+    checked = _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
+                                 use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
+    if _extension.use_reference(op, backend, checked[0].device, kernel):
         return reference_fn(q, k, v, g, beta, scale, initial_state, output_final_state,
                             use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
-    q, k, v, g, beta, scale, h0, cu = prepared
+    q, k, v, g, beta, scale, h0, cu, A_log, dt_bias = checked
+    q, k, g = _prepare_inputs(q, k, g, A_log, dt_bias, use_qk_l2norm_in_kernel)
+    beta = beta.contiguous()
     kernel_op = getattr(torch.ops.horizonstream, kernel.split("::")[1])
     o, ht = kernel_op(q, k, v, g, beta, scale, h0, cu)
     return o, (ht if output_final_state else None)
@@ -412,13 +427,14 @@ def gated_delta_step(
     want = torch.float64 if q.dtype == torch.float64 else torch.float32
     if state.dtype != want:
         raise TypeError(f"{op}: argument 'state' must be {want} for {q.dtype} inputs, got {state.dtype}")
-    prepared = _check_and_prepare(op, q, k, v, g, beta, scale, state, None,
-                                  use_qk_l2norm_in_kernel, A_log, dt_bias, False)
-    if _extension.use_reference(op, backend, prepared[0].device, STEP_KERNEL):
+    checked = _check_and_prepare(op, q, k, v, g, beta, scale, state, None,
+                                 use_qk_l2norm_in_kernel, A_log, dt_bias, False)
+    if _extension.use_reference(op, backend, checked[0].device, STEP_KERNEL):
         o, ht = naive_recurrent_gated_delta(q, k, v, g, beta, scale, state, True,
                                             use_qk_l2norm_in_kernel, A_log, dt_bias)
         state.copy_(ht)
         return o
     # a step is a few tokens: the token recurrence, in place (one kernel launch on CUDA)
-    q, k, v, g, beta, scale, _, _ = prepared
-    return torch.ops.horizonstream.gated_delta_step_(q, k, v.contiguous(), g, beta, state, scale)
+    q, k, v, g, beta, scale, _, _, A_log, dt_bias = checked
+    q, k, g = _prepare_inputs(q, k, g, A_log, dt_bias, use_qk_l2norm_in_kernel)
+    return torch.ops.horizonstream.gated_delta_step_(q, k, v.contiguous(), g, beta.contiguous(), state, scale)

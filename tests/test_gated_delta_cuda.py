@@ -351,3 +351,19 @@ def test_fused_prepare_matches_the_cpu_definition(dtype, K):
             assert rel_err(a.cpu(), b) < (1e-5 if dtype == torch.float32 else 2e-2)
     torch.library.opcheck(op, (q.float(), k.float(), g, A_log, dt_bias, True, True),
                           test_utils=("test_schema", "test_faketensor", "test_autograd_registration"))
+
+
+def test_reference_backend_on_cuda_takes_fp64_with_the_in_op_gate():
+    """backend="reference" never goes through the fused preparation kernel (fp32/bf16/fp16,
+    K ≤ 256 only), so fp64 on CUDA with the in-op norm and gate keeps working; and fp32 q with
+    an fp64 gate input takes the PyTorch preparation on the kernel path."""
+    require_kernel("cuda")
+    q, k, v, g, beta, h0 = (x.double() for x in _inputs(1, 50, 2, 64, 64, 1.0, torch.float32, seed=13))
+    A_log, dt_bias = torch.zeros(2, device="cuda", dtype=torch.float64), torch.zeros(128, device="cuda", dtype=torch.float64)
+    o, _ = hk.chunk_gated_delta(q, k, v, g, beta, use_qk_l2norm_in_kernel=True, A_log=A_log,
+                                dt_bias=dt_bias, backend="reference")
+    ro, _ = naive_recurrent_gated_delta(q, k, v, g, beta, use_qk_l2norm_in_kernel=True, A_log=A_log, dt_bias=dt_bias)
+    assert rel_err(o, ro) < 1e-10
+    o32, _ = hk.chunk_gated_delta(q.float(), k.float(), v.float(), g, beta.float(),
+                                  use_qk_l2norm_in_kernel=True, A_log=A_log.float(), dt_bias=dt_bias.float())
+    assert rel_err(o32, ro) < FWD_TOL[torch.float32]

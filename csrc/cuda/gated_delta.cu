@@ -97,10 +97,11 @@ __device__ void load_input(const T* __restrict__ src, int64_t t0, int L, int H, 
   #pragma unroll
   for (int r = 0; r < kPerThread; ++r) {
     const int i = i0 + r * kRowStep;
-    x[r] = (i < L && col_ok) ? static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]) : 0.f;
+    // padding stays an exact 0 whatever mul is (an inf scale must not put NaN there)
+    x[r] = (i < L && col_ok) ? mul * static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]) : 0.f;
   }
   #pragma unroll
-  for (int r = 0; r < kPerThread; ++r) dst[(i0 + r * kRowStep) * kLd + j] = mul * x[r];
+  for (int r = 0; r < kPerThread; ++r) dst[(i0 + r * kRowStep) * kLd + j] = x[r];
 }
 
 // dst[i][j] = (row_mul ? row_mul[i] : 1) · src[i·ld + d0 + j] for d0 + j < D (64 rows).

@@ -102,21 +102,24 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> gated_delta_prepare_cuda(
   TORCH_CHECK(q_.scalar_type() == at::kFloat || q_.scalar_type() == at::kHalf ||
                   q_.scalar_type() == at::kBFloat16,
               op, ": the CUDA kernel takes float32, float16 or bfloat16 q and k, got ", q_.scalar_type());
-  TORCH_CHECK(at::isFloatingType(g_.scalar_type()) && g_.scalar_type() != at::kDouble, op,
-              ": g must be float32, float16 or bfloat16 on CUDA");
+  const auto gt = g_.scalar_type();
+  TORCH_CHECK(!gate || gt == at::kFloat || gt == at::kHalf || gt == at::kBFloat16, op,
+              ": g must be float32, float16 or bfloat16 on CUDA, got ", gt);
   const int64_t H = q_.size(2), K = q_.size(3);
   TORCH_CHECK(K >= 1 && K <= kMaxK, op, ": the CUDA kernel supports 1 <= K <= 256, got K=", K);
   TORCH_CHECK(!gate || (A_log_.has_value() && A_log_->defined()), op, ": the gate needs A_log");
   for (const at::Tensor* x : {&k_, &g_})
-    TORCH_CHECK(x->device() == q_.device(), op, ": all inputs must be on ", q_.device());
+    TORCH_CHECK(x->device() == q_.device(), op, ": q, k, g must be on ", q_.device());
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous();
   at::Tensor A_log, dt_bias;
   if (gate) {
-    A_log = A_log_->to(q.device(), at::kFloat).contiguous();
+    TORCH_CHECK(A_log_->device() == q.device(), op, ": A_log must be on ", q.device());
+    A_log = A_log_->to(at::kFloat).contiguous();
     TORCH_CHECK(A_log.numel() == H, op, ": A_log must have H = ", H, " entries");
     if (dt_bias_.has_value() && dt_bias_->defined()) {
-      dt_bias = dt_bias_->to(q.device(), at::kFloat).contiguous();
+      TORCH_CHECK(dt_bias_->device() == q.device(), op, ": dt_bias must be on ", q.device());
+      dt_bias = dt_bias_->to(at::kFloat).contiguous();
       TORCH_CHECK(dt_bias.numel() == H * K, op, ": dt_bias must have H·K = ", H * K, " entries");
     }
   }
@@ -127,9 +130,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> gated_delta_prepare_cuda(
                           : at::empty({0}, q.options().dtype(at::kFloat));
   const int64_t rows = q.numel() / K;
   if (rows == 0 || (!l2norm && !gate)) return {qn, kn, g_eff};
-  // g is read in its own dtype when it is q's or fp32; anything else is converted once
-  const bool native = g_.scalar_type() == q.scalar_type();
-  const at::Tensor g = native ? g_.contiguous() : g_.to(at::kFloat).contiguous();
+  // g is read in its own dtype when it is q's, else converted to fp32 once (not at all
+  // when the gate is off: the kernel does not read it then)
+  const bool native = !gate || g_.scalar_type() == q.scalar_type();
+  const at::Tensor g = !gate ? q : (native ? g_.contiguous() : g_.to(at::kFloat).contiguous());
   const dim3 grid(static_cast<unsigned>((rows + kWarps - 1) / kWarps));
   auto launch = [&](auto t_tag, auto g_tag) {
     using T = decltype(t_tag);

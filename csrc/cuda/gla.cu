@@ -73,10 +73,11 @@ __device__ void load_tile(const T* __restrict__ src, int64_t t0, int L, int H, i
 #pragma unroll
   for (int r = 0; r < kPerThread; ++r) {
     const int i = i0 + r * kRowStep;
-    val[r] = (i < L && col_ok) ? static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]) : 0.f;
+    // padding stays an exact 0 whatever mul is (an inf scale must not put NaN there)
+    val[r] = (i < L && col_ok) ? mul * static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]) : 0.f;
   }
 #pragma unroll
-  for (int r = 0; r < kPerThread; ++r) dst[(i0 + r * kRowStep) * kLd + j] = mul * val[r];
+  for (int r = 0; r < kPerThread; ++r) dst[(i0 + r * kRowStep) * kLd + j] = val[r];
 }
 
 // dst[r][c] = state[k0 + r][v0 + c] of one K×V matrix (row stride V); zero outside.
