@@ -590,6 +590,37 @@ def test_cuda_bf16_weights_without_autocast(tiny):
     assert s.state.temporal[1].recurrent.dtype == torch.float32
 
 
+@pytest.mark.cuda
+@needs_cuda
+def test_cuda_training_step_gradients_match_the_cpu(tiny):
+    """Backward through every CUDA op of the release architecture (local attention, the
+    chunked gated delta rule and its fused norm/gate preparation) across a chunk boundary:
+    the loss and every parameter's gradient agree with the CPU run."""
+    import copy
+    from dataclasses import fields
+
+    from horizonstream.train import TrainingTargets, horizonstream_losses
+    m_cpu = copy.deepcopy(tiny)
+    m_cuda = _tiny_on_cuda(tiny)
+    images = torch.rand(1, 12, 3, H, W, generator=torch.Generator().manual_seed(21))
+    tgt = _targets(2, 12)
+    tgt = TrainingTargets(*(getattr(tgt, f.name)[:1] for f in fields(TrainingTargets)))
+    tgt_cuda = TrainingTargets(*(getattr(tgt, f.name).cuda() for f in fields(TrainingTargets)))
+    loss_cpu = horizonstream_losses(m_cpu(images, window=10, chunk=2), tgt)["total"]
+    loss_cuda = horizonstream_losses(m_cuda(images.cuda(), window=10, chunk=2), tgt_cuda)["total"]
+    loss_cpu.backward()
+    loss_cuda.backward()
+    assert abs(float(loss_cuda) - float(loss_cpu)) < 2e-2 * abs(float(loss_cpu))
+    for (name, p), (_, pc) in zip(m_cpu.named_parameters(), m_cuda.named_parameters()):
+        if p.grad is None:
+            assert pc.grad is None, name
+            continue
+        assert torch.isfinite(pc.grad).all(), name
+        scale = p.grad.norm()
+        if scale > 1e-6:  # TF32 products and cuDNN convs: a few % on small gradients
+            assert (pc.grad.cpu() - p.grad).norm() < 5e-2 * scale, (name, float((pc.grad.cpu() - p.grad).norm() / scale))
+
+
 # ------------------------------------------------------------------ geometry
 
 def test_rotation_helpers_round_trip():
