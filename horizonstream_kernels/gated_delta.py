@@ -236,7 +236,7 @@ def _fla_options(op, q, g, beta, A_log, dt_bias, use_gate_in_kernel, use_beta_si
     return g, beta, A_log, dt_bias
 
 
-def _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
+def _check_inputs(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
                        use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates):
     """Validates every argument; returns (q, k, v, g, beta, scale, h0, cu, A_log, dt_bias)
     checked (the norm and gate are applied later, by `_prepare_inputs`, on the kernel path)."""
@@ -347,7 +347,7 @@ def _gated_delta(op, kernel, reference_fn, q, k, v, g, beta, scale, initial_stat
                  use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens, backend, check_gates):
     """Validates, then runs `reference_fn` (on the raw arguments: it applies the gate and
     the norm itself) or the compiled `kernel` (on the prepared ones)."""
-    checked = _check_and_prepare(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
+    checked = _check_inputs(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
                                  use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
     if _extension.use_reference(op, backend, checked[0].device, kernel):
         return reference_fn(q, k, v, g, beta, scale, initial_state, output_final_state,
@@ -427,7 +427,7 @@ def gated_delta_step(
     want = torch.float64 if q.dtype == torch.float64 else torch.float32
     if state.dtype != want:
         raise TypeError(f"{op}: argument 'state' must be {want} for {q.dtype} inputs, got {state.dtype}")
-    checked = _check_and_prepare(op, q, k, v, g, beta, scale, state, None,
+    checked = _check_inputs(op, q, k, v, g, beta, scale, state, None,
                                  use_qk_l2norm_in_kernel, A_log, dt_bias, False)
     if _extension.use_reference(op, backend, checked[0].device, STEP_KERNEL):
         o, ht = naive_recurrent_gated_delta(q, k, v, g, beta, scale, state, True,
