@@ -58,6 +58,7 @@
 
 #include "cuda/chunk_plan.h"
 #include "cuda/gated_delta_tiles.cuh"
+#include "cuda/tile_stage.cuh"
 
 namespace horizonstream::cuda::gd {
 namespace {
@@ -78,61 +79,33 @@ __device__ __forceinline__ ChunkRow chunk_row(const int64_t* chunks, int64_t c) 
   return {chunks[c * 4], chunks[c * 4 + 1], chunks[c * 4 + 2]};
 }
 
-// Tile staging: thread x of the kThreads owns column x % 64 of rows x / 64 + 4·r, r < 16.
-// All 16 loads are issued before the first shared-memory store (two unrolled phases with
-// predicated loads): a loop of load → store pairs keeps one load in flight per thread, so
-// a tile cost 16 dependent DRAM round trips. (The GLA kernels, written that way, ran at
-// 4.6% of their memory floor on an H100.)
-constexpr int kPerThread = kC * kC / kThreads;
-constexpr int kRowStep = kThreads / kC;
-static_assert(kPerThread * kThreads == kC * kC, "threads must divide the tile");
+static_assert(kThreads == kStageThreads && kC == kStageEdge, "tiles are staged by tile_stage.cuh");
 
-// dst[i][j] = mul · src[token t0+i, head h, channel d0+j] for i < L, d0+j < D; else 0.
+// dst[i][j] = mul · src[token t0+i, head h, channel d0+j] for i < L, d0+j < D; else 0 (an
+// exact 0 whatever mul is: an inf scale must not put NaN into the padding).
 template <typename T>
 __device__ void load_input(const T* __restrict__ src, int64_t t0, int L, int H, int h, int D,
                            int d0, float* dst, float mul = 1.f) {
-  const int j = static_cast<int>(threadIdx.x) % kC, i0 = static_cast<int>(threadIdx.x) / kC;
-  const bool col_ok = d0 + j < D;
-  float x[kPerThread];
-  #pragma unroll
-  for (int r = 0; r < kPerThread; ++r) {
-    const int i = i0 + r * kRowStep;
-    // padding stays an exact 0 whatever mul is (an inf scale must not put NaN there)
-    x[r] = (i < L && col_ok) ? mul * static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]) : 0.f;
-  }
-  #pragma unroll
-  for (int r = 0; r < kPerThread; ++r) dst[(i0 + r * kRowStep) * kLd + j] = x[r];
+  stage_tile<kLd>(dst, [&](int i, int j) {
+    return (i < L && d0 + j < D) ? mul * static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]) : 0.f;
+  });
 }
 
 // dst[i][j] = (row_mul ? row_mul[i] : 1) · src[i·ld + d0 + j] for d0 + j < D (64 rows).
 // Plain loads (no read-only path): several sources are written earlier by the same block.
 __device__ void load_scratch(const float* src, int ld, int d0, int D, float* dst,
                              const float* row_mul = nullptr) {
-  const int j = static_cast<int>(threadIdx.x) % kC, i0 = static_cast<int>(threadIdx.x) / kC;
-  const bool col_ok = d0 + j < D;
-  float x[kPerThread];
-  #pragma unroll
-  for (int r = 0; r < kPerThread; ++r)
-    x[r] = col_ok ? src[static_cast<int64_t>(i0 + r * kRowStep) * ld + d0 + j] : 0.f;
-  #pragma unroll
-  for (int r = 0; r < kPerThread; ++r) {
-    const int i = i0 + r * kRowStep;
-    dst[i * kLd + j] = row_mul ? x[r] * row_mul[i] : x[r];
-  }
+  stage_tile<kLd>(dst, [&](int i, int j) {
+    const float x = d0 + j < D ? src[static_cast<int64_t>(i) * ld + d0 + j] : 0.f;
+    return row_mul ? x * row_mul[i] : x;
+  });
 }
 
 // The 64×64 tile at rows r0.., columns c0.. of a rows×cols row-major matrix (zero outside).
 __device__ void load_block(const float* src, int rows, int cols, int r0, int c0, float* dst) {
-  const int j = static_cast<int>(threadIdx.x) % kC, i0 = static_cast<int>(threadIdx.x) / kC;
-  const bool col_ok = c0 + j < cols;
-  float x[kPerThread];
-  #pragma unroll
-  for (int r = 0; r < kPerThread; ++r) {
-    const int i = i0 + r * kRowStep;
-    x[r] = (r0 + i < rows && col_ok) ? src[static_cast<int64_t>(r0 + i) * cols + c0 + j] : 0.f;
-  }
-  #pragma unroll
-  for (int r = 0; r < kPerThread; ++r) dst[(i0 + r * kRowStep) * kLd + j] = x[r];
+  stage_tile<kLd>(dst, [&](int i, int j) {
+    return (r0 + i < rows && c0 + j < cols) ? src[static_cast<int64_t>(r0 + i) * cols + c0 + j] : 0.f;
+  });
 }
 
 __device__ void store_block(const float* tile, int rows, int cols, int r0, int c0, float* dst) {
@@ -148,19 +121,9 @@ __device__ void store_block(const float* tile, int rows, int cols, int r0, int c
 // each column is scanned in 4 segments of 16 rows by 4 × 64 threads. Ends with a barrier.
 __device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int H, int h, int K,
                             int k0, double* b) {
-  {
-    const int jj = static_cast<int>(threadIdx.x) % kC, i0 = static_cast<int>(threadIdx.x) / kC;
-    const bool col_ok = k0 + jj < K;
-    float x[kPerThread];
-    #pragma unroll
-    for (int r = 0; r < kPerThread; ++r) {
-      const int i = i0 + r * kRowStep;
-      x[r] = (i < L && col_ok) ? g[((t0 + i) * H + h) * K + k0 + jj] : 0.f;
-    }
-    #pragma unroll
-    for (int r = 0; r < kPerThread; ++r)  // NaN passes the clamp
-      b[(i0 + r * kRowStep) * kLd + jj] = x[r] < kGateFloor ? kGateFloor : static_cast<double>(x[r]);
-  }
+  stage_tile<kLd>(
+      b, [&](int i, int jj) { return (i < L && k0 + jj < K) ? g[((t0 + i) * H + h) * K + k0 + jj] : 0.f; },
+      [](float x) { return x < kGateFloor ? kGateFloor : static_cast<double>(x); });  // NaN passes
   __syncthreads();
   const int j = threadIdx.x % kC, seg = threadIdx.x / kC, first = seg * 16;
   double run = 0.0;
@@ -1051,6 +1014,18 @@ Shapes check_inputs(const char* op, const at::Tensor& q, const at::Tensor& k, co
   return s;
 }
 
+// The kernels' view of the inputs: q, k, v contiguous in their dtype; g and β contiguous
+// fp32 (every kernel here reads them as fp32).
+struct Inputs {
+  at::Tensor q, k, v, g, beta;
+};
+
+Inputs kernel_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                     const at::Tensor& g, const at::Tensor& beta) {
+  return {q.contiguous(), k.contiguous(), v.contiguous(), g.to(at::kFloat).contiguous(),
+          beta.to(at::kFloat).contiguous()};
+}
+
 at::Tensor state_or_zeros(const char* op, const char* what, const std::optional<at::Tensor>& st,
                           int64_t N, const Shapes& s, const at::Tensor& like) {
   if (st.has_value() && st->defined()) {
@@ -1147,8 +1122,8 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cuda(
   constexpr const char* op = "chunk_gated_delta_fwd";
   const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
   const c10::cuda::CUDAGuard guard(q_.device());
-  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
-  const at::Tensor g = g_.to(at::kFloat).contiguous(), beta = beta_.to(at::kFloat).contiguous();
+  const Inputs in = kernel_inputs(q_, k_, v_, g_, beta_);
+  const at::Tensor &q = in.q, &k = in.k, &v = in.v, &g = in.g, &beta = in.beta;
   const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
   const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
   at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
@@ -1180,8 +1155,8 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
   TORCH_CHECK(do_.sizes() == v_.sizes(), op, ": do must have the shape of v");
   TORCH_CHECK(do_.device() == q_.device(), op, ": do must be on ", q_.device());
   const c10::cuda::CUDAGuard guard(q_.device());
-  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
-  const at::Tensor g = g_.to(at::kFloat).contiguous(), beta = beta_.to(at::kFloat).contiguous();
+  const Inputs in = kernel_inputs(q_, k_, v_, g_, beta_);
+  const at::Tensor &q = in.q, &k = in.k, &v = in.v, &g = in.g, &beta = in.beta;
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
   const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
   const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
@@ -1288,8 +1263,8 @@ std::tuple<at::Tensor, at::Tensor> gated_delta_fwd_cuda(
   constexpr const char* op = "gated_delta_fwd";
   const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
   const c10::cuda::CUDAGuard guard(q_.device());
-  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
-  const at::Tensor g = g_.to(at::kFloat).contiguous(), beta = beta_.to(at::kFloat).contiguous();
+  const Inputs in = kernel_inputs(q_, k_, v_, g_, beta_);
+  const at::Tensor &q = in.q, &k = in.k, &v = in.v, &g = in.g, &beta = in.beta;
   const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
   const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
   at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
@@ -1317,8 +1292,8 @@ at::Tensor gated_delta_step_cuda(const at::Tensor& q_, const at::Tensor& k_, con
               op, ": state must be a contiguous fp32 [B, H, K, V] tensor");
   TORCH_CHECK(state.device() == q_.device(), op, ": state must be on ", q_.device());
   const c10::cuda::CUDAGuard guard(q_.device());
-  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
-  const at::Tensor g = g_.to(at::kFloat).contiguous(), beta = beta_.to(at::kFloat).contiguous();
+  const Inputs in = kernel_inputs(q_, k_, v_, g_, beta_);
+  const at::Tensor &q = in.q, &k = in.k, &v = in.v, &g = in.g, &beta = in.beta;
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
   dispatch(q.scalar_type(), [&](auto tag) {
     launch_recurrent<decltype(tag)>(q, k, v, g, beta, nullptr, s.T, s.B, s, scale,

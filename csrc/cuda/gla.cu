@@ -33,6 +33,7 @@
 #include <vector>
 
 #include "cuda/chunk_plan.h"
+#include "cuda/tile_stage.cuh"
 
 namespace horizonstream::cuda {
 namespace {
@@ -53,47 +54,24 @@ __device__ __forceinline__ double clamp_gate(float g) {
   return g < kGateFloor ? kGateFloor : static_cast<double>(g);  // NaN passes through
 }
 
-// Tile staging. Every block of the chunk kernels has kThreads threads, so each thread moves
-// kPerThread elements of a 64×64 tile: thread x owns column x % 64 of rows x / 64 + 4·r. The
-// loads are all issued before the first shared-memory store (two unrolled phases): a
-// loop of load → store pairs keeps one load in flight per thread, and 16 dependent DRAM
-// round trips per tile were what the first H100 timings (chunk_gla at 4.6% of its
-// memory floor) paid for.
-constexpr int kPerThread = kChunk * kTile / kThreads;
-static_assert(kPerThread * kThreads == kChunk * kTile, "threads must divide the tile");
+static_assert(kThreads == kStageThreads && kTile == kStageEdge, "tiles are staged by tile_stage.cuh");
 
-// dst[i][j] = mul · src[token t0+i, head h, channel d0+j] for i < L, d0+j < D; else 0.
+// dst[i][j] = mul · src[token t0+i, head h, channel d0+j] for i < L, d0+j < D; else 0 (an
+// exact 0 whatever mul is: an inf scale must not put NaN into the padding).
 template <typename T>
 __device__ void load_tile(const T* __restrict__ src, int64_t t0, int L, int H, int h, int D,
                           int d0, float* dst, float mul = 1.f) {
-  const int j = static_cast<int>(threadIdx.x) % kTile, i0 = static_cast<int>(threadIdx.x) / kTile;
-  constexpr int kRowStep = kThreads / kTile;
-  const bool col_ok = d0 + j < D;
-  float val[kPerThread];
-#pragma unroll
-  for (int r = 0; r < kPerThread; ++r) {
-    const int i = i0 + r * kRowStep;
-    // padding stays an exact 0 whatever mul is (an inf scale must not put NaN there)
-    val[r] = (i < L && col_ok) ? mul * static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]) : 0.f;
-  }
-#pragma unroll
-  for (int r = 0; r < kPerThread; ++r) dst[(i0 + r * kRowStep) * kLd + j] = val[r];
+  stage_tile<kLd>(dst, [&](int i, int j) {
+    return (i < L && d0 + j < D) ? mul * static_cast<float>(src[((t0 + i) * H + h) * D + d0 + j]) : 0.f;
+  });
 }
 
 // dst[r][c] = state[k0 + r][v0 + c] of one K×V matrix (row stride V); zero outside.
 __device__ void load_state_tile(const float* __restrict__ state, int K, int V, int k0, int v0,
                                 float* dst) {
-  const int c = static_cast<int>(threadIdx.x) % kTile, r0 = static_cast<int>(threadIdx.x) / kTile;
-  constexpr int kRowStep = kThreads / kTile;
-  const bool col_ok = v0 + c < V;
-  float val[kPerThread];
-#pragma unroll
-  for (int u = 0; u < kPerThread; ++u) {
-    const int r = r0 + u * kRowStep;
-    val[u] = (k0 + r < K && col_ok) ? state[static_cast<int64_t>(k0 + r) * V + v0 + c] : 0.f;
-  }
-#pragma unroll
-  for (int u = 0; u < kPerThread; ++u) dst[(r0 + u * kRowStep) * kLd + c] = val[u];
+  stage_tile<kLd>(dst, [&](int r, int c) {
+    return (k0 + r < K && v0 + c < V) ? state[static_cast<int64_t>(k0 + r) * V + v0 + c] : 0.f;
+  });
 }
 
 // b[i][j] = Σ_{s ≤ i} max(g_s, floor) for channels k0..k0+63 (fp64). Rows i ≥ L repeat b_L,
@@ -109,20 +87,12 @@ __device__ void gate_cumsum_tile(const G* __restrict__ g, int64_t t0, int L, int
   constexpr int kSegments = kThreads / kTile, kSegRows = kChunk / kSegments;
   static_assert(kSegments * kTile == kThreads && kSegRows * kSegments == kChunk,
                 "the scan splits the 64 rows evenly over the block");
-  {
-    // staged as load_tile does: all loads in flight before the first store
-    const int jj = static_cast<int>(threadIdx.x) % kTile, i0 = static_cast<int>(threadIdx.x) / kTile;
-    constexpr int kRowStep = kThreads / kTile;
-    const bool col_ok = k0 + jj < K;
-    float val[kPerThread];
-#pragma unroll
-    for (int r = 0; r < kPerThread; ++r) {
-      const int i = i0 + r * kRowStep;
-      val[r] = (i < L && col_ok) ? static_cast<float>(g[((t0 + i) * H + h) * K + k0 + jj]) : 0.f;
-    }
-#pragma unroll
-    for (int r = 0; r < kPerThread; ++r) b[(i0 + r * kRowStep) * kLd + jj] = clamp_gate(val[r]);
-  }
+  stage_tile<kLd>(
+      b,
+      [&](int i, int jj) {
+        return (i < L && k0 + jj < K) ? static_cast<float>(g[((t0 + i) * H + h) * K + k0 + jj]) : 0.f;
+      },
+      [](float x) { return clamp_gate(x); });
   __syncthreads();
   const int j = static_cast<int>(threadIdx.x) % kTile, seg = static_cast<int>(threadIdx.x) / kTile;
   const int first = seg * kSegRows;
