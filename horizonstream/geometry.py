@@ -8,7 +8,6 @@ float64.
 from __future__ import annotations
 
 import math
-from typing import Optional
 
 import numpy as np
 import torch

@@ -10,7 +10,6 @@ comparison with `StreamSession` checks. Memory is O((F·N)²): short tiny stream
 """
 from __future__ import annotations
 
-from typing import List
 
 import torch
 import torch.nn.functional as F
@@ -117,7 +116,6 @@ def evaluate_definition(model: HorizonStream, frames: torch.Tensor, window: int 
         pos.append(p)
     x = torch.cat(toks)  # [n·N, C]
     pos = torch.cat(pos).to(torch.int32)
-    T = x.shape[0]
 
     # token descriptors: frame, kind (0 image, 1 pose), slot
     frame_of = torch.arange(n).repeat_interleave(N)

@@ -116,6 +116,14 @@ def check_gates_nonpositive(op: str, name: str, g: torch.Tensor) -> None:
         )
 
 
+def reject_fla_options(op: str, **options) -> None:
+    """fla keywords an op accepts only at their defaults (None / False): anything else is a
+    layout or mode the op does not have."""
+    for name, value in options.items():
+        if value is not None and value is not False:
+            raise NotImplementedError(f"{op}: fla's option {name}={value!r} is not supported")
+
+
 def check_gla_inputs(
     op: str,
     q,

@@ -34,6 +34,7 @@ from ._validation import (
     expect_same_device,
     expect_shape,
     expect_tensor,
+    reject_fla_options,
 )
 from .reference.gated_delta import (
     bounded_gate_from_logits,
@@ -178,9 +179,8 @@ if _extension.extension_loaded():
 # on the result: performance hints of fla's kernels. Rejected unless left at their defaults:
 # layouts and modes this op does not have.
 _FLA_NO_EFFECT = ("disable_recompute", "cu_seqlens_cpu")
-_FLA_UNSUPPORTED = {"state_v_first": False, "transpose_state_layout": False,
-                    "return_intermediate_states": False, "cp_context": None, "use_graph": False,
-                    "max_num_seqs": None, "ssm_state_indices": None, "num_accepted_tokens": None}
+_FLA_UNSUPPORTED = ("state_v_first", "transpose_state_layout", "return_intermediate_states",
+                    "cp_context", "use_graph", "max_num_seqs", "ssm_state_indices", "num_accepted_tokens")
 
 
 def _fla_options(op, q, g, beta, A_log, dt_bias, use_gate_in_kernel, use_beta_sigmoid_in_kernel,
@@ -192,8 +192,7 @@ def _fla_options(op, q, g, beta, A_log, dt_bias, use_gate_in_kernel, use_beta_si
         if name in _FLA_NO_EFFECT:
             continue
         if name in _FLA_UNSUPPORTED:
-            if value is not _FLA_UNSUPPORTED[name] and value != _FLA_UNSUPPORTED[name]:
-                raise NotImplementedError(f"{op}: fla's option {name}={value!r} is not supported")
+            reject_fla_options(op, **{name: value})
             continue
         raise TypeError(f"{op}() got an unexpected keyword argument {name!r}")
     if chunk_size != 64:
@@ -272,7 +271,7 @@ def _prepare_inputs(q, k, g, A_log, dt_bias, l2norm: bool):
     applies (fp32/fp16/bf16 q and g, K ≤ 256); elsewhere the same arithmetic in PyTorch."""
     gate = A_log is not None
     if gate or l2norm:
-        fused = (q.device.type == "cuda" and _extension.has_kernel(PREPARE_KERNEL, "CUDA")
+        fused = (q.device.type == "cuda" and _extension.kernel_for(PREPARE_KERNEL, q.device)
                  and q.dtype in _FUSED_PREPARE_DTYPES and q.shape[-1] <= 256
                  and (not gate or g.dtype in _FUSED_PREPARE_DTYPES))
         prepare = torch.ops.horizonstream.gated_delta_prepare if fused else _prepare_reference
@@ -348,7 +347,7 @@ def _gated_delta(op, kernel, reference_fn, q, k, v, g, beta, scale, initial_stat
     """Validates, then runs `reference_fn` (on the raw arguments: it applies the gate and
     the norm itself) or the compiled `kernel` (on the prepared ones)."""
     checked = _check_inputs(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
-                                 use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
+                            use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
     if _extension.use_reference(op, backend, checked[0].device, kernel):
         return reference_fn(q, k, v, g, beta, scale, initial_state, output_final_state,
                             use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
@@ -427,8 +426,9 @@ def gated_delta_step(
     want = torch.float64 if q.dtype == torch.float64 else torch.float32
     if state.dtype != want:
         raise TypeError(f"{op}: argument 'state' must be {want} for {q.dtype} inputs, got {state.dtype}")
-    checked = _check_inputs(op, q, k, v, g, beta, scale, state, None,
-                                 use_qk_l2norm_in_kernel, A_log, dt_bias, False)
+    # state was checked above (shape, dtype, device, layout): not again as an initial state
+    checked = _check_inputs(op, q, k, v, g, beta, scale, None, None,
+                            use_qk_l2norm_in_kernel, A_log, dt_bias, False)
     if _extension.use_reference(op, backend, checked[0].device, STEP_KERNEL):
         o, ht = naive_recurrent_gated_delta(q, k, v, g, beta, scale, state, True,
                                             use_qk_l2norm_in_kernel, A_log, dt_bias)

@@ -21,6 +21,7 @@ from ._validation import (
     check_gla_inputs,
     check_state,
     expect_tensor,
+    reject_fla_options,
 )
 from .reference.gla import chunk_gla_reference, naive_recurrent_gla
 
@@ -86,13 +87,6 @@ if _extension.extension_loaded():
         torch.library.register_autograd(_name, _gla_backward, setup_context=_gla_setup_context)
 
 
-def _reject_fla_layouts(op: str, **options) -> None:
-    """fla keywords this op accepts only at their defaults (None / False)."""
-    for name, value in options.items():
-        if value is not None and value is not False:
-            raise NotImplementedError(f"{op}: fla's option {name} is not supported (got {value!r})")
-
-
 def chunk_gla(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -132,7 +126,7 @@ def chunk_gla(
         (o, final_state): o [B, T, H, V] in v.dtype; final_state [N, H, K, V] fp32 (fp64 for
         fp64 inputs) or None.
     """
-    _reject_fla_layouts("chunk_gla", state_v_first=state_v_first)
+    reject_fla_options("chunk_gla", state_v_first=state_v_first)
     q, k, v, g, scale, h0, cu = check_gla_inputs(
         "chunk_gla", q, k, v, g, scale, initial_state, cu_seqlens, check_gates
     )
@@ -165,7 +159,7 @@ def fused_recurrent_gla(
     value-side decay), `reverse` and `state_v_first` are accepted as keywords at their
     defaults only.
     """
-    _reject_fla_layouts("fused_recurrent_gla", gv=gv, reverse=reverse, state_v_first=state_v_first)
+    reject_fla_options("fused_recurrent_gla", gv=gv, reverse=reverse, state_v_first=state_v_first)
     q, k, v, gk, scale, h0, cu = check_gla_inputs(
         "fused_recurrent_gla", q, k, v, gk, scale, initial_state, cu_seqlens, check_gates, "gk"
     )

@@ -30,14 +30,10 @@ DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch
 
 
 def _gla_case(shape, dtype, device):
+    from .bench import _gla_inputs
     from .gla import chunk_gla
 
-    B, T, H, K, V = shape
-    gen = torch.Generator(device=device).manual_seed(0)
-    r = lambda *s: torch.randn(*s, device=device, generator=gen)  # noqa: E731
-    q, k, v = r(B, T, H, K).to(dtype), r(B, T, H, K).to(dtype), r(B, T, H, V).to(dtype)
-    g = torch.nn.functional.logsigmoid(r(B, T, H, K)).to(dtype) / 16
-    xs = [x.requires_grad_() for x in (q, k, v, g)]
+    xs = _gla_inputs(shape, dtype, device, requires_grad=True)
     return lambda: chunk_gla(*xs)[0], xs
 
 
@@ -59,20 +55,20 @@ def _local_attention_case(shape, dtype, device):
     return lambda: _ours(xs, kw), xs
 
 
-# (op, shape, builder): the bar shapes of kernels.md §8 and the issues
-CASES: List[Tuple[str, tuple, Callable]] = [
-    ("chunk_gla", (8, 2048, 16, 64, 64), _gla_case),
-    ("chunk_gla", (1, 28854, 16, 64, 64), _gla_case),
-    ("chunk_gated_delta", (1, 35490, 16, 64, 64), _gated_delta_case),
-    ("chunk_gated_delta", (8, 2048, 16, 64, 64), _gated_delta_case),
-    ("local_attention", (21, 1374, 10, 16, 64), _local_attention_case),
-    ("local_attention", (16, 1024, 4, 16, 128), _local_attention_case),
-]
-CPU_CASES: List[Tuple[str, tuple, Callable]] = [
-    ("chunk_gla", (1, 2048, 4, 64, 64), _gla_case),
-    ("chunk_gated_delta", (1, 2048, 4, 64, 64), _gated_delta_case),
-    ("local_attention", (8, 256, 3, 4, 64), _local_attention_case),
-]
+def _cases(on_gpu: bool) -> List[Tuple[str, tuple, Callable]]:
+    """(op, shape, builder): the first and the long-sequence bar shape of each benchmark
+    suite on the GPU (bench.GPU_SHAPES, GD_GPU_SHAPES, bench_local_attention.GPU_SHAPES), their
+    first CPU shape on the CPU."""
+    from . import bench, bench_local_attention as bla
+
+    if on_gpu:
+        picks = [("chunk_gla", s, _gla_case) for s in (bench.GPU_SHAPES[0], bench.GPU_SHAPES[2])]
+        picks += [("chunk_gated_delta", s, _gated_delta_case) for s in bench.GD_GPU_SHAPES]
+        picks += [("local_attention", s, _local_attention_case) for s in (bla.GPU_SHAPES[0], bla.GPU_SHAPES[2])]
+        return picks
+    return [("chunk_gla", bench.CPU_SHAPES[0], _gla_case),
+            ("chunk_gated_delta", bench.GD_CPU_SHAPES[0], _gated_delta_case),
+            ("local_attention", bla.CPU_SHAPES[0], _local_attention_case)]
 
 
 def wall_ms(fn: Callable[[], None], device: torch.device, reps: int = 5) -> float:
@@ -140,7 +136,7 @@ def main(argv=None) -> int:
     if device.type == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda: no CUDA device is available")
     dtype = DTYPES[args.dtype] if args.dtype else (torch.bfloat16 if device.type == "cuda" else torch.float32)
-    cases = CASES if device.type == "cuda" else CPU_CASES
+    cases = _cases(device.type == "cuda")
     if args.only:
         cases = [c for c in cases if c[0] == args.only]
         if not cases:
@@ -179,7 +175,7 @@ def main(argv=None) -> int:
             if args.json:
                 with open(args.json, "w") as f:
                     json.dump(out, f, indent=1)
-        del fn, xs
+        fn = xs = None  # the next case allocates afresh
         if device.type == "cuda":
             torch.cuda.empty_cache()
     return 0

@@ -179,8 +179,7 @@ def test_matches_cpu_kernel():
 
 def test_nan_stays_in_its_sequence():
     require_kernel("cuda")
-    lens = [100, 100]
-    cu = torch.tensor([0, 100, 200], device="cuda")
+    cu = torch.tensor([0, 100, 200], device="cuda")  # two sequences of 100 tokens
     q, k, v, g, beta, h0 = _inputs(1, 200, 2, 64, 64, 1.0, torch.float32, seed=2, n_states=2)
     v[0, 30, 1, 5] = float("nan")
     o, ht = hk.chunk_gated_delta(q, k, v, g, beta, initial_state=h0, output_final_state=True,

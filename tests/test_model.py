@@ -1,8 +1,6 @@
 """Tests of the horizonstream model (tiny preset on the CPU, release layout on meta)."""
 import ast
-import io
 import math
-import os
 import pathlib
 
 import pytest
