@@ -188,12 +188,9 @@ gated_delta_bwd_cpu(const at::Tensor& q, const at::Tensor& k, const at::Tensor& 
   const GlaShapes& s = inputs.s;
   const at::ScalarType acc = inputs.acc;
   const int64_t N = inputs.N;
-  const at::Tensor initial = state_or_zeros(h0, N, s, acc, "initial_state");
-  at::Tensor dstate = state_or_zeros(dht, N, s, acc, "dht");
-  const auto opts = q.options().dtype(acc);
-  at::Tensor dq = at::zeros({s.B, s.T, s.H, s.K}, opts), dk = at::zeros({s.B, s.T, s.H, s.K}, opts);
-  at::Tensor dv = at::zeros({s.B, s.T, s.H, s.V}, opts), dg = at::zeros({s.B, s.T, s.H, s.K}, opts);
-  at::Tensor dbeta = at::zeros({s.B, s.T, s.H}, opts);
+  const DeltaGrads d = delta_grads(inputs, h0, dht);
+  const at::Tensor &initial = d.initial, &dstate = d.dstate;
+  const at::Tensor &dq = d.dq, &dk = d.dk, &dv = d.dv, &dg = d.dg, &dbeta = d.dbeta;
   AT_DISPATCH_FLOATING_TYPES(acc, "gated_delta_bwd", [&] {
     using T = scalar_t;
     at::parallel_for(0, N * s.H, 1, [&](int64_t begin, int64_t end) {
@@ -208,9 +205,7 @@ gated_delta_bwd_cpu(const at::Tensor& q, const at::Tensor& k, const at::Tensor& 
       }
     });
   });
-  const at::ScalarType state_type = h0.has_value() && h0->defined() ? h0->scalar_type() : acc;
-  return {dq.to(q.scalar_type()), dk.to(k.scalar_type()), dv.to(v.scalar_type()),
-          dg.to(g.scalar_type()), dbeta.to(beta.scalar_type()), dstate.to(state_type)};
+  return delta_grads_out(d, q, k, v, g, beta, h0, acc);
 }
 
 // One streaming step: sequence b is tokens [b·T, (b + 1)·T); `state` [B, H, K, V] in the
@@ -221,12 +216,7 @@ at::Tensor gated_delta_step_cpu(const at::Tensor& q, const at::Tensor& k, const 
   const DeltaInputs inputs = delta_inputs("gated_delta_step_", q, k, v, g, beta, std::nullopt);
   const GlaShapes& s = inputs.s;
   const at::ScalarType acc = inputs.acc;
-  TORCH_CHECK(state.scalar_type() == acc, "gated_delta_step_: state must be ", acc, ", got ",
-              state.scalar_type());
-  TORCH_CHECK(state.is_contiguous(), "gated_delta_step_: state must be contiguous (updated in place)");
-  TORCH_CHECK(state.dim() == 4 && state.size(0) == s.B && state.size(1) == s.H &&
-                  state.size(2) == s.K && state.size(3) == s.V,
-              "gated_delta_step_: state must be [B, H, K, V]");
+  check_step_state("gated_delta_step_", state, s, acc);
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, q.options().dtype(acc));
   AT_DISPATCH_FLOATING_TYPES(acc, "gated_delta_step_", [&] {
     using T = scalar_t;

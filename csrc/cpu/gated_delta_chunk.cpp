@@ -787,14 +787,9 @@ chunk_gated_delta_bwd_cpu(const at::Tensor& q, const at::Tensor& k, const at::Te
   const GlaShapes& s = inputs.s;
   const at::ScalarType acc = inputs.acc;
   const int64_t N = inputs.N;
-  const at::Tensor initial = state_or_zeros(h0, N, s, acc, "initial_state");
-  at::Tensor dstate = state_or_zeros(dht, N, s, acc, "dht");
-  const auto opts = q.options().dtype(acc);
-  // Every token belongs to exactly one segment (make_segments checks that cu_seqlens runs
-  // from 0 to T without going back), and every row of a segment is written.
-  at::Tensor dq = at::empty({s.B, s.T, s.H, s.K}, opts), dk = at::empty({s.B, s.T, s.H, s.K}, opts);
-  at::Tensor dv = at::empty({s.B, s.T, s.H, s.V}, opts), dg = at::empty({s.B, s.T, s.H, s.K}, opts);
-  at::Tensor dbeta = at::empty({s.B, s.T, s.H}, opts);
+  const DeltaGrads d = delta_grads(inputs, h0, dht);
+  const at::Tensor &initial = d.initial, &dstate = d.dstate;
+  const at::Tensor &dq = d.dq, &dk = d.dk, &dv = d.dv, &dg = d.dg, &dbeta = d.dbeta;
   AT_DISPATCH_FLOATING_TYPES(acc, "chunk_gated_delta_bwd", [&] {
     using T = scalar_t;
     at::parallel_for(0, N * s.H, 1, [&](int64_t begin, int64_t end) {
@@ -814,9 +809,7 @@ chunk_gated_delta_bwd_cpu(const at::Tensor& q, const at::Tensor& k, const at::Te
       }
     });
   });
-  const at::ScalarType state_type = h0.has_value() && h0->defined() ? h0->scalar_type() : acc;
-  return {dq.to(q.scalar_type()), dk.to(k.scalar_type()), dv.to(v.scalar_type()),
-          dg.to(g.scalar_type()), dbeta.to(beta.scalar_type()), dstate.to(state_type)};
+  return delta_grads_out(d, q, k, v, g, beta, h0, acc);
 }
 
 }  // namespace

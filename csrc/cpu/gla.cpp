@@ -477,12 +477,7 @@ at::Tensor gla_step_cpu(const at::Tensor& q, const at::Tensor& k, const at::Tens
                         const at::Tensor& g, at::Tensor& state, double scale) {
   const GlaShapes s = check_gla_inputs("gla_step_", q, k, v, g);
   const at::ScalarType acc = acc_type(q);
-  TORCH_CHECK(state.scalar_type() == acc, "gla_step_: state must be ", acc, ", got ",
-              state.scalar_type());
-  TORCH_CHECK(state.is_contiguous(), "gla_step_: state must be contiguous (updated in place)");
-  TORCH_CHECK(state.dim() == 4 && state.size(0) == s.B && state.size(1) == s.H &&
-                  state.size(2) == s.K && state.size(3) == s.V,
-              "gla_step_: state must be [B, H, K, V]");
+  check_step_state("gla_step_", state, s, acc);
   const auto segments = make_segments(s.B, s.T, std::nullopt);
   const at::Tensor qa = q.to(acc).contiguous(), ka = k.to(acc).contiguous();
   const at::Tensor va = v.to(acc).contiguous(), ga = g.to(acc).contiguous();

@@ -91,9 +91,20 @@ inline at::Tensor state_or_zeros(const std::optional<at::Tensor>& state, int64_t
     TORCH_CHECK(state->dim() == 4 && state->size(0) == N && state->size(1) == s.H &&
                     state->size(2) == s.K && state->size(3) == s.V,
                 what, " must be [N, H, K, V]");
-    return state->to(acc).contiguous().clone();
+    // one copy, in the accumulation dtype and contiguous, that the caller may update
+    return at::empty({N, s.H, s.K, s.V}, at::TensorOptions().dtype(acc)).copy_(*state);
   }
   return at::zeros({N, s.H, s.K, s.V}, at::TensorOptions().dtype(acc));
+}
+
+// The in-place step's state: [B, H, K, V], contiguous, in the accumulation dtype.
+inline void check_step_state(const char* op, const at::Tensor& state, const GlaShapes& s,
+                             at::ScalarType acc) {
+  TORCH_CHECK(state.scalar_type() == acc, op, ": state must be ", acc, ", got ", state.scalar_type());
+  TORCH_CHECK(state.is_contiguous(), op, ": state must be contiguous (updated in place)");
+  TORCH_CHECK(state.dim() == 4 && state.size(0) == s.B && state.size(1) == s.H &&
+                  state.size(2) == s.K && state.size(3) == s.V,
+              op, ": state must be [B, H, K, V]");
 }
 
 // A head's view of the gated-delta inputs: the GLA view plus β [tokens, H].
@@ -140,6 +151,35 @@ inline DeltaInputs delta_inputs(const char* op, const at::Tensor& q, const at::T
   in.beta = beta.to(in.acc).contiguous();
   if (dout) in.dout = dout->to(in.acc).contiguous();
   return in;
+}
+
+// The gated-delta backward's state tensors and gradients (accumulation dtype). The
+// gradients are not zeroed: every token belongs to exactly one segment (make_segments
+// checks that cu_seqlens runs from 0 to T without going back), and both backward kernels
+// write every row of a segment.
+struct DeltaGrads {
+  at::Tensor initial, dstate, dq, dk, dv, dg, dbeta;
+};
+
+inline DeltaGrads delta_grads(const DeltaInputs& in, const std::optional<at::Tensor>& h0,
+                              const std::optional<at::Tensor>& dht) {
+  const GlaShapes& s = in.s;
+  const auto opts = in.q.options().dtype(in.acc);
+  return {state_or_zeros(h0, in.N, s, in.acc, "initial_state"),
+          state_or_zeros(dht, in.N, s, in.acc, "dht"),
+          at::empty({s.B, s.T, s.H, s.K}, opts), at::empty({s.B, s.T, s.H, s.K}, opts),
+          at::empty({s.B, s.T, s.H, s.V}, opts), at::empty({s.B, s.T, s.H, s.K}, opts),
+          at::empty({s.B, s.T, s.H}, opts)};
+}
+
+// (dq, dk, dv, dg, dβ, dh0) in the dtypes of the op's inputs (dh0: of initial_state).
+inline std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>
+delta_grads_out(const DeltaGrads& d, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                const at::Tensor& g, const at::Tensor& beta, const std::optional<at::Tensor>& h0,
+                at::ScalarType acc) {
+  const at::ScalarType state_type = h0.has_value() && h0->defined() ? h0->scalar_type() : acc;
+  return {d.dq.to(q.scalar_type()), d.dk.to(k.scalar_type()), d.dv.to(v.scalar_type()),
+          d.dg.to(g.scalar_type()), d.dbeta.to(beta.scalar_type()), d.dstate.to(state_type)};
 }
 
 }  // namespace horizonstream::cpu

@@ -51,10 +51,8 @@
 #include <c10/cuda/CUDAStream.h>
 #include <torch/library.h>
 
-#include <algorithm>
 #include <cstdint>
 #include <type_traits>
-#include <vector>
 
 #include "cuda/chunk_plan.h"
 #include "cuda/gated_delta_tiles.cuh"

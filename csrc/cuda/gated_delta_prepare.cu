@@ -111,7 +111,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> gated_delta_prepare_cuda(
   for (const at::Tensor* x : {&k_, &g_})
     TORCH_CHECK(x->device() == q_.device(), op, ": q, k, g must be on ", q_.device());
   const c10::cuda::CUDAGuard guard(q_.device());
-  const at::Tensor q = q_.contiguous(), k = k_.contiguous();
+  // q and k are read only for the norm: no copies of them for a gate-only call
+  const at::Tensor q = l2norm ? q_.contiguous() : q_, k = l2norm ? k_.contiguous() : k_;
   at::Tensor A_log, dt_bias;
   if (gate) {
     TORCH_CHECK(A_log_->device() == q.device(), op, ": A_log must be on ", q.device());
@@ -139,7 +140,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> gated_delta_prepare_cuda(
     using T = decltype(t_tag);
     using G = decltype(g_tag);
     prepare_kernel<T, G><<<grid, kWarps * 32, 0, c10::cuda::getCurrentCUDAStream()>>>(
-        q.data_ptr<T>(), k.data_ptr<T>(), g.data_ptr<G>(), gate ? A_log.data_ptr<float>() : nullptr,
+        l2norm ? q.data_ptr<T>() : nullptr, l2norm ? k.data_ptr<T>() : nullptr, g.data_ptr<G>(), gate ? A_log.data_ptr<float>() : nullptr,
         dt_bias.defined() ? dt_bias.data_ptr<float>() : nullptr, rows, static_cast<int>(H),
         static_cast<int>(K), l2norm, gate, l2norm ? qn.data_ptr<T>() : nullptr,
         l2norm ? kn.data_ptr<T>() : nullptr, gate ? g_eff.data_ptr<float>() : nullptr);

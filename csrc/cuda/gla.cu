@@ -30,7 +30,6 @@
 
 #include <cstdint>
 #include <type_traits>
-#include <vector>
 
 #include "cuda/chunk_plan.h"
 #include "cuda/tile_stage.cuh"
