@@ -372,7 +372,6 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
     # every implementation gets the same in-op work: q/k L2 norm and the A_log/dt_bias gate
     # (fla's keywords, which ours accepts too: the same call for both)
     fla_kw = dict(use_qk_l2norm_in_kernel=True, use_gate_in_kernel=True)
-    ours_kw = fla_kw
     reference_kw = dict(use_qk_l2norm_in_kernel=True)  # the references apply A_log when given
 
     def call(fn, kw):
@@ -380,9 +379,9 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
 
     impls = []  # (impl name, callable, fits(shape), min_reps)
     if ours:
-        impls.append(("horizonstream", call(chunk_gated_delta, ours_kw), lambda s: True, 3))
+        impls.append(("horizonstream", call(chunk_gated_delta, fla_kw), lambda s: True, 3))
     if token:
-        impls.append(("horizonstream token recurrence", call(fused_recurrent_gated_delta, ours_kw),
+        impls.append(("horizonstream token recurrence", call(fused_recurrent_gated_delta, fla_kw),
                       lambda s: True, 3))
     if fla_kda is not None:
         impls.append(("fla chunk_kda", call(fla_kda, fla_kw), lambda s: True, 3))
@@ -402,16 +401,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
         progress(f"[{i}/{len(cases)}] chunk_gated_delta {pass_} {impl} {shape}")
         needs_grad = pass_ == "fwd+bwd"
         xs = _gated_delta_inputs(shape, dtype, device, requires_grad=needs_grad)
-        if needs_grad:
-            do = torch.randn_like(xs[2])
-
-            def run_once(fn=fn, xs=xs, do=do):
-                for x in xs:
-                    x.grad = None
-                o, _ = fn(*xs)
-                o.backward(do)
-        else:
-            run_once = lambda fn=fn, xs=xs: fn(*xs)  # noqa: E731
+        run_once = _fwd_bwd(fn)(xs) if needs_grad else (lambda fn=fn, xs=xs: fn(*xs))
         with torch.set_grad_enabled(needs_grad):
             ms = time_ms(run_once, device, min_reps=reps)
         B, T = shape[0], shape[1]
@@ -428,14 +418,15 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
 
 
 def _fwd_bwd(fn):
+    """xs → a call that runs fn(*xs) and back-propagates a fixed random do (the output has
+    the shape of v = xs[2]) into every leaf."""
     def make(xs):
-        q, k, v, g = xs
-        do = torch.randn_like(v)
+        do = torch.randn_like(xs[2])
 
         def step():
             for x in xs:
                 x.grad = None
-            o, _ = fn(q, k, v, g)
+            o, _ = fn(*xs)
             o.backward(do)
 
         return step
