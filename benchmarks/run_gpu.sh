@@ -137,13 +137,16 @@ run_profile() {
   bundle
 }
 
+# the profile (our kernels only, no autotuning) runs before the baselines' benchmarks, so a
+# call cut by its time limit still returns it
 if [ "${HS_BENCH_FIRST:-0}" = 1 ]; then
   run_benchmarks
   [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests
+  run_profile
 else
   [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests
+  run_profile
   run_benchmarks
 fi
 run_model
-run_profile
 bundle_caches
