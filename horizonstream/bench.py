@@ -210,6 +210,14 @@ def main(argv=None) -> int:
     W, H = args.size
     isolate = device.type == "cpu" and not args.in_process
 
+    def write(result) -> None:
+        if not args.json:
+            return
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json + ".part", "w") as f:
+            json.dump(result, f, indent=2)
+        os.replace(args.json + ".part", args.json)
+
     machine = {
         "platform": platform.platform(), "python": sys.version.split()[0], "torch": torch.__version__,
         "cpu_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "processor": platform.processor(),
@@ -250,6 +258,7 @@ def main(argv=None) -> int:
             r["dtype"] = name
             rows.append(r)
             result["runs"].append(r)
+            write(result)  # after every run: a GPU call cut by its time limit keeps what finished
             fmt = lambda v: f"{v:.2f}" if v is not None else "-"
             print(f"{name:>5} {n:>6} {r['fps']:>8.2f} {r['ms_per_frame']:>9.2f} "
                   f"{fmt(r['ms_per_frame_steady']):>8} {fmt(r['ms_per_frame_steady_median_block']):>8} "
@@ -280,10 +289,8 @@ def main(argv=None) -> int:
               f"{fmt3(bars['steady_ms_per_frame_ratio_longest_vs_first'])} (median block ×"
               f"{fmt3(bars['median_block_ms_per_frame_ratio_longest_vs_first'])}); longest run, last/first "
               f"3 blocks ×{fmt3(bars['longest_last3_vs_first3_blocks'])}", flush=True)
+    write(result)
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
         print(f"# wrote {args.json}")
     return 0
 
