@@ -210,6 +210,12 @@ def local_attention(
         backend: "auto" (the compiled kernel of the tensors' device) or "reference".
     Returns:
         o [B, Nq, H, D] in q.dtype; rows that see no key are 0.
+
+    Backward on CUDA: bf16/fp16 use one fused kernel per key block that adds dq and
+    d head_gate by fp32 atomics (their last bits vary from run to run); under
+    ``torch.use_deterministic_algorithms(True)``, and for fp32 inputs, two kernels without
+    atomics run instead (bit-reproducible, ~1.5x the backward time). The CPU backward is
+    deterministic.
     """
     op = "local_attention"
     for name, x in (("q", q), ("k", k), ("v", v)):

@@ -214,7 +214,19 @@ def test_non_contiguous_inputs():
                                hk.local_attention(q, k, v, window=2, **kw), rtol=0, atol=0)
 
 
-def test_deterministic_backward():
+@pytest.fixture
+def deterministic():
+    # warn_only: the fp64 reference's cuBLAS products would raise otherwise; our op reads
+    # the flag either way
+    before = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled())
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    yield
+    torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+
+
+def test_deterministic_backward(deterministic):
+    """Under torch.use_deterministic_algorithms(True) the backward is the two-kernel form
+    without atomics: bit-identical from run to run."""
     require_cuda_kernel()
     q, k, v, kw = make_case(2, 2, 64, [120, 130, 90], [120, 130, 90], torch.bfloat16, seed=6, gate="heads")
     gate = kw.pop("head_gate")
@@ -225,6 +237,51 @@ def test_deterministic_backward():
         results.append(torch.autograd.grad(o.float().sum(), leaves))
     for a, b in zip(*results):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
+@pytest.mark.parametrize("case", FLAT_CASES[:4] + FLAT_CASES[6:7], ids=lambda c: f"B{c[0]}H{c[1]}D{c[2]}W{c[4]}")
+def test_deterministic_backward_against_reference(deterministic, dtype, case):
+    """The deterministic two-kernel backward (bf16/fp16 run the fused one by default, which
+    the other tests cover) against the fp64 reference."""
+    require_cuda_kernel()
+    B, H, D, counts, window, rope, gate = case
+    q, k, v, kw = make_case(B, H, D, counts, counts, dtype, seed=sum(counts) + D + 1, rope=rope, gate=gate)
+    check_backward(q, k, v, window, kw, dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
+def test_fused_backward_zero_and_tiny_gates(dtype):
+    """The fused backward forms d head_gate from P and dP, not from o / gate: rows whose gate
+    is 0 or tiny still get the exact gradient."""
+    require_cuda_kernel()
+    q, k, v, kw = make_case(1, 2, 64, [90, 70, 100], [90, 70, 100], dtype, seed=12)
+    gate = kw["head_gate"]
+    gate[:, ::3] = 0
+    gate[:, 1::7] = 1e-4
+    check_backward(q, k, v, 2, kw, dtype)
+
+
+def test_fused_backward_agrees_with_deterministic():
+    require_cuda_kernel()
+    q, k, v, kw = make_case(2, 3, 64, [130, 61, 200], [130, 61, 200], torch.bfloat16, seed=13)
+    gate = kw.pop("head_gate")
+
+    def grads():
+        leaves = [x.clone().requires_grad_() for x in (q, k, v, gate)]
+        o = hk.local_attention(*leaves[:3], window=2, head_gate=leaves[3], **kw)
+        return torch.autograd.grad(o.float().square().sum(), leaves)
+
+    fused = grads()
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        exact = grads()
+    finally:
+        torch.use_deterministic_algorithms(before)
+    assert not all(torch.equal(a, b) for a, b in zip(fused, exact))  # two different kernels ran
+    for a, b in zip(fused, exact):
+        assert rel_err(a, b) < 1e-2
 
 
 @pytest.mark.parametrize("dtype", DTYPES + [torch.float64], ids=str)

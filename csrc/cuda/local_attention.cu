@@ -24,6 +24,7 @@
 // pass), plan (key ranges per query block and query ranges per key block), then dkdv_kernel
 // and dq_kernel; dq and dk are rotated back in their epilogues.
 #include <ATen/ATen.h>
+#include <ATen/Context.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
@@ -428,6 +429,9 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cuda(
   return {o, lse};
 }
 
+at::Tensor rope3d_cuda(const at::Tensor& x_, const at::Tensor& pos_, c10::IntArrayRef sections, double base,
+                       bool inverse);
+
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_cuda(
     const at::Tensor& do_, const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_,
     const at::Tensor& o_, const at::Tensor& lse_, const at::Tensor& q_frame_, const at::Tensor& k_frame_,
@@ -460,9 +464,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
     return {at::zeros_like(q), at::zeros_like(k), at::zeros_like(v),
             make_dgate(at::zeros({P.B, P.Nq, P.H}, q.options().dtype(at::kFloat)))};
   }
-  at::Tensor dq = at::empty_like(q), dk = at::empty_like(k), dv = at::empty_like(v);
+  // The fused (FA2-form) backward sums dQ and d gate by float atomics; under
+  // torch.use_deterministic_algorithms(True), and for fp32 inputs (split operands), the two
+  // deterministic kernels run instead.
+  const bool fused = dt != at::kFloat && !at::globalContext().deterministicAlgorithms();
+  at::Tensor dq = fused ? at::Tensor() : at::empty_like(q);
+  at::Tensor dk = at::empty_like(k), dv = at::empty_like(v);
+  at::Tensor dq_accum = fused ? at::zeros({P.B, P.Nq, P.H, P.Dpad}, q.options().dtype(at::kFloat)) : at::Tensor();
   at::Tensor delta = at::empty({P.B, P.H, P.Nq}, q.options().dtype(at::kFloat));
-  at::Tensor dgate_rows = P.gate_mode ? at::empty({P.B, P.Nq, P.H}, q.options().dtype(at::kFloat)) : at::Tensor();
+  at::Tensor dgate_rows;
+  if (P.gate_mode) {
+    const auto opts = q.options().dtype(at::kFloat);
+    dgate_rows = fused ? at::zeros({P.B, P.Nq, P.H}, opts) : at::empty({P.B, P.Nq, P.H}, opts);
+  }
   const std::pair<at::Tensor, at::Tensor> ranges = plan(q_frame, k_frame, window, kBackwardBlock, kBackwardBlock, stream);
   const at::Tensor& q_ranges = ranges.first;  // (not a structured binding: lambdas capture it)
   const at::Tensor& k_ranges = ranges.second;
@@ -472,7 +486,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
     qo.rope = make_rope(qp, sections, base);
     qo.mul = scale < 0 ? -1.f : 1.f;
     ko.rope = make_rope(kp, sections, base);
-    doo.gate = P.gate_mode ? gate.data_ptr<float>() : nullptr;
+    // the fused kernel applies the gate itself (to P, per query): it needs the raw dO
+    doo.gate = P.gate_mode && !fused ? gate.data_ptr<float>() : nullptr;
     doo.gate_mode = P.gate_mode;
     doo.dot_with = &o;
     doo.dot_out = delta.data_ptr<float>();
@@ -505,11 +520,20 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
     a.dgate_rows = P.gate_mode ? dgate_rows.data_ptr<float>() : nullptr;
     a.q_rope = make_rope(qp, sections, base);
     a.k_rope = make_rope(kp, sections, base);
-    a.dq = dq.data_ptr();
+    a.dq = fused ? nullptr : dq.data_ptr();
     a.dk = dk.data_ptr();
     a.dv = dv.data_ptr();
+    a.dq_accum = fused ? dq_accum.data_ptr<float>() : nullptr;
+    a.gate = fused && P.gate_mode ? gate.data_ptr<float>() : nullptr;
+    a.gate_mode = P.gate_mode;
     launch_backward<T>(a, static_cast<int>(P.Dpad), stream);
   });
+  if (fused) {
+    // dq = scale · R(−pos) (dS·K): the accumulator holds the product in the rotated frame
+    at::Tensor acc = dq_accum.narrow(3, 0, P.D).mul_(scale);
+    if (P.rope) acc = rope3d_cuda(acc, *qp, sections, base, /*inverse=*/true);
+    dq = acc.to(dt);
+  }
   return {dq, dk, dv, make_dgate(dgate_rows)};
 }
 

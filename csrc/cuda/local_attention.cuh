@@ -87,6 +87,13 @@ struct BwdArgs {
   void* dq;  // [B, Nq, H, D]
   void* dk;  // [B, Nk, H, D]
   void* dv;  // [B, Nk, H, D]
+  // Fused backward (bf16/fp16, not under torch.use_deterministic_algorithms): dq_accum is
+  // a zeroed fp32 [B, Nq, H, Dpad] that receives dS·K by atomics (dq is then formed from
+  // it on the host side), dout is the raw dO and the gate below is applied in the kernel.
+  // nullptr: the deterministic two-kernel backward.
+  float* dq_accum;
+  const float* gate;  // fp32 [B, H] (gate_mode 1) or [B, Nq, H] (gate_mode 2), or nullptr
+  int gate_mode;
 };
 
 // Keys per tile; the backward's query and key blocks are 64 rows too.

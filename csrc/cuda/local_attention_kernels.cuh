@@ -490,13 +490,60 @@ struct BwdConfig {
   static constexpr size_t kTileBytes = sizeof(E) * 6 * kTile + sizeof(float) * 2 * 64 * 2 + sizeof(int) * 3 * 64;
   static constexpr size_t kStageBytes = sizeof(float) * 2 * 64 * Geom<kD>::kLdF;
   static constexpr size_t kSmem = kTileBytes > kStageBytes ? kTileBytes : kStageBytes;
+  // the fused kernel adds the per-query gates [2][64], the d-gate partials of the 4 warps
+  // [4][64] and the dSᵀ tile [64 keys][64 + 8 queries] (16-byte row shift: ldmatrix phases
+  // hit distinct banks)
+  static constexpr int kLdS = 64 + 8;
+  static constexpr size_t kFusedTileBytes = kTileBytes + sizeof(float) * 6 * 64 + sizeof(E) * 64 * kLdS;
+  static constexpr size_t kFusedSmem = kFusedTileBytes > kStageBytes ? kFusedTileBytes : kStageBytes;
 };
 
-template <typename T, int kD>
+// dQ partial of one warp, C fragments acc[dt] (rows g, g + 8 of the warp's 16 query rows,
+// columns 8·dt + 2t, +1), added to the fp32 accumulator rows dst_row0 + (row) with a row
+// stride of kD floats. Lanes t and t ^ 1 swap half their pairs so that each lane adds four
+// consecutive floats of one row: one 16-byte vector atomic (sm_90) instead of four.
+template <int kDT>
+__device__ __forceinline__ void add_dq_rows(float* dst, const float (&acc)[kDT][4], int first_row, int rows,
+                                            int ld, int col0) {
+  const int lane = threadIdx.x % 32, g = lane >> 2, t = lane & 3;
+  const bool odd = t & 1;
+  const int r = first_row + g + (odd ? 8 : 0);
+#pragma unroll
+  for (int dt = 0; dt < kDT; ++dt) {
+    // even lanes keep row g and take the partner's row-g pair; odd lanes keep row g + 8
+    const float send0 = odd ? acc[dt][0] : acc[dt][2];
+    const float send1 = odd ? acc[dt][1] : acc[dt][3];
+    const float got0 = __shfl_xor_sync(0xffffffffu, send0, 1);
+    const float got1 = __shfl_xor_sync(0xffffffffu, send1, 1);
+    const float4 v = odd ? make_float4(got0, got1, acc[dt][2], acc[dt][3])
+                         : make_float4(acc[dt][0], acc[dt][1], got0, got1);
+    if (r < rows) {
+      float* p = dst + static_cast<int64_t>(r) * ld + col0 + dt * 8 + 2 * (t & ~1);
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+      atomicAdd(reinterpret_cast<float4*>(p), v);
+#else
+      atomicAdd(p, v.x);
+      atomicAdd(p + 1, v.y);
+      atomicAdd(p + 2, v.z);
+      atomicAdd(p + 3, v.w);
+#endif
+    }
+  }
+}
+
+// kFused = false: the deterministic form, dK and dV only (dq_kernel computes dQ); dout holds
+// gate·dO. kFused = true (bf16/fp16 only): FA2's form, 5 products per tile instead of the two
+// kernels' 8. dQ += dS·K goes through shared memory (dS) into fp32 vector atomics on
+// dq_accum [B, Nq, H, kD]; dout is the raw dO, the gate is applied per query column
+// (dV += (g∘P)ᵀ dO, dS = P∘(g·dP − δ)), and d gate_i = Σ_j P_ij dP_ij is reduced over the
+// block's keys and added atomically to dgate_rows (zeroed by the host). Atomics make the
+// summation order, hence the last bits, vary from run to run.
+template <typename T, int kD, bool kFused>
 __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
   using C = BwdConfig<T, kD>;
   using E = typename C::E;
-  constexpr int kP = C::kP, kLd = C::kLd, kDT = Geom<kD>::kDT, kTile = C::kTile;
+  constexpr int kP = C::kP, kLd = C::kLd, kDT = Geom<kD>::kDT, kTile = C::kTile, kLdS = C::kLdS;
+  static_assert(!kFused || kP == 1, "the fused backward takes bf16/fp16 operands");
   extern __shared__ __align__(16) unsigned char smem[];
   E* sK = reinterpret_cast<E*>(smem);
   E* sV = sK + kTile;
@@ -506,6 +553,9 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
   float* sDelta = sLse + 2 * 64;                            // [2][64]
   int* sQf = reinterpret_cast<int*>(sDelta + 2 * 64);       // [2][64]
   int* sKf = sQf + 2 * 64;                                  // [64]
+  float* sGate = reinterpret_cast<float*>(sKf + 64);        // fused: [2][64]
+  float* sRed = sGate + 2 * 64;                             // fused: [4 warps][64]
+  E* sdS = reinterpret_cast<E*>(sRed + 4 * 64);             // fused: [64 keys][kLdS]
   __shared__ double freq[kD];
 
   const int kb = blockIdx.x, h = blockIdx.y, b = blockIdx.z;
@@ -515,6 +565,7 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
   const int q_lo = range.x, q_hi = range.y;
   const int n_tiles = q_hi > q_lo ? (q_hi - q_lo + 63) / 64 : 0;
   const int64_t bh = static_cast<int64_t>(b) * args.H + h;
+  const bool with_gate = kFused && args.gate != nullptr;
 
   auto load_q = [&](int tile, int stage) {
     const int i0 = q_lo + tile * 64;
@@ -523,6 +574,16 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
     load_vector(sLse + stage * 64, args.lse + bh * args.Nq, i0, q_hi, 64);
     load_vector(sDelta + stage * 64, args.delta + bh * args.Nq, i0, q_hi, 64);
     load_vector(sQf + stage * 64, args.q_frame, i0, q_hi, 64);
+    if (with_gate) {
+      // plain loads (a [B, Nq, H] gate is strided): visible after the __syncthreads that
+      // also waits for this stage's copies; this stage was released by the last one
+      for (int r = threadIdx.x; r < 64; r += kThreads) {
+        const int i = i0 + r;
+        sGate[stage * 64 + r] = i >= q_hi ? 0.f
+                                : args.gate_mode == 1 ? args.gate[bh]
+                                                      : args.gate[(static_cast<int64_t>(b) * args.Nq + i) * args.H + h];
+      }
+    }
   };
   load_tile<E, kP, kD, 64>(sK, args.k, b, h, j0, args.Nk);
   load_tile<E, kP, kD, 64>(sV, args.v, b, h, j0, args.Nk);
@@ -576,21 +637,91 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
         if (!full && !(jr < kcols && ic < qrows && visible(qf[ic], sKf[jr], args.window))) p = 0.f;
         s[0][nt][e] = p;
       }
-    gemm_pv<E, kP, 1, kD>(dv, s, do_s, 64 * kLd);  // dV += Pᵀ dO'
+    if constexpr (!kFused) gemm_pv<E, kP, 1, kD>(dv, s, do_s, 64 * kLd);  // dV += Pᵀ dO'
     float dp[1][8][4];
 #pragma unroll
     for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
       for (int e = 0; e < 4; ++e) dp[0][nt][e] = 0.f;
-    gemm_abt<E, kP, 1, kD>(dp, sV + warp_row * kLd, 64 * kLd, do_s, 64 * kLd);  // dPᵀ = V dO'ᵀ
+    gemm_abt<E, kP, 1, kD>(dp, sV + warp_row * kLd, 64 * kLd, do_s, 64 * kLd);  // dPᵀ = V dOᵀ
+    if constexpr (kFused) {
+      const float* g_s = sGate + stage * 64;
+      if (with_gate) {
+        // d gate partials: Σ over this warp's 16 keys of P·dP (raw dO) per query column;
+        // the lanes of one t hold the same columns for keys g and g + 8
 #pragma unroll
-    for (int nt = 0; nt < 8; ++nt)
+        for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        const int ic = nt * 8 + 2 * t + (e & 1);
-        dp[0][nt][e] = s[0][nt][e] * (dp[0][nt][e] - delta_s[ic]);  // dSᵀ
+          for (int e = 0; e < 2; ++e) {
+            float v = s[0][nt][e] * dp[0][nt][e] + s[0][nt][e + 2] * dp[0][nt][e + 2];
+            v += __shfl_xor_sync(0xffffffffu, v, 4);
+            v += __shfl_xor_sync(0xffffffffu, v, 8);
+            v += __shfl_xor_sync(0xffffffffu, v, 16);
+            if (g == 0) sRed[warp * 64 + nt * 8 + 2 * t + e] = v;
+          }
       }
+#pragma unroll
+      for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) {
+          const int ic = nt * 8 + 2 * t + (e & 1);
+          const float gi = with_gate ? g_s[ic] : 1.f;
+          dp[0][nt][e] = s[0][nt][e] * fmaf(gi, dp[0][nt][e], -delta_s[ic]);  // dSᵀ
+          s[0][nt][e] *= gi;
+        }
+      gemm_pv<E, kP, 1, kD>(dv, s, do_s, 64 * kLd);  // dV += (g∘P)ᵀ dO
+      // dSᵀ → shared memory as E (this warp's 16 key rows), for dQ = dS K below
+#pragma unroll
+      for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+        for (int half = 0; half < 2; ++half)
+          *reinterpret_cast<uint32_t*>(sdS + (warp_row + g + 8 * half) * kLdS + nt * 8 + 2 * t) =
+              pack2<E>(dp[0][nt][2 * half], dp[0][nt][2 * half + 1]);
+    } else {
+#pragma unroll
+      for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) {
+          const int ic = nt * 8 + 2 * t + (e & 1);
+          dp[0][nt][e] = s[0][nt][e] * (dp[0][nt][e] - delta_s[ic]);  // dSᵀ
+        }
+    }
     gemm_pv<E, kP, 1, kD>(dk, dp, q_s, 64 * kLd);  // dK += dSᵀ q
+    if constexpr (kFused) {
+      __syncthreads();  // dSᵀ and the d-gate partials of all four warps are in shared memory
+      if (with_gate && threadIdx.x < qrows) {
+        const int r = threadIdx.x;
+        const float v = sRed[r] + sRed[64 + r] + sRed[128 + r] + sRed[192 + r];
+        atomicAdd(args.dgate_rows + (static_cast<int64_t>(b) * args.Nq + i0 + r) * args.H + h, v);
+      }
+      // dQ[this warp's 16 query rows, :] = dS[rows, 64 keys] · K[64 keys, :]: A is read
+      // transposed from the [key][query] tile, B (K, [key][channel]) as in gemm_pv. In
+      // column halves of 64 at kD = 128 (32 accumulators live instead of 64).
+      const int a_k = (lane & 7) + ((lane >> 4) << 3), a_q = ((lane >> 3) & 1) << 3;
+      const int b_row = lane & 15, b_col = (lane >> 4) << 3;
+      float* dq_rows = args.dq_accum + (static_cast<int64_t>(b) * args.Nq + i0) * args.H * kD + h * kD;
+#pragma unroll
+      for (int c0 = 0; c0 < kD; c0 += 64) {
+        float acc[8][4];
+#pragma unroll
+        for (int dt = 0; dt < 8; ++dt)
+#pragma unroll
+          for (int e = 0; e < 4; ++e) acc[dt][e] = 0.f;
+#pragma unroll
+        for (int kk = 0; kk < 4; ++kk) {
+          uint32_t af[4];
+          ldsm_x4_trans(af, sdS + (kk * 16 + a_k) * kLdS + warp_row + a_q);
+#pragma unroll
+          for (int dtp = 0; dtp < 4; ++dtp) {
+            uint32_t bf[4];
+            ldsm_x4_trans(bf, sK + (kk * 16 + b_row) * kLd + c0 + dtp * 16 + b_col);
+            mma<E>(acc[2 * dtp], af, bf[0], bf[1]);
+            mma<E>(acc[2 * dtp + 1], af, bf[2], bf[3]);
+          }
+        }
+        add_dq_rows<8>(dq_rows, acc, warp_row, qrows, args.H * kD, c0);
+      }
+    }
     __syncthreads();
   }
   cp_async_wait<0>();
@@ -763,8 +894,21 @@ void forward_for(const FwdArgs& args, cudaStream_t stream) {
 template <typename T, int kD>
 void backward_for(const BwdArgs& args, cudaStream_t stream) {
   using C = BwdConfig<T, kD>;
+  if constexpr (C::kP == 1) {
+    if (args.dq_accum != nullptr) {  // fused: one kernel, dQ by atomics (the host zeroed it)
+      if (args.Nk > 0) {
+        auto kernel = dkdv_kernel<T, kD, true>;
+        set_smem(kernel, C::kFusedSmem);
+        const dim3 grid((args.Nk + kBN - 1) / kBN, args.H, args.B);
+        kernel<<<grid, kThreads, C::kFusedSmem, stream>>>(args);
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      }
+      return;
+    }
+  }
+  TORCH_CHECK(args.dq_accum == nullptr, "local_attention_bwd: the fused backward takes bf16/fp16");
   if (args.Nk > 0) {
-    auto kernel = dkdv_kernel<T, kD>;
+    auto kernel = dkdv_kernel<T, kD, false>;
     set_smem(kernel, C::kSmem);
     const dim3 grid((args.Nk + kBN - 1) / kBN, args.H, args.B);
     kernel<<<grid, kThreads, C::kSmem, stream>>>(args);
