@@ -21,6 +21,7 @@
 #                    (`python -m horizonstream_kernels.profile`), under HS_PROFILE_TIMEOUT
 #                    (default 240 s); HS_PROFILE_ARGS are added (e.g. "--only chunk_gla").
 #   HS_BENCH_FIRST=1 runs the benchmarks before the tests (when timings matter most).
+#   HS_ORDER         the steps in order, from "tests profile bench model" (the default).
 #   HS_SKIP_TESTS=1  runs no tests.
 # Baseline wheels (fla) are taken from .whl/ when present (../shared/tools/baseline-wheels.sh).
 # Triton's compiled kernels and autotuning results and Inductor's cache (FlexAttention) are
@@ -44,7 +45,10 @@ mkdir -p "$TRITON_CACHE_DIR" "$TORCHINDUCTOR_CACHE_DIR"
 
 say() { echo "$@" | tee -a "$SUMMARY"; }
 bundle() {
-  tar -czf "$OUT/results.tar.gz.part" -C "$(dirname "$LOGS")" "$(basename "$LOGS")" && mv "$OUT/results.tar.gz.part" "$OUT/results.tar.gz"
+  # a part file per process: the background bundler below and a step's own call may overlap
+  local part="$OUT/.results.part.$BASHPID"
+  tar -czf "$part" -C "$(dirname "$LOGS")" "$(basename "$LOGS")" 2> /dev/null && mv -f "$part" "$OUT/results.tar.gz"
+  rm -f "$part"
 }
 bundle_caches() {
   tar -czf "$OUT/gpu_caches.tar.gz.part" .triton_cache .inductor_cache 2> /dev/null \
@@ -55,6 +59,12 @@ bundle_caches() {
     say "caches: over 16 MB, not returned"
   fi
 }
+
+# every 20 s as well: a call cut by the tool's time limit in the middle of a step still
+# returns that step's log up to the last 20 s
+( while sleep 20; do bundle; done ) &
+BUNDLER=$!
+trap 'kill $BUNDLER 2> /dev/null' EXIT
 
 say "$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader)"
 say "commit $(git rev-parse --short HEAD 2> /dev/null || echo '?') $(git status --porcelain 2> /dev/null | wc -l | tr -d ' ') changed files"
@@ -137,16 +147,17 @@ run_profile() {
   bundle
 }
 
-# the profile (our kernels only, no autotuning) runs before the baselines' benchmarks, so a
-# call cut by its time limit still returns it
-if [ "${HS_BENCH_FIRST:-0}" = 1 ]; then
-  run_benchmarks
-  [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests
-  run_profile
-else
-  [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests
-  run_profile
-  run_benchmarks
-fi
-run_model
+# HS_ORDER: the steps in order (default: the profile — our kernels only, no autotuning —
+# before the baselines' benchmarks, so a call cut by its time limit still returns it)
+default_order="tests profile bench model"
+[ "${HS_BENCH_FIRST:-0}" = 1 ] && default_order="bench tests profile model"
+for step in ${HS_ORDER:-$default_order}; do
+  case $step in
+    tests) [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests ;;
+    profile) run_profile ;;
+    bench) run_benchmarks ;;
+    model) run_model ;;
+    *) say "HS_ORDER: unknown step $step" ;;
+  esac
+done
 bundle_caches
