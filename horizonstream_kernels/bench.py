@@ -394,7 +394,11 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
     for shape in shapes:
         for name, fn, fits, reps in impls:
             if fits(shape):
-                cases += [(name, fn, "fwd", shape, reps), (name, fn, "fwd+bwd", shape, reps)]
+                cases.append((name, fn, "fwd", shape, reps))
+                # the token recurrence's backward is the chunked one: on a GPU its fwd+bwd row
+                # would only repeat that timing
+                if not (on_gpu and name == "horizonstream token recurrence"):
+                    cases.append((name, fn, "fwd+bwd", shape, reps))
         if shape[0] * shape[1] <= NAIVE_MAX_TOKENS and not on_gpu:
             cases.append(("naive recurrence", call(naive_recurrent_gated_delta, reference_kw), "fwd", shape, 1))
     for i, (impl, fn, pass_, shape, reps) in enumerate(cases, 1):
