@@ -104,25 +104,12 @@ def _flex(kw, device):
 
 
 def cases(device: torch.device, dtype: torch.dtype) -> list:
+    """The rows in the order they run: on a GPU the streaming shape first, then per training
+    shape ours, FlexAttention (the bar's baseline), ours with the deterministic backward, and
+    the dense-mask SDPA last (the slowest; a run cut by a time limit loses it first)."""
     on_gpu = device.type == "cuda"
     ours = _extension.kernel_for("horizonstream::local_attention_fwd", device)
     out = []
-    for shape in (GPU_SHAPES if on_gpu else CPU_SHAPES):
-        _, kw, mask = _layout(shape, device, dtype)
-        pairs = int(mask.sum()) * shape[3]
-        if ours:
-            out.append(Case("local_attention", "horizonstream", "fwd", shape, pairs, lambda xs, kw=kw: (lambda: _ours(xs, kw))))
-            out.append(Case("local_attention", "horizonstream", "fwd+bwd", shape, pairs, lambda xs, kw=kw: _backward(lambda: _ours(xs, kw), xs)))
-        out.append(Case("local_attention", "SDPA dense mask + RoPE + gate", "fwd", shape, pairs,
-                        lambda xs, kw=kw, m=mask: (lambda: _sdpa(xs, kw, m))))
-        out.append(Case("local_attention", "SDPA dense mask + RoPE + gate", "fwd+bwd", shape, pairs,
-                        lambda xs, kw=kw, m=mask: _backward(lambda: _sdpa(xs, kw, m), xs)))
-        if on_gpu:
-            flex = _flex(kw, device)
-            out.append(Case("local_attention", "FlexAttention + RoPE + gate", "fwd", shape, pairs,
-                            lambda xs, f=flex: (lambda: f(xs))))
-            out.append(Case("local_attention", "FlexAttention + RoPE + gate", "fwd+bwd", shape, pairs,
-                            lambda xs, f=flex: _backward(lambda: f(xs), xs)))
     if on_gpu:
         shape = GPU_STREAM_SHAPE
         _, kw, mask = _layout(shape, device, dtype, stream=True)
@@ -131,7 +118,39 @@ def cases(device: torch.device, dtype: torch.dtype) -> list:
             out.append(Case("local_attention", "horizonstream", "stream", shape, pairs, lambda xs, kw=kw: (lambda: _ours(xs, kw))))
         out.append(Case("local_attention", "SDPA flash + RoPE + gate", "stream", shape, pairs,
                         lambda xs, kw=kw: (lambda: _sdpa_stream(xs, kw))))
+    for shape in (GPU_SHAPES if on_gpu else CPU_SHAPES):
+        _, kw, mask = _layout(shape, device, dtype)
+        pairs = int(mask.sum()) * shape[3]
+        if ours:
+            out.append(Case("local_attention", "horizonstream", "fwd", shape, pairs, lambda xs, kw=kw: (lambda: _ours(xs, kw))))
+            out.append(Case("local_attention", "horizonstream", "fwd+bwd", shape, pairs, lambda xs, kw=kw: _backward(lambda: _ours(xs, kw), xs)))
+        if on_gpu:
+            flex = _flex(kw, device)
+            out.append(Case("local_attention", "FlexAttention + RoPE + gate", "fwd", shape, pairs,
+                            lambda xs, f=flex: (lambda: f(xs))))
+            out.append(Case("local_attention", "FlexAttention + RoPE + gate", "fwd+bwd", shape, pairs,
+                            lambda xs, f=flex: _backward(lambda: f(xs), xs)))
+            if ours:
+                # bf16/fp16 backward without atomics (torch.use_deterministic_algorithms)
+                out.append(Case("local_attention", "horizonstream (deterministic backward)", "fwd+bwd", shape,
+                                pairs, lambda xs, kw=kw: _deterministic(_backward(lambda: _ours(xs, kw), xs))))
+        out.append(Case("local_attention", "SDPA dense mask + RoPE + gate", "fwd", shape, pairs,
+                        lambda xs, kw=kw, m=mask: (lambda: _sdpa(xs, kw, m))))
+        out.append(Case("local_attention", "SDPA dense mask + RoPE + gate", "fwd+bwd", shape, pairs,
+                        lambda xs, kw=kw, m=mask: _backward(lambda: _sdpa(xs, kw, m), xs)))
     return out
+
+
+def _deterministic(step):
+    def run():
+        before = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled())
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        try:
+            step()
+        finally:
+            torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+
+    return run
 
 
 def _backward(forward, xs):

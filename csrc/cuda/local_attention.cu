@@ -467,7 +467,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
   // The fused (FA2-form) backward sums dQ and d gate by float atomics; under
   // torch.use_deterministic_algorithms(True), and for fp32 inputs (split operands), the two
   // deterministic kernels run instead.
-  const bool fused = dt != at::kFloat && !at::globalContext().deterministicAlgorithms();
+  const bool fused = (dt == at::kBFloat16 || dt == at::kHalf) && !at::globalContext().deterministicAlgorithms();
   at::Tensor dq = fused ? at::Tensor() : at::empty_like(q);
   at::Tensor dk = at::empty_like(k), dv = at::empty_like(v);
   at::Tensor dq_accum = fused ? at::zeros({P.B, P.Nq, P.H, P.Dpad}, q.options().dtype(at::kFloat)) : at::Tensor();

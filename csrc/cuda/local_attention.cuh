@@ -69,7 +69,7 @@ struct FwdArgs {
 };
 
 struct BwdArgs {
-  Operand q, k, v, dout;  // q rotated and multiplied by sign(scale); dout = gate · dO
+  Operand q, k, v, dout;  // q rotated and multiplied by sign(scale); dout = gate · dO (fused: dO)
   const int32_t* q_frame;
   const int32_t* k_frame;
   const int2* q_ranges;  // per 64-query block: the keys it sees

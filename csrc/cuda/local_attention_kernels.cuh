@@ -499,8 +499,8 @@ struct BwdConfig {
 };
 
 // dQ partial of one warp, C fragments acc[dt] (rows g, g + 8 of the warp's 16 query rows,
-// columns 8·dt + 2t, +1), added to the fp32 accumulator rows dst_row0 + (row) with a row
-// stride of kD floats. Lanes t and t ^ 1 swap half their pairs so that each lane adds four
+// columns 8·dt + 2t, +1), added to the fp32 accumulator at dst + (first_row + row)·ld +
+// col0 + column (ld = H·kD: the accumulator is [B, Nq, H, kD]); rows ≥ `rows` are skipped. Lanes t and t ^ 1 swap half their pairs so that each lane adds four
 // consecutive floats of one row: one 16-byte vector atomic (sm_90) instead of four.
 template <int kDT>
 __device__ __forceinline__ void add_dq_rows(float* dst, const float (&acc)[kDT][4], int first_row, int rows,
@@ -575,8 +575,8 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
     load_vector(sDelta + stage * 64, args.delta + bh * args.Nq, i0, q_hi, 64);
     load_vector(sQf + stage * 64, args.q_frame, i0, q_hi, 64);
     if (with_gate) {
-      // plain loads (a [B, Nq, H] gate is strided): visible after the __syncthreads that
-      // also waits for this stage's copies; this stage was released by the last one
+      // plain loads (64 floats, off the critical path): visible after the __syncthreads
+      // that also waits for this stage's copies; this stage was released by the last one
       for (int r = threadIdx.x; r < 64; r += kThreads) {
         const int i = i0 + r;
         sGate[stage * 64 + r] = i >= q_hi ? 0.f
