@@ -164,6 +164,36 @@ __global__ void __launch_bounds__(kPrepWarps * 32) prep_kernel(const PrepArgs<T>
   }
 }
 
+// dq [B, N, H, D] in T = scale · R(−pos) acc[.., :D], from the fused backward's fp32
+// accumulator acc [B, N, H, Dpad]: one warp per (b, n, h) row, the rotation as in the
+// two-kernel path's epilogue (fp32 rope_sincos), one read of acc and one write of dq.
+template <typename T>
+__global__ void __launch_bounds__(kPrepWarps * 32) dq_finish_kernel(const float* __restrict__ acc, T* __restrict__ out,
+                                                                    int64_t rows, int N, int H, int D, int Dpad,
+                                                                    float scale, Rope rope) {
+  __shared__ double freq[kMaxHeadDim];
+  if (rope.pos != nullptr)
+    for (int c = threadIdx.x; c < D; c += blockDim.x) freq[c] = rope_freq(channel_rule(c, rope.sections), rope.base);
+  __syncthreads();
+  const int64_t row = static_cast<int64_t>(blockIdx.x) * kPrepWarps + threadIdx.x / 32;
+  if (row >= rows) return;
+  const int lane = threadIdx.x % 32;
+  const int n = static_cast<int>((row / H) % N);
+  const float* src = acc + row * Dpad;
+  for (int c = lane; c < D; c += 32) {
+    float x = src[c];
+    if (rope.pos != nullptr) {
+      const ChannelRule rule = channel_rule(c, rope.sections);
+      if (rule.axis >= 0) {
+        float cs, sn;
+        rope_sincos(rope.pos[static_cast<int64_t>(n) * 3 + rule.axis], freq[c], -1.f, cs, sn);
+        x = x * cs + rule.sign * src[rule.partner] * sn;
+      }
+    }
+    out[row * D + c] = from_float<T>(x * scale);
+  }
+}
+
 // rope3d: x [B, N, H, D] → rotated (direction −1: back), same dtype. Angles, cos/sin and
 // the rotation in fp64 for every dtype (as on the CPU): the standalone op is not on a hot
 // path, so it is as exact as the output dtype allows.
@@ -429,9 +459,6 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cuda(
   return {o, lse};
 }
 
-at::Tensor rope3d_cuda(const at::Tensor& x_, const at::Tensor& pos_, c10::IntArrayRef sections, double base,
-                       bool inverse);
-
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_cuda(
     const at::Tensor& do_, const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_,
     const at::Tensor& o_, const at::Tensor& lse_, const at::Tensor& q_frame_, const at::Tensor& k_frame_,
@@ -527,13 +554,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
     a.gate = fused && P.gate_mode ? gate.data_ptr<float>() : nullptr;
     a.gate_mode = P.gate_mode;
     launch_backward<T>(a, static_cast<int>(P.Dpad), stream);
+    if (fused) {
+      // dq = scale · R(−pos) (dS·K): the accumulator holds the product in the rotated frame
+      dq = at::empty_like(q);
+      const int64_t rows = P.B * P.Nq * P.H;
+      dq_finish_kernel<T><<<static_cast<unsigned>((rows + kPrepWarps - 1) / kPrepWarps), kPrepWarps * 32, 0, stream>>>(
+          dq_accum.data_ptr<float>(), static_cast<T*>(dq.data_ptr()), rows, static_cast<int>(P.Nq),
+          static_cast<int>(P.H), static_cast<int>(P.D), static_cast<int>(P.Dpad), static_cast<float>(scale),
+          make_rope(qp, sections, base));
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
   });
-  if (fused) {
-    // dq = scale · R(−pos) (dS·K): the accumulator holds the product in the rotated frame
-    at::Tensor acc = dq_accum.narrow(3, 0, P.D).mul_(scale);
-    if (P.rope) acc = rope3d_cuda(acc, *qp, sections, base, /*inverse=*/true);
-    dq = acc.to(dt);
-  }
   return {dq, dk, dv, make_dgate(dgate_rows)};
 }
 
