@@ -494,7 +494,12 @@ struct BwdConfig {
   // [4][64] and the dSᵀ tile [64 keys][64 + 8 queries] (16-byte row shift: ldmatrix phases
   // hit distinct banks)
   static constexpr int kLdS = 64 + 8;
-  static constexpr size_t kFusedTileBytes = kTileBytes + sizeof(float) * 6 * 64 + sizeof(E) * 64 * kLdS;
+  // At kD = 128 the dSᵀ tile takes the current stage's dO tile instead (dead once dV and dK
+  // are formed; one more barrier per tile): 108 KB instead of 117 KB, so two blocks fit an
+  // SM (the 255 registers of each allow two as well).
+  static constexpr bool kDsInStage = kD == 128;
+  static constexpr size_t kFusedTileBytes =
+      kTileBytes + sizeof(float) * 6 * 64 + (kDsInStage ? 0 : sizeof(E) * 64 * kLdS);
   static constexpr size_t kFusedSmem = kFusedTileBytes > kStageBytes ? kFusedTileBytes : kStageBytes;
 };
 
@@ -555,7 +560,7 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
   int* sKf = sQf + 2 * 64;                                  // [64]
   float* sGate = reinterpret_cast<float*>(sKf + 64);        // fused: [2][64]
   float* sRed = sGate + 2 * 64;                             // fused: [4 warps][64]
-  E* sdS = reinterpret_cast<E*>(sRed + 4 * 64);             // fused: [64 keys][kLdS]
+  E* sdS = reinterpret_cast<E*>(sRed + 4 * 64);             // fused, kD = 64: [64 keys][kLdS]
   __shared__ double freq[kD];
 
   const int kb = blockIdx.x, h = blockIdx.y, b = blockIdx.z;
@@ -598,6 +603,15 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
 #pragma unroll
     for (int e = 0; e < 4; ++e) dk[0][dt][e] = dv[0][dt][e] = 0.f;
   const int warp_row = warp * 16;  // this warp's 16 keys
+  // fused: this warp's 16 key rows of dSᵀ (C fragments) → a [64 keys][kLdS] tile as E
+  auto store_ds = [&](E* tile, const float (&ds)[1][8][4]) {
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int half = 0; half < 2; ++half)
+        *reinterpret_cast<uint32_t*>(tile + (warp_row + g + 8 * half) * kLdS + nt * 8 + 2 * t) =
+            pack2<E>(ds[0][nt][2 * half], ds[0][nt][2 * half + 1]);
+  };
   const float es = args.exp_scale;
 
   for (int it = 0; it < n_tiles; ++it) {
@@ -670,13 +684,6 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
           s[0][nt][e] *= gi;
         }
       gemm_pv<E, kP, 1, kD>(dv, s, do_s, 64 * kLd);  // dV += (g∘P)ᵀ dO
-      // dSᵀ → shared memory as E (this warp's 16 key rows), for dQ = dS K below
-#pragma unroll
-      for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-        for (int half = 0; half < 2; ++half)
-          *reinterpret_cast<uint32_t*>(sdS + (warp_row + g + 8 * half) * kLdS + nt * 8 + 2 * t) =
-              pack2<E>(dp[0][nt][2 * half], dp[0][nt][2 * half + 1]);
     } else {
 #pragma unroll
       for (int nt = 0; nt < 8; ++nt)
@@ -686,8 +693,14 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
           dp[0][nt][e] = s[0][nt][e] * (dp[0][nt][e] - delta_s[ic]);  // dSᵀ
         }
     }
+    if constexpr (kFused && !C::kDsInStage) store_ds(sdS, dp);
     gemm_pv<E, kP, 1, kD>(dk, dp, q_s, 64 * kLd);  // dK += dSᵀ q
     if constexpr (kFused) {
+      E* const ds_tile = C::kDsInStage ? sdO + stage * kTile : sdS;
+      if constexpr (C::kDsInStage) {
+        __syncthreads();  // every warp is done with this stage's dO: its tile takes dSᵀ
+        store_ds(ds_tile, dp);
+      }
       __syncthreads();  // dSᵀ and the d-gate partials of all four warps are in shared memory
       if (with_gate && threadIdx.x < qrows) {
         const int r = threadIdx.x;
@@ -710,7 +723,7 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
 #pragma unroll
         for (int kk = 0; kk < 4; ++kk) {
           uint32_t af[4];
-          ldsm_x4_trans(af, sdS + (kk * 16 + a_k) * kLdS + warp_row + a_q);
+          ldsm_x4_trans(af, ds_tile + (kk * 16 + a_k) * kLdS + warp_row + a_q);
 #pragma unroll
           for (int dtp = 0; dtp < 4; ++dtp) {
             uint32_t bf[4];
