@@ -214,8 +214,8 @@ def local_attention(
     Backward on CUDA: bf16/fp16 use one fused kernel per key block that adds dq and
     d head_gate by fp32 atomics (their last bits vary from run to run); under
     ``torch.use_deterministic_algorithms(True)``, and for fp32 inputs, two kernels without
-    atomics run instead (bit-reproducible, ~1.5x the backward time). The CPU backward is
-    deterministic.
+    atomics run instead (bit-reproducible; 1.1–1.35x the fused backward's time on an H100).
+    The CPU backward is deterministic.
     """
     op = "local_attention"
     for name, x in (("q", q), ("k", k), ("v", v)):
