@@ -148,17 +148,18 @@ struct Geom {
 
 // cp.async of rows [row0, row0 + kRows) ∩ [.., row_end) of one (b, h) of an operand into a
 // shared tile [kP][kRows][kLd]; rows past row_end are zero-filled (their products must be 0,
-// not stale shared memory, which may hold NaN).
-template <typename E, int kP, int kD, int kRows>
+// not stale shared memory, which may hold NaN). kNT: the block's threads (the tile helpers
+// below take it too, so that a kernel of another block size can share them).
+template <typename E, int kP, int kD, int kRows, int kNT = kThreads>
 __device__ __forceinline__ void load_tile(E* dst, const Operand& op, int b, int h, int row0, int row_end) {
   constexpr int kLd = Geom<kD>::kLd;
   constexpr int kChunks = kD / 8;  // 16-byte chunks per row
   constexpr int kTotal = kP * kRows * kChunks;
-  static_assert(kTotal % kThreads == 0, "every thread copies the same number of chunks");
+  static_assert(kTotal % kNT == 0, "every thread copies the same number of chunks");
   const E* base = static_cast<const E*>(op.ptr) + b * op.batch + h * op.head;
 #pragma unroll
-  for (int it = 0; it < kTotal / kThreads; ++it) {
-    const int idx = it * kThreads + static_cast<int>(threadIdx.x);
+  for (int it = 0; it < kTotal / kNT; ++it) {
+    const int idx = it * kNT + static_cast<int>(threadIdx.x);
     const int p = idx / (kRows * kChunks);
     const int r = (idx / kChunks) % kRows;
     const int c = idx % kChunks;
@@ -170,9 +171,9 @@ __device__ __forceinline__ void load_tile(E* dst, const Operand& op, int b, int 
 }
 
 // n int32/fp32 values src[first .. first + n) ∩ [.., end) into shared memory (zero past end).
-template <typename V>
+template <typename V, int kNT = kThreads>
 __device__ __forceinline__ void load_vector(V* dst, const V* src, int first, int end, int n) {
-  for (int r = threadIdx.x; r < n; r += kThreads) {
+  for (int r = threadIdx.x; r < n; r += kNT) {
     const bool ok = first + r < end;
     cp_async4(dst + r, ok ? src + first + r : src, ok);
   }
@@ -278,12 +279,12 @@ __device__ __forceinline__ void stage_rows(float* dst, const float (&acc)[kMT][G
 // Rows [0, rows) of a staged fp32 tile → out[((b·N + n0 + r)·H + h)·D + c] in T, rotated
 // back by `rope` (direction −1) when rope.pos is set. One warp per row, lanes over
 // channels (coalesced stores). freq: per-channel frequencies (shared, kD entries).
-template <typename T, int kD>
+template <typename T, int kD, int kNT = kThreads>
 __device__ __forceinline__ void write_rows(T* out, const float* staged, int rows, int b, int n0, int h,
                                            int N, int H, int D, const Rope& rope, const double* freq) {
   constexpr int kLdF = Geom<kD>::kLdF;
   const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
-  for (int r = warp; r < rows; r += kThreads / 32) {
+  for (int r = warp; r < rows; r += kNT / 32) {
     const int n = n0 + r;
     T* dst = out + ((static_cast<int64_t>(b) * N + n) * H + h) * D;
     const float* src = staged + r * kLdF;
@@ -302,9 +303,10 @@ __device__ __forceinline__ void write_rows(T* out, const float* staged, int rows
   }
 }
 
+template <int kNT = kThreads>
 __device__ __forceinline__ void fill_freq(double* freq, const Rope& rope, int D) {
   if (rope.pos == nullptr) return;
-  for (int c = threadIdx.x; c < D; c += kThreads) freq[c] = rope_freq(channel_rule(c, rope.sections), rope.base);
+  for (int c = threadIdx.x; c < D; c += kNT) freq[c] = rope_freq(channel_rule(c, rope.sections), rope.base);
 }
 
 __device__ __forceinline__ float quad_sum(float x) {
