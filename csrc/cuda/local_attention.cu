@@ -180,18 +180,7 @@ __global__ void __launch_bounds__(kPrepWarps * 32) dq_finish_kernel(const float*
   const int lane = threadIdx.x % 32;
   const int n = static_cast<int>((row / H) % N);
   const float* src = acc + row * Dpad;
-  for (int c = lane; c < D; c += 32) {
-    float x = src[c];
-    if (rope.pos != nullptr) {
-      const ChannelRule rule = channel_rule(c, rope.sections);
-      if (rule.axis >= 0) {
-        float cs, sn;
-        rope_sincos(rope.pos[static_cast<int64_t>(n) * 3 + rule.axis], freq[c], -1.f, cs, sn);
-        x = x * cs + rule.sign * src[rule.partner] * sn;
-      }
-    }
-    out[row * D + c] = from_float<T>(x * scale);
-  }
+  for (int c = lane; c < D; c += 32) out[row * D + c] = from_float<T>(rope_channel(src, c, n, rope, freq, -1.f) * scale);
 }
 
 // rope3d: x [B, N, H, D] → rotated (direction −1: back), same dtype. Angles, cos/sin and

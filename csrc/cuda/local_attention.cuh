@@ -175,4 +175,22 @@ __device__ __forceinline__ void rope_sincos(int p, double freq, float direction,
   s *= direction;
 }
 
+// Channel c of one token's row rotated by that token's position (direction −1: back):
+// x_c cos + sign · x_partner sin, or x_c itself where nothing rotates (rope.pos nullptr, or
+// a channel outside the rotating pairs). freq: per-channel frequencies (rope_freq), read
+// only where a channel rotates. The epilogues and dq's finish rotate back with it (the prep
+// pass keeps its own copy: it also needs x for the dot product, and a shared load changed
+// its code).
+template <typename S>
+__device__ __forceinline__ float rope_channel(const S* row, int c, int n, const Rope& rope, const double* freq,
+                                              float direction) {
+  const float x = to_float(row[c]);
+  if (rope.pos == nullptr) return x;
+  const ChannelRule rule = channel_rule(c, rope.sections);
+  if (rule.axis < 0) return x;
+  float cs, sn;
+  rope_sincos(rope.pos[static_cast<int64_t>(n) * 3 + rule.axis], freq[c], direction, cs, sn);
+  return x * cs + rule.sign * to_float(row[rule.partner]) * sn;
+}
+
 }  // namespace horizonstream::cuda::la

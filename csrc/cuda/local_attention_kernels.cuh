@@ -288,18 +288,7 @@ __device__ __forceinline__ void write_rows(T* out, const float* staged, int rows
     const int n = n0 + r;
     T* dst = out + ((static_cast<int64_t>(b) * N + n) * H + h) * D;
     const float* src = staged + r * kLdF;
-    for (int c = lane; c < D; c += 32) {
-      float x = src[c];
-      if (rope.pos != nullptr) {
-        const ChannelRule rule = channel_rule(c, rope.sections);
-        if (rule.axis >= 0) {
-          float cs, sn;
-          rope_sincos(rope.pos[static_cast<int64_t>(n) * 3 + rule.axis], freq[c], -1.f, cs, sn);
-          x = x * cs + rule.sign * src[rule.partner] * sn;
-        }
-      }
-      dst[c] = from_float<T>(x);
-    }
+    for (int c = lane; c < D; c += 32) dst[c] = from_float<T>(rope_channel(src, c, n, rope, freq, -1.f));
   }
 }
 
