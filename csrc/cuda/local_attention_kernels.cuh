@@ -895,36 +895,28 @@ void forward_for(const FwdArgs& args, cudaStream_t stream) {
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
+// One block per 64-row block of `rows` (keys for dK/dV, queries for dQ) × head × batch.
+template <typename Args>
+void launch_row_blocks(void (*kernel)(Args), int rows, size_t smem, const Args& args, cudaStream_t stream) {
+  if (rows <= 0) return;
+  set_smem(kernel, smem);
+  kernel<<<dim3((rows + 63) / 64, args.H, args.B), kThreads, smem, stream>>>(args);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
 template <typename T, int kD>
 void backward_for(const BwdArgs& args, cudaStream_t stream) {
   using C = BwdConfig<T, kD>;
+  static_assert(kBN == 64 && kBackwardBlock == 64, "the backward's blocks are 64 rows");
   if constexpr (C::kP == 1) {
     if (args.dq_accum != nullptr) {  // fused: one kernel, dQ by atomics (the host zeroed it)
-      if (args.Nk > 0) {
-        auto kernel = dkdv_kernel<T, kD, true>;
-        set_smem(kernel, C::kFusedSmem);
-        const dim3 grid((args.Nk + kBN - 1) / kBN, args.H, args.B);
-        kernel<<<grid, kThreads, C::kFusedSmem, stream>>>(args);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-      }
+      launch_row_blocks(dkdv_kernel<T, kD, true>, args.Nk, C::kFusedSmem, args, stream);
       return;
     }
   }
   TORCH_CHECK(args.dq_accum == nullptr, "local_attention_bwd: the fused backward takes bf16/fp16");
-  if (args.Nk > 0) {
-    auto kernel = dkdv_kernel<T, kD, false>;
-    set_smem(kernel, C::kSmem);
-    const dim3 grid((args.Nk + kBN - 1) / kBN, args.H, args.B);
-    kernel<<<grid, kThreads, C::kSmem, stream>>>(args);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  }
-  if (args.Nq > 0) {
-    auto kernel = dq_kernel<T, kD>;
-    set_smem(kernel, C::kSmem);
-    const dim3 grid((args.Nq + 63) / 64, args.H, args.B);
-    kernel<<<grid, kThreads, C::kSmem, stream>>>(args);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  }
+  launch_row_blocks(dkdv_kernel<T, kD, false>, args.Nk, C::kSmem, args, stream);
+  launch_row_blocks(dq_kernel<T, kD>, args.Nq, C::kSmem, args, stream);
 }
 
 }  // namespace kernels
