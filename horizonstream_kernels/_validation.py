@@ -124,6 +124,43 @@ def reject_fla_options(op: str, **options) -> None:
             raise NotImplementedError(f"{op}: fla's option {name}={value!r} is not supported")
 
 
+def state_as_kv(op: str, state: Optional[torch.Tensor], v_first: bool) -> Optional[torch.Tensor]:
+    """fla's `state_v_first=True`: a caller's [.., V, K] state as the ops' [.., K, V] (a view;
+    the ops copy what they keep)."""
+    if not isinstance(v_first, bool):
+        raise TypeError(f"{op}: argument 'state_v_first' must be a bool, got {type(v_first).__name__}")
+    if not v_first or state is None:
+        return state
+    expect_tensor(op, "initial_state", state)
+    if state.dim() != 4:
+        raise ValueError(f"{op}: argument 'initial_state' must be 4-D [N, H, V, K] with state_v_first=True, "
+                         f"got shape {_shape(state)}")
+    return state.transpose(-1, -2)
+
+
+def state_from_kv(state: Optional[torch.Tensor], v_first: bool) -> Optional[torch.Tensor]:
+    """The ops' [.., K, V] state in the caller's layout ([.., V, K], contiguous, with
+    state_v_first=True)."""
+    return state.transpose(-1, -2).contiguous() if v_first and state is not None else state
+
+
+def time_reversed(op: str, xs, cu_seqlens: Optional[torch.Tensor]):
+    """xs ([B, T, ...] each) with time reversed inside every sequence (the whole T, or each
+    cu_seqlens segment): fla's `reverse=True` runs the recurrence from the last token of a
+    sequence to its first, which is the forward recurrence over the reversed tokens. The
+    index is its own inverse, so the same call maps the outputs back."""
+    T = xs[0].shape[1]
+    device = xs[0].device
+    t = torch.arange(T, device=device)
+    if cu_seqlens is None:
+        index = T - 1 - t
+    else:
+        cu = cu_seqlens.to(device=device, dtype=torch.int64)
+        seq = torch.searchsorted(cu[1:], t, right=True)
+        index = cu[seq] + cu[seq + 1] - 1 - t
+    return [x.index_select(1, index) for x in xs]
+
+
 def check_gla_inputs(
     op: str,
     q,

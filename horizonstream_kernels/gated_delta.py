@@ -35,6 +35,8 @@ from ._validation import (
     expect_shape,
     expect_tensor,
     reject_fla_options,
+    state_as_kv,
+    state_from_kv,
 )
 from .reference.gated_delta import (
     bounded_gate_from_logits,
@@ -179,8 +181,15 @@ if _extension.extension_loaded():
 # on the result: performance hints of fla's kernels. Rejected unless left at their defaults:
 # layouts and modes this op does not have.
 _FLA_NO_EFFECT = ("disable_recompute", "cu_seqlens_cpu")
-_FLA_UNSUPPORTED = ("state_v_first", "transpose_state_layout", "return_intermediate_states",
+_FLA_UNSUPPORTED = ("return_intermediate_states",
                     "cp_context", "use_graph", "max_num_seqs", "ssm_state_indices", "num_accepted_tokens")
+
+
+def _state_v_first(op, extra) -> bool:
+    """fla's state_v_first, or its deprecated name transpose_state_layout (popped from extra)."""
+    if "state_v_first" in extra and "transpose_state_layout" in extra:
+        raise ValueError(f"{op}: pass state_v_first or its old name transpose_state_layout, not both")
+    return extra.pop("state_v_first", extra.pop("transpose_state_layout", False))
 
 
 def _fla_options(op, q, g, beta, A_log, dt_bias, use_gate_in_kernel, use_beta_sigmoid_in_kernel,
@@ -329,34 +338,40 @@ def chunk_gated_delta(
         lower_bound: the bounded gate g ← lower_bound · sigmoid(exp(A_log) · (g + dt_bias))
             (A_log optional); safe_gate=True checks lower_bound ∈ [-5, 0).
         chunk_size: 64 only. disable_recompute, cu_seqlens_cpu: accepted, no effect.
-        state_v_first, return_intermediate_states, cp_context, use_graph, max_num_seqs:
-            only at their defaults (NotImplementedError otherwise).
+        state_v_first (or its old name transpose_state_layout): True takes initial_state
+            and returns final_state as [N, H, V, K].
+        return_intermediate_states, cp_context, use_graph,
+            max_num_seqs: only at their defaults (NotImplementedError otherwise).
     Returns:
         (o [B, T, H, V] in v.dtype, final_state [N, H, K, V] fp32 or None).
     """
+    state_v_first = _state_v_first("chunk_gated_delta", fla_kwargs)
     g, beta, A_log, dt_bias = _fla_options(
         "chunk_gated_delta", q, g, beta, A_log, dt_bias, use_gate_in_kernel, use_beta_sigmoid_in_kernel,
         allow_neg_eigval, safe_gate, lower_bound, chunk_size, fla_kwargs)
     return _gated_delta("chunk_gated_delta", CHUNK_KERNEL, chunk_gated_delta_reference, q, k, v, g,
                         beta, scale, initial_state, output_final_state, use_qk_l2norm_in_kernel,
-                        A_log, dt_bias, cu_seqlens, backend, check_gates)
+                        A_log, dt_bias, cu_seqlens, backend, check_gates, state_v_first)
 
 
 def _gated_delta(op, kernel, reference_fn, q, k, v, g, beta, scale, initial_state, output_final_state,
-                 use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens, backend, check_gates):
+                 use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens, backend, check_gates, state_v_first):
     """Validates, then runs `reference_fn` (on the raw arguments: it applies the gate and
-    the norm itself) or the compiled `kernel` (on the prepared ones)."""
+    the norm itself) or the compiled `kernel` (on the prepared ones). state_v_first: fla's
+    [N, H, V, K] layout of initial_state and final_state."""
+    initial_state = state_as_kv(op, initial_state, state_v_first)
     checked = _check_inputs(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
                             use_qk_l2norm_in_kernel, A_log, dt_bias, check_gates)
     if _extension.use_reference(op, backend, checked[0].device, kernel):
-        return reference_fn(q, k, v, g, beta, scale, initial_state, output_final_state,
-                            use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
-    q, k, v, g, beta, scale, h0, cu, A_log, dt_bias = checked
-    q, k, g = _prepare_inputs(q, k, g, A_log, dt_bias, use_qk_l2norm_in_kernel)
-    beta = beta.contiguous()
-    kernel_op = getattr(torch.ops.horizonstream, kernel.split("::")[1])
-    o, ht = kernel_op(q, k, v, g, beta, scale, h0, cu)
-    return o, (ht if output_final_state else None)
+        o, ht = reference_fn(q, k, v, g, beta, scale, initial_state, output_final_state,
+                             use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
+    else:
+        q, k, v, g, beta, scale, h0, cu, A_log, dt_bias = checked
+        q, k, g = _prepare_inputs(q, k, g, A_log, dt_bias, use_qk_l2norm_in_kernel)
+        beta = beta.contiguous()
+        kernel_op = getattr(torch.ops.horizonstream, kernel.split("::")[1])
+        o, ht = kernel_op(q, k, v, g, beta, scale, h0, cu)
+    return o, (state_from_kv(ht, state_v_first) if output_final_state else None)
 
 
 def fused_recurrent_gated_delta(
@@ -385,12 +400,13 @@ def fused_recurrent_gated_delta(
 ):
     """Token-by-token form of `chunk_gated_delta` (same arguments, fla keywords included, and
     returns); backend="reference" runs the naive recurrence."""
+    state_v_first = _state_v_first("fused_recurrent_gated_delta", fla_kwargs)
     g, beta, A_log, dt_bias = _fla_options(
         "fused_recurrent_gated_delta", q, g, beta, A_log, dt_bias, use_gate_in_kernel,
         use_beta_sigmoid_in_kernel, allow_neg_eigval, safe_gate, lower_bound, chunk_size, fla_kwargs)
     return _gated_delta("fused_recurrent_gated_delta", RECURRENT_KERNEL, naive_recurrent_gated_delta,
                         q, k, v, g, beta, scale, initial_state, output_final_state, use_qk_l2norm_in_kernel, A_log,
-                        dt_bias, cu_seqlens, backend, check_gates)
+                        dt_bias, cu_seqlens, backend, check_gates, state_v_first)
 
 
 def gated_delta_step(

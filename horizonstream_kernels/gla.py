@@ -22,6 +22,9 @@ from ._validation import (
     check_state,
     expect_tensor,
     reject_fla_options,
+    state_as_kv,
+    state_from_kv,
+    time_reversed,
 )
 from .reference.gla import chunk_gla_reference, naive_recurrent_gla
 
@@ -119,54 +122,69 @@ def chunk_gla(
         backend: "auto" runs the compiled kernel of the tensors' device (error if this build
             has none); "reference" runs the plain-PyTorch chunked form.
         check_gates: raise ValueError if any g > 0.
-        state_v_first, cu_seqlens_cpu: fla's keywords, so that fla calls run unchanged;
-            the [V, K] state layout is not supported (True raises), cu_seqlens_cpu has no
-            effect.
+        state_v_first: fla's keyword: True takes initial_state and returns final_state
+            in the [N, H, V, K] layout.
+        cu_seqlens_cpu: fla's keyword, accepted with no effect.
     Returns:
         (o, final_state): o [B, T, H, V] in v.dtype; final_state [N, H, K, V] fp32 (fp64 for
         fp64 inputs) or None.
     """
-    reject_fla_options("chunk_gla", state_v_first=state_v_first)
+    initial_state = state_as_kv("chunk_gla", initial_state, state_v_first)
     q, k, v, g, scale, h0, cu = check_gla_inputs(
         "chunk_gla", q, k, v, g, scale, initial_state, cu_seqlens, check_gates
     )
     if _extension.use_reference("chunk_gla", backend, q.device):
-        return chunk_gla_reference(q, k, v, g, scale, h0, output_final_state, cu)
-    o, ht = torch.ops.horizonstream.chunk_gla_fwd(q, k, v, g, scale, h0, cu)
-    return o, (ht if output_final_state else None)
+        o, ht = chunk_gla_reference(q, k, v, g, scale, h0, output_final_state, cu)
+    else:
+        o, ht = torch.ops.horizonstream.chunk_gla_fwd(q, k, v, g, scale, h0, cu)
+    return o, (state_from_kv(ht, state_v_first) if output_final_state else None)
 
 
 def fused_recurrent_gla(
     q: torch.Tensor,
     k: torch.Tensor,
     v: torch.Tensor,
-    gk: torch.Tensor,
+    gk: Optional[torch.Tensor] = None,
+    gv: Optional[torch.Tensor] = None,
     scale: Optional[float] = None,
     initial_state: Optional[torch.Tensor] = None,
     output_final_state: bool = False,
-    cu_seqlens: Optional[torch.Tensor] = None,
-    *,
-    gv: Optional[torch.Tensor] = None,
     reverse: bool = False,
     state_v_first: bool = False,
+    cu_seqlens: Optional[torch.Tensor] = None,
+    *,
     backend: str = "auto",
     check_gates: bool = False,
 ):
     """Token-by-token gated linear attention: the function of `chunk_gla`, for decoding and
-    short sequences. Arguments and returns as in `chunk_gla`, with the decay named `gk`
-    (fla's name). backend="reference" runs the naive recurrence. Its gradient is the
-    chunked backward kernel (the same function, so the same gradient). fla's `gv` (a
-    value-side decay), `reverse` and `state_v_first` are accepted as keywords at their
-    defaults only.
+    short sequences. Arguments and returns as in `chunk_gla`, in fla's positional order,
+    with the decay named `gk` (fla's name; None: no decay, as in fla). backend="reference"
+    runs the naive recurrence. Its gradient is the
+    chunked backward kernel (the same function, so the same gradient). fla's keywords:
+    `reverse=True` runs each sequence from its last token to its first (initial_state is
+    the state before the last token, final_state the one after the first);
+    `state_v_first=True` as in `chunk_gla`; `gv` (a value-side decay) only at its default
+    None (NotImplementedError otherwise: the kernels decay the key side only).
     """
-    reject_fla_options("fused_recurrent_gla", gv=gv, reverse=reverse, state_v_first=state_v_first)
+    op = "fused_recurrent_gla"
+    reject_fla_options(op, gv=gv)
+    if not isinstance(reverse, bool):
+        raise TypeError(f"{op}: argument 'reverse' must be a bool, got {type(reverse).__name__}")
+    initial_state = state_as_kv(op, initial_state, state_v_first)
+    if gk is None:
+        gk = torch.zeros_like(expect_tensor(op, "q", q))
     q, k, v, gk, scale, h0, cu = check_gla_inputs(
-        "fused_recurrent_gla", q, k, v, gk, scale, initial_state, cu_seqlens, check_gates, "gk"
+        op, q, k, v, gk, scale, initial_state, cu_seqlens, check_gates, "gk"
     )
-    if _extension.use_reference("fused_recurrent_gla", backend, q.device):
-        return naive_recurrent_gla(q, k, v, gk, scale, h0, output_final_state, cu)
-    o, ht = torch.ops.horizonstream.fused_recurrent_gla_fwd(q, k, v, gk, scale, h0, cu)
-    return o, (ht if output_final_state else None)
+    if reverse:
+        q, k, v, gk = time_reversed(op, (q, k, v, gk), cu)
+    if _extension.use_reference(op, backend, q.device):
+        o, ht = naive_recurrent_gla(q, k, v, gk, scale, h0, output_final_state, cu)
+    else:
+        o, ht = torch.ops.horizonstream.fused_recurrent_gla_fwd(q, k, v, gk, scale, h0, cu)
+    if reverse:
+        (o,) = time_reversed(op, (o,), cu)
+    return o, (state_from_kv(ht, state_v_first) if output_final_state else None)
 
 
 def gla_step(

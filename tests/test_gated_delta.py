@@ -212,8 +212,10 @@ def test_fla_keyword_errors():
         hk.chunk_gated_delta(q, k, v, g, beta, use_gate_in_kernel=True, A_log=A_log, safe_gate=True)
     with pytest.raises(ValueError, match="64-token chunks"):
         hk.chunk_gated_delta(q, k, v, g, beta, chunk_size=32)
-    with pytest.raises(NotImplementedError, match="state_v_first=True"):
-        hk.fused_recurrent_gated_delta(q, k, v, g, beta, state_v_first=True)
+    with pytest.raises(NotImplementedError, match="return_intermediate_states=True"):
+        hk.fused_recurrent_gated_delta(q, k, v, g, beta, return_intermediate_states=True)
+    with pytest.raises(ValueError, match="not both"):
+        hk.chunk_gated_delta(q, k, v, g, beta, state_v_first=True, transpose_state_layout=True)
     with pytest.raises(TypeError, match="unexpected keyword argument 'not_an_option'"):
         hk.chunk_gated_delta(q, k, v, g, beta, not_an_option=1)
     # defaults of the unsupported ones are fine
@@ -237,3 +239,17 @@ def test_prepare_op_gradients_and_registration():
     torch.library.opcheck(op, (q, k, g, A_log, dt_bias, True, True))
     torch.library.opcheck(op, (q.detach().float(), k.detach().float(), g.detach().float(),
                                A_log.detach().float(), None, True, True))
+
+
+@pytest.mark.parametrize("op", sorted(OPS))
+@pytest.mark.parametrize("name", ["state_v_first", "transpose_state_layout"])
+def test_state_v_first_is_the_transposed_state(op, name):
+    """fla's state_v_first=True (old name transpose_state_layout): initial_state and
+    final_state as [N, H, V, K]."""
+    q, k, v, g, beta, h0 = _inputs(2, 70, 2, 8, 6, 1.0, 11)
+    o, ht = OPS[op](q, k, v, g, beta, initial_state=h0, output_final_state=True)
+    o_vk, ht_vk = OPS[op](q, k, v, g, beta, initial_state=h0.transpose(-1, -2).contiguous(),
+                          output_final_state=True, **{name: True})
+    assert ht_vk.shape == (2, 2, 6, 8) and ht_vk.is_contiguous()
+    torch.testing.assert_close(o_vk, o, rtol=0, atol=0)
+    torch.testing.assert_close(ht_vk, ht.transpose(-1, -2), rtol=0, atol=0)

@@ -347,3 +347,71 @@ def test_direct_op_call_checks_cu_seqlens_values():
     for cu in ([0, 4, 10_000_000], [0, 4, 40], [0, 6, 4, 10], [2, 10]):
         with pytest.raises(RuntimeError, match="cu_seqlens"):
             torch.ops.horizonstream.chunk_gla_fwd(q, k, v, g, 0.5, None, torch.tensor(cu))
+
+
+def _reverse_recurrence(q, k, v, g, scale, h0, bounds, packed):
+    """fla's reverse=True written out in fp64: each sequence from its last token to its first,
+    S ← diag(exp(g_t)) S + k_t v_tᵀ, o_t = scale · q_tᵀ S. Returns o and the states after
+    each sequence's first token."""
+    q, k, v, g = (x.double() for x in (q, k, v, g))
+    B, T, H, K = q.shape
+    o = torch.zeros(B, T, H, v.shape[-1], dtype=torch.float64)
+    states = []
+    for n, (s, e) in enumerate(bounds):
+        b = 0 if packed else n  # packed along T (cu_seqlens, B == 1) or one sequence per batch row
+        S = torch.zeros(H, K, v.shape[-1], dtype=torch.float64) if h0 is None else h0[n].double().clone()
+        for t in reversed(range(s, e)):
+            S = torch.exp(g[b, t])[:, :, None] * S + k[b, t][:, :, None] * v[b, t][:, None, :]
+            o[b, t] = scale * torch.einsum("hk,hkv->hv", q[b, t], S)
+        states.append(S)
+    return o, torch.stack(states)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@given(lengths=st.lists(st.integers(0, 90), min_size=1, max_size=3).filter(lambda l: sum(l) > 0),
+       packed=st.booleans(), strength=STRENGTHS, with_state=st.booleans(), seed=st.integers(0, 2**16))
+def test_fused_recurrent_reverse_matches_the_reverse_recurrence(device, lengths, packed, strength, with_state,
+                                                                seed):
+    """fla's reverse=True, with packed sequences (cu_seqlens) or a batch of equal ones."""
+    require_kernel(device)
+    dtype, tol = exact_dtype_and_tol(device)
+    if not packed:
+        lengths = [max(lengths)] * len(lengths)
+    B, T = (1, sum(lengths)) if packed else (len(lengths), lengths[0])
+    q, k, v, g, h0 = make_inputs(B, T, 2, 8, 6, strength=strength, dtype=dtype, device=device, seed=seed,
+                                 with_state=with_state, n_states=len(lengths))
+    cu = torch.tensor([0] + torch.tensor(lengths).cumsum(0).tolist(), dtype=torch.int64, device=device)
+    bounds = [(int(cu[n]), int(cu[n + 1])) for n in range(len(lengths))] if packed else [(0, T)] * B
+    o, ht = hk.fused_recurrent_gla(q, k, v, g, initial_state=h0, output_final_state=True,
+                                   cu_seqlens=cu if packed else None, reverse=True)
+    want_o, want_h = _reverse_recurrence(q.cpu(), k.cpu(), v.cpu(), g.cpu(), 8 ** -0.5,
+                                         None if h0 is None else h0.cpu(), bounds, packed)
+    assert rel_err(o.cpu(), want_o) < tol
+    assert rel_err(ht.cpu(), want_h) < tol
+
+
+def test_fused_recurrent_reverse_gradcheck():
+    q, k, v, g, h0 = make_inputs(1, 9, 2, 4, 3, strength=1.0, seed=3, with_state=True, n_states=2)
+    cu = torch.tensor([0, 4, 9])
+    leaves = [x.requires_grad_() for x in (q, k, v, g, h0)]
+
+    def f(q, k, v, g, h0):
+        o, ht = hk.fused_recurrent_gla(q, k, v, g, initial_state=h0, output_final_state=True, cu_seqlens=cu,
+                                       reverse=True)
+        return o, ht
+
+    assert torch.autograd.gradcheck(f, leaves)
+
+
+@pytest.mark.parametrize("op", sorted(OPS))
+def test_state_v_first_is_the_transposed_state(op):
+    """fla's state_v_first=True: initial_state and final_state as [N, H, V, K]."""
+    q, k, v, g, h0 = make_inputs(2, 70, 2, 8, 6, seed=4, with_state=True)
+    o, ht = OPS[op](q, k, v, g, initial_state=h0, output_final_state=True)
+    o_vk, ht_vk = OPS[op](q, k, v, g, initial_state=h0.transpose(-1, -2).contiguous(), output_final_state=True,
+                          state_v_first=True)
+    assert ht_vk.shape == (2, 2, 6, 8) and ht_vk.is_contiguous()
+    torch.testing.assert_close(o_vk, o, rtol=0, atol=0)
+    torch.testing.assert_close(ht_vk, ht.transpose(-1, -2), rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"\[N, H, K, V\]"):  # an untransposed state has the wrong shape
+        OPS[op](q, k, v, g, initial_state=h0, state_v_first=True)

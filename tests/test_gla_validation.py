@@ -137,15 +137,29 @@ def test_check_gates_under_torch_compile():
 
 def test_fla_keywords_run_unchanged_or_refuse_clearly():
     """fla's chunk_gla / fused_recurrent_gla keywords: accepted at their defaults (so fla calls
-    run as written), refused with NotImplementedError where they would change the layout."""
+    run as written); state_v_first and reverse are tested in test_gla.py; gv, a value-side
+    decay the kernels do not have, is refused with NotImplementedError."""
     q = torch.randn(1, 9, 2, 4)
     g = -torch.rand(1, 9, 2, 4)
     o, _ = hk.chunk_gla(q=q, k=q, v=q, g=g, state_v_first=False, cu_seqlens_cpu=None)
     o2, _ = hk.fused_recurrent_gla(q=q, k=q, v=q, gk=g, gv=None, reverse=False, state_v_first=False)
     torch.testing.assert_close(o, o2)
-    with pytest.raises(NotImplementedError, match="state_v_first"):
-        hk.chunk_gla(q, q, q, g, state_v_first=True)
-    with pytest.raises(NotImplementedError, match="gv"):
+    with pytest.raises(NotImplementedError, match="gv"):  # a value-side decay: not in the kernels
         hk.fused_recurrent_gla(q, q, q, g, gv=g)
-    with pytest.raises(NotImplementedError, match="reverse"):
-        hk.fused_recurrent_gla(q, q, q, g, reverse=True)
+    with pytest.raises(TypeError, match="state_v_first"):
+        hk.chunk_gla(q, q, q, g, state_v_first=1)
+    with pytest.raises(TypeError, match="reverse"):
+        hk.fused_recurrent_gla(q, q, q, g, reverse="yes")
+
+
+def test_fused_recurrent_gla_takes_fla_positional_order():
+    """fla's order (q, k, v, gk, gv, scale, initial_state, output_final_state, reverse,
+    state_v_first, cu_seqlens): an fla call with positional arguments binds the same way;
+    gk=None is no decay, as in fla."""
+    q, k, v, g, h0 = make_inputs(1, 12, 2, 4, 3, seed=5, with_state=True)
+    o, ht = hk.fused_recurrent_gla(q, k, v, g, None, 0.3, h0, True, False, False, None)
+    o2, ht2 = hk.fused_recurrent_gla(q, k, v, gk=g, scale=0.3, initial_state=h0, output_final_state=True)
+    torch.testing.assert_close(o, o2, rtol=0, atol=0)
+    torch.testing.assert_close(ht, ht2, rtol=0, atol=0)
+    o3, _ = hk.fused_recurrent_gla(q, k, v)
+    torch.testing.assert_close(o3, hk.fused_recurrent_gla(q, k, v, torch.zeros_like(q))[0], rtol=0, atol=0)
