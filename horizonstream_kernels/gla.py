@@ -145,21 +145,22 @@ def fused_recurrent_gla(
     k: torch.Tensor,
     v: torch.Tensor,
     gk: Optional[torch.Tensor] = None,
-    gv: Optional[torch.Tensor] = None,
     scale: Optional[float] = None,
     initial_state: Optional[torch.Tensor] = None,
     output_final_state: bool = False,
-    reverse: bool = False,
-    state_v_first: bool = False,
     cu_seqlens: Optional[torch.Tensor] = None,
     *,
+    gv: Optional[torch.Tensor] = None,
+    reverse: bool = False,
+    state_v_first: bool = False,
     backend: str = "auto",
     check_gates: bool = False,
 ):
     """Token-by-token gated linear attention: the function of `chunk_gla`, for decoding and
-    short sequences. Arguments and returns as in `chunk_gla`, in fla's positional order,
-    with the decay named `gk` (fla's name; None: no decay, as in fla). backend="reference"
-    runs the naive recurrence. Its gradient is the
+    short sequences. Arguments and returns as in `chunk_gla` (the positional order of
+    kernels.md §1; fla's `gv`, `reverse` and `state_v_first` are keywords here, fla takes
+    them by position too), with the decay named `gk` (fla's name; None: no decay, as in
+    fla). backend="reference" runs the naive recurrence. Its gradient is the
     chunked backward kernel (the same function, so the same gradient). fla's keywords:
     `reverse=True` runs each sequence from its last token to its first (initial_state is
     the state before the last token, final_state the one after the first);

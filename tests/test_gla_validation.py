@@ -152,14 +152,9 @@ def test_fla_keywords_run_unchanged_or_refuse_clearly():
         hk.fused_recurrent_gla(q, q, q, g, reverse="yes")
 
 
-def test_fused_recurrent_gla_takes_fla_positional_order():
-    """fla's order (q, k, v, gk, gv, scale, initial_state, output_final_state, reverse,
-    state_v_first, cu_seqlens): an fla call with positional arguments binds the same way;
-    gk=None is no decay, as in fla."""
-    q, k, v, g, h0 = make_inputs(1, 12, 2, 4, 3, seed=5, with_state=True)
-    o, ht = hk.fused_recurrent_gla(q, k, v, g, None, 0.3, h0, True, False, False, None)
-    o2, ht2 = hk.fused_recurrent_gla(q, k, v, gk=g, scale=0.3, initial_state=h0, output_final_state=True)
-    torch.testing.assert_close(o, o2, rtol=0, atol=0)
-    torch.testing.assert_close(ht, ht2, rtol=0, atol=0)
-    o3, _ = hk.fused_recurrent_gla(q, k, v)
-    torch.testing.assert_close(o3, hk.fused_recurrent_gla(q, k, v, torch.zeros_like(q))[0], rtol=0, atol=0)
+
+def test_fused_recurrent_gla_without_gk_is_no_decay():
+    """gk=None is no decay, as in fla."""
+    q, k, v, _, _ = make_inputs(1, 12, 2, 4, 3, seed=5)
+    torch.testing.assert_close(hk.fused_recurrent_gla(q, k, v)[0],
+                               hk.fused_recurrent_gla(q, k, v, torch.zeros_like(q))[0], rtol=0, atol=0)
