@@ -144,7 +144,7 @@ def state_from_kv(state: Optional[torch.Tensor], v_first: bool) -> Optional[torc
     return state.transpose(-1, -2).contiguous() if v_first and state is not None else state
 
 
-def time_reversed(op: str, xs, cu_seqlens: Optional[torch.Tensor]):
+def time_reversed(xs, cu_seqlens: Optional[torch.Tensor]):
     """xs ([B, T, ...] each) with time reversed inside every sequence (the whole T, or each
     cu_seqlens segment): fla's `reverse=True` runs the recurrence from the last token of a
     sequence to its first, which is the forward recurrence over the reversed tokens. The

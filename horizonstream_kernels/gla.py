@@ -178,13 +178,13 @@ def fused_recurrent_gla(
         op, q, k, v, gk, scale, initial_state, cu_seqlens, check_gates, "gk"
     )
     if reverse:
-        q, k, v, gk = time_reversed(op, (q, k, v, gk), cu)
+        q, k, v, gk = time_reversed((q, k, v, gk), cu)
     if _extension.use_reference(op, backend, q.device):
         o, ht = naive_recurrent_gla(q, k, v, gk, scale, h0, output_final_state, cu)
     else:
         o, ht = torch.ops.horizonstream.fused_recurrent_gla_fwd(q, k, v, gk, scale, h0, cu)
     if reverse:
-        (o,) = time_reversed(op, (o,), cu)
+        (o,) = time_reversed((o,), cu)
     return o, (state_from_kv(ht, state_v_first) if output_final_state else None)
 
 
