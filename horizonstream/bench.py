@@ -14,7 +14,9 @@ run), on the CPU the peak resident set (VmHWM, reset through /proc/self/clear_re
 fresh process per run (warm-up included; it counts the weights, the allocator's cache,
 the Python heap and the torch runtime; glibc's mmap threshold is fixed at 64 KiB in that
 process so that its RSS follows live memory) — plus the session's `state_bytes()`. CUDA timings synchronise the
-device before every clock read.
+device before every clock read. `--one-stream` streams only the longest length and reports
+the shorter ones from that same stream, as it stood when that many frames were complete
+(each such row says so in "measured_as").
 """
 from __future__ import annotations
 
@@ -79,44 +81,19 @@ def _median(xs):
     return xs[m] if len(xs) % 2 else 0.5 * (xs[m - 1] + xs[m])
 
 
-def run_stream(model, device, n_frames, size, dtype, window, chunk, pool) -> Dict:
-    """Streams n_frames through a fresh session; returns the run's measurements."""
-    W, H = size
-    session = StreamSession(model, window=window, chunk=chunk, dtype=dtype)
+def _peak_bytes(device, mem_kind) -> int:
     if device.type == "cuda":
-        torch.cuda.empty_cache()
-        torch.cuda.reset_peak_memory_stats(device)
-        mem_kind = "torch.cuda.max_memory_allocated"
-    else:
-        mem_kind = "VmHWM (peak RSS) after clear_refs" if _rss_reset() else "ru_maxrss (not resettable)"
-    marks = []  # (frames completed, seconds since start)
-    done = 0
-    _sync(device)
-    t0 = time.perf_counter()
-    pushed = 0
-    while pushed < n_frames:
-        n = min(window if pushed == 0 else chunk, n_frames - pushed)
-        idx = torch.arange(pushed, pushed + n, device=device) % pool.shape[0]
-        out = session.push(pool[idx])
-        pushed += n
-        done += len(out)
-        del out
-        _sync(device)
-        marks.append((done, time.perf_counter() - t0))
-    out = session.flush()
-    done += len(out)
-    del out
-    _sync(device)
-    marks.append((done, time.perf_counter() - t0))
-    total = marks[-1][1]
-    if device.type == "cuda":
-        peak = torch.cuda.max_memory_allocated(device)
-    elif mem_kind.startswith("VmHWM"):
-        peak = _rss_peak()
-    else:
-        import resource
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        return torch.cuda.max_memory_allocated(device)
+    if mem_kind.startswith("VmHWM"):
+        return _rss_peak()
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
+
+def _summarize(n_frames, marks, peak, mem_kind, state_bytes) -> Dict:
+    """The measurements of one stream (or of a prefix of one) from its (frames completed,
+    seconds) marks, one per push, and its peak memory."""
+    done, total = marks[-1]
     # steady state: after the first chunk; first / last 10 % of it by completed frames
     first_done, first_t = marks[0]
     steady = [(f - first_done, t - first_t) for f, t in marks[1:]]
@@ -143,8 +120,54 @@ def run_stream(model, device, n_frames, size, dtype, window, chunk, pool) -> Dic
         "ms_per_frame_steady_blocks": blocks,
         "ms_per_frame_steady_median_block": _median(blocks),
         "peak_memory_bytes": peak, "memory_measure": mem_kind,
-        "state_bytes": session.state_bytes(),
+        "state_bytes": state_bytes,
     }
+
+
+def run_stream(model, device, n_frames, size, dtype, window, chunk, pool, prefixes=()) -> Dict:
+    """Streams n_frames through a fresh session; returns the run's measurements.
+
+    prefixes: shorter stream lengths to report from this same stream (key "prefixes", one
+    entry each): the measurements up to the first push after which that many frames are
+    complete (so "frames_completed" may pass the length by less than a chunk), with the
+    peak memory reached by then. The stream is not flushed at a prefix."""
+    W, H = size
+    session = StreamSession(model, window=window, chunk=chunk, dtype=dtype)
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(device)
+        mem_kind = "torch.cuda.max_memory_allocated"
+    else:
+        mem_kind = "VmHWM (peak RSS) after clear_refs" if _rss_reset() else "ru_maxrss (not resettable)"
+    pending = sorted(n for n in set(prefixes) if 0 < n < n_frames)
+    snapshots = []
+    marks = []  # (frames completed, seconds since start)
+    done = 0
+    _sync(device)
+    t0 = time.perf_counter()
+    pushed = 0
+    while pushed < n_frames:
+        n = min(window if pushed == 0 else chunk, n_frames - pushed)
+        idx = torch.arange(pushed, pushed + n, device=device) % pool.shape[0]
+        out = session.push(pool[idx])
+        pushed += n
+        done += len(out)
+        del out
+        _sync(device)
+        marks.append((done, time.perf_counter() - t0))
+        while pending and done >= pending[0]:
+            snapshots.append(_summarize(pending.pop(0), list(marks), _peak_bytes(device, mem_kind), mem_kind,
+                                        session.state_bytes()))
+    out = session.flush()
+    done += len(out)
+    del out
+    _sync(device)
+    marks.append((done, time.perf_counter() - t0))
+    result = _summarize(n_frames, marks, _peak_bytes(device, mem_kind), mem_kind, session.state_bytes())
+    for snap in snapshots:
+        snap["measured_as"] = f"prefix of one {n_frames}-frame stream"
+    result["prefixes"] = snapshots
+    return result
 
 
 def _build(args, device):
@@ -160,7 +183,7 @@ def _build(args, device):
     return model, pool
 
 
-def _isolated_run(args, n_frames: int, dtype_name: str) -> Dict:
+def _isolated_run(args, n_frames: int, dtype_name: str, prefixes=()) -> Dict:
     """One CPU measurement in a fresh process: the peak RSS of a process that ran an earlier,
     different run would otherwise carry that run's allocator high-water mark."""
     if args.threads:
@@ -169,7 +192,7 @@ def _isolated_run(args, n_frames: int, dtype_name: str) -> Dict:
     model, pool = _build(args, device)
     dt = DTYPES[dtype_name]
     run_stream(model, device, args.window + 2 * args.chunk, args.size, dt, args.window, args.chunk, pool)
-    return run_stream(model, device, n_frames, args.size, dt, args.window, args.chunk, pool)
+    return run_stream(model, device, n_frames, args.size, dt, args.window, args.chunk, pool, prefixes)
 
 
 def main(argv=None) -> int:
@@ -193,6 +216,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--in-process", action="store_true",
                    help="CPU: run every measurement in this process (default: a fresh process each)")
+    p.add_argument("--one-stream", action="store_true",
+                   help="stream only the longest length; report the shorter ones as its prefixes "
+                        "(time and peak memory up to that point; saves the device time of the short runs)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
 
@@ -242,7 +268,23 @@ def main(argv=None) -> int:
         if not isolate:
             run_stream(model, device, args.window + 2 * args.chunk, args.size, dt, args.window, args.chunk, pool)
         rows = []
-        for n in args.frames:
+        fmt = lambda v: f"{v:.2f}" if v is not None else "-"
+
+        def record(r) -> None:
+            r["dtype"] = name
+            rows.append(r)
+            result["runs"].append(r)
+            write(result)  # after every run: a GPU call cut by its time limit keeps what finished
+            print(f"{name:>5} {r['frames']:>6} {r['fps']:>8.2f} {r['ms_per_frame']:>9.2f} "
+                  f"{fmt(r['ms_per_frame_steady']):>8} {fmt(r['ms_per_frame_steady_median_block']):>8} "
+                  f"{fmt(r['ms_per_frame_steady_first_10pct']):>9} "
+                  f"{fmt(r['ms_per_frame_steady_last_10pct']):>8} {r['peak_memory_bytes'] / 2**20:>9.1f} "
+                  f"{r['state_bytes'] / 2**20:>9.2f}" + (f"  ({r['measured_as']})" if "measured_as" in r else ""),
+                  flush=True)
+
+        streams = [(max(args.frames), sorted(set(args.frames))[:-1])] if args.one_stream else \
+            [(n, ()) for n in args.frames]
+        for n, prefixes in streams:
             if isolate:
                 import multiprocessing as mp
                 # glibc's dynamic mmap threshold lets large freed blocks stay in the heap, at
@@ -252,19 +294,12 @@ def main(argv=None) -> int:
                 # tiny model runs ~20 % slower). The spawned worker reads it at start.
                 os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "65536")
                 with mp.get_context("spawn").Pool(1) as workers:
-                    r = workers.apply(_isolated_run, (args, n, name))
+                    r = workers.apply(_isolated_run, (args, n, name, prefixes))
             else:
-                r = run_stream(model, device, n, args.size, dt, args.window, args.chunk, pool)
-            r["dtype"] = name
-            rows.append(r)
-            result["runs"].append(r)
-            write(result)  # after every run: a GPU call cut by its time limit keeps what finished
-            fmt = lambda v: f"{v:.2f}" if v is not None else "-"
-            print(f"{name:>5} {n:>6} {r['fps']:>8.2f} {r['ms_per_frame']:>9.2f} "
-                  f"{fmt(r['ms_per_frame_steady']):>8} {fmt(r['ms_per_frame_steady_median_block']):>8} "
-                  f"{fmt(r['ms_per_frame_steady_first_10pct']):>9} "
-                  f"{fmt(r['ms_per_frame_steady_last_10pct']):>8} {r['peak_memory_bytes'] / 2**20:>9.1f} "
-                  f"{r['state_bytes'] / 2**20:>9.2f}", flush=True)
+                r = run_stream(model, device, n, args.size, dt, args.window, args.chunk, pool, prefixes)
+            for prefix in r.pop("prefixes"):
+                record(prefix)
+            record(r)
         short, longest = rows[0], rows[-1]
 
         def ratio(a, b):

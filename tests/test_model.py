@@ -844,3 +844,18 @@ def test_benchmark_cli_runs_and_writes_its_json(tmp_path):
     assert res["runs"][0]["state_bytes"] > 0
     with pytest.raises(SystemExit):
         main(["--size", "518by154"])
+
+
+def test_benchmark_one_stream_reports_prefixes_of_the_longest(tmp_path):
+    import json
+    from horizonstream.bench import main
+    path = tmp_path / "b.json"
+    # chunk schedule 4 (window), then 3: frames complete at 4, 7, 10, 13, 16, 19, 20 (flush)
+    assert main(["--device", "cpu", "--preset", "tiny", "--size", "28x28", "--frames", "20,9,16", "--window", "4",
+                 "--chunk", "3", "--dtype", "fp32", "--in-process", "--one-stream", "--json", str(path)]) == 0
+    runs = json.loads(path.read_text())["runs"]
+    assert [r["frames"] for r in runs] == [9, 16, 20]
+    assert [r["frames_completed"] for r in runs] == [10, 16, 20]
+    assert [r.get("measured_as") for r in runs] == ["prefix of one 20-frame stream"] * 2 + [None]
+    assert runs[0]["seconds"] < runs[1]["seconds"] < runs[2]["seconds"]
+    assert all(r["peak_memory_bytes"] > 0 for r in runs)
