@@ -194,9 +194,10 @@ def _load_fla(device: torch.device):
 
 def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         suites=("gla", "local_attention"), checkpoint: Optional[Callable[[Report], None]] = None,
-        sweep: bool = True) -> Report:
+        sweep: bool = True, la_shapes: Optional[list] = None) -> Report:
     """Times every case of `suites`; `checkpoint(report)` is called after each row, so a run
-    cut short (a time limit on a GPU machine) still leaves the rows it finished."""
+    cut short (a time limit on a GPU machine) still leaves the rows it finished.
+    la_shapes: the local_attention (F, P, W, H, D) shapes to time (default: all of them)."""
     on_gpu = device.type == "cuda"
     ours = _extension.kernel_for("horizonstream::chunk_gla_fwd", device)
     shapes = GPU_SHAPES + (GPU_SWEEP if sweep else []) if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
@@ -268,17 +269,23 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         if device.type == "cuda":
             torch.cuda.empty_cache()
     if "local_attention" in suites:
-        _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint)
+        _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint, la_shapes)
     if "gated_delta" in suites:
         _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkpoint)
     report.speedups = _speedups(report.rows)
     return report
 
 
-def _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint=None):
+def _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint=None, shapes=None):
     from . import bench_local_attention as bla
 
     cases = bla.cases(device, dtype)
+    if shapes:
+        known = {tuple(c.shape) for c in cases}
+        unknown = [s for s in shapes if tuple(s) not in known]
+        if unknown:
+            raise ValueError(f"--la-shape: no local_attention case of shape {unknown}; the cases are {sorted(known)}")
+        cases = [c for c in cases if tuple(c.shape) in {tuple(s) for s in shapes}]
     for i, case in enumerate(cases, 1):
         progress(f"[{i}/{len(cases)}] {case.name} {case.pass_} {case.impl} {case.shape}")
         xs = bla.inputs_for(case, device, dtype)
@@ -503,6 +510,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--suite", default="all", choices=["all", "gla", "local_attention", "gated_delta"],
                         help="which ops to time (local_attention shapes are (frames, tokens per frame, window, H, D); "
                              "gated_delta times the report's one dtype: run it with --dtype float32 and bfloat16)")
+    parser.add_argument("--la-shape", action="append", default=None, metavar="F,P,W,H,D",
+                        type=lambda text: tuple(int(x) for x in text.split(",")),
+                        help="local_attention: time only this shape (repeatable; default: all)")
     args = parser.parse_args(argv)
 
     if args.device == "auto":
@@ -526,7 +536,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         with open(args.json, "w") as f:
             json.dump(asdict(rep), f, indent=2)
 
-    report = run(device, dtype, args.full, progress, suites, checkpoint=write, sweep=not args.no_sweep)
+    report = run(device, dtype, args.full, progress, suites, checkpoint=write, sweep=not args.no_sweep,
+                 la_shapes=args.la_shape)
     print(format_table(report))
     write(report)
     print(f"\nresults written to {args.json}")

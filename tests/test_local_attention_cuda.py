@@ -156,14 +156,16 @@ def test_streaming_layout(dtype, D):
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
-def test_training_block_size(dtype):
+@pytest.mark.parametrize("D", [64, 128, 96])
+def test_training_block_size(dtype, D):
     """Enough query blocks for the forward's 128-row blocks (chosen when B·H·⌈Nq/128⌉ fills
-    two blocks per SM), at the model's head dim."""
+    two blocks per SM): 4 warps × 32 rows at the model's head dim, 8 warps × 16 rows at
+    Dpad = 128."""
     require_cuda_kernel()
     sms = torch.cuda.get_device_properties(0).multi_processor_count
     counts = [261] * 6
     H = math.ceil(2 * sms / math.ceil(sum(counts) / 128)) + 1
-    q, k, v, kw = make_case(1, H, 64, counts, counts, dtype, seed=5, gate="heads")
+    q, k, v, kw = make_case(1, H, D, counts, counts, dtype, seed=5 + D, gate="heads")
     check_forward(q, k, v, 3, kw, dtype)
 
 

@@ -406,8 +406,8 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cuda(
     lse.fill_(-std::numeric_limits<float>::infinity());
     return {o, lse};
   }
-  // Two m-tiles per warp (128-row blocks) when that still gives two blocks per SM; the
-  // streaming call (one frame of queries) keeps 64-row blocks to fill the GPU.
+  // 128-row blocks when there are still two of them per SM; the streaming call (one frame
+  // of queries) keeps 64-row blocks to fill the GPU.
   int sms = 0;
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, q.get_device()));
   const int64_t blocks128 = (P.Nq + 127) / 128 * P.B * P.H;

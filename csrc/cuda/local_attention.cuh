@@ -101,9 +101,10 @@ constexpr int kBlockKeys = 64;
 constexpr int kBackwardBlock = 64;
 
 // Query rows per forward block that launch_forward uses (the key ranges are planned per
-// block): 128 only for bf16/fp16 at Dpad = 64 when asked for two m-tiles.
-inline int forward_block_rows(bool fp32, int head_dim_pad, int m_tiles) {
-  return (!fp32 && head_dim_pad == 64 && m_tiles == 2) ? 128 : 64;
+// block): 128 for bf16/fp16 when asked for two m-tiles (4 warps × 32 rows at Dpad = 64,
+// 8 warps × 16 rows at Dpad = 128; launch_forward), else 64.
+inline int forward_block_rows(bool fp32, int /*head_dim_pad*/, int m_tiles) {
+  return (!fp32 && m_tiles == 2) ? 128 : 64;
 }
 
 template <typename T>

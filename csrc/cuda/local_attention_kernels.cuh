@@ -310,11 +310,12 @@ __device__ __forceinline__ float quad_max(float x) {
 // ---------------------------------------------------------------------------------------
 // Forward
 
-template <typename T, int kD, int kMT>
+// kNT threads (kNT / 32 warps) of kMT m-tiles each: kBM = 16 · kMT · kNT / 32 query rows.
+template <typename T, int kD, int kMT, int kNT = kThreads>
 struct FwdConfig {
   using E = typename MmaType<T>::E;
   static constexpr int kP = MmaType<T>::kParts;
-  static constexpr int kBM = 16 * kMT * (kThreads / 32);
+  static constexpr int kBM = 16 * kMT * (kNT / 32);
   static constexpr int kLd = Geom<kD>::kLd;
   static constexpr int kQElems = kP * kBM * kLd;
   static constexpr int kKVElems = kP * kBN * kLd;  // one stage of K (or V)
@@ -324,9 +325,9 @@ struct FwdConfig {
   static constexpr size_t kSmem = kTileBytes > kStageBytes ? kTileBytes : kStageBytes;
 };
 
-template <typename T, int kD, int kMT>
-__global__ void __launch_bounds__(kThreads) fwd_kernel(const FwdArgs args) {
-  using C = FwdConfig<T, kD, kMT>;
+template <typename T, int kD, int kMT, int kNT>
+__global__ void __launch_bounds__(kNT) fwd_kernel(const FwdArgs args) {
+  using C = FwdConfig<T, kD, kMT, kNT>;
   using E = typename C::E;
   constexpr int kP = C::kP, kBM = C::kBM, kLd = C::kLd, kDT = Geom<kD>::kDT;
   extern __shared__ __align__(16) unsigned char smem[];
@@ -345,12 +346,12 @@ __global__ void __launch_bounds__(kThreads) fwd_kernel(const FwdArgs args) {
 
   auto load_kv = [&](int tile, int stage) {
     const int j0 = lo + tile * kBN;
-    load_tile<E, kP, kD, kBN>(sK + stage * C::kKVElems, args.k, b, h, j0, hi);
-    load_tile<E, kP, kD, kBN>(sV + stage * C::kKVElems, args.v, b, h, j0, hi);
-    load_vector(sKf + stage * kBN, args.k_frame, j0, hi, kBN);
+    load_tile<E, kP, kD, kBN, kNT>(sK + stage * C::kKVElems, args.k, b, h, j0, hi);
+    load_tile<E, kP, kD, kBN, kNT>(sV + stage * C::kKVElems, args.v, b, h, j0, hi);
+    load_vector<int, kNT>(sKf + stage * kBN, args.k_frame, j0, hi, kBN);
   };
-  load_tile<E, kP, kD, kBM>(sQ, args.q, b, h, i0, args.Nq);
-  load_vector(sQf, args.q_frame, i0, args.Nq, kBM);
+  load_tile<E, kP, kD, kBM, kNT>(sQ, args.q, b, h, i0, args.Nq);
+  load_vector<int, kNT>(sQf, args.q_frame, i0, args.Nq, kBM);
   if (n_tiles > 0) load_kv(0, 0);
   cp_async_commit();
 
@@ -465,7 +466,7 @@ __global__ void __launch_bounds__(kThreads) fwd_kernel(const FwdArgs args) {
   stage_rows<kMT, kD>(sO + warp_row * Geom<kD>::kLdF, o, row_mul);
   __syncthreads();
   const Rope none{nullptr, {0, 0, 0}, 0.0};
-  write_rows<T, kD>(static_cast<T*>(args.o), sO, rows, b, i0, h, args.Nq, args.H, args.D, none, nullptr);
+  write_rows<T, kD, kNT>(static_cast<T*>(args.o), sO, rows, b, i0, h, args.Nq, args.H, args.D, none, nullptr);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -885,13 +886,13 @@ void set_smem(Kernel kernel, size_t bytes) {
                                         static_cast<int>(bytes)));
 }
 
-template <typename T, int kD, int kMT>
+template <typename T, int kD, int kMT, int kNT = kThreads>
 void forward_for(const FwdArgs& args, cudaStream_t stream) {
-  using C = FwdConfig<T, kD, kMT>;
-  auto kernel = fwd_kernel<T, kD, kMT>;
+  using C = FwdConfig<T, kD, kMT, kNT>;
+  auto kernel = fwd_kernel<T, kD, kMT, kNT>;
   set_smem(kernel, C::kSmem);
   const dim3 grid((args.Nq + C::kBM - 1) / C::kBM, args.H, args.B);
-  kernel<<<grid, kThreads, C::kSmem, stream>>>(args);
+  kernel<<<grid, kNT, C::kSmem, stream>>>(args);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
@@ -922,17 +923,21 @@ void backward_for(const BwdArgs& args, cudaStream_t stream) {
 }  // namespace kernels
 
 // Entry points, explicitly instantiated once per dtype (local_attention_{bf16,fp16,fp32}.cu).
-// Two m-tiles per warp (128-row blocks) only for bf16/fp16 with D = 64: at D = 128 the
-// 16×128 output accumulators of two m-tiles do not fit the 255 registers (ptxas spilled
-// 212 bytes), and fp32's split operands double the shared memory (not a fast path).
+// 128-row query blocks (m_tiles = 2) only for bf16/fp16 (fp32's split operands double the
+// shared memory; not a fast path). D = 64: 4 warps of two m-tiles. D = 128: the 16×128
+// output accumulators of two m-tiles do not fit the 255 registers (ptxas spilled 212
+// bytes), so 8 warps of one m-tile: every K/V tile staged in shared memory then serves 128
+// query rows instead of 64 (half the global loads and cp.async issue per product).
 template <typename T>
 void launch_forward(const FwdArgs& args, int head_dim_pad, int m_tiles, cudaStream_t stream) {
-  constexpr int kTwo = std::is_same_v<T, float> ? 1 : 2;
+  constexpr bool kHalfWidth = !std::is_same_v<T, float>;
+  const bool rows128 = kHalfWidth && m_tiles == 2;
   if (head_dim_pad == 64) {
-    if (kTwo == 2 && m_tiles == 2) kernels::forward_for<T, 64, kTwo>(args, stream);
+    if (rows128) kernels::forward_for<T, 64, kHalfWidth ? 2 : 1>(args, stream);
     else kernels::forward_for<T, 64, 1>(args, stream);
   } else {
-    kernels::forward_for<T, 128, 1>(args, stream);
+    if (rows128) kernels::forward_for<T, 128, 1, 2 * kernels::kThreads>(args, stream);
+    else kernels::forward_for<T, 128, 1>(args, stream);
   }
 }
 
