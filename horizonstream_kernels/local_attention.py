@@ -8,6 +8,8 @@ validates, registers fake kernels and autograd, and picks the backend.
 """
 from __future__ import annotations
 
+import weakref
+from collections import OrderedDict
 from typing import Optional, Sequence
 
 import torch
@@ -60,17 +62,54 @@ def _check_base(op: str, base) -> float:
     return float(base)
 
 
+# Frame-id vectors already found sorted, by id(): (weak reference, version counter). On CUDA
+# the check reads a flag back to the host, and that synchronisation stalls the stream (the
+# GPU drains, then idles while the host launches the next kernels). A model passes the same
+# frame vectors to every layer of a chunk and a training loop the same ones to every step,
+# so each vector is checked once; an in-place change bumps its version counter (shared by
+# its views) and gets it checked again. Inference tensors have no version counter and are
+# checked on every call.
+_SORTED_FRAMES: "OrderedDict[int, tuple]" = OrderedDict()
+_SORTED_FRAMES_MAX = 256
+
+
+def _version_of(f: torch.Tensor) -> Optional[int]:
+    try:
+        return f._version
+    except RuntimeError:  # inference tensor
+        return None
+
+
+def _known_sorted(f: torch.Tensor) -> bool:
+    entry = _SORTED_FRAMES.get(id(f))
+    return entry is not None and entry[0]() is f and entry[1] is not None and entry[1] == _version_of(f)
+
+
+def _remember_sorted(f: torch.Tensor) -> None:
+    version = _version_of(f)
+    if version is None:
+        return
+    _SORTED_FRAMES[id(f)] = (weakref.ref(f), version)
+    _SORTED_FRAMES.move_to_end(id(f))
+    while len(_SORTED_FRAMES) > _SORTED_FRAMES_MAX:
+        _SORTED_FRAMES.popitem(last=False)
+
+
 def _check_non_decreasing(op: str, named_frames: dict) -> None:
     """Raises unless every frame-id vector is sorted. On CUDA this reads one flag back to the
-    host for all vectors together (a single synchronisation per call, not one per vector)."""
+    host for all unchecked vectors together (one synchronisation per call at most, none for
+    vectors found sorted before and not modified since)."""
     if torch.compiler.is_compiling():
         return
-    flags = [(f[1:] < f[:-1]).any() for f in named_frames.values() if f.numel() >= 2]
+    todo = [f for f in named_frames.values() if f.numel() >= 2 and not _known_sorted(f)]
+    flags = [(f[1:] < f[:-1]).any() for f in todo]
     if flags and bool(torch.stack(flags).any()):
         for name, f in named_frames.items():
             if f.numel() >= 2 and bool((f[1:] < f[:-1]).any()):
                 raise ValueError(
                     f"{op}: argument '{name}' must be non-decreasing (frames in stream order)")
+    for f in todo:
+        _remember_sorted(f)
 
 
 if _extension.extension_loaded():
@@ -231,9 +270,11 @@ def local_attention(
         if x.dtype != q.dtype:
             raise TypeError(f"{op}: argument '{name}' must have the dtype of q ({q.dtype}), got {x.dtype}")
         expect_same_device(op, name, x, q, "q")
+    q_frame_in, k_frame_in = q_frame, k_frame
     q_frame = _check_int(op, "q_frame", q_frame, (Nq,), "[Nq]", q)
     k_frame = _check_int(op, "k_frame", k_frame, (Nk,), "[Nk]", q)
-    _check_non_decreasing(op, {"q_frame": q_frame, "k_frame": k_frame})
+    # checked on the caller's tensors: the int32 copies are new objects at every call
+    _check_non_decreasing(op, {"q_frame": q_frame_in, "k_frame": k_frame_in})
     if isinstance(window, bool) or not isinstance(window, int):
         raise TypeError(f"{op}: argument 'window' must be an int, got {type(window).__name__}")
     if window < 1:

@@ -10,7 +10,7 @@ from horizonstream_kernels.reference import (
     rope3d_reference,
 )
 
-from .conftest import DEVICES, exact_dtype_and_tol, poison_cuda_cache
+from .conftest import DEVICES, exact_dtype_and_tol, poison_cuda_cache, require_kernel
 from .gla_inputs import rel_err
 
 TOL = {torch.float32: 1e-5, torch.bfloat16: 2e-2, torch.float16: 3e-3}
@@ -261,6 +261,39 @@ def test_bad_inputs():
         la(q, k.double(), v, window=1, **kw)
     with pytest.raises(ValueError, match=r"'pos' must have shape \[N, 3\]"):
         hk.rope3d(q, kw["q_pos"][:3])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_frame_order_check_is_remembered_until_the_vector_changes(device):
+    """A frame vector found sorted is not checked again (no host sync per call on CUDA) until
+    it is modified in place; views share the version counter; inference tensors (no
+    version counter) are checked at every call."""
+    import importlib
+    la_mod = importlib.import_module("horizonstream_kernels.local_attention")  # the module, not the op
+    if device == "cuda":
+        require_kernel(device)
+    gen = torch.Generator().manual_seed(3)
+    q, k, v = (torch.randn(1, 6, 2, 8, generator=gen).to(device) for _ in range(3))
+    frames = torch.tensor([0, 0, 1, 1, 2, 2], device=device)
+    hk.local_attention(q, k, v, q_frame=frames, k_frame=frames, window=2)
+    assert la_mod._known_sorted(frames)
+    frames[0] = 5  # in place: the next call must see it
+    assert not la_mod._known_sorted(frames)
+    with pytest.raises(ValueError, match=r"'q_frame' must be non-decreasing"):
+        hk.local_attention(q, k, v, q_frame=frames, k_frame=frames, window=2)
+    base = torch.tensor([0, 0, 1, 1, 2, 2, 3], device=device)
+    view = base[:6]
+    hk.local_attention(q, k, v, q_frame=view, k_frame=view, window=2)
+    base[1] = 9  # through the base: the view's version moves too
+    with pytest.raises(ValueError, match=r"'q_frame' must be non-decreasing"):
+        hk.local_attention(q, k, v, q_frame=view, k_frame=view, window=2)
+    with torch.inference_mode():
+        good = torch.tensor([0, 0, 1, 1, 2, 2], device=device)
+        bad = torch.tensor([0, 1, 0, 1, 2, 2], device=device)
+        hk.local_attention(q, k, v, q_frame=good, k_frame=good, window=2)
+        assert not la_mod._known_sorted(good)
+        with pytest.raises(ValueError, match=r"'k_frame' must be non-decreasing"):
+            hk.local_attention(q, k, v, q_frame=good, k_frame=bad, window=2)
 
 
 def test_windows_longer_than_one_key_block_use_online_softmax():
