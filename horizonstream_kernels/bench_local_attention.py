@@ -7,6 +7,7 @@ visible (query, key) pairs: 4·D FLOPs per pair and head forward, 2.5× that for
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Callable
 
@@ -134,11 +135,32 @@ def cases(device: torch.device, dtype: torch.dtype) -> list:
                 # bf16/fp16 backward without atomics (torch.use_deterministic_algorithms)
                 out.append(Case("local_attention", "horizonstream (deterministic backward)", "fwd+bwd", shape,
                                 pairs, lambda xs, kw=kw: _deterministic(_backward(lambda: _ours(xs, kw), xs))))
+            if ours and shape[4] == 128:
+                # the other forward kernels of 128-row blocks at D = 128, for A/B in one process
+                for choice, label in (("w8", "8 warps x 16 rows"), ("r64", "64-row blocks")):
+                    out.append(Case("local_attention", f"horizonstream (fwd: {label})", "fwd", shape, pairs,
+                                    lambda xs, kw=kw, c=choice: _with_env("HORIZONSTREAM_LA_FWD128", c,
+                                                                          lambda: _ours(xs, kw))))
         out.append(Case("local_attention", "SDPA dense mask + RoPE + gate", "fwd", shape, pairs,
                         lambda xs, kw=kw, m=mask: (lambda: _sdpa(xs, kw, m))))
         out.append(Case("local_attention", "SDPA dense mask + RoPE + gate", "fwd+bwd", shape, pairs,
                         lambda xs, kw=kw, m=mask: _backward(lambda: _sdpa(xs, kw, m), xs)))
     return out
+
+
+def _with_env(name, value, step):
+    def run():
+        before = os.environ.get(name)
+        os.environ[name] = value
+        try:
+            return step()
+        finally:
+            if before is None:
+                del os.environ[name]
+            else:
+                os.environ[name] = before
+
+    return run
 
 
 def _deterministic(step):

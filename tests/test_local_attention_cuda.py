@@ -156,17 +156,28 @@ def test_streaming_layout(dtype, D):
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
-@pytest.mark.parametrize("D", [64, 128, 96])
-def test_training_block_size(dtype, D):
+@pytest.mark.parametrize("D,fwd128", [(64, None), (128, "m2"), (96, "m2"), (128, "w8"), (96, "w8"), (128, "r64")])
+def test_training_block_size(dtype, D, fwd128, monkeypatch):
     """Enough query blocks for the forward's 128-row blocks (chosen when B·H·⌈Nq/128⌉ fills
-    two blocks per SM): 4 warps × 32 rows at the model's head dim, 8 warps × 16 rows at
-    Dpad = 128."""
+    two blocks per SM): 4 warps × 32 rows at the model's head dim; at Dpad = 128 each kernel
+    that HORIZONSTREAM_LA_FWD128 can pick (m2: 4 warps × 32 rows in 32-key softmax steps,
+    w8: 8 warps × 16 rows, r64: 64-row blocks)."""
     require_cuda_kernel()
+    if fwd128 is not None:
+        monkeypatch.setenv("HORIZONSTREAM_LA_FWD128", fwd128)
     sms = torch.cuda.get_device_properties(0).multi_processor_count
     counts = [261] * 6
     H = math.ceil(2 * sms / math.ceil(sum(counts) / 128)) + 1
     q, k, v, kw = make_case(1, H, D, counts, counts, dtype, seed=5 + D, gate="heads")
     check_forward(q, k, v, 3, kw, dtype)
+
+
+def test_bad_fwd128_choice_is_an_error(monkeypatch):
+    require_cuda_kernel()
+    q, k, v, kw = make_case(1, 2, 128, [70, 70], [70, 70], torch.bfloat16, seed=1)
+    monkeypatch.setenv("HORIZONSTREAM_LA_FWD128", "fast")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_LA_FWD128 must be m2, w8 or r64, got 'fast'"):
+        hk.local_attention(q, k, v, window=2, **kw)
 
 
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)

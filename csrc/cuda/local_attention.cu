@@ -32,6 +32,8 @@
 
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <limits>
 #include <optional>
 #include <type_traits>
@@ -40,9 +42,9 @@
 
 namespace horizonstream::cuda::la {
 
-extern template void launch_forward<float>(const FwdArgs&, int, int, cudaStream_t);
-extern template void launch_forward<__nv_bfloat16>(const FwdArgs&, int, int, cudaStream_t);
-extern template void launch_forward<__half>(const FwdArgs&, int, int, cudaStream_t);
+extern template void launch_forward<float>(const FwdArgs&, int, int, Fwd128, cudaStream_t);
+extern template void launch_forward<__nv_bfloat16>(const FwdArgs&, int, int, Fwd128, cudaStream_t);
+extern template void launch_forward<__half>(const FwdArgs&, int, int, Fwd128, cudaStream_t);
 extern template void launch_backward<float>(const BwdArgs&, int, cudaStream_t);
 extern template void launch_backward<__nv_bfloat16>(const BwdArgs&, int, cudaStream_t);
 extern template void launch_backward<__half>(const BwdArgs&, int, cudaStream_t);
@@ -377,6 +379,16 @@ std::pair<at::Tensor, at::Tensor> plan(const at::Tensor& q_frame, const at::Tens
   return {q_ranges, k_ranges};
 }
 
+// HORIZONSTREAM_LA_FWD128 (local_attention.cuh), read at every call so that one process can
+// time the variants side by side; anything but m2 / w8 / r64 (or unset) is an error.
+Fwd128 fwd128_choice() {
+  const char* v = std::getenv("HORIZONSTREAM_LA_FWD128");
+  if (v == nullptr || *v == '\0' || std::strcmp(v, "m2") == 0) return Fwd128::kTwoMTiles;
+  if (std::strcmp(v, "w8") == 0) return Fwd128::kEightWarps;
+  if (std::strcmp(v, "r64") == 0) return Fwd128::kRows64;
+  TORCH_CHECK(false, "local_attention: HORIZONSTREAM_LA_FWD128 must be m2, w8 or r64, got '", v, "'");
+}
+
 // |scale|·log2(e) for the exponent, at least 1e-30: scale = 0 then still gives exactly the
 // uniform weights (s·1e-30 rounds exp2 to 1) while masked entries (−inf) stay −inf instead
 // of becoming −inf·0 = NaN. A negative scale is carried by q's sign (prep multiplies q by
@@ -411,7 +423,8 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cuda(
   int sms = 0;
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, q.get_device()));
   const int64_t blocks128 = (P.Nq + 127) / 128 * P.B * P.H;
-  const int m_tiles = blocks128 >= 2 * sms ? 2 : 1;
+  const Fwd128 fwd128 = P.Dpad == 128 ? fwd128_choice() : Fwd128::kTwoMTiles;
+  const int m_tiles = blocks128 >= 2 * sms && fwd128 != Fwd128::kRows64 ? 2 : 1;
   const bool fp32 = q.scalar_type() == at::kFloat;
   const int block_rows = forward_block_rows(fp32, static_cast<int>(P.Dpad), m_tiles);
   const at::Tensor ranges = plan(q_frame, k_frame, window, block_rows, 0, stream).first;
@@ -443,7 +456,7 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cuda(
     a.gate_mode = P.gate_mode;
     a.o = o.data_ptr();
     a.lse = lse.data_ptr<float>();
-    launch_forward<T>(a, static_cast<int>(P.Dpad), m_tiles, stream);
+    launch_forward<T>(a, static_cast<int>(P.Dpad), m_tiles, fwd128, stream);
   });
   return {o, lse};
 }

@@ -101,14 +101,18 @@ constexpr int kBlockKeys = 64;
 constexpr int kBackwardBlock = 64;
 
 // Query rows per forward block that launch_forward uses (the key ranges are planned per
-// block): 128 for bf16/fp16 when asked for two m-tiles (4 warps × 32 rows at Dpad = 64,
-// 8 warps × 16 rows at Dpad = 128; launch_forward), else 64.
+// block): 128 for bf16/fp16 when asked for two m-tiles, else 64.
 inline int forward_block_rows(bool fp32, int /*head_dim_pad*/, int m_tiles) {
   return (!fp32 && m_tiles == 2) ? 128 : 64;
 }
 
+// The kernel of the 128-row blocks at Dpad = 128 (bf16/fp16). kTwoMTiles is the default;
+// the environment variable HORIZONSTREAM_LA_FWD128 (m2 | w8 | r64) picks another, for A/B
+// timing in one process: w8 = 8 warps × 16 rows, r64 = 64-row blocks (4 warps × 16 rows).
+enum class Fwd128 { kTwoMTiles, kEightWarps, kRows64 };
+
 template <typename T>
-void launch_forward(const FwdArgs& args, int head_dim_pad, int m_tiles, cudaStream_t stream);
+void launch_forward(const FwdArgs& args, int head_dim_pad, int m_tiles, Fwd128 fwd128, cudaStream_t stream);
 template <typename T>
 void launch_backward(const BwdArgs& args, int head_dim_pad, cudaStream_t stream);
 

@@ -3,6 +3,6 @@
 #include "cuda/local_attention_kernels.cuh"
 
 namespace horizonstream::cuda::la {
-template void launch_forward<__nv_bfloat16>(const FwdArgs&, int, int, cudaStream_t);
+template void launch_forward<__nv_bfloat16>(const FwdArgs&, int, int, Fwd128, cudaStream_t);
 template void launch_backward<__nv_bfloat16>(const BwdArgs&, int, cudaStream_t);
 }  // namespace horizonstream::cuda::la

@@ -179,11 +179,12 @@ __device__ __forceinline__ void load_vector(V* dst, const V* src, int first, int
   }
 }
 
-// acc[mt][nt] += A[16·mt + ·][0..kD) · B[8·nt + ·][0..kD)ᵀ for mt < kMT, nt < 8: A is the
-// warp's rows of a [kP][·][kLd] tile (a_plane elements between planes), B a 64-row tile.
-template <typename E, int kP, int kMT, int kD>
-__device__ __forceinline__ void gemm_abt(float (&acc)[kMT][8][4], const E* a, int a_plane, const E* b,
+// acc[mt][nt] += A[16·mt + ·][0..kD) · B[8·nt + ·][0..kD)ᵀ for mt < kMT, nt < kN8: A is the
+// warp's rows of a [kP][·][kLd] tile (a_plane elements between planes), B 8·kN8 rows of one.
+template <typename E, int kP, int kMT, int kD, int kN8 = 8>
+__device__ __forceinline__ void gemm_abt(float (&acc)[kMT][kN8][4], const E* a, int a_plane, const E* b,
                                          int b_plane) {
+  static_assert(kN8 % 2 == 0, "B rows come in pairs of 8-row n-tiles (one ldmatrix.x4)");
   constexpr int kLd = Geom<kD>::kLd;
   const int lane = threadIdx.x % 32;
   const int a_row = lane & 15, a_col = (lane >> 4) << 3;
@@ -197,7 +198,7 @@ __device__ __forceinline__ void gemm_abt(float (&acc)[kMT][8][4], const E* a, in
       for (int mt = 0; mt < kMT; ++mt)
         ldsm_x4(af[p][mt], a + p * a_plane + (mt * 16 + a_row) * kLd + ks * 16 + a_col);
 #pragma unroll
-    for (int ntp = 0; ntp < 4; ++ntp) {
+    for (int ntp = 0; ntp < kN8 / 2; ++ntp) {
       uint32_t bf[kP][4];
 #pragma unroll
       for (int p = 0; p < kP; ++p)
@@ -215,16 +216,16 @@ __device__ __forceinline__ void gemm_abt(float (&acc)[kMT][8][4], const E* a, in
   }
 }
 
-// acc[mt][dt] += P[mt] (16 × 64, fp32 C fragments) · B (64 × kD, row-major [key][channel]
-// tile, read transposed by ldmatrix).
-template <typename E, int kP, int kMT, int kD>
-__device__ __forceinline__ void gemm_pv(float (&acc)[kMT][Geom<kD>::kDT][4], const float (&p)[kMT][8][4],
+// acc[mt][dt] += P[mt] (16 × 8·kN8, fp32 C fragments) · B (8·kN8 × kD, row-major
+// [key][channel] tile, read transposed by ldmatrix).
+template <typename E, int kP, int kMT, int kD, int kN8 = 8>
+__device__ __forceinline__ void gemm_pv(float (&acc)[kMT][Geom<kD>::kDT][4], const float (&p)[kMT][kN8][4],
                                         const E* b, int b_plane) {
   constexpr int kLd = Geom<kD>::kLd;
   const int lane = threadIdx.x % 32;
   const int b_row = lane & 15, b_col = (lane >> 4) << 3;
 #pragma unroll
-  for (int kk = 0; kk < kBN / 16; ++kk) {
+  for (int kk = 0; kk < kN8 / 2; ++kk) {
     uint32_t af[kP][kMT][4];
 #pragma unroll
     for (int mt = 0; mt < kMT; ++mt) {
@@ -311,7 +312,9 @@ __device__ __forceinline__ float quad_max(float x) {
 // Forward
 
 // kNT threads (kNT / 32 warps) of kMT m-tiles each: kBM = 16 · kMT · kNT / 32 query rows.
-template <typename T, int kD, int kMT, int kNT = kThreads>
+// kKS: keys per online-softmax step (64: the whole staged tile; 32: each tile in two steps,
+// which halves the score accumulators and so lets two m-tiles of 16×128 outputs fit).
+template <typename T, int kD, int kMT, int kNT = kThreads, int kKS = kBN>
 struct FwdConfig {
   using E = typename MmaType<T>::E;
   static constexpr int kP = MmaType<T>::kParts;
@@ -323,13 +326,15 @@ struct FwdConfig {
       sizeof(E) * (kQElems + 4 * kKVElems) + sizeof(int) * (2 * kBN + kBM);
   static constexpr size_t kStageBytes = sizeof(float) * kBM * Geom<kD>::kLdF;
   static constexpr size_t kSmem = kTileBytes > kStageBytes ? kTileBytes : kStageBytes;
+  static_assert(kKS == 32 || kKS == 64, "a softmax step is half or all of a 64-key tile");
 };
 
-template <typename T, int kD, int kMT, int kNT>
+template <typename T, int kD, int kMT, int kNT, int kKS>
 __global__ void __launch_bounds__(kNT) fwd_kernel(const FwdArgs args) {
-  using C = FwdConfig<T, kD, kMT, kNT>;
+  using C = FwdConfig<T, kD, kMT, kNT, kKS>;
   using E = typename C::E;
   constexpr int kP = C::kP, kBM = C::kBM, kLd = C::kLd, kDT = Geom<kD>::kDT;
+  constexpr int kN8 = kKS / 8;  // 8-key n-tiles per softmax step
   extern __shared__ __align__(16) unsigned char smem[];
   E* sQ = reinterpret_cast<E*>(smem);
   E* sK = sQ + C::kQElems;        // [2 stages][kP][64][kLd]
@@ -381,64 +386,67 @@ __global__ void __launch_bounds__(kNT) fwd_kernel(const FwdArgs args) {
     }
     __syncthreads();
 
-    float s[kMT][8][4];
-#pragma unroll
-    for (int mt = 0; mt < kMT; ++mt)
-#pragma unroll
-      for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-        for (int e = 0; e < 4; ++e) s[mt][nt][e] = 0.f;
-    gemm_abt<E, kP, kMT, kD>(s, sQ + warp_row * kLd, kBM * kLd, sK + stage * C::kKVElems, kBN * kLd);
-
     const int* kf = sKf + stage * kBN;
     const bool full = rows == kBM && cols == kBN && visible(sQf[0], kf[kBN - 1], args.window) &&
                       visible(sQf[kBM - 1], kf[0], args.window);
-    if (!full) {
+#pragma unroll 1
+    for (int c0 = 0; c0 < kBN; c0 += kKS) {  // softmax steps over the staged tile
+      float s[kMT][kN8][4];
 #pragma unroll
       for (int mt = 0; mt < kMT; ++mt)
 #pragma unroll
-        for (int nt = 0; nt < 8; ++nt)
+        for (int nt = 0; nt < kN8; ++nt)
 #pragma unroll
-          for (int e = 0; e < 4; ++e) {
-            const int r = warp_row + mt * 16 + g + 8 * (e >> 1);
-            const int c = nt * 8 + 2 * t + (e & 1);
-            if (!(r < rows && c < cols && visible(sQf[r], kf[c], args.window))) s[mt][nt][e] = -INFINITY;
-          }
-    }
-
-    // Online softmax, exp2 domain: t = s·|scale|·log2e; rows g and g + 8 of each m-tile are
-    // shared by the 4 lanes of a quad.
+          for (int e = 0; e < 4; ++e) s[mt][nt][e] = 0.f;
+      gemm_abt<E, kP, kMT, kD, kN8>(s, sQ + warp_row * kLd, kBM * kLd, sK + stage * C::kKVElems + c0 * kLd,
+                                    kBN * kLd);
+      if (!full) {
 #pragma unroll
-    for (int mt = 0; mt < kMT; ++mt)
+        for (int mt = 0; mt < kMT; ++mt)
 #pragma unroll
-      for (int half = 0; half < 2; ++half) {
-        float mx = -INFINITY;
+          for (int nt = 0; nt < kN8; ++nt)
 #pragma unroll
-        for (int nt = 0; nt < 8; ++nt) mx = fmaxf(mx, fmaxf(s[mt][nt][2 * half], s[mt][nt][2 * half + 1]));
-        mx = quad_max(mx);
-        const float m_new = fmaxf(m[mt][half], mx * es);
-        // A row with nothing visible yet keeps m = −inf; exponents then use 0, giving
-        // p = exp2(−inf) = 0 instead of NaN.
-        const float m_use = m_new == -INFINITY ? 0.f : m_new;
-        const float corr = exp2f(m[mt][half] - m_use);
-        m[mt][half] = m_new;
-        float sum = 0.f;
-#pragma unroll
-        for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-          for (int e = 2 * half; e < 2 * half + 2; ++e) {
-            const float p = exp2f(fmaf(s[mt][nt][e], es, -m_use));
-            s[mt][nt][e] = p;
-            sum += p;
-          }
-        l[mt][half] = l[mt][half] * corr + sum;  // per-lane partial sums; quad-reduced at the end
-#pragma unroll
-        for (int dt = 0; dt < kDT; ++dt) {
-          o[mt][dt][2 * half] *= corr;
-          o[mt][dt][2 * half + 1] *= corr;
-        }
+            for (int e = 0; e < 4; ++e) {
+              const int r = warp_row + mt * 16 + g + 8 * (e >> 1);
+              const int c = c0 + nt * 8 + 2 * t + (e & 1);
+              if (!(r < rows && c < cols && visible(sQf[r], kf[c], args.window))) s[mt][nt][e] = -INFINITY;
+            }
       }
-    gemm_pv<E, kP, kMT, kD>(o, s, sV + stage * C::kKVElems, kBN * kLd);
+
+      // Online softmax, exp2 domain: t = s·|scale|·log2e; rows g and g + 8 of each m-tile
+      // are shared by the 4 lanes of a quad.
+#pragma unroll
+      for (int mt = 0; mt < kMT; ++mt)
+#pragma unroll
+        for (int half = 0; half < 2; ++half) {
+          float mx = -INFINITY;
+#pragma unroll
+          for (int nt = 0; nt < kN8; ++nt) mx = fmaxf(mx, fmaxf(s[mt][nt][2 * half], s[mt][nt][2 * half + 1]));
+          mx = quad_max(mx);
+          const float m_new = fmaxf(m[mt][half], mx * es);
+          // A row with nothing visible yet keeps m = −inf; exponents then use 0, giving
+          // p = exp2(−inf) = 0 instead of NaN.
+          const float m_use = m_new == -INFINITY ? 0.f : m_new;
+          const float corr = exp2f(m[mt][half] - m_use);
+          m[mt][half] = m_new;
+          float sum = 0.f;
+#pragma unroll
+          for (int nt = 0; nt < kN8; ++nt)
+#pragma unroll
+            for (int e = 2 * half; e < 2 * half + 2; ++e) {
+              const float p = exp2f(fmaf(s[mt][nt][e], es, -m_use));
+              s[mt][nt][e] = p;
+              sum += p;
+            }
+          l[mt][half] = l[mt][half] * corr + sum;  // per-lane partial sums; quad-reduced at the end
+#pragma unroll
+          for (int dt = 0; dt < kDT; ++dt) {
+            o[mt][dt][2 * half] *= corr;
+            o[mt][dt][2 * half + 1] *= corr;
+          }
+        }
+      gemm_pv<E, kP, kMT, kD, kN8>(o, s, sV + stage * C::kKVElems + c0 * kLd, kBN * kLd);
+    }
     __syncthreads();  // releases this stage for the load issued at the top of it + 2
   }
   cp_async_wait<0>();
@@ -886,10 +894,10 @@ void set_smem(Kernel kernel, size_t bytes) {
                                         static_cast<int>(bytes)));
 }
 
-template <typename T, int kD, int kMT, int kNT = kThreads>
+template <typename T, int kD, int kMT, int kNT = kThreads, int kKS = kBN>
 void forward_for(const FwdArgs& args, cudaStream_t stream) {
-  using C = FwdConfig<T, kD, kMT, kNT>;
-  auto kernel = fwd_kernel<T, kD, kMT, kNT>;
+  using C = FwdConfig<T, kD, kMT, kNT, kKS>;
+  auto kernel = fwd_kernel<T, kD, kMT, kNT, kKS>;
   set_smem(kernel, C::kSmem);
   const dim3 grid((args.Nq + C::kBM - 1) / C::kBM, args.H, args.B);
   kernel<<<grid, kNT, C::kSmem, stream>>>(args);
@@ -924,21 +932,28 @@ void backward_for(const BwdArgs& args, cudaStream_t stream) {
 
 // Entry points, explicitly instantiated once per dtype (local_attention_{bf16,fp16,fp32}.cu).
 // 128-row query blocks (m_tiles = 2) only for bf16/fp16 (fp32's split operands double the
-// shared memory; not a fast path). D = 64: 4 warps of two m-tiles. D = 128: the 16×128
-// output accumulators of two m-tiles do not fit the 255 registers (ptxas spilled 212
-// bytes), so 8 warps of one m-tile: every K/V tile staged in shared memory then serves 128
-// query rows instead of 64 (half the global loads and cp.async issue per product).
+// shared memory; not a fast path). D = 64: 4 warps of two m-tiles. D = 128 (fwd128, see
+// local_attention.cuh): 4 warps of two m-tiles that take each 64-key tile in two softmax
+// steps of 32 keys — the 16×128 output accumulators of two m-tiles next to a full 64-key
+// score tile spilled 212 bytes; with 32-key steps ptxas gives 255 registers and 8 bytes of
+// spill — or 8 warps of one m-tile (170 registers). Two m-tiles per warp read each K and V
+// fragment from shared memory once for 32 query rows instead of 16, and at one m-tile
+// those ldmatrix reads cost more shared-memory cycles than the mma's they feed.
 template <typename T>
-void launch_forward(const FwdArgs& args, int head_dim_pad, int m_tiles, cudaStream_t stream) {
+void launch_forward(const FwdArgs& args, int head_dim_pad, int m_tiles, Fwd128 fwd128, cudaStream_t stream) {
   constexpr bool kHalfWidth = !std::is_same_v<T, float>;
+  constexpr int kTwo = kHalfWidth ? 2 : 1;
   const bool rows128 = kHalfWidth && m_tiles == 2;
   if (head_dim_pad == 64) {
-    if (rows128) kernels::forward_for<T, 64, kHalfWidth ? 2 : 1>(args, stream);
+    if (rows128) kernels::forward_for<T, 64, kTwo>(args, stream);
     else kernels::forward_for<T, 64, 1>(args, stream);
-  } else {
-    if (rows128) kernels::forward_for<T, 128, 1, 2 * kernels::kThreads>(args, stream);
-    else kernels::forward_for<T, 128, 1>(args, stream);
+    return;
   }
+  if constexpr (kHalfWidth) {
+    if (rows128 && fwd128 == Fwd128::kEightWarps) return kernels::forward_for<T, 128, 1, 2 * kernels::kThreads>(args, stream);
+    if (rows128) return kernels::forward_for<T, 128, 2, kernels::kThreads, 32>(args, stream);
+  }
+  kernels::forward_for<T, 128, 1>(args, stream);
 }
 
 
