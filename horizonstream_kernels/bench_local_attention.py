@@ -135,6 +135,12 @@ def cases(device: torch.device, dtype: torch.dtype) -> list:
                 # bf16/fp16 backward without atomics (torch.use_deterministic_algorithms)
                 out.append(Case("local_attention", "horizonstream (deterministic backward)", "fwd+bwd", shape,
                                 pairs, lambda xs, kw=kw: _deterministic(_backward(lambda: _ours(xs, kw), xs))))
+            if ours and shape[4] <= 64:
+                # the fused backward in 128-key blocks of 8 warps (half the dQ atomics), for A/B
+                out.append(Case("local_attention", "horizonstream (fwd+bwd: 128-key backward blocks)", "fwd+bwd",
+                                shape, pairs,
+                                lambda xs, kw=kw: _with_env("HORIZONSTREAM_LA_BWD_KEYS", "128",
+                                                            _backward(lambda: _ours(xs, kw), xs))))
             if ours and shape[4] == 128:
                 # the other forward kernels of 128-row blocks at D = 128, for A/B in one process
                 for choice, label in (("w8", "8 warps x 16 rows"), ("r64", "64-row blocks")):

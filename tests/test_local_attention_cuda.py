@@ -172,6 +172,39 @@ def test_training_block_size(dtype, D, fwd128, monkeypatch):
     check_forward(q, k, v, 3, kw, dtype)
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
+@pytest.mark.parametrize("case", [c for c in FLAT_CASES if c[2] <= 64], ids=lambda c: f"B{c[0]}H{c[1]}D{c[2]}W{c[4]}")
+def test_fused_backward_128_key_blocks(dtype, case, monkeypatch):
+    """HORIZONSTREAM_LA_BWD_KEYS=128: the fused backward in 128-key blocks of 8 warps (Dpad
+    = 64), against the fp64 reference, partial key blocks and every gate shape included."""
+    require_cuda_kernel()
+    monkeypatch.setenv("HORIZONSTREAM_LA_BWD_KEYS", "128")
+    B, H, D, counts, window, rope, gate = case
+    q, k, v, kw = make_case(B, H, D, counts, counts, dtype, seed=sum(counts) + D + 7, rope=rope, gate=gate)
+    check_backward(q, k, v, window, kw, dtype)
+
+
+def test_fused_backward_128_key_blocks_streaming(monkeypatch):
+    require_cuda_kernel()
+    monkeypatch.setenv("HORIZONSTREAM_LA_BWD_KEYS", "128")
+    F, P, W, H = 7, 150, 4, 3
+    q, k, v, kw = make_case(1, H, 64, [P] * F, [P] * F, torch.bfloat16, seed=11)
+    qs, ks = slice((F - 1) * P, F * P), slice((F - W) * P, F * P)
+    skw = dict(q_frame=kw["q_frame"][qs], k_frame=kw["k_frame"][ks], q_pos=kw["q_pos"][qs],
+               k_pos=kw["k_pos"][ks], rope_sections=kw["rope_sections"], head_gate=kw["head_gate"][:, qs])
+    check_backward(q[:, qs].contiguous(), k[:, ks].contiguous(), v[:, ks].contiguous(), W, skw, torch.bfloat16)
+
+
+def test_bad_bwd_keys_choice_is_an_error(monkeypatch):
+    require_cuda_kernel()
+    q, k, v, kw = make_case(1, 2, 64, [70, 70], [70, 70], torch.bfloat16, seed=1)
+    leaves = [x.clone().requires_grad_() for x in (q, k, v)]
+    o = hk.local_attention(*leaves, window=2, **kw)
+    monkeypatch.setenv("HORIZONSTREAM_LA_BWD_KEYS", "96")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_LA_BWD_KEYS must be 64 or 128, got '96'"):
+        o.sum().backward()
+
+
 def test_bad_fwd128_choice_is_an_error(monkeypatch):
     require_cuda_kernel()
     q, k, v, kw = make_case(1, 2, 128, [70, 70], [70, 70], torch.bfloat16, seed=1)

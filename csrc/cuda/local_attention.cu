@@ -45,9 +45,9 @@ namespace horizonstream::cuda::la {
 extern template void launch_forward<float>(const FwdArgs&, int, int, Fwd128, cudaStream_t);
 extern template void launch_forward<__nv_bfloat16>(const FwdArgs&, int, int, Fwd128, cudaStream_t);
 extern template void launch_forward<__half>(const FwdArgs&, int, int, Fwd128, cudaStream_t);
-extern template void launch_backward<float>(const BwdArgs&, int, cudaStream_t);
-extern template void launch_backward<__nv_bfloat16>(const BwdArgs&, int, cudaStream_t);
-extern template void launch_backward<__half>(const BwdArgs&, int, cudaStream_t);
+extern template void launch_backward<float>(const BwdArgs&, int, int, cudaStream_t);
+extern template void launch_backward<__nv_bfloat16>(const BwdArgs&, int, int, cudaStream_t);
+extern template void launch_backward<__half>(const BwdArgs&, int, int, cudaStream_t);
 
 namespace {
 
@@ -389,6 +389,15 @@ Fwd128 fwd128_choice() {
   TORCH_CHECK(false, "local_attention: HORIZONSTREAM_LA_FWD128 must be m2, w8 or r64, got '", v, "'");
 }
 
+// HORIZONSTREAM_LA_BWD_KEYS (local_attention.cuh), read at every call; anything but 64 /
+// 128 (or unset) is an error.
+int bwd_key_block() {
+  const char* v = std::getenv("HORIZONSTREAM_LA_BWD_KEYS");
+  if (v == nullptr || *v == '\0' || std::strcmp(v, "64") == 0) return 64;
+  if (std::strcmp(v, "128") == 0) return 128;
+  TORCH_CHECK(false, "local_attention: HORIZONSTREAM_LA_BWD_KEYS must be 64 or 128, got '", v, "'");
+}
+
 // |scale|·log2(e) for the exponent, at least 1e-30: scale = 0 then still gives exactly the
 // uniform weights (s·1e-30 rounds exp2 to 1) while masked entries (−inf) stay −inf instead
 // of becoming −inf·0 = NaN. A negative scale is carried by q's sign (prep multiplies q by
@@ -506,7 +515,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
     const auto opts = q.options().dtype(at::kFloat);
     dgate_rows = fused ? at::zeros({P.B, P.Nq, P.H}, opts) : at::empty({P.B, P.Nq, P.H}, opts);
   }
-  const std::pair<at::Tensor, at::Tensor> ranges = plan(q_frame, k_frame, window, kBackwardBlock, kBackwardBlock, stream);
+  const int key_block = fused && P.Dpad == 64 ? bwd_key_block() : kBackwardBlock;
+  const std::pair<at::Tensor, at::Tensor> ranges = plan(q_frame, k_frame, window, kBackwardBlock, key_block, stream);
   const at::Tensor& q_ranges = ranges.first;  // (not a structured binding: lambdas capture it)
   const at::Tensor& k_ranges = ranges.second;
   dispatch(dt, op, [&](auto tag) {
@@ -555,7 +565,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
     a.dq_accum = fused ? dq_accum.data_ptr<float>() : nullptr;
     a.gate = fused && P.gate_mode ? gate.data_ptr<float>() : nullptr;
     a.gate_mode = P.gate_mode;
-    launch_backward<T>(a, static_cast<int>(P.Dpad), stream);
+    launch_backward<T>(a, static_cast<int>(P.Dpad), key_block, stream);
     if (fused) {
       // dq = scale · R(−pos) (dS·K): the accumulator holds the product in the rotated frame
       dq = at::empty_like(q);

@@ -73,7 +73,7 @@ struct BwdArgs {
   const int32_t* q_frame;
   const int32_t* k_frame;
   const int2* q_ranges;  // per 64-query block: the keys it sees
-  const int2* k_ranges;  // per 64-key block: the queries that see it
+  const int2* k_ranges;  // per key block (64 keys, or the fused kernel's key_block): the queries that see it
   int64_t window;
   int B, H, Nq, Nk, D;
   float exp_scale;
@@ -113,8 +113,11 @@ enum class Fwd128 { kTwoMTiles, kEightWarps, kRows64 };
 
 template <typename T>
 void launch_forward(const FwdArgs& args, int head_dim_pad, int m_tiles, Fwd128 fwd128, cudaStream_t stream);
+// Keys per block of the fused (bf16/fp16) backward at Dpad = 64: 64 by default; the
+// environment variable HORIZONSTREAM_LA_BWD_KEYS (64 | 128) picks 128-key blocks of 8 warps
+// (half the dQ atomics, one block per SM by registers) for A/B timing in one process.
 template <typename T>
-void launch_backward(const BwdArgs& args, int head_dim_pad, cudaStream_t stream);
+void launch_backward(const BwdArgs& args, int head_dim_pad, int key_block, cudaStream_t stream);
 
 // fp32 ↔ element conversions (round to nearest).
 template <typename T>

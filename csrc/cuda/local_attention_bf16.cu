@@ -4,5 +4,5 @@
 
 namespace horizonstream::cuda::la {
 template void launch_forward<__nv_bfloat16>(const FwdArgs&, int, int, Fwd128, cudaStream_t);
-template void launch_backward<__nv_bfloat16>(const BwdArgs&, int, cudaStream_t);
+template void launch_backward<__nv_bfloat16>(const BwdArgs&, int, int, cudaStream_t);
 }  // namespace horizonstream::cuda::la

@@ -503,6 +503,23 @@ struct BwdConfig {
   static constexpr size_t kFusedSmem = kFusedTileBytes > kStageBytes ? kFusedTileBytes : kStageBytes;
 };
 
+// Shared memory of the fused kernel with kKB keys per block (kKB / 16 warps): K, V [kKB][kLd];
+// 2 stages of q, dO [64][kLd]; lse, delta, query frames, gates [2][64]; key frames [kKB];
+// the d-gate partials [warps][64]; dSᵀ [kKB][kLdS] (kKB = 64 at kD = 128: in the dO stage).
+template <typename T, int kD, int kKB>
+struct FusedBwdConfig {
+  using B = BwdConfig<T, kD>;
+  static constexpr int kWarps = kKB / 16;
+  static constexpr bool kDsInStage = B::kDsInStage;
+  static_assert(kKB == 64 || !kDsInStage, "128-key blocks keep dSᵀ in its own tile (kD = 64)");
+  static constexpr size_t kBytes =
+      sizeof(typename B::E) * (2 * kKB * B::kLd + 4 * B::kTile + (kDsInStage ? 0 : kKB * B::kLdS)) +
+      sizeof(float) * (2 * 64 * 3 + kWarps * 64) + sizeof(int) * (2 * 64 + kKB);
+  static constexpr size_t kStageBytes = sizeof(float) * 2 * kKB * Geom<kD>::kLdF;  // dK, dV staged
+  static constexpr size_t kSmem = kBytes > kStageBytes ? kBytes : kStageBytes;
+  static_assert(kKB != 64 || B::kP != 1 || kSmem == B::kFusedSmem, "64-key blocks keep the layout of BwdConfig");
+};
+
 // dQ partial of one warp, C fragments acc[dt] (rows g, g + 8 of the warp's 16 query rows,
 // columns 8·dt + 2t, +1), added to the fp32 accumulator at dst + (first_row + row)·ld +
 // col0 + column (ld = H·kD: the accumulator is [B, Nq, H, kD]); rows ≥ `rows` are skipped. Lanes t and t ^ 1 swap half their pairs so that each lane adds four
@@ -543,29 +560,35 @@ __device__ __forceinline__ void add_dq_rows(float* dst, const float (&acc)[kDT][
 // (dV += (g∘P)ᵀ dO, dS = P∘(g·dP − δ)), and d gate_i = Σ_j P_ij dP_ij is reduced over the
 // block's keys and added atomically to dgate_rows (zeroed by the host). Atomics make the
 // summation order, hence the last bits, vary from run to run.
-template <typename T, int kD, bool kFused>
-__global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
+//
+// kKB: keys per block, one warp per 16 keys (kKB / 16 warps). 128-key blocks (fused, kD = 64)
+// halve the dQ atomics, which are one per (key block, query, channel).
+template <typename T, int kD, bool kFused, int kKB = 64>
+__global__ void __launch_bounds__(kKB * 2) dkdv_kernel(const BwdArgs args) {
   using C = BwdConfig<T, kD>;
   using E = typename C::E;
   constexpr int kP = C::kP, kLd = C::kLd, kDT = Geom<kD>::kDT, kTile = C::kTile, kLdS = C::kLdS;
+  constexpr int kNT = kKB * 2, kWarps = kKB / 16;
   static_assert(!kFused || kP == 1, "the fused backward takes bf16/fp16 operands");
+  static_assert(kKB == 64 || (kFused && kKB == 128), "128-key blocks are a fused-kernel shape");
   extern __shared__ __align__(16) unsigned char smem[];
+  constexpr int kKV = kKB == 64 ? kTile : kKB * kLd;  // K or V: [kP][kKB][kLd] (kP = 1 at 128 keys)
   E* sK = reinterpret_cast<E*>(smem);
-  E* sV = sK + kTile;
-  E* sQ = sV + kTile;        // [2 stages][kP][64][kLd]
+  E* sV = sK + kKV;
+  E* sQ = sV + kKV;          // [2 stages][kP][64][kLd]
   E* sdO = sQ + 2 * kTile;   // [2 stages][kP][64][kLd]
   float* sLse = reinterpret_cast<float*>(sdO + 2 * kTile);  // [2][64]
   float* sDelta = sLse + 2 * 64;                            // [2][64]
   int* sQf = reinterpret_cast<int*>(sDelta + 2 * 64);       // [2][64]
-  int* sKf = sQf + 2 * 64;                                  // [64]
-  float* sGate = reinterpret_cast<float*>(sKf + 64);        // fused: [2][64]
-  float* sRed = sGate + 2 * 64;                             // fused: [4 warps][64]
-  E* sdS = reinterpret_cast<E*>(sRed + 4 * 64);             // fused, kD = 64: [64 keys][kLdS]
+  int* sKf = sQf + 2 * 64;                                  // [kKB]
+  float* sGate = reinterpret_cast<float*>(sKf + kKB);       // fused: [2][64]
+  float* sRed = sGate + 2 * 64;                             // fused: [warps][64]
+  E* sdS = reinterpret_cast<E*>(sRed + kWarps * 64);        // fused, kD = 64: [kKB keys][kLdS]
   __shared__ double freq[kD];
 
   const int kb = blockIdx.x, h = blockIdx.y, b = blockIdx.z;
   const int warp = threadIdx.x / 32, lane = threadIdx.x % 32, g = lane >> 2, t = lane & 3;
-  const int j0 = kb * kBN, kcols = min(kBN, args.Nk - j0);
+  const int j0 = kb * kKB, kcols = min(kKB, args.Nk - j0);
   const int2 range = args.k_ranges[kb];
   const int q_lo = range.x, q_hi = range.y;
   const int n_tiles = q_hi > q_lo ? (q_hi - q_lo + 63) / 64 : 0;
@@ -574,15 +597,15 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
 
   auto load_q = [&](int tile, int stage) {
     const int i0 = q_lo + tile * 64;
-    load_tile<E, kP, kD, 64>(sQ + stage * kTile, args.q, b, h, i0, q_hi);
-    load_tile<E, kP, kD, 64>(sdO + stage * kTile, args.dout, b, h, i0, q_hi);
-    load_vector(sLse + stage * 64, args.lse + bh * args.Nq, i0, q_hi, 64);
-    load_vector(sDelta + stage * 64, args.delta + bh * args.Nq, i0, q_hi, 64);
-    load_vector(sQf + stage * 64, args.q_frame, i0, q_hi, 64);
+    load_tile<E, kP, kD, 64, kNT>(sQ + stage * kTile, args.q, b, h, i0, q_hi);
+    load_tile<E, kP, kD, 64, kNT>(sdO + stage * kTile, args.dout, b, h, i0, q_hi);
+    load_vector<float, kNT>(sLse + stage * 64, args.lse + bh * args.Nq, i0, q_hi, 64);
+    load_vector<float, kNT>(sDelta + stage * 64, args.delta + bh * args.Nq, i0, q_hi, 64);
+    load_vector<int, kNT>(sQf + stage * 64, args.q_frame, i0, q_hi, 64);
     if (with_gate) {
       // plain loads (64 floats, off the critical path): visible after the __syncthreads
       // that also waits for this stage's copies; this stage was released by the last one
-      for (int r = threadIdx.x; r < 64; r += kThreads) {
+      for (int r = threadIdx.x; r < 64; r += kNT) {
         const int i = i0 + r;
         sGate[stage * 64 + r] = i >= q_hi ? 0.f
                                 : args.gate_mode == 1 ? args.gate[bh]
@@ -590,12 +613,12 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
       }
     }
   };
-  load_tile<E, kP, kD, 64>(sK, args.k, b, h, j0, args.Nk);
-  load_tile<E, kP, kD, 64>(sV, args.v, b, h, j0, args.Nk);
-  load_vector(sKf, args.k_frame, j0, args.Nk, 64);
+  load_tile<E, kP, kD, kKB, kNT>(sK, args.k, b, h, j0, args.Nk);
+  load_tile<E, kP, kD, kKB, kNT>(sV, args.v, b, h, j0, args.Nk);
+  load_vector<int, kNT>(sKf, args.k_frame, j0, args.Nk, kKB);
   if (n_tiles > 0) load_q(0, 0);
   cp_async_commit();
-  fill_freq(freq, args.k_rope, kD < args.D ? kD : args.D);
+  fill_freq<kNT>(freq, args.k_rope, kD < args.D ? kD : args.D);
 
   float dk[1][kDT][4], dv[1][kDT][4];
 #pragma unroll
@@ -603,7 +626,7 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
 #pragma unroll
     for (int e = 0; e < 4; ++e) dk[0][dt][e] = dv[0][dt][e] = 0.f;
   const int warp_row = warp * 16;  // this warp's 16 keys
-  // fused: this warp's 16 key rows of dSᵀ (C fragments) → a [64 keys][kLdS] tile as E
+  // fused: this warp's 16 key rows of dSᵀ (C fragments) → a [kKB keys][kLdS] tile as E
   auto store_ds = [&](E* tile, const float (&ds)[1][8][4]) {
 #pragma unroll
     for (int nt = 0; nt < 8; ++nt)
@@ -637,8 +660,8 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
     for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
       for (int e = 0; e < 4; ++e) s[0][nt][e] = 0.f;
-    gemm_abt<E, kP, 1, kD>(s, sK + warp_row * kLd, 64 * kLd, q_s, 64 * kLd);
-    const bool full = qrows == 64 && kcols == kBN && visible(qf[0], sKf[kBN - 1], args.window) &&
+    gemm_abt<E, kP, 1, kD>(s, sK + warp_row * kLd, kKB * kLd, q_s, 64 * kLd);
+    const bool full = qrows == 64 && kcols == kKB && visible(qf[0], sKf[kKB - 1], args.window) &&
                       visible(qf[63], sKf[0], args.window);
 #pragma unroll
     for (int nt = 0; nt < 8; ++nt)
@@ -657,7 +680,7 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
     for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
       for (int e = 0; e < 4; ++e) dp[0][nt][e] = 0.f;
-    gemm_abt<E, kP, 1, kD>(dp, sV + warp_row * kLd, 64 * kLd, do_s, 64 * kLd);  // dPᵀ = V dOᵀ
+    gemm_abt<E, kP, 1, kD>(dp, sV + warp_row * kLd, kKB * kLd, do_s, 64 * kLd);  // dPᵀ = V dOᵀ
     if constexpr (kFused) {
       const float* g_s = sGate + stage * 64;
       if (with_gate) {
@@ -701,38 +724,47 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
         __syncthreads();  // every warp is done with this stage's dO: its tile takes dSᵀ
         store_ds(ds_tile, dp);
       }
-      __syncthreads();  // dSᵀ and the d-gate partials of all four warps are in shared memory
+      __syncthreads();  // dSᵀ and the d-gate partials of all warps are in shared memory
       if (with_gate && threadIdx.x < qrows) {
         const int r = threadIdx.x;
-        const float v = sRed[r] + sRed[64 + r] + sRed[128 + r] + sRed[192 + r];
+        float v = sRed[r];
+#pragma unroll
+        for (int w = 1; w < kWarps; ++w) v += sRed[w * 64 + r];
         atomicAdd(args.dgate_rows + (static_cast<int64_t>(b) * args.Nq + i0 + r) * args.H + h, v);
       }
-      // dQ[this warp's 16 query rows, :] = dS[rows, 64 keys] · K[64 keys, :]: A is read
-      // transposed from the [key][query] tile, B (K, [key][channel]) as in gemm_pv. In
-      // column halves of 64 at kD = 128 (32 accumulators live instead of 64).
+      // dQ[16 query rows, columns] = dS[rows, kKB keys] · K[kKB keys, columns]: A is read
+      // transposed from the [key][query] tile, B (K, [key][channel]) as in gemm_pv. Warp w
+      // takes query rows 16·(w % 4) and, with 8 warps, column half w / 4; in passes of at
+      // most 64 columns (32 accumulators live, not 64, at kD = 128).
+      constexpr int kColGroups = kWarps / 4, kGroupCols = kD / kColGroups;
+      constexpr int kPassCols = kGroupCols < 64 ? kGroupCols : 64, kPassN8 = kPassCols / 8;
+      // (with 4 warps these are warp_row and 0 as constants of the code, not warp % 4 and
+      // warp / 4: ptxas otherwise keeps the column offsets in registers and spills)
+      const int dq_row = kWarps == 4 ? warp_row : (warp % 4) * 16;
+      const int dq_col0 = kColGroups == 1 ? 0 : (warp / 4) * kGroupCols;
       const int a_k = (lane & 7) + ((lane >> 4) << 3), a_q = ((lane >> 3) & 1) << 3;
       const int b_row = lane & 15, b_col = (lane >> 4) << 3;
       float* dq_rows = args.dq_accum + (static_cast<int64_t>(b) * args.Nq + i0) * args.H * kD + h * kD;
 #pragma unroll
-      for (int c0 = 0; c0 < kD; c0 += 64) {
-        float acc[8][4];
+      for (int c0 = dq_col0; c0 < dq_col0 + kGroupCols; c0 += kPassCols) {
+        float acc[kPassN8][4];
 #pragma unroll
-        for (int dt = 0; dt < 8; ++dt)
+        for (int dt = 0; dt < kPassN8; ++dt)
 #pragma unroll
           for (int e = 0; e < 4; ++e) acc[dt][e] = 0.f;
 #pragma unroll
-        for (int kk = 0; kk < 4; ++kk) {
+        for (int kk = 0; kk < kKB / 16; ++kk) {
           uint32_t af[4];
-          ldsm_x4_trans(af, ds_tile + (kk * 16 + a_k) * kLdS + warp_row + a_q);
+          ldsm_x4_trans(af, ds_tile + (kk * 16 + a_k) * kLdS + dq_row + a_q);
 #pragma unroll
-          for (int dtp = 0; dtp < 4; ++dtp) {
+          for (int dtp = 0; dtp < kPassN8 / 2; ++dtp) {
             uint32_t bf[4];
             ldsm_x4_trans(bf, sK + (kk * 16 + b_row) * kLd + c0 + dtp * 16 + b_col);
             mma<E>(acc[2 * dtp], af, bf[0], bf[1]);
             mma<E>(acc[2 * dtp + 1], af, bf[2], bf[3]);
           }
         }
-        add_dq_rows<8>(dq_rows, acc, warp_row, qrows, args.H * kD, c0);
+        add_dq_rows<kPassN8>(dq_rows, acc, dq_row, qrows, args.H * kD, c0);
       }
     }
     __syncthreads();
@@ -741,15 +773,15 @@ __global__ void __launch_bounds__(kThreads) dkdv_kernel(const BwdArgs args) {
   __syncthreads();
 
   float* sDK = reinterpret_cast<float*>(smem);
-  float* sDV = sDK + 64 * Geom<kD>::kLdF;
+  float* sDV = sDK + kKB * Geom<kD>::kLdF;
   const float kmul[1][2] = {{args.dk_scale, args.dk_scale}};
   const float one[1][2] = {{1.f, 1.f}};
   stage_rows<1, kD>(sDK + warp_row * Geom<kD>::kLdF, dk, kmul);
   stage_rows<1, kD>(sDV + warp_row * Geom<kD>::kLdF, dv, one);
   __syncthreads();
   const Rope none{nullptr, {0, 0, 0}, 0.0};
-  write_rows<T, kD>(static_cast<T*>(args.dk), sDK, kcols, b, j0, h, args.Nk, args.H, args.D, args.k_rope, freq);
-  write_rows<T, kD>(static_cast<T*>(args.dv), sDV, kcols, b, j0, h, args.Nk, args.H, args.D, none, nullptr);
+  write_rows<T, kD, kNT>(static_cast<T*>(args.dk), sDK, kcols, b, j0, h, args.Nk, args.H, args.D, args.k_rope, freq);
+  write_rows<T, kD, kNT>(static_cast<T*>(args.dv), sDV, kcols, b, j0, h, args.Nk, args.H, args.D, none, nullptr);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -904,26 +936,39 @@ void forward_for(const FwdArgs& args, cudaStream_t stream) {
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// One block per 64-row block of `rows` (keys for dK/dV, queries for dQ) × head × batch.
+// One block of `threads` per `block_rows` rows of `rows` (keys for dK/dV, queries for dQ) ×
+// head × batch.
 template <typename Args>
-void launch_row_blocks(void (*kernel)(Args), int rows, size_t smem, const Args& args, cudaStream_t stream) {
+void launch_row_blocks(void (*kernel)(Args), int rows, size_t smem, const Args& args, cudaStream_t stream,
+                       int block_rows = 64, int threads = kThreads) {
   if (rows <= 0) return;
   set_smem(kernel, smem);
-  kernel<<<dim3((rows + 63) / 64, args.H, args.B), kThreads, smem, stream>>>(args);
+  kernel<<<dim3((rows + block_rows - 1) / block_rows, args.H, args.B), threads, smem, stream>>>(args);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
+// key_block: keys per block of the fused kernel (64, or 128 at kD = 64; args.k_ranges is
+// planned for it). The deterministic kernels take 64.
 template <typename T, int kD>
-void backward_for(const BwdArgs& args, cudaStream_t stream) {
+void backward_for(const BwdArgs& args, int key_block, cudaStream_t stream) {
   using C = BwdConfig<T, kD>;
   static_assert(kBN == 64 && kBackwardBlock == 64, "the backward's blocks are 64 rows");
   if constexpr (C::kP == 1) {
     if (args.dq_accum != nullptr) {  // fused: one kernel, dQ by atomics (the host zeroed it)
+      if constexpr (kD == 64) {
+        if (key_block == 128) {
+          launch_row_blocks(dkdv_kernel<T, kD, true, 128>, args.Nk, FusedBwdConfig<T, kD, 128>::kSmem, args,
+                            stream, 128, 256);
+          return;
+        }
+      }
+      TORCH_CHECK(key_block == 64, "local_attention_bwd: 128-key blocks are a D = 64 kernel");
       launch_row_blocks(dkdv_kernel<T, kD, true>, args.Nk, C::kFusedSmem, args, stream);
       return;
     }
   }
   TORCH_CHECK(args.dq_accum == nullptr, "local_attention_bwd: the fused backward takes bf16/fp16");
+  TORCH_CHECK(key_block == 64, "local_attention_bwd: the deterministic kernels take 64-key blocks");
   launch_row_blocks(dkdv_kernel<T, kD, false>, args.Nk, C::kSmem, args, stream);
   launch_row_blocks(dq_kernel<T, kD>, args.Nq, C::kSmem, args, stream);
 }
@@ -958,9 +1003,9 @@ void launch_forward(const FwdArgs& args, int head_dim_pad, int m_tiles, Fwd128 f
 
 
 template <typename T>
-void launch_backward(const BwdArgs& args, int head_dim_pad, cudaStream_t stream) {
-  if (head_dim_pad == 64) kernels::backward_for<T, 64>(args, stream);
-  else kernels::backward_for<T, 128>(args, stream);
+void launch_backward(const BwdArgs& args, int head_dim_pad, int key_block, cudaStream_t stream) {
+  if (head_dim_pad == 64) kernels::backward_for<T, 64>(args, key_block, stream);
+  else kernels::backward_for<T, 128>(args, key_block, stream);
 }
 
 }  // namespace horizonstream::cuda::la
