@@ -168,7 +168,7 @@ def test_training_block_size(dtype, D, fwd128, monkeypatch):
     sms = torch.cuda.get_device_properties(0).multi_processor_count
     counts = [261] * 6
     H = math.ceil(2 * sms / math.ceil(sum(counts) / 128)) + 1
-    q, k, v, kw = make_case(1, H, D, counts, counts, dtype, seed=5 + D, gate="heads")
+    q, k, v, kw = make_case(1, H, D, counts, counts, dtype, seed=5 + D, gate="heads" if D == 64 else "rows")
     check_forward(q, k, v, 3, kw, dtype)
 
 
@@ -195,9 +195,11 @@ def test_fused_backward_128_key_blocks_streaming(monkeypatch):
     check_backward(q[:, qs].contiguous(), k[:, ks].contiguous(), v[:, ks].contiguous(), W, skw, torch.bfloat16)
 
 
-def test_bad_bwd_keys_choice_is_an_error(monkeypatch):
+@pytest.mark.parametrize("D", [64, 128])
+def test_bad_bwd_keys_choice_is_an_error(monkeypatch, D):
+    """Refused on every call, also where 128-key blocks do not apply (Dpad = 128)."""
     require_cuda_kernel()
-    q, k, v, kw = make_case(1, 2, 64, [70, 70], [70, 70], torch.bfloat16, seed=1)
+    q, k, v, kw = make_case(1, 2, D, [70, 70], [70, 70], torch.bfloat16, seed=1)
     leaves = [x.clone().requires_grad_() for x in (q, k, v)]
     o = hk.local_attention(*leaves, window=2, **kw)
     monkeypatch.setenv("HORIZONSTREAM_LA_BWD_KEYS", "96")
@@ -205,9 +207,11 @@ def test_bad_bwd_keys_choice_is_an_error(monkeypatch):
         o.sum().backward()
 
 
-def test_bad_fwd128_choice_is_an_error(monkeypatch):
+@pytest.mark.parametrize("D", [64, 128])
+def test_bad_fwd128_choice_is_an_error(monkeypatch, D):
+    """Refused on every call, also where the choice does not apply (Dpad = 64)."""
     require_cuda_kernel()
-    q, k, v, kw = make_case(1, 2, 128, [70, 70], [70, 70], torch.bfloat16, seed=1)
+    q, k, v, kw = make_case(1, 2, D, [70, 70], [70, 70], torch.bfloat16, seed=1)
     monkeypatch.setenv("HORIZONSTREAM_LA_FWD128", "fast")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_LA_FWD128 must be m2, w8 or r64, got 'fast'"):
         hk.local_attention(q, k, v, window=2, **kw)

@@ -432,8 +432,8 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cuda(
   int sms = 0;
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, q.get_device()));
   const int64_t blocks128 = (P.Nq + 127) / 128 * P.B * P.H;
-  const Fwd128 fwd128 = P.Dpad == 128 ? fwd128_choice() : Fwd128::kTwoMTiles;
-  const int m_tiles = blocks128 >= 2 * sms && fwd128 != Fwd128::kRows64 ? 2 : 1;
+  const Fwd128 fwd128 = fwd128_choice();  // validated on every call; used at Dpad = 128 only
+  const int m_tiles = blocks128 >= 2 * sms && (P.Dpad != 128 || fwd128 != Fwd128::kRows64) ? 2 : 1;
   const bool fp32 = q.scalar_type() == at::kFloat;
   const int block_rows = forward_block_rows(fp32, static_cast<int>(P.Dpad), m_tiles);
   const at::Tensor ranges = plan(q_frame, k_frame, window, block_rows, 0, stream).first;
@@ -515,7 +515,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
     const auto opts = q.options().dtype(at::kFloat);
     dgate_rows = fused ? at::zeros({P.B, P.Nq, P.H}, opts) : at::empty({P.B, P.Nq, P.H}, opts);
   }
-  const int key_block = fused && P.Dpad == 64 ? bwd_key_block() : kBackwardBlock;
+  const int asked_key_block = bwd_key_block();  // validated on every call
+  const int key_block = fused && P.Dpad == 64 ? asked_key_block : kBackwardBlock;
   const std::pair<at::Tensor, at::Tensor> ranges = plan(q_frame, k_frame, window, kBackwardBlock, key_block, stream);
   const at::Tensor& q_ranges = ranges.first;  // (not a structured binding: lambdas capture it)
   const at::Tensor& k_ranges = ranges.second;

@@ -391,6 +391,9 @@ __global__ void __launch_bounds__(kNT) fwd_kernel(const FwdArgs args) {
                       visible(sQf[kBM - 1], kf[0], args.window);
 #pragma unroll 1
     for (int c0 = 0; c0 < kBN; c0 += kKS) {  // softmax steps over the staged tile
+      if constexpr (kKS < kBN) {
+        if (c0 >= cols) break;  // past the last key (block-uniform): the step would be a no-op
+      }
       float s[kMT][kN8][4];
 #pragma unroll
       for (int mt = 0; mt < kMT; ++mt)
