@@ -124,13 +124,14 @@ def _summarize(n_frames, marks, peak, mem_kind, state_bytes) -> Dict:
     }
 
 
-def run_stream(model, device, n_frames, size, dtype, window, chunk, pool, prefixes=()) -> Dict:
+def run_stream(model, device, n_frames, size, dtype, window, chunk, pool, prefixes=(), on_prefix=None) -> Dict:
     """Streams n_frames through a fresh session; returns the run's measurements.
 
     prefixes: shorter stream lengths to report from this same stream (key "prefixes", one
     entry each): the measurements up to the first push after which that many frames are
     complete (so "frames_completed" may pass the length by less than a chunk), with the
-    peak memory reached by then. The stream is not flushed at a prefix."""
+    peak memory reached by then. The stream is not flushed at a prefix. on_prefix(entry) is
+    called as each is taken (a run cut by a time limit keeps them)."""
     W, H = size
     session = StreamSession(model, window=window, chunk=chunk, dtype=dtype)
     if device.type == "cuda":
@@ -156,16 +157,18 @@ def run_stream(model, device, n_frames, size, dtype, window, chunk, pool, prefix
         _sync(device)
         marks.append((done, time.perf_counter() - t0))
         while pending and done >= pending[0]:
-            snapshots.append(_summarize(pending.pop(0), list(marks), _peak_bytes(device, mem_kind), mem_kind,
-                                        session.state_bytes()))
+            snap = _summarize(pending.pop(0), list(marks), _peak_bytes(device, mem_kind), mem_kind,
+                              session.state_bytes())
+            snap["measured_as"] = f"prefix of one {n_frames}-frame stream"
+            snapshots.append(snap)
+            if on_prefix is not None:
+                on_prefix(dict(snap))
     out = session.flush()
     done += len(out)
     del out
     _sync(device)
     marks.append((done, time.perf_counter() - t0))
     result = _summarize(n_frames, marks, _peak_bytes(device, mem_kind), mem_kind, session.state_bytes())
-    for snap in snapshots:
-        snap["measured_as"] = f"prefix of one {n_frames}-frame stream"
     result["prefixes"] = snapshots
     return result
 
@@ -295,10 +298,13 @@ def main(argv=None) -> int:
                 os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "65536")
                 with mp.get_context("spawn").Pool(1) as workers:
                     r = workers.apply(_isolated_run, (args, n, name, prefixes))
+                for prefix in r.pop("prefixes"):
+                    record(prefix)
             else:
-                r = run_stream(model, device, n, args.size, dt, args.window, args.chunk, pool, prefixes)
-            for prefix in r.pop("prefixes"):
-                record(prefix)
+                # in this process: each prefix row is written as soon as it is measured
+                r = run_stream(model, device, n, args.size, dt, args.window, args.chunk, pool, prefixes,
+                               on_prefix=record)
+                r.pop("prefixes")
             record(r)
         short, longest = rows[0], rows[-1]
 
