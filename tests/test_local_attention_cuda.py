@@ -381,12 +381,15 @@ def test_opcheck_and_compile_cuda():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("shape", [(21, 1374, 10, 16, 64), (16, 1024, 4, 16, 128)],
-                         ids=["F21P1374W10", "F16P1024W4D128"])
-def test_benchmark_shapes_forward(shape):
+@pytest.mark.parametrize("shape,fwd128", [((21, 1374, 10, 16, 64), None), ((16, 1024, 4, 16, 128), None),
+                                          ((16, 1024, 4, 16, 128), "m2")],
+                         ids=["F21P1374W10", "F16P1024W4D128", "F16P1024W4D128-m2"])
+def test_benchmark_shapes_forward(shape, fwd128, monkeypatch):
     """The benchmark's training shapes (bf16), forward only, against an fp64 reference
     computed one query frame at a time (the dense mask would not fit)."""
     require_cuda_kernel()
+    if fwd128 is not None:
+        monkeypatch.setenv("HORIZONSTREAM_LA_FWD128", fwd128)
     F, P, W, H, D = shape
     q, k, v, kw = make_case(1, H, D, [P] * F, [P] * F, torch.bfloat16, seed=9, gate="heads")
     o = hk.local_attention(q, k, v, window=W, **kw)

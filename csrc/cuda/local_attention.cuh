@@ -106,9 +106,11 @@ inline int forward_block_rows(bool fp32, int /*head_dim_pad*/, int m_tiles) {
   return (!fp32 && m_tiles == 2) ? 128 : 64;
 }
 
-// The kernel of the 128-row blocks at Dpad = 128 (bf16/fp16). kTwoMTiles is the default;
-// the environment variable HORIZONSTREAM_LA_FWD128 (m2 | w8 | r64) picks another, for A/B
-// timing in one process: w8 = 8 warps × 16 rows, r64 = 64-row blocks (4 warps × 16 rows).
+// The forward kernel at Dpad = 128 (bf16/fp16) when the problem fills 128-row blocks:
+// HORIZONSTREAM_LA_FWD128 = r64 (default: 64-row blocks, 4 warps × 16 rows, the kernel
+// measured in run 3) | m2 (128 rows: 4 warps × 32 rows in 32-key softmax steps) | w8 (128
+// rows: 8 warps × 16 rows), for A/B timing in one process. The default moves to a 128-row
+// kernel once one has passed the CUDA tests and beaten r64 on a GPU.
 enum class Fwd128 { kTwoMTiles, kEightWarps, kRows64 };
 
 template <typename T>
