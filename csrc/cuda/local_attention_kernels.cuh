@@ -386,9 +386,6 @@ __global__ void __launch_bounds__(kNT) fwd_kernel(const FwdArgs args) {
     }
     __syncthreads();
 
-    const int* kf = sKf + stage * kBN;
-    const bool full = rows == kBM && cols == kBN && visible(sQf[0], kf[kBN - 1], args.window) &&
-                      visible(sQf[kBM - 1], kf[0], args.window);
 #pragma unroll 1
     for (int c0 = 0; c0 < kBN; c0 += kKS) {  // softmax steps over the staged tile
       if constexpr (kKS < kBN) {
@@ -403,6 +400,10 @@ __global__ void __launch_bounds__(kNT) fwd_kernel(const FwdArgs args) {
           for (int e = 0; e < 4; ++e) s[mt][nt][e] = 0.f;
       gemm_abt<E, kP, kMT, kD, kN8>(s, sQ + warp_row * kLd, kBM * kLd, sK + stage * C::kKVElems + c0 * kLd,
                                     kBN * kLd);
+      // the whole 64-key tile visible to every row (the same for both 32-key steps)
+      const int* kf = sKf + stage * kBN;
+      const bool full = rows == kBM && cols == kBN && visible(sQf[0], kf[kBN - 1], args.window) &&
+                        visible(sQf[kBM - 1], kf[0], args.window);
       if (!full) {
 #pragma unroll
         for (int mt = 0; mt < kMT; ++mt)
@@ -981,12 +982,13 @@ void backward_for(const BwdArgs& args, int key_block, cudaStream_t stream) {
 // Entry points, explicitly instantiated once per dtype (local_attention_{bf16,fp16,fp32}.cu).
 // 128-row query blocks (m_tiles = 2) only for bf16/fp16 (fp32's split operands double the
 // shared memory; not a fast path). D = 64: 4 warps of two m-tiles. D = 128 (fwd128, see
-// local_attention.cuh): 4 warps of two m-tiles that take each 64-key tile in two softmax
-// steps of 32 keys — the 16×128 output accumulators of two m-tiles next to a full 64-key
-// score tile spilled 212 bytes; with 32-key steps ptxas gives 255 registers and 8 bytes of
-// spill — or 8 warps of one m-tile (170 registers). Two m-tiles per warp read each K and V
-// fragment from shared memory once for 32 query rows instead of 16, and at one m-tile
-// those ldmatrix reads cost more shared-memory cycles than the mma's they feed.
+// local_attention.cuh; default: 64-row blocks): m2 = 4 warps of two m-tiles that take each
+// 64-key tile in two softmax steps of 32 keys — the 16×128 output accumulators of two
+// m-tiles next to a full 64-key score tile spilled 212 bytes; with 32-key steps ptxas gives
+// 254 registers, no spill — or w8 = 8 warps of one m-tile (170 registers). Two m-tiles per
+// warp read each K and V fragment from shared memory once for 32 query rows instead of 16;
+// at one m-tile those ldmatrix reads cost more shared-memory cycles than the mma's they
+// feed (benchmarks/NOTES.md).
 template <typename T>
 void launch_forward(const FwdArgs& args, int head_dim_pad, int m_tiles, Fwd128 fwd128, cudaStream_t stream) {
   constexpr bool kHalfWidth = !std::is_same_v<T, float>;
