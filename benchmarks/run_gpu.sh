@@ -20,8 +20,8 @@
 #   HS_PROFILE=1     per-kernel device time of each op at its bar shapes
 #                    (`python -m horizonstream_kernels.profile`), under HS_PROFILE_TIMEOUT
 #                    (default 240 s); HS_PROFILE_ARGS are added (e.g. "--only chunk_gla").
-#   HS_BENCH_FIRST=1 runs the benchmarks before the tests (when timings matter most).
-#   HS_ORDER         the steps in order, from "tests profile bench model" (the default).
+#   HS_ORDER         the steps in order, from "tests profile bench model" (the default;
+#                    "bench tests ..." when timings matter most).
 #   HS_SKIP_TESTS=1  runs no tests.
 # Baseline wheels (fla) are taken from .whl/ when present (../shared/tools/baseline-wheels.sh).
 # Triton's compiled kernels and autotuning results and Inductor's cache (FlexAttention) are
@@ -149,9 +149,7 @@ run_profile() {
 
 # HS_ORDER: the steps in order (default: the profile — our kernels only, no autotuning —
 # before the baselines' benchmarks, so a call cut by its time limit still returns it)
-default_order="tests profile bench model"
-[ "${HS_BENCH_FIRST:-0}" = 1 ] && default_order="bench tests profile model"
-for step in ${HS_ORDER:-$default_order}; do
+for step in ${HS_ORDER:-tests profile bench model}; do
   case $step in
     tests) [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests ;;
     profile) run_profile ;;

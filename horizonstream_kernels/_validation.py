@@ -132,9 +132,7 @@ def state_as_kv(op: str, state: Optional[torch.Tensor], v_first: bool) -> Option
     if not v_first or state is None:
         return state
     expect_tensor(op, "initial_state", state)
-    if state.dim() != 4:
-        raise ValueError(f"{op}: argument 'initial_state' must be 4-D [N, H, V, K] with state_v_first=True, "
-                         f"got shape {_shape(state)}")
+    expect_ndim(op, "initial_state", state, 4, "[N, H, V, K] (state_v_first=True)")
     return state.transpose(-1, -2)
 
 

@@ -435,7 +435,7 @@ std::tuple<at::Tensor, at::Tensor> local_attention_fwd_cuda(
   const Fwd128 fwd128 = fwd128_choice();  // validated on every call; used at Dpad = 128 only
   const int m_tiles = blocks128 >= 2 * sms && (P.Dpad != 128 || fwd128 != Fwd128::kRows64) ? 2 : 1;
   const bool fp32 = q.scalar_type() == at::kFloat;
-  const int block_rows = forward_block_rows(fp32, static_cast<int>(P.Dpad), m_tiles);
+  const int block_rows = forward_block_rows(fp32, m_tiles);
   const at::Tensor ranges = plan(q_frame, k_frame, window, block_rows, 0, stream).first;
   const at::Tensor gate = P.gate_mode ? head_gate->to(at::kFloat).contiguous() : at::Tensor();
   dispatch(q.scalar_type(), op, [&](auto tag) {

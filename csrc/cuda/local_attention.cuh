@@ -102,7 +102,7 @@ constexpr int kBackwardBlock = 64;
 
 // Query rows per forward block that launch_forward uses (the key ranges are planned per
 // block): 128 for bf16/fp16 when asked for two m-tiles, else 64.
-inline int forward_block_rows(bool fp32, int /*head_dim_pad*/, int m_tiles) {
+inline int forward_block_rows(bool fp32, int m_tiles) {
   return (!fp32 && m_tiles == 2) ? 128 : 64;
 }
 

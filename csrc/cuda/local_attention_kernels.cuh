@@ -494,25 +494,23 @@ struct BwdConfig {
   static constexpr size_t kTileBytes = sizeof(E) * 6 * kTile + sizeof(float) * 2 * 64 * 2 + sizeof(int) * 3 * 64;
   static constexpr size_t kStageBytes = sizeof(float) * 2 * 64 * Geom<kD>::kLdF;
   static constexpr size_t kSmem = kTileBytes > kStageBytes ? kTileBytes : kStageBytes;
-  // the fused kernel adds the per-query gates [2][64], the d-gate partials of the 4 warps
-  // [4][64] and the dSᵀ tile [64 keys][64 + 8 queries] (16-byte row shift: ldmatrix phases
-  // hit distinct banks)
+  // the fused kernel's dSᵀ tile: [keys][64 + 8 queries] (16-byte row shift: ldmatrix
+  // phases hit distinct banks)
   static constexpr int kLdS = 64 + 8;
   // At kD = 128 the dSᵀ tile takes the current stage's dO tile instead (dead once dV and dK
   // are formed; one more barrier per tile): 108 KB instead of 117 KB, so two blocks fit an
   // SM (the 255 registers of each allow two as well).
   static constexpr bool kDsInStage = kD == 128;
-  static constexpr size_t kFusedTileBytes =
-      kTileBytes + sizeof(float) * 6 * 64 + (kDsInStage ? 0 : sizeof(E) * 64 * kLdS);
-  static constexpr size_t kFusedSmem = kFusedTileBytes > kStageBytes ? kFusedTileBytes : kStageBytes;
 };
 
-// Shared memory of the fused kernel with kKB keys per block (kKB / 16 warps): K, V [kKB][kLd];
-// 2 stages of q, dO [64][kLd]; lse, delta, query frames, gates [2][64]; key frames [kKB];
-// the d-gate partials [warps][64]; dSᵀ [kKB][kLdS] (kKB = 64 at kD = 128: in the dO stage).
+// Shared memory of the fused kernel (bf16/fp16) with kKB keys per block (kKB / 16 warps):
+// K, V [kKB][kLd]; 2 stages of q, dO [64][kLd]; lse, delta, query frames, gates [2][64]; key
+// frames [kKB]; the d-gate partials [warps][64]; dSᵀ [kKB][kLdS] (kKB = 64 at kD = 128: in
+// the dO stage).
 template <typename T, int kD, int kKB>
 struct FusedBwdConfig {
   using B = BwdConfig<T, kD>;
+  static_assert(B::kP == 1, "the fused backward takes bf16/fp16 operands");
   static constexpr int kWarps = kKB / 16;
   static constexpr bool kDsInStage = B::kDsInStage;
   static_assert(kKB == 64 || !kDsInStage, "128-key blocks keep dSᵀ in its own tile (kD = 64)");
@@ -521,7 +519,6 @@ struct FusedBwdConfig {
       sizeof(float) * (2 * 64 * 3 + kWarps * 64) + sizeof(int) * (2 * 64 + kKB);
   static constexpr size_t kStageBytes = sizeof(float) * 2 * kKB * Geom<kD>::kLdF;  // dK, dV staged
   static constexpr size_t kSmem = kBytes > kStageBytes ? kBytes : kStageBytes;
-  static_assert(kKB != 64 || B::kP != 1 || kSmem == B::kFusedSmem, "64-key blocks keep the layout of BwdConfig");
 };
 
 // dQ partial of one warp, C fragments acc[dt] (rows g, g + 8 of the warp's 16 query rows,
@@ -967,7 +964,7 @@ void backward_for(const BwdArgs& args, int key_block, cudaStream_t stream) {
         }
       }
       TORCH_CHECK(key_block == 64, "local_attention_bwd: 128-key blocks are a D = 64 kernel");
-      launch_row_blocks(dkdv_kernel<T, kD, true>, args.Nk, C::kFusedSmem, args, stream);
+      launch_row_blocks(dkdv_kernel<T, kD, true>, args.Nk, FusedBwdConfig<T, kD, 64>::kSmem, args, stream);
       return;
     }
   }
