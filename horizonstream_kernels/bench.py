@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from . import _extension
+from .bench_local_attention import _with_env
 from .gla import chunk_gla, fused_recurrent_gla, gla_step
 from .reference.gla import chunk_gla_reference, naive_recurrent_gla
 
@@ -216,6 +217,10 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         if ours:
             cases.append(("chunk_gla", "horizonstream", "fwd", shape, fb, fwd(lambda *x: chunk_gla(*x))))
             cases.append(("chunk_gla", "horizonstream", "fwd+bwd", shape, bb, _fwd_bwd(chunk_gla)))
+            if on_gpu and dtype == torch.bfloat16:
+                # the TF32 forward kernels beside the default bf16 tensor-core ones, for A/B in one process
+                cases.append(("chunk_gla", "horizonstream (fwd: tf32 kernels)", "fwd", shape, fb,
+                              lambda xs: _with_env("HORIZONSTREAM_GLA_FWD16", "tf32", lambda: chunk_gla(*xs))))
             if not on_gpu or shape in GPU_SHAPES:
                 cases.append(("fused_recurrent_gla", "horizonstream", "fwd", shape, fb,
                               fwd(lambda *x: fused_recurrent_gla(*x))))

@@ -102,3 +102,78 @@ def test_deterministic_backward():
         results.append(torch.autograd.grad(o.float().sum() + ht.sum(), leaves))
     for a, b in zip(*results):
         assert torch.equal(a, b)
+
+
+# Shapes of the bf16 tensor-core forward (HORIZONSTREAM_GLA_FWD16=mma16, gla_mma16.cuh):
+# one and several K / V tiles, partial tiles (K = 32, V = 96), a short last chunk, strong gates
+# (chunks on the exact pairwise path), a bf16 gate, an initial state or none.
+MMA16_CASES = [
+    # (B, T, H, K, V, gate, gate in bf16, with h0)
+    (2, 300, 3, 64, 64, "mild", False, True),
+    (1, 1000, 2, 128, 128, "logsigmoid", True, True),
+    (2, 129, 2, 32, 96, "mild", False, False),
+    (1, 200, 2, 256, 64, "mild", True, True),
+    (2, 1000, 3, 64, 64, "strong", False, True),
+    (1, 300, 2, 128, 64, "strong", True, False),
+    (3, 1, 2, 64, 64, "logsigmoid", False, True),
+]
+
+
+@pytest.mark.parametrize("path", ["mma16", "tf32"])
+@pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", MMA16_CASES)
+def test_bf16_forward_paths_against_fp64(monkeypatch, path, B, T, H, K, V, gate, gate_bf16, with_h0):
+    """Both bf16 forwards (tensor-core bf16 tiles, and the TF32 kernels) against the fp64
+    reference, with the output poisoned first."""
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GLA_FWD16", path)
+    gen = torch.Generator(device="cuda").manual_seed(B * T + K + V)
+    q, k = (torch.randn(B, T, H, K, device="cuda", generator=gen).bfloat16() for _ in range(2))
+    v = torch.randn(B, T, H, V, device="cuda", generator=gen).bfloat16()
+    g = GATES[gate](torch.randn(B, T, H, K, device="cuda", generator=gen))
+    if gate_bf16:
+        g = g.bfloat16()
+    h0 = torch.randn(B, H, K, V, device="cuda", generator=gen) * 0.1 if with_h0 else None
+    poison_cuda_cache("cuda")
+    o, ht = hk.chunk_gla(q, k, v, g, initial_state=h0, output_final_state=True)
+    ro, rh = chunk_gla_reference(*(x.double() for x in (q, k, v, g)),
+                                 initial_state=None if h0 is None else h0.double(), output_final_state=True)
+    assert torch.isfinite(o).all() and o.dtype == torch.bfloat16
+    assert rel_err(o, ro) < FWD_TOL[torch.bfloat16], rel_err(o, ro)
+    assert rel_err(ht, rh) < FWD_TOL[torch.bfloat16], rel_err(ht, rh)
+
+
+def test_bf16_forward_varlen_and_misaligned_inputs(monkeypatch):
+    """cu_seqlens (chunks cut per sequence) on the bf16 kernels, and inputs whose data is not
+    16-byte aligned (a view one element into its storage), which take the TF32 kernels."""
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GLA_FWD16", "mma16")
+    gen = torch.Generator(device="cuda").manual_seed(17)
+    T, H, K, V = 500, 2, 64, 64
+    q, k, v = (torch.randn(1, T, H, K, device="cuda", generator=gen).bfloat16() for _ in range(3))
+    g = F.logsigmoid(torch.randn(1, T, H, K, device="cuda", generator=gen))
+    cu = torch.tensor([0, 70, 64 + 70, 400, 500], device="cuda")
+    o, ht = hk.chunk_gla(q, k, v, g, cu_seqlens=cu, output_final_state=True)
+    for n in range(4):
+        a, b = int(cu[n]), int(cu[n + 1])
+        ro, rh = chunk_gla_reference(*(x[:, a:b].double() for x in (q, k, v, g)), output_final_state=True)
+        assert rel_err(o[:, a:b], ro) < FWD_TOL[torch.bfloat16]
+        assert rel_err(ht[n : n + 1], rh) < FWD_TOL[torch.bfloat16]
+    flat = torch.randn(T * H * K + 1, device="cuda", generator=gen).bfloat16()
+    q_off = flat[1:].view(1, T, H, K)
+    assert q_off.data_ptr() % 16 != 0
+    o2, _ = hk.chunk_gla(q_off, k, v, g)
+    ro2, _ = chunk_gla_reference(*(x.double() for x in (q_off, k, v, g)))
+    assert rel_err(o2, ro2) < FWD_TOL[torch.bfloat16]
+
+
+def test_bf16_forward_paths_agree_and_bad_choice_raises(monkeypatch):
+    require_kernel("cuda")
+    q, k, v, g, h0 = _inputs(777, 64, "logsigmoid", torch.bfloat16, seed=23)
+    outs = []
+    for path in ("mma16", "tf32"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_FWD16", path)
+        outs.append(hk.chunk_gla(q, k, v, g, initial_state=h0, output_final_state=True))
+    assert rel_err(outs[0][0], outs[1][0]) < 1e-2 and rel_err(outs[0][1], outs[1][1]) < 1e-2
+    monkeypatch.setenv("HORIZONSTREAM_GLA_FWD16", "fast")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_FWD16 must be mma16 or tf32, got 'fast'"):
+        hk.chunk_gla(q, k, v, g)

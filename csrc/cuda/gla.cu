@@ -29,9 +29,12 @@
 #include <torch/library.h>
 
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <type_traits>
 
 #include "cuda/chunk_plan.h"
+#include "cuda/gla_mma16.cuh"
 #include "cuda/tile_stage.cuh"
 
 namespace horizonstream::cuda {
@@ -319,10 +322,13 @@ __global__ void chunk_outer_kernel(const T* __restrict__ x, const T* __restrict_
 // state and ends at the final one. Reverse: on entry ΔdS_c = (scale·q ⊙ e^b)ᵀ do, on exit
 // the gradient of the state leaving chunk c; `running` starts at d final and ends at
 // d initial.
+// With `entering` set (the bf16 forward), the states entering the chunks go there, rounded
+// to bf16 (the operand type of the output product), and `states` keeps ΔS.
 template <bool kReverse>
 __global__ void state_scan_kernel(float* __restrict__ states, const float* __restrict__ decay,
                                   const int64_t* __restrict__ seqs, int H, int K, int V,
-                                  const float* __restrict__ start, float* __restrict__ finish) {
+                                  const float* __restrict__ start, float* __restrict__ finish,
+                                  __nv_bfloat16* __restrict__ entering = nullptr) {
   const int nh = blockIdx.x;
   const int n = nh / H, h = nh % H;
   const int64_t e = static_cast<int64_t>(blockIdx.y) * blockDim.x + threadIdx.x;
@@ -350,7 +356,11 @@ __global__ void state_scan_kernel(float* __restrict__ states, const float* __res
       const int64_t i = i0 + u;
       if (i < count) {
         const int64_t c = kReverse ? first + count - 1 - i : first + i;
-        states[(c * H + h) * KV + e] = s;
+        if (entering != nullptr) {
+          entering[(c * H + h) * KV + e] = __float2bfloat16_rn(s);
+        } else {
+          states[(c * H + h) * KV + e] = s;
+        }
         s = fmaf(dec[u], s, delta[u]);
       }
     }
@@ -769,14 +779,38 @@ at::Tensor state_or_zeros(const std::optional<at::Tensor>& st, int64_t N, const 
   return at::zeros({N, s.H, s.K, s.V}, opts.dtype(at::kFloat));
 }
 
-// Steps 1–3: decay/flags, states entering every chunk, final state (in `running`).
+// Steps 1–3: decay/flags, states entering every chunk, final state (in `running`). The bf16
+// forward (gla_mma16.cuh) leaves ΔS in `states` and the entering states in `entering16`.
 struct StatePass {
-  at::Tensor decay, unsafe, states;
+  at::Tensor decay, unsafe, states, entering16;
 };
+
+// HORIZONSTREAM_GLA_FWD16 = mma16 (default) | tf32: the kernels of chunk_gla's forward for
+// bf16 inputs, read at every call so that one process can time both (benchmarks) and the
+// tests can run both. Anything else is an error, not a silent default.
+bool want_mma16_forward() {
+  const char* v = std::getenv("HORIZONSTREAM_GLA_FWD16");
+  if (v == nullptr || std::strcmp(v, "mma16") == 0) return true;
+  if (std::strcmp(v, "tf32") == 0) return false;
+  TORCH_CHECK(false, "chunk_gla: HORIZONSTREAM_GLA_FWD16 must be mma16 or tf32, got '", v, "'");
+}
+
+bool aligned16(const at::Tensor& t) { return reinterpret_cast<uintptr_t>(t.data_ptr()) % 16 == 0; }
+
+// Whether the forward takes the bf16 tensor-core kernels: bf16 q/k/v, head dims in whole
+// 16-byte pieces (cp.async copies rows in 16-byte pieces), 16-byte aligned data, and the
+// choice above. fp16 keeps the TF32 kernels: k ⊙ e^{−b} would overflow fp16's range.
+bool use_mma16_forward(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                       const at::Tensor& g, const GlaShapes& s) {
+  const bool ok = q.scalar_type() == at::kBFloat16 && s.K % 8 == 0 && s.V % 8 == 0 && aligned16(q) &&
+                  aligned16(k) && aligned16(v) && aligned16(g);
+  return want_mma16_forward() && ok;  // the variable is checked whatever the inputs
+}
 
 template <typename T, typename G>
 StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
-                         const Plan& plan, const GlaShapes& s, at::Tensor& running) {
+                         const Plan& plan, const GlaShapes& s, at::Tensor& running,
+                         bool mma16 = false) {
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fopts = k.options().dtype(at::kFloat);
   const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
@@ -785,19 +819,39 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
   sp.unsafe = at::empty({plan.n_chunks, s.H, n_kt}, k.options().dtype(at::kByte));
   sp.states = at::empty({plan.n_chunks, s.H, s.K, s.V}, fopts);
   if (plan.n_chunks == 0) return sp;
-  const size_t smem = tile_bytes(1, 2);
-  allow_smem(chunk_outer_kernel<T, G, true>, smem);
-  chunk_outer_kernel<T, G, true><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem, stream>>>(
-      k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(), plan.chunks.data_ptr<int64_t>(),
-      s.H, s.K, s.V, 1.f, sp.states.data_ptr<float>(), sp.decay.data_ptr<float>(),
-      sp.unsafe.data_ptr<uint8_t>());
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  const dim3 grid_o(plan.n_chunks, s.H, n_kt * n_vt);
+  __nv_bfloat16* entering = nullptr;
+  if constexpr (std::is_same<T, at::BFloat16>::value) {
+    if (mma16) {
+      using G16 = std::conditional_t<std::is_same<G, float>::value, float, __nv_bfloat16>;
+      sp.entering16 = at::empty({plan.n_chunks, s.H, s.K, s.V}, k.options().dtype(at::kBFloat16));
+      entering = reinterpret_cast<__nv_bfloat16*>(sp.entering16.data_ptr());
+      const size_t smem = gla16::OuterSmem<G16>::kBytes;
+      allow_smem(gla16::chunk_outer16_kernel<G16>, smem);
+      gla16::chunk_outer16_kernel<G16><<<grid_o, gla16::kNT, smem, stream>>>(
+          reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()),
+          reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
+          plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, sp.states.data_ptr<float>(),
+          sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+  }
+  if (entering == nullptr) {
+    TORCH_CHECK(!mma16, "chunk_gla: the bf16 kernels were asked for ", k.scalar_type(), " inputs");
+    const size_t smem = tile_bytes(1, 2);
+    allow_smem(chunk_outer_kernel<T, G, true>, smem);
+    chunk_outer_kernel<T, G, true><<<grid_o, kThreads, smem, stream>>>(
+        k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(), plan.chunks.data_ptr<int64_t>(),
+        s.H, s.K, s.V, 1.f, sp.states.data_ptr<float>(), sp.decay.data_ptr<float>(),
+        sp.unsafe.data_ptr<uint8_t>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
   const int64_t KV = s.K * s.V;
   const dim3 grid_s(plan.n_seqs * s.H, (KV + kThreads - 1) / kThreads);
   at::Tensor start = running.clone();
   state_scan_kernel<false><<<grid_s, kThreads, 0, stream>>>(
       sp.states.data_ptr<float>(), sp.decay.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(),
-      s.H, s.K, s.V, start.data_ptr<float>(), running.data_ptr<float>());
+      s.H, s.K, s.V, start.data_ptr<float>(), running.data_ptr<float>(), entering);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   return sp;
 }
@@ -847,11 +901,28 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
     using T = decltype(tag);
     using G = decltype(gate_tag);
     if (plan.n_chunks == 0) return;
-    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state);
+    const bool mma16 = use_mma16_forward(q, k, v, g, s);
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state, mma16);
     const auto stream = c10::cuda::getCurrentCUDAStream();
+    const int n_vt = (s.V + kTile - 1) / kTile;
+    if constexpr (std::is_same<T, at::BFloat16>::value) {
+      if (mma16) {
+        using G16 = std::conditional_t<std::is_same<G, float>::value, float, __nv_bfloat16>;
+        const size_t smem = gla16::OutputSmem<G16>::kBytes;
+        allow_smem(gla16::chunk_output16_kernel<G16>, smem);
+        gla16::chunk_output16_kernel<G16><<<dim3(plan.n_chunks, s.H, n_vt), gla16::kNT, smem, stream>>>(
+            reinterpret_cast<const __nv_bfloat16*>(q.data_ptr()),
+            reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()),
+            reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
+            plan.chunks.data_ptr<int64_t>(), sp.unsafe.data_ptr<uint8_t>(),
+            reinterpret_cast<const __nv_bfloat16*>(sp.entering16.data_ptr()), s.H, s.K, s.V,
+            static_cast<float>(scale), reinterpret_cast<__nv_bfloat16*>(o.data_ptr()));
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+        return;
+      }
+    }
     const size_t smem = tile_bytes(1, 3);
     allow_smem(chunk_output_kernel<T, G>, smem);
-    const int n_vt = (s.V + kTile - 1) / kTile;
     chunk_output_kernel<T, G><<<dim3(plan.n_chunks, s.H, n_vt), kThreads, smem, stream>>>(
         q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(),
         plan.chunks.data_ptr<int64_t>(), sp.unsafe.data_ptr<uint8_t>(),

@@ -1,0 +1,441 @@
+// The bf16 forward of chunk_gla on bf16 tensor cores (mma.sync m16n8k16, fp32 accumulate):
+// the two chunk kernels of gla.cu's forward rewritten around 16-bit shared tiles. Included
+// by gla.cu only; its host code picks these kernels for bf16 inputs whose head dims are
+// multiples of 8 and whose pointers are 16-byte aligned (HORIZONSTREAM_GLA_FWD16).
+//
+// Why a second set of kernels: the first H100 timings put the TF32 forward at 0.36× fla at
+// (8, 2048, 16, 64, 64). Those kernels convert every tile to fp32 in shared memory (17 KB
+// per 64×64 tile, element-wise staging), scan the gates in fp64, and feed TF32 m16n8k8
+// (half the bf16 rate) from scalar shared loads. Here:
+// - tiles arrive by 16-byte cp.async in their own dtype (bf16 rows of 72 elements: the
+//   16-byte shift per row keeps every ldmatrix phase on 32 distinct banks);
+// - the cumulative gate is fp32 and relative to the chunk start, scanned by 4 warps of 16
+//   rows with 2 channels per lane;
+// - the gated operands q ⊙ e^b and k ⊙ e^{b_L − b} / k ⊙ e^{−b} are rounded to bf16 once
+//   (bf16 has fp32's exponent range, so e^{±60} cannot overflow them; fp16 would, which is
+//   why fp16 inputs keep the TF32 kernels), as are the intra-chunk scores A and the
+//   states S_c entering each chunk (written in bf16 by the state scan);
+// - fragments come by ldmatrix (transposed where the product wants the other major).
+//
+// Chunks whose cumulative gate leaves [−60, 60] (flagged by chunk_outer16_kernel, as in
+// gla.cu) take the exact pairwise form of A inside the chunk, with e^{b_i − b_j} formed in
+// fp32 from the un-gated q and k.
+//
+// Block: 4 warps; warp w owns rows 16w…16w+15 of every 64×64 product.
+#pragma once
+
+#include <cuda_bf16.h>
+
+#include <cstddef>
+#include <cstdint>
+#include <type_traits>
+
+#include "cuda/mma16.cuh"
+
+namespace horizonstream::cuda::gla16 {
+
+using namespace horizonstream::cuda::mma16;
+using E = __nv_bfloat16;
+
+constexpr int kC = 64;          // tokens per chunk (gla.cu's kChunk)
+constexpr int kW = 64;          // K and V tile edge
+constexpr int kNT = 128;        // threads per block
+constexpr int kLd = kW + 8;     // bf16 row stride of a shared tile
+constexpr int kLdB = kW + 4;    // fp32 row stride of the cumulative-gate tile (272 B rows)
+constexpr int kTileE = kC * kLd;
+constexpr int kTileB = kC * kLdB;
+constexpr float kMaxFactorExp = 60.f;
+constexpr float kGateFloor = -200.f;  // exp(-200) is 0 in fp32: clamping loses nothing
+
+// Row stride of the staged gate tile in elements of G: rows of 64 + one 16-byte shift.
+template <typename G>
+constexpr int kLdG = kW + 16 / static_cast<int>(sizeof(G));
+
+__device__ __forceinline__ float clamp_gate(float g) { return g < kGateFloor ? kGateFloor : g; }  // NaN passes
+
+__device__ __forceinline__ float2 load_pair(const E* p) {
+  return unpack2<E>(*reinterpret_cast<const uint32_t*>(p));
+}
+__device__ __forceinline__ float2 load_pair(const float* p) { return *reinterpret_cast<const float2*>(p); }
+__device__ __forceinline__ void store_pair(E* p, float x, float y) {
+  *reinterpret_cast<uint32_t*>(p) = pack2<E>(x, y);
+}
+
+// cp.async of rows [0, rows) and columns [0, cols) of a 64×64 tile of a row-major source
+// (row stride ld elements) into shared rows of ldd elements; the rest is zero-filled (a
+// product must see zeros there, not stale shared memory, which may hold NaN). cols is a
+// multiple of 16 / sizeof(X) (checked on the host), so a 16-byte piece is all in or all out.
+template <typename X>
+__device__ __forceinline__ void stage_tile16(X* dst, int ldd, const X* src, int64_t ld, int rows, int cols) {
+  constexpr int kPer = 16 / static_cast<int>(sizeof(X));
+  constexpr int kPieces = kC * (kW / kPer);
+  static_assert(kPieces % kNT == 0, "every thread copies the same number of pieces");
+#pragma unroll
+  for (int it = 0; it < kPieces / kNT; ++it) {
+    const int idx = it * kNT + static_cast<int>(threadIdx.x);
+    const int r = idx / (kW / kPer), c = (idx % (kW / kPer)) * kPer;
+    const bool ok = r < rows && c < cols;
+    cp_async16(dst + r * ldd + c, ok ? src + r * ld + c : src, ok);
+  }
+}
+
+// First half of the gate scan: warp w walks rows 16w…16w+15 of its lane's two channels,
+// writing the running sums (relative to the segment start) into sb, and the segment totals
+// into tot[w][·]. The caller synchronises, then adds segment_offset() while it transforms
+// the rows (one pass over them instead of two).
+template <typename G>
+__device__ __forceinline__ void scan_segments(const G* sg, float* sb, float* tot) {
+  const int warp = static_cast<int>(threadIdx.x) / 32, c = 2 * (static_cast<int>(threadIdx.x) % 32);
+  float a0 = 0.f, a1 = 0.f;
+#pragma unroll
+  for (int i = 0; i < 16; ++i) {
+    const int r = 16 * warp + i;
+    const float2 gg = load_pair(sg + r * kLdG<G> + c);
+    a0 += clamp_gate(gg.x);
+    a1 += clamp_gate(gg.y);
+    *reinterpret_cast<float2*>(sb + r * kLdB + c) = make_float2(a0, a1);
+  }
+  *reinterpret_cast<float2*>(tot + warp * kW + c) = make_float2(a0, a1);
+}
+
+// Σ of the totals of the segments above `seg` (seg = 4: the chunk's total b_L) for this
+// lane's two channels.
+__device__ __forceinline__ float2 segment_offset(const float* tot, int seg) {
+  const int c = 2 * (static_cast<int>(threadIdx.x) % 32);
+  float2 o = make_float2(0.f, 0.f);
+  for (int s = 0; s < seg; ++s) {
+    o.x += tot[s * kW + c];
+    o.y += tot[s * kW + c + 1];
+  }
+  return o;
+}
+
+// acc[nt] += A[16w + ·][0..64) · B[0..64)[8nt + ·]: A row-major [m][k], B row-major [k][n]
+// (read transposed by ldmatrix).
+__device__ __forceinline__ void mma_ab(float (&acc)[8][4], const E* a, const E* b) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
+  const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
+  const int b_row = lane & 15, b_col = (lane >> 4) << 3;
+#pragma unroll
+  for (int ks = 0; ks < kW / 16; ++ks) {
+    uint32_t af[4];
+    ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
+#pragma unroll
+    for (int np = 0; np < 4; ++np) {
+      uint32_t bf[4];
+      ldsm_x4_trans(bf, b + (ks * 16 + b_row) * kLd + np * 16 + b_col);
+      mma<E>(acc[2 * np], af, bf[0], bf[1]);
+      mma<E>(acc[2 * np + 1], af, bf[2], bf[3]);
+    }
+  }
+}
+
+// acc[nt] += A[16w + ·][0..64) · B[8nt + ·][0..64)ᵀ for the causal n-tile pairs np ≤ w
+// (columns past the warp's last row are masked later anyway): A, B row-major [·][k].
+__device__ __forceinline__ void mma_abt_causal(float (&acc)[8][4], const E* a, const E* b) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
+  const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
+  const int b_row = (lane & 7) + ((lane >> 4) << 3), b_col = ((lane >> 3) & 1) << 3;
+#pragma unroll
+  for (int ks = 0; ks < kW / 16; ++ks) {
+    uint32_t af[4];
+    ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
+#pragma unroll
+    for (int np = 0; np < 4; ++np) {
+      if (np > warp) break;
+      uint32_t bf[4];
+      ldsm_x4(bf, b + (np * 16 + b_row) * kLd + ks * 16 + b_col);
+      mma<E>(acc[2 * np], af, bf[0], bf[1]);
+      mma<E>(acc[2 * np + 1], af, bf[2], bf[3]);
+    }
+  }
+}
+
+// acc[nt] += Aᵀ[16w + ·][0..64) · B[0..64)[8nt + ·] with A stored [k][m] and B [k][n], both
+// row-major over k (the chunk's tokens): ΔS = k̂ᵀ v.
+__device__ __forceinline__ void mma_atb(float (&acc)[8][4], const E* a, const E* b) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
+  // matrices of the A fragment: (m 0–7, k 0–7), (m 8–15, k 0–7), (m 0–7, k 8–15), (m 8–15, k 8–15),
+  // each an 8×8 block of the [k][m] storage read transposed
+  const int a_k = (lane & 7) + ((lane >> 4) << 3), a_m = 16 * warp + (((lane >> 3) & 1) << 3);
+  const int b_row = lane & 15, b_col = (lane >> 4) << 3;
+#pragma unroll
+  for (int ks = 0; ks < kC / 16; ++ks) {
+    uint32_t af[4];
+    ldsm_x4_trans(af, a + (ks * 16 + a_k) * kLd + a_m);
+#pragma unroll
+    for (int np = 0; np < 4; ++np) {
+      uint32_t bf[4];
+      ldsm_x4_trans(bf, b + (ks * 16 + b_row) * kLd + np * 16 + b_col);
+      mma<E>(acc[2 * np], af, bf[0], bf[1]);
+      mma<E>(acc[2 * np + 1], af, bf[2], bf[3]);
+    }
+  }
+}
+
+// acc[nt] += P · B[0..64)[8nt + ·] for P = this warp's 16 × 64 fp32 C fragments (rounded to
+// bf16: the C layout of two n-tiles is the A layout of one k-step) and B row-major [k][n];
+// k-steps past the warp's last row are skipped (P is causal: zero there).
+__device__ __forceinline__ void mma_pb_causal(float (&acc)[8][4], const float (&p)[8][4], const E* b) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
+  const int b_row = lane & 15, b_col = (lane >> 4) << 3;
+#pragma unroll
+  for (int kk = 0; kk < 4; ++kk) {
+    if (kk > warp) break;
+    const uint32_t af[4] = {pack2<E>(p[2 * kk][0], p[2 * kk][1]), pack2<E>(p[2 * kk][2], p[2 * kk][3]),
+                            pack2<E>(p[2 * kk + 1][0], p[2 * kk + 1][1]),
+                            pack2<E>(p[2 * kk + 1][2], p[2 * kk + 1][3])};
+#pragma unroll
+    for (int np = 0; np < 4; ++np) {
+      uint32_t bf[4];
+      ldsm_x4_trans(bf, b + (kk * 16 + b_row) * kLd + np * 16 + b_col);
+      mma<E>(acc[2 * np], af, bf[0], bf[1]);
+      mma<E>(acc[2 * np + 1], af, bf[2], bf[3]);
+    }
+  }
+}
+
+__device__ __forceinline__ void zero(float (&acc)[8][4]) {
+#pragma unroll
+  for (int i = 0; i < 8; ++i)
+#pragma unroll
+    for (int j = 0; j < 4; ++j) acc[i][j] = 0.f;
+}
+
+// Element (row, col) of C fragment acc[nt][j] of this lane, rows relative to the tile.
+__device__ __forceinline__ int frag_row(int j) {
+  return 16 * (static_cast<int>(threadIdx.x) / 32) + (static_cast<int>(threadIdx.x) % 32) / 4 + 8 * (j >> 1);
+}
+__device__ __forceinline__ int frag_col(int nt, int j) {
+  return 8 * nt + 2 * (static_cast<int>(threadIdx.x) % 4) + (j & 1);
+}
+
+// Chunk table row (as gla.cu's): sequence, first token (row of the B·T axis), length, index.
+__device__ __forceinline__ void chunk_span(const int64_t* chunks, int64_t c, int64_t& t0, int& len) {
+  t0 = chunks[c * 4 + 1];
+  len = static_cast<int>(chunks[c * 4 + 2]);
+}
+
+// Bytes of the gate buffers: the staged gate (G) and the cumulative gate (fp32). An fp32
+// gate is scanned in place (each lane reads and rewrites the same two channels of its
+// warp's rows), a bf16 one into a buffer of its own.
+template <typename G>
+constexpr size_t gate_bytes() {
+  return sizeof(float) * kTileB + (std::is_same<G, float>::value ? 0 : sizeof(G) * kC * kLdG<G>);
+}
+template <typename G>
+constexpr size_t cumulative_offset() {  // of the fp32 buffer, from the staged gate's start
+  return std::is_same<G, float>::value ? 0 : sizeof(G) * kC * kLdG<G>;
+}
+
+static_assert(kLdG<float> == kLdB, "an fp32 gate is scanned in place: same row stride");
+
+// Shared memory of the outer kernel: k, v (bf16), the gate buffers, the segment totals.
+template <typename G>
+struct OuterSmem {
+  static constexpr size_t kK = 0, kV = kK + sizeof(E) * kTileE, kG = kV + sizeof(E) * kTileE;
+  static constexpr size_t kB = kG + cumulative_offset<G>();
+  static constexpr size_t kTot = kG + gate_bytes<G>();
+  static constexpr size_t kBytes = kTot + sizeof(float) * 4 * kW;
+};
+
+// ΔS_c[k0 + ·][v0 + ·] = Σ_i (k_i ⊙ e^{b_L − b_i}) v_iᵀ for one 64×64 tile of one chunk and
+// head; the blocks of the first V tile also write exp(b_L) of their 64 channels into decay
+// and the flag unsafe[c, h, k-tile] (a cumulative gate outside [−60, 60], or NaN). Grid:
+// (chunks, H, K tiles · V tiles). Outputs are gla.cu's: fp32 ΔS in out_all, read by the scan.
+template <typename G>
+__global__ void __launch_bounds__(kNT) chunk_outer16_kernel(
+    const E* __restrict__ k, const E* __restrict__ v, const G* __restrict__ g,
+    const int64_t* __restrict__ chunks, int H, int K, int V, float* __restrict__ out_all,
+    float* __restrict__ decay, uint8_t* __restrict__ unsafe) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  using S = OuterSmem<G>;
+  E* sk = reinterpret_cast<E*>(smem + S::kK);
+  E* sv = reinterpret_cast<E*>(smem + S::kV);
+  G* sg = reinterpret_cast<G*>(smem + S::kG);
+  float* sb = reinterpret_cast<float*>(smem + S::kB);
+  float* tot = reinterpret_cast<float*>(smem + S::kTot);
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int n_vt = (V + kW - 1) / kW;
+  const int k0 = (blockIdx.z / n_vt) * kW, v0 = (blockIdx.z % n_vt) * kW;
+  int64_t t0;
+  int L;
+  chunk_span(chunks, c, t0, L);
+  const int64_t krow = static_cast<int64_t>(H) * K, vrow = static_cast<int64_t>(H) * V;
+  stage_tile16(sg, kLdG<G>, g + t0 * krow + h * K + k0, krow, L, K - k0);
+  cp_async_commit();
+  stage_tile16(sk, kLd, k + t0 * krow + h * K + k0, krow, L, K - k0);
+  stage_tile16(sv, kLd, v + t0 * vrow + h * V + v0, vrow, L, V - v0);
+  cp_async_commit();
+  cp_async_wait<1>();  // the gate; k and v stay in flight during the scan
+  __syncthreads();
+  scan_segments(sg, sb, tot);
+  cp_async_wait<0>();
+  __syncthreads();
+  const int warp = static_cast<int>(threadIdx.x) / 32, c2 = 2 * (static_cast<int>(threadIdx.x) % 32);
+  const float2 off = segment_offset(tot, warp), total = segment_offset(tot, 4);
+  bool bad = false;
+#pragma unroll 4
+  for (int i = 0; i < 16; ++i) {
+    const int r = 16 * warp + i;
+    const float2 part = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+    const float bx = part.x + off.x, by = part.y + off.y;
+    if (r < L) bad |= !(fabsf(bx) <= kMaxFactorExp) || !(fabsf(by) <= kMaxFactorExp);  // NaN too
+    const float2 kk = load_pair(sk + r * kLd + c2);
+    store_pair(sk + r * kLd + c2, kk.x * __expf(total.x - bx), kk.y * __expf(total.y - by));
+  }
+  if (v0 == 0) {
+    // channels past K are zero-gated: their flags and decays are never read
+    bad = __syncthreads_or(bad);
+    if (warp == 0) {
+      if (k0 + c2 < K) decay[(c * H + h) * K + k0 + c2] = expf(total.x);
+      if (k0 + c2 + 1 < K) decay[(c * H + h) * K + k0 + c2 + 1] = expf(total.y);
+    }
+    const int n_kt = (K + kW - 1) / kW;
+    if (threadIdx.x == 0) unsafe[(c * H + h) * n_kt + k0 / kW] = bad ? 1 : 0;
+  } else {
+    __syncthreads();
+  }
+  float acc[8][4];
+  zero(acc);
+  mma_atb(acc, sk, sv);
+  float* out = out_all + (c * H + h) * static_cast<int64_t>(K) * V;
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
+      if (r < K && col < V)  // V is even: the pair is all in or all out
+        *reinterpret_cast<float2*>(out + static_cast<int64_t>(r) * V + col) =
+            make_float2(acc[nt][2 * half], acc[nt][2 * half + 1]);
+    }
+}
+
+// Shared memory of the output kernel: q, k (gated in place, or kept raw in exact chunks),
+// q ⊙ e^b of exact chunks, the S_c tile, v, the staged gate, the cumulative gate, totals.
+template <typename G>
+struct OutputSmem {
+  static constexpr size_t kQ = 0, kK = kQ + sizeof(E) * kTileE, kQg = kK + sizeof(E) * kTileE;
+  static constexpr size_t kS = kQg + sizeof(E) * kTileE, kV = kS + sizeof(E) * kTileE;
+  static constexpr size_t kG = kV + sizeof(E) * kTileE;
+  static constexpr size_t kB = kG + cumulative_offset<G>();
+  static constexpr size_t kTot = kG + gate_bytes<G>();
+  static constexpr size_t kBytes = kTot + sizeof(float) * 4 * kW;
+};
+
+// o = (scale·q ⊙ e^b) S_c + A v, A = causal((scale·q ⊙ e^b)(k ⊙ e^{−b})ᵀ), for one 64-wide
+// V tile of one chunk; S_c (bf16, [chunks, H, K, V]) is the state entering the chunk.
+// Grid: (chunks, H, V tiles).
+template <typename G>
+__global__ void __launch_bounds__(kNT) chunk_output16_kernel(
+    const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v,
+    const G* __restrict__ g, const int64_t* __restrict__ chunks, const uint8_t* __restrict__ unsafe,
+    const E* __restrict__ states, int H, int K, int V, float scale, E* __restrict__ o) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  using S = OutputSmem<G>;
+  E* sq = reinterpret_cast<E*>(smem + S::kQ);
+  E* sk = reinterpret_cast<E*>(smem + S::kK);
+  E* sqg = reinterpret_cast<E*>(smem + S::kQg);
+  E* ss = reinterpret_cast<E*>(smem + S::kS);
+  E* sv = reinterpret_cast<E*>(smem + S::kV);
+  G* sg = reinterpret_cast<G*>(smem + S::kG);
+  float* sb = reinterpret_cast<float*>(smem + S::kB);
+  float* tot = reinterpret_cast<float*>(smem + S::kTot);
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int v0 = blockIdx.z * kW;
+  int64_t t0;
+  int L;
+  chunk_span(chunks, c, t0, L);
+  const int n_kt = (K + kW - 1) / kW;
+  bool exact = false;
+  for (int t = 0; t < n_kt; ++t) exact |= unsafe[(c * H + h) * n_kt + t] != 0;
+  const int64_t krow = static_cast<int64_t>(H) * K, vrow = static_cast<int64_t>(H) * V;
+  const E* S_c = states + (c * H + h) * static_cast<int64_t>(K) * V;
+  const int warp = static_cast<int>(threadIdx.x) / 32, c2 = 2 * (static_cast<int>(threadIdx.x) % 32);
+  float acc_o[8][4], acc_a[8][4];
+  zero(acc_o);
+  zero(acc_a);
+  stage_tile16(sv, kLd, v + t0 * vrow + h * V + v0, vrow, L, V - v0);
+  for (int k0 = 0; k0 < K; k0 += kW) {
+    if (k0 > 0) __syncthreads();  // the previous K tile's products are done with every buffer
+    stage_tile16(sg, kLdG<G>, g + t0 * krow + h * K + k0, krow, L, K - k0);
+    cp_async_commit();
+    stage_tile16(sq, kLd, q + t0 * krow + h * K + k0, krow, L, K - k0);
+    stage_tile16(sk, kLd, k + t0 * krow + h * K + k0, krow, L, K - k0);
+    stage_tile16(ss, kLd, S_c + static_cast<int64_t>(k0) * V + v0, V, K - k0, V - v0);
+    cp_async_commit();
+    cp_async_wait<1>();
+    __syncthreads();
+    scan_segments(sg, sb, tot);
+    cp_async_wait<0>();
+    __syncthreads();
+    const float2 off = segment_offset(tot, warp);
+#pragma unroll 4
+    for (int i = 0; i < 16; ++i) {
+      const int r = 16 * warp + i;
+      float2 b = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+      b.x += off.x;
+      b.y += off.y;
+      const float2 qq = load_pair(sq + r * kLd + c2);
+      const float qx = scale * qq.x * __expf(b.x), qy = scale * qq.y * __expf(b.y);
+      if (exact) {
+        *reinterpret_cast<float2*>(sb + r * kLdB + c2) = b;  // kept for the pairwise form
+        store_pair(sqg + r * kLd + c2, qx, qy);
+      } else {
+        const float2 kk = load_pair(sk + r * kLd + c2);
+        store_pair(sq + r * kLd + c2, qx, qy);
+        store_pair(sk + r * kLd + c2, kk.x * __expf(-b.x), kk.y * __expf(-b.y));
+      }
+    }
+    __syncthreads();
+    mma_ab(acc_o, exact ? sqg : sq, ss);
+    if (!exact) {
+      mma_abt_causal(acc_a, sq, sk);
+    } else {
+      // A[i][j] += scale Σ_c q_ic k_jc e^{b_ic − b_jc}, j ≤ i, exponent in fp32 (≤ 0 for
+      // non-positive gates; e^{b_i} and e^{−b_j} apart would overflow)
+#pragma unroll
+      for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+        for (int j = 0; j < 4; ++j) {
+          const int row = frag_row(j), col = frag_col(nt, j);
+          if (col > row) continue;
+          float s = 0.f;
+#pragma unroll 1
+          for (int ch = 0; ch < kW; ch += 2) {
+            const float2 qq = load_pair(sq + row * kLd + ch), kk = load_pair(sk + col * kLd + ch);
+            const float2 bi = *reinterpret_cast<const float2*>(sb + row * kLdB + ch);
+            const float2 bj = *reinterpret_cast<const float2*>(sb + col * kLdB + ch);
+            s += qq.x * kk.x * __expf(bi.x - bj.x) + qq.y * kk.y * __expf(bi.y - bj.y);
+          }
+          acc_a[nt][j] += scale * s;
+        }
+    }
+  }
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int j = 0; j < 4; ++j)
+      if (frag_col(nt, j) > frag_row(j)) acc_a[nt][j] = 0.f;
+  mma_pb_causal(acc_o, acc_a, sv);
+  __syncthreads();  // every warp is done with sq before it stages the output
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half)
+      store_pair(sq + frag_row(2 * half) * kLd + frag_col(nt, 0), acc_o[nt][2 * half], acc_o[nt][2 * half + 1]);
+  __syncthreads();
+  // 16-byte stores: rows < L, pieces of 8 channels < V (V is a multiple of 8)
+#pragma unroll
+  for (int it = 0; it < kC * (kW / 8) / kNT; ++it) {
+    const int idx = it * kNT + static_cast<int>(threadIdx.x);
+    const int r = idx / (kW / 8), col = (idx % (kW / 8)) * 8;
+    if (r < L && v0 + col < V)
+      *reinterpret_cast<uint4*>(o + (t0 + r) * vrow + h * V + v0 + col) =
+          *reinterpret_cast<const uint4*>(sq + r * kLd + col);
+  }
+}
+
+}  // namespace horizonstream::cuda::gla16
