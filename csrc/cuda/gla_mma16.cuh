@@ -357,11 +357,11 @@ __global__ void __launch_bounds__(kNT) chunk_output16_kernel(
   float acc_o[8][4], acc_a[8][4];
   zero(acc_o);
   zero(acc_a);
-  stage_tile16(sv, kLd, v + t0 * vrow + h * V + v0, vrow, L, V - v0);
   for (int k0 = 0; k0 < K; k0 += kW) {
     if (k0 > 0) __syncthreads();  // the previous K tile's products are done with every buffer
     stage_tile16(sg, kLdG<G>, g + t0 * krow + h * K + k0, krow, L, K - k0);
-    cp_async_commit();
+    cp_async_commit();  // the gate alone in the first group: the scan waits for nothing else
+    if (k0 == 0) stage_tile16(sv, kLd, v + t0 * vrow + h * V + v0, vrow, L, V - v0);
     stage_tile16(sq, kLd, q + t0 * krow + h * K + k0, krow, L, K - k0);
     stage_tile16(sk, kLd, k + t0 * krow + h * K + k0, krow, L, K - k0);
     stage_tile16(ss, kLd, S_c + static_cast<int64_t>(k0) * V + v0, V, K - k0, V - v0);
