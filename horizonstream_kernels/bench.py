@@ -218,9 +218,11 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
             cases.append(("chunk_gla", "horizonstream", "fwd", shape, fb, fwd(lambda *x: chunk_gla(*x))))
             cases.append(("chunk_gla", "horizonstream", "fwd+bwd", shape, bb, _fwd_bwd(chunk_gla)))
             if on_gpu and dtype == torch.bfloat16:
-                # the TF32 forward kernels beside the default bf16 tensor-core ones, for A/B in one process
-                cases.append(("chunk_gla", "horizonstream (fwd: tf32 kernels)", "fwd", shape, fb,
-                              lambda xs: _with_env("HORIZONSTREAM_GLA_FWD16", "tf32", lambda: chunk_gla(*xs))))
+                # the TF32 kernels beside the default bf16 tensor-core ones, for A/B in one process
+                cases.append(("chunk_gla", "horizonstream (tf32 kernels)", "fwd", shape, fb,
+                              lambda xs: _with_env("HORIZONSTREAM_GLA_BF16", "tf32", lambda: chunk_gla(*xs))))
+                cases.append(("chunk_gla", "horizonstream (tf32 kernels)", "fwd+bwd", shape, bb,
+                              lambda xs: _with_env("HORIZONSTREAM_GLA_BF16", "tf32", _fwd_bwd(chunk_gla)(xs))))
             if not on_gpu or shape in GPU_SHAPES:
                 cases.append(("fused_recurrent_gla", "horizonstream", "fwd", shape, fb,
                               fwd(lambda *x: fused_recurrent_gla(*x))))

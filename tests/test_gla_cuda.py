@@ -104,7 +104,7 @@ def test_deterministic_backward():
         assert torch.equal(a, b)
 
 
-# Shapes of the bf16 tensor-core forward (HORIZONSTREAM_GLA_FWD16=mma16, gla_mma16.cuh):
+# Shapes of the bf16 tensor-core forward (HORIZONSTREAM_GLA_BF16=mma16, gla_mma16.cuh):
 # one and several K / V tiles, partial tiles (K = 32, V = 96), a short last chunk, strong gates
 # (chunks on the exact pairwise path), a bf16 gate, an initial state or none.
 MMA16_CASES = [
@@ -125,7 +125,7 @@ def test_bf16_forward_paths_against_fp64(monkeypatch, path, B, T, H, K, V, gate,
     """Both bf16 forwards (tensor-core bf16 tiles, and the TF32 kernels) against the fp64
     reference, with the output poisoned first."""
     require_kernel("cuda")
-    monkeypatch.setenv("HORIZONSTREAM_GLA_FWD16", path)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", path)
     gen = torch.Generator(device="cuda").manual_seed(B * T + K + V)
     q, k = (torch.randn(B, T, H, K, device="cuda", generator=gen).bfloat16() for _ in range(2))
     v = torch.randn(B, T, H, V, device="cuda", generator=gen).bfloat16()
@@ -142,11 +142,44 @@ def test_bf16_forward_paths_against_fp64(monkeypatch, path, B, T, H, K, V, gate,
     assert rel_err(ht, rh) < FWD_TOL[torch.bfloat16], rel_err(ht, rh)
 
 
+@pytest.mark.parametrize("path", ["mma16", "tf32"])
+@pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", MMA16_CASES[:6])
+def test_bf16_backward_paths_against_fp64(monkeypatch, path, B, T, H, K, V, gate, gate_bf16, with_h0):
+    """The backward with its two outer-product passes on either kernel set (the chunk
+    gradient kernel is the same), against autograd of the fp64 reference."""
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", path)
+    gen = torch.Generator(device="cuda").manual_seed(3 * B * T + K + V)
+    q, k = (torch.randn(B, T, H, K, device="cuda", generator=gen).bfloat16() for _ in range(2))
+    v = torch.randn(B, T, H, V, device="cuda", generator=gen).bfloat16()
+    g = GATES[gate](torch.randn(B, T, H, K, device="cuda", generator=gen))
+    if gate_bf16:
+        g = g.bfloat16()
+    h0 = torch.randn(B, H, K, V, device="cuda", generator=gen) * 0.1
+    leaves = [x.clone().requires_grad_() for x in (q, k, v, g, h0)]
+    leaves64 = [x.detach().double().requires_grad_() for x in (q, k, v, g, h0)]
+    init, init64 = (leaves[4], leaves64[4]) if with_h0 else (None, None)
+    o, ht = hk.chunk_gla(*leaves[:4], initial_state=init, output_final_state=True)
+    ro, rh = chunk_gla_reference(*leaves64[:4], initial_state=init64, output_final_state=True)
+    do, dht = torch.randn_like(ro), torch.randn_like(rh)
+    poison_cuda_cache("cuda")
+    n = 5 if with_h0 else 4
+    got = torch.autograd.grad((o.double() * do).sum() + (ht.double() * dht).sum(), leaves[:n])
+    want = torch.autograd.grad((ro * do).sum() + (rh * dht).sum(), leaves64[:n])
+    for name, a, b in zip("q k v g h0".split(), got, want):
+        if name == "g":  # against the terms dg sums (see test_forward_and_backward_at_fla_shapes)
+            scale = (leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm()
+            err = float(((a.double() - b).norm() / scale).detach())
+        else:
+            err = rel_err(a, b)
+        assert err < BWD_TOL[torch.bfloat16], (name, err)
+
+
 def test_bf16_forward_varlen_and_misaligned_inputs(monkeypatch):
     """cu_seqlens (chunks cut per sequence) on the bf16 kernels, and inputs whose data is not
     16-byte aligned (a view one element into its storage), which take the TF32 kernels."""
     require_kernel("cuda")
-    monkeypatch.setenv("HORIZONSTREAM_GLA_FWD16", "mma16")
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", "mma16")
     gen = torch.Generator(device="cuda").manual_seed(17)
     T, H, K, V = 500, 2, 64, 64
     q, k, v = (torch.randn(1, T, H, K, device="cuda", generator=gen).bfloat16() for _ in range(3))
@@ -171,9 +204,9 @@ def test_bf16_forward_paths_agree_and_bad_choice_raises(monkeypatch):
     q, k, v, g, h0 = _inputs(777, 64, "logsigmoid", torch.bfloat16, seed=23)
     outs = []
     for path in ("mma16", "tf32"):
-        monkeypatch.setenv("HORIZONSTREAM_GLA_FWD16", path)
+        monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", path)
         outs.append(hk.chunk_gla(q, k, v, g, initial_state=h0, output_final_state=True))
     assert rel_err(outs[0][0], outs[1][0]) < 1e-2 and rel_err(outs[0][1], outs[1][1]) < 1e-2
-    monkeypatch.setenv("HORIZONSTREAM_GLA_FWD16", "fast")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_FWD16 must be mma16 or tf32, got 'fast'"):
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", "fast")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BF16 must be mma16 or tf32, got 'fast'"):
         hk.chunk_gla(q, k, v, g)
