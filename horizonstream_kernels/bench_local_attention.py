@@ -142,8 +142,8 @@ def cases(device: torch.device, dtype: torch.dtype) -> list:
                                 lambda xs, kw=kw: _with_env("HORIZONSTREAM_LA_BWD_KEYS", "128",
                                                             _backward(lambda: _ours(xs, kw), xs))))
             if ours and shape[4] == 128:
-                # the 128-row forward kernels at D = 128 beside the default 64-row one, for A/B in one process
-                for choice, label in (("m2", "128 rows, 4 warps x 32"), ("w8", "128 rows, 8 warps x 16")):
+                # the other D = 128 forward kernels beside the default (m2), for A/B in one process
+                for choice, label in (("r64", "64 rows, 4 warps x 16"), ("w8", "128 rows, 8 warps x 16")):
                     out.append(Case("local_attention", f"horizonstream (fwd: {label})", "fwd", shape, pairs,
                                     lambda xs, kw=kw, c=choice: _with_env("HORIZONSTREAM_LA_FWD128", c,
                                                                           lambda: _ours(xs, kw))))

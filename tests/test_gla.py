@@ -151,7 +151,10 @@ def test_varlen_equals_separate_calls(device, op, lengths, strength, with_state,
         if e > s:
             assert rel_err(o[:, s:e], on) < tol
         expected_state = hn if e > s else (h0_n.double() if h0_n is not None else torch.zeros_like(hn))
-        assert torch.allclose(ht[n : n + 1].double(), expected_state, rtol=tol, atol=tol * 1e-2)
+        # atol relative to the state's scale: an element that cancels to ~0 carries the
+        # rounding of its larger terms (fp32 on CUDA: 60 tokens of |k v| ~ 20 gave 1e-5)
+        atol = tol * max(float(expected_state.abs().max()), 1e-2)
+        assert torch.allclose(ht[n : n + 1].double(), expected_state, rtol=tol, atol=atol)
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -145,8 +145,8 @@ def test_bf16_forward_paths_against_fp64(monkeypatch, path, B, T, H, K, V, gate,
 @pytest.mark.parametrize("path", ["mma16", "tf32"])
 @pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", MMA16_CASES[:6])
 def test_bf16_backward_paths_against_fp64(monkeypatch, path, B, T, H, K, V, gate, gate_bf16, with_h0):
-    """The backward with its two outer-product passes on either kernel set (the chunk
-    gradient kernel is the same), against autograd of the fp64 reference."""
+    """Gradients after either bf16 forward (the backward itself is on the TF32 kernels),
+    against autograd of the fp64 reference, at the partial-tile and exact-path shapes."""
     require_kernel("cuda")
     monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", path)
     gen = torch.Generator(device="cuda").manual_seed(3 * B * T + K + V)

@@ -382,8 +382,8 @@ def test_opcheck_and_compile_cuda():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("shape,fwd128", [((21, 1374, 10, 16, 64), None), ((16, 1024, 4, 16, 128), None),
-                                          ((16, 1024, 4, 16, 128), "m2")],
-                         ids=["F21P1374W10", "F16P1024W4D128", "F16P1024W4D128-m2"])
+                                          ((16, 1024, 4, 16, 128), "r64")],
+                         ids=["F21P1374W10", "F16P1024W4D128", "F16P1024W4D128-r64"])
 def test_benchmark_shapes_forward(shape, fwd128, monkeypatch):
     """The benchmark's training shapes (bf16), forward only, against an fp64 reference
     computed one query frame at a time (the dense mask would not fit)."""

@@ -785,10 +785,9 @@ struct StatePass {
   at::Tensor decay, unsafe, states, entering16;
 };
 
-// HORIZONSTREAM_GLA_BF16 = mma16 (default) | tf32: the kernels for bf16 inputs of chunk_gla's
-// forward and of the two outer-product passes of its backward (gla_mma16.cuh, or the TF32
-// kernels here), read at every call so that one process can time both (benchmarks) and the
-// tests can run both. Anything else is an error, not a silent default.
+// HORIZONSTREAM_GLA_BF16 = mma16 (default) | tf32: the kernels of chunk_gla's forward for
+// bf16 inputs (gla_mma16.cuh, or the TF32 kernels here), read at every call so that one
+// process can time both (benchmarks) and the tests can run both. Anything else is an error, not a silent default.
 bool want_mma16() {
   const char* v = std::getenv("HORIZONSTREAM_GLA_BF16");
   if (v == nullptr || std::strcmp(v, "mma16") == 0) return true;
@@ -798,21 +797,15 @@ bool want_mma16() {
 
 bool aligned16(const at::Tensor& t) { return reinterpret_cast<uintptr_t>(t.data_ptr()) % 16 == 0; }
 
-// Whether the bf16 tensor-core kernels apply: bf16 q/k/v, head dims in whole 16-byte pieces
-// (cp.async copies rows in 16-byte pieces), 16-byte aligned data (`extra`: do in the
-// backward), and the choice above. fp16 keeps the TF32 kernels: k ⊙ e^{−b} would overflow
-// fp16's range.
+// Whether the forward takes the bf16 tensor-core kernels: bf16 q/k/v, head dims in whole
+// 16-byte pieces (cp.async copies rows in 16-byte pieces), 16-byte aligned data, and the
+// choice above. fp16 keeps the TF32 kernels: k ⊙ e^{−b} would overflow fp16's range.
 bool use_mma16(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
-               const GlaShapes& s, const at::Tensor* extra = nullptr) {
+               const GlaShapes& s) {
   const bool ok = q.scalar_type() == at::kBFloat16 && s.K % 8 == 0 && s.V % 8 == 0 && aligned16(q) &&
-                  aligned16(k) && aligned16(v) && aligned16(g) && (extra == nullptr || aligned16(*extra));
+                  aligned16(k) && aligned16(v) && aligned16(g);
   return want_mma16() && ok;  // the variable is checked whatever the inputs
 }
-
-// Which kernels the state pass runs: the TF32 ones; the bf16 outer product with the fp32
-// entering states written in place (backward: chunk_grad_kernel reads them in fp32); or the
-// bf16 outer product with bf16 entering states (forward: the bf16 output product's operand).
-enum class StateKernels { kTf32, kMma16, kMma16Bf16States };
 
 template <typename G>
 using gate16_t = std::conditional_t<std::is_same<G, float>::value, float, __nv_bfloat16>;
@@ -820,7 +813,7 @@ using gate16_t = std::conditional_t<std::is_same<G, float>::value, float, __nv_b
 template <typename T, typename G>
 StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
                          const Plan& plan, const GlaShapes& s, at::Tensor& running,
-                         StateKernels kernels = StateKernels::kTf32) {
+                         bool mma16 = false) {
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fopts = k.options().dtype(at::kFloat);
   const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
@@ -831,28 +824,23 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
   if (plan.n_chunks == 0) return sp;
   const dim3 grid_o(plan.n_chunks, s.H, n_kt * n_vt);
   __nv_bfloat16* entering = nullptr;
-  bool done = false;
   if constexpr (std::is_same<T, at::BFloat16>::value) {
-    if (kernels != StateKernels::kTf32) {
+    if (mma16) {
       using G16 = gate16_t<G>;
-      if (kernels == StateKernels::kMma16Bf16States) {
-        sp.entering16 = at::empty({plan.n_chunks, s.H, s.K, s.V}, k.options().dtype(at::kBFloat16));
-        entering = reinterpret_cast<__nv_bfloat16*>(sp.entering16.data_ptr());
-      }
+      sp.entering16 = at::empty({plan.n_chunks, s.H, s.K, s.V}, k.options().dtype(at::kBFloat16));
+      entering = reinterpret_cast<__nv_bfloat16*>(sp.entering16.data_ptr());
       const size_t smem = gla16::OuterSmem<G16>::kBytes;
-      allow_smem(gla16::chunk_outer16_kernel<G16, true>, smem);
-      gla16::chunk_outer16_kernel<G16, true><<<grid_o, gla16::kNT, smem, stream>>>(
+      allow_smem(gla16::chunk_outer16_kernel<G16>, smem);
+      gla16::chunk_outer16_kernel<G16><<<grid_o, gla16::kNT, smem, stream>>>(
           reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()),
           reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
-          plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, 1.f, sp.states.data_ptr<float>(),
+          plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, sp.states.data_ptr<float>(),
           sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
-      done = true;
     }
   }
-  if (!done) {
-    TORCH_CHECK(kernels == StateKernels::kTf32, "chunk_gla: the bf16 kernels were asked for ",
-                k.scalar_type(), " inputs");
+  if (entering == nullptr) {
+    TORCH_CHECK(!mma16, "chunk_gla: the bf16 kernels were asked for ", k.scalar_type(), " inputs");
     const size_t smem = tile_bytes(1, 2);
     allow_smem(chunk_outer_kernel<T, G, true>, smem);
     chunk_outer_kernel<T, G, true><<<grid_o, kThreads, smem, stream>>>(
@@ -917,8 +905,7 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
     using G = decltype(gate_tag);
     if (plan.n_chunks == 0) return;
     const bool mma16 = use_mma16(q, k, v, g, s);
-    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state,
-                                        mma16 ? StateKernels::kMma16Bf16States : StateKernels::kTf32);
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state, mma16);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_vt = (s.V + kTile - 1) / kTile;
     if constexpr (std::is_same<T, at::BFloat16>::value) {
@@ -969,36 +956,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
     using T = decltype(tag);
     using G = decltype(gate_tag);
     if (plan.n_chunks == 0) return;
-    const bool mma16 = use_mma16(q, k, v, g, s, &dout);
-    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state,
-                                        mma16 ? StateKernels::kMma16 : StateKernels::kTf32);
+    // The state passes of the backward stay on the TF32 kernels for every dtype: with the
+    // bf16 outer products (gla_mma16.cuh) here too, dg at (2, 4096, 3, 64, 64) bf16 came out
+    // at 2.06e-2 against the 2e-2 bound (H200, 2026-12-13); they were ~0.15 ms of 2 ms.
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
     at::Tensor dstates = at::empty({plan.n_chunks, s.H, s.K, s.V}, fopts);
-    const dim3 grid_d(plan.n_chunks, s.H, n_kt * n_vt);
-    bool done = false;
-    if constexpr (std::is_same<T, at::BFloat16>::value) {
-      if (mma16) {
-        using G16 = gate16_t<G>;
-        const size_t smem = gla16::OuterSmem<G16>::kBytes;
-        allow_smem(gla16::chunk_outer16_kernel<G16, false>, smem);
-        gla16::chunk_outer16_kernel<G16, false><<<grid_d, gla16::kNT, smem, stream>>>(
-            reinterpret_cast<const __nv_bfloat16*>(q.data_ptr()),
-            reinterpret_cast<const __nv_bfloat16*>(dout.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
-            plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, static_cast<float>(scale),
-            dstates.data_ptr<float>(), nullptr, nullptr);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-        done = true;
-      }
-    }
-    if (!done) {
-      const size_t smem_d = tile_bytes(1, 2);
-      allow_smem(chunk_outer_kernel<T, G, false>, smem_d);
-      chunk_outer_kernel<T, G, false><<<grid_d, kThreads, smem_d, stream>>>(
-          q.data_ptr<T>(), dout.data_ptr<T>(), g.data_ptr<G>(), plan.chunks.data_ptr<int64_t>(),
-          s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>(), nullptr, nullptr);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    }
+    const size_t smem_d = tile_bytes(1, 2);
+    allow_smem(chunk_outer_kernel<T, G, false>, smem_d);
+    chunk_outer_kernel<T, G, false><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem_d, stream>>>(
+        q.data_ptr<T>(), dout.data_ptr<T>(), g.data_ptr<G>(), plan.chunks.data_ptr<int64_t>(),
+        s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>(), nullptr, nullptr);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
     const int64_t KV = s.K * s.V;
     at::Tensor d_final = dstate.clone();
     state_scan_kernel<true><<<dim3(plan.n_seqs * s.H, (KV + kThreads - 1) / kThreads), kThreads, 0,

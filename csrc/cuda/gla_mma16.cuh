@@ -1,8 +1,8 @@
-// The bf16 kernels of chunk_gla on bf16 tensor cores (mma.sync m16n8k16, fp32 accumulate):
+// The bf16 forward of chunk_gla on bf16 tensor cores (mma.sync m16n8k16, fp32 accumulate):
 // the two chunk kernels of gla.cu's forward rewritten around 16-bit shared tiles. Included
 // by gla.cu only; its host code picks these kernels for bf16 inputs whose head dims are
-// multiples of 8 and whose pointers are 16-byte aligned (HORIZONSTREAM_GLA_BF16; the
-// backward takes chunk_outer16_kernel for its two outer-product passes too).
+// multiples of 8 and whose pointers are 16-byte aligned (HORIZONSTREAM_GLA_BF16). The
+// backward keeps the TF32 kernels (see chunk_gla_bwd_cuda).
 //
 // Why a second set of kernels: the first H100 timings put the TF32 forward at 0.36× fla at
 // (8, 2048, 16, 64, 64). Those kernels convert every tile to fp32 in shared memory (17 KB
@@ -240,17 +240,14 @@ struct OuterSmem {
   static constexpr size_t kBytes = kTot + sizeof(float) * 4 * kW;
 };
 
-// One 64×64 tile of a chunk's outer product Σ_i (x_i ⊙ f_i) y_iᵀ (as gla.cu's
-// chunk_outer_kernel), for one chunk and head:
-//   forward  (kDecayToEnd)  ΔS_c  with x = k,       f_i = e^{b_L − b_i}, y = v
-//   backward                ΔdS_c with x = scale·q, f_i = e^{b_i},       y = do
-// In the forward, the blocks of the first V tile also write exp(b_L) of their 64 channels
-// into decay and the flag unsafe[c, h, k-tile] (a cumulative gate outside [−60, 60], or
-// NaN). Grid: (chunks, H, K tiles · V tiles). Output: fp32 tiles in out_all, read by the scan.
-template <typename G, bool kDecayToEnd>
+// ΔS_c[k0 + ·][v0 + ·] = Σ_i (k_i ⊙ e^{b_L − b_i}) v_iᵀ for one 64×64 tile of one chunk and
+// head; the blocks of the first V tile also write exp(b_L) of their 64 channels into decay
+// and the flag unsafe[c, h, k-tile] (a cumulative gate outside [−60, 60], or NaN). Grid:
+// (chunks, H, K tiles · V tiles). Outputs are gla.cu's: fp32 ΔS in out_all, read by the scan.
+template <typename G>
 __global__ void __launch_bounds__(kNT) chunk_outer16_kernel(
-    const E* __restrict__ x, const E* __restrict__ y, const G* __restrict__ g,
-    const int64_t* __restrict__ chunks, int H, int K, int V, float x_scale, float* __restrict__ out_all,
+    const E* __restrict__ k, const E* __restrict__ v, const G* __restrict__ g,
+    const int64_t* __restrict__ chunks, int H, int K, int V, float* __restrict__ out_all,
     float* __restrict__ decay, uint8_t* __restrict__ unsafe) {
   extern __shared__ __align__(16) unsigned char smem[];
   using S = OuterSmem<G>;
@@ -269,10 +266,10 @@ __global__ void __launch_bounds__(kNT) chunk_outer16_kernel(
   const int64_t krow = static_cast<int64_t>(H) * K, vrow = static_cast<int64_t>(H) * V;
   stage_tile16(sg, kLdG<G>, g + t0 * krow + h * K + k0, krow, L, K - k0);
   cp_async_commit();
-  stage_tile16(sk, kLd, x + t0 * krow + h * K + k0, krow, L, K - k0);
-  stage_tile16(sv, kLd, y + t0 * vrow + h * V + v0, vrow, L, V - v0);
+  stage_tile16(sk, kLd, k + t0 * krow + h * K + k0, krow, L, K - k0);
+  stage_tile16(sv, kLd, v + t0 * vrow + h * V + v0, vrow, L, V - v0);
   cp_async_commit();
-  cp_async_wait<1>();  // the gate; x and y stay in flight during the scan
+  cp_async_wait<1>();  // the gate; k and v stay in flight during the scan
   __syncthreads();
   scan_segments(sg, sb, tot);
   cp_async_wait<0>();
@@ -286,11 +283,10 @@ __global__ void __launch_bounds__(kNT) chunk_outer16_kernel(
     const float2 part = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
     const float bx = part.x + off.x, by = part.y + off.y;
     if (r < L) bad |= !(fabsf(bx) <= kMaxFactorExp) || !(fabsf(by) <= kMaxFactorExp);  // NaN too
-    const float2 xx = load_pair(sk + r * kLd + c2);
-    const float ex = kDecayToEnd ? total.x - bx : bx, ey = kDecayToEnd ? total.y - by : by;
-    store_pair(sk + r * kLd + c2, x_scale * xx.x * __expf(ex), x_scale * xx.y * __expf(ey));
+    const float2 kk = load_pair(sk + r * kLd + c2);
+    store_pair(sk + r * kLd + c2, kk.x * __expf(total.x - bx), kk.y * __expf(total.y - by));
   }
-  if (kDecayToEnd && v0 == 0) {
+  if (v0 == 0) {
     // channels past K are zero-gated: their flags and decays are never read
     bad = __syncthreads_or(bad);
     if (warp == 0) {

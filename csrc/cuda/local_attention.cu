@@ -383,8 +383,8 @@ std::pair<at::Tensor, at::Tensor> plan(const at::Tensor& q_frame, const at::Tens
 // time the variants side by side; anything but m2 / w8 / r64 (or unset) is an error.
 Fwd128 fwd128_choice() {
   const char* v = std::getenv("HORIZONSTREAM_LA_FWD128");
-  if (v == nullptr || *v == '\0' || std::strcmp(v, "r64") == 0) return Fwd128::kRows64;
-  if (std::strcmp(v, "m2") == 0) return Fwd128::kTwoMTiles;
+  if (v == nullptr || *v == '\0' || std::strcmp(v, "m2") == 0) return Fwd128::kTwoMTiles;
+  if (std::strcmp(v, "r64") == 0) return Fwd128::kRows64;
   if (std::strcmp(v, "w8") == 0) return Fwd128::kEightWarps;
   TORCH_CHECK(false, "local_attention: HORIZONSTREAM_LA_FWD128 must be m2, w8 or r64, got '", v, "'");
 }

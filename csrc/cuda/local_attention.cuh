@@ -107,10 +107,10 @@ inline int forward_block_rows(bool fp32, int m_tiles) {
 }
 
 // The forward kernel at Dpad = 128 (bf16/fp16) when the problem fills 128-row blocks:
-// HORIZONSTREAM_LA_FWD128 = r64 (default: 64-row blocks, 4 warps × 16 rows, the kernel
-// measured in run 3) | m2 (128 rows: 4 warps × 32 rows in 32-key softmax steps) | w8 (128
-// rows: 8 warps × 16 rows), for A/B timing in one process. The default moves to a 128-row
-// kernel once one has passed the CUDA tests and beaten r64 on a GPU.
+// HORIZONSTREAM_LA_FWD128 = m2 (default: 128 rows, 4 warps × 32 rows in 32-key softmax
+// steps; 2.495 ms against r64's 2.756 at (16, 1024, 4, 16, 128), H200) | r64 (64-row blocks,
+// 4 warps × 16 rows, run 3's kernel) | w8 (128 rows: 8 warps × 16 rows, 2.827 ms), for A/B
+// timing in one process.
 enum class Fwd128 { kTwoMTiles, kEightWarps, kRows64 };
 
 template <typename T>
