@@ -223,6 +223,11 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                               lambda xs: _with_env("HORIZONSTREAM_GLA_BF16", "tf32", lambda: chunk_gla(*xs))))
                 cases.append(("chunk_gla", "horizonstream (tf32 kernels)", "fwd+bwd", shape, bb,
                               lambda xs: _with_env("HORIZONSTREAM_GLA_BF16", "tf32", _fwd_bwd(chunk_gla)(xs))))
+                if shape[3] <= 64 and shape[4] <= 64:
+                    # the opt-in bf16 chunk gradient kernel (K, V <= 64)
+                    cases.append(("chunk_gla", "horizonstream (bwd: bf16 gradient kernel)", "fwd+bwd", shape, bb,
+                                  lambda xs: _with_env("HORIZONSTREAM_GLA_BWD16", "mma16",
+                                                       _fwd_bwd(chunk_gla)(xs))))
             if not on_gpu or shape in GPU_SHAPES:
                 cases.append(("fused_recurrent_gla", "horizonstream", "fwd", shape, fb,
                               fwd(lambda *x: fused_recurrent_gla(*x))))

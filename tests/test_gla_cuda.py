@@ -142,13 +142,15 @@ def test_bf16_forward_paths_against_fp64(monkeypatch, path, B, T, H, K, V, gate,
     assert rel_err(ht, rh) < FWD_TOL[torch.bfloat16], rel_err(ht, rh)
 
 
-@pytest.mark.parametrize("path", ["mma16", "tf32"])
+@pytest.mark.parametrize("path,grad", [("mma16", "tf32"), ("tf32", "tf32"), ("mma16", "mma16")])
 @pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", MMA16_CASES[:6])
-def test_bf16_backward_paths_against_fp64(monkeypatch, path, B, T, H, K, V, gate, gate_bf16, with_h0):
-    """Gradients after either bf16 forward (the backward itself is on the TF32 kernels),
-    against autograd of the fp64 reference, at the partial-tile and exact-path shapes."""
+def test_bf16_backward_paths_against_fp64(monkeypatch, path, grad, B, T, H, K, V, gate, gate_bf16, with_h0):
+    """Gradients after either bf16 forward, with the TF32 or (HORIZONSTREAM_GLA_BWD16=mma16,
+    K, V ≤ 64; larger heads keep TF32) the bf16 chunk gradient kernel, against autograd of
+    the fp64 reference, at the partial-tile and exact-path shapes."""
     require_kernel("cuda")
     monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", path)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", grad)
     gen = torch.Generator(device="cuda").manual_seed(3 * B * T + K + V)
     q, k = (torch.randn(B, T, H, K, device="cuda", generator=gen).bfloat16() for _ in range(2))
     v = torch.randn(B, T, H, V, device="cuda", generator=gen).bfloat16()
@@ -210,3 +212,51 @@ def test_bf16_forward_paths_agree_and_bad_choice_raises(monkeypatch):
     monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", "fast")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BF16 must be mma16 or tf32, got 'fast'"):
         hk.chunk_gla(q, k, v, g)
+
+
+@pytest.mark.parametrize("grad", ["mma16", "tf32"])
+def test_bf16_gradient_kernels_at_the_longest_fla_shape(monkeypatch, grad):
+    """dg is a reverse cumulative sum over the whole sequence, so T = 4096 is where operand
+    rounding shows (benchmarks/emulate_gla_bwd_rounding.py): both chunk gradient kernels
+    against the fp64 reference there, a varlen pack, and bitwise repeatability (no atomics)."""
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", grad)
+    q, k, v, g, h0 = _inputs(4096, 64, "mild", torch.bfloat16, seed=4096 * 7 + 64)
+    leaves = [x.clone().requires_grad_() for x in (q, k, v, g, h0)]
+    leaves64 = [x.detach().double().requires_grad_() for x in (q, k, v, g, h0)]
+    o, ht = hk.chunk_gla(*leaves[:4], initial_state=leaves[4], output_final_state=True)
+    ro, rh = chunk_gla_reference(*leaves64[:4], initial_state=leaves64[4], output_final_state=True)
+    do, dht = torch.randn_like(ro), torch.randn_like(rh)
+    poison_cuda_cache("cuda")
+    got = torch.autograd.grad((o.double() * do).sum() + (ht.double() * dht).sum(), leaves, retain_graph=True)
+    again = torch.autograd.grad((o.double() * do).sum() + (ht.double() * dht).sum(), leaves)
+    want = torch.autograd.grad((ro * do).sum() + (rh * dht).sum(), leaves64)
+    for name, a, a2, b in zip("q k v g h0".split(), got, again, want):
+        assert torch.equal(a, a2), name
+        if name == "g":
+            scale = (leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm()
+            err = float(((a.double() - b).norm() / scale).detach())
+        else:
+            err = rel_err(a, b)
+        assert err < BWD_TOL[torch.bfloat16], (name, err)
+    # varlen: chunks cut per sequence, the suffix pass per sequence
+    cu = torch.tensor([0, 100, 164, 1000], device="cuda")
+    x = [t[:1, :1000].clone().requires_grad_() for t in (q, k, v, g)]
+    x64 = [t.detach().double().requires_grad_() for t in x]
+    o, _ = hk.chunk_gla(*x, cu_seqlens=cu)
+    ro, _ = chunk_gla_reference(*x64, cu_seqlens=cu)
+    do = torch.randn_like(ro)
+    got = torch.autograd.grad((o.double() * do).sum(), x)
+    want = torch.autograd.grad((ro * do).sum(), x64)
+    for name, a, b in zip("q k v".split(), got, want):
+        assert rel_err(a, b) < BWD_TOL[torch.bfloat16], name
+
+
+def test_bad_gradient_kernel_choice_raises(monkeypatch):
+    require_kernel("cuda")
+    q, k, v, g, _ = _inputs(64, 64, "mild", torch.bfloat16, seed=1)
+    leaves = [x.clone().requires_grad_() for x in (q, k, v, g)]
+    o, _ = hk.chunk_gla(*leaves)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", "fast")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD16 must be mma16 or tf32, got 'fast'"):
+        o.float().sum().backward()

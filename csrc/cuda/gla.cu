@@ -807,6 +807,24 @@ bool use_mma16(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, co
   return want_mma16() && ok;  // the variable is checked whatever the inputs
 }
 
+// HORIZONSTREAM_GLA_BWD16 = tf32 (default) | mma16: the chunk gradient kernel of the
+// backward for bf16 inputs with K, V ≤ 64 (gla_mma16.cuh's chunk_grad16_kernel, opt-in until
+// it has run on a GPU). Checked at every call, like HORIZONSTREAM_GLA_BF16.
+bool want_mma16_grad() {
+  const char* v = std::getenv("HORIZONSTREAM_GLA_BWD16");
+  if (v == nullptr || std::strcmp(v, "tf32") == 0) return false;
+  if (std::strcmp(v, "mma16") == 0) return true;
+  TORCH_CHECK(false, "chunk_gla: HORIZONSTREAM_GLA_BWD16 must be mma16 or tf32, got '", v, "'");
+}
+
+bool use_mma16_grad(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
+                    const at::Tensor& dout, const GlaShapes& s) {
+  const bool ok = q.scalar_type() == at::kBFloat16 && s.K <= 64 && s.V <= 64 && s.K % 8 == 0 &&
+                  s.V % 8 == 0 && aligned16(q) && aligned16(k) && aligned16(v) && aligned16(g) &&
+                  aligned16(dout);
+  return want_mma16_grad() && ok;  // the variable is checked whatever the inputs
+}
+
 template <typename G>
 using gate16_t = std::conditional_t<std::is_same<G, float>::value, float, __nv_bfloat16>;
 
@@ -977,14 +995,35 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
                                         d_final.data_ptr<float>(), dstate.data_ptr<float>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
     at::Tensor dg_total = at::empty({plan.n_chunks, s.H, s.K}, fopts);
-    const size_t smem_g = tile_bytes(1, 6);
-    allow_smem(chunk_grad_kernel<T, G>, smem_g);
-    chunk_grad_kernel<T, G><<<dim3(plan.n_chunks, s.H), kThreads, smem_g, stream>>>(
-        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(), dout.data_ptr<T>(),
-        plan.chunks.data_ptr<int64_t>(), sp.unsafe.data_ptr<uint8_t>(), sp.states.data_ptr<float>(),
-        dstates.data_ptr<float>(), s.H, s.K, s.V, static_cast<float>(scale), dq.data_ptr<T>(),
-        dk.data_ptr<T>(), dv.data_ptr<T>(), dg.data_ptr<float>(), dg_total.data_ptr<float>());
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    bool grad16 = false;
+    if constexpr (std::is_same<T, at::BFloat16>::value) {
+      if (use_mma16_grad(q, k, v, g, dout, s)) {
+        using G16 = gate16_t<G>;
+        using B16 = __nv_bfloat16;
+        const size_t smem = gla16::GradSmem<G16>::kBytes;
+        allow_smem(gla16::chunk_grad16_kernel<G16>, smem);
+        gla16::chunk_grad16_kernel<G16><<<dim3(plan.n_chunks, s.H), gla16::kNT, smem, stream>>>(
+            reinterpret_cast<const B16*>(q.data_ptr()), reinterpret_cast<const B16*>(k.data_ptr()),
+            reinterpret_cast<const B16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
+            reinterpret_cast<const B16*>(dout.data_ptr()), plan.chunks.data_ptr<int64_t>(),
+            sp.unsafe.data_ptr<uint8_t>(), sp.states.data_ptr<float>(), dstates.data_ptr<float>(), s.H, s.K,
+            s.V, static_cast<float>(scale), reinterpret_cast<B16*>(dq.data_ptr()),
+            reinterpret_cast<B16*>(dk.data_ptr()), reinterpret_cast<B16*>(dv.data_ptr()),
+            dg.data_ptr<float>(), dg_total.data_ptr<float>());
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+        grad16 = true;
+      }
+    }
+    if (!grad16) {
+      const size_t smem_g = tile_bytes(1, 6);
+      allow_smem(chunk_grad_kernel<T, G>, smem_g);
+      chunk_grad_kernel<T, G><<<dim3(plan.n_chunks, s.H), kThreads, smem_g, stream>>>(
+          q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(), dout.data_ptr<T>(),
+          plan.chunks.data_ptr<int64_t>(), sp.unsafe.data_ptr<uint8_t>(), sp.states.data_ptr<float>(),
+          dstates.data_ptr<float>(), s.H, s.K, s.V, static_cast<float>(scale), dq.data_ptr<T>(),
+          dk.data_ptr<T>(), dv.data_ptr<T>(), dg.data_ptr<float>(), dg_total.data_ptr<float>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
     at::Tensor offsets = at::empty({plan.n_chunks, s.H, s.K}, fopts);
     const at::Tensor dht_f = has_dht ? d_final : at::Tensor();
     dg_offset_kernel<<<dim3(plan.n_seqs * s.H, (s.K + 63) / 64), 64, 0, stream>>>(

@@ -58,6 +58,7 @@ __device__ __forceinline__ float2 load_pair(const E* p) {
   return unpack2<E>(*reinterpret_cast<const uint32_t*>(p));
 }
 __device__ __forceinline__ float2 load_pair(const float* p) { return *reinterpret_cast<const float2*>(p); }
+__device__ __forceinline__ float to_float_e(E x) { return __bfloat162float(x); }
 __device__ __forceinline__ void store_pair(E* p, float x, float y) {
   *reinterpret_cast<uint32_t*>(p) = pack2<E>(x, y);
 }
@@ -437,6 +438,401 @@ __global__ void __launch_bounds__(kNT) chunk_output16_kernel(
       *reinterpret_cast<uint4*>(o + (t0 + r) * vrow + h * V + v0 + col) =
           *reinterpret_cast<const uint4*>(sq + r * kLd + col);
   }
+}
+
+
+// ---------------------------------------------------------------------------------------
+// Backward: chunk_grad16_kernel (HORIZONSTREAM_GLA_BWD16=mma16; K, V ≤ 64)
+//
+// The TF32 chunk gradient kernel of gla.cu on bf16 tiles, for one (chunk, head) whose K and
+// V fit one 64-wide tile. Precision budget (benchmarks/emulate_gla_bwd_rounding.py): dg is
+// a reverse cumulative sum over the whole sequence, so rounding the states S, dH or the
+// gated operands q ⊙ e^b, k ⊙ e^{−b} to bf16 puts dg at T = 4096 past the tests' bound
+// (5e-2 against 2e-2), while rounding dA and A costs nothing measurable. Those four enter
+// the products as bf16 hi + lo pairs (≈ 16 mantissa bits; two mma per step against an exact
+// bf16 operand); do, v, q, k (exact bf16 inputs), dA and A as plain bf16.
+
+// acc[nt] += A[16w + ·][0..64) · (B_hi + B_lo)[8nt + ·][0..64)ᵀ: A, B row-major [·][k].
+__device__ __forceinline__ void mma_abt_split(float (&acc)[8][4], const E* a, const E* b_hi, const E* b_lo) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
+  const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
+  const int b_row = (lane & 7) + ((lane >> 4) << 3), b_col = ((lane >> 3) & 1) << 3;
+#pragma unroll
+  for (int ks = 0; ks < kW / 16; ++ks) {
+    uint32_t af[4];
+    ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
+#pragma unroll
+    for (int np = 0; np < 4; ++np) {
+      uint32_t bh[4], bl[4];
+      ldsm_x4(bh, b_hi + (np * 16 + b_row) * kLd + ks * 16 + b_col);
+      ldsm_x4(bl, b_lo + (np * 16 + b_row) * kLd + ks * 16 + b_col);
+      mma<E>(acc[2 * np], af, bl[0], bl[1]);  // small terms first
+      mma<E>(acc[2 * np + 1], af, bl[2], bl[3]);
+      mma<E>(acc[2 * np], af, bh[0], bh[1]);
+      mma<E>(acc[2 * np + 1], af, bh[2], bh[3]);
+    }
+  }
+}
+
+// acc[nt] += op(A)[16w + ·][0..64) · (B_hi + B_lo)[0..64)[8nt + ·], B row-major [k][n];
+// op(A) = A (row-major [m][k], kTransA false) or Aᵀ (A stored [k][m]). k-steps of 16 from
+// k_first / 16 on (the causal structure of dA: rows before k_first are zero there).
+template <bool kTransA>
+__device__ __forceinline__ void mma_ab_split(float (&acc)[8][4], const E* a, const E* b_hi, const E* b_lo,
+                                             int ks_first, int ks_last) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
+  const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
+  const int at_k = (lane & 7) + ((lane >> 4) << 3), at_m = 16 * warp + (((lane >> 3) & 1) << 3);
+  const int b_row = lane & 15, b_col = (lane >> 4) << 3;
+#pragma unroll
+  for (int ks = 0; ks < kW / 16; ++ks) {
+    if (ks < ks_first || ks > ks_last) continue;
+    uint32_t af[4];
+    if (kTransA) {
+      ldsm_x4_trans(af, a + (ks * 16 + at_k) * kLd + at_m);
+    } else {
+      ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
+    }
+#pragma unroll
+    for (int np = 0; np < 4; ++np) {
+      uint32_t bh[4], bl[4];
+      ldsm_x4_trans(bh, b_hi + (ks * 16 + b_row) * kLd + np * 16 + b_col);
+      if (b_lo != nullptr) ldsm_x4_trans(bl, b_lo + (ks * 16 + b_row) * kLd + np * 16 + b_col);
+      if (b_lo != nullptr) {
+        mma<E>(acc[2 * np], af, bl[0], bl[1]);
+        mma<E>(acc[2 * np + 1], af, bl[2], bl[3]);
+      }
+      mma<E>(acc[2 * np], af, bh[0], bh[1]);
+      mma<E>(acc[2 * np + 1], af, bh[2], bh[3]);
+    }
+  }
+}
+
+// hi + lo bf16 planes of a 64×64 block of a row-major fp32 K×V matrix (rows [0, K), columns
+// [0, V); zero outside). Every thread issues its 8 float4 loads before any store.
+__device__ __forceinline__ void split_state_tile(const float* __restrict__ src, int K, int V, E* hi, E* lo) {
+  constexpr int kPer = kC * kW / 4 / kNT;  // float4 pieces per thread
+  float4 val[kPer];
+#pragma unroll
+  for (int it = 0; it < kPer; ++it) {
+    const int idx = it * kNT + static_cast<int>(threadIdx.x);
+    const int r = idx / (kW / 4), c = (idx % (kW / 4)) * 4;
+    val[it] = (r < K && c < V) ? *reinterpret_cast<const float4*>(src + static_cast<int64_t>(r) * V + c)
+                               : make_float4(0.f, 0.f, 0.f, 0.f);
+  }
+#pragma unroll
+  for (int it = 0; it < kPer; ++it) {
+    const int idx = it * kNT + static_cast<int>(threadIdx.x);
+    const int r = idx / (kW / 4), c = (idx % (kW / 4)) * 4;
+    uint32_t h0, l0, h1, l1;
+    h0 = pack2<E>(val[it].x, val[it].y);
+    h1 = pack2<E>(val[it].z, val[it].w);
+    const float2 u0 = unpack2<E>(h0), u1 = unpack2<E>(h1);
+    l0 = pack2<E>(val[it].x - u0.x, val[it].y - u0.y);
+    l1 = pack2<E>(val[it].z - u1.x, val[it].w - u1.y);
+    *reinterpret_cast<uint2*>(hi + r * kLd + c) = make_uint2(h0, h1);
+    *reinterpret_cast<uint2*>(lo + r * kLd + c) = make_uint2(l0, l1);
+  }
+}
+
+__device__ __forceinline__ void store_hi_lo(E* hi, E* lo, int off, float x, float y) {
+  const uint32_t h = pack2<E>(x, y);
+  const float2 u = unpack2<E>(h);
+  *reinterpret_cast<uint32_t*>(hi + off) = h;
+  *reinterpret_cast<uint32_t*>(lo + off) = pack2<E>(x - u.x, y - u.y);
+}
+
+__device__ __forceinline__ float2 load_hi_lo(const E* hi, const E* lo, int off) {
+  const float2 h = load_pair(hi + off), l = load_pair(lo + off);
+  return make_float2(h.x + l.x, h.y + l.y);
+}
+
+// Shared memory of the gradient kernel: q, k (raw, or their gated hi planes in place), the
+// lo planes of the gated q and k, v (later A), do, X (S, then dH) as hi + lo, dA, the gate
+// buffers, the segment totals.
+template <typename G>
+struct GradSmem {
+  static constexpr size_t kTile = sizeof(E) * kTileE;
+  static constexpr size_t kQ = 0, kQlo = kTile, kK = 2 * kTile, kKlo = 3 * kTile, kV = 4 * kTile;
+  static constexpr size_t kDo = 5 * kTile, kXhi = 6 * kTile, kXlo = 7 * kTile, kDA = 8 * kTile;
+  static constexpr size_t kG = 9 * kTile;
+  static constexpr size_t kB = kG + cumulative_offset<G>();
+  static constexpr size_t kTot = kG + gate_bytes<G>();
+  static constexpr size_t kBytes = kTot + sizeof(float) * 4 * kW;
+};
+
+// dq, dk, dv and dg_local (reverse cumulative sum inside the chunk of q⊙dq − k⊙dk; its
+// total per channel into dg_total) of one chunk and head, as chunk_grad_kernel in gla.cu,
+// for K, V ≤ 64. S: the state entering the chunk, dH: the gradient of the state leaving
+// it (fp32 [chunks, H, K, V]). Grid: (chunks, H).
+template <typename G>
+__global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
+    const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v, const G* __restrict__ g,
+    const E* __restrict__ dout, const int64_t* __restrict__ chunks, const uint8_t* __restrict__ unsafe,
+    const float* __restrict__ states, const float* __restrict__ dstates, int H, int K, int V, float scale,
+    E* __restrict__ dq, E* __restrict__ dk, E* __restrict__ dv, float* __restrict__ dg_local,
+    float* __restrict__ dg_total) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  using S = GradSmem<G>;
+  E* sq = reinterpret_cast<E*>(smem + S::kQ);
+  E* sqlo = reinterpret_cast<E*>(smem + S::kQlo);
+  E* sk = reinterpret_cast<E*>(smem + S::kK);
+  E* sklo = reinterpret_cast<E*>(smem + S::kKlo);
+  E* sv = reinterpret_cast<E*>(smem + S::kV);
+  E* sdo = reinterpret_cast<E*>(smem + S::kDo);
+  E* sxhi = reinterpret_cast<E*>(smem + S::kXhi);
+  E* sxlo = reinterpret_cast<E*>(smem + S::kXlo);
+  E* sdA = reinterpret_cast<E*>(smem + S::kDA);
+  G* sg = reinterpret_cast<G*>(smem + S::kG);
+  float* sb = reinterpret_cast<float*>(smem + S::kB);
+  float* tot = reinterpret_cast<float*>(smem + S::kTot);
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  int64_t t0;
+  int L;
+  chunk_span(chunks, c, t0, L);
+  const bool exact = unsafe[c * H + h] != 0;  // one K tile
+  const int64_t krow = static_cast<int64_t>(H) * K, vrow = static_cast<int64_t>(H) * V;
+  const int64_t KV = static_cast<int64_t>(K) * V;
+  const int warp = static_cast<int>(threadIdx.x) / 32, lane = static_cast<int>(threadIdx.x) % 32;
+  const int c2 = 2 * lane;
+
+  stage_tile16(sg, kLdG<G>, g + t0 * krow + h * K, krow, L, K);
+  cp_async_commit();
+  stage_tile16(sq, kLd, q + t0 * krow + h * K, krow, L, K);
+  stage_tile16(sk, kLd, k + t0 * krow + h * K, krow, L, K);
+  stage_tile16(sv, kLd, v + t0 * vrow + h * V, vrow, L, V);
+  stage_tile16(sdo, kLd, dout + t0 * vrow + h * V, vrow, L, V);
+  cp_async_commit();
+  split_state_tile(states + (c * H + h) * KV, K, V, sxhi, sxlo);  // S, while the copies land
+  cp_async_wait<1>();
+  __syncthreads();
+  scan_segments(sg, sb, tot);
+  cp_async_wait<0>();
+  __syncthreads();
+  // b with its segment offset; non-exact chunks: q, k → (scale·q ⊙ e^b), (k ⊙ e^{−b}) as
+  // hi (in place) + lo planes
+  {
+    const float2 off = segment_offset(tot, warp);
+#pragma unroll 4
+    for (int i = 0; i < 16; ++i) {
+      const int r = 16 * warp + i;
+      float2 b = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+      b.x += off.x;
+      b.y += off.y;
+      *reinterpret_cast<float2*>(sb + r * kLdB + c2) = b;
+      if (!exact) {
+        const float2 qq = load_pair(sq + r * kLd + c2), kk = load_pair(sk + r * kLd + c2);
+        store_hi_lo(sq, sqlo, r * kLd + c2, scale * qq.x * __expf(b.x), scale * qq.y * __expf(b.y));
+        store_hi_lo(sk, sklo, r * kLd + c2, kk.x * __expf(-b.x), kk.y * __expf(-b.y));
+      }
+    }
+  }
+  __syncthreads();
+  const float2 bL = segment_offset(tot, 4);  // b at the chunk's last row, this lane's channels
+  float acc_q[8][4], acc_k[8][4], acc_a[8][4];
+  // dA = causal(do vᵀ) → sdA (bf16); dq's inter-chunk part do Sᵀ
+  zero(acc_a);
+  mma_abt_causal(acc_a, sdo, sv);
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = frag_row(2 * half), col = frag_col(nt, 0);
+      const float x = col > r ? 0.f : acc_a[nt][2 * half], y = col + 1 > r ? 0.f : acc_a[nt][2 * half + 1];
+      store_pair(sdA + r * kLd + col, x, y);
+    }
+  zero(acc_q);
+  mma_abt_split(acc_q, sdo, sxhi, sxlo);
+  // A = causal(q̃ k̃ᵀ) in registers (plain bf16: A only reaches dv)
+  zero(acc_a);
+  if (!exact) {
+    mma_abt_causal(acc_a, sq, sk);
+  } else {
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+        const int row = frag_row(j), col = frag_col(nt, j);
+        if (col > row) continue;
+        float sum = 0.f;
+#pragma unroll 1
+        for (int ch = 0; ch < kW; ch += 2) {
+          const float2 qq = load_pair(sq + row * kLd + ch), kk = load_pair(sk + col * kLd + ch);
+          const float2 bi = *reinterpret_cast<const float2*>(sb + row * kLdB + ch);
+          const float2 bj = *reinterpret_cast<const float2*>(sb + col * kLdB + ch);
+          sum += qq.x * kk.x * __expf(bi.x - bj.x) + qq.y * kk.y * __expf(bi.y - bj.y);
+        }
+        acc_a[nt][j] = scale * sum;
+      }
+  }
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int j = 0; j < 4; ++j)
+      if (frag_col(nt, j) > frag_row(j)) acc_a[nt][j] = 0.f;
+  __syncthreads();  // every read of S (X) and of v's role in dA is done
+  split_state_tile(dstates + (c * H + h) * KV, K, V, sxhi, sxlo);  // X ← dH
+  __syncthreads();
+  // dk's inter-chunk part v dHᵀ; then v is free and takes A
+  zero(acc_k);
+  mma_abt_split(acc_k, sv, sxhi, sxlo);
+  __syncthreads();  // every warp is done with v
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half)
+      store_pair(sv + frag_row(2 * half) * kLd + frag_col(nt, 0), acc_a[nt][2 * half], acc_a[nt][2 * half + 1]);
+  // inter parts times their decays: dq̃ ← (do Sᵀ) e^{b}, dk ← (v dHᵀ) e^{b_L − b}; the intra
+  // parts dA k̃ (rows i, keys ≤ i) and dAᵀ q̃ (keys j, queries ≥ j) in their own accumulators
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int j = 0; j < 4; ++j) {
+      const int r = frag_row(j), col = frag_col(nt, j);
+      const float b = sb[r * kLdB + col], last = sb[(kC - 1) * kLdB + col];
+      acc_q[nt][j] *= __expf(b);
+      acc_k[nt][j] *= __expf(last - b);
+    }
+  __syncthreads();  // sdA and A (in sv) complete
+  float intra_q[8][4], intra_k[8][4];
+  zero(intra_q);
+  zero(intra_k);
+  if (!exact) {
+    // rows 16w.. of dA see keys ≤ 16w + 15: k-steps 0..w; dAᵀ rows (keys) 16w.. see queries ≥ 16w
+    mma_ab_split<false>(intra_q, sdA, sk, sklo, 0, warp);
+    mma_ab_split<true>(intra_k, sdA, sq, sqlo, warp, kW / 16 - 1);
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+        const float b = sb[frag_row(j) * kLdB + frag_col(nt, j)];
+        acc_q[nt][j] += intra_q[nt][j] * __expf(b);
+        acc_k[nt][j] += intra_k[nt][j] * __expf(-b);
+      }
+  } else {
+    // exact pairwise form (exponents in fp32, ≤ 0 for non-positive gates), raw q and k
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+        const int r = frag_row(j), cc = frag_col(nt, j);
+        const float br = sb[r * kLdB + cc];
+        float sq_ = 0.f, sk_ = 0.f;
+#pragma unroll 1
+        for (int s2 = 0; s2 <= r; ++s2)  // dq: keys s2 ≤ r
+          sq_ += to_float_e(sdA[r * kLd + s2]) * to_float_e(sk[s2 * kLd + cc]) * __expf(br - sb[s2 * kLdB + cc]);
+#pragma unroll 1
+        for (int s2 = r; s2 < kC; ++s2)  // dk: queries s2 ≥ r
+          sk_ += to_float_e(sdA[s2 * kLd + r]) * scale * to_float_e(sq[s2 * kLd + cc]) *
+                 __expf(sb[s2 * kLdB + cc] - br);
+        acc_q[nt][j] += sq_;
+        acc_k[nt][j] += sk_;
+      }
+  }
+  // acc_q = d(scale·q), acc_k = dk. dq, dk out; the dg terms (scale·q)⊙acc_q − k⊙acc_k, with
+  // the raw values rebuilt from the gated hi + lo planes in non-exact chunks
+  float term[8][4];
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = frag_row(2 * half), col = frag_col(nt, 0);
+      float2 qs, kr;
+      if (exact) {
+        const float2 qq = load_pair(sq + r * kLd + col);
+        qs = make_float2(scale * qq.x, scale * qq.y);
+        kr = load_pair(sk + r * kLd + col);
+      } else {
+        const float2 b = *reinterpret_cast<const float2*>(sb + r * kLdB + col);
+        const float2 qg = load_hi_lo(sq, sqlo, r * kLd + col), kg = load_hi_lo(sk, sklo, r * kLd + col);
+        qs = make_float2(qg.x * __expf(-b.x), qg.y * __expf(-b.y));
+        kr = make_float2(kg.x * __expf(b.x), kg.y * __expf(b.y));
+      }
+      const float dqx = acc_q[nt][2 * half], dqy = acc_q[nt][2 * half + 1];
+      const float dkx = acc_k[nt][2 * half], dky = acc_k[nt][2 * half + 1];
+      term[nt][2 * half] = qs.x * dqx - kr.x * dkx;
+      term[nt][2 * half + 1] = qs.y * dqy - kr.y * dky;
+      if (r < L && col < K) {
+        const int64_t off = (t0 + r) * krow + h * K + col;  // K is even: the pair is in
+        *reinterpret_cast<uint32_t*>(dq + off) = pack2<E>(scale * dqx, scale * dqy);
+        *reinterpret_cast<uint32_t*>(dk + off) = pack2<E>(dkx, dky);
+      }
+    }
+  __syncthreads();  // every read of sb, sq, sk, sqlo, sklo is done
+  // k̂ = k ⊙ e^{b_L − b} for dv (into sqlo), the dg terms into sb
+  {
+#pragma unroll 4
+    for (int i = 0; i < 16; ++i) {
+      const int r = 16 * warp + i;
+      const float2 b = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+      float2 kr;
+      if (exact) {
+        kr = load_pair(sk + r * kLd + c2);
+      } else {
+        const float2 kg = load_hi_lo(sk, sklo, r * kLd + c2);
+        kr = make_float2(kg.x * __expf(b.x), kg.y * __expf(b.y));
+      }
+      store_pair(sqlo + r * kLd + c2, kr.x * __expf(bL.x - b.x), kr.y * __expf(bL.y - b.y));
+    }
+  }
+  __syncthreads();  // sb's b values are read: it takes the terms
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half)
+      *reinterpret_cast<float2*>(sb + frag_row(2 * half) * kLdB + frag_col(nt, 0)) =
+          make_float2(term[nt][2 * half], term[nt][2 * half + 1]);
+  __syncthreads();
+  // reverse cumulative sum over the chunk's rows: warp w walks rows 16w + 15 … 16w of its
+  // lane's two channels, then adds the totals of the segments below it
+  {
+    float a0 = 0.f, a1 = 0.f;
+#pragma unroll
+    for (int i = 15; i >= 0; --i) {
+      const int r = 16 * warp + i;
+      float2 t = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+      a0 += t.x;
+      a1 += t.y;
+      *reinterpret_cast<float2*>(sb + r * kLdB + c2) = make_float2(a0, a1);
+    }
+    *reinterpret_cast<float2*>(tot + warp * kW + c2) = make_float2(a0, a1);
+  }
+  __syncthreads();
+  {
+    float o0 = 0.f, o1 = 0.f;
+    for (int s2 = warp + 1; s2 < 4; ++s2) {
+      o0 += tot[s2 * kW + c2];
+      o1 += tot[s2 * kW + c2 + 1];
+    }
+    for (int i = 0; i < 16; ++i) {
+      const int r = 16 * warp + i;
+      if (r >= L) break;
+      const float2 t = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+      float* dst = dg_local + (t0 + r) * krow + h * K;
+      if (c2 < K) dst[c2] = t.x + o0;
+      if (c2 + 1 < K) dst[c2 + 1] = t.y + o1;
+    }
+    if (warp == 0) {
+      const float2 first = *reinterpret_cast<const float2*>(sb + c2);  // row 0: the chunk total
+      if (c2 < K) dg_total[(c * H + h) * K + c2] = first.x + o0;
+      if (c2 + 1 < K) dg_total[(c * H + h) * K + c2 + 1] = first.y + o1;
+    }
+  }
+  // dv = Aᵀ do + k̂ dH: A in sv (rows: queries), keys of the warp's rows see queries ≥ 16w
+  float acc_v[8][4];
+  zero(acc_v);
+  mma_ab_split<true>(acc_v, sv, sdo, nullptr, warp, kW / 16 - 1);
+  mma_ab_split<false>(acc_v, sqlo, sxhi, sxlo, 0, kW / 16 - 1);
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = frag_row(2 * half), col = frag_col(nt, 0);
+      if (r < L && col < V)
+        *reinterpret_cast<uint32_t*>(dv + (t0 + r) * vrow + h * V + col) =
+            pack2<E>(acc_v[nt][2 * half], acc_v[nt][2 * half + 1]);
+    }
 }
 
 }  // namespace horizonstream::cuda::gla16
