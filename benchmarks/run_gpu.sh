@@ -25,9 +25,10 @@
 #   HS_SKIP_TESTS=1  runs no tests.
 # Baseline wheels (fla) are taken from .whl/ when present (../shared/tools/baseline-wheels.sh).
 # Triton's compiled kernels and autotuning results and Inductor's cache (FlexAttention) are
-# kept in .triton_cache/ and .inductor_cache/ and returned as $OUT/gpu_caches.tar.gz: unpack
-# it in the repository root and name both folders in the next call's carry, so that fla's
-# autotuning and FlexAttention's compile are not paid again.
+# kept in .triton_cache/ and .inductor_cache/ and returned as $OUT/gpu_caches.tar.gz (when it
+# fits in 16 MB) and $OUT/triton_autotune.tar.gz (always): unpack them in the repository root
+# and name both folders in the next call's carry, so that fla's autotuning and
+# FlexAttention's compile are not paid again.
 set -uo pipefail
 OUT=${OUT:-/tmp/horizonstream-gpu}
 mkdir -p "$OUT"
@@ -51,12 +52,23 @@ bundle() {
   rm -f "$part"
 }
 bundle_caches() {
+  # Triton's autotuning results (*.autotune.json, a few KB) always come back, on their own: the
+  # whole cache (compiled kernels) and Inductor's cache are often past the 16 MiB a returned
+  # file may have, and a dropped archive cost run 4 every autotuning result of fla.
+  (find .triton_cache -name '*.autotune.json' -print0 2> /dev/null \
+    | tar -czf "$OUT/triton_autotune.tar.gz.part" --null -T - 2> /dev/null) \
+    && mv "$OUT/triton_autotune.tar.gz.part" "$OUT/triton_autotune.tar.gz"
   tar -czf "$OUT/gpu_caches.tar.gz.part" .triton_cache .inductor_cache 2> /dev/null \
     && mv "$OUT/gpu_caches.tar.gz.part" "$OUT/gpu_caches.tar.gz"
-  # the device tool returns files up to 16 MiB
+  # the device tool returns files up to 16 MiB: then Inductor's cache alone, else nothing more
   if [ -f "$OUT/gpu_caches.tar.gz" ] && [ "$(stat -c %s "$OUT/gpu_caches.tar.gz")" -gt 16000000 ]; then
-    rm -f "$OUT/gpu_caches.tar.gz"
-    say "caches: over 16 MB, not returned"
+    tar -czf "$OUT/gpu_caches.tar.gz" .inductor_cache 2> /dev/null
+    if [ "$(stat -c %s "$OUT/gpu_caches.tar.gz")" -gt 16000000 ]; then
+      rm -f "$OUT/gpu_caches.tar.gz"
+      say "caches: Inductor's over 16 MB, not returned (Triton's autotuning results are)"
+    else
+      say "caches: Triton's compiled kernels over 16 MB, not returned (autotuning results and Inductor's are)"
+    fi
   fi
 }
 
