@@ -3,7 +3,9 @@
 Always a C++ extension from csrc/*.cpp and csrc/cpu/*.cpp. When the installed torch has
 CUDA (torch.version.cuda) and nvcc is found, csrc/cuda/*.cu are compiled into the same
 module as a CUDAExtension (no GPU is needed to build). HORIZONSTREAM_FORCE_CPU=1 forces
-the CPU-only build.
+the CPU-only build. HORIZONSTREAM_CUDA_SOURCES=gla,gated_delta (stems of csrc/cuda/*.cu) is
+for kernel development on a GPU machine: only those files are compiled, which cuts the
+build to the slowest of them, and the other ops then have no CUDA kernels in that build.
 """
 import glob
 import os
@@ -33,6 +35,13 @@ def _sources(pattern: str) -> list[str]:
 def build_extension():
     cpp_sources = _sources("csrc/*.cpp") + _sources("csrc/cpu/*.cpp")
     cuda_sources = _sources("csrc/cuda/*.cu")
+    only = [x for x in os.environ.get("HORIZONSTREAM_CUDA_SOURCES", "").split(",") if x]
+    if only:
+        stems = {os.path.splitext(os.path.basename(p))[0]: p for p in cuda_sources}
+        unknown = sorted(set(only) - set(stems))
+        if unknown:
+            raise SystemExit(f"HORIZONSTREAM_CUDA_SOURCES: no csrc/cuda/{unknown[0]}.cu (have {sorted(stems)})")
+        cuda_sources = [stems[x] for x in only]
     force_cpu = os.environ.get("HORIZONSTREAM_FORCE_CPU", "0") not in ("", "0")
     with_cuda = (
         not force_cpu

@@ -23,6 +23,8 @@
 #   HS_ORDER         the steps in order, from "tests profile bench model" (the default;
 #                    "bench tests ..." when timings matter most).
 #   HS_SKIP_TESTS=1  runs no tests.
+#   HORIZONSTREAM_CUDA_SOURCES=gla (setup.py) builds only those CUDA files: a quicker call
+#                    when one kernel is under work (the other ops then have no CUDA kernels).
 # Baseline wheels (fla) are taken from .whl/ when present (../shared/tools/baseline-wheels.sh).
 # Triton's compiled kernels and autotuning results and Inductor's cache (FlexAttention) are
 # kept in .triton_cache/ and .inductor_cache/ and returned as $OUT/gpu_caches.tar.gz (when it
