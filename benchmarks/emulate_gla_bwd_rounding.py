@@ -29,6 +29,12 @@ def bf16(x):
     return x.to(torch.bfloat16).double()
 
 
+def bf16_hi_lo(x):
+    """x as the sum of two bf16 values (chunk_grad16_kernel's split operands)."""
+    hi = x.to(torch.bfloat16).double()
+    return hi + (x - hi).to(torch.bfloat16).double()
+
+
 def exact(x):
     return x
 
@@ -81,7 +87,8 @@ def main(T: int = 4096, B: int = 2, H: int = 3, D: int = 64, C: int = 64) -> Non
                              ("bf16 everywhere", bf16, bf16, bf16),
                              ("bf16; states TF32", tf32, bf16, bf16),
                              ("bf16; gated operands TF32", bf16, tf32, bf16),
-                             ("bf16; states + gated operands TF32", tf32, tf32, bf16)]:
+                             ("bf16; states + gated operands TF32", tf32, tf32, bf16),
+                             ("chunk_grad16: states + gated hi+lo", bf16_hi_lo, bf16_hi_lo, bf16)]:
         dq, dg = backward(rs, rg, ra)
         print(f"  {name:38s} dq {float((dq - want[0]).norm() / want[0].norm()):.2e}"
               f"  dg {float((dg - want[3]).norm() / ref_scale):.2e}")

@@ -475,8 +475,8 @@ __device__ __forceinline__ void mma_abt_split(float (&acc)[8][4], const E* a, co
 }
 
 // acc[nt] += op(A)[16w + ·][0..64) · (B_hi + B_lo)[0..64)[8nt + ·], B row-major [k][n];
-// op(A) = A (row-major [m][k], kTransA false) or Aᵀ (A stored [k][m]). k-steps of 16 from
-// k_first / 16 on (the causal structure of dA: rows before k_first are zero there).
+// op(A) = A (row-major [m][k], kTransA false) or Aᵀ (A stored [k][m]); only the k-steps
+// ks_first … ks_last (of 16) are taken: the causal structure of dA and A leaves the others 0.
 template <bool kTransA>
 __device__ __forceinline__ void mma_ab_split(float (&acc)[8][4], const E* a, const E* b_hi, const E* b_lo,
                                              int ks_first, int ks_last) {
@@ -548,8 +548,8 @@ __device__ __forceinline__ float2 load_hi_lo(const E* hi, const E* lo, int off) 
 }
 
 // Shared memory of the gradient kernel: q, k (raw, or their gated hi planes in place), the
-// lo planes of the gated q and k, v (later A), do, X (S, then dH) as hi + lo, dA, the gate
-// buffers, the segment totals.
+// lo planes of the gated q and k (the q plane later holds k̂), v (later A), do, X (S, then
+// dH) as hi + lo, dA, the gate buffers, the segment totals.
 template <typename G>
 struct GradSmem {
   static constexpr size_t kTile = sizeof(E) * kTileE;
@@ -677,7 +677,7 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
   // dk's inter-chunk part v dHᵀ; then v is free and takes A
   zero(acc_k);
   mma_abt_split(acc_k, sv, sxhi, sxlo);
-  __syncthreads();  // every warp is done with v
+  __syncwarp();  // v's rows as an A operand are the warp's own, and so are the rows of A it stores
 #pragma unroll
   for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
@@ -694,8 +694,7 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
       acc_q[nt][j] *= __expf(b);
       acc_k[nt][j] *= __expf(last - b);
     }
-  __syncthreads();  // sdA and A (in sv) complete
-  float intra_q[8][4], intra_k[8][4];
+  float intra_q[8][4], intra_k[8][4];  // sdA has been complete since the barrier before dH
   zero(intra_q);
   zero(intra_k);
   if (!exact) {
@@ -776,14 +775,14 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
       store_pair(sqlo + r * kLd + c2, kr.x * __expf(bL.x - b.x), kr.y * __expf(bL.y - b.y));
     }
   }
-  __syncthreads();  // sb's b values are read: it takes the terms
+  __syncwarp();  // the warp's own rows of sb (its b values) are read: they take its terms
 #pragma unroll
   for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
     for (int half = 0; half < 2; ++half)
       *reinterpret_cast<float2*>(sb + frag_row(2 * half) * kLdB + frag_col(nt, 0)) =
           make_float2(term[nt][2 * half], term[nt][2 * half + 1]);
-  __syncthreads();
+  __syncwarp();  // the scan below reads the warp's own rows only
   // reverse cumulative sum over the chunk's rows: warp w walks rows 16w + 15 … 16w of its
   // lane's two channels, then adds the totals of the segments below it
   {
