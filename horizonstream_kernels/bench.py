@@ -396,9 +396,12 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
     def call(fn, kw):
         return lambda q, k, v, g, b, A_log, dt_bias: fn(q, k, v, g, b, A_log=A_log, dt_bias=dt_bias, **kw)
 
-    impls = []  # (impl name, callable, fits(shape), min_reps)
+    impls = []  # (impl name, callable, fits(shape), min_reps[, (env name, value) for the whole step])
     if ours:
         impls.append(("horizonstream", call(chunk_gated_delta, fla_kw), lambda s: True, 3))
+        if on_gpu:  # the state passes in 16-column tiles beside the default 64, for A/B in one process
+            impls.append(("horizonstream (state pass: 16-column tiles)", call(chunk_gated_delta, fla_kw),
+                          lambda s: True, 3, ("HORIZONSTREAM_GD_STATE_COLS", "16")))
     if token:
         impls.append(("horizonstream token recurrence", call(fused_recurrent_gated_delta, fla_kw),
                       lambda s: True, 3))
@@ -411,20 +414,22 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
     impls.append(("torch chunked (reference)", call(chunk_gated_delta_reference, reference_kw), ref_fits, 1))
     cases = []
     for shape in shapes:
-        for name, fn, fits, reps in impls:
+        for name, fn, fits, reps, *env in impls:
             if fits(shape):
-                cases.append((name, fn, "fwd", shape, reps))
+                cases.append((name, fn, "fwd", shape, reps, env))
                 # the token recurrence's backward is the chunked one: on a GPU its fwd+bwd row
                 # would only repeat that timing
                 if not (on_gpu and name == "horizonstream token recurrence"):
-                    cases.append((name, fn, "fwd+bwd", shape, reps))
+                    cases.append((name, fn, "fwd+bwd", shape, reps, env))
         if shape[0] * shape[1] <= NAIVE_MAX_TOKENS and not on_gpu:
-            cases.append(("naive recurrence", call(naive_recurrent_gated_delta, reference_kw), "fwd", shape, 1))
-    for i, (impl, fn, pass_, shape, reps) in enumerate(cases, 1):
+            cases.append(("naive recurrence", call(naive_recurrent_gated_delta, reference_kw), "fwd", shape, 1, []))
+    for i, (impl, fn, pass_, shape, reps, env) in enumerate(cases, 1):
         progress(f"[{i}/{len(cases)}] chunk_gated_delta {pass_} {impl} {shape}")
         needs_grad = pass_ == "fwd+bwd"
         xs = _gated_delta_inputs(shape, dtype, device, requires_grad=needs_grad)
         run_once = _fwd_bwd(fn)(xs) if needs_grad else (lambda fn=fn, xs=xs: fn(*xs))
+        if env:  # set for the whole step: the backward's state pass reads it too
+            run_once = _with_env(*env[0], run_once)
         with torch.set_grad_enabled(needs_grad):
             ms = time_ms(run_once, device, min_reps=reps)
         B, T = shape[0], shape[1]

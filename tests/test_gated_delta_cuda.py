@@ -168,6 +168,49 @@ def test_long_sequence_state_pass():
     assert rel_err(o, ro) < FWD_TOL[torch.bfloat16] and rel_err(ht, rh) < FWD_TOL[torch.bfloat16]
 
 
+# HORIZONSTREAM_GD_STATE_COLS=16: the serial state passes (forward and reverse) in 64×16
+# state tiles, four blocks per (sequence, head) and V tile: every head dim, a V that is not
+# a multiple of 16, varlen with empty sequences, both stage layouts, strong decay and resets.
+STATE16_CASES = [
+    # (B, T, H, K, V, strength, gate_mode, dtype)
+    (2, 200, 3, 64, 64, 1.5, "plain", torch.float32),
+    (2, 200, 3, 64, 64, 1.5, "plain", torch.bfloat16),
+    (1, 150, 2, 32, 48, 1.0, "plain", torch.float32),
+    (1, 150, 2, 128, 128, 1.0, "plain", torch.bfloat16),
+    (1, 150, 2, 64, 200, 1.0, "plain", torch.float32),
+    (1, 150, 2, 256, 256, 1.0, "plain", torch.float32),
+    (2, 300, 2, 64, 64, 0.5, "resets", torch.float32),
+    (40, 130, 8, 64, 64, 1.0, "plain", torch.bfloat16),  # one-stage layout (many blocks)
+    (2, 65, 2, 64, 40, 8.0, "plain", torch.float16),
+]
+
+
+@pytest.mark.parametrize("B,T,H,K,V,strength,mode,dtype", STATE16_CASES)
+def test_narrow_state_pass(monkeypatch, B, T, H, K, V, strength, mode, dtype):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", "16")
+    _check(dtype, *_inputs(B, T, H, K, V, strength, dtype, seed=B * T + K + V, gate_mode=mode))
+
+
+def test_narrow_state_pass_varlen_and_long_stream(monkeypatch):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", "16")
+    lens = [70, 0, 1, 128, 63, 200]
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    _check(torch.bfloat16, *_inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=3, n_states=len(lens)),
+           cu=cu)
+    xs = _inputs(1, 3000, 2, 64, 64, 0.3, torch.bfloat16, seed=11)
+    outs = []
+    for cols in ("16", "64"):
+        monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", cols)
+        outs.append(hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True))
+    # same arithmetic per state column: the two layouts agree to fp32 rounding
+    assert rel_err(outs[0][0], outs[1][0]) < 1e-3 and rel_err(outs[0][1], outs[1][1]) < 1e-4
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", "32")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_STATE_COLS must be 64 or 16, got '32'"):
+        hk.chunk_gated_delta(*xs[:5])
+
+
 def test_matches_cpu_kernel():
     require_kernel("cuda")
     xs = _inputs(2, 190, 2, 64, 64, 2.0, torch.float32, seed=21)

@@ -52,6 +52,8 @@
 #include <torch/library.h>
 
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <type_traits>
 
 #include "cuda/chunk_plan.h"
@@ -402,16 +404,38 @@ __device__ __forceinline__ void cp_async_wait() {
   asm volatile("cp.async.wait_group %0;\n" ::"n"(N) : "memory");
 }
 
-// dst[i][j] = src[i·ld + d0 + j] for 64 rows and d0 + j < D, else 0 (asynchronous).
+// dst[i][j] = src[i·ld + d0 + j] for 64 rows, j < kCols and d0 + j < D, else 0 (asynchronous).
+template <int kCols = kC>
 __device__ __forceinline__ void async_tile(const float* src, int64_t ld, int d0, int D, float* dst) {
-  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
-    const int i = idx / kC, j = idx % kC;
+  for (int idx = threadIdx.x; idx < kC * kCols; idx += kThreads) {
+    const int i = idx / kCols, j = idx % kCols;
     const bool ok = d0 + j < D;
     cp_async4(dst + i * kLd + j, ok ? src + i * ld + d0 + j : src, ok);
   }
 }
 
-template <bool kReverse, bool kP>
+// Columns [0, kCols) of 64-row blocks of a rows × cols row-major matrix, at rows r0.. and
+// columns c0.. (load_block / store_block of a narrow state tile; zero outside on load).
+template <int kCols>
+__device__ void load_cols(const float* src, int rows, int cols, int r0, int c0, float* dst) {
+  for (int idx = threadIdx.x; idx < kC * kCols; idx += kThreads) {
+    const int i = idx / kCols, j = idx % kCols;
+    dst[i * kLd + j] = (r0 + i < rows && c0 + j < cols) ? src[static_cast<int64_t>(r0 + i) * cols + c0 + j] : 0.f;
+  }
+}
+template <int kCols>
+__device__ void store_cols(const float* tile, int rows, int cols, int r0, int c0, float* dst) {
+  for (int idx = threadIdx.x; idx < kC * kCols; idx += kThreads) {
+    const int i = idx / kCols, j = idx % kCols;
+    if (r0 + i < rows && c0 + j < cols) dst[static_cast<int64_t>(r0 + i) * cols + c0 + j] = tile[i * kLd + j];
+  }
+}
+
+// kVW: V columns per block, 64 (the default) or 16 (HORIZONSTREAM_GD_STATE_COLS=16: four
+// times the blocks on this serial pass, each with a quarter of the products per chunk; the
+// release shape has 16 (sequence, head) pairs for 132 SMs). A narrow block keeps the 64-wide
+// tile layout in shared memory and uses its first 16 columns.
+template <bool kReverse, bool kP, int kVW = kC>
 __global__ void __launch_bounds__(kThreads) gd_state_kernel(
     const float* P, const float* Qm, float* X, const float* Y, const float* gamma,
     const int64_t* __restrict__ seqs, int H, int K, int V, int stages, const float* start,
@@ -425,12 +449,23 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
   // stage st: P tiles [0, n_kt), Q tiles [n_kt, 2 n_kt), X tile 2 n_kt, Y tiles after it
   auto stage_tile = [&](int st, int t) { return stage_base + (st * lay.tiles_per_stage + t) * kTF; };
   auto stage_gamma = [&](int st) { return gamma_base + st * n_kt * kC; };
+  constexpr int kN = kVW / 16;  // n-tiles per warp
+  static_assert(kVW == kC || kVW == 16, "64- or 16-column state tiles");
   const int nh = blockIdx.x;
   const int n = nh / H, h = nh % H;
-  const int v0 = blockIdx.y * kC;
+  const int v0 = blockIdx.y * kVW;
   const int64_t KV = static_cast<int64_t>(K) * V;
-  const Frag f = frag();
+  const Frag f = frag<kN>();
   const int64_t first = seqs[2 * n], count = seqs[2 * n + 1];
+  auto save_state = [&](float* dst) {
+    for (int kt = 0; kt < n_kt; ++kt) {
+      if constexpr (kVW == kC) {
+        store_block(sS + kt * kTF, K, V, kt * kC, v0, dst);
+      } else {
+        store_cols<kVW>(sS + kt * kTF, K, V, kt * kC, v0, dst);
+      }
+    }
+  };
   auto chunk_of = [&](int64_t it) { return kReverse ? first + count - 1 - it : first + it; };
   // Issues the copies of one chunk's inputs into stage st (one commit group).
   auto prefetch = [&](int64_t it, int st) {
@@ -439,21 +474,25 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
       async_tile(P + ch * kC * K, K, kt * kC, K, stage_tile(st, kt));
       async_tile(Qm + ch * kC * K, K, kt * kC, K, stage_tile(st, n_kt + kt));
       if (kReverse && stages == 2)  // Y tile kt: rows kt·64.. of the K×V matrix, columns v0..
-        for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
-          const int i = idx / kC, j = idx % kC;
+        for (int idx = threadIdx.x; idx < kC * kVW; idx += kThreads) {
+          const int i = idx / kVW, j = idx % kVW;
           const bool ok = kt * kC + i < K && v0 + j < V;
           const float* src = Y + ch * KV + static_cast<int64_t>(kt * kC + i) * V + v0 + j;
           cp_async4(stage_tile(st, 2 * n_kt + 1 + kt) + i * kLd + j, ok ? src : Y, ok);
         }
     }
-    async_tile(X + ch * kC * V, V, v0, V, stage_tile(st, 2 * n_kt));
+    async_tile<kVW>(X + ch * kC * V, V, v0, V, stage_tile(st, 2 * n_kt));
     for (int c = threadIdx.x; c < n_kt * kC; c += kThreads)
       cp_async4(stage_gamma(st) + c, c < K ? gamma + ch * K + c : gamma, c < K);
     cp_async_commit();
   };
   for (int kt = 0; kt < n_kt; ++kt) {
     if (start) {
-      load_block(start + nh * KV, K, V, kt * kC, v0, sS + kt * kTF);
+      if constexpr (kVW == kC) {
+        load_block(start + nh * KV, K, V, kt * kC, v0, sS + kt * kTF);
+      } else {
+        load_cols<kVW>(start + nh * KV, K, V, kt * kC, v0, sS + kt * kTF);
+      }
     } else {
       for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) sS[kt * kTF + (idx / kC) * kLd + idx % kC] = 0.f;
     }
@@ -476,14 +515,14 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
     }
     __syncthreads();  // this chunk's tiles (and the state of the last chunk) visible to all
     const int64_t ch = chunk_of(it) * H + h;
-    for (int kt = 0; kt < n_kt; ++kt) store_block(sS + kt * kTF, K, V, kt * kC, v0, saved + ch * KV);
-    Acc acc;
+    save_state(saved + ch * KV);
+    AccN<kN> acc;
     zero(acc);
     for (int kt = 0; kt < n_kt; ++kt) mma_tile<false, false, kP>(acc, stage_tile(cur, kt), sS + kt * kTF);
     float* Xc = X + ch * kC * V;
     float* sX = stage_tile(cur, 2 * n_kt);  // X in; new_v (or −dU) written over it, per element
     #pragma unroll
-    for (int nn = 0; nn < 4; ++nn)
+    for (int nn = 0; nn < kN; ++nn)
       #pragma unroll
       for (int r = 0; r < 4; ++r) {
         const int i = acc_row(f, r), j = acc_col(f, nn, r);
@@ -499,9 +538,9 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
     for (int kt = 0; kt < n_kt; ++kt) {
       float* St = sS + kt * kTF;
       const float* sY = kReverse && stages == 2 ? stage_tile(cur, 2 * n_kt + 1 + kt) : nullptr;
-      Acc a2;
+      AccN<kN> a2;
       #pragma unroll
-      for (int nn = 0; nn < 4; ++nn)
+      for (int nn = 0; nn < kN; ++nn)
         #pragma unroll
         for (int r = 0; r < 4; ++r) {
           const int i = acc_row(f, r), j = acc_col(f, nn, r);
@@ -518,7 +557,7 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
     }
     __syncthreads();  // S final for this chunk; stage cur free for the copies of chunk it + 2
   }
-  for (int kt = 0; kt < n_kt; ++kt) store_block(sS + kt * kTF, K, V, kt * kC, v0, finish + nh * KV);
+  save_state(finish + nh * KV);
 }
 
 // 3. O = qe S_c + A new_v for one V tile of one chunk.
@@ -1044,6 +1083,21 @@ constexpr size_t kPairSmem = 2 * kTileBytes;
 static_assert(state_layout(kMaxDim, true, 1).bytes <= 227 * 1024 &&
                   state_layout(kMaxDim, false, 1).bytes <= 227 * 1024,
               "the one-stage state pass must fit an H100's shared memory at K = 256");
+// HORIZONSTREAM_GD_STATE_COLS = 64 (default) | 16: the V columns per block of the serial
+// state passes (gd_state_kernel's kVW), read at every call so that one process can time
+// both; anything else is an error. f(std::integral_constant<int, kVW>{}).
+template <typename F>
+void by_state_cols(F&& f) {
+  const char* v = std::getenv("HORIZONSTREAM_GD_STATE_COLS");
+  if (v == nullptr || *v == '\0' || std::strcmp(v, "64") == 0) {
+    f(std::integral_constant<int, kC>{});
+  } else if (std::strcmp(v, "16") == 0) {
+    f(std::integral_constant<int, 16>{});
+  } else {
+    TORCH_CHECK(false, "chunk_gated_delta: HORIZONSTREAM_GD_STATE_COLS must be 64 or 16, got '", v, "'");
+  }
+}
+
 StateLayout choose_state_layout(int64_t K, bool reverse, int64_t blocks, const at::Device& dev) {
   int sms = 0;
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev.index()));
@@ -1102,15 +1156,18 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         for_backward ? sc.ke.data_ptr<float>() : nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
-  const dim3 grid_s(plan.n_seqs * H, (V + kC - 1) / kC);
-  const StateLayout lay = choose_state_layout(K, false, grid_s.x * grid_s.y, q.device());
-  allow_smem(gd_state_kernel<false, kP>, lay.bytes);
-  gd_state_kernel<false, kP><<<grid_s, kThreads, lay.bytes, stream>>>(
-      sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.u.data_ptr<float>(), nullptr,
-      sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V, lay.stages,
-      h0.defined() ? h0.data_ptr<float>() : nullptr, sc.states.data_ptr<float>(),
-      final_state.data_ptr<float>());
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  by_state_cols([&](auto cols) {
+    constexpr int kVW = decltype(cols)::value;
+    const dim3 grid_s(plan.n_seqs * H, (V + kVW - 1) / kVW);
+    const StateLayout lay = choose_state_layout(K, false, grid_s.x * grid_s.y, q.device());
+    allow_smem(gd_state_kernel<false, kP, kVW>, lay.bytes);
+    gd_state_kernel<false, kP, kVW><<<grid_s, kThreads, lay.bytes, stream>>>(
+        sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.u.data_ptr<float>(), nullptr,
+        sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V, lay.stages,
+        h0.defined() ? h0.data_ptr<float>() : nullptr, sc.states.data_ptr<float>(),
+        final_state.data_ptr<float>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
 }
 
 std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cuda(
@@ -1183,14 +1240,18 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
             plan.chunks.data_ptr<int64_t>(), H, K, V, G.data_ptr<float>(), Cq.data_ptr<float>());
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       }
-      const StateLayout lay = choose_state_layout(K, true, plan.n_seqs * H * n_vt, q.device());
-      allow_smem(gd_state_kernel<true, kP>, lay.bytes);
-      gd_state_kernel<true, kP><<<dim3(plan.n_seqs * H, n_vt), kThreads, lay.bytes, stream>>>(
-          sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
-          sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V, lay.stages,
-          dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(),
-          dh0.data_ptr<float>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      by_state_cols([&](auto cols) {
+        constexpr int kVW = decltype(cols)::value;
+        const int n_sv = static_cast<int>((V + kVW - 1) / kVW);
+        const StateLayout lay = choose_state_layout(K, true, plan.n_seqs * H * n_sv, q.device());
+        allow_smem(gd_state_kernel<true, kP, kVW>, lay.bytes);
+        gd_state_kernel<true, kP, kVW><<<dim3(plan.n_seqs * H, n_sv), kThreads, lay.bytes, stream>>>(
+            sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
+            sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V, lay.stages,
+            dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(),
+            dh0.data_ptr<float>());
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      });
       if (C > 0) {
         allow_smem(gd_grad_kernel<T, kP>, kGradSmem);
         gd_grad_kernel<T, kP><<<dim3(C, H), kThreads, kGradSmem, stream>>>(

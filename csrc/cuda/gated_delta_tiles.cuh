@@ -21,6 +21,9 @@ struct Frag {
   int warp, lane, grp, tig, r0, c0;
 };
 
+// kN: n-tiles (8 columns) per warp. 4 is the 64×64 layout above; the narrow state pass of
+// gated_delta.cu takes 64×16 outputs with kN = 1 (warp w: rows 16·(w/2)…, columns 8·(w%2)…).
+template <int kN = 4>
 __device__ __forceinline__ Frag frag() {
   Frag f;
   f.warp = static_cast<int>(threadIdx.x) >> 5;
@@ -28,7 +31,7 @@ __device__ __forceinline__ Frag frag() {
   f.grp = f.lane >> 2;
   f.tig = f.lane & 3;
   f.r0 = (f.warp >> 1) * 16;
-  f.c0 = (f.warp & 1) * 32;
+  f.c0 = (f.warp & 1) * 8 * kN;
   return f;
 }
 
@@ -39,10 +42,13 @@ __device__ __forceinline__ int acc_col(const Frag& f, int n, int r) {
 }
 
 using Acc = float[4][4];
+template <int kN>
+using AccN = float[kN][4];
 
-__device__ __forceinline__ void zero(Acc& a) {
+template <int kN>
+__device__ __forceinline__ void zero(AccN<kN>& a) {
 #pragma unroll
-  for (int n = 0; n < 4; ++n)
+  for (int n = 0; n < kN; ++n)
 #pragma unroll
     for (int r = 0; r < 4; ++r) a[n][r] = 0.f;
 }
@@ -86,9 +92,9 @@ __device__ __forceinline__ void mma_split(float (&d)[4], const float (&af)[4], c
 
 // acc += op(A)·op(B) over p ∈ [0, depth) (a multiple of 8): op(A)[r][p] = A[r][p] or (TA)
 // A[p][r]; op(B)[p][c] = B[p][c] or (TB) B[c][p]. All tiles have row stride kLd.
-template <bool TA, bool TB, bool kPrecise>
-__device__ __forceinline__ void mma_tile(Acc& acc, const float* A, const float* B, int depth = kC) {
-  const Frag f = frag();
+template <bool TA, bool TB, bool kPrecise, int kN = 4>
+__device__ __forceinline__ void mma_tile(AccN<kN>& acc, const float* A, const float* B, int depth = kC) {
+  const Frag f = frag<kN>();
   auto a_at = [&](int r, int p) { return TA ? A[p * kLd + r] : A[r * kLd + p]; };
   auto b_at = [&](int p, int c) { return TB ? B[c * kLd + p] : B[p * kLd + c]; };
 #pragma unroll 2
@@ -96,7 +102,7 @@ __device__ __forceinline__ void mma_tile(Acc& acc, const float* A, const float* 
     const float af[4] = {a_at(f.r0 + f.grp, p + f.tig), a_at(f.r0 + f.grp + 8, p + f.tig),
                          a_at(f.r0 + f.grp, p + f.tig + 4), a_at(f.r0 + f.grp + 8, p + f.tig + 4)};
 #pragma unroll
-    for (int n = 0; n < 4; ++n) {
+    for (int n = 0; n < kN; ++n) {
       const int c = f.c0 + 8 * n + f.grp;
       const float bf[2] = {b_at(p + f.tig, c), b_at(p + f.tig + 4, c)};
       mma_split<kPrecise>(acc[n], af, bf);
@@ -104,10 +110,11 @@ __device__ __forceinline__ void mma_tile(Acc& acc, const float* A, const float* 
   }
 }
 
-__device__ __forceinline__ void store_acc(const Acc& acc, float* dst) {
-  const Frag f = frag();
+template <int kN>
+__device__ __forceinline__ void store_acc(const AccN<kN>& acc, float* dst) {
+  const Frag f = frag<kN>();
 #pragma unroll
-  for (int n = 0; n < 4; ++n)
+  for (int n = 0; n < kN; ++n)
 #pragma unroll
     for (int r = 0; r < 4; ++r) dst[acc_row(f, r) * kLd + acc_col(f, n, r)] = acc[n][r];
 }
