@@ -197,8 +197,12 @@ def test_narrow_state_pass_varlen_and_long_stream(monkeypatch):
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", "16")
     lens = [70, 0, 1, 128, 63, 200]
     cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
-    _check(torch.bfloat16, *_inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=3, n_states=len(lens)),
-           cu=cu)
+    xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=3, n_states=len(lens))
+    _check(torch.bfloat16, *xs, cu=cu)
+    # the empty sequence's final state (and d initial state) with no initial state / no dht:
+    # the zero state written and stored by the same threads (no barrier between them)
+    _check(torch.bfloat16, *xs, cu=cu, with_state=False)
+    _check(torch.bfloat16, *xs, cu=cu, dht_too=False)
     xs = _inputs(1, 3000, 2, 64, 64, 0.3, torch.bfloat16, seed=11)
     outs = []
     for cols in ("16", "64"):

@@ -494,7 +494,9 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
         load_cols<kVW>(start + nh * KV, K, V, kt * kC, v0, sS + kt * kTF);
       }
     } else {
-      for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) sS[kt * kTF + (idx / kC) * kLd + idx % kC] = 0.f;
+      // the element → thread mapping of save_state's stores: an empty sequence reaches its
+      // final store with no barrier in between
+      for (int idx = threadIdx.x; idx < kC * kVW; idx += kThreads) sS[kt * kTF + (idx / kVW) * kLd + idx % kVW] = 0.f;
     }
   }
   if (count > 0) prefetch(0, 0);
