@@ -35,13 +35,16 @@ def _sources(pattern: str) -> list[str]:
 def build_extension():
     cpp_sources = _sources("csrc/*.cpp") + _sources("csrc/cpu/*.cpp")
     cuda_sources = _sources("csrc/cuda/*.cu")
-    only = [x for x in os.environ.get("HORIZONSTREAM_CUDA_SOURCES", "").split(",") if x]
+    only = [x.strip() for x in os.environ.get("HORIZONSTREAM_CUDA_SOURCES", "").split(",") if x.strip()]
     if only:
         stems = {os.path.splitext(os.path.basename(p))[0]: p for p in cuda_sources}
         unknown = sorted(set(only) - set(stems))
         if unknown:
             raise SystemExit(f"HORIZONSTREAM_CUDA_SOURCES: no csrc/cuda/{unknown[0]}.cu (have {sorted(stems)})")
-        cuda_sources = [stems[x] for x in only]
+        # local_attention.cu declares the per-dtype kernels that local_attention_{bf16,fp16,fp32}.cu
+        # instantiate: the one stem brings them all, or the module would not load
+        wanted = set(only) | ({s for s in stems if s.startswith("local_attention_")} if "local_attention" in only else set())
+        cuda_sources = [p for s, p in stems.items() if s in wanted]
     force_cpu = os.environ.get("HORIZONSTREAM_FORCE_CPU", "0") not in ("", "0")
     with_cuda = (
         not force_cpu

@@ -57,15 +57,21 @@ bundle_caches() {
   # Triton's autotuning results (*.autotune.json, a few KB) always come back, on their own: the
   # whole cache (compiled kernels) and Inductor's cache are often past the 16 MiB a returned
   # file may have, and a dropped archive cost run 4 every autotuning result of fla.
+  # (a failed tar leaves no .part behind: every file under $OUT comes back and counts)
   (find .triton_cache -name '*.autotune.json' -print0 2> /dev/null \
     | tar -czf "$OUT/triton_autotune.tar.gz.part" --null -T - 2> /dev/null) \
     && mv "$OUT/triton_autotune.tar.gz.part" "$OUT/triton_autotune.tar.gz"
+  rm -f "$OUT/triton_autotune.tar.gz.part"
   tar -czf "$OUT/gpu_caches.tar.gz.part" .triton_cache .inductor_cache 2> /dev/null \
     && mv "$OUT/gpu_caches.tar.gz.part" "$OUT/gpu_caches.tar.gz"
+  rm -f "$OUT/gpu_caches.tar.gz.part"
   # the device tool returns files up to 16 MiB: then Inductor's cache alone, else nothing more
   if [ -f "$OUT/gpu_caches.tar.gz" ] && [ "$(stat -c %s "$OUT/gpu_caches.tar.gz")" -gt 16000000 ]; then
-    tar -czf "$OUT/gpu_caches.tar.gz" .inductor_cache 2> /dev/null
-    if [ "$(stat -c %s "$OUT/gpu_caches.tar.gz")" -gt 16000000 ]; then
+    rm -f "$OUT/gpu_caches.tar.gz"
+    tar -czf "$OUT/gpu_caches.tar.gz.part" .inductor_cache 2> /dev/null \
+      && mv "$OUT/gpu_caches.tar.gz.part" "$OUT/gpu_caches.tar.gz"
+    rm -f "$OUT/gpu_caches.tar.gz.part"
+    if [ ! -f "$OUT/gpu_caches.tar.gz" ] || [ "$(stat -c %s "$OUT/gpu_caches.tar.gz")" -gt 16000000 ]; then
       rm -f "$OUT/gpu_caches.tar.gz"
       say "caches: Inductor's over 16 MB, not returned (Triton's autotuning results are)"
     else

@@ -199,9 +199,10 @@ def test_narrow_state_pass_varlen_and_long_stream(monkeypatch):
     cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
     xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=3, n_states=len(lens))
     _check(torch.bfloat16, *xs, cu=cu)
-    # the empty sequence's final state (and d initial state) with no initial state / no dht:
-    # the zero state written and stored by the same threads (no barrier between them)
+    # the empty sequence's final state with no initial state: the zeroed state is stored with
+    # no barrier in between, so the same threads must write and store it
     _check(torch.bfloat16, *xs, cu=cu, with_state=False)
+    # a final state unused by the loss (autograd hands the op zeros for dht)
     _check(torch.bfloat16, *xs, cu=cu, dht_too=False)
     xs = _inputs(1, 3000, 2, 64, 64, 0.3, torch.bfloat16, seed=11)
     outs = []

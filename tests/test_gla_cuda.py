@@ -142,8 +142,18 @@ def test_bf16_forward_paths_against_fp64(monkeypatch, path, B, T, H, K, V, gate,
     assert rel_err(ht, rh) < FWD_TOL[torch.bfloat16], rel_err(ht, rh)
 
 
-@pytest.mark.parametrize("path,grad", [("mma16", "tf32"), ("tf32", "tf32"), ("mma16", "mma16")])
-@pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", MMA16_CASES[:6])
+# partial tiles inside K, V ≤ 64 (the bf16 gradient kernel's masking), exact-path chunks
+GRAD16_CASES = [
+    (2, 129, 2, 32, 48, "mild", False, True),
+    (1, 200, 2, 64, 40, "strong", True, False),
+    (2, 70, 3, 16, 64, "logsigmoid", False, True),
+]
+
+
+# the backward reads only HORIZONSTREAM_GLA_BWD16 (it recomputes its states with the TF32
+# kernels), so the forward runs its default here
+@pytest.mark.parametrize("path,grad", [("mma16", "tf32"), ("mma16", "mma16")])
+@pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", MMA16_CASES[:6] + GRAD16_CASES)
 def test_bf16_backward_paths_against_fp64(monkeypatch, path, grad, B, T, H, K, V, gate, gate_bf16, with_h0):
     """Gradients after either bf16 forward, with the TF32 or (HORIZONSTREAM_GLA_BWD16=mma16,
     K, V ≤ 64; larger heads keep TF32) the bf16 chunk gradient kernel, against autograd of
@@ -252,9 +262,10 @@ def test_bf16_gradient_kernels_at_the_longest_fla_shape(monkeypatch, grad):
         assert rel_err(a, b) < BWD_TOL[torch.bfloat16], name
 
 
-def test_bad_gradient_kernel_choice_raises(monkeypatch):
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32], ids=str)
+def test_bad_gradient_kernel_choice_raises(monkeypatch, dtype):
     require_kernel("cuda")
-    q, k, v, g, _ = _inputs(64, 64, "mild", torch.bfloat16, seed=1)
+    q, k, v, g, _ = _inputs(64, 64, "mild", dtype, seed=1)
     leaves = [x.clone().requires_grad_() for x in (q, k, v, g)]
     o, _ = hk.chunk_gla(*leaves)
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", "fast")

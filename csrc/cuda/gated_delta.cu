@@ -16,7 +16,7 @@
 //   1. gd_prep_kernel    per (chunk, head), chunk-parallel: b, M and A on the tensor cores,
 //                        Tinv by forward substitution, W and U; the gated operands
 //                        qe = scale·q ⊙ e^b and kdec = k ⊙ e^{b_L − b}, and γ = e^{b_L}.
-//   2. gd_state_kernel   per (sequence, head, 64-wide V tile), sequential over the chunks:
+//   2. gd_state_kernel   per (sequence, head, 64- or 16-wide V tile), sequential over chunks:
 //                        the K×64 state in shared memory; new_v = U − W S (written over U),
 //                        the entering states S_c, S ← γ S + kdecᵀ new_v.
 //   3. gd_output_kernel  per (chunk, head, V tile), chunk-parallel: O = qe S_c + A new_v.
@@ -357,7 +357,7 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
 }
 
 // ---------------------------------------------------------------------------------------
-// 2 / 5. Sequential passes over the chunks of one (sequence, head), one 64-wide V tile per
+// 2 / 5. Sequential passes over the chunks of one (sequence, head), one 64- (or 16-) wide V tile per
 // block, the K×64 state in shared memory (K/64 tiles).
 //
 // Forward (kReverse = false): P = W, Q = kdec, X = U (out: new_v), Y unused:

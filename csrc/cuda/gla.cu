@@ -22,6 +22,10 @@
 // Tiles: 64×64 fp32 in shared memory, multiplied on the tensor cores with mma.sync TF32
 // (m16n8k8, fp32 accumulate): one TF32 product for bf16/fp16 inputs, three (hi/lo split)
 // for fp32 inputs, which keeps fp32 results at fp32-level error (see tile_mma).
+//
+// bf16 inputs take the kernels of gla_mma16.cuh instead for steps 1 and 3 of the forward
+// (bf16 tiles, ldmatrix + m16n8k16, fp32 gate scan; HORIZONSTREAM_GLA_BF16) and, opt-in,
+// for the chunk gradient kernel (HORIZONSTREAM_GLA_BWD16).
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAStream.h>
@@ -790,7 +794,7 @@ struct StatePass {
 // process can time both (benchmarks) and the tests can run both. Anything else is an error, not a silent default.
 bool want_mma16() {
   const char* v = std::getenv("HORIZONSTREAM_GLA_BF16");
-  if (v == nullptr || std::strcmp(v, "mma16") == 0) return true;
+  if (v == nullptr || *v == '\0' || std::strcmp(v, "mma16") == 0) return true;
   if (std::strcmp(v, "tf32") == 0) return false;
   TORCH_CHECK(false, "chunk_gla: HORIZONSTREAM_GLA_BF16 must be mma16 or tf32, got '", v, "'");
 }
@@ -812,7 +816,7 @@ bool use_mma16(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, co
 // it has run on a GPU). Checked at every call, like HORIZONSTREAM_GLA_BF16.
 bool want_mma16_grad() {
   const char* v = std::getenv("HORIZONSTREAM_GLA_BWD16");
-  if (v == nullptr || std::strcmp(v, "tf32") == 0) return false;
+  if (v == nullptr || *v == '\0' || std::strcmp(v, "tf32") == 0) return false;
   if (std::strcmp(v, "mma16") == 0) return true;
   TORCH_CHECK(false, "chunk_gla: HORIZONSTREAM_GLA_BWD16 must be mma16 or tf32, got '", v, "'");
 }
@@ -912,6 +916,7 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
                                                       const std::optional<at::Tensor>& h0,
                                                       const std::optional<at::Tensor>& cu) {
   const GlaShapes s = check_inputs("chunk_gla_fwd", q_, k_, v_, g_);
+  want_mma16();  // a bad HORIZONSTREAM_GLA_BF16 is an error for every dtype and length
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const Plan plan = make_plan("chunk_gla_fwd", s.B, s.T, cu, q.device(), kChunk);
@@ -959,6 +964,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
     const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu) {
   const GlaShapes s = check_inputs("chunk_gla_bwd", q_, k_, v_, g_);
   TORCH_CHECK(do_.sizes() == v_.sizes(), "chunk_gla_bwd: do must have the shape of v");
+  want_mma16_grad();  // a bad HORIZONSTREAM_GLA_BWD16 is an error for every dtype and length
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
@@ -976,7 +982,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
     if (plan.n_chunks == 0) return;
     // The state passes of the backward stay on the TF32 kernels for every dtype: with the
     // bf16 outer products (gla_mma16.cuh) here too, dg at (2, 4096, 3, 64, 64) bf16 came out
-    // at 2.06e-2 against the 2e-2 bound (H200, 2026-12-13); they were ~0.15 ms of 2 ms.
+    // at 2.06e-2 against the 2e-2 bound (H200, 2026-12-13); they were ~0.1 ms of 2 ms.
     StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;

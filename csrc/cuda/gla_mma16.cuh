@@ -1,8 +1,10 @@
-// The bf16 forward of chunk_gla on bf16 tensor cores (mma.sync m16n8k16, fp32 accumulate):
-// the two chunk kernels of gla.cu's forward rewritten around 16-bit shared tiles. Included
-// by gla.cu only; its host code picks these kernels for bf16 inputs whose head dims are
-// multiples of 8 and whose pointers are 16-byte aligned (HORIZONSTREAM_GLA_BF16). The
-// backward keeps the TF32 kernels (see chunk_gla_bwd_cuda).
+// chunk_gla for bf16 inputs on bf16 tensor cores (mma.sync m16n8k16, fp32 accumulate): the
+// two chunk kernels of gla.cu's forward rewritten around 16-bit shared tiles (the default
+// for bf16 inputs whose head dims are multiples of 8 and whose pointers are 16-byte
+// aligned; HORIZONSTREAM_GLA_BF16=tf32 keeps the TF32 kernels), and the chunk gradient
+// kernel of the backward for K, V ≤ 64 (opt-in, HORIZONSTREAM_GLA_BWD16=mma16; see its
+// section below). The backward's state passes stay on the TF32 kernels (chunk_gla_bwd_cuda).
+// Included by gla.cu only.
 //
 // Why a second set of kernels: the first H100 timings put the TF32 forward at 0.36× fla at
 // (8, 2048, 16, 64, 64). Those kernels convert every tile to fp32 in shared memory (17 KB

@@ -905,7 +905,7 @@ void backward_for(const BwdArgs& args, int key_block, cudaStream_t stream) {
 // Entry points, explicitly instantiated once per dtype (local_attention_{bf16,fp16,fp32}.cu).
 // 128-row query blocks (m_tiles = 2) only for bf16/fp16 (fp32's split operands double the
 // shared memory; not a fast path). D = 64: 4 warps of two m-tiles. D = 128 (fwd128, see
-// local_attention.cuh; default: 64-row blocks): m2 = 4 warps of two m-tiles that take each
+// local_attention.cuh; default: m2): m2 = 4 warps of two m-tiles that take each
 // 64-key tile in two softmax steps of 32 keys — the 16×128 output accumulators of two
 // m-tiles next to a full 64-key score tile spilled 212 bytes; with 32-key steps ptxas gives
 // 254 registers, no spill — or w8 = 8 warps of one m-tile (170 registers). Two m-tiles per
