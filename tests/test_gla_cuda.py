@@ -155,9 +155,9 @@ GRAD16_CASES = [
 @pytest.mark.parametrize("path,grad", [("mma16", "tf32"), ("mma16", "mma16")])
 @pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", MMA16_CASES[:6] + GRAD16_CASES)
 def test_bf16_backward_paths_against_fp64(monkeypatch, path, grad, B, T, H, K, V, gate, gate_bf16, with_h0):
-    """Gradients after either bf16 forward, with the TF32 or (HORIZONSTREAM_GLA_BWD16=mma16,
-    K, V ≤ 64; larger heads keep TF32) the bf16 chunk gradient kernel, against autograd of
-    the fp64 reference, at the partial-tile and exact-path shapes."""
+    """Gradients with the TF32 or (HORIZONSTREAM_GLA_BWD16=mma16, K, V ≤ 64; larger heads
+    keep TF32) the bf16 chunk gradient kernel, against autograd of the fp64 reference, at
+    the partial-tile and exact-path shapes."""
     require_kernel("cuda")
     monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", path)
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", grad)

@@ -791,7 +791,8 @@ struct StatePass {
 
 // HORIZONSTREAM_GLA_BF16 = mma16 (default) | tf32: the kernels of chunk_gla's forward for
 // bf16 inputs (gla_mma16.cuh, or the TF32 kernels here), read at every call so that one
-// process can time both (benchmarks) and the tests can run both. Anything else is an error, not a silent default.
+// process can time both (benchmarks) and the tests can run both. Anything else is an
+// error, not a silent default.
 bool want_mma16() {
   const char* v = std::getenv("HORIZONSTREAM_GLA_BF16");
   if (v == nullptr || *v == '\0' || std::strcmp(v, "mma16") == 0) return true;
