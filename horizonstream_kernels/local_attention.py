@@ -82,7 +82,7 @@ def _version_of(f: torch.Tensor) -> Optional[int]:
 
 def _known_sorted(f: torch.Tensor) -> bool:
     entry = _SORTED_FRAMES.get(id(f))
-    return entry is not None and entry[0]() is f and entry[1] is not None and entry[1] == _version_of(f)
+    return entry is not None and entry[0]() is f and entry[1] == _version_of(f)  # stored versions are ints
 
 
 def _remember_sorted(f: torch.Tensor) -> None:

@@ -108,9 +108,12 @@ __device__ void load_block(const float* src, int rows, int cols, int r0, int c0,
   });
 }
 
+// The first kCols columns of a 64-row tile into rows r0.., columns c0.. of a rows×cols
+// row-major matrix (within it); kCols = 16: a narrow state tile (gd_state_kernel).
+template <int kCols = kC>
 __device__ void store_block(const float* tile, int rows, int cols, int r0, int c0, float* dst) {
-  for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
-    const int i = idx / kC, j = idx % kC;
+  for (int idx = threadIdx.x; idx < kC * kCols; idx += kThreads) {
+    const int i = idx / kCols, j = idx % kCols;
     if (r0 + i < rows && c0 + j < cols)
       dst[static_cast<int64_t>(r0 + i) * cols + c0 + j] = tile[i * kLd + j];
   }
@@ -414,20 +417,13 @@ __device__ __forceinline__ void async_tile(const float* src, int64_t ld, int d0,
   }
 }
 
-// Columns [0, kCols) of 64-row blocks of a rows × cols row-major matrix, at rows r0.. and
-// columns c0.. (load_block / store_block of a narrow state tile; zero outside on load).
+// load_block for the first kCols columns of a narrow state tile (zero outside the matrix),
+// with store_block's element → thread mapping.
 template <int kCols>
 __device__ void load_cols(const float* src, int rows, int cols, int r0, int c0, float* dst) {
   for (int idx = threadIdx.x; idx < kC * kCols; idx += kThreads) {
     const int i = idx / kCols, j = idx % kCols;
     dst[i * kLd + j] = (r0 + i < rows && c0 + j < cols) ? src[static_cast<int64_t>(r0 + i) * cols + c0 + j] : 0.f;
-  }
-}
-template <int kCols>
-__device__ void store_cols(const float* tile, int rows, int cols, int r0, int c0, float* dst) {
-  for (int idx = threadIdx.x; idx < kC * kCols; idx += kThreads) {
-    const int i = idx / kCols, j = idx % kCols;
-    if (r0 + i < rows && c0 + j < cols) dst[static_cast<int64_t>(r0 + i) * cols + c0 + j] = tile[i * kLd + j];
   }
 }
 
@@ -458,13 +454,7 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
   const Frag f = frag<kN>();
   const int64_t first = seqs[2 * n], count = seqs[2 * n + 1];
   auto save_state = [&](float* dst) {
-    for (int kt = 0; kt < n_kt; ++kt) {
-      if constexpr (kVW == kC) {
-        store_block(sS + kt * kTF, K, V, kt * kC, v0, dst);
-      } else {
-        store_cols<kVW>(sS + kt * kTF, K, V, kt * kC, v0, dst);
-      }
-    }
+    for (int kt = 0; kt < n_kt; ++kt) store_block<kVW>(sS + kt * kTF, K, V, kt * kC, v0, dst);
   };
   auto chunk_of = [&](int64_t it) { return kReverse ? first + count - 1 - it : first + it; };
   // Issues the copies of one chunk's inputs into stage st (one commit group).

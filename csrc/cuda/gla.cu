@@ -804,12 +804,12 @@ bool aligned16(const at::Tensor& t) { return reinterpret_cast<uintptr_t>(t.data_
 
 // Whether the forward takes the bf16 tensor-core kernels: bf16 q/k/v, head dims in whole
 // 16-byte pieces (cp.async copies rows in 16-byte pieces), 16-byte aligned data, and the
-// choice above. fp16 keeps the TF32 kernels: k ⊙ e^{−b} would overflow fp16's range.
-bool use_mma16(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
-               const GlaShapes& s) {
-  const bool ok = q.scalar_type() == at::kBFloat16 && s.K % 8 == 0 && s.V % 8 == 0 && aligned16(q) &&
-                  aligned16(k) && aligned16(v) && aligned16(g);
-  return want_mma16() && ok;  // the variable is checked whatever the inputs
+// choice above (`wanted`, read once per call). fp16 keeps the TF32 kernels: k ⊙ e^{−b} would
+// overflow fp16's range.
+bool use_mma16(bool wanted, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+               const at::Tensor& g, const GlaShapes& s) {
+  return wanted && q.scalar_type() == at::kBFloat16 && s.K % 8 == 0 && s.V % 8 == 0 && aligned16(q) &&
+         aligned16(k) && aligned16(v) && aligned16(g);
 }
 
 // HORIZONSTREAM_GLA_BWD16 = tf32 (default) | mma16: the chunk gradient kernel of the
@@ -822,12 +822,10 @@ bool want_mma16_grad() {
   TORCH_CHECK(false, "chunk_gla: HORIZONSTREAM_GLA_BWD16 must be mma16 or tf32, got '", v, "'");
 }
 
-bool use_mma16_grad(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
-                    const at::Tensor& dout, const GlaShapes& s) {
-  const bool ok = q.scalar_type() == at::kBFloat16 && s.K <= 64 && s.V <= 64 && s.K % 8 == 0 &&
-                  s.V % 8 == 0 && aligned16(q) && aligned16(k) && aligned16(v) && aligned16(g) &&
-                  aligned16(dout);
-  return want_mma16_grad() && ok;  // the variable is checked whatever the inputs
+bool use_mma16_grad(bool wanted, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                    const at::Tensor& g, const at::Tensor& dout, const GlaShapes& s) {
+  return wanted && q.scalar_type() == at::kBFloat16 && s.K <= 64 && s.V <= 64 && s.K % 8 == 0 &&
+         s.V % 8 == 0 && aligned16(q) && aligned16(k) && aligned16(v) && aligned16(g) && aligned16(dout);
 }
 
 template <typename G>
@@ -917,7 +915,7 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
                                                       const std::optional<at::Tensor>& h0,
                                                       const std::optional<at::Tensor>& cu) {
   const GlaShapes s = check_inputs("chunk_gla_fwd", q_, k_, v_, g_);
-  want_mma16();  // a bad HORIZONSTREAM_GLA_BF16 is an error for every dtype and length
+  const bool mma16_wanted = want_mma16();  // read (and checked) once, for every dtype and length
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const Plan plan = make_plan("chunk_gla_fwd", s.B, s.T, cu, q.device(), kChunk);
@@ -928,7 +926,7 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
     using T = decltype(tag);
     using G = decltype(gate_tag);
     if (plan.n_chunks == 0) return;
-    const bool mma16 = use_mma16(q, k, v, g, s);
+    const bool mma16 = use_mma16(mma16_wanted, q, k, v, g, s);
     StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state, mma16);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_vt = (s.V + kTile - 1) / kTile;
@@ -965,7 +963,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
     const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu) {
   const GlaShapes s = check_inputs("chunk_gla_bwd", q_, k_, v_, g_);
   TORCH_CHECK(do_.sizes() == v_.sizes(), "chunk_gla_bwd: do must have the shape of v");
-  want_mma16_grad();  // a bad HORIZONSTREAM_GLA_BWD16 is an error for every dtype and length
+  const bool grad16_wanted = want_mma16_grad();  // read (and checked) once, for every dtype and length
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
@@ -1004,7 +1002,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
     at::Tensor dg_total = at::empty({plan.n_chunks, s.H, s.K}, fopts);
     bool grad16 = false;
     if constexpr (std::is_same<T, at::BFloat16>::value) {
-      if (use_mma16_grad(q, k, v, g, dout, s)) {
+      if (use_mma16_grad(grad16_wanted, q, k, v, g, dout, s)) {
         using G16 = gate16_t<G>;
         using B16 = __nv_bfloat16;
         const size_t smem = gla16::GradSmem<G16>::kBytes;

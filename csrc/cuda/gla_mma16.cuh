@@ -114,29 +114,13 @@ __device__ __forceinline__ float2 segment_offset(const float* tot, int seg) {
   return o;
 }
 
-// acc[nt] += A[16w + ·][0..64) · B[0..64)[8nt + ·]: A row-major [m][k], B row-major [k][n]
-// (read transposed by ldmatrix).
-__device__ __forceinline__ void mma_ab(float (&acc)[8][4], const E* a, const E* b) {
-  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
-  const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
-  const int b_row = lane & 15, b_col = (lane >> 4) << 3;
-#pragma unroll
-  for (int ks = 0; ks < kW / 16; ++ks) {
-    uint32_t af[4];
-    ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
-#pragma unroll
-    for (int np = 0; np < 4; ++np) {
-      uint32_t bf[4];
-      ldsm_x4_trans(bf, b + (ks * 16 + b_row) * kLd + np * 16 + b_col);
-      mma<E>(acc[2 * np], af, bf[0], bf[1]);
-      mma<E>(acc[2 * np + 1], af, bf[2], bf[3]);
-    }
-  }
-}
-
-// acc[nt] += A[16w + ·][0..64) · B[8nt + ·][0..64)ᵀ for the causal n-tile pairs np ≤ w
-// (columns past the warp's last row are masked later anyway): A, B row-major [·][k].
-__device__ __forceinline__ void mma_abt_causal(float (&acc)[8][4], const E* a, const E* b) {
+// acc[nt] += A[16w + ·][0..64) · (B_hi + B_lo)[8nt + ·][0..64)ᵀ over the n-tile pairs
+// np ≤ np_last, A and B row-major [·][k]; kSplit false: B_hi alone (b_lo unused). A causal
+// product passes np_last = w (columns past the warp's last row are masked later anyway), a
+// full one 3.
+template <bool kSplit>
+__device__ __forceinline__ void mma_abt(float (&acc)[8][4], const E* a, const E* b_hi, const E* b_lo,
+                                        int np_last) {
   const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
   const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
   const int b_row = (lane & 7) + ((lane >> 4) << 3), b_col = ((lane >> 3) & 1) << 3;
@@ -146,33 +130,53 @@ __device__ __forceinline__ void mma_abt_causal(float (&acc)[8][4], const E* a, c
     ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
 #pragma unroll
     for (int np = 0; np < 4; ++np) {
-      if (np > warp) break;
-      uint32_t bf[4];
-      ldsm_x4(bf, b + (np * 16 + b_row) * kLd + ks * 16 + b_col);
-      mma<E>(acc[2 * np], af, bf[0], bf[1]);
-      mma<E>(acc[2 * np + 1], af, bf[2], bf[3]);
+      if (np > np_last) break;
+      uint32_t bh[4], bl[4];
+      ldsm_x4(bh, b_hi + (np * 16 + b_row) * kLd + ks * 16 + b_col);
+      if constexpr (kSplit) {
+        ldsm_x4(bl, b_lo + (np * 16 + b_row) * kLd + ks * 16 + b_col);
+        mma<E>(acc[2 * np], af, bl[0], bl[1]);  // small terms first
+        mma<E>(acc[2 * np + 1], af, bl[2], bl[3]);
+      }
+      mma<E>(acc[2 * np], af, bh[0], bh[1]);
+      mma<E>(acc[2 * np + 1], af, bh[2], bh[3]);
     }
   }
 }
 
-// acc[nt] += Aᵀ[16w + ·][0..64) · B[0..64)[8nt + ·] with A stored [k][m] and B [k][n], both
-// row-major over k (the chunk's tokens): ΔS = k̂ᵀ v.
-__device__ __forceinline__ void mma_atb(float (&acc)[8][4], const E* a, const E* b) {
+// acc[nt] += op(A)[16w + ·][0..64) · (B_hi + B_lo)[0..64)[8nt + ·], B row-major [k][n] (read
+// transposed by ldmatrix); op(A) = A (row-major [m][k], kTransA false) or Aᵀ (A stored
+// [k][m], e.g. ΔS = k̂ᵀ v over the chunk's tokens); b_lo = nullptr: B_hi alone. Only the
+// k-steps ks_first … ks_last (of 16) are taken: a causal operand leaves the others 0.
+template <bool kTransA>
+__device__ __forceinline__ void mma_ab(float (&acc)[8][4], const E* a, const E* b_hi, const E* b_lo,
+                                       int ks_first, int ks_last) {
   const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
-  // matrices of the A fragment: (m 0–7, k 0–7), (m 8–15, k 0–7), (m 0–7, k 8–15), (m 8–15, k 8–15),
-  // each an 8×8 block of the [k][m] storage read transposed
-  const int a_k = (lane & 7) + ((lane >> 4) << 3), a_m = 16 * warp + (((lane >> 3) & 1) << 3);
+  const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
+  // Aᵀ: matrices (m 0–7, k 0–7), (m 8–15, k 0–7), (m 0–7, k 8–15), (m 8–15, k 8–15), each an
+  // 8×8 block of the [k][m] storage read transposed
+  const int at_k = (lane & 7) + ((lane >> 4) << 3), at_m = 16 * warp + (((lane >> 3) & 1) << 3);
   const int b_row = lane & 15, b_col = (lane >> 4) << 3;
 #pragma unroll
-  for (int ks = 0; ks < kC / 16; ++ks) {
+  for (int ks = 0; ks < kW / 16; ++ks) {
+    if (ks < ks_first || ks > ks_last) continue;
     uint32_t af[4];
-    ldsm_x4_trans(af, a + (ks * 16 + a_k) * kLd + a_m);
+    if (kTransA) {
+      ldsm_x4_trans(af, a + (ks * 16 + at_k) * kLd + at_m);
+    } else {
+      ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
+    }
 #pragma unroll
     for (int np = 0; np < 4; ++np) {
-      uint32_t bf[4];
-      ldsm_x4_trans(bf, b + (ks * 16 + b_row) * kLd + np * 16 + b_col);
-      mma<E>(acc[2 * np], af, bf[0], bf[1]);
-      mma<E>(acc[2 * np + 1], af, bf[2], bf[3]);
+      uint32_t bh[4], bl[4];
+      ldsm_x4_trans(bh, b_hi + (ks * 16 + b_row) * kLd + np * 16 + b_col);
+      if (b_lo != nullptr) ldsm_x4_trans(bl, b_lo + (ks * 16 + b_row) * kLd + np * 16 + b_col);
+      if (b_lo != nullptr) {
+        mma<E>(acc[2 * np], af, bl[0], bl[1]);
+        mma<E>(acc[2 * np + 1], af, bl[2], bl[3]);
+      }
+      mma<E>(acc[2 * np], af, bh[0], bh[1]);
+      mma<E>(acc[2 * np + 1], af, bh[2], bh[3]);
     }
   }
 }
@@ -212,6 +216,30 @@ __device__ __forceinline__ int frag_row(int j) {
 }
 __device__ __forceinline__ int frag_col(int nt, int j) {
   return 8 * nt + 2 * (static_cast<int>(threadIdx.x) % 4) + (j & 1);
+}
+
+// acc[nt][j] += scale Σ_c q_ic k_jc e^{b_ic − b_jc} for the causal elements (j ≤ i) of this
+// lane's C fragments of a 64×64 score tile, from the raw q, k (bf16) and the cumulative gate
+// b (fp32) of one chunk: the exact form where the factorised one could overflow (e^{b_i} and
+// e^{−b_j} apart); the exponent is formed in fp32 (≤ 0 for non-positive gates).
+__device__ __forceinline__ void pairwise_scores(float (&acc)[8][4], const E* sq, const E* sk, const float* sb,
+                                                float scale) {
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int j = 0; j < 4; ++j) {
+      const int row = frag_row(j), col = frag_col(nt, j);
+      if (col > row) continue;
+      float s = 0.f;
+#pragma unroll 1
+      for (int ch = 0; ch < kW; ch += 2) {
+        const float2 qq = load_pair(sq + row * kLd + ch), kk = load_pair(sk + col * kLd + ch);
+        const float2 bi = *reinterpret_cast<const float2*>(sb + row * kLdB + ch);
+        const float2 bj = *reinterpret_cast<const float2*>(sb + col * kLdB + ch);
+        s += qq.x * kk.x * __expf(bi.x - bj.x) + qq.y * kk.y * __expf(bi.y - bj.y);
+      }
+      acc[nt][j] += scale * s;
+    }
 }
 
 // Chunk table row (as gla.cu's): sequence, first token (row of the B·T axis), length, index.
@@ -303,7 +331,7 @@ __global__ void __launch_bounds__(kNT) chunk_outer16_kernel(
   }
   float acc[8][4];
   zero(acc);
-  mma_atb(acc, sk, sv);
+  mma_ab<true>(acc, sk, sv, nullptr, 0, kC / 16 - 1);
   float* out = out_all + (c * H + h) * static_cast<int64_t>(K) * V;
 #pragma unroll
   for (int nt = 0; nt < 8; ++nt)
@@ -394,28 +422,11 @@ __global__ void __launch_bounds__(kNT) chunk_output16_kernel(
       }
     }
     __syncthreads();
-    mma_ab(acc_o, exact ? sqg : sq, ss);
+    mma_ab<false>(acc_o, exact ? sqg : sq, ss, nullptr, 0, kW / 16 - 1);
     if (!exact) {
-      mma_abt_causal(acc_a, sq, sk);
+      mma_abt<false>(acc_a, sq, sk, nullptr, warp);
     } else {
-      // A[i][j] += scale Σ_c q_ic k_jc e^{b_ic − b_jc}, j ≤ i, exponent in fp32 (≤ 0 for
-      // non-positive gates; e^{b_i} and e^{−b_j} apart would overflow)
-#pragma unroll
-      for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-        for (int j = 0; j < 4; ++j) {
-          const int row = frag_row(j), col = frag_col(nt, j);
-          if (col > row) continue;
-          float s = 0.f;
-#pragma unroll 1
-          for (int ch = 0; ch < kW; ch += 2) {
-            const float2 qq = load_pair(sq + row * kLd + ch), kk = load_pair(sk + col * kLd + ch);
-            const float2 bi = *reinterpret_cast<const float2*>(sb + row * kLdB + ch);
-            const float2 bj = *reinterpret_cast<const float2*>(sb + col * kLdB + ch);
-            s += qq.x * kk.x * __expf(bi.x - bj.x) + qq.y * kk.y * __expf(bi.y - bj.y);
-          }
-          acc_a[nt][j] += scale * s;
-        }
+      pairwise_scores(acc_a, sq, sk, sb, scale);  // raw q, k: the chunk is exact
     }
   }
 #pragma unroll
@@ -453,62 +464,6 @@ __global__ void __launch_bounds__(kNT) chunk_output16_kernel(
 // (5e-2 against 2e-2), while rounding dA and A costs nothing measurable. Those four enter
 // the products as bf16 hi + lo pairs (≈ 16 mantissa bits; two mma per step against an exact
 // bf16 operand); do, v, q, k (exact bf16 inputs), dA and A as plain bf16.
-
-// acc[nt] += A[16w + ·][0..64) · (B_hi + B_lo)[8nt + ·][0..64)ᵀ: A, B row-major [·][k].
-__device__ __forceinline__ void mma_abt_split(float (&acc)[8][4], const E* a, const E* b_hi, const E* b_lo) {
-  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
-  const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
-  const int b_row = (lane & 7) + ((lane >> 4) << 3), b_col = ((lane >> 3) & 1) << 3;
-#pragma unroll
-  for (int ks = 0; ks < kW / 16; ++ks) {
-    uint32_t af[4];
-    ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
-#pragma unroll
-    for (int np = 0; np < 4; ++np) {
-      uint32_t bh[4], bl[4];
-      ldsm_x4(bh, b_hi + (np * 16 + b_row) * kLd + ks * 16 + b_col);
-      ldsm_x4(bl, b_lo + (np * 16 + b_row) * kLd + ks * 16 + b_col);
-      mma<E>(acc[2 * np], af, bl[0], bl[1]);  // small terms first
-      mma<E>(acc[2 * np + 1], af, bl[2], bl[3]);
-      mma<E>(acc[2 * np], af, bh[0], bh[1]);
-      mma<E>(acc[2 * np + 1], af, bh[2], bh[3]);
-    }
-  }
-}
-
-// acc[nt] += op(A)[16w + ·][0..64) · (B_hi + B_lo)[0..64)[8nt + ·], B row-major [k][n];
-// op(A) = A (row-major [m][k], kTransA false) or Aᵀ (A stored [k][m]); only the k-steps
-// ks_first … ks_last (of 16) are taken: the causal structure of dA and A leaves the others 0.
-template <bool kTransA>
-__device__ __forceinline__ void mma_ab_split(float (&acc)[8][4], const E* a, const E* b_hi, const E* b_lo,
-                                             int ks_first, int ks_last) {
-  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
-  const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
-  const int at_k = (lane & 7) + ((lane >> 4) << 3), at_m = 16 * warp + (((lane >> 3) & 1) << 3);
-  const int b_row = lane & 15, b_col = (lane >> 4) << 3;
-#pragma unroll
-  for (int ks = 0; ks < kW / 16; ++ks) {
-    if (ks < ks_first || ks > ks_last) continue;
-    uint32_t af[4];
-    if (kTransA) {
-      ldsm_x4_trans(af, a + (ks * 16 + at_k) * kLd + at_m);
-    } else {
-      ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
-    }
-#pragma unroll
-    for (int np = 0; np < 4; ++np) {
-      uint32_t bh[4], bl[4];
-      ldsm_x4_trans(bh, b_hi + (ks * 16 + b_row) * kLd + np * 16 + b_col);
-      if (b_lo != nullptr) ldsm_x4_trans(bl, b_lo + (ks * 16 + b_row) * kLd + np * 16 + b_col);
-      if (b_lo != nullptr) {
-        mma<E>(acc[2 * np], af, bl[0], bl[1]);
-        mma<E>(acc[2 * np + 1], af, bl[2], bl[3]);
-      }
-      mma<E>(acc[2 * np], af, bh[0], bh[1]);
-      mma<E>(acc[2 * np + 1], af, bh[2], bh[3]);
-    }
-  }
-}
 
 // hi + lo bf16 planes of a 64×64 block of a row-major fp32 K×V matrix (rows [0, K), columns
 // [0, V); zero outside). Every thread issues its 8 float4 loads before any store.
@@ -635,7 +590,7 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
   float acc_q[8][4], acc_k[8][4], acc_a[8][4];
   // dA = causal(do vᵀ) → sdA (bf16); dq's inter-chunk part do Sᵀ
   zero(acc_a);
-  mma_abt_causal(acc_a, sdo, sv);
+  mma_abt<false>(acc_a, sdo, sv, nullptr, warp);
 #pragma unroll
   for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
@@ -645,28 +600,13 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
       store_pair(sdA + r * kLd + col, x, y);
     }
   zero(acc_q);
-  mma_abt_split(acc_q, sdo, sxhi, sxlo);
+  mma_abt<true>(acc_q, sdo, sxhi, sxlo, 3);
   // A = causal(q̃ k̃ᵀ) in registers (plain bf16: A only reaches dv)
   zero(acc_a);
   if (!exact) {
-    mma_abt_causal(acc_a, sq, sk);
+    mma_abt<false>(acc_a, sq, sk, nullptr, warp);
   } else {
-#pragma unroll
-    for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-      for (int j = 0; j < 4; ++j) {
-        const int row = frag_row(j), col = frag_col(nt, j);
-        if (col > row) continue;
-        float sum = 0.f;
-#pragma unroll 1
-        for (int ch = 0; ch < kW; ch += 2) {
-          const float2 qq = load_pair(sq + row * kLd + ch), kk = load_pair(sk + col * kLd + ch);
-          const float2 bi = *reinterpret_cast<const float2*>(sb + row * kLdB + ch);
-          const float2 bj = *reinterpret_cast<const float2*>(sb + col * kLdB + ch);
-          sum += qq.x * kk.x * __expf(bi.x - bj.x) + qq.y * kk.y * __expf(bi.y - bj.y);
-        }
-        acc_a[nt][j] = scale * sum;
-      }
+    pairwise_scores(acc_a, sq, sk, sb, scale);  // acc_a is zero: raw q, k, the chunk is exact
   }
 #pragma unroll
   for (int nt = 0; nt < 8; ++nt)
@@ -678,7 +618,7 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
   __syncthreads();
   // dk's inter-chunk part v dHᵀ; then v is free and takes A
   zero(acc_k);
-  mma_abt_split(acc_k, sv, sxhi, sxlo);
+  mma_abt<true>(acc_k, sv, sxhi, sxlo, 3);
   __syncwarp();  // v's rows as an A operand are the warp's own, and so are the rows of A it stores
 #pragma unroll
   for (int nt = 0; nt < 8; ++nt)
@@ -701,8 +641,8 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
   zero(intra_k);
   if (!exact) {
     // rows 16w.. of dA see keys ≤ 16w + 15: k-steps 0..w; dAᵀ rows (keys) 16w.. see queries ≥ 16w
-    mma_ab_split<false>(intra_q, sdA, sk, sklo, 0, warp);
-    mma_ab_split<true>(intra_k, sdA, sq, sqlo, warp, kW / 16 - 1);
+    mma_ab<false>(intra_q, sdA, sk, sklo, 0, warp);
+    mma_ab<true>(intra_k, sdA, sq, sqlo, warp, kW / 16 - 1);
 #pragma unroll
     for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
@@ -823,8 +763,8 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
   // dv = Aᵀ do + k̂ dH: A in sv (rows: queries), keys of the warp's rows see queries ≥ 16w
   float acc_v[8][4];
   zero(acc_v);
-  mma_ab_split<true>(acc_v, sv, sdo, nullptr, warp, kW / 16 - 1);
-  mma_ab_split<false>(acc_v, sqlo, sxhi, sxlo, 0, kW / 16 - 1);
+  mma_ab<true>(acc_v, sv, sdo, nullptr, warp, kW / 16 - 1);
+  mma_ab<false>(acc_v, sqlo, sxhi, sxlo, 0, kW / 16 - 1);
 #pragma unroll
   for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
