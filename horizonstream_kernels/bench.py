@@ -259,6 +259,8 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                 cases.append(("gla_step", "fla fused_recurrent_gla", pass_, shape, step_bytes,
                               _step_fla(fla[1])))
 
+    if on_gpu:
+        cases.sort(key=lambda c: _peer_last(c[1], c[2]))
     for i, (op, impl, pass_, shape, nbytes, make) in enumerate(cases, 1):
         progress(f"[{i}/{len(cases)}] {op} {pass_} {impl} {shape}")
         needs_grad = pass_ == "fwd+bwd"
@@ -423,6 +425,8 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                     cases.append((name, fn, "fwd+bwd", shape, reps, env))
         if shape[0] * shape[1] <= NAIVE_MAX_TOKENS and not on_gpu:
             cases.append(("naive recurrence", call(naive_recurrent_gated_delta, reference_kw), "fwd", shape, 1, []))
+    if on_gpu:
+        cases.sort(key=lambda c: _peer_last(c[0], c[2]))
     for i, (impl, fn, pass_, shape, reps, env) in enumerate(cases, 1):
         progress(f"[{i}/{len(cases)}] chunk_gated_delta {pass_} {impl} {shape}")
         needs_grad = pass_ == "fwd+bwd"
@@ -443,6 +447,16 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
         del xs, run_once
         if on_gpu:
             torch.cuda.empty_cache()
+
+
+def _peer_last(impl: str, pass_: str) -> int:
+    """Order of the GPU rows (a stable sort key): ours first, then fla's forward rows, then
+    fla's backward rows. fla's first call of each kernel autotunes (minutes on a cold Triton
+    cache), so a suite cut by its time limit keeps every row of ours and as many of the
+    forward ratios, the tightest bars, as it reached."""
+    if not impl.startswith("fla"):
+        return 0
+    return 2 if pass_ == "fwd+bwd" else 1
 
 
 def _fwd_bwd(fn):

@@ -116,73 +116,169 @@ struct PrepArgs {
 
 constexpr int kPrepWarps = 8;
 
-// One warp per token row (b, n, h), lanes over channels: coalesced reads of x and writes of
-// the padded row. Channels past D are written as 0 (they meet zeros in every product).
-template <typename T>
+// The row passes (prep_kernel, dq_finish_kernel) walk the B·N·H token rows with one warp per
+// row, lanes over channels (channel c = lane + 32·s, s < kSlots = Dpad / 32), each warp
+// taking kRowsInFlight consecutive rows per step of a grid-stride loop. Why: run 4's profile
+// (H200) had the first form — 8 rows per block, one row per warp, every block computing its
+// fp64 frequency table behind a barrier — at 0.28 ms per pass at (21, 1374, 16, 64), where
+// moving its 118 MB takes ~0.03 ms: block start-up and one 128-byte row in flight per warp
+// bounded it. Now each block builds the table once, and every lane issues the loads of
+// kRowsInFlight·kSlots channels before it uses any of them.
+constexpr int kRowsInFlight = 4;
+constexpr int kPassBlocksPerSm = 8;
+
+// Grid of a row pass over `rows` rows: enough blocks to fill the device, no more than the
+// rows need.
+unsigned row_pass_blocks(int64_t rows, int device) {
+  int sms = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device));
+  const int64_t needed = (rows + kPrepWarps * kRowsInFlight - 1) / (kPrepWarps * kRowsInFlight);
+  return static_cast<unsigned>(std::max<int64_t>(1, std::min<int64_t>(needed, int64_t{sms} * kPassBlocksPerSm)));
+}
+
+// Channel `partner` of the warp's current row, whose channels the lanes hold as v[s] =
+// channel lane + 32·s. Every lane of the warp must call it (it shuffles).
+template <int kSlots>
+__device__ __forceinline__ float row_channel(const float (&v)[kSlots], int partner) {
+  float out = 0.f;
+#pragma unroll
+  for (int s = 0; s < kSlots; ++s) {
+    const float got = __shfl_sync(0xffffffffu, v[s], partner & 31);
+    if ((partner >> 5) == s) out = got;
+  }
+  return out;
+}
+
+// The rotation rule of the channels a lane holds (c = lane + 32·s), fixed for the kernel.
+template <int kSlots>
+struct LaneRope {
+  ChannelRule rule[kSlots];
+  double freq[kSlots];
+  __device__ void init(const Rope& rope, const double* table, int D) {
+    const int lane = threadIdx.x % 32;
+#pragma unroll
+    for (int s = 0; s < kSlots; ++s) {
+      const int c = lane + 32 * s;
+      rule[s] = rope.pos != nullptr && c < D ? channel_rule(c, rope.sections) : ChannelRule{-1, c, 0.f, 0, 0};
+      freq[s] = rule[s].axis >= 0 ? table[c] : 0.0;
+    }
+  }
+  // v[s] of token n rotated (direction −1: back); channels that do not rotate pass through.
+  __device__ void apply(float (&v)[kSlots], int n, const Rope& rope, float direction) const {
+    if (rope.pos == nullptr) return;  // warp-uniform
+    float partner[kSlots];
+#pragma unroll
+    for (int s = 0; s < kSlots; ++s) partner[s] = row_channel<kSlots>(v, rule[s].partner);
+#pragma unroll
+    for (int s = 0; s < kSlots; ++s) {
+      if (rule[s].axis < 0) continue;
+      float cs, sn;
+      rope_sincos(rope.pos[static_cast<int64_t>(n) * 3 + rule[s].axis], freq[s], direction, cs, sn);
+      v[s] = v[s] * cs + rule[s].sign * partner[s] * sn;
+    }
+  }
+};
+
+__device__ __forceinline__ void fill_freq_table(double* table, const Rope& rope, int D) {
+  if (rope.pos != nullptr)
+    for (int c = threadIdx.x; c < D; c += blockDim.x) table[c] = rope_freq(channel_rule(c, rope.sections), rope.base);
+  __syncthreads();
+}
+
+// x rows (b, n, h) → out[.., b, h, n, :Dpad]: rotated, times mul (and the row's gate), split
+// into kParts planes, channels past D written as 0 (they meet zeros in every product); with
+// dot_with, dot_out[b, h, n] = Σ_c x · dot_with over the raw rows. kSlots = Dpad / 32.
+template <typename T, int kSlots>
 __global__ void __launch_bounds__(kPrepWarps * 32) prep_kernel(const PrepArgs<T> a) {
   using E = typename MmaType<T>::E;
   constexpr int kP = MmaType<T>::kParts;
-  __shared__ double freq[kMaxHeadDim];
-  if (a.rope.pos != nullptr)
-    for (int c = threadIdx.x; c < a.D; c += blockDim.x)
-      freq[c] = rope_freq(channel_rule(c, a.rope.sections), a.rope.base);
-  __syncthreads();
-  const int64_t row = static_cast<int64_t>(blockIdx.x) * kPrepWarps + threadIdx.x / 32;
-  if (row >= static_cast<int64_t>(a.B) * a.N * a.H) return;
+  __shared__ double table[kMaxHeadDim];
+  fill_freq_table(table, a.rope, a.D);
+  LaneRope<kSlots> lane_rope;
+  lane_rope.init(a.rope, table, a.D);
   const int lane = threadIdx.x % 32;
-  const int h = static_cast<int>(row % a.H);
-  const int n = static_cast<int>((row / a.H) % a.N);
-  const int b = static_cast<int>(row / (static_cast<int64_t>(a.H) * a.N));
-  const T* xr = a.x + row * a.D;
-  float mul = a.mul;
-  if (a.gate != nullptr)
-    mul *= a.gate_mode == 1 ? a.gate[b * a.H + h] : a.gate[row];  // [B, N, H] is row order
-  E* dst = a.out + ((static_cast<int64_t>(b) * a.H + h) * a.N + n) * a.Dpad;
-  float dot = 0.f;
-  for (int c = lane; c < a.Dpad; c += 32) {
-    float y = 0.f;
-    if (c < a.D) {
-      const float x = to_float(xr[c]);
-      if (a.dot_with != nullptr) dot += x * to_float(a.dot_with[row * a.D + c]);
-      y = x;
-      if (a.rope.pos != nullptr) {
-        const ChannelRule rule = channel_rule(c, a.rope.sections);
-        if (rule.axis >= 0) {
-          float cs, sn;
-          rope_sincos(a.rope.pos[static_cast<int64_t>(n) * 3 + rule.axis], freq[c], 1.f, cs, sn);
-          y = x * cs + rule.sign * to_float(xr[rule.partner]) * sn;
-        }
-      }
-      y *= mul;
-    }
-    const E hi = from_float<E>(y);
-    dst[c] = hi;
-    if constexpr (kP == 2) dst[a.part_stride + c] = from_float<E>(y - to_float(hi));
-  }
-  if (a.dot_out != nullptr) {
+  const int64_t rows = static_cast<int64_t>(a.B) * a.N * a.H;
+  const int64_t step = static_cast<int64_t>(gridDim.x) * kPrepWarps * kRowsInFlight;
+  for (int64_t first = (static_cast<int64_t>(blockIdx.x) * kPrepWarps + threadIdx.x / 32) * kRowsInFlight;
+       first < rows; first += step) {
+    float x[kRowsInFlight][kSlots], o[kRowsInFlight][kSlots];
 #pragma unroll
-    for (int off = 16; off > 0; off /= 2) dot += __shfl_xor_sync(0xffffffffu, dot, off);
-    if (lane == 0) a.dot_out[(static_cast<int64_t>(b) * a.H + h) * a.N + n] = dot;
+    for (int r = 0; r < kRowsInFlight; ++r)
+#pragma unroll
+      for (int s = 0; s < kSlots; ++s) {
+        const int c = lane + 32 * s;
+        const int64_t row = first + r;
+        const bool in = row < rows && c < a.D;
+        x[r][s] = in ? to_float(a.x[row * a.D + c]) : 0.f;
+        o[r][s] = in && a.dot_with != nullptr ? to_float(a.dot_with[row * a.D + c]) : 0.f;
+      }
+#pragma unroll
+    for (int r = 0; r < kRowsInFlight; ++r) {
+      const int64_t row = first + r;
+      if (row >= rows) break;  // warp-uniform
+      const int h = static_cast<int>(row % a.H);
+      const int n = static_cast<int>((row / a.H) % a.N);
+      const int b = static_cast<int>(row / (static_cast<int64_t>(a.H) * a.N));
+      float dot = 0.f;
+#pragma unroll
+      for (int s = 0; s < kSlots; ++s) dot += x[r][s] * o[r][s];
+      lane_rope.apply(x[r], n, a.rope, 1.f);
+      float mul = a.mul;
+      if (a.gate != nullptr) mul *= a.gate_mode == 1 ? a.gate[b * a.H + h] : a.gate[row];  // [B, N, H] is row order
+      E* dst = a.out + ((static_cast<int64_t>(b) * a.H + h) * a.N + n) * a.Dpad;
+#pragma unroll
+      for (int s = 0; s < kSlots; ++s) {
+        const int c = lane + 32 * s;
+        const float y = c < a.D ? x[r][s] * mul : 0.f;
+        const E hi = from_float<E>(y);
+        dst[c] = hi;
+        if constexpr (kP == 2) dst[a.part_stride + c] = from_float<E>(y - to_float(hi));
+      }
+      if (a.dot_out != nullptr) {
+#pragma unroll
+        for (int off = 16; off > 0; off /= 2) dot += __shfl_xor_sync(0xffffffffu, dot, off);
+        if (lane == 0) a.dot_out[(static_cast<int64_t>(b) * a.H + h) * a.N + n] = dot;
+      }
+    }
   }
 }
 
 // dq [B, N, H, D] in T = scale · R(−pos) acc[.., :D], from the fused backward's fp32
-// accumulator acc [B, N, H, Dpad]: one warp per (b, n, h) row, the rotation as in the
-// two-kernel path's epilogue (fp32 rope_sincos), one read of acc and one write of dq.
-template <typename T>
+// accumulator acc [B, N, H, Dpad]: the rotation as in the two-kernel path's epilogue (fp32
+// rope_sincos), one read of acc and one write of dq. kSlots = Dpad / 32.
+template <typename T, int kSlots>
 __global__ void __launch_bounds__(kPrepWarps * 32) dq_finish_kernel(const float* __restrict__ acc, T* __restrict__ out,
                                                                     int64_t rows, int N, int H, int D, int Dpad,
                                                                     float scale, Rope rope) {
-  __shared__ double freq[kMaxHeadDim];
-  if (rope.pos != nullptr)
-    for (int c = threadIdx.x; c < D; c += blockDim.x) freq[c] = rope_freq(channel_rule(c, rope.sections), rope.base);
-  __syncthreads();
-  const int64_t row = static_cast<int64_t>(blockIdx.x) * kPrepWarps + threadIdx.x / 32;
-  if (row >= rows) return;
+  __shared__ double table[kMaxHeadDim];
+  fill_freq_table(table, rope, D);
+  LaneRope<kSlots> lane_rope;
+  lane_rope.init(rope, table, D);
   const int lane = threadIdx.x % 32;
-  const int n = static_cast<int>((row / H) % N);
-  const float* src = acc + row * Dpad;
-  for (int c = lane; c < D; c += 32) out[row * D + c] = from_float<T>(rope_channel(src, c, n, rope, freq, -1.f) * scale);
+  const int64_t step = static_cast<int64_t>(gridDim.x) * kPrepWarps * kRowsInFlight;
+  for (int64_t first = (static_cast<int64_t>(blockIdx.x) * kPrepWarps + threadIdx.x / 32) * kRowsInFlight;
+       first < rows; first += step) {
+    float x[kRowsInFlight][kSlots];
+#pragma unroll
+    for (int r = 0; r < kRowsInFlight; ++r)
+#pragma unroll
+      for (int s = 0; s < kSlots; ++s) {
+        const int c = lane + 32 * s;
+        const int64_t row = first + r;
+        x[r][s] = row < rows && c < D ? acc[row * Dpad + c] : 0.f;
+      }
+#pragma unroll
+    for (int r = 0; r < kRowsInFlight; ++r) {
+      const int64_t row = first + r;
+      if (row >= rows) break;  // warp-uniform
+      lane_rope.apply(x[r], static_cast<int>((row / H) % N), rope, -1.f);
+#pragma unroll
+      for (int s = 0; s < kSlots; ++s) {
+        const int c = lane + 32 * s;
+        if (c < D) out[row * D + c] = from_float<T>(x[r][s] * scale);
+      }
+    }
+  }
 }
 
 // rope3d: x [B, N, H, D] → rotated (direction −1: back), same dtype. Angles, cos/sin and
@@ -352,9 +448,9 @@ Prepared prepare(const at::Tensor& x, int64_t Dpad, const PrepOptions& opt, cuda
                   static_cast<int>(Dpad), opt.rope, opt.mul, opt.gate, opt.gate_mode,
                   opt.dot_with ? static_cast<const T*>(opt.dot_with->data_ptr()) : nullptr, opt.dot_out,
                   static_cast<E*>(out.data_ptr()), B * H * N * Dpad};
-    const int64_t blocks = (rows + kPrepWarps - 1) / kPrepWarps;
-    TORCH_CHECK(blocks < (int64_t{1} << 31), "local_attention: too many rows");
-    prep_kernel<T><<<static_cast<unsigned>(blocks), kPrepWarps * 32, 0, stream>>>(a);
+    const unsigned blocks = row_pass_blocks(rows, x.get_device());
+    if (Dpad == 64) prep_kernel<T, 2><<<blocks, kPrepWarps * 32, 0, stream>>>(a);
+    else prep_kernel<T, 4><<<blocks, kPrepWarps * 32, 0, stream>>>(a);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
   return {{out.data_ptr(), H * N * Dpad, N * Dpad, Dpad, B * H * N * Dpad}, out};
@@ -571,10 +667,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> local_attention_bwd_c
       // dq = scale · R(−pos) (dS·K): the accumulator holds the product in the rotated frame
       dq = at::empty_like(q);
       const int64_t rows = P.B * P.Nq * P.H;
-      dq_finish_kernel<T><<<static_cast<unsigned>((rows + kPrepWarps - 1) / kPrepWarps), kPrepWarps * 32, 0, stream>>>(
-          dq_accum.data_ptr<float>(), static_cast<T*>(dq.data_ptr()), rows, static_cast<int>(P.Nq),
-          static_cast<int>(P.H), static_cast<int>(P.D), static_cast<int>(P.Dpad), static_cast<float>(scale),
-          make_rope(qp, sections, base));
+      const unsigned blocks = row_pass_blocks(rows, q.get_device());
+      auto finish = P.Dpad == 64 ? dq_finish_kernel<T, 2> : dq_finish_kernel<T, 4>;
+      finish<<<blocks, kPrepWarps * 32, 0, stream>>>(dq_accum.data_ptr<float>(), static_cast<T*>(dq.data_ptr()), rows,
+                                                     static_cast<int>(P.Nq), static_cast<int>(P.H),
+                                                     static_cast<int>(P.D), static_cast<int>(P.Dpad),
+                                                     static_cast<float>(scale), make_rope(qp, sections, base));
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
   });

@@ -188,9 +188,9 @@ __device__ __forceinline__ void rope_sincos(int p, double freq, float direction,
 // Channel c of one token's row rotated by that token's position (direction −1: back):
 // x_c cos + sign · x_partner sin, or x_c itself where nothing rotates (rope.pos nullptr, or
 // a channel outside the rotating pairs). freq: per-channel frequencies (rope_freq), read
-// only where a channel rotates. The epilogues and dq's finish rotate back with it (the prep
-// pass keeps its own copy: it also needs x for the dot product, and a shared load changed
-// its code).
+// only where a channel rotates. The backward kernels' epilogues rotate dk (and the
+// deterministic dq) back with it; the row passes of local_attention.cu (prep, dq's finish)
+// hold a row in registers across the warp and use LaneRope, the same formula.
 template <typename S>
 __device__ __forceinline__ float rope_channel(const S* row, int c, int n, const Rope& rope, const double* freq,
                                               float direction) {
