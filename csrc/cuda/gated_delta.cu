@@ -108,10 +108,26 @@ __device__ void load_block(const float* src, int rows, int cols, int r0, int c0,
   });
 }
 
+__device__ __forceinline__ bool aligned16(const void* p) { return (reinterpret_cast<uintptr_t>(p) & 15) == 0; }
+
 // The first kCols columns of a 64-row tile into rows r0.., columns c0.. of a rows×cols
-// row-major matrix (within it); kCols = 16: a narrow state tile (gd_state_kernel).
+// row-major matrix (within it); kCols = 16: a narrow state tile (gd_state_kernel). With
+// 16-byte aligned rows (cols and c0 multiples of 4, dst aligned) as float4 stores: the
+// state passes store every chunk's entering state on their serial path, and one vector
+// store replaces four. No element → thread mapping is promised (callers sync before).
 template <int kCols = kC>
 __device__ void store_block(const float* tile, int rows, int cols, int r0, int c0, float* dst) {
+  if ((cols & 3) == 0 && (c0 & 3) == 0 && aligned16(dst)) {
+    constexpr int kVec = kCols / 4;
+#pragma unroll 1
+    for (int idx = threadIdx.x; idx < kC * kVec; idx += kThreads) {
+      const int i = idx / kVec, j = (idx % kVec) * 4;
+      if (r0 + i < rows && c0 + j < cols)  // the whole vector: cols − c0 − j is a multiple of 4
+        *reinterpret_cast<float4*>(dst + static_cast<int64_t>(r0 + i) * cols + c0 + j) =
+            *reinterpret_cast<const float4*>(tile + i * kLd + j);
+    }
+    return;
+  }
   for (int idx = threadIdx.x; idx < kC * kCols; idx += kThreads) {
     const int i = idx / kCols, j = idx % kCols;
     if (r0 + i < rows && c0 + j < cols)
@@ -400,6 +416,12 @@ __device__ __forceinline__ void cp_async4(float* dst, const float* src, bool val
                "r"(valid ? 4 : 0)
                : "memory");
 }
+// 16-byte asynchronous copy of the first `bytes` (0…16) bytes at src, the rest of the 16
+// zero-filled (src is not read for bytes = 0); both addresses 16-byte aligned.
+__device__ __forceinline__ void cp_async16(float* dst, const float* src, int bytes) {
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem_u32(dst)), "l"(src), "r"(bytes)
+               : "memory");
+}
 // "memory" clobbers: the compiler must not move shared-memory accesses across these.
 __device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
 template <int N>
@@ -407,18 +429,36 @@ __device__ __forceinline__ void cp_async_wait() {
   asm volatile("cp.async.wait_group %0;\n" ::"n"(N) : "memory");
 }
 
-// dst[i][j] = src[i·ld + d0 + j] for 64 rows, j < kCols and d0 + j < D, else 0 (asynchronous).
+// dst[i][j] = src[i·ld + j] for i < rows and j < cols, else 0, over 64 rows × kCols columns
+// of a padded tile (asynchronous). Rows that start 16-byte aligned (ld a multiple of 4, src
+// aligned) go as 16-byte copies, zero-filled past `cols`: the serial state passes issue these
+// copies for every chunk, and 4-byte copies made them ~50 instructions per thread per chunk.
 template <int kCols = kC>
-__device__ __forceinline__ void async_tile(const float* src, int64_t ld, int d0, int D, float* dst) {
+__device__ __forceinline__ void async_rows(const float* src, int64_t ld, int rows, int cols, float* dst) {
+  if ((ld & 3) == 0 && aligned16(src)) {
+    constexpr int kVec = kCols / 4;
+#pragma unroll 1
+    for (int idx = threadIdx.x; idx < kC * kVec; idx += kThreads) {
+      const int i = idx / kVec, j = (idx % kVec) * 4;
+      const int n = i < rows ? min(4, cols - j) : 0;  // floats of this vector inside the matrix
+      cp_async16(dst + i * kLd + j, n > 0 ? src + i * ld + j : src, n > 0 ? 4 * n : 0);
+    }
+    return;
+  }
   for (int idx = threadIdx.x; idx < kC * kCols; idx += kThreads) {
     const int i = idx / kCols, j = idx % kCols;
-    const bool ok = d0 + j < D;
-    cp_async4(dst + i * kLd + j, ok ? src + i * ld + d0 + j : src, ok);
+    const bool ok = i < rows && j < cols;
+    cp_async4(dst + i * kLd + j, ok ? src + i * ld + j : src, ok);
   }
 }
 
-// load_block for the first kCols columns of a narrow state tile (zero outside the matrix),
-// with store_block's element → thread mapping.
+// dst[i][j] = src[i·ld + d0 + j] for 64 rows, j < kCols and d0 + j < D, else 0 (asynchronous).
+template <int kCols = kC>
+__device__ __forceinline__ void async_tile(const float* src, int64_t ld, int d0, int D, float* dst) {
+  async_rows<kCols>(src + d0, ld, kC, D - d0, dst);
+}
+
+// load_block for the first kCols columns of a narrow state tile (zero outside the matrix).
 template <int kCols>
 __device__ void load_cols(const float* src, int rows, int cols, int r0, int c0, float* dst) {
   for (int idx = threadIdx.x; idx < kC * kCols; idx += kThreads) {
@@ -464,12 +504,8 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
       async_tile(P + ch * kC * K, K, kt * kC, K, stage_tile(st, kt));
       async_tile(Qm + ch * kC * K, K, kt * kC, K, stage_tile(st, n_kt + kt));
       if (kReverse && stages == 2)  // Y tile kt: rows kt·64.. of the K×V matrix, columns v0..
-        for (int idx = threadIdx.x; idx < kC * kVW; idx += kThreads) {
-          const int i = idx / kVW, j = idx % kVW;
-          const bool ok = kt * kC + i < K && v0 + j < V;
-          const float* src = Y + ch * KV + static_cast<int64_t>(kt * kC + i) * V + v0 + j;
-          cp_async4(stage_tile(st, 2 * n_kt + 1 + kt) + i * kLd + j, ok ? src : Y, ok);
-        }
+        async_rows<kVW>(Y + ch * KV + static_cast<int64_t>(kt) * kC * V + v0, V, K - kt * kC, V - v0,
+                        stage_tile(st, 2 * n_kt + 1 + kt));
     }
     async_tile<kVW>(X + ch * kC * V, V, v0, V, stage_tile(st, 2 * n_kt));
     for (int c = threadIdx.x; c < n_kt * kC; c += kThreads)
@@ -484,11 +520,12 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
         load_cols<kVW>(start + nh * KV, K, V, kt * kC, v0, sS + kt * kTF);
       }
     } else {
-      // the element → thread mapping of save_state's stores: an empty sequence reaches its
-      // final store with no barrier in between
       for (int idx = threadIdx.x; idx < kC * kVW; idx += kThreads) sS[kt * kTF + (idx / kVW) * kLd + idx % kVW] = 0.f;
     }
   }
+  // the state complete before anyone stores it: an empty sequence goes straight to the final
+  // store, whose element → thread mapping is not this one
+  __syncthreads();
   if (count > 0) prefetch(0, 0);
   for (int64_t it = 0; it < count; ++it) {
     int cur = 0;

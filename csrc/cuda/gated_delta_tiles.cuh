@@ -67,27 +67,37 @@ __device__ __forceinline__ void mma8(float (&d)[4], const uint32_t (&a)[4], cons
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]));
 }
 
-// d += a·b with operands given in fp32. kPrecise splits both into TF32 hi + lo and adds the
-// three significant products (≈ fp32 accuracy; lo·lo is below fp32 rounding) — used for fp32
-// and fp16 inputs, whose 11+ mantissa bits one TF32 rounding would halve; bf16 inputs carry
-// fewer bits than TF32 and take a single product.
+// A fragment's fp32 values as TF32 hi and, for kPrecise, lo = TF32(x − hi).
+template <bool kPrecise, int N>
+__device__ __forceinline__ void split_tf32(const float (&x)[N], uint32_t (&hi)[N], uint32_t (&lo)[N]) {
+#pragma unroll
+  for (int e = 0; e < N; ++e) {
+    hi[e] = tf32(x[e]);
+    if constexpr (kPrecise) lo[e] = tf32(x[e] - __uint_as_float(hi[e]));
+  }
+}
+
+// d += a·b from split fragments: kPrecise adds the three significant products (≈ fp32
+// accuracy; lo·lo is below fp32 rounding), small terms first; otherwise hi·hi alone.
 template <bool kPrecise>
-__device__ __forceinline__ void mma_split(float (&d)[4], const float (&af)[4], const float (&bf)[2]) {
-  uint32_t ah[4], bh[2];
-#pragma unroll
-  for (int x = 0; x < 4; ++x) ah[x] = tf32(af[x]);
-  bh[0] = tf32(bf[0]);
-  bh[1] = tf32(bf[1]);
-  if (kPrecise) {
-    uint32_t al[4], bl[2];
-#pragma unroll
-    for (int x = 0; x < 4; ++x) al[x] = tf32(af[x] - __uint_as_float(ah[x]));
-    bl[0] = tf32(bf[0] - __uint_as_float(bh[0]));
-    bl[1] = tf32(bf[1] - __uint_as_float(bh[1]));
-    mma8(d, al, bh);  // small terms first
+__device__ __forceinline__ void mma_pre(float (&d)[4], const uint32_t (&ah)[4], const uint32_t (&al)[4],
+                                        const uint32_t (&bh)[2], const uint32_t (&bl)[2]) {
+  if constexpr (kPrecise) {
+    mma8(d, al, bh);
     mma8(d, ah, bl);
   }
   mma8(d, ah, bh);
+}
+
+// d += a·b with operands given in fp32. kPrecise splits both into TF32 hi + lo (used for
+// fp32 and fp16 inputs, whose 11+ mantissa bits one TF32 rounding would halve); bf16 inputs
+// carry fewer bits than TF32 and take a single product.
+template <bool kPrecise>
+__device__ __forceinline__ void mma_split(float (&d)[4], const float (&af)[4], const float (&bf)[2]) {
+  uint32_t ah[4], al[4], bh[2], bl[2];
+  split_tf32<kPrecise>(af, ah, al);
+  split_tf32<kPrecise>(bf, bh, bl);
+  mma_pre<kPrecise>(d, ah, al, bh, bl);
 }
 
 // acc += op(A)·op(B) over p ∈ [0, depth) (a multiple of 8): op(A)[r][p] = A[r][p] or (TA)
@@ -101,11 +111,15 @@ __device__ __forceinline__ void mma_tile(AccN<kN>& acc, const float* A, const fl
   for (int p = 0; p < depth; p += 8) {
     const float af[4] = {a_at(f.r0 + f.grp, p + f.tig), a_at(f.r0 + f.grp + 8, p + f.tig),
                          a_at(f.r0 + f.grp, p + f.tig + 4), a_at(f.r0 + f.grp + 8, p + f.tig + 4)};
+    uint32_t ah[4], al[4];  // split once per k-step, not once per n-tile
+    split_tf32<kPrecise>(af, ah, al);
 #pragma unroll
     for (int n = 0; n < kN; ++n) {
       const int c = f.c0 + 8 * n + f.grp;
       const float bf[2] = {b_at(p + f.tig, c), b_at(p + f.tig + 4, c)};
-      mma_split<kPrecise>(acc[n], af, bf);
+      uint32_t bh[2], bl[2];
+      split_tf32<kPrecise>(bf, bh, bl);
+      mma_pre<kPrecise>(acc[n], ah, al, bh, bl);
     }
   }
 }
