@@ -16,6 +16,7 @@ import datetime as _dt
 import json
 import os
 import platform
+import re
 import statistics
 import sys
 import time
@@ -195,10 +196,14 @@ def _load_fla(device: torch.device):
 
 def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         suites=("gla", "local_attention"), checkpoint: Optional[Callable[[Report], None]] = None,
-        sweep: bool = True, la_shapes: Optional[list] = None) -> Report:
+        sweep: bool = True, la_shapes: Optional[list] = None, skip: Optional[str] = None) -> Report:
     """Times every case of `suites`; `checkpoint(report)` is called after each row, so a run
     cut short (a time limit on a GPU machine) still leaves the rows it finished.
-    la_shapes: the local_attention (F, P, W, H, D) shapes to time (default: all of them)."""
+    la_shapes: the local_attention (F, P, W, H, D) shapes to time (default: all of them).
+    skip: a regular expression; rows whose implementation name it matches (re.search) are
+    not timed (e.g. the A/B variant rows, when device time is short)."""
+    skip_re = re.compile(skip) if skip else None
+    keep = lambda impl: skip_re is None or not skip_re.search(impl)  # noqa: E731
     on_gpu = device.type == "cuda"
     ours = _extension.kernel_for("horizonstream::chunk_gla_fwd", device)
     shapes = GPU_SHAPES + (GPU_SWEEP if sweep else []) if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
@@ -259,6 +264,7 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                 cases.append(("gla_step", "fla fused_recurrent_gla", pass_, shape, step_bytes,
                               _step_fla(fla[1])))
 
+    cases = [c for c in cases if keep(c[1])]
     if on_gpu:
         cases.sort(key=lambda c: _peer_last(c[1], c[2]))
     for i, (op, impl, pass_, shape, nbytes, make) in enumerate(cases, 1):
@@ -283,17 +289,18 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         if device.type == "cuda":
             torch.cuda.empty_cache()
     if "local_attention" in suites:
-        _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint, la_shapes)
+        _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint, la_shapes, keep)
     if "gated_delta" in suites:
-        _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkpoint)
+        _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkpoint, keep)
     report.speedups = _speedups(report.rows)
     return report
 
 
-def _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint=None, shapes=None):
+def _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint=None, shapes=None,
+                         keep=lambda impl: True):
     from . import bench_local_attention as bla
 
-    cases = bla.cases(device, dtype)
+    cases = [c for c in bla.cases(device, dtype) if keep(c.impl)]
     if shapes:
         known = {tuple(c.shape) for c in cases}
         unknown = [s for s in shapes if tuple(s) not in known]
@@ -377,7 +384,8 @@ def _load_fla_kda(device: torch.device):
     return chunk_kda
 
 
-def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkpoint=None):
+def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkpoint=None,
+                     keep=lambda impl: True):
     from .gated_delta import chunk_gated_delta, fused_recurrent_gated_delta
     from .reference.gated_delta import chunk_gated_delta_reference, naive_recurrent_gated_delta
 
@@ -425,6 +433,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                     cases.append((name, fn, "fwd+bwd", shape, reps, env))
         if shape[0] * shape[1] <= NAIVE_MAX_TOKENS and not on_gpu:
             cases.append(("naive recurrence", call(naive_recurrent_gated_delta, reference_kw), "fwd", shape, 1, []))
+    cases = [c for c in cases if keep(c[0])]
     if on_gpu:
         cases.sort(key=lambda c: _peer_last(c[0], c[2]))
     for i, (impl, fn, pass_, shape, reps, env) in enumerate(cases, 1):
@@ -544,6 +553,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--la-shape", action="append", default=None, metavar="F,P,W,H,D",
                         type=lambda text: tuple(int(x) for x in text.split(",")),
                         help="local_attention: time only this shape (repeatable; default: all)")
+    parser.add_argument("--skip", default=None, metavar="REGEX",
+                        help="do not time the rows whose implementation name matches REGEX "
+                             "(e.g. 'tf32|128-key|warps' for the A/B variant rows)")
     args = parser.parse_args(argv)
 
     if args.device == "auto":
@@ -568,7 +580,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             json.dump(asdict(rep), f, indent=2)
 
     report = run(device, dtype, args.full, progress, suites, checkpoint=write, sweep=not args.no_sweep,
-                 la_shapes=args.la_shape)
+                 la_shapes=args.la_shape, skip=args.skip)
     print(format_table(report))
     write(report)
     print(f"\nresults written to {args.json}")
