@@ -14,7 +14,7 @@
 //
 // Forward kernels:
 //   1. gd_prep_kernel    per (chunk, head), chunk-parallel: b, M and A on the tensor cores,
-//                        Tinv by forward substitution, W and U; the gated operands
+//                        Tinv by blocked forward substitution, W and U; the gated operands
 //                        qe = scale·q ⊙ e^b and kdec = k ⊙ e^{b_L − b}, and γ = e^{b_L}.
 //   2. gd_state_kernel   per (sequence, head, 64- or 16-wide V tile), sequential over chunks:
 //                        the K×64 state in shared memory; new_v = U − W S (written over U),
@@ -314,17 +314,26 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
       if (M_out) M_out[ch * kC * kC + i * kC + j] = am[n][r];
       sxr[i * kLd + j] = sbeta[i] * am[n][r];  // P − I = diag(β) M (strict lower)
     }
-  // Tinv = (I + P')⁻¹ column by column: Tinv[i][j] = δ_ij − Σ_{j ≤ m < i} P'_im Tinv[m][j].
-  // Each column is independent; 4 lanes share one (m split mod 4, summed by shuffles), and
-  // the loop over i is uniform across the warp so that the shuffles see every lane.
+  // Tinv = (I + P')⁻¹ by 16×16 blocks (the order of fla's solve_tril). One forward
+  // substitution over all 64 rows was 63 dependent steps per column, each up to 16 shared
+  // loads deep, on the critical path of every chunk; by blocks it is 15 short steps and three
+  // barrier-separated block-row updates:
+  //   1. the four diagonal blocks, Tinv_bb = (I + P'_bb)⁻¹, by forward substitution in
+  //      parallel: column c by 4 lanes (m split mod 4, summed by shuffles), rows inside c's block;
+  //   2. block rows bi = 1, 2, 3 in turn, for every column c < 16·bi:
+  //      X[r][c] = Σ_{m < 16 bi} P'[r][m] Tinv[m][c], then Tinv[r][c] = −Σ_m Tinv_bi,bi[r][m] X[m][c]
+  //      (T's block row bi times Tinv's column is 0 below the diagonal block).
+  // Tinv's upper part stays 0 from the initialisation, so the sums run over whole blocks.
   for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
     const int i = idx / kC, j = idx % kC;
     sT[i * kLd + j] = i == j ? 1.f : 0.f;
   }
   __syncthreads();
   {
-    const int j = threadIdx.x >> 2, part = threadIdx.x & 3;
-    for (int i = 1; i < kC; ++i) {
+    // a warp's 8 columns lie in one diagonal block: the loop over i is uniform across the
+    // warp, so that the shuffles see every lane
+    const int j = threadIdx.x >> 2, part = threadIdx.x & 3, blk0 = j & ~15;
+    for (int i = blk0 + 1; i < blk0 + 16; ++i) {
       float s = 0.f;
       if (i > j)
         for (int m = j + part; m < i; m += 4) s += sxr[i * kLd + m] * sT[m * kLd + j];
@@ -335,6 +344,23 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     }
   }
   __syncthreads();
+  for (int bi = 1; bi < 4; ++bi) {
+    const int r0 = 16 * bi;  // rows r0…r0+15, columns 0…r0−1; sx holds X (free until W below)
+    for (int e = threadIdx.x; e < 16 * r0; e += kThreads) {
+      const int r = r0 + e / r0, c = e % r0;
+      float x = 0.f;
+      for (int m = 0; m < r0; ++m) x += sxr[r * kLd + m] * sT[m * kLd + c];
+      sx[r * kLd + c] = x;
+    }
+    __syncthreads();
+    for (int e = threadIdx.x; e < 16 * r0; e += kThreads) {
+      const int r = r0 + e / r0, c = e % r0;
+      float t = 0.f;
+      for (int m = r0; m < r0 + 16; ++m) t += sT[r * kLd + m] * sx[m * kLd + c];
+      sT[r * kLd + c] = -t;
+    }
+    __syncthreads();
+  }
   if (Tinv_out)
     for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads)
       Tinv_out[ch * kC * kC + idx] = sT[(idx / kC) * kLd + idx % kC];
