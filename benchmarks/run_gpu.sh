@@ -11,7 +11,8 @@
 #                    pytest call under HS_TEST_TIMEOUT (default 400 s); HS_PYTEST_ARGS
 #                    (default "-q -rfs --tb=line") replaces the options of every group.
 #   HS_SUITE         benchmark suites separated by spaces, each "suite" or "suite:dtype"
-#                    (gated_delta:float32), each under HS_BENCH_TIMEOUT (default 300 s);
+#                    (gated_delta:float32), optionally "@seconds" (gla@200: that suite's
+#                    limit), else each under HS_BENCH_TIMEOUT (default 300 s);
 #                    HS_BENCH_ARGS are added to every suite (e.g. --no-sweep).
 #   HS_MODEL         model benchmark runs separated by ';', each the arguments of
 #                    `python -m horizonstream.bench --device cuda` (e.g. "--preset release
@@ -121,15 +122,17 @@ run_tests() {
 
 run_benchmarks() {
   for entry in ${HS_SUITE-gla local_attention}; do  # HS_SUITE="" runs none
+    local limit=${HS_BENCH_TIMEOUT:-300}
+    if [[ $entry == *@* ]]; then limit=${entry##*@}; entry=${entry%@*}; fi
     local suite=${entry%%:*}
     local dtype_args=() tag=$suite
     if [ "$entry" != "$suite" ]; then dtype_args=(--dtype "${entry#*:}"); tag="${suite}_${entry#*:}"; fi
     say "== bench $entry"
     # shellcheck disable=SC2086
-    timeout "${HS_BENCH_TIMEOUT:-300}" python3 -m horizonstream_kernels.bench --device cuda --suite "$suite" \
+    timeout "$limit" python3 -m horizonstream_kernels.bench --device cuda --suite "$suite" \
       ${dtype_args[@]+"${dtype_args[@]}"} ${HS_BENCH_ARGS:-} --json "$LOGS/bench_cuda_$tag.json" \
       > "$LOGS/bench_cuda_$tag.log" 2>&1
-    [ $? = 124 ] && say "   (cut by HS_BENCH_TIMEOUT)"
+    [ $? = 124 ] && say "   (cut by its time limit, $limit s)"
     # each row is a progress line "[i/n] op pass impl shape" followed by its timing line
     awk '/^\[/ { if (p != "") print p " | (no timing)"; p = $0; next }
          /^    [0-9]/ { print p " |" $0; p = "" }
