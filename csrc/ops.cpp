@@ -47,6 +47,14 @@ TORCH_LIBRARY(horizonstream, m) {
   m.def(
       "gated_delta_prepare(Tensor q, Tensor k, Tensor g, Tensor? A_log, Tensor? dt_bias, "
       "bool l2norm, bool gate) -> (Tensor qn, Tensor kn, Tensor g_eff)");
+  // Its gradients in one pass (CUDA only; the CPU path is the PyTorch formula in
+  // gated_delta.py): dq, dk (empty without l2norm), dg in g's dtype (empty without the gate),
+  // and the per-block partial sums dA_parts [G, H] and ddt_parts [G, H, K] (fp32), which the
+  // caller sums over G: a fixed order, so the gradients of A_log and dt_bias are deterministic.
+  m.def(
+      "gated_delta_prepare_bwd(Tensor q, Tensor k, Tensor g, Tensor? A_log, Tensor? dt_bias, "
+      "Tensor dqn, Tensor dkn, Tensor dg_eff, bool l2norm, bool gate) "
+      "-> (Tensor dq, Tensor dk, Tensor dg, Tensor dA_parts, Tensor ddt_parts)");
   // The same function and gradients by the chunked (UT-transform) kernels, for
   // chunk_gated_delta; gated_delta_fwd/bwd above stay the token recurrence (recurrent op, step).
   m.def(

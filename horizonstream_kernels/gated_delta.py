@@ -116,6 +116,29 @@ def _prepare_reference(q, k, g, A_log, dt_bias, l2norm, gate):
     return qn, kn, g_eff
 
 
+PREPARE_BWD_KERNEL = "horizonstream::gated_delta_prepare_bwd"
+
+
+def prepare_bwd_groups(tokens, H):
+    """Token ranges of gated_delta_prepare_bwd's partial sums (its first output size): ~1024
+    blocks over (range, head), each range at least 8 tokens (as prepare_bwd_groups in
+    csrc/cuda/gated_delta_prepare.cu)."""
+    return max(1, min((1024 + H - 1) // H, (tokens + 7) // 8))
+
+
+def _fused_prepare_backward(ctx, q, g, dqn, dkn, dg_eff) -> bool:
+    """Whether the prepare op's backward takes its CUDA kernel: CUDA tensors of the forward
+    kernel's dtypes, and every gradient the asked-for outputs need present (autograd passes
+    None for an unused output; the PyTorch formula handles those cases)."""
+    if not (q.is_cuda and _extension.kernel_for(PREPARE_BWD_KERNEL, q.device)):
+        return False
+    if q.dtype not in _FUSED_PREPARE_DTYPES or q.shape[-1] > 256:
+        return False
+    if ctx.gate and (g.dtype not in _FUSED_PREPARE_DTYPES or dg_eff is None):
+        return False
+    return not (ctx.l2norm and (dqn is None or dkn is None))
+
+
 def _register_prepare() -> None:
     """CPU kernel, fake kernel and autograd of horizonstream::gated_delta_prepare (the fused
     in-op norm and gate; its CUDA kernel is csrc/cuda/gated_delta_prepare.cu)."""
@@ -127,6 +150,16 @@ def _register_prepare() -> None:
         g_wide = torch.float64 if g.dtype == torch.float64 else torch.float32
         return (q.new_empty(q.shape if l2norm else (0,)), k.new_empty(k.shape if l2norm else (0,)),
                 q.new_empty(q.shape if gate else (0,), dtype=g_wide))
+
+    @torch.library.register_fake(PREPARE_BWD_KERNEL)
+    def _prepare_bwd_fake(q, k, g, A_log, dt_bias, dqn, dkn, dg_eff, l2norm, gate):
+        H, K = q.shape[-2], q.shape[-1]
+        groups = prepare_bwd_groups(q.shape[0] * q.shape[1], H)
+        f32 = dict(dtype=torch.float32)
+        return (q.new_empty(q.shape if l2norm else (0,)), k.new_empty(k.shape if l2norm else (0,)),
+                g.new_empty(g.shape if gate else (0,)),
+                q.new_empty((groups, H) if gate else (0,), **f32),
+                q.new_empty((groups, H, K) if gate else (0,), **f32))
 
     def _setup(ctx, inputs, output):
         q, k, g, A_log, dt_bias, l2norm, gate = inputs
@@ -142,6 +175,23 @@ def _register_prepare() -> None:
         needs = ctx.needs_input_grad
         wide = torch.float64 if q.dtype == torch.float64 else torch.float32
         dq = dk = dg = dA = ddt = None
+        if _fused_prepare_backward(ctx, q, g, dqn, dkn, dg_eff):
+            # one CUDA pass (csrc/cuda/gated_delta_prepare.cu); the A_log / dt_bias sums come
+            # as per-block partials, summed here in a fixed order
+            empty = q.new_empty(0)
+            dq, dk, dg, dA_parts, ddt_parts = torch.ops.horizonstream.gated_delta_prepare_bwd(
+                q, k, g, A_log, dt_bias, dqn if ctx.l2norm else empty, dkn if ctx.l2norm else empty,
+                dg_eff if ctx.gate else empty, ctx.l2norm, ctx.gate)
+            H, K = q.shape[-2], q.shape[-1]
+            if not ctx.l2norm:
+                dq = dk = None
+            if ctx.gate:
+                dA = dA_parts.sum(0).to(A_log.dtype) if needs[3] else None
+                ddt = ddt_parts.sum(0).reshape(H * K).to(dt_bias.dtype) if dt_bias is not None and needs[4] else None
+                dg = dg if needs[2] else None
+            else:
+                dg = None
+            return (dq if needs[0] else None), (dk if needs[1] else None), dg, dA, ddt, None, None
 
         def norm_grad(x, dy):
             xw, dyw = x.to(wide), dy.to(wide)

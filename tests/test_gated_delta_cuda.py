@@ -400,6 +400,42 @@ def test_fused_prepare_matches_the_cpu_definition(dtype, K):
                           test_utils=("test_schema", "test_faketensor", "test_autograd_registration"))
 
 
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("l2norm,gate", [(True, False), (False, True), (True, True)], ids=["norm", "gate", "both"])
+def test_fused_prepare_backward_kernel(dtype, l2norm, gate):
+    """gated_delta_prepare's CUDA backward (gated_delta_prepare_bwd) against the PyTorch
+    formula of the CPU path, for the norm alone, the gate alone and both; T long enough that
+    the A_log / dt_bias sums span many token ranges (partials). The partials are summed in a
+    fixed order: two calls give identical gradients. opcheck of the backward op."""
+    require_kernel("cuda")
+    op = torch.ops.horizonstream.gated_delta_prepare
+    gen = torch.Generator(device="cuda").manual_seed(7)
+    r = lambda *s: torch.randn(*s, device="cuda", generator=gen)  # noqa: E731
+    B, T, H, K = 2, 700, 3, 64
+    q, k, g = r(B, T, H, K).to(dtype), r(B, T, H, K).to(dtype), r(B, T, H, K).to(dtype)
+    A_log, dt_bias = r(H) * 0.5, r(H * K) * 0.5
+    wrt = ([0, 1] if l2norm else []) + ([2, 3, 4] if gate else [])
+
+    def grads(device):
+        leaves = [x.detach().to(device).requires_grad_() for x in (q, k, g, A_log, dt_bias)]
+        outs = op(*leaves, l2norm, gate)
+        w = torch.Generator().manual_seed(1)
+        loss = sum((o.float() * torch.randn(o.shape, generator=w).to(device)).sum() for o in outs if o.numel())
+        return torch.autograd.grad(loss, [leaves[i] for i in wrt])
+
+    got, again, want = grads("cuda"), grads("cuda"), grads("cpu")
+    for i, a, a2, b in zip(wrt, got, again, want):
+        assert a.dtype == b.dtype and a.shape == b.shape, i
+        assert torch.equal(a, a2), f"input {i}: the fused backward is not deterministic"
+        assert rel_err(a.cpu(), b) < (1e-5 if dtype == torch.float32 else 2e-2), i
+    empty = q.new_empty(0)
+    dqn, dkn = (r(B, T, H, K).to(dtype), r(B, T, H, K).to(dtype)) if l2norm else (empty, empty)
+    dge = r(B, T, H, K) if gate else empty.float()
+    torch.library.opcheck(torch.ops.horizonstream.gated_delta_prepare_bwd,
+                          (q, k, g, A_log, dt_bias, dqn, dkn, dge, l2norm, gate),
+                          test_utils=("test_schema", "test_faketensor"))
+
+
 def test_reference_backend_on_cuda_takes_fp64_with_the_in_op_gate():
     """backend="reference" never goes through the fused preparation kernel (fp32/bf16/fp16,
     K ≤ 256 only), so fp64 on CUDA with the in-op norm and gate keeps working; and fp32 q with

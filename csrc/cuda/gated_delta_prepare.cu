@@ -17,7 +17,9 @@
 #include <c10/cuda/CUDAStream.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cstdint>
+#include <tuple>
 
 namespace horizonstream::cuda::gdp {
 namespace {
@@ -159,9 +161,190 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> gated_delta_prepare_cuda(
   return {qn, kn, g_eff};
 }
 
+// ---------------------------------------------------------------------------------------
+// Backward. Per row (token, head), in fp32 as the PyTorch formula of gated_delta.py:
+//   x̂ = x·r, r = (Σx² + eps)^−½:       dx = r·(dx̂ − x̂·Σ(x̂·dx̂))              (q and k)
+//   g_eff = −e^A·softplus(u), u = g + dt: dg = dg_eff·(−e^A)·σ(u),
+//   dA[h] = Σ dg_eff·(−e^A)·softplus(u),  ddt[h, c] = Σ_(B,T) dg
+// As PyTorch ops these were ~25 passes (~2.6 ms of the 23 ms fwd+bwd at the release shape,
+// run 4's profile); here one read of q, k, g, their gradients and one write of dq, dk, dg.
+// Block (x, h): head h, tokens x·span … (x+1)·span − 1, one token per warp at a time; the
+// A_log / dt_bias sums stay in registers (lane: channels lane + 32·m) and are reduced over
+// the block's warps in a fixed order into dA_parts[x][h], ddt_parts[x][h][:].
+template <typename T, typename G>
+__global__ void __launch_bounds__(kWarps * 32) prepare_bwd_kernel(
+    const T* __restrict__ q, const T* __restrict__ k, const G* __restrict__ g,
+    const float* __restrict__ A_log, const float* __restrict__ dt_bias, const T* __restrict__ dqn,
+    const T* __restrict__ dkn, const float* __restrict__ dg_eff, int64_t tokens, int64_t span, int H,
+    int K, bool l2norm, bool gate, T* __restrict__ dq, T* __restrict__ dk, G* __restrict__ dg,
+    float* __restrict__ dA_parts, float* __restrict__ ddt_parts) {
+  __shared__ float red[kWarps][kMaxK + 1];  // per warp: ddt partials, then the dA partial
+  const int lane = static_cast<int>(threadIdx.x) & 31, warp = static_cast<int>(threadIdx.x) >> 5;
+  const int h = static_cast<int>(blockIdx.y);
+  const int64_t t_begin = static_cast<int64_t>(blockIdx.x) * span;
+  const int64_t t_end = t_begin + span < tokens ? t_begin + span : tokens;
+  const float neg_a = gate ? -expf(A_log[h]) : 0.f;
+  float ddt_acc[kPerLane], dA_acc = 0.f;
+#pragma unroll
+  for (int m = 0; m < kPerLane; ++m) ddt_acc[m] = 0.f;
+  auto norm_grad = [&](const T* x_in, const T* dy_in, T* dx_out, int64_t base) {
+    float x[kPerLane], dy[kPerLane];
+#pragma unroll
+    for (int m = 0; m < kPerLane; ++m) {
+      const int c = lane + 32 * m;
+      x[m] = c < K ? static_cast<float>(x_in[base + c]) : 0.f;
+      dy[m] = c < K ? static_cast<float>(dy_in[base + c]) : 0.f;
+    }
+    float ss = 0.f;
+#pragma unroll
+    for (int m = 0; m < kPerLane; ++m) ss = fmaf(x[m], x[m], ss);
+    const float r = rsqrtf(warp_sum(ss) + kNormEps);
+    float yd = 0.f;
+#pragma unroll
+    for (int m = 0; m < kPerLane; ++m) yd = fmaf(x[m] * r, dy[m], yd);
+    yd = warp_sum(yd);
+#pragma unroll
+    for (int m = 0; m < kPerLane; ++m) {
+      const int c = lane + 32 * m;
+      if (c < K) dx_out[base + c] = static_cast<T>(r * (dy[m] - x[m] * r * yd));
+    }
+  };
+  for (int64_t t = t_begin + warp; t < t_end; t += kWarps) {  // warp-uniform
+    const int64_t base = (t * H + h) * K;
+    if (l2norm) {
+      norm_grad(q, dqn, dq, base);
+      norm_grad(k, dkn, dk, base);
+    }
+    if (gate) {
+#pragma unroll
+      for (int m = 0; m < kPerLane; ++m) {
+        const int c = lane + 32 * m;
+        if (c < K) {
+          float u = static_cast<float>(g[base + c]);
+          if (dt_bias) u += dt_bias[h * K + c];
+          const float d = dg_eff[base + c] * neg_a;
+          const float dgw = d / (1.f + expf(-u));  // d·σ(u)
+          dg[base + c] = static_cast<G>(dgw);
+          ddt_acc[m] += dgw;
+          dA_acc = fmaf(d, softplus(u), dA_acc);
+        }
+      }
+    }
+  }
+  if (!gate) return;  // uniform: no barrier is skipped by part of the block
+#pragma unroll
+  for (int m = 0; m < kPerLane; ++m) {
+    const int c = lane + 32 * m;
+    if (c < K) red[warp][c] = ddt_acc[m];
+  }
+  dA_acc = warp_sum(dA_acc);
+  if (lane == 0) red[warp][kMaxK] = dA_acc;
+  __syncthreads();
+  float* ddt_row = ddt_parts + (static_cast<int64_t>(blockIdx.x) * H + h) * K;
+  for (int c = threadIdx.x; c < K; c += kWarps * 32) {
+    float s = 0.f;
+    for (int w = 0; w < kWarps; ++w) s += red[w][c];
+    ddt_row[c] = s;
+  }
+  if (threadIdx.x == 0) {
+    float s = 0.f;
+    for (int w = 0; w < kWarps; ++w) s += red[w][kMaxK];
+    dA_parts[static_cast<int64_t>(blockIdx.x) * H + h] = s;
+  }
+}
+
+constexpr int64_t kBwdBlocks = 1024;
+int64_t prepare_bwd_groups(int64_t tokens, int64_t H) {
+  return std::max<int64_t>(1, std::min<int64_t>((kBwdBlocks + H - 1) / H, (tokens + 7) / 8));
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> gated_delta_prepare_bwd_cuda(
+    const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& g_, const std::optional<at::Tensor>& A_log_,
+    const std::optional<at::Tensor>& dt_bias_, const at::Tensor& dqn_, const at::Tensor& dkn_,
+    const at::Tensor& dg_eff_, bool l2norm, bool gate) {
+  constexpr const char* op = "gated_delta_prepare_bwd";
+  TORCH_CHECK(q_.dim() == 4 && k_.sizes() == q_.sizes() && g_.sizes() == q_.sizes(), op,
+              ": q, k, g must be [B, T, H, K] of one shape");
+  TORCH_CHECK(q_.scalar_type() == k_.scalar_type(), op, ": q and k must share a dtype");
+  TORCH_CHECK(q_.scalar_type() == at::kFloat || q_.scalar_type() == at::kHalf ||
+                  q_.scalar_type() == at::kBFloat16,
+              op, ": the CUDA kernel takes float32, float16 or bfloat16 q and k, got ", q_.scalar_type());
+  const auto gt = g_.scalar_type();
+  TORCH_CHECK(!gate || gt == at::kFloat || gt == at::kHalf || gt == at::kBFloat16, op,
+              ": g must be float32, float16 or bfloat16 on CUDA, got ", gt);
+  const int64_t B = q_.size(0), T = q_.size(1), H = q_.size(2), K = q_.size(3);
+  TORCH_CHECK(K >= 1 && K <= kMaxK, op, ": the CUDA kernel supports 1 <= K <= 256, got K=", K);
+  TORCH_CHECK(H >= 1 && H <= 65535, op, ": the CUDA kernel supports 1 <= H <= 65535, got H=", H);
+  TORCH_CHECK(!gate || (A_log_.has_value() && A_log_->defined()), op, ": the gate needs A_log");
+  if (l2norm)
+    TORCH_CHECK(dqn_.sizes() == q_.sizes() && dkn_.sizes() == q_.sizes(), op, ": dqn and dkn must have q's shape");
+  if (gate) TORCH_CHECK(dg_eff_.sizes() == q_.sizes(), op, ": dg_eff must have g's shape");
+  for (const at::Tensor* x : {&k_, &g_, &dqn_, &dkn_, &dg_eff_})
+    TORCH_CHECK(!x->defined() || x->numel() == 0 || x->device() == q_.device(), op, ": all tensors must be on ",
+                q_.device());
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const at::Tensor q = l2norm ? q_.contiguous() : q_, k = l2norm ? k_.contiguous() : k_;
+  const at::Tensor dqn = l2norm ? dqn_.to(q.scalar_type()).contiguous() : q;
+  const at::Tensor dkn = l2norm ? dkn_.to(q.scalar_type()).contiguous() : q;
+  at::Tensor A_log, dt_bias;
+  if (gate) {
+    TORCH_CHECK(A_log_->device() == q.device(), op, ": A_log must be on ", q.device());
+    A_log = A_log_->to(at::kFloat).contiguous();
+    TORCH_CHECK(A_log.numel() == H, op, ": A_log must have H = ", H, " entries");
+    if (dt_bias_.has_value() && dt_bias_->defined()) {
+      TORCH_CHECK(dt_bias_->device() == q.device(), op, ": dt_bias must be on ", q.device());
+      dt_bias = dt_bias_->to(at::kFloat).contiguous();
+      TORCH_CHECK(dt_bias.numel() == H * K, op, ": dt_bias must have H·K = ", H * K, " entries");
+    }
+  }
+  const bool native = !gate || gt == q.scalar_type();
+  const at::Tensor g = !gate ? q : (native ? g_.contiguous() : g_.to(at::kFloat).contiguous());
+  const at::Tensor dg_eff = gate ? dg_eff_.to(at::kFloat).contiguous() : at::empty({0}, q.options().dtype(at::kFloat));
+  const int64_t tokens = B * T;
+  // ~kBwdBlocks blocks over the (token range, head) grid (8 per SM of an H100/H200), each
+  // range at least 8 tokens; a function of the shape only, so that the fake kernel
+  // (gated_delta.py) gives the partials' shape without a device
+  const int64_t groups = prepare_bwd_groups(tokens, H);
+  const int64_t span = (tokens + groups - 1) / groups;
+  at::Tensor dq = l2norm ? at::empty_like(q) : at::empty({0}, q.options());
+  at::Tensor dk = l2norm ? at::empty_like(k) : at::empty({0}, k.options());
+  at::Tensor dg = gate ? at::empty(q.sizes(), g.options()) : at::empty({0}, g_.options());
+  const auto f32 = q.options().dtype(at::kFloat);
+  at::Tensor dA_parts = gate ? at::zeros({groups, H}, f32) : at::empty({0}, f32);
+  at::Tensor ddt_parts = gate ? at::zeros({groups, H, K}, f32) : at::empty({0}, f32);
+  if (tokens > 0 && (l2norm || gate)) {
+    const dim3 grid(static_cast<unsigned>(groups), static_cast<unsigned>(H));
+    auto launch = [&](auto t_tag, auto g_tag) {
+      using TT = decltype(t_tag);
+      using GG = decltype(g_tag);
+      prepare_bwd_kernel<TT, GG><<<grid, kWarps * 32, 0, c10::cuda::getCurrentCUDAStream()>>>(
+          q.data_ptr<TT>(), k.data_ptr<TT>(), gate ? g.data_ptr<GG>() : nullptr,
+          gate ? A_log.data_ptr<float>() : nullptr, dt_bias.defined() ? dt_bias.data_ptr<float>() : nullptr,
+          dqn.data_ptr<TT>(), dkn.data_ptr<TT>(), gate ? dg_eff.data_ptr<float>() : nullptr, tokens, span,
+          static_cast<int>(H), static_cast<int>(K), l2norm, gate, l2norm ? dq.data_ptr<TT>() : nullptr,
+          l2norm ? dk.data_ptr<TT>() : nullptr, gate ? dg.data_ptr<GG>() : nullptr,
+          gate ? dA_parts.data_ptr<float>() : nullptr, gate ? ddt_parts.data_ptr<float>() : nullptr);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    };
+    auto by_gate = [&](auto t_tag) {
+      using TT = decltype(t_tag);
+      if (native) launch(TT{}, TT{});
+      else launch(TT{}, float{});
+    };
+    switch (q.scalar_type()) {
+      case at::kFloat: by_gate(float{}); break;
+      case at::kHalf: by_gate(at::Half{}); break;
+      default: by_gate(at::BFloat16{}); break;
+    }
+  }
+  if (gate && !native) dg = dg.to(gt);  // computed in fp32 (g was converted for the forward too)
+  return {dq, dk, dg, dA_parts, ddt_parts};
+}
+
 }  // namespace
 }  // namespace horizonstream::cuda::gdp
 
 TORCH_LIBRARY_IMPL(horizonstream, CUDA, m) {
   m.impl("gated_delta_prepare", &horizonstream::cuda::gdp::gated_delta_prepare_cuda);
+  m.impl("gated_delta_prepare_bwd", &horizonstream::cuda::gdp::gated_delta_prepare_bwd_cuda);
 }
