@@ -227,11 +227,13 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                 cases.append(("chunk_gla", "horizonstream (tf32 kernels)", "fwd", shape, fb,
                               lambda xs: _with_env("HORIZONSTREAM_GLA_BF16", "tf32", lambda: chunk_gla(*xs))))
                 cases.append(("chunk_gla", "horizonstream (tf32 kernels)", "fwd+bwd", shape, bb,
-                              lambda xs: _with_env("HORIZONSTREAM_GLA_BF16", "tf32", _fwd_bwd(chunk_gla)(xs))))
+                              lambda xs: _with_env("HORIZONSTREAM_GLA_BF16", "tf32",
+                                                   _with_env("HORIZONSTREAM_GLA_BWD16", "tf32",
+                                                             _fwd_bwd(chunk_gla)(xs)))))
                 if shape[3] <= 64 and shape[4] <= 64:
-                    # the opt-in bf16 chunk gradient kernel (K, V <= 64)
-                    cases.append(("chunk_gla", "horizonstream (bwd: bf16 gradient kernel)", "fwd+bwd", shape, bb,
-                                  lambda xs: _with_env("HORIZONSTREAM_GLA_BWD16", "mma16",
+                    # the TF32 chunk gradient kernel beside the default bf16 one (K, V <= 64)
+                    cases.append(("chunk_gla", "horizonstream (bwd: TF32 gradient kernel)", "fwd+bwd", shape, bb,
+                                  lambda xs: _with_env("HORIZONSTREAM_GLA_BWD16", "tf32",
                                                        _fwd_bwd(chunk_gla)(xs))))
             if not on_gpu or shape in GPU_SHAPES:
                 cases.append(("fused_recurrent_gla", "horizonstream", "fwd", shape, fb,
@@ -409,9 +411,15 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
     impls = []  # (impl name, callable, fits(shape), min_reps[, (env name, value) for the whole step])
     if ours:
         impls.append(("horizonstream", call(chunk_gated_delta, fla_kw), lambda s: True, 3))
-        if on_gpu:  # the state passes in 16-column tiles beside the default 64, for A/B in one process
+        if on_gpu:
+            # A/B in one process: the state-pass width that the default (auto: 16 columns when
+            # the (sequence, head) pairs are at most half the SMs) does not take at each shape
+            sms = torch.cuda.get_device_properties(device).multi_processor_count
+            auto_narrow = lambda s: 2 * s[0] * s[2] <= sms  # noqa: E731
             impls.append(("horizonstream (state pass: 16-column tiles)", call(chunk_gated_delta, fla_kw),
-                          lambda s: True, 3, ("HORIZONSTREAM_GD_STATE_COLS", "16")))
+                          lambda s: not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE_COLS", "16")))
+            impls.append(("horizonstream (state pass: 64-column tiles)", call(chunk_gated_delta, fla_kw),
+                          auto_narrow, 3, ("HORIZONSTREAM_GD_STATE_COLS", "64")))
     if token:
         impls.append(("horizonstream token recurrence", call(fused_recurrent_gated_delta, fla_kw),
                       lambda s: True, 3))

@@ -168,9 +168,11 @@ def test_long_sequence_state_pass():
     assert rel_err(o, ro) < FWD_TOL[torch.bfloat16] and rel_err(ht, rh) < FWD_TOL[torch.bfloat16]
 
 
-# HORIZONSTREAM_GD_STATE_COLS=16: the serial state passes (forward and reverse) in 64×16
-# state tiles, four blocks per (sequence, head) and V tile: every head dim, a V that is not
-# a multiple of 16, varlen with empty sequences, both stage layouts, strong decay and resets.
+# HORIZONSTREAM_GD_STATE_COLS=16 | 64: the serial state passes (forward and reverse) in 64×16
+# state tiles, four blocks per (sequence, head) and V tile, or in 64×64 tiles, forced either
+# way (the default, auto, picks 16 for few (sequence, head) pairs, so most cases here would
+# take it): every head dim, a V that is not a multiple of 16, varlen with empty sequences,
+# both stage layouts, strong decay and resets.
 STATE16_CASES = [
     # (B, T, H, K, V, strength, gate_mode, dtype)
     (2, 200, 3, 64, 64, 1.5, "plain", torch.float32),
@@ -185,16 +187,18 @@ STATE16_CASES = [
 ]
 
 
+@pytest.mark.parametrize("cols", ["16", "64"])
 @pytest.mark.parametrize("B,T,H,K,V,strength,mode,dtype", STATE16_CASES)
-def test_narrow_state_pass(monkeypatch, B, T, H, K, V, strength, mode, dtype):
+def test_state_pass_widths(monkeypatch, cols, B, T, H, K, V, strength, mode, dtype):
     require_kernel("cuda")
-    monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", "16")
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", cols)
     _check(dtype, *_inputs(B, T, H, K, V, strength, dtype, seed=B * T + K + V, gate_mode=mode))
 
 
-def test_narrow_state_pass_varlen_and_long_stream(monkeypatch):
+@pytest.mark.parametrize("cols", ["16", "64"])
+def test_state_pass_widths_varlen_and_long_stream(monkeypatch, cols):
     require_kernel("cuda")
-    monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", "16")
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", cols)
     lens = [70, 0, 1, 128, 63, 200]
     cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
     xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=3, n_states=len(lens))
@@ -206,13 +210,15 @@ def test_narrow_state_pass_varlen_and_long_stream(monkeypatch):
     _check(torch.bfloat16, *xs, cu=cu, dht_too=False)
     xs = _inputs(1, 3000, 2, 64, 64, 0.3, torch.bfloat16, seed=11)
     outs = []
-    for cols in ("16", "64"):
-        monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", cols)
+    for width in ("16", "64", "auto"):
+        monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", width)
         outs.append(hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True))
-    # same arithmetic per state column: the two layouts agree to fp32 rounding
+    # same arithmetic per state column: the two layouts agree to fp32 rounding; auto takes 16
+    # for 2 (sequence, head) pairs: bit for bit the 16-column result
     assert rel_err(outs[0][0], outs[1][0]) < 1e-3 and rel_err(outs[0][1], outs[1][1]) < 1e-4
+    assert torch.equal(outs[2][0], outs[0][0]) and torch.equal(outs[2][1], outs[0][1])
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", "32")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_STATE_COLS must be 64 or 16, got '32'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_STATE_COLS must be auto, 64 or 16, got '32'"):
         hk.chunk_gated_delta(*xs[:5])
 
 

@@ -493,7 +493,7 @@ __device__ void load_cols(const float* src, int rows, int cols, int r0, int c0, 
   }
 }
 
-// kVW: V columns per block, 64 (the default) or 16 (HORIZONSTREAM_GD_STATE_COLS=16: four
+// kVW: V columns per block, 64 or 16 (by_state_cols: 16 for few (sequence, head) pairs; four
 // times the blocks on this serial pass, each with a quarter of the products per chunk; the
 // release shape has 16 (sequence, head) pairs for 132 SMs). A narrow block keeps the 64-wide
 // tile layout in shared memory and uses its first 16 columns.
@@ -1138,18 +1138,31 @@ constexpr size_t kPairSmem = 2 * kTileBytes;
 static_assert(state_layout(kMaxDim, true, 1).bytes <= 227 * 1024 &&
                   state_layout(kMaxDim, false, 1).bytes <= 227 * 1024,
               "the one-stage state pass must fit an H100's shared memory at K = 256");
-// HORIZONSTREAM_GD_STATE_COLS = 64 (default) | 16: the V columns per block of the serial
-// state passes (gd_state_kernel's kVW), read at every call so that one process can time
-// both; anything else is an error. f(std::integral_constant<int, kVW>{}).
+// HORIZONSTREAM_GD_STATE_COLS = auto (default) | 64 | 16: the V columns per block of the
+// serial state passes (gd_state_kernel's kVW), read at every call so that one process can
+// time both; anything else is an error. auto takes 16 when the (sequence, head) pairs are
+// at most half the SMs: a 64-column pass then leaves most SMs idle on its serial path, and
+// four blocks per pair fill them. Run 5 (H100, 132 SMs, bf16): 16 pairs (the release shape)
+// forward 5.30 → 3.68 ms, fwd+bwd 17.59 → 13.03 ms with 16 columns; 128 pairs ((8, 2048))
+// forward 1.22 (64) against 1.37 ms (16). f(std::integral_constant<int, kVW>{}).
 template <typename F>
-void by_state_cols(F&& f) {
+void by_state_cols(int64_t pairs, const at::Device& dev, F&& f) {
   const char* v = std::getenv("HORIZONSTREAM_GD_STATE_COLS");
-  if (v == nullptr || *v == '\0' || std::strcmp(v, "64") == 0) {
-    f(std::integral_constant<int, kC>{});
+  bool narrow = false;
+  if (v == nullptr || *v == '\0' || std::strcmp(v, "auto") == 0) {
+    int sms = 0;
+    C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev.index()));
+    narrow = 2 * pairs <= sms;
   } else if (std::strcmp(v, "16") == 0) {
+    narrow = true;
+  } else {
+    TORCH_CHECK(std::strcmp(v, "64") == 0, "chunk_gated_delta: HORIZONSTREAM_GD_STATE_COLS must be auto, 64 or 16, got '",
+                v, "'");
+  }
+  if (narrow) {
     f(std::integral_constant<int, 16>{});
   } else {
-    TORCH_CHECK(false, "chunk_gated_delta: HORIZONSTREAM_GD_STATE_COLS must be 64 or 16, got '", v, "'");
+    f(std::integral_constant<int, kC>{});
   }
 }
 
@@ -1211,7 +1224,7 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         for_backward ? sc.ke.data_ptr<float>() : nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
-  by_state_cols([&](auto cols) {
+  by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
     constexpr int kVW = decltype(cols)::value;
     const dim3 grid_s(plan.n_seqs * H, (V + kVW - 1) / kVW);
     const StateLayout lay = choose_state_layout(K, false, grid_s.x * grid_s.y, q.device());
@@ -1295,7 +1308,7 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
             plan.chunks.data_ptr<int64_t>(), H, K, V, G.data_ptr<float>(), Cq.data_ptr<float>());
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       }
-      by_state_cols([&](auto cols) {
+      by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
         constexpr int kVW = decltype(cols)::value;
         const int n_sv = static_cast<int>((V + kVW - 1) / kVW);
         const StateLayout lay = choose_state_layout(K, true, plan.n_seqs * H * n_sv, q.device());

@@ -9,8 +9,9 @@
 // One warp per (token, head) row; lane l holds channels l, l + 32, … (K ≤ 256), the row sums
 // of the norms are warp shuffles. Same arithmetic as the Python path
 // (reference.gated_delta.l2_normalize / gate_from_logits): fp32, x · rsqrt(Σx² + 1e-6),
-// outputs q̂, k̂ in q's dtype and g_eff in fp32. The backward is PyTorch
-// (horizonstream_kernels/gated_delta.py), recomputing from the saved inputs.
+// outputs q̂, k̂ in q's dtype and g_eff in fp32. The backward (prepare_bwd_kernel below,
+// called by the op's autograd in horizonstream_kernels/gated_delta.py) recomputes from the
+// saved inputs in one pass as well.
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>

@@ -24,8 +24,8 @@
 // for fp32 inputs, which keeps fp32 results at fp32-level error (see tile_mma).
 //
 // bf16 inputs take the kernels of gla_mma16.cuh instead for steps 1 and 3 of the forward
-// (bf16 tiles, ldmatrix + m16n8k16, fp32 gate scan; HORIZONSTREAM_GLA_BF16) and, opt-in,
-// for the chunk gradient kernel (HORIZONSTREAM_GLA_BWD16).
+// (bf16 tiles, ldmatrix + m16n8k16, fp32 gate scan; HORIZONSTREAM_GLA_BF16) and, for K,
+// V ≤ 64, for the chunk gradient kernel (HORIZONSTREAM_GLA_BWD16).
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAStream.h>
@@ -812,13 +812,14 @@ bool use_mma16(bool wanted, const at::Tensor& q, const at::Tensor& k, const at::
          aligned16(k) && aligned16(v) && aligned16(g);
 }
 
-// HORIZONSTREAM_GLA_BWD16 = tf32 (default) | mma16: the chunk gradient kernel of the
-// backward for bf16 inputs with K, V ≤ 64 (gla_mma16.cuh's chunk_grad16_kernel, opt-in until
-// it has run on a GPU). Checked at every call, like HORIZONSTREAM_GLA_BF16.
+// HORIZONSTREAM_GLA_BWD16 = mma16 (default) | tf32: the chunk gradient kernel of the
+// backward for bf16 inputs with K, V ≤ 64 (gla_mma16.cuh's chunk_grad16_kernel, or the TF32
+// kernel here). Run 5 (H100): every CUDA test passed on both, and fwd+bwd at (8, 2048, 16,
+// 64, 64) took 1.489 ms against 2.509 ms. Checked at every call, like HORIZONSTREAM_GLA_BF16.
 bool want_mma16_grad() {
   const char* v = std::getenv("HORIZONSTREAM_GLA_BWD16");
-  if (v == nullptr || *v == '\0' || std::strcmp(v, "tf32") == 0) return false;
-  if (std::strcmp(v, "mma16") == 0) return true;
+  if (v == nullptr || *v == '\0' || std::strcmp(v, "mma16") == 0) return true;
+  if (std::strcmp(v, "tf32") == 0) return false;
   TORCH_CHECK(false, "chunk_gla: HORIZONSTREAM_GLA_BWD16 must be mma16 or tf32, got '", v, "'");
 }
 

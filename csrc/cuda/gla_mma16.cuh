@@ -2,8 +2,8 @@
 // two chunk kernels of gla.cu's forward rewritten around 16-bit shared tiles (the default
 // for bf16 inputs whose head dims are multiples of 8 and whose pointers are 16-byte
 // aligned; HORIZONSTREAM_GLA_BF16=tf32 keeps the TF32 kernels), and the chunk gradient
-// kernel of the backward for K, V ≤ 64 (opt-in, HORIZONSTREAM_GLA_BWD16=mma16; see its
-// section below). The backward's state passes stay on the TF32 kernels (chunk_gla_bwd_cuda).
+// kernel of the backward for K, V ≤ 64 (the default; HORIZONSTREAM_GLA_BWD16=tf32 keeps the
+// TF32 one; see its section below). The backward's state passes stay on the TF32 kernels (chunk_gla_bwd_cuda).
 // Included by gla.cu only.
 //
 // Why a second set of kernels: the first H100 timings put the TF32 forward at 0.36× fla at
@@ -455,7 +455,7 @@ __global__ void __launch_bounds__(kNT) chunk_output16_kernel(
 
 
 // ---------------------------------------------------------------------------------------
-// Backward: chunk_grad16_kernel (HORIZONSTREAM_GLA_BWD16=mma16; K, V ≤ 64)
+// Backward: chunk_grad16_kernel (default for bf16 with K, V ≤ 64; HORIZONSTREAM_GLA_BWD16)
 //
 // The TF32 chunk gradient kernel of gla.cu on bf16 tiles, for one (chunk, head) whose K and
 // V fit one 64-wide tile. Precision budget (benchmarks/emulate_gla_bwd_rounding.py): dg is
