@@ -259,6 +259,10 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         for pass_ in (("step", "step graph") if on_gpu else ("step",)):
             if ours:
                 cases.append(("gla_step", "horizonstream", pass_, shape, step_bytes, _step(gla_step)))
+                if on_gpu and K <= 64:  # the 4-group recurrence block beside the default 8, for A/B
+                    cases.append(("gla_step", "horizonstream (recurrence: 4 key groups)", pass_, shape, step_bytes,
+                                  _step(lambda *a: _with_env("HORIZONSTREAM_GLA_REC_GROUPS", "4",
+                                                             lambda: gla_step(*a))())))
             if pass_ == "step":
                 cases.append(("gla_step", "naive recurrence", pass_, shape, step_bytes,
                               _step(lambda *a: gla_step(*a, backend="reference"))))

@@ -70,10 +70,14 @@ def test_forward_and_backward_at_fla_shapes(dtype, T, D, gate):
         assert err < BWD_TOL[dtype], (name, err)
 
 
+# HORIZONSTREAM_GLA_REC_GROUPS: the token recurrence's key groups per block (4: K ≤ 64 only;
+# D = 40 leaves part of the 4 × 16 state rows of each thread outside K)
+@pytest.mark.parametrize("groups,D", [("8", 64), ("4", 64), ("4", 40)])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
-def test_recurrent_and_step_at_decode_shapes(dtype):
+def test_recurrent_and_step_at_decode_shapes(monkeypatch, dtype, groups, D):
     require_kernel("cuda")
-    q, k, v, g, h0 = _inputs(63, 64, "logsigmoid", dtype, seed=5, B=4, H=16)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_REC_GROUPS", groups)
+    q, k, v, g, h0 = _inputs(63, D, "logsigmoid", dtype, seed=5, B=4, H=16)
     o, ht = hk.fused_recurrent_gla(q, k, v, g, initial_state=h0, output_final_state=True)
     ro, rh = chunk_gla_reference(*(x.double() for x in (q, k, v, g)), initial_state=h0.double(),
                                  output_final_state=True)
@@ -81,6 +85,14 @@ def test_recurrent_and_step_at_decode_shapes(dtype):
     state = h0.clone()
     outs = [hk.gla_step(*(x[:, t : t + 1] for x in (q, k, v, g)), state) for t in range(63)]
     assert rel_err(torch.cat(outs, 1), ro) < FWD_TOL[dtype] and rel_err(state, rh) < FWD_TOL[dtype]
+
+
+def test_bad_recurrence_groups_value_is_an_error(monkeypatch):
+    require_kernel("cuda")
+    q, k, v, g, h0 = _inputs(4, 64, "mild", torch.float32, seed=1)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_REC_GROUPS", "16")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_REC_GROUPS must be 8 or 4, got '16'"):
+        hk.gla_step(q[:, :1], k[:, :1], v[:, :1], g[:, :1], h0.clone())
 
 
 def test_long_single_sequence_fills_the_chunk_parallel_pass():

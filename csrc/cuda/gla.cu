@@ -677,9 +677,9 @@ __global__ void dg_finish_kernel(float* __restrict__ dg, const float* __restrict
   }
 }
 
-// Token-by-token recurrence (fused_recurrent_gla, gla_step). Block = 32 value columns × 8
-// key groups; each thread keeps S[k][v] for its column and k ≡ group (mod 8) in registers
-// (K ≤ 256), so the state is read and written once per call.
+// Token-by-token recurrence (fused_recurrent_gla, gla_step). Block = 32 value columns × 8 (or 4)
+// key groups; each thread keeps S[k][v] for its column and k ≡ group (mod groups) in
+// registers (K ≤ 256), so the state is read and written once per call.
 constexpr int kRecCols = 32, kRecGroups = 8, kRecMaxK = 256;
 
 // kPer state entries per thread: K ≤ 8·kPer. Sizing it to K keeps registers (and so
@@ -688,14 +688,18 @@ constexpr int kRecCols = 32, kRecGroups = 8, kRecMaxK = 256;
 // G is the gate's storage type (T, or fp32 when g's dtype differs from q's). seq_bounds
 // [N, 2] = {first token, length} per sequence, or nullptr for N sequences of uniform_len
 // tokens each (gla_step: no bounds tensor to build, so one kernel launch per call).
-template <typename T, typename G, int kPer>
+// kGroups: key groups per block (blockDim.y), 8 by default; 4 (HORIZONSTREAM_GLA_REC_GROUPS=4,
+// K ≤ 64) halves the blocks and doubles the state entries each thread has in flight. Why:
+// run 5 (H100) had gla_step at (64, 1, 16, 64, 64) at 49.6% of the copy bandwidth; its 2,048
+// blocks of 256 threads run in two waves, each paying the load → compute → store latency.
+template <typename T, typename G, int kPer, int kGroups = kRecGroups>
 __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ k,
                                  const T* __restrict__ v, const G* __restrict__ g,
                                  const int64_t* __restrict__ seq_bounds, int64_t uniform_len,
                                  int H, int K, int V, float scale, float* __restrict__ state,
                                  T* __restrict__ o) {
   __shared__ float sq[kRecMaxK], sk[kRecMaxK], sdecay[kRecMaxK], sv[kRecCols];
-  __shared__ float partial[kRecGroups][kRecCols];
+  __shared__ float partial[kGroups][kRecCols];
   const int nh = blockIdx.x;
   const int n = nh / H, h = nh % H;
   const int tx = threadIdx.x, ty = threadIdx.y;
@@ -707,12 +711,12 @@ __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ 
   float s[kPer];
 #pragma unroll
   for (int m = 0; m < kPer; ++m) {
-    const int kk = m * kRecGroups + ty;
+    const int kk = m * kGroups + ty;
     s[m] = (kk < K && col < V) ? S[kk * V + col] : 0.f;
   }
   for (int64_t t = bos; t < bos + len; ++t) {
     const int64_t row = t * H + h;
-    for (int i = tid; i < K; i += kRecCols * kRecGroups) {
+    for (int i = tid; i < K; i += kRecCols * kGroups) {
       sq[i] = scale * static_cast<float>(q[row * K + i]);
       sk[i] = static_cast<float>(k[row * K + i]);
       sdecay[i] = __expf(static_cast<float>(g[row * K + i]));
@@ -722,7 +726,7 @@ __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ 
     float acc = 0.f;
 #pragma unroll
     for (int m = 0; m < kPer; ++m) {
-      const int kk = m * kRecGroups + ty;
+      const int kk = m * kGroups + ty;
       if (kk < K) {
         s[m] = fmaf(sdecay[kk], s[m], sk[kk] * sv[tx]);
         acc = fmaf(sq[kk], s[m], acc);
@@ -733,14 +737,14 @@ __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ 
     if (ty == 0 && col < V) {
       float total = 0.f;
 #pragma unroll
-      for (int r = 0; r < kRecGroups; ++r) total += partial[r][tx];
+      for (int r = 0; r < kGroups; ++r) total += partial[r][tx];
       o[row * V + col] = static_cast<T>(total);
     }
     __syncthreads();
   }
 #pragma unroll
   for (int m = 0; m < kPer; ++m) {
-    const int kk = m * kRecGroups + ty;
+    const int kk = m * kGroups + ty;
     if (kk < K && col < V) S[kk * V + col] = s[m];
   }
 }
@@ -1046,6 +1050,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
   return {dq, dk, dv, dg.to(g_.scalar_type()), dstate.to(state_type)};
 }
 
+// HORIZONSTREAM_GLA_REC_GROUPS = 8 (default) | 4: the key groups per block of the token
+// recurrence (fused_recurrent_gla, gla_step) for K ≤ 64, read at every call for A/B timing;
+// anything else is an error. 4 is not yet measured.
+int rec_groups() {
+  const char* v = std::getenv("HORIZONSTREAM_GLA_REC_GROUPS");
+  if (v == nullptr || *v == '\0' || std::strcmp(v, "8") == 0) return 8;
+  if (std::strcmp(v, "4") == 0) return 4;
+  TORCH_CHECK(false, "gla: HORIZONSTREAM_GLA_REC_GROUPS must be 8 or 4, got '", v, "'");
+}
+
 // g may stay in q's dtype (read as such by the kernel) or be anything else (then converted
 // to fp32 once here). bounds: see recurrent_kernel.
 template <typename T>
@@ -1054,7 +1068,8 @@ void launch_recurrent(const at::Tensor& q, const at::Tensor& k, const at::Tensor
                       int64_t N, const GlaShapes& s, double scale, at::Tensor& state,
                       at::Tensor& o) {
   const dim3 grid(N * s.H, (s.V + kRecCols - 1) / kRecCols);
-  const dim3 block(kRecCols, kRecGroups);
+  const bool four_groups = rec_groups() == 4 && s.K <= 64;
+  const dim3 block(kRecCols, four_groups ? 4 : kRecGroups);
   const bool native_gate = g_in.scalar_type() == q.scalar_type();
   const at::Tensor g = native_gate ? g_in.contiguous() : g_in.to(at::kFloat).contiguous();
   auto launch = [&](auto kernel, auto gate_tag) {
@@ -1066,7 +1081,9 @@ void launch_recurrent(const at::Tensor& q, const at::Tensor& k, const at::Tensor
   };
   auto by_k = [&](auto gate_tag) {
     using G = decltype(gate_tag);
-    if (s.K <= 8 * kRecGroups) {
+    if (four_groups) {
+      launch(recurrent_kernel<T, G, 16, 4>, gate_tag);  // K ≤ 4·16
+    } else if (s.K <= 8 * kRecGroups) {
       launch(recurrent_kernel<T, G, 8>, gate_tag);
     } else if (s.K <= 16 * kRecGroups) {
       launch(recurrent_kernel<T, G, 16>, gate_tag);
