@@ -682,7 +682,7 @@ __global__ void dg_finish_kernel(float* __restrict__ dg, const float* __restrict
 // registers (K ≤ 256), so the state is read and written once per call.
 constexpr int kRecCols = 32, kRecGroups = 8, kRecMaxK = 256;
 
-// kPer state entries per thread: K ≤ 8·kPer. Sizing it to K keeps registers (and so
+// kPer state entries per thread: K ≤ kGroups·kPer. Sizing it to K keeps registers (and so
 // occupancy) where K is small: the H200 run showed 128 registers/thread for K = 64 with a
 // single size for K ≤ 256, and gla_step at 17% of the copy bandwidth.
 // G is the gate's storage type (T, or fp32 when g's dtype differs from q's). seq_bounds
