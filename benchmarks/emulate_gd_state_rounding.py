@@ -1,0 +1,132 @@
+"""How operand rounding in chunk_gated_delta's serial state pass moves the forward's errors.
+
+Emulates the chunk form of csrc/cuda/gated_delta.cu in fp64 (64-token chunks, decays relative
+to the chunk start, the UT transform Tinv = (I + diag(β) M)⁻¹, W = Tinv diag(β) (K ⊙ e^b),
+U = Tinv diag(β) V) and then runs the state pass
+
+    new_v = U − W S,   o = (scale·Q ⊙ e^b) S + A new_v,   S ← diag(γ) S + kdecᵀ new_v
+
+with chosen operands of its two products (W·S and kdecᵀ·new_v) rounded before each product:
+TF32 (what gd_state_kernel does now for bf16 inputs), bf16, or a bf16 hi + lo pair. The
+per-chunk terms and the output product stay exact, so the differences are the state pass's
+alone. Errors are ‖a − b‖ / ‖b‖ against the fp64 chunk form, for o and the final state,
+the metric of tests/test_gated_delta_cuda.py (bf16 bound there: 1.5e-2).
+
+Inputs as the benchmark's (`_gated_delta_inputs`: bf16 q, k, v, g, β; the in-op l2 norm and
+the A_log / dt_bias gate, exp(A_log) ∈ [1, 16]).
+
+    python benchmarks/emulate_gd_state_rounding.py [T] [H] [weak]   (default T = 35456, H = 4)
+
+`weak` replaces the gate by a weak decay (exp(A_log) = 1, softplus(dt_bias) = 1e-3: the
+state remembers ~1000 tokens), where rounding errors have the longest time to accumulate.
+
+The finding decides which operands a bf16 state pass (fla's design: the state in fp32
+accumulators, S cast to 16 bits for W·S) may round (benchmarks/NOTES.md).
+"""
+import sys
+
+import torch
+
+from horizonstream_kernels.bench import _gated_delta_inputs
+from horizonstream_kernels.reference.gated_delta import gate_from_logits, l2_normalize
+
+C = 64  # tokens per chunk
+
+
+def tf32(x):
+    i = x.float().contiguous().view(torch.int32)
+    return ((i + 0x1000) & ~0x1FFF).view(torch.float32).double()
+
+
+def bf16(x):
+    return x.to(torch.bfloat16).double()
+
+
+def bf16_hi_lo(x):
+    hi = x.to(torch.bfloat16).double()
+    return hi + (x - hi).to(torch.bfloat16).double()
+
+
+def exact(x):
+    return x
+
+
+def chunk_terms(q, k, v, g, beta, scale):
+    """Per-chunk terms of one head in fp64: q, k, g [n, C, K], v [n, C, V], beta [n, C]."""
+    b = g.cumsum(1)
+    n = q.shape[0]
+    M = torch.empty(n, C, C, dtype=torch.float64)
+    A = torch.empty(n, C, C, dtype=torch.float64)
+    for c0 in range(0, n, 16):  # pairwise decays, 16 chunks at a time (memory)
+        bb = b[c0:c0 + 16]
+        decay = torch.exp((bb[:, :, None, :] - bb[:, None, :, :]).clamp(max=0.0))  # i ≥ j: ≤ 0
+        M[c0:c0 + 16] = torch.einsum("nic,njc,nijc->nij", k[c0:c0 + 16], k[c0:c0 + 16], decay)
+        A[c0:c0 + 16] = torch.einsum("nic,njc,nijc->nij", q[c0:c0 + 16] * scale, k[c0:c0 + 16], decay)
+    lower = torch.tril(torch.ones(C, C, dtype=torch.bool), -1)
+    M = M * lower
+    A = A * torch.tril(torch.ones(C, C, dtype=torch.bool))
+    eye = torch.eye(C, dtype=torch.float64)
+    Tinv = torch.linalg.solve_triangular(eye + beta[:, :, None] * M, eye.expand(n, C, C), upper=False)
+    W = Tinv @ (beta[:, :, None] * k * torch.exp(b))
+    U = Tinv @ (beta[:, :, None] * v)
+    qe = scale * q * torch.exp(b)
+    bl = b[:, -1:, :]
+    kdec = k * torch.exp(bl - b)
+    gamma = torch.exp(bl[:, 0, :])
+    return qe, kdec, W, U, A, gamma
+
+
+def state_pass(terms, rw, rs, rk, rv):
+    """rw, rs: rounding of W and S in new_v = U − W·S; rk, rv: of kdec and new_v in kdecᵀ·new_v."""
+    qe, kdec, W, U, A, gamma = terms
+    n, _, K = qe.shape
+    S = torch.zeros(K, U.shape[-1], dtype=torch.float64)
+    out = torch.empty(n, C, U.shape[-1], dtype=torch.float64)
+    for c in range(n):
+        nv = U[c] - rw(W[c]) @ rs(S)
+        out[c] = qe[c] @ S + A[c] @ nv
+        S = gamma[c][:, None] * S + rk(kdec[c]).T @ rv(nv)
+    return out, S
+
+
+VARIANTS = {
+    "fp64 (reference)": (exact, exact, exact, exact),
+    "TF32 everywhere (gd_state_kernel now, bf16 inputs)": (tf32, tf32, tf32, tf32),
+    "bf16 W, kdec, new_v; bf16 S": (bf16, bf16, bf16, bf16),
+    "bf16 W, kdec, new_v; S as bf16 hi + lo": (bf16, bf16_hi_lo, bf16, bf16),
+    "bf16 W, kdec; S and new_v as hi + lo": (bf16, bf16_hi_lo, bf16, bf16_hi_lo),
+}
+
+
+def main():
+    T = int(sys.argv[1]) if len(sys.argv) > 1 else 35456
+    H = int(sys.argv[2]) if len(sys.argv) > 2 else 4
+    assert T % C == 0, "T must be a multiple of 64"
+    q, k, v, graw, beta, A_log, dt_bias = _gated_delta_inputs((1, T, H, 64, 64), torch.bfloat16, torch.device("cpu"))
+    weak = len(sys.argv) > 3 and sys.argv[3] == "weak"
+    if weak:
+        A_log = torch.zeros_like(A_log)
+        dt_bias = torch.full_like(dt_bias, float(torch.log(torch.expm1(torch.tensor(1e-3)))))
+    g = gate_from_logits(graw, A_log, dt_bias).double()
+    q, k = l2_normalize(q.double()), l2_normalize(k.double())
+    v, beta = v.double(), beta.double()
+    scale = 64 ** -0.5
+    n = T // C
+    errs = {name: [] for name in VARIANTS}
+    for h in range(H):
+        per = lambda x: x[0, :, h].reshape(n, C, -1)  # noqa: E731
+        terms = chunk_terms(per(q), per(k), per(v), per(g), beta[0, :, h].reshape(n, C), scale)
+        ref_o, ref_s = state_pass(terms, *VARIANTS["fp64 (reference)"])
+        for name, rounding in VARIANTS.items():
+            o, s = state_pass(terms, *rounding)
+            errs[name].append((float((o - ref_o).norm() / ref_o.norm()), float((s - ref_s).norm() / ref_s.norm())))
+    gates = "weak decay" if weak else "A_log/dt_bias gate"
+    print(f"T = {T} ({n} chunks), H = {H}, bench inputs (bf16, l2 norm, {gates})")
+    for name, e in errs.items():
+        worst_o = max(x[0] for x in e)
+        worst_s = max(x[1] for x in e)
+        print(f"  {name:55s} o {worst_o:.2e}   final state {worst_s:.2e}   (worst head)")
+
+
+if __name__ == "__main__":
+    main()
