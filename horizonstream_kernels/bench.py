@@ -424,6 +424,9 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                           lambda s: not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE_COLS", "16")))
             impls.append(("horizonstream (state pass: 64-column tiles)", call(chunk_gated_delta, fla_kw),
                           auto_narrow, 3, ("HORIZONSTREAM_GD_STATE_COLS", "64")))
+            if dtype == torch.bfloat16:  # the opt-in bf16 forward state pass (K = 64)
+                impls.append(("horizonstream (bf16 state pass)", call(chunk_gated_delta, fla_kw),
+                              lambda s: s[3] == 64 and s[4] % 16 == 0, 3, ("HORIZONSTREAM_GD_STATE", "bf16")))
     if token:
         impls.append(("horizonstream token recurrence", call(fused_recurrent_gated_delta, fla_kw),
                       lambda s: True, 3))

@@ -222,6 +222,48 @@ def test_state_pass_widths_varlen_and_long_stream(monkeypatch, cols):
         hk.chunk_gated_delta(*xs[:5])
 
 
+# HORIZONSTREAM_GD_STATE=bf16: the forward op's state pass on bf16 tensor cores
+# (gated_delta_state16.cuh; bf16, K = 64, V a multiple of 16), against the fp64 recurrence with
+# the bf16 bounds: several 16-column blocks, one, varlen with an empty sequence and no initial
+# state, a partial last chunk, strong decay with resets, a long stream. The gradients come
+# from the TF32 recomputation (the backward does not take it).
+STATE_BF16_CASES = [
+    # (B, T, H, V, strength, gate_mode, with_state)
+    (2, 200, 3, 64, 1.5, "plain", True),
+    (1, 150, 2, 16, 1.0, "plain", True),
+    (1, 130, 2, 48, 1.0, "plain", False),
+    (2, 300, 2, 64, 0.5, "resets", True),
+    (2, 65, 2, 32, 8.0, "plain", True),
+    (1, 3000, 2, 64, 0.3, "plain", True),
+]
+
+
+@pytest.mark.parametrize("B,T,H,V,strength,mode,with_state", STATE_BF16_CASES)
+def test_bf16_state_pass(monkeypatch, B, T, H, V, strength, mode, with_state):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "bf16")
+    xs = _inputs(B, T, H, 64, V, strength, torch.bfloat16, seed=B * T + V, gate_mode=mode)
+    _check(torch.bfloat16, *xs, with_state=with_state)
+
+
+def test_bf16_state_pass_varlen_and_bad_value(monkeypatch):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "bf16")
+    lens = [70, 0, 1, 128, 63, 200]
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=5, n_states=len(lens))
+    _check(torch.bfloat16, *xs, cu=cu)
+    _check(torch.bfloat16, *xs, cu=cu, with_state=False)
+    # against the TF32 pass: the same function, bf16 rounding apart
+    o16, h16 = hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu)
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "tf32")
+    o32, h32 = hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu)
+    assert rel_err(o16, o32) < FWD_TOL[torch.bfloat16] and rel_err(h16, h32) < FWD_TOL[torch.bfloat16]
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "fast")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_STATE must be tf32 or bf16, got 'fast'"):
+        hk.chunk_gated_delta(*xs[:5])
+
+
 def test_matches_cpu_kernel():
     require_kernel("cuda")
     xs = _inputs(2, 190, 2, 64, 64, 2.0, torch.float32, seed=21)

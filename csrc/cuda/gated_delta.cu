@@ -57,6 +57,7 @@
 #include <type_traits>
 
 #include "cuda/chunk_plan.h"
+#include "cuda/gated_delta_state16.cuh"
 #include "cuda/gated_delta_tiles.cuh"
 #include "cuda/tile_stage.cuh"
 
@@ -1191,6 +1192,24 @@ struct Scratch {
   at::Tensor qe, kdec, w, u, A, gamma, states, M, Tinv, ke;
 };
 
+// HORIZONSTREAM_GD_STATE = tf32 (default) | bf16: the forward op's state pass on bf16 tensor
+// cores (gated_delta_state16.cuh) for bf16 inputs with K = 64 and V a multiple of 16; other
+// shapes and dtypes, and the backward's recomputation, keep gd_state_kernel. Read at every
+// call; anything else is an error. Opt-in until it has run on a GPU.
+template <typename T>
+bool use_state16(bool for_backward, int64_t K, int64_t V, const Scratch& sc) {
+  const char* v = std::getenv("HORIZONSTREAM_GD_STATE");
+  bool wanted = false;
+  if (v != nullptr && *v != '\0' && std::strcmp(v, "tf32") != 0) {
+    TORCH_CHECK(std::strcmp(v, "bf16") == 0, "chunk_gated_delta: HORIZONSTREAM_GD_STATE must be tf32 or bf16, got '", v,
+                "'");
+    wanted = true;
+  }
+  auto aligned = [](const at::Tensor& x) { return reinterpret_cast<uintptr_t>(x.data_ptr()) % 16 == 0; };
+  return wanted && !for_backward && std::is_same<T, at::BFloat16>::value && K == gd16::kC && V % gd16::kCols == 0 &&
+         aligned(sc.w) && aligned(sc.kdec) && aligned(sc.u) && aligned(sc.gamma) && aligned(sc.states);
+}
+
 template <typename T>
 void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                         const at::Tensor& g, const at::Tensor& beta, double scale, const Plan& plan,
@@ -1223,6 +1242,16 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         for_backward ? sc.Tinv.data_ptr<float>() : nullptr,
         for_backward ? sc.ke.data_ptr<float>() : nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  if (use_state16<T>(for_backward, K, V, sc)) {
+    const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
+    allow_smem(gd16::gd_state16_kernel, gd16::kSmem);
+    gd16::gd_state16_kernel<<<grid16, gd16::kNT, gd16::kSmem, stream>>>(
+        sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.u.data_ptr<float>(), sc.gamma.data_ptr<float>(),
+        plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
+        h0.defined() ? h0.data_ptr<float>() : nullptr, sc.states.data_ptr<float>(), final_state.data_ptr<float>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    return;
   }
   by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
     constexpr int kVW = decltype(cols)::value;

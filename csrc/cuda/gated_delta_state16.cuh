@@ -1,0 +1,197 @@
+// The forward state pass of chunk_gated_delta on bf16 tensor cores (opt-in,
+// HORIZONSTREAM_GD_STATE=bf16; bf16 inputs, K = 64, V a multiple of 16). Included by
+// gated_delta.cu only.
+//
+// Per (sequence, head, 16 value columns), serial over the chunks, like gd_state_kernel:
+//   new_v = U − W S,   S_c saved,   S ← diag(γ) S + kdecᵀ new_v.
+// What differs (the design of fla's chunk_kda state pass, written for our layouts):
+//   - S stays in registers as fp32 mma accumulators (4 warps, warp w: state rows 16w…16w+15,
+//     both 8-column n-tiles), not in shared memory;
+//   - both products are mma.sync m16n8k16 on bf16 operands (W, kdec, S and new_v rounded to
+//     bf16 for the products, fp32 accumulation): twice the TF32 rate, ldmatrix fragments
+//     instead of scalar shared loads and per-element TF32 conversions;
+//   - the fp32 scratch of the prep kernel is copied as is (cp.async, two stages) and converted
+//     to bf16 tiles in shared memory once per chunk.
+// Why it may round: benchmarks/emulate_gd_state_rounding.py rounds exactly these four
+// operands to bf16 and finds o within 1.75e-3 of fp64 at the release length (2.9e-3 with weak
+// decay), against the 1.5e-2 bf16 bound of the tests. The saved states and new_v, which the
+// output kernel reads, are written in fp32.
+#pragma once
+
+#include <cuda_bf16.h>
+
+#include <cstdint>
+
+#include "cuda/mma16.cuh"
+
+namespace horizonstream::cuda::gd16 {
+
+namespace m16 = horizonstream::cuda::mma16;
+using E = __nv_bfloat16;
+
+constexpr int kC = 64;          // tokens per chunk = K
+constexpr int kCols = 16;       // value columns per block
+constexpr int kWarps = 4;
+constexpr int kNT = kWarps * 32;
+constexpr int kLdK = kC + 8;    // bf16 [64][72] tiles: 144-byte rows, ldmatrix phases on distinct banks
+constexpr int kLdN = kCols + 8; // bf16 [64][24] tiles: 48-byte rows, likewise
+
+// Shared memory: two stages of fp32 copies {W [64][64], kdec [64][64], U [64][16], γ [64]},
+// then the bf16 tiles W16, kdec16 [64][72] and S16, nv16 [64][24].
+constexpr int kStageFloats = 2 * kC * kC + kC * kCols + kC;
+constexpr size_t kSmem = sizeof(float) * 2 * kStageFloats + sizeof(E) * (2 * kC * kLdK + 2 * kC * kLdN);
+
+__device__ __forceinline__ void cp16(void* dst, const void* src) {
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(m16::smem_addr(dst)), "l"(src) : "memory");
+}
+__device__ __forceinline__ void commit() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
+template <int N>
+__device__ __forceinline__ void wait_group() {
+  asm volatile("cp.async.wait_group %0;\n" ::"n"(N) : "memory");
+}
+
+// P = W, Qm = kdec: [chunk·H + h][64][64]; X = U in, new_v out: [chunk·H + h][64][V]; gamma
+// [chunk·H + h][64]; seqs [N][2] = {first chunk, chunks}; start/finish [N·H][64][V] (start
+// may be nullptr); saved [chunk·H + h][64][V]: the state entering each chunk.
+__global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict__ P, const float* __restrict__ Qm,
+                                                         float* X, const float* __restrict__ gamma,
+                                                         const int64_t* __restrict__ seqs, int H, int V,
+                                                         const float* __restrict__ start, float* __restrict__ saved,
+                                                         float* __restrict__ finish) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  float* stage_base = reinterpret_cast<float*>(smem);
+  E* sW = reinterpret_cast<E*>(stage_base + 2 * kStageFloats);
+  E* sKd = sW + kC * kLdK;
+  E* sS = sKd + kC * kLdK;
+  E* sN = sS + kC * kLdN;
+  auto st_w = [&](int st) { return stage_base + st * kStageFloats; };
+  auto st_k = [&](int st) { return st_w(st) + kC * kC; };
+  auto st_u = [&](int st) { return st_k(st) + kC * kC; };
+  auto st_g = [&](int st) { return st_u(st) + kC * kCols; };
+
+  const int nh = blockIdx.x, n = nh / H, h = nh % H;
+  const int v0 = blockIdx.y * kCols;
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, g = lane >> 2, t = lane & 3;
+  const int64_t KV = static_cast<int64_t>(kC) * V;
+  const int64_t first = seqs[2 * n], count = seqs[2 * n + 1];
+
+  // this lane's state elements: rows 16·warp + g (+8), columns v0 + 8·nt + 2t (+1)
+  const int r_lo = 16 * warp + g, r_hi = r_lo + 8;
+  float S[2][4];
+#pragma unroll
+  for (int nt = 0; nt < 2; ++nt) {
+    const int c = v0 + 8 * nt + 2 * t;
+    float2 lo = make_float2(0.f, 0.f), hi = lo;
+    if (start != nullptr) {
+      lo = *reinterpret_cast<const float2*>(start + nh * KV + static_cast<int64_t>(r_lo) * V + c);
+      hi = *reinterpret_cast<const float2*>(start + nh * KV + static_cast<int64_t>(r_hi) * V + c);
+    }
+    S[nt][0] = lo.x;
+    S[nt][1] = lo.y;
+    S[nt][2] = hi.x;
+    S[nt][3] = hi.y;
+  }
+  auto store_state = [&](float* dst) {  // [64][V] at columns v0…
+#pragma unroll
+    for (int nt = 0; nt < 2; ++nt) {
+      const int c = v0 + 8 * nt + 2 * t;
+      *reinterpret_cast<float2*>(dst + static_cast<int64_t>(r_lo) * V + c) = make_float2(S[nt][0], S[nt][1]);
+      *reinterpret_cast<float2*>(dst + static_cast<int64_t>(r_hi) * V + c) = make_float2(S[nt][2], S[nt][3]);
+    }
+  };
+  auto prefetch = [&](int64_t it, int st) {
+    const int64_t ch = (first + it) * H + h;
+    const float* w = P + ch * kC * kC;
+    const float* kd = Qm + ch * kC * kC;
+    for (int idx = threadIdx.x; idx < kC * kC / 4; idx += kNT) {
+      cp16(st_w(st) + 4 * idx, w + 4 * idx);
+      cp16(st_k(st) + 4 * idx, kd + 4 * idx);
+    }
+    for (int idx = threadIdx.x; idx < kC * kCols / 4; idx += kNT) {
+      const int i = idx / (kCols / 4), j = 4 * (idx % (kCols / 4));
+      cp16(st_u(st) + i * kCols + j, X + ch * KV + static_cast<int64_t>(i) * V + v0 + j);
+    }
+    if (threadIdx.x < kC / 4) cp16(st_g(st) + 4 * threadIdx.x, gamma + ch * kC + 4 * threadIdx.x);
+    commit();
+  };
+
+  // ldmatrix lane offsets (as gla_mma16.cuh's mma_ab): A row-major, Aᵀ from [k][m] storage,
+  // B from [k][n] storage, each read transposed where the operand needs it
+  const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
+  const int at_k = (lane & 7) + ((lane >> 4) << 3), at_m = 16 * warp + (((lane >> 3) & 1) << 3);
+  const int b_row = lane & 15, b_col = (lane >> 4) << 3;
+
+  if (count > 0) prefetch(0, 0);
+  for (int64_t it = 0; it < count; ++it) {
+    const int st = static_cast<int>(it & 1);
+    if (it + 1 < count) {
+      // stage st ^ 1 was last read (W, kdec, U, γ) before the second barrier of iteration it − 1
+      prefetch(it + 1, st ^ 1);
+      wait_group<1>();
+    } else {
+      wait_group<0>();
+    }
+    __syncthreads();  // this chunk's copies visible; every warp past the last chunk's products
+    const int64_t ch = (first + it) * H + h;
+    // W and kdec to bf16 tiles; S to its bf16 tile and, in fp32, to the saved entering states
+    for (int idx = threadIdx.x; idx < kC * kC / 4; idx += kNT) {
+      const int i = idx / (kC / 4), j = 4 * (idx % (kC / 4));
+      const float4 w = *reinterpret_cast<const float4*>(st_w(st) + 4 * idx);
+      const float4 kd = *reinterpret_cast<const float4*>(st_k(st) + 4 * idx);
+      *reinterpret_cast<uint2*>(sW + i * kLdK + j) = make_uint2(m16::pack2<E>(w.x, w.y), m16::pack2<E>(w.z, w.w));
+      *reinterpret_cast<uint2*>(sKd + i * kLdK + j) =
+          make_uint2(m16::pack2<E>(kd.x, kd.y), m16::pack2<E>(kd.z, kd.w));
+    }
+#pragma unroll
+    for (int nt = 0; nt < 2; ++nt) {
+      const int c = 8 * nt + 2 * t;
+      *reinterpret_cast<uint32_t*>(sS + r_lo * kLdN + c) = m16::pack2<E>(S[nt][0], S[nt][1]);
+      *reinterpret_cast<uint32_t*>(sS + r_hi * kLdN + c) = m16::pack2<E>(S[nt][2], S[nt][3]);
+    }
+    store_state(saved + ch * KV);
+    const float g_lo = st_g(st)[r_lo], g_hi = st_g(st)[r_hi];  // read before the stage is reused
+    __syncthreads();  // W16, kdec16, S16 complete
+    // new_v[16·warp + ·][16 columns] = U − W · S
+    float acc[2][4] = {};
+#pragma unroll
+    for (int ks = 0; ks < kC / 16; ++ks) {
+      uint32_t af[4], bf[4];
+      m16::ldsm_x4(af, sW + a_row * kLdK + ks * 16 + a_col);
+      m16::ldsm_x4_trans(bf, sS + (ks * 16 + b_row) * kLdN + b_col);
+      m16::mma<E>(acc[0], af, bf[0], bf[1]);
+      m16::mma<E>(acc[1], af, bf[2], bf[3]);
+    }
+    float* Xc = X + ch * KV;
+#pragma unroll
+    for (int nt = 0; nt < 2; ++nt) {
+      const int c = 8 * nt + 2 * t;
+      const float* u = st_u(st);
+      const float n0 = u[r_lo * kCols + c] - acc[nt][0], n1 = u[r_lo * kCols + c + 1] - acc[nt][1];
+      const float n2 = u[r_hi * kCols + c] - acc[nt][2], n3 = u[r_hi * kCols + c + 1] - acc[nt][3];
+      *reinterpret_cast<float2*>(Xc + static_cast<int64_t>(r_lo) * V + v0 + c) = make_float2(n0, n1);
+      *reinterpret_cast<float2*>(Xc + static_cast<int64_t>(r_hi) * V + v0 + c) = make_float2(n2, n3);
+      *reinterpret_cast<uint32_t*>(sN + r_lo * kLdN + c) = m16::pack2<E>(n0, n1);
+      *reinterpret_cast<uint32_t*>(sN + r_hi * kLdN + c) = m16::pack2<E>(n2, n3);
+    }
+    __syncthreads();  // new_v16 complete; the stage's W, kdec, U, γ no longer read
+    // S ← diag(γ) S + kdecᵀ new_v (state rows are K indices: this lane's rows r_lo, r_hi)
+#pragma unroll
+    for (int nt = 0; nt < 2; ++nt) {
+      S[nt][0] *= g_lo;
+      S[nt][1] *= g_lo;
+      S[nt][2] *= g_hi;
+      S[nt][3] *= g_hi;
+    }
+#pragma unroll
+    for (int ks = 0; ks < kC / 16; ++ks) {
+      uint32_t af[4], bf[4];
+      m16::ldsm_x4_trans(af, sKd + (ks * 16 + at_k) * kLdK + at_m);
+      m16::ldsm_x4_trans(bf, sN + (ks * 16 + b_row) * kLdN + b_col);
+      m16::mma<E>(S[0], af, bf[0], bf[1]);
+      m16::mma<E>(S[1], af, bf[2], bf[3]);
+    }
+  }
+  store_state(finish + nh * KV);
+}
+
+}  // namespace horizonstream::cuda::gd16
