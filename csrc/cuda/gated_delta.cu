@@ -1197,7 +1197,8 @@ struct Scratch {
 // shapes and dtypes, and the backward's recomputation, keep gd_state_kernel. Read at every
 // call; anything else is an error. Opt-in until it has run on a GPU.
 template <typename T>
-bool use_state16(bool for_backward, int64_t K, int64_t V, const Scratch& sc) {
+bool use_state16(bool for_backward, int64_t K, int64_t V, const Scratch& sc, const at::Tensor& h0,
+                 const at::Tensor& final_state) {
   const char* v = std::getenv("HORIZONSTREAM_GD_STATE");
   bool wanted = false;
   if (v != nullptr && *v != '\0' && std::strcmp(v, "tf32") != 0) {
@@ -1205,9 +1206,11 @@ bool use_state16(bool for_backward, int64_t K, int64_t V, const Scratch& sc) {
                 "'");
     wanted = true;
   }
-  auto aligned = [](const at::Tensor& x) { return reinterpret_cast<uintptr_t>(x.data_ptr()) % 16 == 0; };
+  auto aligned = [](const at::Tensor& x, int bytes) { return reinterpret_cast<uintptr_t>(x.data_ptr()) % bytes == 0; };
+  // 16 bytes for the cp.async sources, 8 for the float2 state reads and writes
   return wanted && !for_backward && std::is_same<T, at::BFloat16>::value && K == gd16::kC && V % gd16::kCols == 0 &&
-         aligned(sc.w) && aligned(sc.kdec) && aligned(sc.u) && aligned(sc.gamma) && aligned(sc.states);
+         aligned(sc.w, 16) && aligned(sc.kdec, 16) && aligned(sc.u, 16) && aligned(sc.gamma, 16) &&
+         aligned(sc.states, 8) && aligned(final_state, 8) && (!h0.defined() || aligned(h0, 8));
 }
 
 template <typename T>
@@ -1243,7 +1246,7 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         for_backward ? sc.ke.data_ptr<float>() : nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
-  if (use_state16<T>(for_backward, K, V, sc)) {
+  if (use_state16<T>(for_backward, K, V, sc, h0, final_state)) {
     const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
     allow_smem(gd16::gd_state16_kernel, gd16::kSmem);
     gd16::gd_state16_kernel<<<grid16, gd16::kNT, gd16::kSmem, stream>>>(

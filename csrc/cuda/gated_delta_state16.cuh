@@ -125,7 +125,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict
   for (int64_t it = 0; it < count; ++it) {
     const int st = static_cast<int>(it & 1);
     if (it + 1 < count) {
-      // stage st ^ 1 was last read (W, kdec, U, γ) before the second barrier of iteration it − 1
+      // stage st ^ 1 was last read (W, kdec, U, γ) before the third barrier of iteration it − 1
       prefetch(it + 1, st ^ 1);
       wait_group<1>();
     } else {
