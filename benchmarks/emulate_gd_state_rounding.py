@@ -51,24 +51,45 @@ def exact(x):
     return x
 
 
-def chunk_terms(q, k, v, g, beta, scale):
-    """Per-chunk terms of one head in fp64: q, k, g [n, C, K], v [n, C, V], beta [n, C]."""
+def chunk_terms(q, k, v, g, beta, scale, prep_round=exact):
+    """Per-chunk terms of one head in fp64: q, k, g [n, C, K], v [n, C, V], beta [n, C].
+
+    prep_round: rounding of the prep kernel's product operands. With `exact` the pair
+    products take the pairwise decays; otherwise they take gd_prep_kernel's factorisation
+    (reference r = b at the token before each 16-row block: row factor e^{b_i − r}, column
+    factor e^{r − b_j}) with the factored q, k rounded, and W, U their rounded Tinv and
+    right-hand sides: what a bf16 prep kernel would multiply."""
     b = g.cumsum(1)
     n = q.shape[0]
-    M = torch.empty(n, C, C, dtype=torch.float64)
-    A = torch.empty(n, C, C, dtype=torch.float64)
-    for c0 in range(0, n, 16):  # pairwise decays, 16 chunks at a time (memory)
-        bb = b[c0:c0 + 16]
-        decay = torch.exp((bb[:, :, None, :] - bb[:, None, :, :]).clamp(max=0.0))  # i ≥ j: ≤ 0
-        M[c0:c0 + 16] = torch.einsum("nic,njc,nijc->nij", k[c0:c0 + 16], k[c0:c0 + 16], decay)
-        A[c0:c0 + 16] = torch.einsum("nic,njc,nijc->nij", q[c0:c0 + 16] * scale, k[c0:c0 + 16], decay)
     lower = torch.tril(torch.ones(C, C, dtype=torch.bool), -1)
+    eye = torch.eye(C, dtype=torch.float64)
+    if prep_round is exact:
+        M = torch.empty(n, C, C, dtype=torch.float64)
+        A = torch.empty(n, C, C, dtype=torch.float64)
+        for c0 in range(0, n, 16):  # pairwise decays, 16 chunks at a time (memory)
+            bb = b[c0:c0 + 16]
+            decay = torch.exp((bb[:, :, None, :] - bb[:, None, :, :]).clamp(max=0.0))  # i ≥ j: ≤ 0
+            M[c0:c0 + 16] = torch.einsum("nic,njc,nijc->nij", k[c0:c0 + 16], k[c0:c0 + 16], decay)
+            A[c0:c0 + 16] = torch.einsum("nic,njc,nijc->nij", q[c0:c0 + 16] * scale, k[c0:c0 + 16], decay)
+    else:
+        # per 16-row block of i: r = b at the token before the block (0 for the first)
+        r = torch.zeros(n, 4, b.shape[-1], dtype=torch.float64)
+        r[:, 1:] = b[:, 15:63:16]
+        blk = torch.arange(C) // 16
+        row = torch.exp(b - r[:, blk])                           # e^{b_i − r_blk(i)} ≤ 1
+        M = torch.zeros(n, C, C, dtype=torch.float64)
+        A = torch.zeros(n, C, C, dtype=torch.float64)
+        for bi in range(4):
+            rows = slice(16 * bi, 16 * bi + 16)
+            col = torch.exp(r[:, bi:bi + 1] - b[:, :16 * bi + 16])  # e^{r_bi − b_j}, j ≤ block end
+            kj = prep_round(k[:, :16 * bi + 16] * col)
+            M[:, rows, :16 * bi + 16] = prep_round(k[:, rows] * row[:, rows]) @ kj.transpose(1, 2)
+            A[:, rows, :16 * bi + 16] = prep_round(scale * q[:, rows] * row[:, rows]) @ kj.transpose(1, 2)
     M = M * lower
     A = A * torch.tril(torch.ones(C, C, dtype=torch.bool))
-    eye = torch.eye(C, dtype=torch.float64)
     Tinv = torch.linalg.solve_triangular(eye + beta[:, :, None] * M, eye.expand(n, C, C), upper=False)
-    W = Tinv @ (beta[:, :, None] * k * torch.exp(b))
-    U = Tinv @ (beta[:, :, None] * v)
+    W = prep_round(Tinv) @ prep_round(beta[:, :, None] * k * torch.exp(b))
+    U = prep_round(Tinv) @ prep_round(beta[:, :, None] * v)
     qe = scale * q * torch.exp(b)
     bl = b[:, -1:, :]
     kdec = k * torch.exp(bl - b)
@@ -98,6 +119,15 @@ VARIANTS = {
 }
 
 
+# the prep kernel's operands rounded too (with the state pass as named)
+PREP_VARIANTS = {
+    "prep TF32 (now) + state TF32 (now)": (tf32, VARIANTS["TF32 everywhere (gd_state_kernel now, bf16 inputs)"]),
+    "prep TF32 + state bf16 (gd_state16_kernel)": (tf32, VARIANTS["bf16 W, kdec, new_v; bf16 S"]),
+    "prep bf16 + state bf16": (bf16, VARIANTS["bf16 W, kdec, new_v; bf16 S"]),
+    "prep hi + lo + state bf16": (bf16_hi_lo, VARIANTS["bf16 W, kdec, new_v; bf16 S"]),
+}
+
+
 def main():
     T = int(sys.argv[1]) if len(sys.argv) > 1 else 35456
     H = int(sys.argv[2]) if len(sys.argv) > 2 else 4
@@ -112,20 +142,26 @@ def main():
     v, beta = v.double(), beta.double()
     scale = 64 ** -0.5
     n = T // C
-    errs = {name: [] for name in VARIANTS}
+    errs = {name: [] for name in list(VARIANTS) + list(PREP_VARIANTS)}
     for h in range(H):
         per = lambda x: x[0, :, h].reshape(n, C, -1)  # noqa: E731
-        terms = chunk_terms(per(q), per(k), per(v), per(g), beta[0, :, h].reshape(n, C), scale)
+        args = (per(q), per(k), per(v), per(g), beta[0, :, h].reshape(n, C), scale)
+        terms = chunk_terms(*args)
         ref_o, ref_s = state_pass(terms, *VARIANTS["fp64 (reference)"])
-        for name, rounding in VARIANTS.items():
-            o, s = state_pass(terms, *rounding)
+
+        def record(name, o, s):
             errs[name].append((float((o - ref_o).norm() / ref_o.norm()), float((s - ref_s).norm() / ref_s.norm())))
+
+        for name, rounding in VARIANTS.items():
+            record(name, *state_pass(terms, *rounding))
+        for name, (prep_round, state_rounding) in PREP_VARIANTS.items():
+            record(name, *state_pass(chunk_terms(*args, prep_round=prep_round), *state_rounding))
     gates = "weak decay" if weak else "A_log/dt_bias gate"
     print(f"T = {T} ({n} chunks), H = {H}, bench inputs (bf16, l2 norm, {gates})")
     for name, e in errs.items():
         worst_o = max(x[0] for x in e)
         worst_s = max(x[1] for x in e)
-        print(f"  {name:55s} o {worst_o:.2e}   final state {worst_s:.2e}   (worst head)")
+        print(f"  {name:60s} o {worst_o:.2e}   final state {worst_s:.2e}   (worst head)")
 
 
 if __name__ == "__main__":
