@@ -7,9 +7,10 @@ U = Tinv diag(β) V) and then runs the state pass
     new_v = U − W S,   o = (scale·Q ⊙ e^b) S + A new_v,   S ← diag(γ) S + kdecᵀ new_v
 
 with chosen operands of its two products (W·S and kdecᵀ·new_v) rounded before each product:
-TF32 (what gd_state_kernel does now for bf16 inputs), bf16, or a bf16 hi + lo pair. The
-per-chunk terms and the output product stay exact, so the differences are the state pass's
-alone. Errors are ‖a − b‖ / ‖b‖ against the fp64 chunk form, for o and the final state,
+TF32 (what gd_state_kernel does now for bf16 inputs), bf16, or a bf16 hi + lo pair. In the
+first variants the per-chunk terms and the output product stay exact, so the differences
+are the state pass's alone; the "prep …" variants also round the prep kernel's product
+operands (its blocked factorisation of M and A, Tinv and the right-hand sides of W and U). Errors are ‖a − b‖ / ‖b‖ against the fp64 chunk form, for o and the final state,
 the metric of tests/test_gated_delta_cuda.py (bf16 bound there: 1.5e-2).
 
 Inputs as the benchmark's (`_gated_delta_inputs`: bf16 q, k, v, g, β; the in-op l2 norm and
