@@ -30,26 +30,9 @@ import torch
 
 from horizonstream_kernels.bench import _gated_delta_inputs
 from horizonstream_kernels.reference.gated_delta import gate_from_logits, l2_normalize
+from operand_rounding import bf16, bf16_hi_lo, exact, tf32
 
 C = 64  # tokens per chunk
-
-
-def tf32(x):
-    i = x.float().contiguous().view(torch.int32)
-    return ((i + 0x1000) & ~0x1FFF).view(torch.float32).double()
-
-
-def bf16(x):
-    return x.to(torch.bfloat16).double()
-
-
-def bf16_hi_lo(x):
-    hi = x.to(torch.bfloat16).double()
-    return hi + (x - hi).to(torch.bfloat16).double()
-
-
-def exact(x):
-    return x
 
 
 def chunk_terms(q, k, v, g, beta, scale, prep_round=exact):

@@ -18,25 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from horizonstream_kernels.reference import chunk_gla_reference
-
-
-def tf32(x):
-    i = x.float().contiguous().view(torch.int32)
-    return ((i + 0x1000) & ~0x1FFF).view(torch.float32).double()
-
-
-def bf16(x):
-    return x.to(torch.bfloat16).double()
-
-
-def bf16_hi_lo(x):
-    """x as the sum of two bf16 values (chunk_grad16_kernel's split operands)."""
-    hi = x.to(torch.bfloat16).double()
-    return hi + (x - hi).to(torch.bfloat16).double()
-
-
-def exact(x):
-    return x
+from operand_rounding import bf16, bf16_hi_lo, exact, tf32
 
 
 def main(T: int = 4096, B: int = 2, H: int = 3, D: int = 64, C: int = 64) -> None:

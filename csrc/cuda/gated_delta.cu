@@ -57,6 +57,7 @@
 #include <type_traits>
 
 #include "cuda/chunk_plan.h"
+#include "cuda/env_choice.h"
 #include "cuda/gated_delta_state16.cuh"
 #include "cuda/gated_delta_tiles.cuh"
 #include "cuda/tile_stage.cuh"
@@ -1148,17 +1149,12 @@ static_assert(state_layout(kMaxDim, true, 1).bytes <= 227 * 1024 &&
 // forward 1.22 (64) against 1.37 ms (16). f(std::integral_constant<int, kVW>{}).
 template <typename F>
 void by_state_cols(int64_t pairs, const at::Device& dev, F&& f) {
-  const char* v = std::getenv("HORIZONSTREAM_GD_STATE_COLS");
-  bool narrow = false;
-  if (v == nullptr || *v == '\0' || std::strcmp(v, "auto") == 0) {
+  const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE_COLS", {"auto", "64", "16"});
+  bool narrow = choice == 2;
+  if (choice == 0) {
     int sms = 0;
     C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev.index()));
     narrow = 2 * pairs <= sms;
-  } else if (std::strcmp(v, "16") == 0) {
-    narrow = true;
-  } else {
-    TORCH_CHECK(std::strcmp(v, "64") == 0, "chunk_gated_delta: HORIZONSTREAM_GD_STATE_COLS must be auto, 64 or 16, got '",
-                v, "'");
   }
   if (narrow) {
     f(std::integral_constant<int, 16>{});
@@ -1199,13 +1195,7 @@ struct Scratch {
 template <typename T>
 bool use_state16(bool for_backward, int64_t K, int64_t V, const Scratch& sc, const at::Tensor& h0,
                  const at::Tensor& final_state) {
-  const char* v = std::getenv("HORIZONSTREAM_GD_STATE");
-  bool wanted = false;
-  if (v != nullptr && *v != '\0' && std::strcmp(v, "tf32") != 0) {
-    TORCH_CHECK(std::strcmp(v, "bf16") == 0, "chunk_gated_delta: HORIZONSTREAM_GD_STATE must be tf32 or bf16, got '", v,
-                "'");
-    wanted = true;
-  }
+  const bool wanted = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE", {"tf32", "bf16"}) == 1;
   auto aligned = [](const at::Tensor& x, int bytes) { return reinterpret_cast<uintptr_t>(x.data_ptr()) % bytes == 0; };
   // 16 bytes for the cp.async sources, 8 for the float2 state reads and writes
   return wanted && !for_backward && std::is_same<T, at::BFloat16>::value && K == gd16::kC && V % gd16::kCols == 0 &&

@@ -94,11 +94,18 @@ __global__ void __launch_bounds__(kWarps * 32) prepare_kernel(
   }
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> gated_delta_prepare_cuda(
-    const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& g_,
-    const std::optional<at::Tensor>& A_log_, const std::optional<at::Tensor>& dt_bias_, bool l2norm,
-    bool gate) {
-  constexpr const char* op = "gated_delta_prepare";
+// The checked inputs of both passes: q, k contiguous when the norm reads them, g in its own
+// dtype when it is q's (native) or converted to fp32 once (q itself when the gate is off: the
+// kernels do not read it then), A_log / dt_bias as fp32.
+struct PrepareInputs {
+  at::Tensor q, k, g, A_log, dt_bias;
+  int64_t H, K;
+  bool native;
+};
+
+PrepareInputs check_prepare_inputs(const char* op, const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& g_,
+                                   const std::optional<at::Tensor>& A_log_, const std::optional<at::Tensor>& dt_bias_,
+                                   bool l2norm, bool gate) {
   TORCH_CHECK(q_.dim() == 4 && k_.sizes() == q_.sizes() && g_.sizes() == q_.sizes(), op,
               ": q, k, g must be [B, T, H, K] of one shape");
   TORCH_CHECK(q_.scalar_type() == k_.scalar_type(), op, ": q and k must share a dtype");
@@ -108,57 +115,71 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> gated_delta_prepare_cuda(
   const auto gt = g_.scalar_type();
   TORCH_CHECK(!gate || gt == at::kFloat || gt == at::kHalf || gt == at::kBFloat16, op,
               ": g must be float32, float16 or bfloat16 on CUDA, got ", gt);
-  const int64_t H = q_.size(2), K = q_.size(3);
-  TORCH_CHECK(K >= 1 && K <= kMaxK, op, ": the CUDA kernel supports 1 <= K <= 256, got K=", K);
+  PrepareInputs in;
+  in.H = q_.size(2);
+  in.K = q_.size(3);
+  TORCH_CHECK(in.K >= 1 && in.K <= kMaxK, op, ": the CUDA kernel supports 1 <= K <= 256, got K=", in.K);
   TORCH_CHECK(!gate || (A_log_.has_value() && A_log_->defined()), op, ": the gate needs A_log");
   for (const at::Tensor* x : {&k_, &g_})
     TORCH_CHECK(x->device() == q_.device(), op, ": q, k, g must be on ", q_.device());
-  const c10::cuda::CUDAGuard guard(q_.device());
   // q and k are read only for the norm: no copies of them for a gate-only call
-  const at::Tensor q = l2norm ? q_.contiguous() : q_, k = l2norm ? k_.contiguous() : k_;
-  at::Tensor A_log, dt_bias;
+  in.q = l2norm ? q_.contiguous() : q_;
+  in.k = l2norm ? k_.contiguous() : k_;
   if (gate) {
-    TORCH_CHECK(A_log_->device() == q.device(), op, ": A_log must be on ", q.device());
-    A_log = A_log_->to(at::kFloat).contiguous();
-    TORCH_CHECK(A_log.numel() == H, op, ": A_log must have H = ", H, " entries");
+    TORCH_CHECK(A_log_->device() == q_.device(), op, ": A_log must be on ", q_.device());
+    in.A_log = A_log_->to(at::kFloat).contiguous();
+    TORCH_CHECK(in.A_log.numel() == in.H, op, ": A_log must have H = ", in.H, " entries");
     if (dt_bias_.has_value() && dt_bias_->defined()) {
-      TORCH_CHECK(dt_bias_->device() == q.device(), op, ": dt_bias must be on ", q.device());
-      dt_bias = dt_bias_->to(at::kFloat).contiguous();
-      TORCH_CHECK(dt_bias.numel() == H * K, op, ": dt_bias must have H·K = ", H * K, " entries");
+      TORCH_CHECK(dt_bias_->device() == q_.device(), op, ": dt_bias must be on ", q_.device());
+      in.dt_bias = dt_bias_->to(at::kFloat).contiguous();
+      TORCH_CHECK(in.dt_bias.numel() == in.H * in.K, op, ": dt_bias must have H·K = ", in.H * in.K, " entries");
     }
   }
+  in.native = !gate || gt == q_.scalar_type();
+  in.g = !gate ? in.q : (in.native ? g_.contiguous() : g_.to(at::kFloat).contiguous());
+  return in;
+}
+
+// f(T{}, G{}) for q's dtype T and the gate's storage type G (T when native, else float).
+template <typename F>
+void dispatch_prepare(at::ScalarType qt, bool native, F&& f) {
+  auto by_gate = [&](auto t_tag) {
+    using T = decltype(t_tag);
+    if (native) f(T{}, T{});
+    else f(T{}, float{});
+  };
+  switch (qt) {
+    case at::kFloat: by_gate(float{}); break;
+    case at::kHalf: by_gate(at::Half{}); break;
+    default: by_gate(at::BFloat16{}); break;
+  }
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> gated_delta_prepare_cuda(
+    const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& g_,
+    const std::optional<at::Tensor>& A_log_, const std::optional<at::Tensor>& dt_bias_, bool l2norm,
+    bool gate) {
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const PrepareInputs in = check_prepare_inputs("gated_delta_prepare", q_, k_, g_, A_log_, dt_bias_, l2norm, gate);
+  const at::Tensor &q = in.q, &k = in.k;
   // outputs that were not asked for are empty (an op's outputs may not alias its inputs)
   at::Tensor qn = l2norm ? at::empty_like(q) : at::empty({0}, q.options());
   at::Tensor kn = l2norm ? at::empty_like(k) : at::empty({0}, k.options());
   at::Tensor g_eff = gate ? at::empty(q.sizes(), q.options().dtype(at::kFloat))
                           : at::empty({0}, q.options().dtype(at::kFloat));
-  const int64_t rows = q.numel() / K;
+  const int64_t rows = q.numel() / in.K;
   if (rows == 0 || (!l2norm && !gate)) return {qn, kn, g_eff};
-  // g is read in its own dtype when it is q's, else converted to fp32 once (not at all
-  // when the gate is off: the kernel does not read it then)
-  const bool native = !gate || g_.scalar_type() == q.scalar_type();
-  const at::Tensor g = !gate ? q : (native ? g_.contiguous() : g_.to(at::kFloat).contiguous());
   const dim3 grid(static_cast<unsigned>((rows + kWarps - 1) / kWarps));
-  auto launch = [&](auto t_tag, auto g_tag) {
+  dispatch_prepare(q.scalar_type(), in.native, [&](auto t_tag, auto g_tag) {
     using T = decltype(t_tag);
     using G = decltype(g_tag);
     prepare_kernel<T, G><<<grid, kWarps * 32, 0, c10::cuda::getCurrentCUDAStream()>>>(
-        l2norm ? q.data_ptr<T>() : nullptr, l2norm ? k.data_ptr<T>() : nullptr, g.data_ptr<G>(), gate ? A_log.data_ptr<float>() : nullptr,
-        dt_bias.defined() ? dt_bias.data_ptr<float>() : nullptr, rows, static_cast<int>(H),
-        static_cast<int>(K), l2norm, gate, l2norm ? qn.data_ptr<T>() : nullptr,
+        l2norm ? q.data_ptr<T>() : nullptr, l2norm ? k.data_ptr<T>() : nullptr, in.g.data_ptr<G>(),
+        gate ? in.A_log.data_ptr<float>() : nullptr, in.dt_bias.defined() ? in.dt_bias.data_ptr<float>() : nullptr,
+        rows, static_cast<int>(in.H), static_cast<int>(in.K), l2norm, gate, l2norm ? qn.data_ptr<T>() : nullptr,
         l2norm ? kn.data_ptr<T>() : nullptr, gate ? g_eff.data_ptr<float>() : nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
-  };
-  auto by_gate = [&](auto t_tag) {
-    using T = decltype(t_tag);
-    if (native) launch(T{}, T{});
-    else launch(T{}, float{});
-  };
-  switch (q.scalar_type()) {
-    case at::kFloat: by_gate(float{}); break;
-    case at::kHalf: by_gate(at::Half{}); break;
-    default: by_gate(at::BFloat16{}); break;
-  }
+  });
   return {qn, kn, g_eff};
 }
 
@@ -264,42 +285,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> gated_del
     const std::optional<at::Tensor>& dt_bias_, const at::Tensor& dqn_, const at::Tensor& dkn_,
     const at::Tensor& dg_eff_, bool l2norm, bool gate) {
   constexpr const char* op = "gated_delta_prepare_bwd";
-  TORCH_CHECK(q_.dim() == 4 && k_.sizes() == q_.sizes() && g_.sizes() == q_.sizes(), op,
-              ": q, k, g must be [B, T, H, K] of one shape");
-  TORCH_CHECK(q_.scalar_type() == k_.scalar_type(), op, ": q and k must share a dtype");
-  TORCH_CHECK(q_.scalar_type() == at::kFloat || q_.scalar_type() == at::kHalf ||
-                  q_.scalar_type() == at::kBFloat16,
-              op, ": the CUDA kernel takes float32, float16 or bfloat16 q and k, got ", q_.scalar_type());
-  const auto gt = g_.scalar_type();
-  TORCH_CHECK(!gate || gt == at::kFloat || gt == at::kHalf || gt == at::kBFloat16, op,
-              ": g must be float32, float16 or bfloat16 on CUDA, got ", gt);
-  const int64_t B = q_.size(0), T = q_.size(1), H = q_.size(2), K = q_.size(3);
-  TORCH_CHECK(K >= 1 && K <= kMaxK, op, ": the CUDA kernel supports 1 <= K <= 256, got K=", K);
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const PrepareInputs in = check_prepare_inputs(op, q_, k_, g_, A_log_, dt_bias_, l2norm, gate);
+  const int64_t B = q_.size(0), T = q_.size(1), H = in.H, K = in.K;
   TORCH_CHECK(H >= 1 && H <= 65535, op, ": the CUDA kernel supports 1 <= H <= 65535, got H=", H);
-  TORCH_CHECK(!gate || (A_log_.has_value() && A_log_->defined()), op, ": the gate needs A_log");
   if (l2norm)
     TORCH_CHECK(dqn_.sizes() == q_.sizes() && dkn_.sizes() == q_.sizes(), op, ": dqn and dkn must have q's shape");
   if (gate) TORCH_CHECK(dg_eff_.sizes() == q_.sizes(), op, ": dg_eff must have g's shape");
-  for (const at::Tensor* x : {&k_, &g_, &dqn_, &dkn_, &dg_eff_})
+  for (const at::Tensor* x : {&dqn_, &dkn_, &dg_eff_})
     TORCH_CHECK(!x->defined() || x->numel() == 0 || x->device() == q_.device(), op, ": all tensors must be on ",
                 q_.device());
-  const c10::cuda::CUDAGuard guard(q_.device());
-  const at::Tensor q = l2norm ? q_.contiguous() : q_, k = l2norm ? k_.contiguous() : k_;
+  const at::Tensor &q = in.q, &k = in.k, &g = in.g;
   const at::Tensor dqn = l2norm ? dqn_.to(q.scalar_type()).contiguous() : q;
   const at::Tensor dkn = l2norm ? dkn_.to(q.scalar_type()).contiguous() : q;
-  at::Tensor A_log, dt_bias;
-  if (gate) {
-    TORCH_CHECK(A_log_->device() == q.device(), op, ": A_log must be on ", q.device());
-    A_log = A_log_->to(at::kFloat).contiguous();
-    TORCH_CHECK(A_log.numel() == H, op, ": A_log must have H = ", H, " entries");
-    if (dt_bias_.has_value() && dt_bias_->defined()) {
-      TORCH_CHECK(dt_bias_->device() == q.device(), op, ": dt_bias must be on ", q.device());
-      dt_bias = dt_bias_->to(at::kFloat).contiguous();
-      TORCH_CHECK(dt_bias.numel() == H * K, op, ": dt_bias must have H·K = ", H * K, " entries");
-    }
-  }
-  const bool native = !gate || gt == q.scalar_type();
-  const at::Tensor g = !gate ? q : (native ? g_.contiguous() : g_.to(at::kFloat).contiguous());
   const at::Tensor dg_eff = gate ? dg_eff_.to(at::kFloat).contiguous() : at::empty({0}, q.options().dtype(at::kFloat));
   const int64_t tokens = B * T;
   // ~kBwdBlocks blocks over the (token range, head) grid (8 per SM of an H100/H200), each
@@ -310,35 +308,28 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> gated_del
   at::Tensor dq = l2norm ? at::empty_like(q) : at::empty({0}, q.options());
   at::Tensor dk = l2norm ? at::empty_like(k) : at::empty({0}, k.options());
   at::Tensor dg = gate ? at::empty(q.sizes(), g.options()) : at::empty({0}, g_.options());
+  // every block of the launch writes all its partials, so only a launch-free call (no
+  // tokens) needs them zeroed
   const auto f32 = q.options().dtype(at::kFloat);
-  at::Tensor dA_parts = gate ? at::zeros({groups, H}, f32) : at::empty({0}, f32);
-  at::Tensor ddt_parts = gate ? at::zeros({groups, H, K}, f32) : at::empty({0}, f32);
+  auto partials = [&](at::IntArrayRef shape) { return tokens > 0 ? at::empty(shape, f32) : at::zeros(shape, f32); };
+  at::Tensor dA_parts = gate ? partials({groups, H}) : at::empty({0}, f32);
+  at::Tensor ddt_parts = gate ? partials({groups, H, K}) : at::empty({0}, f32);
   if (tokens > 0 && (l2norm || gate)) {
     const dim3 grid(static_cast<unsigned>(groups), static_cast<unsigned>(H));
-    auto launch = [&](auto t_tag, auto g_tag) {
+    dispatch_prepare(q.scalar_type(), in.native, [&](auto t_tag, auto g_tag) {
       using TT = decltype(t_tag);
       using GG = decltype(g_tag);
       prepare_bwd_kernel<TT, GG><<<grid, kWarps * 32, 0, c10::cuda::getCurrentCUDAStream()>>>(
           q.data_ptr<TT>(), k.data_ptr<TT>(), gate ? g.data_ptr<GG>() : nullptr,
-          gate ? A_log.data_ptr<float>() : nullptr, dt_bias.defined() ? dt_bias.data_ptr<float>() : nullptr,
+          gate ? in.A_log.data_ptr<float>() : nullptr, in.dt_bias.defined() ? in.dt_bias.data_ptr<float>() : nullptr,
           dqn.data_ptr<TT>(), dkn.data_ptr<TT>(), gate ? dg_eff.data_ptr<float>() : nullptr, tokens, span,
           static_cast<int>(H), static_cast<int>(K), l2norm, gate, l2norm ? dq.data_ptr<TT>() : nullptr,
           l2norm ? dk.data_ptr<TT>() : nullptr, gate ? dg.data_ptr<GG>() : nullptr,
           gate ? dA_parts.data_ptr<float>() : nullptr, gate ? ddt_parts.data_ptr<float>() : nullptr);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
-    };
-    auto by_gate = [&](auto t_tag) {
-      using TT = decltype(t_tag);
-      if (native) launch(TT{}, TT{});
-      else launch(TT{}, float{});
-    };
-    switch (q.scalar_type()) {
-      case at::kFloat: by_gate(float{}); break;
-      case at::kHalf: by_gate(at::Half{}); break;
-      default: by_gate(at::BFloat16{}); break;
-    }
+    });
   }
-  if (gate && !native) dg = dg.to(gt);  // computed in fp32 (g was converted for the forward too)
+  if (gate && !in.native) dg = dg.to(g_.scalar_type());  // computed in fp32 (g was converted for the forward too)
   return {dq, dk, dg, dA_parts, ddt_parts};
 }
 

@@ -38,6 +38,7 @@
 #include <type_traits>
 
 #include "cuda/chunk_plan.h"
+#include "cuda/env_choice.h"
 #include "cuda/gla_mma16.cuh"
 #include "cuda/tile_stage.cuh"
 
@@ -797,12 +798,7 @@ struct StatePass {
 // bf16 inputs (gla_mma16.cuh, or the TF32 kernels here), read at every call so that one
 // process can time both (benchmarks) and the tests can run both. Anything else is an
 // error, not a silent default.
-bool want_mma16() {
-  const char* v = std::getenv("HORIZONSTREAM_GLA_BF16");
-  if (v == nullptr || *v == '\0' || std::strcmp(v, "mma16") == 0) return true;
-  if (std::strcmp(v, "tf32") == 0) return false;
-  TORCH_CHECK(false, "chunk_gla: HORIZONSTREAM_GLA_BF16 must be mma16 or tf32, got '", v, "'");
-}
+bool want_mma16() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_BF16", {"mma16", "tf32"}) == 0; }
 
 bool aligned16(const at::Tensor& t) { return reinterpret_cast<uintptr_t>(t.data_ptr()) % 16 == 0; }
 
@@ -820,12 +816,7 @@ bool use_mma16(bool wanted, const at::Tensor& q, const at::Tensor& k, const at::
 // backward for bf16 inputs with K, V ≤ 64 (gla_mma16.cuh's chunk_grad16_kernel, or the TF32
 // kernel here). Run 5 (H100): every CUDA test passed on both, and fwd+bwd at (8, 2048, 16,
 // 64, 64) took 1.489 ms against 2.509 ms. Checked at every call, like HORIZONSTREAM_GLA_BF16.
-bool want_mma16_grad() {
-  const char* v = std::getenv("HORIZONSTREAM_GLA_BWD16");
-  if (v == nullptr || *v == '\0' || std::strcmp(v, "mma16") == 0) return true;
-  if (std::strcmp(v, "tf32") == 0) return false;
-  TORCH_CHECK(false, "chunk_gla: HORIZONSTREAM_GLA_BWD16 must be mma16 or tf32, got '", v, "'");
-}
+bool want_mma16_grad() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD16", {"mma16", "tf32"}) == 0; }
 
 bool use_mma16_grad(bool wanted, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                     const at::Tensor& g, const at::Tensor& dout, const GlaShapes& s) {
@@ -1053,12 +1044,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
 // HORIZONSTREAM_GLA_REC_GROUPS = 8 (default) | 4: the key groups per block of the token
 // recurrence (fused_recurrent_gla, gla_step) for K ≤ 64, read at every call for A/B timing;
 // anything else is an error. 4 is not yet measured.
-int rec_groups() {
-  const char* v = std::getenv("HORIZONSTREAM_GLA_REC_GROUPS");
-  if (v == nullptr || *v == '\0' || std::strcmp(v, "8") == 0) return 8;
-  if (std::strcmp(v, "4") == 0) return 4;
-  TORCH_CHECK(false, "gla: HORIZONSTREAM_GLA_REC_GROUPS must be 8 or 4, got '", v, "'");
-}
+int rec_groups() { return env_choice("gla", "HORIZONSTREAM_GLA_REC_GROUPS", {"8", "4"}) == 0 ? 8 : 4; }
 
 // g may stay in q's dtype (read as such by the kernel) or be anything else (then converted
 // to fp32 once here). bounds: see recurrent_kernel.

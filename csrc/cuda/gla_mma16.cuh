@@ -102,6 +102,17 @@ __device__ __forceinline__ void scan_segments(const G* sg, float* sb, float* tot
   *reinterpret_cast<float2*>(tot + warp * kW + c) = make_float2(a0, a1);
 }
 
+// The gate of the older of two cp.async groups scanned while the other group's tiles land:
+// waits for the gate, scan_segments, then waits for the rest; both visible after the barriers.
+template <typename G>
+__device__ __forceinline__ void scan_while_tiles_land(const G* sg, float* sb, float* tot) {
+  cp_async_wait<1>();
+  __syncthreads();
+  scan_segments(sg, sb, tot);
+  cp_async_wait<0>();
+  __syncthreads();
+}
+
 // Σ of the totals of the segments above `seg` (seg = 4: the chunk's total b_L) for this
 // lane's two channels.
 __device__ __forceinline__ float2 segment_offset(const float* tot, int seg) {
@@ -300,11 +311,7 @@ __global__ void __launch_bounds__(kNT) chunk_outer16_kernel(
   stage_tile16(sk, kLd, k + t0 * krow + h * K + k0, krow, L, K - k0);
   stage_tile16(sv, kLd, v + t0 * vrow + h * V + v0, vrow, L, V - v0);
   cp_async_commit();
-  cp_async_wait<1>();  // the gate; k and v stay in flight during the scan
-  __syncthreads();
-  scan_segments(sg, sb, tot);
-  cp_async_wait<0>();
-  __syncthreads();
+  scan_while_tiles_land(sg, sb, tot);  // k and v stay in flight during the scan
   const int warp = static_cast<int>(threadIdx.x) / 32, c2 = 2 * (static_cast<int>(threadIdx.x) % 32);
   const float2 off = segment_offset(tot, warp), total = segment_offset(tot, 4);
   bool bad = false;
@@ -398,11 +405,7 @@ __global__ void __launch_bounds__(kNT) chunk_output16_kernel(
     stage_tile16(sk, kLd, k + t0 * krow + h * K + k0, krow, L, K - k0);
     stage_tile16(ss, kLd, S_c + static_cast<int64_t>(k0) * V + v0, V, K - k0, V - v0);
     cp_async_commit();
-    cp_async_wait<1>();
-    __syncthreads();
-    scan_segments(sg, sb, tot);
-    cp_async_wait<0>();
-    __syncthreads();
+    scan_while_tiles_land(sg, sb, tot);
     const float2 off = segment_offset(tot, warp);
 #pragma unroll 4
     for (int i = 0; i < 16; ++i) {
@@ -562,11 +565,7 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
   stage_tile16(sdo, kLd, dout + t0 * vrow + h * V, vrow, L, V);
   cp_async_commit();
   split_state_tile(states + (c * H + h) * KV, K, V, sxhi, sxlo);  // S, while the copies land
-  cp_async_wait<1>();
-  __syncthreads();
-  scan_segments(sg, sb, tot);
-  cp_async_wait<0>();
-  __syncthreads();
+  scan_while_tiles_land(sg, sb, tot);
   // b with its segment offset; non-exact chunks: q, k → (scale·q ⊙ e^b), (k ⊙ e^{−b}) as
   // hi (in place) + lo planes
   {

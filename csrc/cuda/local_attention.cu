@@ -39,6 +39,7 @@
 #include <type_traits>
 
 #include "cuda/local_attention.cuh"
+#include "cuda/env_choice.h"
 
 namespace horizonstream::cuda::la {
 
@@ -149,12 +150,23 @@ __device__ __forceinline__ float row_channel(const float (&v)[kSlots], int partn
   return out;
 }
 
+// The first row of this warp's first step of a row pass, and the rows between its steps.
+__device__ __forceinline__ int64_t row_pass_first() {
+  return (static_cast<int64_t>(blockIdx.x) * kPrepWarps + threadIdx.x / 32) * kRowsInFlight;
+}
+__device__ __forceinline__ int64_t row_pass_step() {
+  return static_cast<int64_t>(gridDim.x) * kPrepWarps * kRowsInFlight;
+}
+
 // The rotation rule of the channels a lane holds (c = lane + 32·s), fixed for the kernel.
 template <int kSlots>
 struct LaneRope {
   ChannelRule rule[kSlots];
   double freq[kSlots];
-  __device__ void init(const Rope& rope, const double* table, int D) {
+  // table: the block's shared frequency table (kMaxHeadDim doubles), filled here; a barrier.
+  __device__ void init(double* table, const Rope& rope, int D) {
+    fill_freq<kPrepWarps * 32>(table, rope, D);
+    __syncthreads();
     const int lane = threadIdx.x % 32;
 #pragma unroll
     for (int s = 0; s < kSlots; ++s) {
@@ -179,12 +191,6 @@ struct LaneRope {
   }
 };
 
-__device__ __forceinline__ void fill_freq_table(double* table, const Rope& rope, int D) {
-  if (rope.pos != nullptr)
-    for (int c = threadIdx.x; c < D; c += blockDim.x) table[c] = rope_freq(channel_rule(c, rope.sections), rope.base);
-  __syncthreads();
-}
-
 // x rows (b, n, h) → out[.., b, h, n, :Dpad]: rotated, times mul (and the row's gate), split
 // into kParts planes, channels past D written as 0 (they meet zeros in every product); with
 // dot_with, dot_out[b, h, n] = Σ_c x · dot_with over the raw rows. kSlots = Dpad / 32.
@@ -193,14 +199,11 @@ __global__ void __launch_bounds__(kPrepWarps * 32) prep_kernel(const PrepArgs<T>
   using E = typename MmaType<T>::E;
   constexpr int kP = MmaType<T>::kParts;
   __shared__ double table[kMaxHeadDim];
-  fill_freq_table(table, a.rope, a.D);
   LaneRope<kSlots> lane_rope;
-  lane_rope.init(a.rope, table, a.D);
+  lane_rope.init(table, a.rope, a.D);
   const int lane = threadIdx.x % 32;
   const int64_t rows = static_cast<int64_t>(a.B) * a.N * a.H;
-  const int64_t step = static_cast<int64_t>(gridDim.x) * kPrepWarps * kRowsInFlight;
-  for (int64_t first = (static_cast<int64_t>(blockIdx.x) * kPrepWarps + threadIdx.x / 32) * kRowsInFlight;
-       first < rows; first += step) {
+  for (int64_t first = row_pass_first(); first < rows; first += row_pass_step()) {
     float x[kRowsInFlight][kSlots], o[kRowsInFlight][kSlots];
 #pragma unroll
     for (int r = 0; r < kRowsInFlight; ++r)
@@ -251,13 +254,10 @@ __global__ void __launch_bounds__(kPrepWarps * 32) dq_finish_kernel(const float*
                                                                     int64_t rows, int N, int H, int D, int Dpad,
                                                                     float scale, Rope rope) {
   __shared__ double table[kMaxHeadDim];
-  fill_freq_table(table, rope, D);
   LaneRope<kSlots> lane_rope;
-  lane_rope.init(rope, table, D);
+  lane_rope.init(table, rope, D);
   const int lane = threadIdx.x % 32;
-  const int64_t step = static_cast<int64_t>(gridDim.x) * kPrepWarps * kRowsInFlight;
-  for (int64_t first = (static_cast<int64_t>(blockIdx.x) * kPrepWarps + threadIdx.x / 32) * kRowsInFlight;
-       first < rows; first += step) {
+  for (int64_t first = row_pass_first(); first < rows; first += row_pass_step()) {
     float x[kRowsInFlight][kSlots];
 #pragma unroll
     for (int r = 0; r < kRowsInFlight; ++r)
@@ -478,21 +478,13 @@ std::pair<at::Tensor, at::Tensor> plan(const at::Tensor& q_frame, const at::Tens
 // HORIZONSTREAM_LA_FWD128 (local_attention.cuh), read at every call so that one process can
 // time the variants side by side; anything but m2 / w8 / r64 (or unset) is an error.
 Fwd128 fwd128_choice() {
-  const char* v = std::getenv("HORIZONSTREAM_LA_FWD128");
-  if (v == nullptr || *v == '\0' || std::strcmp(v, "m2") == 0) return Fwd128::kTwoMTiles;
-  if (std::strcmp(v, "r64") == 0) return Fwd128::kRows64;
-  if (std::strcmp(v, "w8") == 0) return Fwd128::kEightWarps;
-  TORCH_CHECK(false, "local_attention: HORIZONSTREAM_LA_FWD128 must be m2, w8 or r64, got '", v, "'");
+  constexpr Fwd128 kChoices[] = {Fwd128::kTwoMTiles, Fwd128::kEightWarps, Fwd128::kRows64};
+  return kChoices[env_choice("local_attention", "HORIZONSTREAM_LA_FWD128", {"m2", "w8", "r64"})];
 }
 
 // HORIZONSTREAM_LA_BWD_KEYS (local_attention.cuh), read at every call; anything but 64 /
 // 128 (or unset) is an error.
-int bwd_key_block() {
-  const char* v = std::getenv("HORIZONSTREAM_LA_BWD_KEYS");
-  if (v == nullptr || *v == '\0' || std::strcmp(v, "64") == 0) return 64;
-  if (std::strcmp(v, "128") == 0) return 128;
-  TORCH_CHECK(false, "local_attention: HORIZONSTREAM_LA_BWD_KEYS must be 64 or 128, got '", v, "'");
-}
+int bwd_key_block() { return env_choice("local_attention", "HORIZONSTREAM_LA_BWD_KEYS", {"64", "128"}) == 0 ? 64 : 128; }
 
 // |scale|·log2(e) for the exponent, at least 1e-30: scale = 0 then still gives exactly the
 // uniform weights (s·1e-30 rounds exp2 to 1) while masked entries (−inf) stay −inf instead

@@ -168,6 +168,14 @@ __device__ __forceinline__ double rope_freq(const ChannelRule& rule, double base
   return rule.axis < 0 ? 0.0 : pow(base, -2.0 * rule.j / rule.r);
 }
 
+// freq[c] = rope_freq of channel c for c < D, by the kNT threads of a block (nothing when
+// there is no rotation); the caller synchronises before reading it.
+template <int kNT>
+__device__ __forceinline__ void fill_freq(double* freq, const Rope& rope, int D) {
+  if (rope.pos == nullptr) return;
+  for (int c = threadIdx.x; c < D; c += kNT) freq[c] = rope_freq(channel_rule(c, rope.sections), rope.base);
+}
+
 // cos and sin (times `direction`, −1 rotates back) of the angle p·freq in fp32. The angle is
 // formed and reduced to [−π, π] in fp64 (positions reach the hundreds: an fp32 product
 // would carry ~1e-5 absolute error), then __sincosf, whose absolute error there is

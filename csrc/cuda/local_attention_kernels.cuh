@@ -219,12 +219,6 @@ __device__ __forceinline__ void write_rows(T* out, const float* staged, int rows
   }
 }
 
-template <int kNT = kThreads>
-__device__ __forceinline__ void fill_freq(double* freq, const Rope& rope, int D) {
-  if (rope.pos == nullptr) return;
-  for (int c = threadIdx.x; c < D; c += kNT) freq[c] = rope_freq(channel_rule(c, rope.sections), rope.base);
-}
-
 __device__ __forceinline__ float quad_sum(float x) {
   x += __shfl_xor_sync(0xffffffffu, x, 1);
   return x + __shfl_xor_sync(0xffffffffu, x, 2);
@@ -748,7 +742,7 @@ __global__ void __launch_bounds__(kThreads) dq_kernel(const BwdArgs args) {
   load_vector(sQf, args.q_frame, i0, args.Nq, 64);
   if (n_tiles > 0) load_kv(0, 0);
   cp_async_commit();
-  fill_freq(freq, args.q_rope, kD < args.D ? kD : args.D);
+  fill_freq<kThreads>(freq, args.q_rope, kD < args.D ? kD : args.D);
 
   const int warp_row = warp * 16;
   float lse2[2], delta[2];
