@@ -41,9 +41,11 @@ def build_extension():
         unknown = sorted(set(only) - set(stems))
         if unknown:
             raise SystemExit(f"HORIZONSTREAM_CUDA_SOURCES: no csrc/cuda/{unknown[0]}.cu (have {sorted(stems)})")
-        # local_attention.cu declares the per-dtype kernels that local_attention_{bf16,fp16,fp32}.cu
-        # instantiate: the one stem brings them all, or the module would not load
-        wanted = set(only) | ({s for s in stems if s.startswith("local_attention_")} if "local_attention" in only else set())
+        # a stem brings the files named after it: local_attention.cu declares the per-dtype
+        # kernels that local_attention_{bf16,fp16,fp32}.cu instantiate (the module would not load
+        # without them), and gated_delta's ops need gated_delta_prepare.cu's fused prologue (run
+        # 6 built gated_delta alone: its prepare tests failed, its timings paid the unfused one)
+        wanted = {s for s in stems if any(s == x or s.startswith(x + "_") for x in only)}
         cuda_sources = [p for s, p in stems.items() if s in wanted]
     force_cpu = os.environ.get("HORIZONSTREAM_FORCE_CPU", "0") not in ("", "0")
     with_cuda = (

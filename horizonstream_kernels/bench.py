@@ -424,9 +424,12 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                           lambda s: not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE_COLS", "16")))
             impls.append(("horizonstream (state pass: 64-column tiles)", call(chunk_gated_delta, fla_kw),
                           auto_narrow, 3, ("HORIZONSTREAM_GD_STATE_COLS", "64")))
-            if dtype == torch.bfloat16:  # the opt-in bf16 forward state pass (K = 64)
+            if dtype == torch.bfloat16:  # the bf16 forward state pass (K = 64): auto takes it where narrow
+                fits16 = lambda s: s[3] == 64 and s[4] % 16 == 0  # noqa: E731
                 impls.append(("horizonstream (bf16 state pass)", call(chunk_gated_delta, fla_kw),
-                              lambda s: s[3] == 64 and s[4] % 16 == 0, 3, ("HORIZONSTREAM_GD_STATE", "bf16")))
+                              lambda s: fits16(s) and not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE", "bf16")))
+                impls.append(("horizonstream (TF32 state pass)", call(chunk_gated_delta, fla_kw),
+                              lambda s: fits16(s) and auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE", "tf32")))
     if token:
         impls.append(("horizonstream token recurrence", call(fused_recurrent_gated_delta, fla_kw),
                       lambda s: True, 3))

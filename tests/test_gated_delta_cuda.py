@@ -222,9 +222,9 @@ def test_state_pass_widths_varlen_and_long_stream(monkeypatch, cols):
         hk.chunk_gated_delta(*xs[:5])
 
 
-# HORIZONSTREAM_GD_STATE=bf16: the forward op's state pass on bf16 tensor cores
-# (gated_delta_state16.cuh; bf16, K = 64, V a multiple of 16), against the fp64 recurrence with
-# the bf16 bounds: several 16-column blocks, one, varlen with an empty sequence and no initial
+# HORIZONSTREAM_GD_STATE=bf16 (auto's choice for few (sequence, head) pairs): the forward op's
+# state pass on bf16 tensor cores (gated_delta_state16.cuh; bf16, K = 64, V a multiple of 16),
+# against the fp64 recurrence with the bf16 bounds: several 16-column blocks, one, varlen with an empty sequence and no initial
 # state, a partial last chunk, strong decay with resets, a long stream. The gradients come
 # from the TF32 recomputation (the backward does not take it).
 STATE_BF16_CASES = [
@@ -260,8 +260,26 @@ def test_bf16_state_pass_varlen_and_bad_value(monkeypatch):
     o32, h32 = hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu)
     assert rel_err(o16, o32) < FWD_TOL[torch.bfloat16] and rel_err(h16, h32) < FWD_TOL[torch.bfloat16]
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "fast")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_STATE must be tf32 or bf16, got 'fast'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_STATE must be auto, tf32 or bf16, got 'fast'"):
         hk.chunk_gated_delta(*xs[:5])
+
+
+@pytest.mark.parametrize("many_pairs", [False, True])
+def test_auto_state_pass_choice(monkeypatch, many_pairs):
+    """auto (the default) takes the bf16 state pass for bf16 inputs when the (sequence, head)
+    pairs are at most half the SMs, the TF32 one otherwise: bit for bit the forced choice."""
+    require_kernel("cuda")
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
+    H = sms if many_pairs else 2
+    xs = _inputs(1, 130, H, 64, 32, 1.0, torch.bfloat16, seed=H)
+    outs = {}
+    for choice in ("auto", "tf32", "bf16"):
+        monkeypatch.setenv("HORIZONSTREAM_GD_STATE", choice)
+        outs[choice] = hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True)
+    expected = outs["tf32" if many_pairs else "bf16"]
+    assert torch.equal(outs["auto"][0], expected[0]) and torch.equal(outs["auto"][1], expected[1])
+    # the two passes differ (bf16 against TF32 operands), or the test could not tell them apart
+    assert not torch.equal(outs["tf32"][0], outs["bf16"][0])
 
 
 def test_matches_cpu_kernel():

@@ -1188,19 +1188,28 @@ struct Scratch {
   at::Tensor qe, kdec, w, u, A, gamma, states, M, Tinv, ke;
 };
 
-// HORIZONSTREAM_GD_STATE = tf32 (default) | bf16: the forward op's state pass on bf16 tensor
-// cores (gated_delta_state16.cuh) for bf16 inputs with K = 64 and V a multiple of 16; other
-// shapes and dtypes, and the backward's recomputation, keep gd_state_kernel. Read at every
-// call; anything else is an error. Opt-in until it has run on a GPU.
+// HORIZONSTREAM_GD_STATE = auto (default) | tf32 | bf16: the forward op's state pass on bf16
+// tensor cores (gated_delta_state16.cuh) for bf16 inputs with K = 64 and V a multiple of 16;
+// other shapes and dtypes, and the backward's recomputation, keep gd_state_kernel. Read at
+// every call; anything else is an error. auto takes bf16 where the state pass is the serial
+// critical path, the same test as by_state_cols (the (sequence, head) pairs at most half the
+// SMs): run 6 (H100, bf16) at the release shape, 16 pairs, forward 5.02 → 4.07 ms with it;
+// at (8, 2048), 128 pairs, 1.83 (TF32, 64 columns) against 1.88 ms, so not there.
 template <typename T>
-bool use_state16(bool for_backward, int64_t K, int64_t V, const Scratch& sc, const at::Tensor& h0,
-                 const at::Tensor& final_state) {
-  const bool wanted = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE", {"tf32", "bf16"}) == 1;
+bool use_state16(bool for_backward, int64_t K, int64_t V, int64_t pairs, const at::Device& dev, const Scratch& sc,
+                 const at::Tensor& h0, const at::Tensor& final_state) {
+  const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE", {"auto", "tf32", "bf16"});
   auto aligned = [](const at::Tensor& x, int bytes) { return reinterpret_cast<uintptr_t>(x.data_ptr()) % bytes == 0; };
   // 16 bytes for the cp.async sources, 8 for the float2 state reads and writes
-  return wanted && !for_backward && std::is_same<T, at::BFloat16>::value && K == gd16::kC && V % gd16::kCols == 0 &&
-         aligned(sc.w, 16) && aligned(sc.kdec, 16) && aligned(sc.u, 16) && aligned(sc.gamma, 16) &&
-         aligned(sc.states, 8) && aligned(final_state, 8) && (!h0.defined() || aligned(h0, 8));
+  const bool eligible = !for_backward && std::is_same<T, at::BFloat16>::value && K == gd16::kC &&
+                        V % gd16::kCols == 0 && aligned(sc.w, 16) && aligned(sc.kdec, 16) && aligned(sc.u, 16) &&
+                        aligned(sc.gamma, 16) && aligned(sc.states, 8) && aligned(final_state, 8) &&
+                        (!h0.defined() || aligned(h0, 8));
+  if (!eligible || choice == 1) return false;
+  if (choice == 2) return true;
+  int sms = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev.index()));
+  return 2 * pairs <= sms;
 }
 
 template <typename T>
@@ -1236,7 +1245,7 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         for_backward ? sc.ke.data_ptr<float>() : nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
-  if (use_state16<T>(for_backward, K, V, sc, h0, final_state)) {
+  if (use_state16<T>(for_backward, K, V, plan.n_seqs * H, q.device(), sc, h0, final_state)) {
     const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
     allow_smem(gd16::gd_state16_kernel, gd16::kSmem);
     gd16::gd_state16_kernel<<<grid16, gd16::kNT, gd16::kSmem, stream>>>(
