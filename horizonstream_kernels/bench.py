@@ -137,12 +137,69 @@ def time_ms_graph(fn: Callable[[], object], device: torch.device) -> Optional[fl
     return time_ms(graph.replay, device)
 
 
+def time_ms_stream(fns, device: torch.device, reps: int = 20, repeats: int = 5) -> Optional[float]:
+    """Median time in ms per call of a stream of calls, each on its own state: one CUDA graph
+    runs every fn of `fns` once, and is replayed back to back with no cache flush between
+    replays. The states together should exceed the L2 cache several times (see
+    _stream_states), so that each call reads its state from DRAM and its writes reach DRAM
+    during the calls that follow: the steady state of a decode loop, and the same regime as
+    copy_bandwidth_gbs's 256 MB copy. Why beside time_ms: triton's do_bench flushes the L2
+    cache by writing 256 MB before each call, which leaves the cache full of dirty lines; a
+    call that moves tens of MB then also pays their write-back (up to the L2's 50 MB on an
+    H100), which is not its own traffic. None when a fn cannot be captured."""
+    if device.type != "cuda":
+        return None
+    try:
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(2):
+                for fn in fns:
+                    fn()
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            for fn in fns:
+                fn()
+    except Exception:  # noqa: BLE001 - a baseline that cannot be captured is reported as such
+        return None
+    for _ in range(3):
+        graph.replay()
+    torch.cuda.synchronize(device)
+    times = []
+    for _ in range(repeats):
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        for _ in range(reps):
+            graph.replay()
+        end.record()
+        torch.cuda.synchronize(device)
+        times.append(start.elapsed_time(end) / (reps * len(fns)))
+    return statistics.median(times)
+
+
+def _stream_states(shape, device: torch.device) -> int:
+    """How many separate states the "step stream" rows cycle through: together at least 3×
+    the L2 cache (and at least 3)."""
+    B, T, H, K, V = shape
+    state_bytes = B * H * K * V * 4
+    l2 = getattr(torch.cuda.get_device_properties(device), "L2_cache_size", 50 * 2**20)
+    return max(3, -(-3 * l2 // state_bytes))
+
+
 def copy_bandwidth_gbs(device: torch.device) -> float:
-    """Bytes read + written per second by a large tensor copy on this device."""
+    """Bytes read + written per second by a large tensor copy on this device. On a GPU the
+    faster of the two timings (do_bench's, after its L2 flush, and back-to-back replays with
+    no flush, as the "step stream" rows are timed): the reference of the floor column is then
+    the demanding one for rows of either kind."""
     n = (256 if device.type == "cuda" else 64) * 2**20 // 4
     src = torch.randn(n, device=device)
     dst = torch.empty_like(src)
     ms = time_ms(lambda: dst.copy_(src), device, budget_s=0.3)
+    if device.type == "cuda":
+        stream_ms = time_ms_stream([lambda: dst.copy_(src)], device, reps=10)
+        if stream_ms is not None:
+            ms = min(ms, stream_ms)
     return 2 * src.numel() * 4 / (ms * 1e-3) / 1e9
 
 
@@ -256,12 +313,18 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
     for shape in (step_shapes if "gla" in suites else []):
         B, T, H, K, V = shape
         step_bytes = _fwd_bytes(shape, itemsize) + 2 * B * H * K * V * 4  # + state read and written
-        for pass_ in (("step", "step graph") if on_gpu else ("step",)):
+        # step: one call after do_bench's L2 flush; step graph: the same replayed from a CUDA
+        # graph; step stream: consecutive calls on states that exceed the L2 (time_ms_stream)
+        for pass_ in (("step", "step graph", "step stream") if on_gpu else ("step",)):
             if ours:
                 cases.append(("gla_step", "horizonstream", pass_, shape, step_bytes, _step(gla_step)))
                 if on_gpu and K <= 64:  # the 4-group recurrence block beside the default 8, for A/B
                     cases.append(("gla_step", "horizonstream (recurrence: 4 key groups)", pass_, shape, step_bytes,
                                   _step(lambda *a: _with_env("HORIZONSTREAM_GLA_REC_GROUPS", "4",
+                                                             lambda: gla_step(*a))())))
+                if on_gpu:  # the 16-byte-access recurrence (opt-in), for A/B
+                    cases.append(("gla_step", "horizonstream (recurrence: vec4)", pass_, shape, step_bytes,
+                                  _step(lambda *a: _with_env("HORIZONSTREAM_GLA_REC", "vec4",
                                                              lambda: gla_step(*a))())))
             if pass_ == "step":
                 cases.append(("gla_step", "naive recurrence", pass_, shape, step_bytes,
@@ -277,9 +340,17 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         progress(f"[{i}/{len(cases)}] {op} {pass_} {impl} {shape}")
         needs_grad = pass_ == "fwd+bwd"
         xs = _gla_inputs(shape, dtype, device, requires_grad=needs_grad)
-        fn = make(xs) if not pass_.startswith("step") else make(xs, shape, device)
+        if pass_ == "step stream":  # one call per state, each state its own buffer
+            fn = [make(xs, shape, device) for _ in range(_stream_states(shape, device))]
+        else:
+            fn = make(xs) if not pass_.startswith("step") else make(xs, shape, device)
         with torch.set_grad_enabled(needs_grad):
-            ms = time_ms_graph(fn, device) if pass_ == "step graph" else time_ms(fn, device)
+            if pass_ == "step stream":
+                ms = time_ms_stream(fn, device)
+            elif pass_ == "step graph":
+                ms = time_ms_graph(fn, device)
+            else:
+                ms = time_ms(fn, device)
         if ms is None:
             progress(f"    skipped: {impl} cannot be captured in a CUDA graph")
             continue

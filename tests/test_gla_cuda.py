@@ -70,13 +70,27 @@ def test_forward_and_backward_at_fla_shapes(dtype, T, D, gate):
         assert err < BWD_TOL[dtype], (name, err)
 
 
-# HORIZONSTREAM_GLA_REC_GROUPS: the token recurrence's key groups per block (4: K ≤ 64 only;
-# D = 40 leaves part of the 4 × 16 state rows of each thread outside K)
-@pytest.mark.parametrize("groups,D", [("8", 64), ("4", 64), ("4", 40)])
+# The token recurrence's block choices: HORIZONSTREAM_GLA_REC_GROUPS (key groups per block;
+# 4: K ≤ 64 only; D = 40 leaves part of the 4 × 16 state rows of each thread outside K) and
+# HORIZONSTREAM_GLA_REC=vec4 (16-byte state accesses: 4, 8 and 16 float4 rows per thread for
+# D = 40/64, 128 and 256; D = 30 is not a multiple of 4, so the scalar kernel runs instead)
+REC_CHOICES = [
+    ("HORIZONSTREAM_GLA_REC_GROUPS", "8", 64),
+    ("HORIZONSTREAM_GLA_REC_GROUPS", "4", 64),
+    ("HORIZONSTREAM_GLA_REC_GROUPS", "4", 40),
+    ("HORIZONSTREAM_GLA_REC", "vec4", 64),
+    ("HORIZONSTREAM_GLA_REC", "vec4", 40),
+    ("HORIZONSTREAM_GLA_REC", "vec4", 128),
+    ("HORIZONSTREAM_GLA_REC", "vec4", 256),
+    ("HORIZONSTREAM_GLA_REC", "vec4", 30),
+]
+
+
+@pytest.mark.parametrize("var,value,D", REC_CHOICES)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
-def test_recurrent_and_step_at_decode_shapes(monkeypatch, dtype, groups, D):
+def test_recurrent_and_step_at_decode_shapes(monkeypatch, dtype, var, value, D):
     require_kernel("cuda")
-    monkeypatch.setenv("HORIZONSTREAM_GLA_REC_GROUPS", groups)
+    monkeypatch.setenv(var, value)
     q, k, v, g, h0 = _inputs(63, D, "logsigmoid", dtype, seed=5, B=4, H=16)
     o, ht = hk.fused_recurrent_gla(q, k, v, g, initial_state=h0, output_final_state=True)
     ro, rh = chunk_gla_reference(*(x.double() for x in (q, k, v, g)), initial_state=h0.double(),
@@ -93,6 +107,34 @@ def test_bad_recurrence_groups_value_is_an_error(monkeypatch):
     monkeypatch.setenv("HORIZONSTREAM_GLA_REC_GROUPS", "16")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_REC_GROUPS must be 8 or 4, got '16'"):
         hk.gla_step(q[:, :1], k[:, :1], v[:, :1], g[:, :1], h0.clone())
+    monkeypatch.delenv("HORIZONSTREAM_GLA_REC_GROUPS")
+    monkeypatch.setenv("HORIZONSTREAM_GLA_REC", "wide")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_REC must be scalar or vec4, got 'wide'"):
+        hk.gla_step(q[:, :1], k[:, :1], v[:, :1], g[:, :1], h0.clone())
+
+
+def test_vec4_recurrence_matches_the_scalar_one(monkeypatch):
+    """The two recurrence kernels compute the same sums per state element (the output's sum
+    over keys in another order): equal to fp32 rounding. A gla_step state that starts off the
+    16-byte grid (a contiguous view at a 4-byte offset) takes the scalar kernel: same result."""
+    require_kernel("cuda")
+    q, k, v, g, h0 = _inputs(37, 64, "logsigmoid", torch.float32, seed=9, B=3, H=5)
+    outs = {}
+    for value in ("scalar", "vec4"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_REC", value)
+        outs[value] = hk.fused_recurrent_gla(q, k, v, g, initial_state=h0, output_final_state=True)
+    assert rel_err(outs["vec4"][0], outs["scalar"][0]) < 1e-5
+    assert rel_err(outs["vec4"][1], outs["scalar"][1]) < 1e-5
+    steps = {}
+    for value in ("scalar", "vec4"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_REC", value)
+        backing = torch.empty(h0.numel() + 1, device="cuda")
+        state = backing[1:].view_as(h0)  # data_ptr 4 bytes past a 16-byte boundary
+        state.copy_(h0)
+        o = hk.gla_step(q[:, :1], k[:, :1], v[:, :1], g[:, :1], state)
+        steps[value] = (o, state.clone())
+    assert rel_err(steps["vec4"][0], steps["scalar"][0]) < 1e-5
+    assert rel_err(steps["vec4"][1], steps["scalar"][1]) < 1e-5
 
 
 def test_long_single_sequence_fills_the_chunk_parallel_pass():

@@ -750,6 +750,85 @@ __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ 
   }
 }
 
+// The same recurrence with 16-byte state accesses (HORIZONSTREAM_GLA_REC=vec4, V a multiple
+// of 4, the state 16-byte aligned). Block = 16 column quads (64 value columns) × 16 key groups;
+// thread (quad cq, group ty) keeps S[k][4cq…4cq+3] for k ≡ ty (mod 16) as kPer float4s
+// (K ≤ 16·kPer). Why: run 6 (H100) had gla_step at (64, 1, 16, 64, 64) at 51.6% of the copy
+// bandwidth (bar 60%) with 4-byte accesses, and halving its blocks (4 key groups) gained only
+// 5%. Here a warp reads 2 state rows of 256 contiguous bytes with one 16-byte access per lane,
+// a quarter of the load/store instructions; (64, 1, 16, 64, 64) is 1,024 blocks, one wave on
+// 132 SMs. The state is read and written with the streaming hints (__ldcs / __stcs: touched
+// once, so it need not stay in L2 ahead of q, k, v, g).
+constexpr int kVecQuads = 16, kVecGroups = 16, kVecCols = 4 * kVecQuads;
+
+template <typename T, typename G, int kPer>
+__global__ void __launch_bounds__(kVecQuads * kVecGroups) recurrent_vec4_kernel(
+    const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v, const G* __restrict__ g,
+    const int64_t* __restrict__ seq_bounds, int64_t uniform_len, int H, int K, int V, float scale,
+    float* __restrict__ state, T* __restrict__ o) {
+  __shared__ float sq[kRecMaxK], sk[kRecMaxK], sdecay[kRecMaxK];
+  __shared__ __align__(16) float sv[kVecCols];  // read as float4s
+  __shared__ float4 partial[kVecGroups][kVecQuads];
+  const int nh = blockIdx.x;
+  const int n = nh / H, h = nh % H;
+  const int tid = threadIdx.x, cq = tid % kVecQuads, ty = tid / kVecQuads;
+  const int c0 = blockIdx.y * kVecCols;
+  const int col = c0 + 4 * cq;  // first of this thread's 4 columns; all 4 are < V or none (V % 4 == 0)
+  const int64_t bos = seq_bounds ? seq_bounds[n * 2] : n * uniform_len;
+  const int64_t len = seq_bounds ? seq_bounds[n * 2 + 1] : uniform_len;
+  float4* S = reinterpret_cast<float4*>(state + static_cast<int64_t>(nh) * K * V);
+  const int V4 = V / 4;
+  float4 s[kPer];
+#pragma unroll
+  for (int m = 0; m < kPer; ++m) {
+    const int kk = m * kVecGroups + ty;
+    s[m] = (kk < K && col < V) ? __ldcs(S + kk * V4 + col / 4) : make_float4(0.f, 0.f, 0.f, 0.f);
+  }
+  for (int64_t t = bos; t < bos + len; ++t) {
+    const int64_t row = t * H + h;
+    for (int i = tid; i < K; i += kVecQuads * kVecGroups) {
+      sq[i] = scale * static_cast<float>(q[row * K + i]);
+      sk[i] = static_cast<float>(k[row * K + i]);
+      sdecay[i] = __expf(static_cast<float>(g[row * K + i]));
+    }
+    if (tid < kVecCols) sv[tid] = c0 + tid < V ? static_cast<float>(v[row * V + c0 + tid]) : 0.f;
+    __syncthreads();
+    const float4 vv = reinterpret_cast<const float4*>(sv)[cq];
+    float4 acc = make_float4(0.f, 0.f, 0.f, 0.f);
+#pragma unroll
+    for (int m = 0; m < kPer; ++m) {
+      const int kk = m * kVecGroups + ty;
+      if (kk < K) {
+        const float d = sdecay[kk], kv = sk[kk], qv = sq[kk];
+        s[m].x = fmaf(d, s[m].x, kv * vv.x);
+        s[m].y = fmaf(d, s[m].y, kv * vv.y);
+        s[m].z = fmaf(d, s[m].z, kv * vv.z);
+        s[m].w = fmaf(d, s[m].w, kv * vv.w);
+        acc.x = fmaf(qv, s[m].x, acc.x);
+        acc.y = fmaf(qv, s[m].y, acc.y);
+        acc.z = fmaf(qv, s[m].z, acc.z);
+        acc.w = fmaf(qv, s[m].w, acc.w);
+      }
+    }
+    partial[ty][cq] = acc;
+    __syncthreads();
+    if (tid < kVecCols && c0 + tid < V) {
+      // column c0 + tid: component tid % 4 of quad tid / 4, summed over the 16 key groups
+      const float* p = reinterpret_cast<const float*>(&partial[0][0]) + tid;
+      float total = 0.f;
+#pragma unroll
+      for (int r = 0; r < kVecGroups; ++r) total += p[r * kVecCols];
+      o[row * V + c0 + tid] = static_cast<T>(total);
+    }
+    __syncthreads();  // sq, sk, sdecay, sv and partial are rewritten for the next token
+  }
+#pragma unroll
+  for (int m = 0; m < kPer; ++m) {
+    const int kk = m * kVecGroups + ty;
+    if (kk < K && col < V) __stcs(S + kk * V4 + col / 4, s[m]);
+  }
+}
+
 // ---------------------------------------------------------------------------------------
 // Host side
 
@@ -1043,8 +1122,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
 
 // HORIZONSTREAM_GLA_REC_GROUPS = 8 (default) | 4: the key groups per block of the token
 // recurrence (fused_recurrent_gla, gla_step) for K ≤ 64, read at every call for A/B timing;
-// anything else is an error. 4 is not yet measured.
+// anything else is an error. Run 6 (H100): 4 groups 5% faster at (64, 1, 16, 64, 64), 14%
+// slower at (8, 21, 16, 64, 64).
 int rec_groups() { return env_choice("gla", "HORIZONSTREAM_GLA_REC_GROUPS", {"8", "4"}) == 0 ? 8 : 4; }
+// HORIZONSTREAM_GLA_REC = scalar (default) | vec4: recurrent_kernel or recurrent_vec4_kernel
+// (taken only where it applies: V a multiple of 4 and a 16-byte aligned state; else scalar).
+// Opt-in until it has run on a GPU.
+bool rec_vec4() { return env_choice("gla", "HORIZONSTREAM_GLA_REC", {"scalar", "vec4"}) == 1; }
 
 // g may stay in q's dtype (read as such by the kernel) or be anything else (then converted
 // to fp32 once here). bounds: see recurrent_kernel.
@@ -1053,11 +1137,39 @@ void launch_recurrent(const at::Tensor& q, const at::Tensor& k, const at::Tensor
                       const at::Tensor& g_in, const int64_t* bounds, int64_t uniform_len,
                       int64_t N, const GlaShapes& s, double scale, at::Tensor& state,
                       at::Tensor& o) {
-  const dim3 grid(N * s.H, (s.V + kRecCols - 1) / kRecCols);
-  const bool four_groups = rec_groups() == 4 && s.K <= 64;
-  const dim3 block(kRecCols, four_groups ? 4 : kRecGroups);
   const bool native_gate = g_in.scalar_type() == q.scalar_type();
   const at::Tensor g = native_gate ? g_in.contiguous() : g_in.to(at::kFloat).contiguous();
+  const bool groups4 = rec_groups() == 4;  // both choices read (and checked) at every call
+  if (rec_vec4() && s.V % 4 == 0 && reinterpret_cast<uintptr_t>(state.data_ptr()) % 16 == 0) {
+    const dim3 grid4(N * s.H, (s.V + kVecCols - 1) / kVecCols);
+    auto launch4 = [&](auto kernel, auto gate_tag) {
+      using G = decltype(gate_tag);
+      kernel<<<grid4, kVecQuads * kVecGroups, 0, c10::cuda::getCurrentCUDAStream()>>>(
+          q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(), bounds, uniform_len,
+          s.H, s.K, s.V, static_cast<float>(scale), state.data_ptr<float>(), o.data_ptr<T>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    };
+    auto by_k4 = [&](auto gate_tag) {
+      using G = decltype(gate_tag);
+      if (s.K <= 4 * kVecGroups) {
+        launch4(recurrent_vec4_kernel<T, G, 4>, gate_tag);
+      } else if (s.K <= 8 * kVecGroups) {
+        launch4(recurrent_vec4_kernel<T, G, 8>, gate_tag);
+      } else {
+        static_assert(kRecMaxK == 16 * kVecGroups, "the largest instantiation must cover K ≤ 256");
+        launch4(recurrent_vec4_kernel<T, G, 16>, gate_tag);
+      }
+    };
+    if (native_gate) {
+      by_k4(T{});
+    } else {
+      by_k4(float{});
+    }
+    return;
+  }
+  const dim3 grid(N * s.H, (s.V + kRecCols - 1) / kRecCols);
+  const bool four_groups = groups4 && s.K <= 64;
+  const dim3 block(kRecCols, four_groups ? 4 : kRecGroups);
   auto launch = [&](auto kernel, auto gate_tag) {
     using G = decltype(gate_tag);
     kernel<<<grid, block, 0, c10::cuda::getCurrentCUDAStream()>>>(
