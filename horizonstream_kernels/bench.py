@@ -257,10 +257,10 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
     """Times every case of `suites`; `checkpoint(report)` is called after each row, so a run
     cut short (a time limit on a GPU machine) still leaves the rows it finished.
     la_shapes: the local_attention (F, P, W, H, D) shapes to time (default: all of them).
-    skip: a regular expression; rows whose implementation name it matches (re.search) are
-    not timed (e.g. the A/B variant rows, when device time is short)."""
+    skip: a regular expression; rows whose "op pass implementation" it matches (re.search)
+    are not timed (e.g. the A/B variant rows, or whole ops, when device time is short)."""
     skip_re = re.compile(skip) if skip else None
-    keep = lambda impl: skip_re is None or not skip_re.search(impl)  # noqa: E731
+    keep = lambda op, pass_, impl: skip_re is None or not skip_re.search(f"{op} {pass_} {impl}")  # noqa: E731
     on_gpu = device.type == "cuda"
     ours = _extension.kernel_for("horizonstream::chunk_gla_fwd", device)
     shapes = GPU_SHAPES + (GPU_SWEEP if sweep else []) if on_gpu else (CPU_FULL_SHAPES if full else CPU_SHAPES)
@@ -333,7 +333,7 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                 cases.append(("gla_step", "fla fused_recurrent_gla", pass_, shape, step_bytes,
                               _step_fla(fla[1])))
 
-    cases = [c for c in cases if keep(c[1])]
+    cases = [c for c in cases if keep(c[0], c[2], c[1])]
     if on_gpu:
         cases.sort(key=lambda c: _peer_last(c[1], c[2]))
     for i, (op, impl, pass_, shape, nbytes, make) in enumerate(cases, 1):
@@ -377,7 +377,7 @@ def _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoi
                          keep=lambda impl: True):
     from . import bench_local_attention as bla
 
-    cases = [c for c in bla.cases(device, dtype) if keep(c.impl)]
+    cases = [c for c in bla.cases(device, dtype) if keep("local_attention", c.pass_, c.impl)]
     if shapes:
         known = {tuple(c.shape) for c in cases}
         unknown = [s for s in shapes if tuple(s) not in known]
@@ -522,7 +522,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                     cases.append((name, fn, "fwd+bwd", shape, reps, env))
         if shape[0] * shape[1] <= NAIVE_MAX_TOKENS and not on_gpu:
             cases.append(("naive recurrence", call(naive_recurrent_gated_delta, reference_kw), "fwd", shape, 1, []))
-    cases = [c for c in cases if keep(c[0])]
+    cases = [c for c in cases if keep("chunk_gated_delta", c[2], c[0])]
     if on_gpu:
         cases.sort(key=lambda c: _peer_last(c[0], c[2]))
     for i, (impl, fn, pass_, shape, reps, env) in enumerate(cases, 1):
@@ -643,8 +643,9 @@ def main(argv: Optional[list[str]] = None) -> int:
                         type=lambda text: tuple(int(x) for x in text.split(",")),
                         help="local_attention: time only this shape (repeatable; default: all)")
     parser.add_argument("--skip", default=None, metavar="REGEX",
-                        help="do not time the rows whose implementation name matches REGEX "
-                             "(e.g. 'tf32|128-key|warps' for the A/B variant rows)")
+                        help="do not time the rows whose 'op pass implementation' matches REGEX "
+                             "(e.g. 'tf32|128-key|warps' for the A/B variant rows, '^chunk_gla|^fused' "
+                             "for the gla suite's step rows only)")
     args = parser.parse_args(argv)
 
     if args.device == "auto":
