@@ -318,14 +318,15 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
         for pass_ in (("step", "step graph", "step stream") if on_gpu else ("step",)):
             if ours:
                 cases.append(("gla_step", "horizonstream", pass_, shape, step_bytes, _step(gla_step)))
-                if on_gpu and K <= 64:  # the 4-group recurrence block beside the default 8, for A/B
-                    cases.append(("gla_step", "horizonstream (recurrence: 4 key groups)", pass_, shape, step_bytes,
-                                  _step(lambda *a: _with_env("HORIZONSTREAM_GLA_REC_GROUPS", "4",
-                                                             lambda: gla_step(*a))())))
-                if on_gpu:  # the 16-byte-access recurrence (opt-in), for A/B
-                    cases.append(("gla_step", "horizonstream (recurrence: vec4)", pass_, shape, step_bytes,
-                                  _step(lambda *a: _with_env("HORIZONSTREAM_GLA_REC", "vec4",
-                                                             lambda: gla_step(*a))())))
+                if on_gpu:  # the scalar recurrence (8 and 4 key groups) beside the default vec4, for A/B
+                    scalar = lambda f: _with_env("HORIZONSTREAM_GLA_REC", "scalar", f)  # noqa: E731
+                    cases.append(("gla_step", "horizonstream (recurrence: scalar)", pass_, shape, step_bytes,
+                                  _step(lambda *a: scalar(lambda: gla_step(*a))())))
+                    if K <= 64:
+                        cases.append(("gla_step", "horizonstream (recurrence: scalar, 4 key groups)", pass_, shape,
+                                      step_bytes,
+                                      _step(lambda *a: scalar(_with_env("HORIZONSTREAM_GLA_REC_GROUPS", "4",
+                                                                        lambda: gla_step(*a)))())))
             if pass_ == "step":
                 cases.append(("gla_step", "naive recurrence", pass_, shape, step_bytes,
                               _step(lambda *a: gla_step(*a, backend="reference"))))

@@ -90,6 +90,8 @@ REC_CHOICES = [
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
 def test_recurrent_and_step_at_decode_shapes(monkeypatch, dtype, var, value, D):
     require_kernel("cuda")
+    if var == "HORIZONSTREAM_GLA_REC_GROUPS":  # the groups are the scalar kernel's: gla_step too
+        monkeypatch.setenv("HORIZONSTREAM_GLA_REC", "scalar")
     monkeypatch.setenv(var, value)
     q, k, v, g, h0 = _inputs(63, D, "logsigmoid", dtype, seed=5, B=4, H=16)
     o, ht = hk.fused_recurrent_gla(q, k, v, g, initial_state=h0, output_final_state=True)
@@ -109,8 +111,25 @@ def test_bad_recurrence_groups_value_is_an_error(monkeypatch):
         hk.gla_step(q[:, :1], k[:, :1], v[:, :1], g[:, :1], h0.clone())
     monkeypatch.delenv("HORIZONSTREAM_GLA_REC_GROUPS")
     monkeypatch.setenv("HORIZONSTREAM_GLA_REC", "wide")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_REC must be scalar or vec4, got 'wide'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_REC must be auto, scalar or vec4, got 'wide'"):
         hk.gla_step(q[:, :1], k[:, :1], v[:, :1], g[:, :1], h0.clone())
+
+
+def test_auto_recurrence_choice(monkeypatch):
+    """auto (the default) runs gla_step on the vec4 kernel and fused_recurrent_gla on the
+    scalar one: bit for bit the forced choices. The output's sum over keys runs in another
+    order in the two kernels, so the step outputs tell them apart."""
+    require_kernel("cuda")
+    q, k, v, g, h0 = _inputs(5, 64, "logsigmoid", torch.float32, seed=13, B=4, H=6)
+    steps, fused = {}, {}
+    for value in ("auto", "scalar", "vec4"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_REC", value)
+        state = h0.clone()
+        steps[value] = hk.gla_step(q, k, v, g, state)
+        fused[value] = hk.fused_recurrent_gla(q, k, v, g, initial_state=h0, output_final_state=True)[0]
+    assert not torch.equal(steps["scalar"], steps["vec4"])
+    assert torch.equal(steps["auto"], steps["vec4"])
+    assert torch.equal(fused["auto"], fused["scalar"])
 
 
 def test_vec4_recurrence_matches_the_scalar_one(monkeypatch):

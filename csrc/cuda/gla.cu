@@ -750,15 +750,16 @@ __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ 
   }
 }
 
-// The same recurrence with 16-byte state accesses (HORIZONSTREAM_GLA_REC=vec4, V a multiple
-// of 4, the state 16-byte aligned). Block = 16 column quads (64 value columns) × 16 key groups;
+// The same recurrence with 16-byte state accesses (HORIZONSTREAM_GLA_REC, see rec_vec4; V a
+// multiple of 4, the state 16-byte aligned). Block = 16 column quads (64 value columns) × 16 key groups;
 // thread (quad cq, group ty) keeps S[k][4cq…4cq+3] for k ≡ ty (mod 16) as kPer float4s
 // (K ≤ 16·kPer). Why: run 6 (H100) had gla_step at (64, 1, 16, 64, 64) at 51.6% of the copy
 // bandwidth (bar 60%) with 4-byte accesses, and halving its blocks (4 key groups) gained only
 // 5%. Here a warp reads 2 state rows of 256 contiguous bytes with one 16-byte access per lane,
 // a quarter of the load/store instructions; (64, 1, 16, 64, 64) is 1,024 blocks, one wave on
 // 132 SMs. The state is read and written with the streaming hints (__ldcs / __stcs: touched
-// once, so it need not stay in L2 ahead of q, k, v, g).
+// once, so it need not stay in L2 ahead of q, k, v, g). Run 7 (H100): 62% of the copy
+// bandwidth at (64, 1, 16, 64, 64) (scalar: 51%), gla_step's default (see rec_vec4).
 constexpr int kVecQuads = 16, kVecGroups = 16, kVecCols = 4 * kVecQuads;
 
 template <typename T, typename G, int kPer>
@@ -1125,22 +1126,30 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
 // anything else is an error. Run 6 (H100): 4 groups 5% faster at (64, 1, 16, 64, 64), 14%
 // slower at (8, 21, 16, 64, 64).
 int rec_groups() { return env_choice("gla", "HORIZONSTREAM_GLA_REC_GROUPS", {"8", "4"}) == 0 ? 8 : 4; }
-// HORIZONSTREAM_GLA_REC = scalar (default) | vec4: recurrent_kernel or recurrent_vec4_kernel
-// (taken only where it applies: V a multiple of 4 and a 16-byte aligned state; else scalar).
-// Opt-in until it has run on a GPU.
-bool rec_vec4() { return env_choice("gla", "HORIZONSTREAM_GLA_REC", {"scalar", "vec4"}) == 1; }
+// HORIZONSTREAM_GLA_REC = auto (default) | scalar | vec4: recurrent_kernel or
+// recurrent_vec4_kernel (the latter only where it applies: V a multiple of 4 and a 16-byte
+// aligned state; else scalar). auto: vec4 for gla_step, scalar for fused_recurrent_gla. Run 7
+// (H100): gla_step at (64, 1, 16, 64, 64) 22.3 → 18.4 µs (51% → 62% of the copy bandwidth;
+// equal at (8, 21, 16, 64, 64)); fused_recurrent_gla 2–10% slower with vec4 on the four
+// chunk_gla shapes (T ≥ 2048; not profiled: per token the vec4 block reduces twice the key
+// groups, behind the same three barriers).
+bool rec_vec4(bool for_step) {
+  const int choice = env_choice("gla", "HORIZONSTREAM_GLA_REC", {"auto", "scalar", "vec4"});
+  return choice == 0 ? for_step : choice == 2;
+}
 
 // g may stay in q's dtype (read as such by the kernel) or be anything else (then converted
-// to fp32 once here). bounds: see recurrent_kernel.
+// to fp32 once here). bounds: see recurrent_kernel. for_step: the call is gla_step's (see
+// rec_vec4).
 template <typename T>
 void launch_recurrent(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                       const at::Tensor& g_in, const int64_t* bounds, int64_t uniform_len,
                       int64_t N, const GlaShapes& s, double scale, at::Tensor& state,
-                      at::Tensor& o) {
+                      at::Tensor& o, bool for_step) {
   const bool native_gate = g_in.scalar_type() == q.scalar_type();
   const at::Tensor g = native_gate ? g_in.contiguous() : g_in.to(at::kFloat).contiguous();
   const bool groups4 = rec_groups() == 4;  // both choices read (and checked) at every call
-  if (rec_vec4() && s.V % 4 == 0 && reinterpret_cast<uintptr_t>(state.data_ptr()) % 16 == 0) {
+  if (rec_vec4(for_step) && s.V % 4 == 0 && reinterpret_cast<uintptr_t>(state.data_ptr()) % 16 == 0) {
     const dim3 grid4(N * s.H, (s.V + kVecCols - 1) / kVecCols);
     auto launch4 = [&](auto kernel, auto gate_tag) {
       using G = decltype(gate_tag);
@@ -1208,7 +1217,7 @@ std::tuple<at::Tensor, at::Tensor> fused_recurrent_gla_fwd_cuda(
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
   dispatch_inputs(q.scalar_type(), "fused_recurrent_gla_fwd", [&](auto tag) {
     launch_recurrent<decltype(tag)>(q, k, v, g_, plan.bounds.data_ptr<int64_t>(), 0,
-                                    plan.n_seqs, s, scale, state, o);
+                                    plan.n_seqs, s, scale, state, o, /*for_step=*/false);
   });
   return {o, state};
 }
@@ -1225,7 +1234,7 @@ at::Tensor gla_step_cuda(const at::Tensor& q_, const at::Tensor& k_, const at::T
   // Sequence b covers tokens [b·T, b·T + T) (uniform bounds, computed in the kernel).
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
   dispatch_inputs(q.scalar_type(), "gla_step_", [&](auto tag) {
-    launch_recurrent<decltype(tag)>(q, k, v, g_, nullptr, s.T, s.B, s, scale, state, o);
+    launch_recurrent<decltype(tag)>(q, k, v, g_, nullptr, s.T, s.B, s, scale, state, o, /*for_step=*/true);
   });
   return o;
 }
