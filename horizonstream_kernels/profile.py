@@ -56,13 +56,14 @@ def _local_attention_case(shape, dtype, device):
 
 
 def _cases(on_gpu: bool) -> List[Tuple[str, tuple, Callable]]:
-    """(op, shape, builder): the first and the long-sequence bar shape of each benchmark
-    suite on the GPU (bench.GPU_SHAPES, GD_GPU_SHAPES, bench_local_attention.GPU_SHAPES), their
-    first CPU shape on the CPU."""
+    """(op, shape, builder): on the GPU every chunk_gla bar shape (bench.GPU_SHAPES: the
+    K = V = 128 ones included, whose backward is the widest gap to fla), the gated delta
+    shapes (GD_GPU_SHAPES) and the first and long-sequence local attention shapes
+    (bench_local_attention.GPU_SHAPES); their first CPU shape on the CPU."""
     from . import bench, bench_local_attention as bla
 
     if on_gpu:
-        picks = [("chunk_gla", s, _gla_case) for s in (bench.GPU_SHAPES[0], bench.GPU_SHAPES[2])]
+        picks = [("chunk_gla", s, _gla_case) for s in bench.GPU_SHAPES]
         picks += [("chunk_gated_delta", s, _gated_delta_case) for s in bench.GD_GPU_SHAPES]
         picks += [("local_attention", s, _local_attention_case) for s in (bla.GPU_SHAPES[0], bla.GPU_SHAPES[2])]
         return picks
