@@ -257,9 +257,9 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
     """Times every case of `suites`; `checkpoint(report)` is called after each row, so a run
     cut short (a time limit on a GPU machine) still leaves the rows it finished.
     la_shapes: the local_attention (F, P, W, H, D) shapes to time (default: all of them).
-    skip: a regular expression; rows whose "op pass implementation" it matches (re.search)
-    are not timed (e.g. the A/B variant rows, or whole ops, when device time is short)."""
-    skip_re = re.compile(skip) if skip else None
+    skip: a regular expression; rows whose "op pass implementation" it matches (re.search,
+    ignoring case) are not timed (e.g. the A/B variant rows, or whole ops, when device time is short)."""
+    skip_re = re.compile(skip, re.IGNORECASE) if skip else None
     keep = lambda op, pass_, impl: skip_re is None or not skip_re.search(f"{op} {pass_} {impl}")  # noqa: E731
     on_gpu = device.type == "cuda"
     ours = _extension.kernel_for("horizonstream::chunk_gla_fwd", device)
@@ -375,7 +375,7 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
 
 
 def _run_local_attention(report, device, dtype, bw, itemsize, progress, checkpoint=None, shapes=None,
-                         keep=lambda impl: True):
+                         keep=lambda op, pass_, impl: True):
     from . import bench_local_attention as bla
 
     cases = [c for c in bla.cases(device, dtype) if keep("local_attention", c.pass_, c.impl)]
@@ -463,7 +463,7 @@ def _load_fla_kda(device: torch.device):
 
 
 def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkpoint=None,
-                     keep=lambda impl: True):
+                     keep=lambda op, pass_, impl: True):
     from .gated_delta import chunk_gated_delta, fused_recurrent_gated_delta
     from .reference.gated_delta import chunk_gated_delta_reference, naive_recurrent_gated_delta
 
@@ -484,18 +484,23 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
     def call(fn, kw):
         return lambda q, k, v, g, b, A_log, dt_bias: fn(q, k, v, g, b, A_log=A_log, dt_bias=dt_bias, **kw)
 
-    impls = []  # (impl name, callable, fits(shape), min_reps[, (env name, value) for the whole step])
+    impls = []  # (impl name, callable, fits(shape), min_reps, *(env name, value) set for the whole step)
     if ours:
         impls.append(("horizonstream", call(chunk_gated_delta, fla_kw), lambda s: True, 3))
         if on_gpu:
-            # A/B in one process: the state-pass width that the default (auto: 16 columns when
-            # the (sequence, head) pairs are at most half the SMs) does not take at each shape
+            # A/B in one process: the TF32 state pass's width that the default (auto: 16 columns
+            # when the (sequence, head) pairs are at most half the SMs) does not take at each
+            # shape; the TF32 pass forced, since auto takes the bf16 one there for bf16, K = 64
             sms = torch.cuda.get_device_properties(device).multi_processor_count
             auto_narrow = lambda s: 2 * s[0] * s[2] <= sms  # noqa: E731
-            impls.append(("horizonstream (state pass: 16-column tiles)", call(chunk_gated_delta, fla_kw),
-                          lambda s: not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE_COLS", "16")))
-            impls.append(("horizonstream (state pass: 64-column tiles)", call(chunk_gated_delta, fla_kw),
-                          auto_narrow, 3, ("HORIZONSTREAM_GD_STATE_COLS", "64")))
+            tf32 = ("HORIZONSTREAM_GD_STATE", "tf32")
+            impls.append(("horizonstream (TF32 state pass: 16-column tiles)", call(chunk_gated_delta, fla_kw),
+                          lambda s: not auto_narrow(s), 3, tf32, ("HORIZONSTREAM_GD_STATE_COLS", "16")))
+            impls.append(("horizonstream (TF32 state pass: 64-column tiles)", call(chunk_gated_delta, fla_kw),
+                          auto_narrow, 3, tf32, ("HORIZONSTREAM_GD_STATE_COLS", "64")))
+            if dtype != torch.float32:  # the opt-in compact prep layout (fp32 gates, 3 blocks per SM)
+                impls.append(("horizonstream (compact prep)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,
+                              ("HORIZONSTREAM_GD_PREP", "fp32")))
             if dtype == torch.bfloat16:  # the bf16 forward state pass (K = 64): auto takes it where narrow
                 fits16 = lambda s: s[3] == 64 and s[4] % 16 == 0  # noqa: E731
                 impls.append(("horizonstream (bf16 state pass)", call(chunk_gated_delta, fla_kw),
@@ -531,8 +536,8 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
         needs_grad = pass_ == "fwd+bwd"
         xs = _gated_delta_inputs(shape, dtype, device, requires_grad=needs_grad)
         run_once = _fwd_bwd(fn)(xs) if needs_grad else (lambda fn=fn, xs=xs: fn(*xs))
-        if env:  # set for the whole step: the backward's state pass reads it too
-            run_once = _with_env(*env[0], run_once)
+        for name_value in env:  # set for the whole step: the backward's state pass reads them too
+            run_once = _with_env(*name_value, run_once)
         with torch.set_grad_enabled(needs_grad):
             ms = time_ms(run_once, device, min_reps=reps)
         B, T = shape[0], shape[1]
@@ -644,7 +649,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                         type=lambda text: tuple(int(x) for x in text.split(",")),
                         help="local_attention: time only this shape (repeatable; default: all)")
     parser.add_argument("--skip", default=None, metavar="REGEX",
-                        help="do not time the rows whose 'op pass implementation' matches REGEX "
+                        help="do not time the rows whose 'op pass implementation' matches REGEX (any case) "
                              "(e.g. 'tf32|128-key|warps' for the A/B variant rows, '^chunk_gla|^fused' "
                              "for the gla suite's step rows only)")
     args = parser.parse_args(argv)

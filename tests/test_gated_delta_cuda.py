@@ -191,6 +191,8 @@ STATE16_CASES = [
 @pytest.mark.parametrize("B,T,H,K,V,strength,mode,dtype", STATE16_CASES)
 def test_state_pass_widths(monkeypatch, cols, B, T, H, K, V, strength, mode, dtype):
     require_kernel("cuda")
+    # the widths are the TF32 pass's: auto would take the bf16 pass for these few pairs
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "tf32")
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", cols)
     _check(dtype, *_inputs(B, T, H, K, V, strength, dtype, seed=B * T + K + V, gate_mode=mode))
 
@@ -198,6 +200,7 @@ def test_state_pass_widths(monkeypatch, cols, B, T, H, K, V, strength, mode, dty
 @pytest.mark.parametrize("cols", ["16", "64"])
 def test_state_pass_widths_varlen_and_long_stream(monkeypatch, cols):
     require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "tf32")  # as above: the TF32 pass's widths
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", cols)
     lens = [70, 0, 1, 128, 63, 200]
     cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
@@ -280,6 +283,52 @@ def test_auto_state_pass_choice(monkeypatch, many_pairs):
     assert torch.equal(outs["auto"][0], expected[0]) and torch.equal(outs["auto"][1], expected[1])
     # the two passes differ (bf16 against TF32 operands), or the test could not tell them apart
     assert not torch.equal(outs["tf32"][0], outs["bf16"][0])
+
+
+# HORIZONSTREAM_GD_PREP=fp32: the prep kernel's compact layout (cumulative gates in fp32, Tinv
+# over the k tile; bf16 and fp16 inputs) in the forward and the backward's recomputation,
+# against the fp64 recurrence: K over two tiles, a partial chunk, strong decay with resets
+# (the exact pairwise path), weak decay over a long stream, varlen with an empty sequence.
+COMPACT_PREP_CASES = [
+    # (B, T, H, K, V, strength, gate_mode)
+    (2, 200, 3, 64, 64, 1.0, "plain"),
+    (1, 150, 2, 128, 64, 1.5, "plain"),
+    (2, 300, 2, 64, 32, 0.5, "resets"),
+    (2, 65, 2, 64, 64, 8.0, "plain"),
+    (1, 3000, 2, 64, 64, 0.05, "plain"),
+]
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
+@pytest.mark.parametrize("B,T,H,K,V,strength,mode", COMPACT_PREP_CASES)
+def test_compact_prep_layout(monkeypatch, dtype, B, T, H, K, V, strength, mode):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp32")
+    _check(dtype, *_inputs(B, T, H, K, V, strength, dtype, seed=B * T + K, gate_mode=mode))
+
+
+def test_compact_prep_varlen_against_the_default_and_bad_value(monkeypatch):
+    require_kernel("cuda")
+    lens = [70, 0, 1, 128, 63, 200]
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=17, n_states=len(lens))
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp32")
+    _check(torch.bfloat16, *xs, cu=cu)
+    o32, h32 = hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu)
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp64")
+    o64, h64 = hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu)
+    # the same function; the gates' cumulative sums differ by fp32 rounding only
+    assert rel_err(o32, o64) < 1e-3 and rel_err(h32, h64) < 1e-4
+    # fp32 inputs keep the fp64 layout: the variable is read (and checked) but changes nothing
+    xf = [x.float() if x.is_floating_point() else x for x in xs]
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp32")
+    a = hk.chunk_gated_delta(*xf[:5], initial_state=xf[5], output_final_state=True, cu_seqlens=cu)
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp64")
+    b = hk.chunk_gated_delta(*xf[:5], initial_state=xf[5], output_final_state=True, cu_seqlens=cu)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp16")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREP must be fp64 or fp32, got 'fp16'"):
+        hk.chunk_gated_delta(*xs[:5])
 
 
 def test_matches_cpu_kernel():

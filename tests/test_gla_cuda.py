@@ -73,13 +73,14 @@ def test_forward_and_backward_at_fla_shapes(dtype, T, D, gate):
 # The token recurrence's block choices: HORIZONSTREAM_GLA_REC_GROUPS (key groups per block;
 # 4: K ≤ 64 only; D = 40 leaves part of the 4 × 16 state rows of each thread outside K) and
 # HORIZONSTREAM_GLA_REC=vec4 (16-byte state accesses: 4, 8 and 16 float4 rows per thread for
-# D = 40/64, 128 and 256; D = 30 is not a multiple of 4, so the scalar kernel runs instead)
+# D = 40/64, 100/128 and 256; D = 30 is not a multiple of 4, so the scalar kernel runs instead)
 REC_CHOICES = [
     ("HORIZONSTREAM_GLA_REC_GROUPS", "8", 64),
     ("HORIZONSTREAM_GLA_REC_GROUPS", "4", 64),
     ("HORIZONSTREAM_GLA_REC_GROUPS", "4", 40),
     ("HORIZONSTREAM_GLA_REC", "vec4", 64),
     ("HORIZONSTREAM_GLA_REC", "vec4", 40),
+    ("HORIZONSTREAM_GLA_REC", "vec4", 100),  # two column blocks, the second partial
     ("HORIZONSTREAM_GLA_REC", "vec4", 128),
     ("HORIZONSTREAM_GLA_REC", "vec4", 256),
     ("HORIZONSTREAM_GLA_REC", "vec4", 30),
@@ -128,6 +129,7 @@ def test_auto_recurrence_choice(monkeypatch):
         steps[value] = hk.gla_step(q, k, v, g, state)
         fused[value] = hk.fused_recurrent_gla(q, k, v, g, initial_state=h0, output_final_state=True)[0]
     assert not torch.equal(steps["scalar"], steps["vec4"])
+    assert not torch.equal(fused["scalar"], fused["vec4"])
     assert torch.equal(steps["auto"], steps["vec4"])
     assert torch.equal(fused["auto"], fused["scalar"])
 
@@ -152,8 +154,8 @@ def test_vec4_recurrence_matches_the_scalar_one(monkeypatch):
         state.copy_(h0)
         o = hk.gla_step(q[:, :1], k[:, :1], v[:, :1], g[:, :1], state)
         steps[value] = (o, state.clone())
-    assert rel_err(steps["vec4"][0], steps["scalar"][0]) < 1e-5
-    assert rel_err(steps["vec4"][1], steps["scalar"][1]) < 1e-5
+    # bit for bit: the same (scalar) kernel ran for both
+    assert torch.equal(steps["vec4"][0], steps["scalar"][0]) and torch.equal(steps["vec4"][1], steps["scalar"][1])
 
 
 def test_long_single_sequence_fills_the_chunk_parallel_pass():

@@ -137,23 +137,25 @@ __device__ void store_block(const float* tile, int rows, int cols, int r0, int c
   }
 }
 
-// b[i][j] = Σ_{s ≤ i} max(g_s, floor) (fp64) for channels k0.. of the chunk; rows ≥ L repeat
-// b_{L−1}, channels ≥ K are 0. All inputs are staged first (loads in flight together), then
-// each column is scanned in 4 segments of 16 rows by 4 × 64 threads. Ends with a barrier.
+// b[i][j] = Σ_{s ≤ i} max(g_s, floor) (Bt: fp64, or fp32 for gd_prep_kernel's opt-in compact
+// layout) for channels k0.. of the chunk; rows ≥ L repeat b_{L−1}, channels ≥ K are 0. All
+// inputs are staged first (loads in flight together), then each column is scanned in 4
+// segments of 16 rows by 4 × 64 threads. Ends with a barrier.
+template <typename Bt>
 __device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int H, int h, int K,
-                            int k0, double* b) {
+                            int k0, Bt* b) {
   stage_tile<kLd>(
       b, [&](int i, int jj) { return (i < L && k0 + jj < K) ? g[((t0 + i) * H + h) * K + k0 + jj] : 0.f; },
-      [](float x) { return x < kGateFloor ? kGateFloor : static_cast<double>(x); });  // NaN passes
+      [](float x) { return x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x); });  // NaN passes
   __syncthreads();
   const int j = threadIdx.x % kC, seg = threadIdx.x / kC, first = seg * 16;
-  double run = 0.0;
+  Bt run = 0;
   for (int i = first; i < first + 16; ++i) {
     run += b[i * kLd + j];
     b[i * kLd + j] = run;
   }
   __syncthreads();
-  double offset = 0.0;
+  Bt offset = 0;
   for (int s = 0; s < seg; ++s) offset += b[(s * 16 + 15) * kLd + j];
   __syncthreads();  // all segment totals read before any row moves
   if (seg > 0)
@@ -162,10 +164,11 @@ __device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int 
 }
 
 // rref[blk·64 + c] = reference of row block blk (see the file comment). Ends with a barrier.
-__device__ void make_refs(const double* b, double* rref) {
+template <typename Bt>
+__device__ void make_refs(const Bt* b, Bt* rref) {
   for (int idx = threadIdx.x; idx < 4 * kC; idx += kThreads) {
     const int blk = idx / kC, c = idx % kC;
-    rref[idx] = blk == 0 ? 0.0 : b[(16 * blk - 1) * kLd + c];
+    rref[idx] = blk == 0 ? Bt(0) : b[(16 * blk - 1) * kLd + c];
   }
   __syncthreads();
 }
@@ -173,11 +176,12 @@ __device__ void make_refs(const double* b, double* rref) {
 // Whether some factor of the blocked factorisation leaves e^{±60} (or is NaN): row factors
 // exp(b_i − r_blk(i)) and, for every block blk ≥ blk(j), column factors exp(r_blk − b_j).
 // Block-wide (a barrier).
-__device__ bool needs_exact(const double* b, const double* rref) {
+template <typename Bt>
+__device__ bool needs_exact(const Bt* b, const Bt* rref) {
   bool bad = false;
   for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
     const int i = idx / kC, c = idx % kC, blk = i / 16;
-    const double x = b[i * kLd + c];
+    const Bt x = b[i * kLd + c];
     if (!(x - rref[blk * kC + c] <= kMaxFactorExp)) bad = true;
     for (int r = blk; r < 4; ++r)
       if (!(rref[r * kC + c] - x <= kMaxFactorExp)) bad = true;
@@ -186,18 +190,19 @@ __device__ bool needs_exact(const double* b, const double* rref) {
 }
 
 __device__ __forceinline__ float fexp(double x) { return __expf(static_cast<float>(x)); }
+__device__ __forceinline__ float fexp(float x) { return __expf(x); }
 
 // Forward pair products on the tensor cores: am += Σ_c xk_ic y_jc e^{b_ic − b_jc}, aa the
 // same with xq, where xk, xq already carry the row factor exp(b_i − r_blk(i)) and the column
 // factor exp(r_blk − b_j) of this warp's row block is applied to y while forming the B
 // fragments. n-tiles entirely right of the warp's diagonal block are skipped (their
 // factors are unchecked and the results masked anyway).
-template <bool kP>
+template <bool kP, typename Bt>
 __device__ void pair_fwd_mma(Acc& am, Acc& aa, const float* xk, const float* xq, const float* y,
-                             const double* b, const double* rref) {
+                             const Bt* b, const Bt* rref) {
   const Frag f = frag();
   const int blk = f.warp >> 1, last = 16 * blk + 15;
-  const double* r = rref + blk * kC;
+  const Bt* r = rref + blk * kC;
   for (int p = 0; p < kC; p += 8) {
     const int p0 = p + f.tig, p1 = p + f.tig + 4;
     const float fk[4] = {xk[(f.r0 + f.grp) * kLd + p0], xk[(f.r0 + f.grp + 8) * kLd + p0],
@@ -217,7 +222,8 @@ __device__ void pair_fwd_mma(Acc& am, Acc& aa, const float* xk, const float* xq,
 }
 
 // Exact pairwise version (one exp per pair and channel, exponent formed in fp64).
-__device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs, const double* b) {
+template <typename Bt>
+__device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs, const Bt* b) {
   const Frag f = frag();
   #pragma unroll
   for (int n = 0; n < 4; ++n)
@@ -242,20 +248,32 @@ __device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs
 // Rows ≥ L of every scratch matrix are 0 (or e_i for Tinv), so the later kernels need no
 // masks on the token axis. `w` first receives K ⊙ e^b, then W in place. M, Tinv and ke are
 // written only when given (the backward).
-template <typename T, bool kP>
-__global__ void __launch_bounds__(kThreads) gd_prep_kernel(
+//
+// Bt = double (gd_prep_kernel, the default: 104 KB of shared memory, 2 blocks per SM) or float
+// (gd_prep_compact_kernel, opt-in, HORIZONSTREAM_GD_PREP=fp32, bf16/fp16 inputs: the cumulative
+// gates in fp32 and Tinv over the k tile, which is free once the pair products are done;
+// 69 KB, 3 blocks per SM). Why: run 6's profile has this kernel at 1.57 ms of the release forward,
+// ~34 waves of 8,880 blocks at 2 per SM with little work per block (latency-bound), so a
+// third block per SM hides more of it. fp32 b: the factors' exponents are differences of
+// cumulative gates; for |b| ≤ 200 their error is ~1e-5 (relative, in the factor), far inside
+// the bf16 and fp16 bounds, and a chunk whose factors leave e^{±60} still takes the exact path.
+//
+// prep_body is the body of both kernels (they differ only in Bt and their launch bounds).
+template <typename T, bool kP, typename Bt>
+__device__ __forceinline__ void prep_body(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
     float* gamma, float* M_out, float* Tinv_out, float* ke_out) {
   extern __shared__ __align__(16) unsigned char smem[];
-  double* sb = reinterpret_cast<double*>(smem);
-  double* rref = sb + kTF;
+  constexpr bool kCompact = std::is_same<Bt, float>::value;
+  Bt* sb = reinterpret_cast<Bt*>(smem);
+  Bt* rref = sb + kTF;
   float* sx = reinterpret_cast<float*>(rref + 4 * kC);
   float* sy = sx + kTF;
   float* sxr = sy + kTF;
-  float* sT = sxr + kTF;
-  float* sbeta = sT + kTF;
+  float* sT = kCompact ? sy : sxr + kTF;  // compact: sy (k) is last read by the pair products
+  float* sbeta = sxr + (kCompact ? 1 : 2) * kTF;
   const int64_t c = blockIdx.x;
   const int h = blockIdx.y;
   const int64_t ch = c * H + h;
@@ -284,7 +302,7 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
         sxr[i * kLd + j] = 0.f;
         continue;
       }
-      const double bij = sb[i * kLd + j], bl = sb[(L - 1) * kLd + j];
+      const Bt bij = sb[i * kLd + j], bl = sb[(L - 1) * kLd + j];
       const float e = fexp(bij), kv = sy[i * kLd + j];
       qe_c[i * K + k0 + j] = sx[i * kLd + j] * e;
       w_c[i * K + k0 + j] = kv * e;
@@ -401,6 +419,28 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
       }
     __syncthreads();
   }
+}
+
+template <typename T, bool kP>
+__global__ void __launch_bounds__(kThreads) gd_prep_kernel(
+    const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
+    const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
+    int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
+    float* gamma, float* M_out, float* Tinv_out, float* ke_out) {
+  prep_body<T, kP, double>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
+                           Tinv_out, ke_out);
+}
+
+// The compact layout (HORIZONSTREAM_GD_PREP=fp32): at most 80 registers, so that 3 blocks fit
+// an SM (ptxas: 80 registers and ~120 B of spills, against 128 registers for the default).
+template <typename T, bool kP>
+__global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
+    const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
+    const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
+    int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
+    float* gamma, float* M_out, float* Tinv_out, float* ke_out) {
+  prep_body<T, kP, float>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
+                          Tinv_out, ke_out);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1133,6 +1173,8 @@ at::Tensor state_or_zeros(const char* op, const char* what, const std::optional<
 }
 
 constexpr size_t kPrepSmem = (kTF + 4 * kC) * sizeof(double) + 4 * kTileBytes + kC * sizeof(float);
+constexpr size_t kPrepSmemCompact = (kTF + 4 * kC) * sizeof(float) + 3 * kTileBytes + kC * sizeof(float);
+static_assert(3 * (kPrepSmemCompact + 1024) <= 228 * 1024, "the compact prep layout fits 3 blocks per SM");
 constexpr size_t kGradSmem = (kTF + 4 * kC) * sizeof(double) + 7 * kTileBytes + 4 * kC * sizeof(float);
 constexpr size_t kPairSmem = 2 * kTileBytes;
 // Two stages (prefetch) when they fit and the grid is too small to hide the copies' latency
@@ -1212,6 +1254,12 @@ bool use_state16(bool for_backward, int64_t K, int64_t V, int64_t pairs, const a
   return 2 * pairs <= sms;
 }
 
+// HORIZONSTREAM_GD_PREP = fp64 (default) | fp32: gd_prep_kernel's cumulative gates in fp64, or
+// in fp32 with the compact shared-memory layout (3 blocks per SM) for bf16 and fp16 inputs
+// (fp32 inputs keep fp64). Read at every call; anything else is an error. Opt-in until it has
+// run on a GPU.
+bool use_compact_prep() { return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_PREP", {"fp64", "fp32"}) == 1; }
+
 template <typename T>
 void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                         const at::Tensor& g, const at::Tensor& beta, double scale, const Plan& plan,
@@ -1234,16 +1282,28 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     sc.ke = at::empty({C, H, kC, K}, fo);
   }
   if (C > 0) {
-    allow_smem(gd_prep_kernel<T, kP>, kPrepSmem);
-    gd_prep_kernel<T, kP><<<dim3(C, H), kThreads, kPrepSmem, stream>>>(
-        q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
-        beta.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(), H, K, V, static_cast<float>(scale),
-        sc.qe.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(),
-        sc.u.data_ptr<float>(), sc.A.data_ptr<float>(), sc.gamma.data_ptr<float>(),
-        for_backward ? sc.M.data_ptr<float>() : nullptr,
-        for_backward ? sc.Tinv.data_ptr<float>() : nullptr,
-        for_backward ? sc.ke.data_ptr<float>() : nullptr);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    auto launch_prep = [&](auto kernel, size_t bytes) {
+      allow_smem(kernel, bytes);
+      kernel<<<dim3(C, H), kThreads, bytes, stream>>>(
+          q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
+          beta.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(), H, K, V, static_cast<float>(scale),
+          sc.qe.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(),
+          sc.u.data_ptr<float>(), sc.A.data_ptr<float>(), sc.gamma.data_ptr<float>(),
+          for_backward ? sc.M.data_ptr<float>() : nullptr,
+          for_backward ? sc.Tinv.data_ptr<float>() : nullptr,
+          for_backward ? sc.ke.data_ptr<float>() : nullptr);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    };
+    if constexpr (!std::is_same<T, float>::value) {
+      if (use_compact_prep()) {
+        launch_prep(gd_prep_compact_kernel<T, kP>, kPrepSmemCompact);
+      } else {
+        launch_prep(gd_prep_kernel<T, kP>, kPrepSmem);
+      }
+    } else {
+      use_compact_prep();  // read (and checked) at every call, whatever the dtype
+      launch_prep(gd_prep_kernel<T, kP>, kPrepSmem);
+    }
   }
   if (use_state16<T>(for_backward, K, V, plan.n_seqs * H, q.device(), sc, h0, final_state)) {
     const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));

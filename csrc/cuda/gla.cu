@@ -756,8 +756,8 @@ __global__ void recurrent_kernel(const T* __restrict__ q, const T* __restrict__ 
 // (K ≤ 16·kPer). Why: run 6 (H100) had gla_step at (64, 1, 16, 64, 64) at 51.6% of the copy
 // bandwidth (bar 60%) with 4-byte accesses, and halving its blocks (4 key groups) gained only
 // 5%. Here a warp reads 2 state rows of 256 contiguous bytes with one 16-byte access per lane,
-// a quarter of the load/store instructions; (64, 1, 16, 64, 64) is 1,024 blocks, one wave on
-// 132 SMs. The state is read and written with the streaming hints (__ldcs / __stcs: touched
+// a quarter of the load/store instructions; (64, 1, 16, 64, 64) is 1,024 blocks (at 64
+// registers, 4 blocks per SM: two waves on 132 SMs). The state is read and written with the streaming hints (__ldcs / __stcs: touched
 // once, so it need not stay in L2 ahead of q, k, v, g). Run 7 (H100): 62% of the copy
 // bandwidth at (64, 1, 16, 64, 64) (scalar: 51%), gla_step's default (see rec_vec4).
 constexpr int kVecQuads = 16, kVecGroups = 16, kVecCols = 4 * kVecQuads;
