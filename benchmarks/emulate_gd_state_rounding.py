@@ -35,15 +35,18 @@ from operand_rounding import bf16, bf16_hi_lo, exact, tf32
 C = 64  # tokens per chunk
 
 
-def chunk_terms(q, k, v, g, beta, scale, prep_round=exact):
+def chunk_terms(q, k, v, g, beta, scale, prep_round=exact, gate_dtype=torch.float64):
     """Per-chunk terms of one head in fp64: q, k, g [n, C, K], v [n, C, V], beta [n, C].
 
     prep_round: rounding of the prep kernel's product operands. With `exact` the pair
     products take the pairwise decays; otherwise they take gd_prep_kernel's factorisation
     (reference r = b at the token before each 16-row block: row factor e^{b_i − r}, column
     factor e^{r − b_j}) with the factored q, k rounded, and W, U their rounded Tinv and
-    right-hand sides: what a bf16 prep kernel would multiply."""
-    b = g.cumsum(1)
+    right-hand sides: what a bf16 prep kernel would multiply.
+
+    gate_dtype: the cumulative gates' arithmetic (torch.float32: gd_prep_compact_kernel's,
+    HORIZONSTREAM_GD_PREP=fp32: the per-token gates and their running sums rounded to fp32)."""
+    b = g.to(gate_dtype).cumsum(1).double()
     n = q.shape[0]
     lower = torch.tril(torch.ones(C, C, dtype=torch.bool), -1)
     eye = torch.eye(C, dtype=torch.float64)
@@ -111,6 +114,13 @@ PREP_VARIANTS = {
     "prep hi + lo + state bf16": (bf16_hi_lo, VARIANTS["bf16 W, kdec, new_v; bf16 S"]),
 }
 
+# the cumulative gates in fp32 (the compact prep layout), with the products as named
+GATE32_VARIANTS = {
+    "fp32 gates, exact products": (exact, VARIANTS["fp64 (reference)"]),
+    "fp32 gates, prep TF32 + state bf16 (compact prep, bf16 default)": (
+        tf32, VARIANTS["bf16 W, kdec, new_v; bf16 S"]),
+}
+
 
 def main():
     T = int(sys.argv[1]) if len(sys.argv) > 1 else 35456
@@ -126,7 +136,7 @@ def main():
     v, beta = v.double(), beta.double()
     scale = 64 ** -0.5
     n = T // C
-    errs = {name: [] for name in list(VARIANTS) + list(PREP_VARIANTS)}
+    errs = {name: [] for name in list(VARIANTS) + list(PREP_VARIANTS) + list(GATE32_VARIANTS)}
     for h in range(H):
         per = lambda x: x[0, :, h].reshape(n, C, -1)  # noqa: E731
         args = (per(q), per(k), per(v), per(g), beta[0, :, h].reshape(n, C), scale)
@@ -140,6 +150,9 @@ def main():
             record(name, *state_pass(terms, *rounding))
         for name, (prep_round, state_rounding) in PREP_VARIANTS.items():
             record(name, *state_pass(chunk_terms(*args, prep_round=prep_round), *state_rounding))
+        for name, (prep_round, state_rounding) in GATE32_VARIANTS.items():
+            terms32 = chunk_terms(*args, prep_round=prep_round, gate_dtype=torch.float32)
+            record(name, *state_pass(terms32, *state_rounding))
     gates = "weak decay" if weak else "A_log/dt_bias gate"
     print(f"T = {T} ({n} chunks), H = {H}, bench inputs (bf16, l2 norm, {gates})")
     for name, e in errs.items():
