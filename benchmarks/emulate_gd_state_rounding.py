@@ -16,9 +16,12 @@ the metric of tests/test_gated_delta_cuda.py (bf16 bound there: 1.5e-2).
 Inputs as the benchmark's (`_gated_delta_inputs`: bf16 q, k, v, g, β; the in-op l2 norm and
 the A_log / dt_bias gate, exp(A_log) ∈ [1, 16]).
 
-    python benchmarks/emulate_gd_state_rounding.py [T] [H] [weak]   (default T = 35456, H = 4)
+    python benchmarks/emulate_gd_state_rounding.py [T] [H] [weak|resets]   (default T = 35456, H = 4)
 
-`weak` replaces the gate by a weak decay (exp(A_log) = 1, softplus(dt_bias) = 1e-3: the
+`resets` sets 5% of the tokens' gates to −inf (hard forgets, clamped at −200); only the
+variants with exact pair products are meaningful there (the factorised ones overflow, where
+the kernels take their exact pairwise path, which this script does not model). `weak` replaces
+the gate by a weak decay (exp(A_log) = 1, softplus(dt_bias) = 1e-3: the
 state remembers ~1000 tokens), where rounding errors have the longest time to accumulate.
 
 The finding decides which operands a bf16 state pass (fla's design: the state in fp32
@@ -33,6 +36,29 @@ from horizonstream_kernels.reference.gated_delta import gate_from_logits, l2_nor
 from operand_rounding import bf16, bf16_hi_lo, exact, tf32
 
 C = 64  # tokens per chunk
+GATE_FLOOR = -200.0  # gates are clamped here (gate_cumsum in gated_delta.cu)
+
+
+def fp32_chunk_scan(g):
+    """gate_cumsum of gated_delta.cu in fp32, g [n, C, K] (fp64 in, fp64 out): the gates
+    clamped at −200 and rounded to fp32, running sums over each 16-row segment with every
+    addition rounded to fp32, then each segment's offset (the fp32 sum of the totals of the
+    segments before it) added in fp32. (torch's CPU cumsum of an fp32 tensor accumulates in
+    double and rounds once, which is not what the kernel does.)"""
+    x = g.clamp(min=GATE_FLOOR).float()
+    b = torch.empty_like(x)
+    for seg in range(C // 16):
+        run = torch.zeros_like(x[:, 0])
+        for i in range(16 * seg, 16 * seg + 16):
+            run = run + x[:, i]
+            b[:, i] = run
+    totals = [b[:, 16 * seg + 15].clone() for seg in range(C // 16)]  # local, before any offset
+    for seg in range(1, C // 16):
+        offset = torch.zeros_like(x[:, 0])
+        for s2 in range(seg):
+            offset = offset + totals[s2]
+        b[:, 16 * seg:16 * seg + 16] = b[:, 16 * seg:16 * seg + 16] + offset[:, None]
+    return b.double()
 
 
 def chunk_terms(q, k, v, g, beta, scale, prep_round=exact, gate_dtype=torch.float64):
@@ -44,9 +70,10 @@ def chunk_terms(q, k, v, g, beta, scale, prep_round=exact, gate_dtype=torch.floa
     factor e^{r − b_j}) with the factored q, k rounded, and W, U their rounded Tinv and
     right-hand sides: what a bf16 prep kernel would multiply.
 
-    gate_dtype: the cumulative gates' arithmetic (torch.float32: gd_prep_compact_kernel's,
-    HORIZONSTREAM_GD_PREP=fp32: the per-token gates and their running sums rounded to fp32)."""
-    b = g.to(gate_dtype).cumsum(1).double()
+    gate_dtype: the cumulative gates' arithmetic: torch.float64, or torch.float32 for
+    gd_prep_compact_kernel's (HORIZONSTREAM_GD_PREP=fp32), emulated step by step by
+    fp32_chunk_scan."""
+    b = g.clamp(min=GATE_FLOOR).cumsum(1) if gate_dtype == torch.float64 else fp32_chunk_scan(g)
     n = q.shape[0]
     lower = torch.tril(torch.ones(C, C, dtype=torch.bool), -1)
     eye = torch.eye(C, dtype=torch.float64)
@@ -128,10 +155,14 @@ def main():
     assert T % C == 0, "T must be a multiple of 64"
     q, k, v, graw, beta, A_log, dt_bias = _gated_delta_inputs((1, T, H, 64, 64), torch.bfloat16, torch.device("cpu"))
     weak = len(sys.argv) > 3 and sys.argv[3] == "weak"
+    resets = len(sys.argv) > 3 and sys.argv[3] == "resets"
     if weak:
         A_log = torch.zeros_like(A_log)
         dt_bias = torch.full_like(dt_bias, float(torch.log(torch.expm1(torch.tensor(1e-3)))))
     g = gate_from_logits(graw, A_log, dt_bias).double()
+    if resets:  # hard forgets on 5% of the tokens (−inf, clamped at −200 by both gate forms)
+        u = torch.rand(g.shape[:3] + (1,), generator=torch.Generator().manual_seed(3)).expand_as(g)
+        g = torch.where(u < 0.05, torch.full_like(g, float("-inf")), g)
     q, k = l2_normalize(q.double()), l2_normalize(k.double())
     v, beta = v.double(), beta.double()
     scale = 64 ** -0.5
@@ -153,7 +184,7 @@ def main():
         for name, (prep_round, state_rounding) in GATE32_VARIANTS.items():
             terms32 = chunk_terms(*args, prep_round=prep_round, gate_dtype=torch.float32)
             record(name, *state_pass(terms32, *state_rounding))
-    gates = "weak decay" if weak else "A_log/dt_bias gate"
+    gates = "weak decay" if weak else "A_log/dt_bias gate, 5% resets" if resets else "A_log/dt_bias gate"
     print(f"T = {T} ({n} chunks), H = {H}, bench inputs (bf16, l2 norm, {gates})")
     for name, e in errs.items():
         worst_o = max(x[0] for x in e)

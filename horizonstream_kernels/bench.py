@@ -258,8 +258,8 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
     cut short (a time limit on a GPU machine) still leaves the rows it finished.
     la_shapes: the local_attention (F, P, W, H, D) shapes to time (default: all of them).
     skip: a regular expression; rows whose "op pass implementation" it matches (re.search,
-    ignoring case) are not timed (e.g. the A/B variant rows, or whole ops, when device time is short)."""
-    skip_re = re.compile(skip, re.IGNORECASE) if skip else None
+    case-sensitive: 'tf32' leaves out the gla TF32-kernel rows, not the "TF32 state pass" ones) are not timed (e.g. the A/B variant rows, or whole ops, when device time is short)."""
+    skip_re = re.compile(skip) if skip else None
     keep = lambda op, pass_, impl: skip_re is None or not skip_re.search(f"{op} {pass_} {impl}")  # noqa: E731
     on_gpu = device.type == "cuda"
     ours = _extension.kernel_for("horizonstream::chunk_gla_fwd", device)
@@ -649,7 +649,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                         type=lambda text: tuple(int(x) for x in text.split(",")),
                         help="local_attention: time only this shape (repeatable; default: all)")
     parser.add_argument("--skip", default=None, metavar="REGEX",
-                        help="do not time the rows whose 'op pass implementation' matches REGEX (any case) "
+                        help="do not time the rows whose 'op pass implementation' matches REGEX (case-sensitive) "
                              "(e.g. 'tf32|128-key|warps' for the A/B variant rows, '^chunk_gla|^fused' "
                              "for the gla suite's step rows only)")
     args = parser.parse_args(argv)

@@ -314,11 +314,15 @@ def test_compact_prep_varlen_against_the_default_and_bad_value(monkeypatch):
     xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=17, n_states=len(lens))
     monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp32")
     _check(torch.bfloat16, *xs, cu=cu)
+    # against the default layout, with the TF32 state pass (the bf16 one can absorb the gates'
+    # last-bit differences, and the check below must see which kernel ran)
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "tf32")
     o32, h32 = hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu)
     monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp64")
     o64, h64 = hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu)
     # the same function; the gates' cumulative sums differ by fp32 rounding only
     assert rel_err(o32, o64) < 1e-3 and rel_err(h32, h64) < 1e-4
+    assert not torch.equal(h32, h64)  # the variable did select the other kernel
     # fp32 inputs keep the fp64 layout: the variable is read (and checked) but changes nothing
     xf = [x.float() if x.is_floating_point() else x for x in xs]
     monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp32")
@@ -327,8 +331,9 @@ def test_compact_prep_varlen_against_the_default_and_bad_value(monkeypatch):
     b = hk.chunk_gated_delta(*xf[:5], initial_state=xf[5], output_final_state=True, cu_seqlens=cu)
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
     monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp16")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREP must be fp64 or fp32, got 'fp16'"):
-        hk.chunk_gated_delta(*xs[:5])
+    for inputs in (xs, xf):  # checked for every dtype, whether or not it applies
+        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREP must be fp64 or fp32, got 'fp16'"):
+            hk.chunk_gated_delta(*inputs[:5])
 
 
 def test_matches_cpu_kernel():

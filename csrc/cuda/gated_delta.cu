@@ -41,8 +41,8 @@
 // pairwise path (an exp per pair and channel) instead. Weak and moderate decays, including
 // the release's A_log/dt_bias gates, stay on the tensor cores.
 //
-// Numerics: cumulative gates in fp64 (gates clamped at −200, below which exp is 0 in fp32
-// anyway, so −inf resets stay finite); fp32 state, accumulation and intermediates; TF32
+// Numerics: cumulative gates in fp64 (fp32 in the opt-in compact prep layout; gates clamped
+// at −200, below which exp is 0 in fp32 anyway, so −inf resets stay finite); fp32 state, accumulation and intermediates; TF32
 // tensor-core products, split into hi + lo (3 products, ≈ fp32 accuracy) for fp32 and fp16
 // inputs, one product for bf16. No atomics: results are deterministic.
 #include <ATen/ATen.h>
@@ -221,7 +221,8 @@ __device__ void pair_fwd_mma(Acc& am, Acc& aa, const float* xk, const float* xq,
   }
 }
 
-// Exact pairwise version (one exp per pair and channel, exponent formed in fp64).
+// Exact pairwise version (one exp per pair and channel, exponent formed in Bt: fp64, or fp32 in
+// the compact prep layout).
 template <typename Bt>
 __device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs, const Bt* b) {
   const Frag f = frag();
@@ -255,8 +256,12 @@ __device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs
 // 69 KB, 3 blocks per SM). Why: run 6's profile has this kernel at 1.57 ms of the release forward,
 // ~34 waves of 8,880 blocks at 2 per SM with little work per block (latency-bound), so a
 // third block per SM hides more of it. fp32 b: the factors' exponents are differences of
-// cumulative gates; for |b| ≤ 200 their error is ~1e-5 (relative, in the factor), far inside
-// the bf16 and fp16 bounds, and a chunk whose factors leave e^{±60} still takes the exact path.
+// cumulative gates, each with an error of up to ~16 ulp(|b|) (16-row running sums, then the
+// segment offsets): ~1e-5 for the benchmark's gates (|b| ≲ 100), up to ~3e-4 where clamped
+// resets push |b| towards 64·200 (where the factors that matter are e^{small difference}).
+// The emulation (benchmarks/emulate_gd_state_rounding.py) puts o at 2.5e-7 from it at the
+// release length, against the bf16 bound of 1.5e-2; chunks whose factors leave e^{±60} still
+// take the exact path.
 //
 // prep_body is the body of both kernels (they differ only in Bt and their launch bounds).
 template <typename T, bool kP, typename Bt>
