@@ -42,7 +42,8 @@
 // the release's A_log/dt_bias gates, stay on the tensor cores.
 //
 // Numerics: cumulative gates in fp64 (fp32 in the opt-in compact prep layout; gates clamped
-// at −200, below which exp is 0 in fp32 anyway, so −inf resets stay finite); fp32 state, accumulation and intermediates; TF32
+// at −200, below which exp is 0 in fp32 anyway, so −inf resets stay finite); fp32 state,
+// accumulation and intermediates; TF32
 // tensor-core products, split into hi + lo (3 products, ≈ fp32 accuracy) for fp32 and fp16
 // inputs, one product for bf16. No atomics: results are deterministic.
 #include <ATen/ATen.h>
@@ -259,8 +260,8 @@ __device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs
 // cumulative gates, each with an error of up to ~16 ulp(|b|) (16-row running sums, then the
 // segment offsets): ~1e-5 for the benchmark's gates (|b| ≲ 100), up to ~3e-4 where clamped
 // resets push |b| towards 64·200 (where the factors that matter are e^{small difference}).
-// The emulation (benchmarks/emulate_gd_state_rounding.py) puts o at 2.5e-7 from it at the
-// release length, against the bf16 bound of 1.5e-2; chunks whose factors leave e^{±60} still
+// The emulation (benchmarks/emulate_gd_state_rounding.py) puts o at 2.7e-7 from it at the
+// release length (1.6e-5 with 5% resets), against the bf16 bound of 1.5e-2; chunks whose factors leave e^{±60} still
 // take the exact path.
 //
 // prep_body is the body of both kernels (they differ only in Bt and their launch bounds).
