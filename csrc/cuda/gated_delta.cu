@@ -43,9 +43,9 @@
 //
 // Numerics: cumulative gates in fp64 (fp32 in the opt-in compact prep layout; gates clamped
 // at −200, below which exp is 0 in fp32 anyway, so −inf resets stay finite); fp32 state,
-// accumulation and intermediates; TF32
-// tensor-core products, split into hi + lo (3 products, ≈ fp32 accuracy) for fp32 and fp16
-// inputs, one product for bf16. No atomics: results are deterministic.
+// accumulation and intermediates; TF32 tensor-core products, split into hi + lo (3 products,
+// ≈ fp32 accuracy) for fp32 and fp16 inputs, one product for bf16. No atomics: results are
+// deterministic.
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
