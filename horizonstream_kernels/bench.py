@@ -120,21 +120,28 @@ def time_ms_graph(fn: Callable[[], object], device: torch.device) -> Optional[fl
     launch overhead of an eager call), or None when fn cannot be captured. Used for the
     decode-sized step cases, whose kernels run for microseconds: eager timing there measures
     the host, not the kernel. Both ours and the baselines are timed this way."""
+    graph = _capture(fn, device, warmups=3)
+    return None if graph is None else time_ms(graph.replay, device)
+
+
+def _capture(body: Callable[[], object], device: torch.device, warmups: int):
+    """A CUDA graph of body() after `warmups` eager runs on a side stream (allocations and
+    lazy initialisation out of the capture), or None off CUDA or when body cannot be captured."""
     if device.type != "cuda":
         return None
     try:
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side):
-            for _ in range(3):
-                fn()
+            for _ in range(warmups):
+                body()
         torch.cuda.current_stream().wait_stream(side)
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph):
-            fn()
+            body()
     except Exception:  # noqa: BLE001 - a baseline that cannot be captured is reported as such
         return None
-    return time_ms(graph.replay, device)
+    return graph
 
 
 def time_ms_stream(fns, device: torch.device, reps: int = 20, repeats: int = 5) -> Optional[float]:
@@ -147,21 +154,13 @@ def time_ms_stream(fns, device: torch.device, reps: int = 20, repeats: int = 5) 
     cache by writing 256 MB before each call, which leaves the cache full of dirty lines; a
     call that moves tens of MB then also pays their write-back (up to the L2's 50 MB on an
     H100), which is not its own traffic. None when a fn cannot be captured."""
-    if device.type != "cuda":
-        return None
-    try:
-        side = torch.cuda.Stream()
-        side.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(side):
-            for _ in range(2):
-                for fn in fns:
-                    fn()
-        torch.cuda.current_stream().wait_stream(side)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            for fn in fns:
-                fn()
-    except Exception:  # noqa: BLE001 - a baseline that cannot be captured is reported as such
+
+    def every_call():
+        for fn in fns:
+            fn()
+
+    graph = _capture(every_call, device, warmups=2)
+    if graph is None:
         return None
     for _ in range(3):
         graph.replay()

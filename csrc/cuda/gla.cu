@@ -1149,36 +1149,12 @@ void launch_recurrent(const at::Tensor& q, const at::Tensor& k, const at::Tensor
   const bool native_gate = g_in.scalar_type() == q.scalar_type();
   const at::Tensor g = native_gate ? g_in.contiguous() : g_in.to(at::kFloat).contiguous();
   const bool groups4 = rec_groups() == 4;  // both choices read (and checked) at every call
-  if (rec_vec4(for_step) && s.V % 4 == 0 && reinterpret_cast<uintptr_t>(state.data_ptr()) % 16 == 0) {
-    const dim3 grid4(N * s.H, (s.V + kVecCols - 1) / kVecCols);
-    auto launch4 = [&](auto kernel, auto gate_tag) {
-      using G = decltype(gate_tag);
-      kernel<<<grid4, kVecQuads * kVecGroups, 0, c10::cuda::getCurrentCUDAStream()>>>(
-          q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<G>(), bounds, uniform_len,
-          s.H, s.K, s.V, static_cast<float>(scale), state.data_ptr<float>(), o.data_ptr<T>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    };
-    auto by_k4 = [&](auto gate_tag) {
-      using G = decltype(gate_tag);
-      if (s.K <= 4 * kVecGroups) {
-        launch4(recurrent_vec4_kernel<T, G, 4>, gate_tag);
-      } else if (s.K <= 8 * kVecGroups) {
-        launch4(recurrent_vec4_kernel<T, G, 8>, gate_tag);
-      } else {
-        static_assert(kRecMaxK == 16 * kVecGroups, "the largest instantiation must cover K ≤ 256");
-        launch4(recurrent_vec4_kernel<T, G, 16>, gate_tag);
-      }
-    };
-    if (native_gate) {
-      by_k4(T{});
-    } else {
-      by_k4(float{});
-    }
-    return;
-  }
-  const dim3 grid(N * s.H, (s.V + kRecCols - 1) / kRecCols);
-  const bool four_groups = groups4 && s.K <= 64;
-  const dim3 block(kRecCols, four_groups ? 4 : kRecGroups);
+  const bool vec4 =
+      rec_vec4(for_step) && s.V % 4 == 0 && reinterpret_cast<uintptr_t>(state.data_ptr()) % 16 == 0;
+  const bool four_groups = !vec4 && groups4 && s.K <= 64;
+  const int cols = vec4 ? kVecCols : kRecCols;  // value columns per block
+  const dim3 grid(N * s.H, (s.V + cols - 1) / cols);
+  const dim3 block = vec4 ? dim3(kVecQuads * kVecGroups) : dim3(kRecCols, four_groups ? 4 : kRecGroups);
   auto launch = [&](auto kernel, auto gate_tag) {
     using G = decltype(gate_tag);
     kernel<<<grid, block, 0, c10::cuda::getCurrentCUDAStream()>>>(
@@ -1188,14 +1164,23 @@ void launch_recurrent(const at::Tensor& q, const at::Tensor& k, const at::Tensor
   };
   auto by_k = [&](auto gate_tag) {
     using G = decltype(gate_tag);
-    if (four_groups) {
+    static_assert(kRecMaxK == 16 * kVecGroups && kRecMaxK == 32 * kRecGroups,
+                  "the largest instantiations must cover K ≤ 256");
+    if (vec4) {
+      if (s.K <= 4 * kVecGroups) {
+        launch(recurrent_vec4_kernel<T, G, 4>, gate_tag);
+      } else if (s.K <= 8 * kVecGroups) {
+        launch(recurrent_vec4_kernel<T, G, 8>, gate_tag);
+      } else {
+        launch(recurrent_vec4_kernel<T, G, 16>, gate_tag);
+      }
+    } else if (four_groups) {
       launch(recurrent_kernel<T, G, 16, 4>, gate_tag);  // K ≤ 4·16
     } else if (s.K <= 8 * kRecGroups) {
       launch(recurrent_kernel<T, G, 8>, gate_tag);
     } else if (s.K <= 16 * kRecGroups) {
       launch(recurrent_kernel<T, G, 16>, gate_tag);
     } else {
-      static_assert(kRecMaxK == 32 * kRecGroups, "the largest instantiation must cover K ≤ 256");
       launch(recurrent_kernel<T, G, 32>, gate_tag);
     }
   };
