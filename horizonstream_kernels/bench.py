@@ -302,6 +302,10 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                     cases.append(("chunk_gla", "horizonstream (bwd: TF32 gradient kernel)", "fwd+bwd", shape, bb,
                                   lambda xs: _with_env("HORIZONSTREAM_GLA_BWD16", "tf32",
                                                        _fwd_bwd(chunk_gla)(xs))))
+                    # the opt-in 8-warp bf16 gradient kernel
+                    cases.append(("chunk_gla", "horizonstream (bwd: 8-warp gradient kernel)", "fwd+bwd", shape, bb,
+                                  lambda xs: _with_env("HORIZONSTREAM_GLA_BWD16", "mma16w",
+                                                       _fwd_bwd(chunk_gla)(xs))))
             if not on_gpu or shape in GPU_SHAPES:
                 cases.append(("fused_recurrent_gla", "horizonstream", "fwd", shape, fb,
                               fwd(lambda *x: fused_recurrent_gla(*x))))

@@ -285,12 +285,12 @@ GRAD16_CASES = [
 
 # the backward reads only HORIZONSTREAM_GLA_BWD16 (it recomputes its states with the TF32
 # kernels), so the forward runs its default here
-@pytest.mark.parametrize("path,grad", [("mma16", "tf32"), ("mma16", "mma16")])
+@pytest.mark.parametrize("path,grad", [("mma16", "tf32"), ("mma16", "mma16"), ("mma16", "mma16w")])
 @pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", MMA16_CASES[:6] + GRAD16_CASES)
 def test_bf16_backward_paths_against_fp64(monkeypatch, path, grad, B, T, H, K, V, gate, gate_bf16, with_h0):
-    """Gradients with the TF32 or (HORIZONSTREAM_GLA_BWD16=mma16, K, V ≤ 64; larger heads
-    keep TF32) the bf16 chunk gradient kernel, against autograd of the fp64 reference, at
-    the partial-tile and exact-path shapes."""
+    """Gradients with the TF32 or (HORIZONSTREAM_GLA_BWD16=mma16 or its 8-warp mma16w, K, V ≤
+    64; larger heads keep TF32) the bf16 chunk gradient kernels, against autograd of the fp64
+    reference, at the partial-tile and exact-path shapes."""
     require_kernel("cuda")
     monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", path)
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", grad)
@@ -438,7 +438,7 @@ def test_gate_gradient_comes_in_the_gates_dtype(gate_dtype):
     assert torch.equal(dgs[1], dgs[0].to(gate_dtype))
 
 
-@pytest.mark.parametrize("grad", ["mma16", "tf32"])
+@pytest.mark.parametrize("grad", ["mma16", "mma16w", "tf32"])
 def test_bf16_gradient_kernels_at_the_longest_fla_shape(monkeypatch, grad):
     """dg is a reverse cumulative sum over the whole sequence, so T = 4096 is where operand
     rounding shows (benchmarks/emulate_gla_bwd_rounding.py): both chunk gradient kernels
@@ -483,5 +483,45 @@ def test_bad_gradient_kernel_choice_raises(monkeypatch, dtype):
     leaves = [x.clone().requires_grad_() for x in (q, k, v, g)]
     o, _ = hk.chunk_gla(*leaves)
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", "fast")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD16 must be mma16 or tf32, got 'fast'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD16 must be mma16, tf32 or mma16w, got 'fast'"):
         o.float().sum().backward()
+
+
+@pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", GRAD16_CASES + [
+    (2, 1000, 3, 64, 64, "strong", False, True),   # exact-path chunks among factorised ones
+    (1, 4096, 2, 64, 64, "mild", True, True),
+])
+def test_wide_gradient_kernel_matches_the_four_warp_one(monkeypatch, B, T, H, K, V, gate, gate_bf16, with_h0):
+    """The 8-warp chunk gradient kernel (HORIZONSTREAM_GLA_BWD16=mma16w) does each product of
+    the 4-warp one in the same order per element: dq, dk, dv and the initial state's gradient
+    equal bit for bit; dg's in-chunk reverse sum goes by 8-row pieces instead of 16, so it
+    agrees to fp32 rounding. Also a varlen pack whose chunks are cut per sequence."""
+    require_kernel("cuda")
+    q, k, v, g, h0 = _bf16_inputs(B, T, H, K, V, gate, gate_bf16, seed=11 * T + K + V)
+    do = torch.randn(B, T, H, V, device="cuda").bfloat16()
+    grads = {}
+    for grad in ("mma16", "mma16w"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", grad)
+        leaves = [x.clone().requires_grad_() for x in (q, k, v, g)] + ([h0.clone().requires_grad_()] if with_h0 else [])
+        o, _ = hk.chunk_gla(*leaves[:4], initial_state=leaves[4] if with_h0 else None)
+        poison_cuda_cache("cuda")
+        grads[grad] = torch.autograd.grad((o.float() * do.float()).sum(), leaves)
+    for name, a, b in zip("q k v g h0".split(), grads["mma16"], grads["mma16w"]):
+        assert torch.isfinite(b).all(), name
+        if name == "g":  # in the gate's dtype: a bf16 dg may land one bf16 step apart
+            scale = float(a.float().abs().max()) + 1e-30
+            rtol = 8e-3 if g.dtype == torch.bfloat16 else 1e-6 * max(1, T // 64)
+            torch.testing.assert_close(b.float(), a.float(), rtol=rtol, atol=1e-5 * scale)
+        else:
+            assert torch.equal(a, b), name
+    cu = torch.tensor([0, 37, 37, 100, min(T, 300)], device="cuda")
+    x = [t[:1, : int(cu[-1])].clone() for t in (q, k, v, g)]
+    dox = do[:1, : int(cu[-1])]
+    packed = {}
+    for grad in ("mma16", "mma16w"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", grad)
+        leaves = [t.clone().requires_grad_() for t in x]
+        o, _ = hk.chunk_gla(*leaves, cu_seqlens=cu)
+        packed[grad] = torch.autograd.grad((o.float() * dox.float()).sum(), leaves)
+    for name, a, b in zip("q k v".split(), packed["mma16"][:3], packed["mma16w"][:3]):
+        assert torch.equal(a, b), name

@@ -906,15 +906,20 @@ bool use_mma16(bool wanted, const at::Tensor& q, const at::Tensor& k, const at::
          aligned16(k) && aligned16(v) && aligned16(g);
 }
 
-// HORIZONSTREAM_GLA_BWD16 = mma16 (default) | tf32: the chunk gradient kernel of the
-// backward for bf16 inputs with K, V ≤ 64 (gla_mma16.cuh's chunk_grad16_kernel, or the TF32
-// kernel here). Run 5 (H100): every CUDA test passed on both, and fwd+bwd at (8, 2048, 16,
-// 64, 64) took 1.489 ms against 2.509 ms. Checked at every call, like HORIZONSTREAM_GLA_BF16.
-bool want_mma16_grad() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD16", {"mma16", "tf32"}) == 0; }
+// HORIZONSTREAM_GLA_BWD16 = mma16 (default) | tf32 | mma16w: the chunk gradient kernel of
+// the backward for bf16 inputs with K, V ≤ 64 (gla_mma16.cuh's chunk_grad16_kernel, the TF32
+// kernel here, or the opt-in 8-warp chunk_grad16w_kernel). Run 5 (H100): every CUDA test
+// passed on the first two, and fwd+bwd at (8, 2048, 16, 64, 64) took 1.489 ms against
+// 2.509 ms. The 8-warp kernel is not yet timed (benchmarks/NOTES.md). Checked at every call,
+// like HORIZONSTREAM_GLA_BF16.
+enum class Grad16 { kMma16, kTf32, kMma16Wide };
+Grad16 want_mma16_grad() {
+  return static_cast<Grad16>(env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD16", {"mma16", "tf32", "mma16w"}));
+}
 
-bool use_mma16_grad(bool wanted, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+bool use_mma16_grad(Grad16 wanted, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                     const at::Tensor& g, const at::Tensor& dout, const GlaShapes& s) {
-  return wanted && q.scalar_type() == at::kBFloat16 && s.K <= 64 && s.V <= 64 && s.K % 8 == 0 &&
+  return wanted != Grad16::kTf32 && q.scalar_type() == at::kBFloat16 && s.K <= 64 && s.V <= 64 && s.K % 8 == 0 &&
          s.V % 8 == 0 && aligned16(q) && aligned16(k) && aligned16(v) && aligned16(g) && aligned16(dout);
 }
 
@@ -1093,7 +1098,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
     const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu) {
   const GlaShapes s = check_inputs("chunk_gla_bwd", q_, k_, v_, g_);
   TORCH_CHECK(do_.sizes() == v_.sizes(), "chunk_gla_bwd: do must have the shape of v");
-  const bool grad16_wanted = want_mma16_grad();  // read (and checked) once, for every dtype and length
+  const Grad16 grad16_wanted = want_mma16_grad();  // read (and checked) once, for every dtype and length
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
@@ -1139,9 +1144,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
       if (use_mma16_grad(grad16_wanted, q, k, v, g, dout, s)) {
         using G16 = gate16_t<G>;
         using B16 = __nv_bfloat16;
-        const size_t smem = gla16::GradSmem<G16>::kBytes;
-        allow_smem(gla16::chunk_grad16_kernel<G16>, smem);
-        gla16::chunk_grad16_kernel<G16><<<dim3(plan.n_chunks, s.H), gla16::kNT, smem, stream>>>(
+        const bool wide = grad16_wanted == Grad16::kMma16Wide;
+        auto* kernel = wide ? gla16::chunk_grad16w_kernel<G16> : gla16::chunk_grad16_kernel<G16>;
+        const size_t smem = wide ? gla16::Grad8Smem<G16>::kBytes : gla16::GradSmem<G16>::kBytes;
+        allow_smem(kernel, smem);
+        kernel<<<dim3(plan.n_chunks, s.H), wide ? gla16::kNT8 : gla16::kNT, smem, stream>>>(
             reinterpret_cast<const B16*>(q.data_ptr()), reinterpret_cast<const B16*>(k.data_ptr()),
             reinterpret_cast<const B16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
             reinterpret_cast<const B16*>(dout.data_ptr()), plan.chunks.data_ptr<int64_t>(),

@@ -43,6 +43,7 @@ using E = __nv_bfloat16;
 constexpr int kC = 64;          // tokens per chunk (gla.cu's kChunk)
 constexpr int kW = 64;          // K and V tile edge
 constexpr int kNT = 128;        // threads per block
+constexpr int kNT8 = 256;       // threads of the 8-warp gradient kernel (chunk_grad16w_kernel)
 constexpr int kLd = kW + 8;     // bf16 row stride of a shared tile
 constexpr int kLdB = kW + 4;    // fp32 row stride of the cumulative-gate tile (272 B rows)
 constexpr int kTileE = kC * kLd;
@@ -69,14 +70,15 @@ __device__ __forceinline__ void store_pair(E* p, float x, float y) {
 // (row stride ld elements) into shared rows of ldd elements; the rest is zero-filled (a
 // product must see zeros there, not stale shared memory, which may hold NaN). cols is a
 // multiple of 16 / sizeof(X) (checked on the host), so a 16-byte piece is all in or all out.
-template <typename X>
+// kThreads: the block's threads (kNT, or kNT8 for the 8-warp gradient kernel).
+template <typename X, int kThreads = kNT>
 __device__ __forceinline__ void stage_tile16(X* dst, int ldd, const X* src, int64_t ld, int rows, int cols) {
   constexpr int kPer = 16 / static_cast<int>(sizeof(X));
   constexpr int kPieces = kC * (kW / kPer);
-  static_assert(kPieces % kNT == 0, "every thread copies the same number of pieces");
+  static_assert(kPieces % kThreads == 0, "every thread copies the same number of pieces");
 #pragma unroll
-  for (int it = 0; it < kPieces / kNT; ++it) {
-    const int idx = it * kNT + static_cast<int>(threadIdx.x);
+  for (int it = 0; it < kPieces / kThreads; ++it) {
+    const int idx = it * kThreads + static_cast<int>(threadIdx.x);
     const int r = idx / (kW / kPer), c = (idx % (kW / kPer)) * kPer;
     const bool ok = r < rows && c < cols;
     cp_async16(dst + r * ldd + c, ok ? src + r * ld + c : src, ok);
@@ -601,20 +603,22 @@ __global__ void __launch_bounds__(kNT) chunk_output16_kernel(
 // bf16 operand); do, v, q, k (exact bf16 inputs), dA and A as plain bf16.
 
 // hi + lo bf16 planes of a 64×64 block of a row-major fp32 K×V matrix (rows [0, K), columns
-// [0, V); zero outside). Every thread issues its 8 float4 loads before any store.
+// [0, V); zero outside). Every thread issues its float4 loads (8 in a block of kNT threads)
+// before any store.
+template <int kThreads = kNT>
 __device__ __forceinline__ void split_state_tile(const float* __restrict__ src, int K, int V, E* hi, E* lo) {
-  constexpr int kPer = kC * kW / 4 / kNT;  // float4 pieces per thread
+  constexpr int kPer = kC * kW / 4 / kThreads;  // float4 pieces per thread
   float4 val[kPer];
 #pragma unroll
   for (int it = 0; it < kPer; ++it) {
-    const int idx = it * kNT + static_cast<int>(threadIdx.x);
+    const int idx = it * kThreads + static_cast<int>(threadIdx.x);
     const int r = idx / (kW / 4), c = (idx % (kW / 4)) * 4;
     val[it] = (r < K && c < V) ? *reinterpret_cast<const float4*>(src + static_cast<int64_t>(r) * V + c)
                                : make_float4(0.f, 0.f, 0.f, 0.f);
   }
 #pragma unroll
   for (int it = 0; it < kPer; ++it) {
-    const int idx = it * kNT + static_cast<int>(threadIdx.x);
+    const int idx = it * kThreads + static_cast<int>(threadIdx.x);
     const int r = idx / (kW / 4), c = (idx % (kW / 4)) * 4;
     uint32_t h0, l0, h1, l1;
     h0 = pack2<E>(val[it].x, val[it].y);
@@ -901,6 +905,374 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
 #pragma unroll
     for (int half = 0; half < 2; ++half) {
       const int r = frag_row(2 * half), col = frag_col(nt, 0);
+      if (r < L && col < V)
+        *reinterpret_cast<uint32_t*>(dv + (t0 + r) * vrow + h * V + col) =
+            pack2<E>(acc_v[nt][2 * half], acc_v[nt][2 * half + 1]);
+    }
+}
+
+
+// ---------------------------------------------------------------------------------------
+// Backward, 8 warps: chunk_grad16w_kernel (opt-in, HORIZONSTREAM_GLA_BWD16=mma16w)
+//
+// chunk_grad16_kernel's products and rounding with twice the warps. Why: at (8, 2048, 16,
+// 64, 64) the 4-warp kernel takes ~0.9 ms for ~28 GFLOP of mma and ~0.46 GB of traffic (a
+// floor of ~0.15 ms), i.e. it is latency-bound: 2 blocks of 4 warps per SM (108 KB of
+// shared memory each) leave 2 warps per scheduler to hide the latencies of a long chain of
+// ldmatrix → mma → barrier steps. Here warp w owns the 16 × 32 quadrant (rows 16·(w % 4),
+// columns 32·(w / 4)) of every 64 × 64 product, so each warp issues about half the
+// instructions and the SM has 4 warps per scheduler at the same shared memory. The row
+// passes (gate scan, gating, k̂, dg's reverse sum) take 8 rows per warp; the gate scan's
+// 16-row segments stay on warps 0–3. Same products in the same order per output element,
+// so the results equal the 4-warp kernel's bit for bit (tested).
+
+// Element (row, col) of C fragment acc[nt][j] (nt < 4) of this lane in quadrant (rg, hc).
+__device__ __forceinline__ int quad_row(int rg, int j) {
+  return 16 * rg + (static_cast<int>(threadIdx.x) % 32) / 4 + 8 * (j >> 1);
+}
+__device__ __forceinline__ int quad_col(int hc, int nt, int j) {
+  return 32 * hc + 8 * nt + 2 * (static_cast<int>(threadIdx.x) % 4) + (j & 1);
+}
+
+__device__ __forceinline__ void zero4(float (&acc)[4][4]) {
+#pragma unroll
+  for (int i = 0; i < 4; ++i)
+#pragma unroll
+    for (int j = 0; j < 4; ++j) acc[i][j] = 0.f;
+}
+
+// mma_abt on a quadrant: acc[nt] (nt < 4) += A[16rg + ·][0..64) · (B_hi + B_lo)[32hc + 8nt + ·][0..64)ᵀ,
+// over the 16-column groups np = 2hc, 2hc + 1 that are ≤ np_last.
+template <bool kSplit>
+__device__ __forceinline__ void mma_abt_quad(float (&acc)[4][4], const E* a, const E* b_hi, const E* b_lo,
+                                             int rg, int hc, int np_last) {
+  const int lane = static_cast<int>(threadIdx.x) % 32;
+  const int a_row = 16 * rg + (lane & 15), a_col = (lane >> 4) << 3;
+  const int b_row = (lane & 7) + ((lane >> 4) << 3), b_col = ((lane >> 3) & 1) << 3;
+  if (2 * hc > np_last) return;
+#pragma unroll
+  for (int ks = 0; ks < kW / 16; ++ks) {
+    uint32_t af[4];
+    ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
+#pragma unroll
+    for (int p = 0; p < 2; ++p) {
+      const int np = 2 * hc + p;
+      if (np > np_last) break;
+      uint32_t bh[4], bl[4];
+      ldsm_x4(bh, b_hi + (np * 16 + b_row) * kLd + ks * 16 + b_col);
+      if constexpr (kSplit) {
+        ldsm_x4(bl, b_lo + (np * 16 + b_row) * kLd + ks * 16 + b_col);
+        mma<E>(acc[2 * p], af, bl[0], bl[1]);  // small terms first, as mma_abt
+        mma<E>(acc[2 * p + 1], af, bl[2], bl[3]);
+      }
+      mma<E>(acc[2 * p], af, bh[0], bh[1]);
+      mma<E>(acc[2 * p + 1], af, bh[2], bh[3]);
+    }
+  }
+}
+
+// mma_ab on a quadrant: acc[nt] += op(A)[16rg + ·][ks] · (B_hi + B_lo)[ks][32hc + 8nt + ·] for
+// the k-steps ks_first … ks_last; b_lo = nullptr: B_hi alone.
+template <bool kTransA>
+__device__ __forceinline__ void mma_ab_quad(float (&acc)[4][4], const E* a, const E* b_hi, const E* b_lo, int rg,
+                                            int hc, int ks_first, int ks_last) {
+  const int lane = static_cast<int>(threadIdx.x) % 32;
+  const int a_row = 16 * rg + (lane & 15), a_col = (lane >> 4) << 3;
+  const int at_k = (lane & 7) + ((lane >> 4) << 3), at_m = 16 * rg + (((lane >> 3) & 1) << 3);
+  const int b_row = lane & 15, b_col = (lane >> 4) << 3;
+#pragma unroll
+  for (int ks = 0; ks < kW / 16; ++ks) {
+    if (ks < ks_first || ks > ks_last) continue;
+    uint32_t af[4];
+    if (kTransA) {
+      ldsm_x4_trans(af, a + (ks * 16 + at_k) * kLd + at_m);
+    } else {
+      ldsm_x4(af, a + a_row * kLd + ks * 16 + a_col);
+    }
+#pragma unroll
+    for (int p = 0; p < 2; ++p) {
+      const int np = 2 * hc + p;
+      uint32_t bh[4], bl[4];
+      ldsm_x4_trans(bh, b_hi + (ks * 16 + b_row) * kLd + np * 16 + b_col);
+      if (b_lo != nullptr) {
+        ldsm_x4_trans(bl, b_lo + (ks * 16 + b_row) * kLd + np * 16 + b_col);
+        mma<E>(acc[2 * p], af, bl[0], bl[1]);
+        mma<E>(acc[2 * p + 1], af, bl[2], bl[3]);
+      }
+      mma<E>(acc[2 * p], af, bh[0], bh[1]);
+      mma<E>(acc[2 * p + 1], af, bh[2], bh[3]);
+    }
+  }
+}
+
+// As GradSmem, with the segment totals of 8 row segments (dg's reverse sum by 8-row pieces).
+template <typename G>
+struct Grad8Smem {
+  using Base = GradSmem<G>;
+  static constexpr size_t kQ = Base::kQ, kQlo = Base::kQlo, kK = Base::kK, kKlo = Base::kKlo, kV = Base::kV;
+  static constexpr size_t kDo = Base::kDo, kXhi = Base::kXhi, kXlo = Base::kXlo, kDA = Base::kDA;
+  static constexpr size_t kG = Base::kG, kB = Base::kB, kTot = Base::kTot;
+  static constexpr size_t kBytes = kTot + sizeof(float) * 8 * kW;
+};
+
+// chunk_grad16_kernel's outputs (dq, dk, dv, dg_local, dg_total) with 8 warps. Grid: (chunks, H).
+template <typename G>
+__global__ void __launch_bounds__(kNT8, 2) chunk_grad16w_kernel(
+    const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v, const G* __restrict__ g,
+    const E* __restrict__ dout, const int64_t* __restrict__ chunks, const uint8_t* __restrict__ unsafe,
+    const float* __restrict__ states, const float* __restrict__ dstates, int H, int K, int V, float scale,
+    E* __restrict__ dq, E* __restrict__ dk, E* __restrict__ dv, float* __restrict__ dg_local,
+    float* __restrict__ dg_total) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  using S = Grad8Smem<G>;
+  E* sq = reinterpret_cast<E*>(smem + S::kQ);
+  E* sqlo = reinterpret_cast<E*>(smem + S::kQlo);
+  E* sk = reinterpret_cast<E*>(smem + S::kK);
+  E* sklo = reinterpret_cast<E*>(smem + S::kKlo);
+  E* sv = reinterpret_cast<E*>(smem + S::kV);
+  E* sdo = reinterpret_cast<E*>(smem + S::kDo);
+  E* sxhi = reinterpret_cast<E*>(smem + S::kXhi);
+  E* sxlo = reinterpret_cast<E*>(smem + S::kXlo);
+  E* sdA = reinterpret_cast<E*>(smem + S::kDA);
+  G* sg = reinterpret_cast<G*>(smem + S::kG);
+  float* sb = reinterpret_cast<float*>(smem + S::kB);
+  float* tot = reinterpret_cast<float*>(smem + S::kTot);
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  int64_t t0;
+  int L;
+  chunk_span(chunks, c, t0, L);
+  const bool exact = unsafe[c * H + h] != 0;  // one K tile
+  const int64_t krow = static_cast<int64_t>(H) * K, vrow = static_cast<int64_t>(H) * V;
+  const int64_t KV = static_cast<int64_t>(K) * V;
+  const int warp = static_cast<int>(threadIdx.x) / 32, lane = static_cast<int>(threadIdx.x) % 32;
+  const int rg = warp & 3, hc = warp >> 2;  // the warp's quadrant: row group, column half
+  const int c2 = 2 * lane;
+
+  stage_tile16<G, kNT8>(sg, kLdG<G>, g + t0 * krow + h * K, krow, L, K);
+  cp_async_commit();
+  stage_tile16<E, kNT8>(sq, kLd, q + t0 * krow + h * K, krow, L, K);
+  stage_tile16<E, kNT8>(sk, kLd, k + t0 * krow + h * K, krow, L, K);
+  stage_tile16<E, kNT8>(sv, kLd, v + t0 * vrow + h * V, vrow, L, V);
+  stage_tile16<E, kNT8>(sdo, kLd, dout + t0 * vrow + h * V, vrow, L, V);
+  cp_async_commit();
+  split_state_tile<kNT8>(states + (c * H + h) * KV, K, V, sxhi, sxlo);  // S, while the copies land
+  cp_async_wait<1>();
+  __syncthreads();
+  if (warp < 4) scan_segments(sg, sb, tot);  // 16-row segments, as in the 4-warp kernel
+  cp_async_wait<0>();
+  __syncthreads();
+  // b with its segment offset (rows 8w…8w+7 lie in segment w / 2); non-exact chunks: the
+  // gated q, k as hi (in place) + lo planes
+  {
+    const float2 off = segment_offset(tot, warp >> 1);
+#pragma unroll 4
+    for (int i = 0; i < 8; ++i) {
+      const int r = 8 * warp + i;
+      float2 b = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+      b.x += off.x;
+      b.y += off.y;
+      *reinterpret_cast<float2*>(sb + r * kLdB + c2) = b;
+      if (!exact) {
+        const float2 qq = load_pair(sq + r * kLd + c2), kk = load_pair(sk + r * kLd + c2);
+        store_hi_lo(sq, sqlo, r * kLd + c2, scale * qq.x * __expf(b.x), scale * qq.y * __expf(b.y));
+        store_hi_lo(sk, sklo, r * kLd + c2, kk.x * __expf(-b.x), kk.y * __expf(-b.y));
+      }
+    }
+  }
+  __syncthreads();
+  const float2 bL = segment_offset(tot, 4);  // b at the chunk's last row, this lane's channels
+  float acc_q[4][4], acc_k[4][4], acc_a[4][4];
+  // dA = causal(do vᵀ) → sdA (bf16, every quadrant written, zeros above the diagonal)
+  zero4(acc_a);
+  mma_abt_quad<false>(acc_a, sdo, sv, nullptr, rg, hc, rg);
+#pragma unroll
+  for (int nt = 0; nt < 4; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = quad_row(rg, 2 * half), col = quad_col(hc, nt, 0);
+      const float x = col > r ? 0.f : acc_a[nt][2 * half], y = col + 1 > r ? 0.f : acc_a[nt][2 * half + 1];
+      store_pair(sdA + r * kLd + col, x, y);
+    }
+  zero4(acc_q);
+  mma_abt_quad<true>(acc_q, sdo, sxhi, sxlo, rg, hc, 3);  // do Sᵀ
+  // A = causal(q̃ k̃ᵀ) in registers
+  zero4(acc_a);
+  if (!exact) {
+    mma_abt_quad<false>(acc_a, sq, sk, nullptr, rg, hc, rg);
+  } else {
+#pragma unroll
+    for (int nt = 0; nt < 4; ++nt)
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+        const int row = quad_row(rg, j), col = quad_col(hc, nt, j);
+        if (col > row) continue;
+        float s = 0.f;
+#pragma unroll 1
+        for (int ch = 0; ch < kW; ch += 2) {
+          const float2 qq = load_pair(sq + row * kLd + ch), kk = load_pair(sk + col * kLd + ch);
+          const float2 bi = *reinterpret_cast<const float2*>(sb + row * kLdB + ch);
+          const float2 bj = *reinterpret_cast<const float2*>(sb + col * kLdB + ch);
+          s += qq.x * kk.x * __expf(bi.x - bj.x) + qq.y * kk.y * __expf(bi.y - bj.y);
+        }
+        acc_a[nt][j] += scale * s;
+      }
+  }
+#pragma unroll
+  for (int nt = 0; nt < 4; ++nt)
+#pragma unroll
+    for (int j = 0; j < 4; ++j)
+      if (quad_col(hc, nt, j) > quad_row(rg, j)) acc_a[nt][j] = 0.f;
+  __syncthreads();  // every read of S (X) is done
+  split_state_tile<kNT8>(dstates + (c * H + h) * KV, K, V, sxhi, sxlo);  // X ← dH
+  __syncthreads();
+  zero4(acc_k);
+  mma_abt_quad<true>(acc_k, sv, sxhi, sxlo, rg, hc, 3);  // v dHᵀ
+  __syncthreads();  // both column halves of a row group read its v rows: then v takes A
+#pragma unroll
+  for (int nt = 0; nt < 4; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half)
+      store_pair(sv + quad_row(rg, 2 * half) * kLd + quad_col(hc, nt, 0), acc_a[nt][2 * half],
+                 acc_a[nt][2 * half + 1]);
+#pragma unroll
+  for (int nt = 0; nt < 4; ++nt)
+#pragma unroll
+    for (int j = 0; j < 4; ++j) {
+      const int r = quad_row(rg, j), col = quad_col(hc, nt, j);
+      const float b = sb[r * kLdB + col], last = sb[(kC - 1) * kLdB + col];
+      acc_q[nt][j] *= __expf(b);
+      acc_k[nt][j] *= __expf(last - b);
+    }
+  float intra_q[4][4], intra_k[4][4];  // sdA is complete since the barriers around dH
+  zero4(intra_q);
+  zero4(intra_k);
+  if (!exact) {
+    mma_ab_quad<false>(intra_q, sdA, sk, sklo, rg, hc, 0, rg);
+    mma_ab_quad<true>(intra_k, sdA, sq, sqlo, rg, hc, rg, kW / 16 - 1);
+#pragma unroll
+    for (int nt = 0; nt < 4; ++nt)
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+        const float b = sb[quad_row(rg, j) * kLdB + quad_col(hc, nt, j)];
+        acc_q[nt][j] += intra_q[nt][j] * __expf(b);
+        acc_k[nt][j] += intra_k[nt][j] * __expf(-b);
+      }
+  } else {
+#pragma unroll
+    for (int nt = 0; nt < 4; ++nt)
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+        const int r = quad_row(rg, j), cc = quad_col(hc, nt, j);
+        const float br = sb[r * kLdB + cc];
+        float sq_ = 0.f, sk_ = 0.f;
+#pragma unroll 1
+        for (int s2 = 0; s2 <= r; ++s2)
+          sq_ += to_float_e(sdA[r * kLd + s2]) * to_float_e(sk[s2 * kLd + cc]) * __expf(br - sb[s2 * kLdB + cc]);
+#pragma unroll 1
+        for (int s2 = r; s2 < kC; ++s2)
+          sk_ += to_float_e(sdA[s2 * kLd + r]) * scale * to_float_e(sq[s2 * kLd + cc]) *
+                 __expf(sb[s2 * kLdB + cc] - br);
+        acc_q[nt][j] += sq_;
+        acc_k[nt][j] += sk_;
+      }
+  }
+  float term[4][4];
+#pragma unroll
+  for (int nt = 0; nt < 4; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = quad_row(rg, 2 * half), col = quad_col(hc, nt, 0);
+      float2 qs, kr;
+      if (exact) {
+        const float2 qq = load_pair(sq + r * kLd + col);
+        qs = make_float2(scale * qq.x, scale * qq.y);
+        kr = load_pair(sk + r * kLd + col);
+      } else {
+        const float2 b = *reinterpret_cast<const float2*>(sb + r * kLdB + col);
+        const float2 qg = load_hi_lo(sq, sqlo, r * kLd + col), kg = load_hi_lo(sk, sklo, r * kLd + col);
+        qs = make_float2(qg.x * __expf(-b.x), qg.y * __expf(-b.y));
+        kr = make_float2(kg.x * __expf(b.x), kg.y * __expf(b.y));
+      }
+      const float dqx = acc_q[nt][2 * half], dqy = acc_q[nt][2 * half + 1];
+      const float dkx = acc_k[nt][2 * half], dky = acc_k[nt][2 * half + 1];
+      term[nt][2 * half] = qs.x * dqx - kr.x * dkx;
+      term[nt][2 * half + 1] = qs.y * dqy - kr.y * dky;
+      if (r < L && col < K) {
+        const int64_t off = (t0 + r) * krow + h * K + col;
+        *reinterpret_cast<uint32_t*>(dq + off) = pack2<E>(scale * dqx, scale * dqy);
+        *reinterpret_cast<uint32_t*>(dk + off) = pack2<E>(dkx, dky);
+      }
+    }
+  __syncthreads();  // every read of sb, sq, sk, sqlo, sklo is done
+  // k̂ = k ⊙ e^{b_L − b} for dv (into sqlo), rows 8w…8w+7
+#pragma unroll 4
+  for (int i = 0; i < 8; ++i) {
+    const int r = 8 * warp + i;
+    const float2 b = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+    float2 kr;
+    if (exact) {
+      kr = load_pair(sk + r * kLd + c2);
+    } else {
+      const float2 kg = load_hi_lo(sk, sklo, r * kLd + c2);
+      kr = make_float2(kg.x * __expf(b.x), kg.y * __expf(b.y));
+    }
+    store_pair(sqlo + r * kLd + c2, kr.x * __expf(bL.x - b.x), kr.y * __expf(bL.y - b.y));
+  }
+  __syncthreads();  // the b values are read (by rows): sb takes the dg terms (by quadrants)
+#pragma unroll
+  for (int nt = 0; nt < 4; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half)
+      *reinterpret_cast<float2*>(sb + quad_row(rg, 2 * half) * kLdB + quad_col(hc, nt, 0)) =
+          make_float2(term[nt][2 * half], term[nt][2 * half + 1]);
+  __syncthreads();
+  // dg's reverse cumulative sum over the chunk: warp w walks rows 8w + 7 … 8w, then adds
+  // the totals of the segments below it. Summation order differs from the 4-warp kernel's
+  // (8-row pieces, not 16), so dg agrees with it to rounding, not bit for bit.
+  {
+    float a0 = 0.f, a1 = 0.f;
+#pragma unroll
+    for (int i = 7; i >= 0; --i) {
+      const int r = 8 * warp + i;
+      float2 t = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+      a0 += t.x;
+      a1 += t.y;
+      *reinterpret_cast<float2*>(sb + r * kLdB + c2) = make_float2(a0, a1);
+    }
+    *reinterpret_cast<float2*>(tot + warp * kW + c2) = make_float2(a0, a1);
+  }
+  __syncthreads();
+  {
+    float o0 = 0.f, o1 = 0.f;
+    for (int s2 = warp + 1; s2 < 8; ++s2) {
+      o0 += tot[s2 * kW + c2];
+      o1 += tot[s2 * kW + c2 + 1];
+    }
+    for (int i = 0; i < 8; ++i) {
+      const int r = 8 * warp + i;
+      if (r >= L) break;
+      const float2 t = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+      float* dst = dg_local + (t0 + r) * krow + h * K;
+      if (c2 < K) dst[c2] = t.x + o0;
+      if (c2 + 1 < K) dst[c2 + 1] = t.y + o1;
+    }
+    if (warp == 0) {
+      const float2 first = *reinterpret_cast<const float2*>(sb + c2);
+      if (c2 < K) dg_total[(c * H + h) * K + c2] = first.x + o0;
+      if (c2 + 1 < K) dg_total[(c * H + h) * K + c2 + 1] = first.y + o1;
+    }
+  }
+  // dv = Aᵀ do + k̂ dH on the quadrant (rows: keys)
+  float acc_v[4][4];
+  zero4(acc_v);
+  mma_ab_quad<true>(acc_v, sv, sdo, nullptr, rg, hc, rg, kW / 16 - 1);
+  mma_ab_quad<false>(acc_v, sqlo, sxhi, sxlo, rg, hc, 0, kW / 16 - 1);
+#pragma unroll
+  for (int nt = 0; nt < 4; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = quad_row(rg, 2 * half), col = quad_col(hc, nt, 0);
       if (r < L && col < V)
         *reinterpret_cast<uint32_t*>(dv + (t0 + r) * vrow + h * V + col) =
             pack2<E>(acc_v[nt][2 * half], acc_v[nt][2 * half + 1]);
