@@ -287,8 +287,10 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                                                    _with_env("HORIZONSTREAM_GLA_BWD16", "tf32",
                                                              _fwd_bwd(chunk_gla)(xs)))))
                 # the bf16 forward's state pass as one walking kernel (HORIZONSTREAM_GLA_WALK)
-                cases.append(("chunk_gla", "horizonstream (fused walk)", "fwd", shape, fb,
-                              lambda xs: _with_env("HORIZONSTREAM_GLA_WALK", "fused", lambda: chunk_gla(*xs))))
+                # (the default, auto, takes it for many (sequence, head, state tile) triples)
+                for walk in ("fused", "scan"):
+                    cases.append(("chunk_gla", f"horizonstream ({walk} walk)", "fwd", shape, fb,
+                                  lambda xs, w=walk: _with_env("HORIZONSTREAM_GLA_WALK", w, lambda: chunk_gla(*xs))))
                 for ahead in ("16", "32"):
                     # the state walks' lookahead (HORIZONSTREAM_GLA_SCAN; default 8) for A/B
                     impl = f"horizonstream (scan lookahead {ahead})"
@@ -297,14 +299,18 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                     cases.append(("chunk_gla", impl, "fwd+bwd", shape, bb,
                                   lambda xs, a=ahead: _with_env("HORIZONSTREAM_GLA_SCAN", a,
                                                                 _fwd_bwd(chunk_gla)(xs))))
+                # the backward's state passes on the bf16 hi + lo split kernel (HORIZONSTREAM_GLA_BWD_STATES)
+                cases.append(("chunk_gla", "horizonstream (bwd: split-bf16 state passes)", "fwd+bwd", shape, bb,
+                              lambda xs: _with_env("HORIZONSTREAM_GLA_BWD_STATES", "split16",
+                                                   _fwd_bwd(chunk_gla)(xs))))
                 if shape[3] <= 64 and shape[4] <= 64:
                     # the TF32 chunk gradient kernel beside the default bf16 one (K, V <= 64)
                     cases.append(("chunk_gla", "horizonstream (bwd: TF32 gradient kernel)", "fwd+bwd", shape, bb,
                                   lambda xs: _with_env("HORIZONSTREAM_GLA_BWD16", "tf32",
                                                        _fwd_bwd(chunk_gla)(xs))))
-                    # the opt-in 8-warp bf16 gradient kernel
-                    cases.append(("chunk_gla", "horizonstream (bwd: 8-warp gradient kernel)", "fwd+bwd", shape, bb,
-                                  lambda xs: _with_env("HORIZONSTREAM_GLA_BWD16", "mma16w",
+                    # the 4-warp bf16 gradient kernel beside the default 8-warp one
+                    cases.append(("chunk_gla", "horizonstream (bwd: 4-warp gradient kernel)", "fwd+bwd", shape, bb,
+                                  lambda xs: _with_env("HORIZONSTREAM_GLA_BWD16", "mma16",
                                                        _fwd_bwd(chunk_gla)(xs))))
             if not on_gpu or shape in GPU_SHAPES:
                 cases.append(("fused_recurrent_gla", "horizonstream", "fwd", shape, fb,

@@ -271,8 +271,29 @@ def test_fused_state_walk_packed_sequences_and_bad_value(monkeypatch):
     assert torch.equal(ht[1], h0[1])
     monkeypatch.setenv("HORIZONSTREAM_GLA_WALK", "serial")
     for dtype in (torch.bfloat16, torch.float32):
-        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_WALK must be scan or fused, got 'serial'"):
+        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_WALK must be auto, scan or fused, got 'serial'"):
             hk.chunk_gla(q.to(dtype), k.to(dtype), v.to(dtype), g)
+
+
+def test_auto_state_walk_choice(monkeypatch):
+    """HORIZONSTREAM_GLA_WALK=auto (the default) takes the walking kernel when the (sequence,
+    head, state tile) triples are at least the GPU's SMs, else the scan: bit for bit the
+    output of the named choice in each case."""
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", "mma16")
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
+    many = (max(1, -(-sms // 64)), 130, 16, 128, 128)  # B · 16 heads · 4 tiles ≥ SMs
+    few = (1, 130, 2, 64, 64)                          # 2 triples
+    for shape, named in ((many, "fused"), (few, "scan")):
+        q, k, v, g, h0 = _bf16_inputs(*shape, "mild", False, seed=sum(shape))
+        outs = {}
+        for walk in ("auto", named, ""):
+            monkeypatch.setenv("HORIZONSTREAM_GLA_WALK", walk)
+            outs[walk] = hk.chunk_gla(q, k, v, g, initial_state=h0, output_final_state=True)
+        for a, b in zip(outs["auto"], outs[named]):
+            assert torch.equal(a, b), (shape, named)
+        for a, b in zip(outs["auto"], outs[""]):  # unset is auto
+            assert torch.equal(a, b), shape
 
 
 # partial tiles inside K, V ≤ 64 (the bf16 gradient kernel's masking), exact-path chunks
@@ -285,15 +306,21 @@ GRAD16_CASES = [
 
 # the backward reads only HORIZONSTREAM_GLA_BWD16 (it recomputes its states with the TF32
 # kernels), so the forward runs its default here
-@pytest.mark.parametrize("path,grad", [("mma16", "tf32"), ("mma16", "mma16"), ("mma16", "mma16w")])
+@pytest.mark.parametrize("path,grad,states", [
+    ("mma16", "tf32", "tf32"), ("mma16", "mma16", "tf32"), ("mma16", "mma16w", "tf32"),
+    ("mma16", "mma16w", "split16"), ("mma16", "tf32", "split16"),
+])
 @pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", MMA16_CASES[:6] + GRAD16_CASES)
-def test_bf16_backward_paths_against_fp64(monkeypatch, path, grad, B, T, H, K, V, gate, gate_bf16, with_h0):
+def test_bf16_backward_paths_against_fp64(monkeypatch, path, grad, states, B, T, H, K, V, gate, gate_bf16,
+                                          with_h0):
     """Gradients with the TF32 or (HORIZONSTREAM_GLA_BWD16=mma16 or its 8-warp mma16w, K, V ≤
-    64; larger heads keep TF32) the bf16 chunk gradient kernels, against autograd of the fp64
-    reference, at the partial-tile and exact-path shapes."""
+    64; larger heads keep TF32) the bf16 chunk gradient kernels, and with the backward's state
+    passes on TF32 or on the bf16 hi + lo split kernel (HORIZONSTREAM_GLA_BWD_STATES), against
+    autograd of the fp64 reference, at the partial-tile and exact-path shapes."""
     require_kernel("cuda")
     monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", path)
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", grad)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", states)
     q, k, v, g, h0 = _bf16_inputs(B, T, H, K, V, gate, gate_bf16, seed=3 * B * T + K + V)
     leaves = [x.clone().requires_grad_() for x in (q, k, v, g, h0)]
     leaves64 = [x.detach().double().requires_grad_() for x in (q, k, v, g, h0)]
@@ -438,13 +465,16 @@ def test_gate_gradient_comes_in_the_gates_dtype(gate_dtype):
     assert torch.equal(dgs[1], dgs[0].to(gate_dtype))
 
 
-@pytest.mark.parametrize("grad", ["mma16", "mma16w", "tf32"])
-def test_bf16_gradient_kernels_at_the_longest_fla_shape(monkeypatch, grad):
+@pytest.mark.parametrize("grad,states", [("mma16", "tf32"), ("mma16w", "tf32"), ("tf32", "tf32"),
+                                         ("mma16w", "split16")])
+def test_bf16_gradient_kernels_at_the_longest_fla_shape(monkeypatch, grad, states):
     """dg is a reverse cumulative sum over the whole sequence, so T = 4096 is where operand
-    rounding shows (benchmarks/emulate_gla_bwd_rounding.py): both chunk gradient kernels
-    against the fp64 reference there, a varlen pack, and bitwise repeatability (no atomics)."""
+    rounding shows (benchmarks/emulate_gla_bwd_rounding.py; the plain-bf16 state passes put dg
+    at 2.06e-2 here): the chunk gradient kernels and the split state passes against the fp64
+    reference there, a varlen pack, and bitwise repeatability (no atomics)."""
     require_kernel("cuda")
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", grad)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", states)
     q, k, v, g, h0 = _inputs(4096, 64, "mild", torch.bfloat16, seed=4096 * 7 + 64)
     leaves = [x.clone().requires_grad_() for x in (q, k, v, g, h0)]
     leaves64 = [x.detach().double().requires_grad_() for x in (q, k, v, g, h0)]
@@ -476,6 +506,53 @@ def test_bf16_gradient_kernels_at_the_longest_fla_shape(monkeypatch, grad):
         assert rel_err(a, b) < BWD_TOL[torch.bfloat16], name
 
 
+def test_split_state_passes_track_the_tf32_ones(monkeypatch):
+    """The split state passes (HORIZONSTREAM_GLA_BWD_STATES=split16) round the gated operand to
+    ≈ 16 mantissa bits where TF32 keeps 10, so their gradients sit at least as close to the
+    fp64 reference as the TF32 passes' do (K = V = 128: several state tiles, the TF32 gradient
+    kernel; a packed batch); fp32 inputs ignore the choice (bit for bit); a bad value is an
+    error for every dtype."""
+    require_kernel("cuda")
+    gen = torch.Generator(device="cuda").manual_seed(123)
+    T, H, D = 700, 2, 128
+    q, k, v = (torch.randn(1, T, H, D, device="cuda", generator=gen).bfloat16() for _ in range(3))
+    g = F.logsigmoid(torch.randn(1, T, H, D, device="cuda", generator=gen))
+    cu = torch.tensor([0, 65, 65, 500, T], device="cuda")
+    h0 = torch.randn(4, H, D, D, device="cuda", generator=gen) * 0.1
+    do = torch.randn(1, T, H, D, device="cuda", generator=gen)
+    leaves64 = [x.detach().double().requires_grad_() for x in (q, k, v, g, h0)]
+    ro, _ = chunk_gla_reference(*leaves64[:4], initial_state=leaves64[4], cu_seqlens=cu)
+    want = torch.autograd.grad((ro * do.double()).sum(), leaves64)
+    errs = {}
+    for states in ("tf32", "split16"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", states)
+        leaves = [x.clone().requires_grad_() for x in (q, k, v, g, h0)]
+        o, _ = hk.chunk_gla(*leaves[:4], initial_state=leaves[4], cu_seqlens=cu)
+        poison_cuda_cache("cuda")
+        got = torch.autograd.grad((o.double() * do.double()).sum(), leaves)
+        errs[states] = [rel_err(a, b) for a, b in zip(got[:3], want[:3])] + [
+            float(((got[3].double() - want[3]).norm()
+                   / ((leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm())).detach()),
+            rel_err(got[4], want[4])]
+    for name, a, b in zip("q k v g h0".split(), errs["tf32"], errs["split16"]):
+        assert b < BWD_TOL[torch.bfloat16], (name, b)
+        assert b <= 1.25 * a + 1e-4, (name, a, b)
+    x = [t.float().clone().requires_grad_() for t in (q, k, v)] + [g.clone().requires_grad_()]
+    fp32 = {}
+    for states in ("tf32", "split16"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", states)
+        o, _ = hk.chunk_gla(*x)
+        fp32[states] = torch.autograd.grad((o * do).sum(), x)
+    for a, b in zip(fp32["tf32"], fp32["split16"]):
+        assert torch.equal(a, b)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", "bf16")
+    for dtype in (torch.bfloat16, torch.float32):
+        leaves = [t.to(dtype).clone().requires_grad_() for t in (q, k, v)] + [g]
+        o, _ = hk.chunk_gla(*leaves)
+        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD_STATES must be tf32 or split16, got 'bf16'"):
+            o.float().sum().backward()
+
+
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32], ids=str)
 def test_bad_gradient_kernel_choice_raises(monkeypatch, dtype):
     require_kernel("cuda")
@@ -483,7 +560,7 @@ def test_bad_gradient_kernel_choice_raises(monkeypatch, dtype):
     leaves = [x.clone().requires_grad_() for x in (q, k, v, g)]
     o, _ = hk.chunk_gla(*leaves)
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", "fast")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD16 must be mma16, tf32 or mma16w, got 'fast'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD16 must be mma16w, mma16 or tf32, got 'fast'"):
         o.float().sum().backward()
 
 
@@ -514,7 +591,7 @@ def test_wide_gradient_kernel_matches_the_four_warp_one(monkeypatch, B, T, H, K,
             torch.testing.assert_close(b.float(), a.float(), rtol=rtol, atol=1e-5 * scale)
         else:
             assert torch.equal(a, b), name
-    cu = torch.tensor([0, 37, 37, 100, min(T, 300)], device="cuda")
+    cu = torch.tensor([0, 37, 37, min(T, 100), min(T, 300)], device="cuda")
     x = [t[:1, : int(cu[-1])].clone() for t in (q, k, v, g)]
     dox = do[:1, : int(cu[-1])]
     packed = {}

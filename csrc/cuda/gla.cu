@@ -906,15 +906,16 @@ bool use_mma16(bool wanted, const at::Tensor& q, const at::Tensor& k, const at::
          aligned16(k) && aligned16(v) && aligned16(g);
 }
 
-// HORIZONSTREAM_GLA_BWD16 = mma16 (default) | tf32 | mma16w: the chunk gradient kernel of
-// the backward for bf16 inputs with K, V ≤ 64 (gla_mma16.cuh's chunk_grad16_kernel, the TF32
-// kernel here, or the opt-in 8-warp chunk_grad16w_kernel). Run 5 (H100): every CUDA test
-// passed on the first two, and fwd+bwd at (8, 2048, 16, 64, 64) took 1.489 ms against
-// 2.509 ms. The 8-warp kernel is not yet timed (benchmarks/NOTES.md). Checked at every call,
-// like HORIZONSTREAM_GLA_BF16.
-enum class Grad16 { kMma16, kTf32, kMma16Wide };
+// HORIZONSTREAM_GLA_BWD16 = mma16w (default) | mma16 | tf32: the chunk gradient kernel of
+// the backward for bf16 inputs with K, V ≤ 64: gla_mma16.cuh's chunk_grad16w_kernel (8 warps,
+// a 16 × 32 quadrant of every product each), chunk_grad16_kernel (4 warps, the same products;
+// dq, dk, dv bit for bit the same), or the TF32 kernel here. Run 5 (H100): fwd+bwd at (8,
+// 2048, 16, 64, 64) 1.489 ms with mma16 against 2.509 ms with tf32; run 14 (H100): 1.383 →
+// 1.348 ms with mma16w, and 2.395 → 2.341 ms at (1, 28854, 16, 64, 64). Checked at every
+// call, like HORIZONSTREAM_GLA_BF16.
+enum class Grad16 { kMma16Wide, kMma16, kTf32 };
 Grad16 want_mma16_grad() {
-  return static_cast<Grad16>(env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD16", {"mma16", "tf32", "mma16w"}));
+  return static_cast<Grad16>(env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD16", {"mma16w", "mma16", "tf32"}));
 }
 
 bool use_mma16_grad(Grad16 wanted, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
@@ -937,12 +938,36 @@ void launch_state_scan(dim3 grid, cudaStream_t stream, float* states, const floa
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// HORIZONSTREAM_GLA_WALK = scan (default) | fused: the bf16 forward's state pass as the
-// chunk-parallel outer products + state_scan_kernel, or as chunk_walk16_kernel (one block per
-// (sequence, head, state tile) walking its chunks; no fp32 ΔS through memory). Read at every
-// call for A/B timing; not yet timed on a GPU (benchmarks/NOTES.md). The backward's
-// recomputed pass is unaffected (TF32 kernels).
-bool walk_fused() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_WALK", {"scan", "fused"}) == 1; }
+// HORIZONSTREAM_GLA_WALK = auto (default) | scan | fused: the bf16 forward's state pass as
+// the chunk-parallel outer products + state_scan_kernel, or as chunk_walk16_kernel (one block
+// per (sequence, head, 64×64 state tile) walking its chunks; no fp32 ΔS through memory).
+// auto takes the walk when those triples alone fill the GPU (at least one per SM). Run 14
+// (H100, 132 SMs), forward ms, scan → walk: (4, 4096, 16, 128, 128) 256 triples 0.692 →
+// 0.556; (8, 2048, 16, 64, 64) 128 triples 0.209 → 0.208; (1, 16384, 8, 128, 128) 32
+// triples 0.375 → 1.005; (1, 28854, 16, 64, 64) 16 triples 0.353 → 1.591 (a serial walk per
+// block). Read at every call. The backward's recomputed pass is unaffected.
+enum class Walk { kAuto, kScan, kFused };
+Walk walk_choice() { return static_cast<Walk>(env_choice("chunk_gla", "HORIZONSTREAM_GLA_WALK", {"auto", "scan", "fused"})); }
+
+bool use_fused_walk(Walk choice, int64_t n_seqs, const GlaShapes& s) {
+  if (choice != Walk::kAuto) return choice == Walk::kFused;
+  const int64_t tiles = ((s.K + kTile - 1) / kTile) * ((s.V + kTile - 1) / kTile);
+  int dev = 0, sms = 0;
+  C10_CUDA_CHECK(cudaGetDevice(&dev));
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
+  return n_seqs * s.H * tiles >= sms;
+}
+
+// HORIZONSTREAM_GLA_BWD_STATES = tf32 (default) | split16: the backward's two chunk outer
+// products (the recomputed ΔS_c and the ΔdS_c of the reverse walk) on the TF32 kernel, or for
+// bf16 inputs (K, V multiples of 8, 16-byte aligned data) on chunk_outer16_split_kernel (bf16
+// tensor cores, the gated operand as hi + lo). Run 14 (H100) has the TF32 pair at 0.55 of
+// the 1.36 ms fwd+bwd at (8, 2048, 16, 64, 64), 0.93 of 2.35 at (1, 28854, 16, 64, 64) and
+// 2.04 of 7.18 at (4, 4096, 16, 128, 128). Not yet run on a GPU (benchmarks/NOTES.md).
+// Read at every call.
+bool want_split_states() {
+  return env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD_STATES", {"tf32", "split16"}) == 1;
+}
 
 template <typename G>
 using gate16_t = std::conditional_t<std::is_same<G, float>::value, float, __nv_bfloat16>;
@@ -950,7 +975,7 @@ using gate16_t = std::conditional_t<std::is_same<G, float>::value, float, __nv_b
 template <typename T, typename G>
 StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
                          const Plan& plan, const GlaShapes& s, at::Tensor& running,
-                         bool mma16 = false, bool fused_walk = false) {
+                         bool mma16 = false, bool fused_walk = false, bool split16 = false) {
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fopts = k.options().dtype(at::kFloat);
   const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
@@ -980,8 +1005,22 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
   if (plan.n_chunks == 0) return sp;
   const dim3 grid_o(plan.n_chunks, s.H, n_kt * n_vt);
   __nv_bfloat16* entering = nullptr;
+  bool outer_done = false;
   if constexpr (std::is_same<T, at::BFloat16>::value) {
-    if (mma16) {
+    if (split16) {
+      // the backward's recomputed states: fp32 out of the scan (no bf16 copy), their chunk
+      // products with k̂ as hi + lo (chunk_outer16_split_kernel)
+      using G16 = gate16_t<G>;
+      const size_t smem = gla16::OuterSplitSmem<G16>::kBytes;
+      allow_smem(gla16::chunk_outer16_split_kernel<G16, false>, smem);
+      gla16::chunk_outer16_split_kernel<G16, false><<<grid_o, gla16::kNT, smem, stream>>>(
+          reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()),
+          reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
+          plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, 1.f, sp.states.data_ptr<float>(),
+          sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      outer_done = true;
+    } else if (mma16) {
       using G16 = gate16_t<G>;
       sp.entering16 = at::empty({plan.n_chunks, s.H, s.K, s.V}, k.options().dtype(at::kBFloat16));
       entering = reinterpret_cast<__nv_bfloat16*>(sp.entering16.data_ptr());
@@ -993,10 +1032,11 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
           plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, sp.states.data_ptr<float>(),
           sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
+      outer_done = true;
     }
   }
-  if (entering == nullptr) {
-    TORCH_CHECK(!mma16, "chunk_gla: the bf16 kernels were asked for ", k.scalar_type(), " inputs");
+  if (!outer_done) {
+    TORCH_CHECK(!mma16 && !split16, "chunk_gla: the bf16 kernels were asked for ", k.scalar_type(), " inputs");
     const size_t smem = tile_bytes(1, 2);
     allow_smem(chunk_outer_kernel<T, G, true>, smem);
     chunk_outer_kernel<T, G, true><<<grid_o, kThreads, smem, stream>>>(
@@ -1050,7 +1090,7 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
                                                       const std::optional<at::Tensor>& cu) {
   const GlaShapes s = check_inputs("chunk_gla_fwd", q_, k_, v_, g_);
   const bool mma16_wanted = want_mma16();  // read (and checked) once, for every dtype and length
-  const bool fused_walk = walk_fused();      // likewise (it applies to the bf16 kernels only)
+  const Walk walk = walk_choice();           // likewise (it applies to the bf16 kernels only)
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const Plan plan = make_plan("chunk_gla_fwd", s.B, s.T, cu, q.device(), kChunk);
@@ -1062,7 +1102,7 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
     using G = decltype(gate_tag);
     if (plan.n_chunks == 0) return;
     const bool mma16 = use_mma16(mma16_wanted, q, k, v, g, s);
-    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state, mma16, fused_walk);
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state, mma16, use_fused_walk(walk, plan.n_seqs, s));
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_vt = (s.V + kTile - 1) / kTile;
     if constexpr (std::is_same<T, at::BFloat16>::value) {
@@ -1099,6 +1139,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
   const GlaShapes s = check_inputs("chunk_gla_bwd", q_, k_, v_, g_);
   TORCH_CHECK(do_.sizes() == v_.sizes(), "chunk_gla_bwd: do must have the shape of v");
   const Grad16 grad16_wanted = want_mma16_grad();  // read (and checked) once, for every dtype and length
+  const bool split_wanted = want_split_states();  // likewise
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
@@ -1120,19 +1161,40 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
     using T = decltype(tag);
     using G = decltype(gate_tag);
     if (plan.n_chunks == 0) return;
-    // The state passes of the backward stay on the TF32 kernels for every dtype: with the
-    // bf16 outer products (gla_mma16.cuh) here too, dg at (2, 4096, 3, 64, 64) bf16 came out
-    // at 2.06e-2 against the 2e-2 bound (H200, 2026-12-13); they were ~0.1 ms of 2 ms.
-    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state);
+    // The state passes of the backward: TF32 kernels by default, for every dtype (with the
+    // forward's plain-bf16 outer products here, dg at (2, 4096, 3, 64, 64) bf16 came out at
+    // 2.06e-2 against the 2e-2 bound; H200, 2026-12-13), or for bf16 the hi + lo split
+    // kernel (HORIZONSTREAM_GLA_BWD_STATES=split16).
+    const bool split16 = std::is_same<T, at::BFloat16>::value && split_wanted &&
+                         use_mma16(true, q, k, v, g, s) && aligned16(dout);
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state, false, false, split16);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
     at::Tensor dstates = at::empty({plan.n_chunks, s.H, s.K, s.V}, fopts);
-    const size_t smem_d = tile_bytes(1, 2);
-    allow_smem(chunk_outer_kernel<T, G, false>, smem_d);
-    chunk_outer_kernel<T, G, false><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), kThreads, smem_d, stream>>>(
-        q.data_ptr<T>(), dout.data_ptr<T>(), g.data_ptr<G>(), plan.chunks.data_ptr<int64_t>(),
-        s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>(), nullptr, nullptr);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    const dim3 grid_d(plan.n_chunks, s.H, n_kt * n_vt);
+    bool dstates_done = false;
+    if constexpr (std::is_same<T, at::BFloat16>::value) {
+      if (split16) {
+        using G16 = gate16_t<G>;
+        const size_t smem = gla16::OuterSplitSmem<G16>::kBytes;
+        allow_smem(gla16::chunk_outer16_split_kernel<G16, true>, smem);
+        gla16::chunk_outer16_split_kernel<G16, true><<<grid_d, gla16::kNT, smem, stream>>>(
+            reinterpret_cast<const __nv_bfloat16*>(q.data_ptr()),
+            reinterpret_cast<const __nv_bfloat16*>(dout.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
+            plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>(),
+            nullptr, nullptr);
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+        dstates_done = true;
+      }
+    }
+    if (!dstates_done) {
+      const size_t smem_d = tile_bytes(1, 2);
+      allow_smem(chunk_outer_kernel<T, G, false>, smem_d);
+      chunk_outer_kernel<T, G, false><<<grid_d, kThreads, smem_d, stream>>>(
+          q.data_ptr<T>(), dout.data_ptr<T>(), g.data_ptr<G>(), plan.chunks.data_ptr<int64_t>(),
+          s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>(), nullptr, nullptr);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
     const int64_t KV = s.K * s.V;
     at::Tensor d_final = dstate.clone();
     launch_state_scan<true>(dim3(plan.n_seqs * s.H, (KV + kThreads - 1) / kThreads), stream,

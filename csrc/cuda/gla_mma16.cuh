@@ -592,7 +592,8 @@ __global__ void __launch_bounds__(kNT) chunk_output16_kernel(
 
 
 // ---------------------------------------------------------------------------------------
-// Backward: chunk_grad16_kernel (default for bf16 with K, V ≤ 64; HORIZONSTREAM_GLA_BWD16)
+// Backward: chunk_grad16_kernel (bf16 with K, V ≤ 64; HORIZONSTREAM_GLA_BWD16=mma16; the
+// default is its 8-warp form, chunk_grad16w_kernel, below)
 //
 // The TF32 chunk gradient kernel of gla.cu on bf16 tiles, for one (chunk, head) whose K and
 // V fit one 64-wide tile. Precision budget (benchmarks/emulate_gla_bwd_rounding.py): dg is
@@ -641,6 +642,98 @@ __device__ __forceinline__ void store_hi_lo(E* hi, E* lo, int off, float x, floa
 __device__ __forceinline__ float2 load_hi_lo(const E* hi, const E* lo, int off) {
   const float2 h = load_pair(hi + off), l = load_pair(lo + off);
   return make_float2(h.x + l.x, h.y + l.y);
+}
+
+// Shared memory of the split outer kernel: the gated operand as hi + lo planes, the exact
+// operand (v or do), the gate buffers, the segment totals.
+template <typename G>
+struct OuterSplitSmem {
+  static constexpr size_t kX = 0, kXlo = sizeof(E) * kTileE, kY = 2 * sizeof(E) * kTileE;
+  static constexpr size_t kG = 3 * sizeof(E) * kTileE;
+  static constexpr size_t kB = kG + cumulative_offset<G>();
+  static constexpr size_t kTot = kG + gate_bytes<G>();
+  static constexpr size_t kBytes = kTot + sizeof(float) * 4 * kW;
+};
+
+// The backward's two chunk outer products on bf16 tensor cores, with the gated operand as a
+// bf16 hi + lo pair (≈ 16 mantissa bits, two mma per step against the exact bf16 y; finer
+// than the TF32 kernel's one rounding to 10 bits). One 64×64 tile of one chunk and head:
+//   kQuery false: ΔS_c  = Σ_i (k_i ⊙ e^{b_L − b_i}) v_iᵀ  (x = k, y = v; the recomputed
+//                 forward states), and in the blocks of the first V tile exp(b_L) into decay
+//                 and the flag unsafe[c, h, k-tile], as chunk_outer16_kernel;
+//   kQuery true:  ΔdS_c = Σ_i (scale·q_i ⊙ e^{b_i}) do_iᵀ  (x = q, y = do), for the reverse walk.
+// Why not chunk_outer16_kernel's plain bf16 k̂: with it in the backward, dg at (2, 4096, 3,
+// 64, 64) came out at 2.06e-2 against the 2e-2 bound (H200, 2026-12-13). Why not the TF32
+// kernel: run 14 (H100) has it at 0.27 + 0.27 ms of the 1.36 ms fwd+bwd at (8, 2048, 16, 64,
+// 64) (fp32 tiles staged element by element, fp64 gate scan), against 0.064 ms for the
+// forward's bf16 outer kernel. Both factors are ≤ 1 for non-positive gates (no overflow, no
+// exact path). Grid: (chunks, H, K tiles · V tiles); outputs fp32 as gla.cu's.
+template <typename G, bool kQuery>
+__global__ void __launch_bounds__(kNT) chunk_outer16_split_kernel(
+    const E* __restrict__ x, const E* __restrict__ y, const G* __restrict__ g,
+    const int64_t* __restrict__ chunks, int H, int K, int V, float x_scale, float* __restrict__ out_all,
+    float* __restrict__ decay, uint8_t* __restrict__ unsafe) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  using S = OuterSplitSmem<G>;
+  E* sx = reinterpret_cast<E*>(smem + S::kX);
+  E* sxlo = reinterpret_cast<E*>(smem + S::kXlo);
+  E* sy = reinterpret_cast<E*>(smem + S::kY);
+  G* sg = reinterpret_cast<G*>(smem + S::kG);
+  float* sb = reinterpret_cast<float*>(smem + S::kB);
+  float* tot = reinterpret_cast<float*>(smem + S::kTot);
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int n_vt = (V + kW - 1) / kW;
+  const int k0 = (blockIdx.z / n_vt) * kW, v0 = (blockIdx.z % n_vt) * kW;
+  int64_t t0;
+  int L;
+  chunk_span(chunks, c, t0, L);
+  const int64_t krow = static_cast<int64_t>(H) * K, vrow = static_cast<int64_t>(H) * V;
+  stage_tile16(sg, kLdG<G>, g + t0 * krow + h * K + k0, krow, L, K - k0);
+  cp_async_commit();
+  stage_tile16(sx, kLd, x + t0 * krow + h * K + k0, krow, L, K - k0);
+  stage_tile16(sy, kLd, y + t0 * vrow + h * V + v0, vrow, L, V - v0);
+  cp_async_commit();
+  scan_while_tiles_land(sg, sb, tot);
+  const int warp = static_cast<int>(threadIdx.x) / 32, c2 = 2 * (static_cast<int>(threadIdx.x) % 32);
+  const float2 off = segment_offset(tot, warp), total = segment_offset(tot, 4);
+  bool bad = false;
+#pragma unroll 4
+  for (int i = 0; i < 16; ++i) {
+    const int r = 16 * warp + i;
+    const float2 part = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+    const float bx = part.x + off.x, by = part.y + off.y;
+    if (!kQuery && r < L) bad |= !(fabsf(bx) <= kMaxFactorExp) || !(fabsf(by) <= kMaxFactorExp);  // NaN too
+    const float2 xx = load_pair(sx + r * kLd + c2);
+    const float fx = kQuery ? x_scale * __expf(bx) : __expf(total.x - bx);
+    const float fy = kQuery ? x_scale * __expf(by) : __expf(total.y - by);
+    store_hi_lo(sx, sxlo, r * kLd + c2, xx.x * fx, xx.y * fy);
+  }
+  if (!kQuery && v0 == 0) {
+    bad = __syncthreads_or(bad);
+    if (warp == 0) {
+      if (k0 + c2 < K) decay[(c * H + h) * K + k0 + c2] = expf(total.x);
+      if (k0 + c2 + 1 < K) decay[(c * H + h) * K + k0 + c2 + 1] = expf(total.y);
+    }
+    const int n_kt = (K + kW - 1) / kW;
+    if (threadIdx.x == 0) unsafe[(c * H + h) * n_kt + k0 / kW] = bad ? 1 : 0;
+  } else {
+    __syncthreads();
+  }
+  float acc[8][4];
+  zero(acc);
+  mma_ab<true>(acc, sxlo, sy, nullptr, 0, kC / 16 - 1);  // small terms first
+  mma_ab<true>(acc, sx, sy, nullptr, 0, kC / 16 - 1);
+  float* out = out_all + (c * H + h) * static_cast<int64_t>(K) * V;
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
+      if (r < K && col < V)
+        *reinterpret_cast<float2*>(out + static_cast<int64_t>(r) * V + col) =
+            make_float2(acc[nt][2 * half], acc[nt][2 * half + 1]);
+    }
 }
 
 // Shared memory of the gradient kernel: q, k (raw, or their gated hi planes in place), the
@@ -913,18 +1006,18 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
 
 
 // ---------------------------------------------------------------------------------------
-// Backward, 8 warps: chunk_grad16w_kernel (opt-in, HORIZONSTREAM_GLA_BWD16=mma16w)
+// Backward, 8 warps: chunk_grad16w_kernel (the default; HORIZONSTREAM_GLA_BWD16=mma16w)
 //
-// chunk_grad16_kernel's products and rounding with twice the warps. Why: at (8, 2048, 16,
-// 64, 64) the 4-warp kernel takes ~0.9 ms for ~28 GFLOP of mma and ~0.46 GB of traffic (a
-// floor of ~0.15 ms), i.e. it is latency-bound: 2 blocks of 4 warps per SM (108 KB of
-// shared memory each) leave 2 warps per scheduler to hide the latencies of a long chain of
-// ldmatrix → mma → barrier steps. Here warp w owns the 16 × 32 quadrant (rows 16·(w % 4),
-// columns 32·(w / 4)) of every 64 × 64 product, so each warp issues about half the
-// instructions and the SM has 4 warps per scheduler at the same shared memory. The row
-// passes (gate scan, gating, k̂, dg's reverse sum) take 8 rows per warp; the gate scan's
-// 16-row segments stay on warps 0–3. Same products in the same order per output element,
-// so the results equal the 4-warp kernel's bit for bit (tested).
+// chunk_grad16_kernel's products and rounding with twice the warps: warp w owns the 16 × 32
+// quadrant (rows 16·(w % 4), columns 32·(w / 4)) of every 64 × 64 product, so each warp
+// issues about half the instructions and the SM holds 4 warps per scheduler at the same
+// shared memory (2 blocks of 109 KB). The row passes (gating, k̂, dg's reverse sum) take 8
+// rows per warp; the gate scan's 16-row segments stay on warps 0–3. Each output element of
+// dq, dk, dv gets the same products in the same order as in the 4-warp kernel, so those
+// equal it bit for bit (tested). Why it was tried: the 4-warp kernel looked latency-bound
+// (2 warps per scheduler). Run 14 (H100, profile): the 4-warp kernel is 0.307 ms of the
+// 1.359 ms fwd+bwd at (8, 2048, 16, 64, 64), and the 8-warp one saves ~0.035 ms of it
+// (fwd+bwd 1.383 → 1.348 ms; 2.395 → 2.341 ms at (1, 28854, 16, 64, 64)).
 
 // Element (row, col) of C fragment acc[nt][j] (nt < 4) of this lane in quadrant (rg, hc).
 __device__ __forceinline__ int quad_row(int rg, int j) {
