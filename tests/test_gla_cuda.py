@@ -553,6 +553,82 @@ def test_split_state_passes_track_the_tf32_ones(monkeypatch):
             o.float().sum().backward()
 
 
+BLOCK_CASES = [
+    # (B, T, H, K, V, gate, gate in bf16, with h0): two tiles each way, one way, K = 256,
+    # exact-path chunks, a partial last chunk
+    (1, 1000, 2, 128, 128, "logsigmoid", True, True),
+    (2, 300, 2, 128, 64, "strong", False, False),
+    (2, 200, 3, 64, 128, "mild", False, True),
+    (1, 200, 2, 256, 64, "mild", True, True),
+]
+
+
+@pytest.mark.parametrize("states", ["tf32", "split16"])
+@pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", BLOCK_CASES)
+def test_backward_by_64_wide_blocks(monkeypatch, states, B, T, H, K, V, gate, gate_bf16, with_h0):
+    """HORIZONSTREAM_GLA_BWD128=blocks: the backward of K or V > 64 (bf16) as the K = V = 64
+    problems of its state blocks stacked as heads, against autograd of the fp64 reference and
+    against the native backward, with an initial state and the final state's gradient; then a
+    packed batch, and fp32 inputs, which keep the native path (bit for bit)."""
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", states)
+    q, k, v, g, h0 = _bf16_inputs(B, T, H, K, V, gate, gate_bf16, seed=13 * T + K + 3 * V)
+    n = 5 if with_h0 else 4
+    leaves64 = [x.detach().double().requires_grad_() for x in (q, k, v, g, h0)]
+    ro, rh = chunk_gla_reference(*leaves64[:4], initial_state=leaves64[4] if with_h0 else None,
+                                 output_final_state=True)
+    do, dht = torch.randn_like(ro), torch.randn_like(rh)
+    want = torch.autograd.grad((ro * do).sum() + (rh * dht).sum(), leaves64[:n])
+    got = {}
+    for mode in ("native", "blocks"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_BWD128", mode)
+        leaves = [x.clone().requires_grad_() for x in (q, k, v, g, h0)]
+        o, ht = hk.chunk_gla(*leaves[:4], initial_state=leaves[4] if with_h0 else None, output_final_state=True)
+        poison_cuda_cache("cuda")
+        got[mode] = torch.autograd.grad((o.double() * do).sum() + (ht.double() * dht).sum(), leaves[:n])
+    for name, a, b, w in zip("q k v g h0".split(), got["blocks"], got["native"], want):
+        assert a.dtype == b.dtype and a.shape == b.shape and torch.isfinite(a).all(), name
+        if name == "g":
+            scale = (leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm()
+            err = float(((a.double() - w).norm() / scale).detach())
+        else:
+            err = rel_err(a, w)
+        assert err < BWD_TOL[torch.bfloat16], (name, err)
+    # a packed batch (an empty sequence, a partial chunk), per-sequence initial states
+    cu = torch.tensor([0, 70, 70, min(T, 190)], device="cuda")
+    x = [t[:1, : int(cu[-1])].clone() for t in (q, k, v, g)]
+    hp = torch.randn(3, H, K, V, device="cuda") * 0.1
+    x64 = [t.double().requires_grad_() for t in (*x, hp)]
+    ro, _ = chunk_gla_reference(*x64[:4], initial_state=x64[4], cu_seqlens=cu)
+    do = torch.randn_like(ro)
+    want = torch.autograd.grad((ro * do).sum(), x64)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD128", "blocks")
+    leaves = [t.clone().requires_grad_() for t in (*x, hp)]
+    o, _ = hk.chunk_gla(*leaves[:4], initial_state=leaves[4], cu_seqlens=cu)
+    got = torch.autograd.grad((o.double() * do).sum(), leaves)
+    for name, a, w in zip("q k v g h0".split(), got, want):
+        if name != "g":
+            assert rel_err(a, w) < BWD_TOL[torch.bfloat16], name
+    xf = [t.float().clone().requires_grad_() for t in x]
+    fp32 = {}
+    for mode in ("native", "blocks"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_BWD128", mode)
+        o, _ = hk.chunk_gla(*xf)
+        fp32[mode] = torch.autograd.grad((o * do.float()).sum(), xf)
+    for a, b in zip(fp32["native"], fp32["blocks"]):
+        assert torch.equal(a, b)
+
+
+def test_bad_block_backward_choice_raises(monkeypatch):
+    require_kernel("cuda")
+    q, k, v, g, _ = _inputs(64, 128, "mild", torch.bfloat16, seed=2)
+    leaves = [x.clone().requires_grad_() for x in (q, k, v, g)]
+    o, _ = hk.chunk_gla(*leaves)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD128", "tiles")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD128 must be native or blocks, got 'tiles'"):
+        o.float().sum().backward()
+
+
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32], ids=str)
 def test_bad_gradient_kernel_choice_raises(monkeypatch, dtype):
     require_kernel("cuda")

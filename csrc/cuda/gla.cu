@@ -1132,7 +1132,21 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
   return {o, state};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla_bwd_cuda(
+using GlaGrads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
+
+GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                 const at::Tensor& g, const at::Tensor& dout, const std::optional<at::Tensor>& dht,
+                                 double scale, const std::optional<at::Tensor>& h0,
+                                 const std::optional<at::Tensor>& cu, const GlaShapes& s);
+
+// HORIZONSTREAM_GLA_BWD128 = native (default) | blocks: the backward of bf16 inputs whose K or
+// V is a multiple of 64 above 64 (128: two tiles) on its own kernels (the TF32 chunk gradient
+// kernel: 3.4 of the 7.2 ms fwd+bwd at (4, 4096, 16, 128, 128), run 14), or as the K = V = 64
+// problems of its 64×64 state blocks, stacked as extra heads (chunk_gla_bwd_by_blocks).
+// Not yet run on a GPU (benchmarks/NOTES.md). Read at every call.
+bool want_blocks128() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD128", {"native", "blocks"}) == 1; }
+
+GlaGrads chunk_gla_bwd_cuda(
     const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
     const at::Tensor& do_, const std::optional<at::Tensor>& dht, double scale,
     const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu) {
@@ -1140,6 +1154,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
   TORCH_CHECK(do_.sizes() == v_.sizes(), "chunk_gla_bwd: do must have the shape of v");
   const Grad16 grad16_wanted = want_mma16_grad();  // read (and checked) once, for every dtype and length
   const bool split_wanted = want_split_states();  // likewise
+  const bool blocks_wanted = want_blocks128();    // likewise
+  if (blocks_wanted && q_.scalar_type() == at::kBFloat16 && grad16_wanted != Grad16::kTf32 &&
+      (s.K > 64 || s.V > 64) && s.K % 64 == 0 && s.V % 64 == 0) {
+    return chunk_gla_bwd_by_blocks(q_, k_, v_, g_, do_, dht, scale, h0, cu, s);
+  }
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
@@ -1256,6 +1275,52 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> chunk_gla
   const at::ScalarType state_type =
       h0.has_value() && h0->defined() ? h0->scalar_type() : at::kFloat;
   return {dq, dk, dv, dg_native ? dg_out : dg.to(g_type), dstate.to(state_type)};
+}
+
+// The backward of a head with K = nk·64 and V = nv·64 channels as nk·nv heads of 64 × 64:
+// GLA's output is linear in the state, whose block (kh, vh) only sees q, k, g of key block
+// kh and v of value block vh, so
+//     o[:, vh] = Σ_kh GLA(q_kh, k_kh, v_vh, g_kh; S0[kh, vh]),   S_T[kh, vh] = that problem's final state,
+// and every gradient is the sum of the block problems': dq_kh, dk_kh, dg_kh over vh, dv_vh
+// over kh, dS0[kh, vh] directly (dg too: its terms q ⊙ dq − k ⊙ dk and the final-state term
+// are linear in them). The block problems are stacked as heads (h, kh, vh) of one K = V = 64
+// call, which takes the bf16 gradient kernel (K, V ≤ 64) and gives the state walks nk·nv
+// times the (sequence, head) pairs. Cost: copies of q, k, g (nv times) and v, do (nk times)
+// into the stacked layout, the partial gradients rounded to bf16 once before their fp32 sum
+// (≈ 2⁻⁹ relative each, inside the 2e-2 bound), and each block problem's intra-chunk
+// products A_kh = q̃_kh k̃_khᵀ (nv times) and dA_vh = do_vh v_vhᵀ (nk times) done once per
+// block instead of once per head.
+GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                 const at::Tensor& g, const at::Tensor& dout, const std::optional<at::Tensor>& dht,
+                                 double scale, const std::optional<at::Tensor>& h0,
+                                 const std::optional<at::Tensor>& cu, const GlaShapes& s) {
+  const int64_t nk = s.K / 64, nv = s.V / 64, Hs = s.H * nk * nv;
+  auto keys = [&](const at::Tensor& x) {  // [B, T, H, K] → [B, T, (h, kh, vh), 64]
+    return x.reshape({s.B, s.T, s.H, nk, 1, 64}).expand({s.B, s.T, s.H, nk, nv, 64}).reshape({s.B, s.T, Hs, 64});
+  };
+  auto values = [&](const at::Tensor& x) {  // [B, T, H, V] → [B, T, (h, kh, vh), 64]
+    return x.reshape({s.B, s.T, s.H, 1, nv, 64}).expand({s.B, s.T, s.H, nk, nv, 64}).reshape({s.B, s.T, Hs, 64});
+  };
+  auto state_blocks = [&](const std::optional<at::Tensor>& st) -> std::optional<at::Tensor> {
+    if (!st.has_value() || !st->defined()) return st;
+    TORCH_CHECK(st->dim() == 4 && st->size(1) == s.H && st->size(2) == s.K && st->size(3) == s.V,
+                "chunk_gla_bwd: state must be [N, H, K, V]");
+    const int64_t N = st->size(0);
+    return st->reshape({N, s.H, nk, 64, nv, 64}).permute({0, 1, 2, 4, 3, 5}).reshape({N, Hs, 64, 64});
+  };
+  const GlaGrads sub = chunk_gla_bwd_cuda(keys(q), keys(k), values(v), keys(g), values(dout), state_blocks(dht),
+                                          scale, state_blocks(h0), cu);
+  auto fold_keys = [&](const at::Tensor& x, at::ScalarType type) {  // Σ over vh, in fp32
+    return x.reshape({s.B, s.T, s.H, nk, nv, 64}).sum(4, false, at::kFloat).reshape({s.B, s.T, s.H, s.K}).to(type);
+  };
+  auto fold_values = [&](const at::Tensor& x, at::ScalarType type) {  // Σ over kh, in fp32
+    return x.reshape({s.B, s.T, s.H, nk, nv, 64}).sum(3, false, at::kFloat).reshape({s.B, s.T, s.H, s.V}).to(type);
+  };
+  const at::Tensor& dh0 = std::get<4>(sub);
+  const int64_t N = dh0.size(0);
+  return {fold_keys(std::get<0>(sub), q.scalar_type()), fold_keys(std::get<1>(sub), k.scalar_type()),
+          fold_values(std::get<2>(sub), v.scalar_type()), fold_keys(std::get<3>(sub), std::get<3>(sub).scalar_type()),
+          dh0.reshape({N, s.H, nk, nv, 64, 64}).permute({0, 1, 2, 4, 3, 5}).reshape({N, s.H, s.K, s.V})};
 }
 
 // HORIZONSTREAM_GLA_REC_GROUPS = 8 (default) | 4: the key groups per block of the token
