@@ -304,8 +304,8 @@ GRAD16_CASES = [
 ]
 
 
-# the backward reads only HORIZONSTREAM_GLA_BWD16 (it recomputes its states with the TF32
-# kernels), so the forward runs its default here
+# the backward reads HORIZONSTREAM_GLA_BWD16 and _BWD_STATES (not _BF16: it recomputes its
+# states itself), so the forward runs its default here
 @pytest.mark.parametrize("path,grad,states", [
     ("mma16", "tf32", "tf32"), ("mma16", "mma16", "tf32"), ("mma16", "mma16w", "tf32"),
     ("mma16", "mma16w", "split16"), ("mma16", "tf32", "split16"),
@@ -537,6 +537,7 @@ def test_split_state_passes_track_the_tf32_ones(monkeypatch):
     for name, a, b in zip("q k v g h0".split(), errs["tf32"], errs["split16"]):
         assert b < BWD_TOL[torch.bfloat16], (name, b)
         assert b <= 1.25 * a + 1e-4, (name, a, b)
+    assert errs["tf32"] != errs["split16"]  # the split passes ran (other roundings, other errors)
     x = [t.float().clone().requires_grad_() for t in (q, k, v)] + [g.clone().requires_grad_()]
     fp32 = {}
     for states in ("tf32", "split16"):
@@ -586,6 +587,8 @@ def test_backward_by_64_wide_blocks(monkeypatch, states, B, T, H, K, V, gate, ga
         o, ht = hk.chunk_gla(*leaves[:4], initial_state=leaves[4] if with_h0 else None, output_final_state=True)
         poison_cuda_cache("cuda")
         got[mode] = torch.autograd.grad((o.double() * do).sum() + (ht.double() * dht).sum(), leaves[:n])
+    # the block path ran: at K or V > 64 the native one has another gradient kernel (TF32)
+    assert not torch.equal(got["blocks"][0], got["native"][0])
     for name, a, b, w in zip("q k v g h0".split(), got["blocks"], got["native"], want):
         assert a.dtype == b.dtype and a.shape == b.shape and torch.isfinite(a).all(), name
         if name == "g":

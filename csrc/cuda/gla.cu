@@ -32,6 +32,7 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
+#include <atomic>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -952,9 +953,15 @@ Walk walk_choice() { return static_cast<Walk>(env_choice("chunk_gla", "HORIZONST
 bool use_fused_walk(Walk choice, int64_t n_seqs, const GlaShapes& s) {
   if (choice != Walk::kAuto) return choice == Walk::kFused;
   const int64_t tiles = ((s.K + kTile - 1) / kTile) * ((s.V + kTile - 1) / kTile);
-  int dev = 0, sms = 0;
+  int dev = 0;
   C10_CUDA_CHECK(cudaGetDevice(&dev));
-  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
+  // the SM count per device, queried once (0: not yet; a race only repeats the query)
+  static std::atomic<int> sm_count[64] = {};
+  int sms = dev < 64 ? sm_count[dev].load(std::memory_order_relaxed) : 0;
+  if (sms == 0) {
+    C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
+    if (dev < 64) sm_count[dev].store(sms, std::memory_order_relaxed);
+  }
   return n_seqs * s.H * tiles >= sms;
 }
 

@@ -3,7 +3,8 @@
 // for bf16 inputs whose head dims are multiples of 8 and whose pointers are 16-byte
 // aligned; HORIZONSTREAM_GLA_BF16=tf32 keeps the TF32 kernels), and the chunk gradient
 // kernel of the backward for K, V ≤ 64 (the default; HORIZONSTREAM_GLA_BWD16=tf32 keeps the
-// TF32 one; see its section below). The backward's state passes stay on the TF32 kernels (chunk_gla_bwd_cuda).
+// TF32 one; see its section below). The backward's state passes are on the TF32 kernels by default, or
+// on chunk_outer16_split_kernel (HORIZONSTREAM_GLA_BWD_STATES=split16; chunk_gla_bwd_cuda).
 // Included by gla.cu only.
 //
 // Why a second set of kernels: the first H100 timings put the TF32 forward at 0.36× fla at
