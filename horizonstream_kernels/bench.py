@@ -300,20 +300,23 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                                   lambda xs, a=ahead: _with_env("HORIZONSTREAM_GLA_SCAN", a,
                                                                 _fwd_bwd(chunk_gla)(xs))))
                 # the backward's state passes on the bf16 hi + lo split kernel (HORIZONSTREAM_GLA_BWD_STATES)
-                cases.append(("chunk_gla", "horizonstream (bwd: split-bf16 state passes)", "fwd+bwd", shape, bb,
-                              lambda xs: _with_env("HORIZONSTREAM_GLA_BWD_STATES", "split16",
-                                                   _fwd_bwd(chunk_gla)(xs))))
+                # (walk16: each walk fused with its split products)
+                for states in ("split16", "walk16"):
+                    cases.append(("chunk_gla", f"horizonstream (bwd: {states} state passes)", "fwd+bwd", shape, bb,
+                                  lambda xs, st=states: _with_env("HORIZONSTREAM_GLA_BWD_STATES", st,
+                                                                  _fwd_bwd(chunk_gla)(xs))))
                 if shape[3] > 64 or shape[4] > 64:
                     # the backward as the K = V = 64 problems of its state blocks (HORIZONSTREAM_GLA_BWD128),
                     # alone and with the split state passes
                     cases.append(("chunk_gla", "horizonstream (bwd: 64-wide blocks)", "fwd+bwd", shape, bb,
                                   lambda xs: _with_env("HORIZONSTREAM_GLA_BWD128", "blocks",
                                                        _fwd_bwd(chunk_gla)(xs))))
-                    cases.append(("chunk_gla", "horizonstream (bwd: 64-wide blocks, split-bf16 states)", "fwd+bwd",
-                                  shape, bb,
-                                  lambda xs: _with_env("HORIZONSTREAM_GLA_BWD128", "blocks",
-                                                       _with_env("HORIZONSTREAM_GLA_BWD_STATES", "split16",
-                                                                 _fwd_bwd(chunk_gla)(xs)))))
+                    for states in ("split16", "walk16"):
+                        cases.append(("chunk_gla", f"horizonstream (bwd: 64-wide blocks, {states} states)", "fwd+bwd",
+                                      shape, bb,
+                                      lambda xs, st=states: _with_env("HORIZONSTREAM_GLA_BWD128", "blocks",
+                                                                      _with_env("HORIZONSTREAM_GLA_BWD_STATES", st,
+                                                                                _fwd_bwd(chunk_gla)(xs)))))
                 if shape[3] <= 64 and shape[4] <= 64:
                     # the TF32 chunk gradient kernel beside the default bf16 one (K, V <= 64)
                     cases.append(("chunk_gla", "horizonstream (bwd: TF32 gradient kernel)", "fwd+bwd", shape, bb,

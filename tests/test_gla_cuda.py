@@ -308,7 +308,7 @@ GRAD16_CASES = [
 # states itself), so the forward runs its default here
 @pytest.mark.parametrize("path,grad,states", [
     ("mma16", "tf32", "tf32"), ("mma16", "mma16", "tf32"), ("mma16", "mma16w", "tf32"),
-    ("mma16", "mma16w", "split16"), ("mma16", "tf32", "split16"),
+    ("mma16", "mma16w", "split16"), ("mma16", "tf32", "split16"), ("mma16", "mma16w", "walk16"),
 ])
 @pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", MMA16_CASES[:6] + GRAD16_CASES)
 def test_bf16_backward_paths_against_fp64(monkeypatch, path, grad, states, B, T, H, K, V, gate, gate_bf16,
@@ -466,7 +466,7 @@ def test_gate_gradient_comes_in_the_gates_dtype(gate_dtype):
 
 
 @pytest.mark.parametrize("grad,states", [("mma16", "tf32"), ("mma16w", "tf32"), ("tf32", "tf32"),
-                                         ("mma16w", "split16")])
+                                         ("mma16w", "split16"), ("mma16w", "walk16")])
 def test_bf16_gradient_kernels_at_the_longest_fla_shape(monkeypatch, grad, states):
     """dg is a reverse cumulative sum over the whole sequence, so T = 4096 is where operand
     rounding shows (benchmarks/emulate_gla_bwd_rounding.py; the plain-bf16 state passes put dg
@@ -507,11 +507,12 @@ def test_bf16_gradient_kernels_at_the_longest_fla_shape(monkeypatch, grad, state
 
 
 def test_split_state_passes_track_the_tf32_ones(monkeypatch):
-    """The split state passes (HORIZONSTREAM_GLA_BWD_STATES=split16) round the gated operand to
-    ≈ 16 mantissa bits where TF32 keeps 10, so their gradients sit at least as close to the
-    fp64 reference as the TF32 passes' do (K = V = 128: several state tiles, the TF32 gradient
-    kernel; a packed batch); fp32 inputs ignore the choice (bit for bit); a bad value is an
-    error for every dtype."""
+    """The split state passes (HORIZONSTREAM_GLA_BWD_STATES=split16, and walk16: the same products
+    inside the walks) round the gated operand to ≈ 16 mantissa bits where TF32 keeps 10, so
+    their gradients sit at least as close to the fp64 reference as the TF32 passes' do (K = V =
+    128: several state tiles, the TF32 gradient kernel; a packed batch with an empty sequence);
+    walk16 agrees with split16 up to summation order; fp32 inputs ignore the choice (bit for
+    bit); a bad value is an error for every dtype."""
     require_kernel("cuda")
     gen = torch.Generator(device="cuda").manual_seed(123)
     T, H, D = 700, 2, 128
@@ -523,34 +524,39 @@ def test_split_state_passes_track_the_tf32_ones(monkeypatch):
     leaves64 = [x.detach().double().requires_grad_() for x in (q, k, v, g, h0)]
     ro, _ = chunk_gla_reference(*leaves64[:4], initial_state=leaves64[4], cu_seqlens=cu)
     want = torch.autograd.grad((ro * do.double()).sum(), leaves64)
-    errs = {}
-    for states in ("tf32", "split16"):
+    errs, grads = {}, {}
+    for states in ("tf32", "split16", "walk16"):
         monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", states)
         leaves = [x.clone().requires_grad_() for x in (q, k, v, g, h0)]
         o, _ = hk.chunk_gla(*leaves[:4], initial_state=leaves[4], cu_seqlens=cu)
         poison_cuda_cache("cuda")
         got = torch.autograd.grad((o.double() * do.double()).sum(), leaves)
+        grads[states] = got
         errs[states] = [rel_err(a, b) for a, b in zip(got[:3], want[:3])] + [
             float(((got[3].double() - want[3]).norm()
                    / ((leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm())).detach()),
             rel_err(got[4], want[4])]
-    for name, a, b in zip("q k v g h0".split(), errs["tf32"], errs["split16"]):
-        assert b < BWD_TOL[torch.bfloat16], (name, b)
-        assert b <= 1.25 * a + 1e-4, (name, a, b)
-    assert errs["tf32"] != errs["split16"]  # the split passes ran (other roundings, other errors)
+    for states in ("split16", "walk16"):
+        for name, a, b in zip("q k v g h0".split(), errs["tf32"], errs[states]):
+            assert b < BWD_TOL[torch.bfloat16], (states, name, b)
+            assert b <= 1.25 * a + 1e-4, (states, name, a, b)
+        assert errs["tf32"] != errs[states]  # the split passes ran (other roundings, other errors)
+    # the walks fused with their products: the split passes' sums in another order
+    for name, a, b in zip("q k v g h0".split(), grads["split16"], grads["walk16"]):
+        assert rel_err(b, a) < 5e-3, name
     x = [t.float().clone().requires_grad_() for t in (q, k, v)] + [g.clone().requires_grad_()]
     fp32 = {}
-    for states in ("tf32", "split16"):
+    for states in ("tf32", "walk16"):
         monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", states)
         o, _ = hk.chunk_gla(*x)
         fp32[states] = torch.autograd.grad((o * do).sum(), x)
-    for a, b in zip(fp32["tf32"], fp32["split16"]):
+    for a, b in zip(fp32["tf32"], fp32["walk16"]):
         assert torch.equal(a, b)
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", "bf16")
     for dtype in (torch.bfloat16, torch.float32):
         leaves = [t.to(dtype).clone().requires_grad_() for t in (q, k, v)] + [g]
         o, _ = hk.chunk_gla(*leaves)
-        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD_STATES must be tf32 or split16, got 'bf16'"):
+        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD_STATES must be tf32, split16 or walk16, got 'bf16'"):
             o.float().sum().backward()
 
 
@@ -564,7 +570,7 @@ BLOCK_CASES = [
 ]
 
 
-@pytest.mark.parametrize("states", ["tf32", "split16"])
+@pytest.mark.parametrize("states", ["tf32", "split16", "walk16"])
 @pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", BLOCK_CASES)
 def test_backward_by_64_wide_blocks(monkeypatch, states, B, T, H, K, V, gate, gate_bf16, with_h0):
     """HORIZONSTREAM_GLA_BWD128=blocks: the backward of K or V > 64 (bf16) as the K = V = 64

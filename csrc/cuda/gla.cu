@@ -965,15 +965,19 @@ bool use_fused_walk(Walk choice, int64_t n_seqs, const GlaShapes& s) {
   return n_seqs * s.H * tiles >= sms;
 }
 
-// HORIZONSTREAM_GLA_BWD_STATES = tf32 (default) | split16: the backward's two chunk outer
-// products (the recomputed ΔS_c and the ΔdS_c of the reverse walk) on the TF32 kernel, or for
-// bf16 inputs (K, V multiples of 8, 16-byte aligned data) on chunk_outer16_split_kernel (bf16
-// tensor cores, the gated operand as hi + lo). Run 14 (H100) has the TF32 pair at 0.55 of
-// the 1.36 ms fwd+bwd at (8, 2048, 16, 64, 64), 0.93 of 2.35 at (1, 28854, 16, 64, 64) and
-// 2.04 of 7.18 at (4, 4096, 16, 128, 128). Not yet run on a GPU (benchmarks/NOTES.md).
-// Read at every call.
-bool want_split_states() {
-  return env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD_STATES", {"tf32", "split16"}) == 1;
+// HORIZONSTREAM_GLA_BWD_STATES = tf32 (default) | split16 | walk16: the backward's two chunk
+// outer products (the recomputed ΔS_c and the ΔdS_c of the reverse walk) on the TF32 kernel;
+// or, for bf16 inputs (K, V multiples of 8, 16-byte aligned data), on chunk_outer16_split_kernel
+// (bf16 tensor cores, the gated operand as hi + lo) followed by the two state walks; or each
+// walk fused with its products (chunk_walk16_split_kernel: the same products, no fp32 chunk
+// terms through memory, a serial walk per (sequence, head, tile)). Run 14 (H100) has the TF32
+// pair at 0.55 of the 1.36 ms fwd+bwd at (8, 2048, 16, 64, 64), 0.93 of 2.35 at (1, 28854,
+// 16, 64, 64) and 2.04 of 7.18 at (4, 4096, 16, 128, 128). split16 and walk16 have not yet
+// run on a GPU (benchmarks/NOTES.md). Read at every call.
+enum class BwdStates { kTf32, kSplit16, kWalk16 };
+BwdStates want_split_states() {
+  return static_cast<BwdStates>(
+      env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD_STATES", {"tf32", "split16", "walk16"}));
 }
 
 template <typename G>
@@ -982,7 +986,8 @@ using gate16_t = std::conditional_t<std::is_same<G, float>::value, float, __nv_b
 template <typename T, typename G>
 StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
                          const Plan& plan, const GlaShapes& s, at::Tensor& running,
-                         bool mma16 = false, bool fused_walk = false, bool split16 = false) {
+                         bool mma16 = false, bool fused_walk = false, bool split16 = false,
+                         bool split_walk = false) {
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fopts = k.options().dtype(at::kFloat);
   const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
@@ -1014,6 +1019,21 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
   __nv_bfloat16* entering = nullptr;
   bool outer_done = false;
   if constexpr (std::is_same<T, at::BFloat16>::value) {
+    if (split16 && split_walk) {
+      // the backward's recomputed states by one walking kernel: fp32 S_c, decay, flags, final
+      using G16 = gate16_t<G>;
+      const size_t smem = gla16::SplitWalkSmem<G16>::kBytes;
+      allow_smem(gla16::chunk_walk16_split_kernel<G16, false>, smem);
+      const at::Tensor start = running.clone();
+      gla16::chunk_walk16_split_kernel<G16, false><<<dim3(plan.n_seqs, s.H, n_kt * n_vt), gla16::kNT, smem, stream>>>(
+          reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()),
+          reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
+          plan.chunks.data_ptr<int64_t>(), plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V, 1.f,
+          start.data_ptr<float>(), running.data_ptr<float>(), sp.states.data_ptr<float>(),
+          sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      return sp;
+    }
     if (split16) {
       // the backward's recomputed states: fp32 out of the scan (no bf16 copy), their chunk
       // products with k̂ as hi + lo (chunk_outer16_split_kernel)
@@ -1160,7 +1180,7 @@ GlaGrads chunk_gla_bwd_cuda(
   const GlaShapes s = check_inputs("chunk_gla_bwd", q_, k_, v_, g_);
   TORCH_CHECK(do_.sizes() == v_.sizes(), "chunk_gla_bwd: do must have the shape of v");
   const Grad16 grad16_wanted = want_mma16_grad();  // read (and checked) once, for every dtype and length
-  const bool split_wanted = want_split_states();  // likewise
+  const BwdStates states_wanted = want_split_states();  // likewise
   const bool blocks_wanted = want_blocks128();    // likewise
   if (blocks_wanted && q_.scalar_type() == at::kBFloat16 && grad16_wanted != Grad16::kTf32 &&
       (s.K > 64 || s.V > 64) && s.K % 64 == 0 && s.V % 64 == 0) {
@@ -1191,16 +1211,32 @@ GlaGrads chunk_gla_bwd_cuda(
     // forward's plain-bf16 outer products here, dg at (2, 4096, 3, 64, 64) bf16 came out at
     // 2.06e-2 against the 2e-2 bound; H200, 2026-12-13), or for bf16 the hi + lo split
     // kernel (HORIZONSTREAM_GLA_BWD_STATES=split16).
-    const bool split16 = std::is_same<T, at::BFloat16>::value && split_wanted &&
+    const bool split16 = std::is_same<T, at::BFloat16>::value && states_wanted != BwdStates::kTf32 &&
                          use_mma16(true, q, k, v, g, s) && aligned16(dout);
-    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state, false, false, split16);
+    const bool split_walk = split16 && states_wanted == BwdStates::kWalk16;
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state, false, false, split16, split_walk);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
     at::Tensor dstates = at::empty({plan.n_chunks, s.H, s.K, s.V}, fopts);
     const dim3 grid_d(plan.n_chunks, s.H, n_kt * n_vt);
-    bool dstates_done = false;
+    const int64_t KV = s.K * s.V;
+    at::Tensor d_final = dstate.clone();
+    bool dstates_done = false, reverse_done = false;
     if constexpr (std::is_same<T, at::BFloat16>::value) {
-      if (split16) {
+      if (split_walk) {
+        // dH_c and d initial by one reverse walking kernel
+        using G16 = gate16_t<G>;
+        const size_t smem = gla16::SplitWalkSmem<G16>::kBytes;
+        allow_smem(gla16::chunk_walk16_split_kernel<G16, true>, smem);
+        gla16::chunk_walk16_split_kernel<G16, true><<<dim3(plan.n_seqs, s.H, n_kt * n_vt), gla16::kNT, smem, stream>>>(
+            reinterpret_cast<const __nv_bfloat16*>(q.data_ptr()),
+            reinterpret_cast<const __nv_bfloat16*>(dout.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
+            plan.chunks.data_ptr<int64_t>(), plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V,
+            static_cast<float>(scale), d_final.data_ptr<float>(), dstate.data_ptr<float>(),
+            dstates.data_ptr<float>(), nullptr, nullptr);
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+        dstates_done = reverse_done = true;
+      } else if (split16) {
         using G16 = gate16_t<G>;
         const size_t smem = gla16::OuterSplitSmem<G16>::kBytes;
         allow_smem(gla16::chunk_outer16_split_kernel<G16, true>, smem);
@@ -1221,11 +1257,11 @@ GlaGrads chunk_gla_bwd_cuda(
           s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>(), nullptr, nullptr);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
-    const int64_t KV = s.K * s.V;
-    at::Tensor d_final = dstate.clone();
-    launch_state_scan<true>(dim3(plan.n_seqs * s.H, (KV + kThreads - 1) / kThreads), stream,
-                            dstates.data_ptr<float>(), sp.decay.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(),
-                            s.H, s.K, s.V, d_final.data_ptr<float>(), dstate.data_ptr<float>());
+    if (!reverse_done) {
+      launch_state_scan<true>(dim3(plan.n_seqs * s.H, (KV + kThreads - 1) / kThreads), stream,
+                              dstates.data_ptr<float>(), sp.decay.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(),
+                              s.H, s.K, s.V, d_final.data_ptr<float>(), dstate.data_ptr<float>());
+    }
     at::Tensor dg_total = at::empty({plan.n_chunks, s.H, s.K}, fopts);
     bool grad16 = false;
     if constexpr (std::is_same<T, at::BFloat16>::value) {

@@ -737,6 +737,149 @@ __global__ void __launch_bounds__(kNT) chunk_outer16_split_kernel(
     }
 }
 
+// The backward's two state walks, each fused with its chunk outer products (opt-in,
+// HORIZONSTREAM_GLA_BWD_STATES=walk16): chunk_walk16_kernel's walk with
+// chunk_outer16_split_kernel's hi + lo products, one block per (sequence, head, 64×64 tile)
+// with its tile in fp32 C fragments:
+//   kReverse false: S_{c+1} = diag(e^{b_L}) S_c + Σ (k ⊙ e^{b_L − b}) vᵀ, writing S_c (fp32:
+//                   the gradient kernel splits it into hi + lo itself), decay and the
+//                   exact-path flags; start = the initial state, finish = the final one;
+//   kReverse true:  walking the chunks backwards, dH_c (the gradient of the state leaving
+//                   chunk c) is written, then dH ← diag(e^{b_L}) dH + Σ (scale·q ⊙ e^{b}) doᵀ;
+//                   start = the final state's gradient, finish = the initial state's.
+// Against the split outer kernel + state_scan_kernel, no fp32 chunk terms go through memory
+// (at (4, 4096, 16, 128, 128) 268 MB written and read per walk); the price is a serial walk
+// per block, so it pays only when the triples fill the GPU (the forward's walk: run 14). The
+// sums differ from the scan's only in order. Grid: (sequences, H, K tiles · V tiles).
+template <typename G>
+struct SplitWalkSmem {
+  static constexpr size_t kStage = (OuterSplitSmem<G>::kBytes + 15) / 16 * 16;
+  static constexpr size_t kDecay = 2 * kStage;  // e^{b_L} of the tile's 64 channels
+  static constexpr size_t kBytes = kDecay + sizeof(float) * kW;
+};
+
+template <typename G, bool kReverse>
+__global__ void __launch_bounds__(kNT) chunk_walk16_split_kernel(
+    const E* __restrict__ x, const E* __restrict__ y, const G* __restrict__ g,
+    const int64_t* __restrict__ chunks, const int64_t* __restrict__ seqs, int H, int K, int V, float x_scale,
+    const float* __restrict__ start, float* __restrict__ finish, float* __restrict__ per_chunk,
+    float* __restrict__ decay, uint8_t* __restrict__ unsafe) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  using S = OuterSplitSmem<G>;
+  using W = SplitWalkSmem<G>;
+  float* dec = reinterpret_cast<float*>(smem + W::kDecay);
+  const int n = blockIdx.x, h = blockIdx.y;
+  const int n_vt = (V + kW - 1) / kW, n_kt = (K + kW - 1) / kW;
+  const int k0 = (blockIdx.z / n_vt) * kW, v0 = (blockIdx.z % n_vt) * kW;
+  const int64_t krow = static_cast<int64_t>(H) * K, vrow = static_cast<int64_t>(H) * V;
+  const int64_t KV = static_cast<int64_t>(K) * V;
+  const int64_t first = seqs[2 * n], count = seqs[2 * n + 1];
+  const int warp = static_cast<int>(threadIdx.x) / 32, c2 = 2 * (static_cast<int>(threadIdx.x) % 32);
+  auto chunk_at = [&](int64_t i) { return kReverse ? first + count - 1 - i : first + i; };
+  auto stage = [&](int buf, int64_t c) {  // chunk c's g, x, y tiles into buffer buf: one group
+    unsigned char* base = smem + buf * W::kStage;
+    int64_t t0;
+    int L;
+    chunk_span(chunks, c, t0, L);
+    stage_tile16(reinterpret_cast<G*>(base + S::kG), kLdG<G>, g + t0 * krow + h * K + k0, krow, L, K - k0);
+    stage_tile16(reinterpret_cast<E*>(base + S::kX), kLd, x + t0 * krow + h * K + k0, krow, L, K - k0);
+    stage_tile16(reinterpret_cast<E*>(base + S::kY), kLd, y + t0 * vrow + h * V + v0, vrow, L, V - v0);
+    cp_async_commit();
+  };
+  float acc[8][4];
+  const float* s0 = start + (static_cast<int64_t>(n) * H + h) * KV;
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
+      const bool in = r < K && col < V;  // V is even: the pair is all in or all out
+      const float2 v2 = in ? *reinterpret_cast<const float2*>(s0 + static_cast<int64_t>(r) * V + col)
+                           : make_float2(0.f, 0.f);
+      acc[nt][2 * half] = v2.x;
+      acc[nt][2 * half + 1] = v2.y;
+    }
+  if (count > 0) stage(0, chunk_at(0));
+  for (int64_t i = 0; i < count; ++i) {
+    const int cur = static_cast<int>(i & 1);
+    const int64_t c = chunk_at(i);
+    if (i + 1 < count) {
+      stage(cur ^ 1, chunk_at(i + 1));  // its buffer's last reads ended at the previous iteration's barrier
+    } else {
+      cp_async_commit();  // an empty group: the wait below always leaves one group pending
+    }
+    // S entering chunk c (forward) or dH leaving it (reverse), while its tiles land
+    float* out = per_chunk + (c * H + h) * KV;
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int half = 0; half < 2; ++half) {
+        const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
+        if (r < K && col < V)
+          *reinterpret_cast<float2*>(out + static_cast<int64_t>(r) * V + col) =
+              make_float2(acc[nt][2 * half], acc[nt][2 * half + 1]);
+      }
+    unsigned char* base = smem + cur * W::kStage;
+    E* sx = reinterpret_cast<E*>(base + S::kX);
+    E* sxlo = reinterpret_cast<E*>(base + S::kXlo);
+    E* sy = reinterpret_cast<E*>(base + S::kY);
+    float* sb = reinterpret_cast<float*>(base + S::kB);
+    float* tot = reinterpret_cast<float*>(base + S::kTot);
+    cp_async_wait<1>();
+    __syncthreads();
+    scan_segments(reinterpret_cast<const G*>(base + S::kG), sb, tot);
+    __syncthreads();
+    int64_t t0;
+    int L;
+    chunk_span(chunks, c, t0, L);
+    const float2 off = segment_offset(tot, warp), total = segment_offset(tot, 4);
+    bool bad = false;
+#pragma unroll 4
+    for (int j = 0; j < 16; ++j) {
+      const int r = 16 * warp + j;
+      const float2 part = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+      const float bx = part.x + off.x, by = part.y + off.y;
+      if (!kReverse && r < L) bad |= !(fabsf(bx) <= kMaxFactorExp) || !(fabsf(by) <= kMaxFactorExp);  // NaN too
+      const float2 xx = load_pair(sx + r * kLd + c2);
+      const float fx = kReverse ? x_scale * __expf(bx) : __expf(total.x - bx);
+      const float fy = kReverse ? x_scale * __expf(by) : __expf(total.y - by);
+      store_hi_lo(sx, sxlo, r * kLd + c2, xx.x * fx, xx.y * fy);
+    }
+    if (warp == 0) {
+      dec[c2] = expf(total.x);
+      dec[c2 + 1] = expf(total.y);
+    }
+    if (!kReverse && v0 == 0) {
+      // channels past K are zero-gated: their flags and decays are never read
+      bad = __syncthreads_or(bad);
+      if (warp == 0) {
+        if (k0 + c2 < K) decay[(c * H + h) * K + k0 + c2] = dec[c2];
+        if (k0 + c2 + 1 < K) decay[(c * H + h) * K + k0 + c2 + 1] = dec[c2 + 1];
+      }
+      if (threadIdx.x == 0) unsafe[(c * H + h) * n_kt + k0 / kW] = bad ? 1 : 0;
+    } else {
+      __syncthreads();
+    }
+#pragma unroll
+    for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+      for (int j = 0; j < 4; ++j) acc[nt][j] *= dec[frag_row(j)];
+    mma_ab<true>(acc, sxlo, sy, nullptr, 0, kC / 16 - 1);  // small terms first
+    mma_ab<true>(acc, sx, sy, nullptr, 0, kC / 16 - 1);
+    __syncthreads();  // every read of this buffer (and of dec) is done before it is refilled
+  }
+  float* fin = finish + (static_cast<int64_t>(n) * H + h) * KV;
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
+      if (r < K && col < V)
+        *reinterpret_cast<float2*>(fin + static_cast<int64_t>(r) * V + col) =
+            make_float2(acc[nt][2 * half], acc[nt][2 * half + 1]);
+    }
+}
+
 // Shared memory of the gradient kernel: q, k (raw, or their gated hi planes in place), the
 // lo planes of the gated q and k (the q plane later holds k̂), v (later A), do, X (S, then
 // dH) as hi + lo, dA, the gate buffers, the segment totals.
