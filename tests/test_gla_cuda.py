@@ -543,15 +543,17 @@ def test_split_state_passes_track_the_tf32_ones(monkeypatch):
         assert errs["tf32"] != errs[states]  # the split passes ran (other roundings, other errors)
     # the walks fused with their products: the split passes' sums in another order
     for name, a, b in zip("q k v g h0".split(), grads["split16"], grads["walk16"]):
-        assert rel_err(b, a) < 5e-3, name
+        assert rel_err(b, a) < 1e-3, name
+    assert not torch.equal(grads["split16"][4], grads["walk16"][4])  # the walks ran (fp32 sums in another order)
     x = [t.float().clone().requires_grad_() for t in (q, k, v)] + [g.clone().requires_grad_()]
     fp32 = {}
-    for states in ("tf32", "walk16"):
+    for states in ("tf32", "split16", "walk16"):
         monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", states)
         o, _ = hk.chunk_gla(*x)
         fp32[states] = torch.autograd.grad((o * do).sum(), x)
-    for a, b in zip(fp32["tf32"], fp32["walk16"]):
-        assert torch.equal(a, b)
+    for states in ("split16", "walk16"):
+        for a, b in zip(fp32["tf32"], fp32[states]):
+            assert torch.equal(a, b), states
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", "bf16")
     for dtype in (torch.bfloat16, torch.float32):
         leaves = [t.to(dtype).clone().requires_grad_() for t in (q, k, v)] + [g]

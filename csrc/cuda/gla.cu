@@ -1210,7 +1210,7 @@ GlaGrads chunk_gla_bwd_cuda(
     // The state passes of the backward: TF32 kernels by default, for every dtype (with the
     // forward's plain-bf16 outer products here, dg at (2, 4096, 3, 64, 64) bf16 came out at
     // 2.06e-2 against the 2e-2 bound; H200, 2026-12-13), or for bf16 the hi + lo split
-    // kernel (HORIZONSTREAM_GLA_BWD_STATES=split16).
+    // kernel, alone or inside the walks (HORIZONSTREAM_GLA_BWD_STATES=split16 | walk16).
     const bool split16 = std::is_same<T, at::BFloat16>::value && states_wanted != BwdStates::kTf32 &&
                          use_mma16(true, q, k, v, g, s) && aligned16(dout);
     const bool split_walk = split16 && states_wanted == BwdStates::kWalk16;

@@ -4,7 +4,8 @@
 // aligned; HORIZONSTREAM_GLA_BF16=tf32 keeps the TF32 kernels), and the chunk gradient
 // kernel of the backward for K, V ≤ 64 (the default; HORIZONSTREAM_GLA_BWD16=tf32 keeps the
 // TF32 one; see its section below). The backward's state passes are on the TF32 kernels by default, or
-// on chunk_outer16_split_kernel (HORIZONSTREAM_GLA_BWD_STATES=split16; chunk_gla_bwd_cuda).
+// on chunk_outer16_split_kernel / chunk_walk16_split_kernel (HORIZONSTREAM_GLA_BWD_STATES=
+// split16 / walk16; chunk_gla_bwd_cuda).
 // Included by gla.cu only.
 //
 // Why a second set of kernels: the first H100 timings put the TF32 forward at 0.36× fla at
@@ -864,7 +865,7 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_split_kernel(
     for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
       for (int j = 0; j < 4; ++j) acc[nt][j] *= dec[frag_row(j)];
-    mma_ab<true>(acc, sxlo, sy, nullptr, 0, kC / 16 - 1);  // small terms first
+    mma_ab<true>(acc, sxlo, sy, nullptr, 0, kC / 16 - 1);  // (onto the decayed state: the order no longer matters)
     mma_ab<true>(acc, sx, sy, nullptr, 0, kC / 16 - 1);
     __syncthreads();  // every read of this buffer (and of dec) is done before it is refilled
   }
