@@ -27,6 +27,14 @@ GATES = {
     "strong": lambda x: F.logsigmoid(x) * 8,
 }
 
+def _grad_errors(got, want, leaves64):
+    """Errors of gradients (q, k, v, g[, h0]) against their fp64 counterparts: relative, except
+    dg's, a reverse cumulative sum of q⊙dq − k⊙dk, which is measured against those terms."""
+    terms = (leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm()
+    return [float(((a.double() - b).norm() / terms).detach()) if i == 3 else rel_err(a, b)
+            for i, (a, b) in enumerate(zip(got, want))]
+
+
 CASES = (
     [(T, 64, "mild") for T in (1, 63, 300, 1000, 2048, 4096)]
     + [(300, 128, "logsigmoid"), (2048, 128, "mild"), (300, 256, "mild"), (1000, 256, "logsigmoid")]
@@ -60,13 +68,7 @@ def test_forward_and_backward_at_fla_shapes(dtype, T, D, gate):
     poison_cuda_cache("cuda")
     got = torch.autograd.grad((o.double() * do).sum() + (ht.double() * dht).sum(), leaves)
     want = torch.autograd.grad((ro * do).sum() + (rh * dht).sum(), leaves64)
-    for name, a, b in zip("q k v g h0".split(), got, want):
-        if name == "g":
-            # dg is a reverse cumulative sum of q⊙dq − k⊙dk: measure against those terms
-            scale = (leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm()
-            err = float(((a.double() - b).norm() / scale).detach())
-        else:
-            err = rel_err(a, b)
+    for name, err in zip("q k v g h0".split(), _grad_errors(got, want, leaves64)):
         assert err < BWD_TOL[dtype], (name, err)
 
 
@@ -332,12 +334,7 @@ def test_bf16_backward_paths_against_fp64(monkeypatch, path, grad, states, B, T,
     n = 5 if with_h0 else 4
     got = torch.autograd.grad((o.double() * do).sum() + (ht.double() * dht).sum(), leaves[:n])
     want = torch.autograd.grad((ro * do).sum() + (rh * dht).sum(), leaves64[:n])
-    for name, a, b in zip("q k v g h0".split(), got, want):
-        if name == "g":  # against the terms dg sums (see test_forward_and_backward_at_fla_shapes)
-            scale = (leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm()
-            err = float(((a.double() - b).norm() / scale).detach())
-        else:
-            err = rel_err(a, b)
+    for name, err in zip("q k v g h0".split(), _grad_errors(got, want, leaves64)):
         assert err < BWD_TOL[torch.bfloat16], (name, err)
 
 
@@ -485,13 +482,8 @@ def test_bf16_gradient_kernels_at_the_longest_fla_shape(monkeypatch, grad, state
     got = torch.autograd.grad((o.double() * do).sum() + (ht.double() * dht).sum(), leaves, retain_graph=True)
     again = torch.autograd.grad((o.double() * do).sum() + (ht.double() * dht).sum(), leaves)
     want = torch.autograd.grad((ro * do).sum() + (rh * dht).sum(), leaves64)
-    for name, a, a2, b in zip("q k v g h0".split(), got, again, want):
+    for name, a, a2, err in zip("q k v g h0".split(), got, again, _grad_errors(got, want, leaves64)):
         assert torch.equal(a, a2), name
-        if name == "g":
-            scale = (leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm()
-            err = float(((a.double() - b).norm() / scale).detach())
-        else:
-            err = rel_err(a, b)
         assert err < BWD_TOL[torch.bfloat16], (name, err)
     # varlen: chunks cut per sequence, the suffix pass per sequence
     cu = torch.tensor([0, 100, 164, 1000], device="cuda")
@@ -532,10 +524,7 @@ def test_split_state_passes_track_the_tf32_ones(monkeypatch):
         poison_cuda_cache("cuda")
         got = torch.autograd.grad((o.double() * do.double()).sum(), leaves)
         grads[states] = got
-        errs[states] = [rel_err(a, b) for a, b in zip(got[:3], want[:3])] + [
-            float(((got[3].double() - want[3]).norm()
-                   / ((leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm())).detach()),
-            rel_err(got[4], want[4])]
+        errs[states] = _grad_errors(got, want, leaves64)
     for states in ("split16", "walk16"):
         for name, a, b in zip("q k v g h0".split(), errs["tf32"], errs[states]):
             assert b < BWD_TOL[torch.bfloat16], (states, name, b)
@@ -597,13 +586,9 @@ def test_backward_by_64_wide_blocks(monkeypatch, states, B, T, H, K, V, gate, ga
         got[mode] = torch.autograd.grad((o.double() * do).sum() + (ht.double() * dht).sum(), leaves[:n])
     # the block path ran: at K or V > 64 the native one has another gradient kernel (TF32)
     assert not torch.equal(got["blocks"][0], got["native"][0])
-    for name, a, b, w in zip("q k v g h0".split(), got["blocks"], got["native"], want):
+    errs = _grad_errors(got["blocks"], want, leaves64)
+    for name, a, b, err in zip("q k v g h0".split(), got["blocks"], got["native"], errs):
         assert a.dtype == b.dtype and a.shape == b.shape and torch.isfinite(a).all(), name
-        if name == "g":
-            scale = (leaves64[0] * want[0]).norm() + (leaves64[1] * want[1]).norm()
-            err = float(((a.double() - w).norm() / scale).detach())
-        else:
-            err = rel_err(a, w)
         assert err < BWD_TOL[torch.bfloat16], (name, err)
     # a packed batch (an empty sequence, a partial chunk), per-sequence initial states
     cu = torch.tensor([0, 70, 70, min(T, 190)], device="cuda")

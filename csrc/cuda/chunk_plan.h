@@ -172,6 +172,13 @@ inline Plan make_plan(const char* op, int64_t B, int64_t T, const std::optional<
 
 // The opt-in maximum of dynamic shared memory per block on the current device (227 KB on
 // an H100/H200).
+// The device's SM count (the `auto` kernel choices compare their block counts with it).
+inline int sm_count(int device) {
+  int sms = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device));
+  return sms;
+}
+
 inline size_t max_smem_optin() {
   int dev = 0, bytes = 0;
   C10_CUDA_CHECK(cudaGetDevice(&dev));

@@ -1200,9 +1200,7 @@ void by_state_cols(int64_t pairs, const at::Device& dev, F&& f) {
   const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE_COLS", {"auto", "64", "16"});
   bool narrow = choice == 2;
   if (choice == 0) {
-    int sms = 0;
-    C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev.index()));
-    narrow = 2 * pairs <= sms;
+    narrow = 2 * pairs <= sm_count(dev.index());
   }
   if (narrow) {
     f(std::integral_constant<int, 16>{});
@@ -1212,8 +1210,7 @@ void by_state_cols(int64_t pairs, const at::Device& dev, F&& f) {
 }
 
 StateLayout choose_state_layout(int64_t K, bool reverse, int64_t blocks, const at::Device& dev) {
-  int sms = 0;
-  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev.index()));
+  const int sms = sm_count(dev.index());
   const size_t limit = max_smem_optin();
   const StateLayout two = state_layout(static_cast<int>(K), reverse, 2);
   if (two.bytes <= limit && blocks < 2 * sms) return two;
@@ -1255,9 +1252,7 @@ bool use_state16(bool for_backward, int64_t K, int64_t V, int64_t pairs, const a
                         (!h0.defined() || aligned(h0, 8));
   if (!eligible || choice == 1) return false;
   if (choice == 2) return true;
-  int sms = 0;
-  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev.index()));
-  return 2 * pairs <= sms;
+  return 2 * pairs <= sm_count(dev.index());
 }
 
 // HORIZONSTREAM_GD_PREP = fp64 (default) | fp32: gd_prep_kernel's cumulative gates in fp64, or

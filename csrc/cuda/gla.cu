@@ -32,7 +32,6 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
-#include <atomic>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -950,19 +949,10 @@ void launch_state_scan(dim3 grid, cudaStream_t stream, float* states, const floa
 enum class Walk { kAuto, kScan, kFused };
 Walk walk_choice() { return static_cast<Walk>(env_choice("chunk_gla", "HORIZONSTREAM_GLA_WALK", {"auto", "scan", "fused"})); }
 
-bool use_fused_walk(Walk choice, int64_t n_seqs, const GlaShapes& s) {
+bool use_fused_walk(Walk choice, int64_t n_seqs, const GlaShapes& s, const at::Device& dev) {
   if (choice != Walk::kAuto) return choice == Walk::kFused;
   const int64_t tiles = ((s.K + kTile - 1) / kTile) * ((s.V + kTile - 1) / kTile);
-  int dev = 0;
-  C10_CUDA_CHECK(cudaGetDevice(&dev));
-  // the SM count per device, queried once (0: not yet; a race only repeats the query)
-  static std::atomic<int> sm_count[64] = {};
-  int sms = dev < 64 ? sm_count[dev].load(std::memory_order_relaxed) : 0;
-  if (sms == 0) {
-    C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
-    if (dev < 64) sm_count[dev].store(sms, std::memory_order_relaxed);
-  }
-  return n_seqs * s.H * tiles >= sms;
+  return n_seqs * s.H * tiles >= sm_count(dev.index());
 }
 
 // HORIZONSTREAM_GLA_BWD_STATES = tf32 (default) | split16 | walk16: the backward's two chunk
@@ -975,13 +965,45 @@ bool use_fused_walk(Walk choice, int64_t n_seqs, const GlaShapes& s) {
 // 16, 64, 64) and 2.04 of 7.18 at (4, 4096, 16, 128, 128). split16 and walk16 have not yet
 // run on a GPU (benchmarks/NOTES.md). Read at every call.
 enum class BwdStates { kTf32, kSplit16, kWalk16 };
-BwdStates want_split_states() {
+BwdStates bwd_states_choice() {
   return static_cast<BwdStates>(
       env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD_STATES", {"tf32", "split16", "walk16"}));
 }
 
 template <typename G>
 using gate16_t = std::conditional_t<std::is_same<G, float>::value, float, __nv_bfloat16>;
+
+// The backward's split bf16 state kernels (gla_mma16.cuh) on bf16 q/k/v/do and a G16 gate:
+// chunk_outer16_split_kernel over every (chunk, head, tile) — fp32 chunk terms into out
+// (kQuery false: also decay and the flags) — or chunk_walk16_split_kernel over every
+// (sequence, head, tile) — each chunk's state (kReverse: its gradient) into per_chunk.
+template <typename G16, bool kQuery>
+void launch_outer_split(const at::Tensor& x, const at::Tensor& y, const at::Tensor& g, const Plan& plan,
+                        const GlaShapes& s, float x_scale, float* out, float* decay, uint8_t* unsafe,
+                        cudaStream_t stream) {
+  const int n_tiles = ((s.K + kTile - 1) / kTile) * ((s.V + kTile - 1) / kTile);
+  const size_t smem = gla16::OuterSplitSmem<G16>::kBytes;
+  allow_smem(gla16::chunk_outer16_split_kernel<G16, kQuery>, smem);
+  gla16::chunk_outer16_split_kernel<G16, kQuery><<<dim3(plan.n_chunks, s.H, n_tiles), gla16::kNT, smem, stream>>>(
+      reinterpret_cast<const __nv_bfloat16*>(x.data_ptr()), reinterpret_cast<const __nv_bfloat16*>(y.data_ptr()),
+      reinterpret_cast<const G16*>(g.data_ptr()), plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, x_scale, out,
+      decay, unsafe);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+template <typename G16, bool kReverse>
+void launch_walk_split(const at::Tensor& x, const at::Tensor& y, const at::Tensor& g, const Plan& plan,
+                       const GlaShapes& s, float x_scale, const float* start, float* finish, float* per_chunk,
+                       float* decay, uint8_t* unsafe, cudaStream_t stream) {
+  const int n_tiles = ((s.K + kTile - 1) / kTile) * ((s.V + kTile - 1) / kTile);
+  const size_t smem = gla16::SplitWalkSmem<G16>::kBytes;
+  allow_smem(gla16::chunk_walk16_split_kernel<G16, kReverse>, smem);
+  gla16::chunk_walk16_split_kernel<G16, kReverse><<<dim3(plan.n_seqs, s.H, n_tiles), gla16::kNT, smem, stream>>>(
+      reinterpret_cast<const __nv_bfloat16*>(x.data_ptr()), reinterpret_cast<const __nv_bfloat16*>(y.data_ptr()),
+      reinterpret_cast<const G16*>(g.data_ptr()), plan.chunks.data_ptr<int64_t>(), plan.seqs.data_ptr<int64_t>(),
+      s.H, s.K, s.V, x_scale, start, finish, per_chunk, decay, unsafe);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
 
 template <typename T, typename G>
 StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
@@ -1017,36 +1039,20 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
   if (plan.n_chunks == 0) return sp;
   const dim3 grid_o(plan.n_chunks, s.H, n_kt * n_vt);
   __nv_bfloat16* entering = nullptr;
-  bool outer_done = false;
   if constexpr (std::is_same<T, at::BFloat16>::value) {
-    if (split16 && split_walk) {
+    if (split_walk) {
       // the backward's recomputed states by one walking kernel: fp32 S_c, decay, flags, final
-      using G16 = gate16_t<G>;
-      const size_t smem = gla16::SplitWalkSmem<G16>::kBytes;
-      allow_smem(gla16::chunk_walk16_split_kernel<G16, false>, smem);
       const at::Tensor start = running.clone();
-      gla16::chunk_walk16_split_kernel<G16, false><<<dim3(plan.n_seqs, s.H, n_kt * n_vt), gla16::kNT, smem, stream>>>(
-          reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()),
-          reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
-          plan.chunks.data_ptr<int64_t>(), plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V, 1.f,
-          start.data_ptr<float>(), running.data_ptr<float>(), sp.states.data_ptr<float>(),
-          sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      launch_walk_split<gate16_t<G>, false>(k, v, g, plan, s, 1.f, start.data_ptr<float>(), running.data_ptr<float>(),
+                                            sp.states.data_ptr<float>(), sp.decay.data_ptr<float>(),
+                                            sp.unsafe.data_ptr<uint8_t>(), stream);
       return sp;
     }
     if (split16) {
       // the backward's recomputed states: fp32 out of the scan (no bf16 copy), their chunk
-      // products with k̂ as hi + lo (chunk_outer16_split_kernel)
-      using G16 = gate16_t<G>;
-      const size_t smem = gla16::OuterSplitSmem<G16>::kBytes;
-      allow_smem(gla16::chunk_outer16_split_kernel<G16, false>, smem);
-      gla16::chunk_outer16_split_kernel<G16, false><<<grid_o, gla16::kNT, smem, stream>>>(
-          reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()),
-          reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
-          plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, 1.f, sp.states.data_ptr<float>(),
-          sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-      outer_done = true;
+      // products with k̂ as hi + lo
+      launch_outer_split<gate16_t<G>, false>(k, v, g, plan, s, 1.f, sp.states.data_ptr<float>(),
+                                             sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>(), stream);
     } else if (mma16) {
       using G16 = gate16_t<G>;
       sp.entering16 = at::empty({plan.n_chunks, s.H, s.K, s.V}, k.options().dtype(at::kBFloat16));
@@ -1059,11 +1065,11 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
           plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, sp.states.data_ptr<float>(),
           sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
-      outer_done = true;
     }
-  }
-  if (!outer_done) {
+  } else {
     TORCH_CHECK(!mma16 && !split16, "chunk_gla: the bf16 kernels were asked for ", k.scalar_type(), " inputs");
+  }
+  if (!mma16 && !split16) {
     const size_t smem = tile_bytes(1, 2);
     allow_smem(chunk_outer_kernel<T, G, true>, smem);
     chunk_outer_kernel<T, G, true><<<grid_o, kThreads, smem, stream>>>(
@@ -1129,7 +1135,7 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
     using G = decltype(gate_tag);
     if (plan.n_chunks == 0) return;
     const bool mma16 = use_mma16(mma16_wanted, q, k, v, g, s);
-    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state, mma16, use_fused_walk(walk, plan.n_seqs, s));
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state, mma16, use_fused_walk(walk, plan.n_seqs, s, q.device()));
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_vt = (s.V + kTile - 1) / kTile;
     if constexpr (std::is_same<T, at::BFloat16>::value) {
@@ -1180,7 +1186,7 @@ GlaGrads chunk_gla_bwd_cuda(
   const GlaShapes s = check_inputs("chunk_gla_bwd", q_, k_, v_, g_);
   TORCH_CHECK(do_.sizes() == v_.sizes(), "chunk_gla_bwd: do must have the shape of v");
   const Grad16 grad16_wanted = want_mma16_grad();  // read (and checked) once, for every dtype and length
-  const BwdStates states_wanted = want_split_states();  // likewise
+  const BwdStates states_wanted = bwd_states_choice();  // likewise
   const bool blocks_wanted = want_blocks128();    // likewise
   if (blocks_wanted && q_.scalar_type() == at::kBFloat16 && grad16_wanted != Grad16::kTf32 &&
       (s.K > 64 || s.V > 64) && s.K % 64 == 0 && s.V % 64 == 0) {
@@ -1221,35 +1227,18 @@ GlaGrads chunk_gla_bwd_cuda(
     const dim3 grid_d(plan.n_chunks, s.H, n_kt * n_vt);
     const int64_t KV = s.K * s.V;
     at::Tensor d_final = dstate.clone();
-    bool dstates_done = false, reverse_done = false;
+    // split16 and split_walk are false unless T is bf16
     if constexpr (std::is_same<T, at::BFloat16>::value) {
-      if (split_walk) {
-        // dH_c and d initial by one reverse walking kernel
-        using G16 = gate16_t<G>;
-        const size_t smem = gla16::SplitWalkSmem<G16>::kBytes;
-        allow_smem(gla16::chunk_walk16_split_kernel<G16, true>, smem);
-        gla16::chunk_walk16_split_kernel<G16, true><<<dim3(plan.n_seqs, s.H, n_kt * n_vt), gla16::kNT, smem, stream>>>(
-            reinterpret_cast<const __nv_bfloat16*>(q.data_ptr()),
-            reinterpret_cast<const __nv_bfloat16*>(dout.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
-            plan.chunks.data_ptr<int64_t>(), plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V,
-            static_cast<float>(scale), d_final.data_ptr<float>(), dstate.data_ptr<float>(),
-            dstates.data_ptr<float>(), nullptr, nullptr);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-        dstates_done = reverse_done = true;
+      if (split_walk) {  // dH_c and d initial by one reverse walking kernel
+        launch_walk_split<gate16_t<G>, true>(q, dout, g, plan, s, static_cast<float>(scale),
+                                             d_final.data_ptr<float>(), dstate.data_ptr<float>(),
+                                             dstates.data_ptr<float>(), nullptr, nullptr, stream);
       } else if (split16) {
-        using G16 = gate16_t<G>;
-        const size_t smem = gla16::OuterSplitSmem<G16>::kBytes;
-        allow_smem(gla16::chunk_outer16_split_kernel<G16, true>, smem);
-        gla16::chunk_outer16_split_kernel<G16, true><<<grid_d, gla16::kNT, smem, stream>>>(
-            reinterpret_cast<const __nv_bfloat16*>(q.data_ptr()),
-            reinterpret_cast<const __nv_bfloat16*>(dout.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
-            plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>(),
-            nullptr, nullptr);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-        dstates_done = true;
+        launch_outer_split<gate16_t<G>, true>(q, dout, g, plan, s, static_cast<float>(scale),
+                                              dstates.data_ptr<float>(), nullptr, nullptr, stream);
       }
     }
-    if (!dstates_done) {
+    if (!split16) {
       const size_t smem_d = tile_bytes(1, 2);
       allow_smem(chunk_outer_kernel<T, G, false>, smem_d);
       chunk_outer_kernel<T, G, false><<<grid_d, kThreads, smem_d, stream>>>(
@@ -1257,7 +1246,7 @@ GlaGrads chunk_gla_bwd_cuda(
           s.H, s.K, s.V, static_cast<float>(scale), dstates.data_ptr<float>(), nullptr, nullptr);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
-    if (!reverse_done) {
+    if (!split_walk) {
       launch_state_scan<true>(dim3(plan.n_seqs * s.H, (KV + kThreads - 1) / kThreads), stream,
                               dstates.data_ptr<float>(), sp.decay.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(),
                               s.H, s.K, s.V, d_final.data_ptr<float>(), dstate.data_ptr<float>());

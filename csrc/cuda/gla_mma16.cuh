@@ -237,13 +237,16 @@ __device__ __forceinline__ int frag_col(int nt, int j) {
 // lane's C fragments of a 64×64 score tile, from the raw q, k (bf16) and the cumulative gate
 // b (fp32) of one chunk: the exact form where the factorised one could overflow (e^{b_i} and
 // e^{−b_j} apart); the exponent is formed in fp32 (≤ 0 for non-positive gates).
-__device__ __forceinline__ void pairwise_scores(float (&acc)[8][4], const E* sq, const E* sk, const float* sb,
-                                                float scale) {
+// kNt n-tiles of this lane, element (nt, j) at (row_of(j), col_of(nt, j)): the 4-warp layout
+// (pairwise_scores below) or a quadrant of the 8-warp gradient kernel.
+template <int kNt, typename RowOf, typename ColOf>
+__device__ __forceinline__ void pairwise_scores_at(float (&acc)[kNt][4], const E* sq, const E* sk, const float* sb,
+                                                   float scale, RowOf row_of, ColOf col_of) {
 #pragma unroll
-  for (int nt = 0; nt < 8; ++nt)
+  for (int nt = 0; nt < kNt; ++nt)
 #pragma unroll
     for (int j = 0; j < 4; ++j) {
-      const int row = frag_row(j), col = frag_col(nt, j);
+      const int row = row_of(j), col = col_of(nt, j);
       if (col > row) continue;
       float s = 0.f;
 #pragma unroll 1
@@ -257,10 +260,52 @@ __device__ __forceinline__ void pairwise_scores(float (&acc)[8][4], const E* sq,
     }
 }
 
+__device__ __forceinline__ void pairwise_scores(float (&acc)[8][4], const E* sq, const E* sk, const float* sb,
+                                                float scale) {
+  pairwise_scores_at(acc, sq, sk, sb, scale, [](int j) { return frag_row(j); },
+                     [](int nt, int j) { return frag_col(nt, j); });
+}
+
 // Chunk table row (as gla.cu's): sequence, first token (row of the B·T axis), length, index.
 __device__ __forceinline__ void chunk_span(const int64_t* chunks, int64_t c, int64_t& t0, int& len) {
   t0 = chunks[c * 4 + 1];
   len = static_cast<int>(chunks[c * 4 + 2]);
+}
+
+// The lane's C fragments of the 64×64 tile at rows k0…, columns v0… of a row-major K×V fp32
+// matrix (a state or its gradient): loaded (zero outside K × V) or stored (fp32, or rounded to
+// E). V is even: a fragment's pair is all in or all out.
+__device__ __forceinline__ void load_tile_frags(float (&acc)[8][4], const float* __restrict__ src, int k0, int v0,
+                                                int K, int V) {
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
+      const bool in = r < K && col < V;
+      const float2 x = in ? *reinterpret_cast<const float2*>(src + static_cast<int64_t>(r) * V + col)
+                          : make_float2(0.f, 0.f);
+      acc[nt][2 * half] = x.x;
+      acc[nt][2 * half + 1] = x.y;
+    }
+}
+template <typename Out>
+__device__ __forceinline__ void store_tile_frags(Out* __restrict__ dst, const float (&acc)[8][4], int k0, int v0,
+                                                 int K, int V) {
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
+      if (r < K && col < V) {
+        if constexpr (std::is_same<Out, float>::value) {
+          *reinterpret_cast<float2*>(dst + static_cast<int64_t>(r) * V + col) =
+              make_float2(acc[nt][2 * half], acc[nt][2 * half + 1]);
+        } else {
+          store_pair(dst + static_cast<int64_t>(r) * V + col, acc[nt][2 * half], acc[nt][2 * half + 1]);
+        }
+      }
+    }
 }
 
 // Bytes of the gate buffers: the staged gate (G) and the cumulative gate (fp32). An fp32
@@ -295,6 +340,25 @@ __device__ __forceinline__ bool decay_keys_to_chunk_end(E* sk, const float* sb, 
     store_pair(sk + r * kLd + c2, kk.x * __expf(total.x - bx), kk.y * __expf(total.y - by));
   }
   return bad;
+}
+
+// A barrier in every block; the blocks that `publish` (those of the first V tile) also write
+// exp(b_L) of their 64 channels into decay and the flag unsafe[c, h, k-tile] (any thread's
+// `bad`). Channels past K are zero-gated: their flags and decays are never read.
+__device__ __forceinline__ void publish_decay_and_flag(bool publish, bool bad, float2 total, float* decay,
+                                                       uint8_t* unsafe, int64_t c, int H, int h, int K, int k0,
+                                                       int warp, int c2) {
+  if (publish) {
+    bad = __syncthreads_or(bad);
+    if (warp == 0) {
+      if (k0 + c2 < K) decay[(c * H + h) * K + k0 + c2] = expf(total.x);
+      if (k0 + c2 + 1 < K) decay[(c * H + h) * K + k0 + c2 + 1] = expf(total.y);
+    }
+    const int n_kt = (K + kW - 1) / kW;
+    if (threadIdx.x == 0) unsafe[(c * H + h) * n_kt + k0 / kW] = bad ? 1 : 0;
+  } else {
+    __syncthreads();
+  }
 }
 
 // Shared memory of the outer kernel: k, v (bf16), the gate buffers, the segment totals.
@@ -338,32 +402,12 @@ __global__ void __launch_bounds__(kNT) chunk_outer16_kernel(
   scan_while_tiles_land(sg, sb, tot);  // k and v stay in flight during the scan
   const int warp = static_cast<int>(threadIdx.x) / 32, c2 = 2 * (static_cast<int>(threadIdx.x) % 32);
   const float2 off = segment_offset(tot, warp), total = segment_offset(tot, 4);
-  bool bad = decay_keys_to_chunk_end(sk, sb, L, off, total, warp, c2);
-  if (v0 == 0) {
-    // channels past K are zero-gated: their flags and decays are never read
-    bad = __syncthreads_or(bad);
-    if (warp == 0) {
-      if (k0 + c2 < K) decay[(c * H + h) * K + k0 + c2] = expf(total.x);
-      if (k0 + c2 + 1 < K) decay[(c * H + h) * K + k0 + c2 + 1] = expf(total.y);
-    }
-    const int n_kt = (K + kW - 1) / kW;
-    if (threadIdx.x == 0) unsafe[(c * H + h) * n_kt + k0 / kW] = bad ? 1 : 0;
-  } else {
-    __syncthreads();
-  }
+  const bool bad = decay_keys_to_chunk_end(sk, sb, L, off, total, warp, c2);
+  publish_decay_and_flag(v0 == 0, bad, total, decay, unsafe, c, H, h, K, k0, warp, c2);
   float acc[8][4];
   zero(acc);
   mma_ab<true>(acc, sk, sv, nullptr, 0, kC / 16 - 1);
-  float* out = out_all + (c * H + h) * static_cast<int64_t>(K) * V;
-#pragma unroll
-  for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-    for (int half = 0; half < 2; ++half) {
-      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
-      if (r < K && col < V)  // V is even: the pair is all in or all out
-        *reinterpret_cast<float2*>(out + static_cast<int64_t>(r) * V + col) =
-            make_float2(acc[nt][2 * half], acc[nt][2 * half + 1]);
-    }
+  store_tile_frags(out_all + (c * H + h) * static_cast<int64_t>(K) * V, acc, k0, v0, K, V);
 }
 
 // The forward's state walk fused with the chunk outer products (opt-in,
@@ -414,18 +458,7 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_kernel(
   };
   // the tile of S: rows k0 + frag_row, columns v0 + frag_col; zero outside K × V
   float acc[8][4];
-  const float* s0 = start + (static_cast<int64_t>(n) * H + h) * KV;
-#pragma unroll
-  for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-    for (int half = 0; half < 2; ++half) {
-      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
-      const bool in = r < K && col < V;  // V is even: the pair is all in or all out
-      const float2 x = in ? *reinterpret_cast<const float2*>(s0 + static_cast<int64_t>(r) * V + col)
-                          : make_float2(0.f, 0.f);
-      acc[nt][2 * half] = x.x;
-      acc[nt][2 * half + 1] = x.y;
-    }
+  load_tile_frags(acc, start + (static_cast<int64_t>(n) * H + h) * KV, k0, v0, K, V);
   if (count > 0) stage(0, first);
   for (int64_t i = 0; i < count; ++i) {
     const int cur = static_cast<int>(i & 1);
@@ -435,15 +468,7 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_kernel(
     } else {
       cp_async_commit();  // an empty group: the wait below always leaves one group pending
     }
-    // the state entering chunk c, while its tiles land
-    E* out = entering + (c * H + h) * KV;
-#pragma unroll
-    for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-      for (int half = 0; half < 2; ++half) {
-        const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
-        if (r < K && col < V) store_pair(out + static_cast<int64_t>(r) * V + col, acc[nt][2 * half], acc[nt][2 * half + 1]);
-      }
+    store_tile_frags(entering + (c * H + h) * KV, acc, k0, v0, K, V);  // the state entering chunk c, while its tiles land
     unsigned char* base = smem + cur * W::kStage;
     E* sk = reinterpret_cast<E*>(base + S::kK);
     E* sv = reinterpret_cast<E*>(base + S::kV);
@@ -475,16 +500,7 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_kernel(
     mma_ab<true>(acc, sk, sv, nullptr, 0, kC / 16 - 1);
     __syncthreads();  // every read of this buffer (and of dec) is done before it is refilled
   }
-  float* fin = finish + (static_cast<int64_t>(n) * H + h) * KV;
-#pragma unroll
-  for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-    for (int half = 0; half < 2; ++half) {
-      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
-      if (r < K && col < V)
-        *reinterpret_cast<float2*>(fin + static_cast<int64_t>(r) * V + col) =
-            make_float2(acc[nt][2 * half], acc[nt][2 * half + 1]);
-    }
+  store_tile_frags(finish + (static_cast<int64_t>(n) * H + h) * KV, acc, k0, v0, K, V);
 }
 
 // Shared memory of the output kernel: q, k (gated in place, or kept raw in exact chunks),
@@ -646,6 +662,27 @@ __device__ __forceinline__ float2 load_hi_lo(const E* hi, const E* lo, int off) 
   return make_float2(h.x + l.x, h.y + l.y);
 }
 
+// As decay_keys_to_chunk_end, for the split kernels: x ← x ⊙ e^{b_L − b} (kToEnd: keys, with
+// the exact-path flag) or x_scale · x ⊙ e^{b} (queries; returns false), written as the bf16
+// hi (in place) + lo planes.
+template <bool kToEnd>
+__device__ __forceinline__ bool gate_rows_split(E* sx, E* sxlo, const float* sb, int L, float2 off, float2 total,
+                                                float x_scale, int warp, int c2) {
+  bool bad = false;
+#pragma unroll 4
+  for (int i = 0; i < 16; ++i) {
+    const int r = 16 * warp + i;
+    const float2 part = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+    const float bx = part.x + off.x, by = part.y + off.y;
+    if (kToEnd && r < L) bad |= !(fabsf(bx) <= kMaxFactorExp) || !(fabsf(by) <= kMaxFactorExp);  // NaN too
+    const float2 xx = load_pair(sx + r * kLd + c2);
+    const float fx = kToEnd ? __expf(total.x - bx) : x_scale * __expf(bx);
+    const float fy = kToEnd ? __expf(total.y - by) : x_scale * __expf(by);
+    store_hi_lo(sx, sxlo, r * kLd + c2, xx.x * fx, xx.y * fy);
+  }
+  return bad;
+}
+
 // Shared memory of the split outer kernel: the gated operand as hi + lo planes, the exact
 // operand (v or do), the gate buffers, the segment totals.
 template <typename G>
@@ -699,43 +736,13 @@ __global__ void __launch_bounds__(kNT) chunk_outer16_split_kernel(
   scan_while_tiles_land(sg, sb, tot);
   const int warp = static_cast<int>(threadIdx.x) / 32, c2 = 2 * (static_cast<int>(threadIdx.x) % 32);
   const float2 off = segment_offset(tot, warp), total = segment_offset(tot, 4);
-  bool bad = false;
-#pragma unroll 4
-  for (int i = 0; i < 16; ++i) {
-    const int r = 16 * warp + i;
-    const float2 part = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
-    const float bx = part.x + off.x, by = part.y + off.y;
-    if (!kQuery && r < L) bad |= !(fabsf(bx) <= kMaxFactorExp) || !(fabsf(by) <= kMaxFactorExp);  // NaN too
-    const float2 xx = load_pair(sx + r * kLd + c2);
-    const float fx = kQuery ? x_scale * __expf(bx) : __expf(total.x - bx);
-    const float fy = kQuery ? x_scale * __expf(by) : __expf(total.y - by);
-    store_hi_lo(sx, sxlo, r * kLd + c2, xx.x * fx, xx.y * fy);
-  }
-  if (!kQuery && v0 == 0) {
-    bad = __syncthreads_or(bad);
-    if (warp == 0) {
-      if (k0 + c2 < K) decay[(c * H + h) * K + k0 + c2] = expf(total.x);
-      if (k0 + c2 + 1 < K) decay[(c * H + h) * K + k0 + c2 + 1] = expf(total.y);
-    }
-    const int n_kt = (K + kW - 1) / kW;
-    if (threadIdx.x == 0) unsafe[(c * H + h) * n_kt + k0 / kW] = bad ? 1 : 0;
-  } else {
-    __syncthreads();
-  }
+  const bool bad = gate_rows_split<!kQuery>(sx, sxlo, sb, L, off, total, x_scale, warp, c2);
+  publish_decay_and_flag(!kQuery && v0 == 0, bad, total, decay, unsafe, c, H, h, K, k0, warp, c2);
   float acc[8][4];
   zero(acc);
   mma_ab<true>(acc, sxlo, sy, nullptr, 0, kC / 16 - 1);  // small terms first
   mma_ab<true>(acc, sx, sy, nullptr, 0, kC / 16 - 1);
-  float* out = out_all + (c * H + h) * static_cast<int64_t>(K) * V;
-#pragma unroll
-  for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-    for (int half = 0; half < 2; ++half) {
-      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
-      if (r < K && col < V)
-        *reinterpret_cast<float2*>(out + static_cast<int64_t>(r) * V + col) =
-            make_float2(acc[nt][2 * half], acc[nt][2 * half + 1]);
-    }
+  store_tile_frags(out_all + (c * H + h) * static_cast<int64_t>(K) * V, acc, k0, v0, K, V);
 }
 
 // The backward's two state walks, each fused with its chunk outer products (opt-in,
@@ -770,7 +777,7 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_split_kernel(
   using W = SplitWalkSmem<G>;
   float* dec = reinterpret_cast<float*>(smem + W::kDecay);
   const int n = blockIdx.x, h = blockIdx.y;
-  const int n_vt = (V + kW - 1) / kW, n_kt = (K + kW - 1) / kW;
+  const int n_vt = (V + kW - 1) / kW;
   const int k0 = (blockIdx.z / n_vt) * kW, v0 = (blockIdx.z % n_vt) * kW;
   const int64_t krow = static_cast<int64_t>(H) * K, vrow = static_cast<int64_t>(H) * V;
   const int64_t KV = static_cast<int64_t>(K) * V;
@@ -788,18 +795,7 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_split_kernel(
     cp_async_commit();
   };
   float acc[8][4];
-  const float* s0 = start + (static_cast<int64_t>(n) * H + h) * KV;
-#pragma unroll
-  for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-    for (int half = 0; half < 2; ++half) {
-      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
-      const bool in = r < K && col < V;  // V is even: the pair is all in or all out
-      const float2 v2 = in ? *reinterpret_cast<const float2*>(s0 + static_cast<int64_t>(r) * V + col)
-                           : make_float2(0.f, 0.f);
-      acc[nt][2 * half] = v2.x;
-      acc[nt][2 * half + 1] = v2.y;
-    }
+  load_tile_frags(acc, start + (static_cast<int64_t>(n) * H + h) * KV, k0, v0, K, V);
   if (count > 0) stage(0, chunk_at(0));
   for (int64_t i = 0; i < count; ++i) {
     const int cur = static_cast<int>(i & 1);
@@ -810,16 +806,7 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_split_kernel(
       cp_async_commit();  // an empty group: the wait below always leaves one group pending
     }
     // S entering chunk c (forward) or dH leaving it (reverse), while its tiles land
-    float* out = per_chunk + (c * H + h) * KV;
-#pragma unroll
-    for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-      for (int half = 0; half < 2; ++half) {
-        const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
-        if (r < K && col < V)
-          *reinterpret_cast<float2*>(out + static_cast<int64_t>(r) * V + col) =
-              make_float2(acc[nt][2 * half], acc[nt][2 * half + 1]);
-      }
+    store_tile_frags(per_chunk + (c * H + h) * KV, acc, k0, v0, K, V);
     unsigned char* base = smem + cur * W::kStage;
     E* sx = reinterpret_cast<E*>(base + S::kX);
     E* sxlo = reinterpret_cast<E*>(base + S::kXlo);
@@ -834,33 +821,12 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_split_kernel(
     int L;
     chunk_span(chunks, c, t0, L);
     const float2 off = segment_offset(tot, warp), total = segment_offset(tot, 4);
-    bool bad = false;
-#pragma unroll 4
-    for (int j = 0; j < 16; ++j) {
-      const int r = 16 * warp + j;
-      const float2 part = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
-      const float bx = part.x + off.x, by = part.y + off.y;
-      if (!kReverse && r < L) bad |= !(fabsf(bx) <= kMaxFactorExp) || !(fabsf(by) <= kMaxFactorExp);  // NaN too
-      const float2 xx = load_pair(sx + r * kLd + c2);
-      const float fx = kReverse ? x_scale * __expf(bx) : __expf(total.x - bx);
-      const float fy = kReverse ? x_scale * __expf(by) : __expf(total.y - by);
-      store_hi_lo(sx, sxlo, r * kLd + c2, xx.x * fx, xx.y * fy);
-    }
+    const bool bad = gate_rows_split<!kReverse>(sx, sxlo, sb, L, off, total, x_scale, warp, c2);
     if (warp == 0) {
       dec[c2] = expf(total.x);
       dec[c2 + 1] = expf(total.y);
     }
-    if (!kReverse && v0 == 0) {
-      // channels past K are zero-gated: their flags and decays are never read
-      bad = __syncthreads_or(bad);
-      if (warp == 0) {
-        if (k0 + c2 < K) decay[(c * H + h) * K + k0 + c2] = dec[c2];
-        if (k0 + c2 + 1 < K) decay[(c * H + h) * K + k0 + c2 + 1] = dec[c2 + 1];
-      }
-      if (threadIdx.x == 0) unsafe[(c * H + h) * n_kt + k0 / kW] = bad ? 1 : 0;
-    } else {
-      __syncthreads();
-    }
+    publish_decay_and_flag(!kReverse && v0 == 0, bad, total, decay, unsafe, c, H, h, K, k0, warp, c2);
 #pragma unroll
     for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
@@ -869,16 +835,7 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_split_kernel(
     mma_ab<true>(acc, sx, sy, nullptr, 0, kC / 16 - 1);
     __syncthreads();  // every read of this buffer (and of dec) is done before it is refilled
   }
-  float* fin = finish + (static_cast<int64_t>(n) * H + h) * KV;
-#pragma unroll
-  for (int nt = 0; nt < 8; ++nt)
-#pragma unroll
-    for (int half = 0; half < 2; ++half) {
-      const int r = k0 + frag_row(2 * half), col = v0 + frag_col(nt, 0);
-      if (r < K && col < V)
-        *reinterpret_cast<float2*>(fin + static_cast<int64_t>(r) * V + col) =
-            make_float2(acc[nt][2 * half], acc[nt][2 * half + 1]);
-    }
+  store_tile_frags(finish + (static_cast<int64_t>(n) * H + h) * KV, acc, k0, v0, K, V);
 }
 
 // Shared memory of the gradient kernel: q, k (raw, or their gated hi planes in place), the
@@ -1339,22 +1296,8 @@ __global__ void __launch_bounds__(kNT8, 2) chunk_grad16w_kernel(
   if (!exact) {
     mma_abt_quad<false>(acc_a, sq, sk, nullptr, rg, hc, rg);
   } else {
-#pragma unroll
-    for (int nt = 0; nt < 4; ++nt)
-#pragma unroll
-      for (int j = 0; j < 4; ++j) {
-        const int row = quad_row(rg, j), col = quad_col(hc, nt, j);
-        if (col > row) continue;
-        float s = 0.f;
-#pragma unroll 1
-        for (int ch = 0; ch < kW; ch += 2) {
-          const float2 qq = load_pair(sq + row * kLd + ch), kk = load_pair(sk + col * kLd + ch);
-          const float2 bi = *reinterpret_cast<const float2*>(sb + row * kLdB + ch);
-          const float2 bj = *reinterpret_cast<const float2*>(sb + col * kLdB + ch);
-          s += qq.x * kk.x * __expf(bi.x - bj.x) + qq.y * kk.y * __expf(bi.y - bj.y);
-        }
-        acc_a[nt][j] += scale * s;
-      }
+    pairwise_scores_at(acc_a, sq, sk, sb, scale, [=](int j) { return quad_row(rg, j); },
+                       [=](int nt, int j) { return quad_col(hc, nt, j); });
   }
 #pragma unroll
   for (int nt = 0; nt < 4; ++nt)
