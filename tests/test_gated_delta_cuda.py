@@ -332,8 +332,70 @@ def test_compact_prep_varlen_against_the_default_and_bad_value(monkeypatch):
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
     monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp16")
     for inputs in (xs, xf):  # checked for every dtype, whether or not it applies
-        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREP must be fp64 or fp32, got 'fp16'"):
+        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREP must be fp64, fp32 or bf16, got 'fp16'"):
             hk.chunk_gated_delta(*inputs[:5])
+
+
+# HORIZONSTREAM_GD_PREP=bf16: the UT transform on bf16 tensor cores (gated_delta_prep16.cuh;
+# bf16 inputs, K = 64, V a multiple of 8), forward and the backward's recomputation, against the
+# fp64 recurrence: a partial chunk, resets (−inf, −1000, −60 gates), strong decay (the exact
+# pairwise path), weak decay over a long stream, V over several 64-column tiles and below one.
+PREP16_CASES = [
+    # (B, T, H, K, V, strength, gate_mode)
+    (2, 200, 3, 64, 64, 1.0, "plain"),
+    (2, 300, 2, 64, 32, 0.5, "resets"),
+    (2, 65, 2, 64, 64, 8.0, "plain"),
+    (1, 3000, 2, 64, 64, 0.05, "plain"),
+    (1, 130, 2, 64, 136, 1.0, "plain"),
+    (1, 100, 2, 64, 24, 2.0, "plain"),
+]
+
+
+@pytest.mark.parametrize("B,T,H,K,V,strength,mode", PREP16_CASES)
+def test_bf16_prep(monkeypatch, B, T, H, K, V, strength, mode):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "bf16")
+    _check(torch.bfloat16, *_inputs(B, T, H, K, V, strength, torch.bfloat16, seed=B * T + V, gate_mode=mode))
+
+
+def test_bf16_prep_varlen_against_the_default_and_where_it_applies(monkeypatch):
+    require_kernel("cuda")
+    lens = [70, 0, 1, 128, 63, 200]
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=23, n_states=len(lens))
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "bf16")
+    _check(torch.bfloat16, *xs, cu=cu)
+
+    def run(prep, inputs):
+        monkeypatch.setenv("HORIZONSTREAM_GD_PREP", prep)
+        return hk.chunk_gated_delta(*inputs[:5], initial_state=inputs[5], output_final_state=True, cu_seqlens=cu)
+
+    # against the default kernel, with the TF32 state pass (the check below must see which
+    # prep kernel ran): the same function, with bf16 instead of TF32 operands in the products
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "tf32")
+    o16, h16 = run("bf16", xs)
+    o64, h64 = run("fp64", xs)
+    assert rel_err(o16, o64) < 1e-2 and rel_err(h16, h64) < 1e-2
+    assert not torch.equal(h16, h64)
+    # inputs it does not cover take the default kernel, bit for bit: fp16, fp32, K = 128, and
+    # rows that are not 16-byte aligned (a contiguous view 2 bytes into its storage)
+    others = [
+        [x.half() if x.is_floating_point() and x.dtype == torch.bfloat16 else x for x in xs],
+        [x.float() if x.is_floating_point() else x for x in xs],
+    ]
+    wide = _inputs(1, sum(lens), 2, 128, 64, 1.0, torch.bfloat16, seed=24, n_states=len(lens))
+    others.append(wide)
+    shifted = []
+    for x in xs[:3]:
+        buf = torch.empty(x.numel() + 1, device="cuda", dtype=x.dtype)
+        y = buf[1:].view(x.shape)
+        y.copy_(x)
+        assert y.is_contiguous() and y.data_ptr() % 16 != 0
+        shifted.append(y)
+    others.append(shifted + xs[3:])
+    for inputs in others:
+        a, b = run("bf16", inputs), run("fp64", inputs)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
 
 
 def test_matches_cpu_kernel():

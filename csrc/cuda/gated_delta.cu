@@ -59,6 +59,7 @@
 
 #include "cuda/chunk_plan.h"
 #include "cuda/env_choice.h"
+#include "cuda/gated_delta_prep16.cuh"
 #include "cuda/gated_delta_state16.cuh"
 #include "cuda/gated_delta_tiles.cuh"
 #include "cuda/tile_stage.cuh"
@@ -1255,11 +1256,23 @@ bool use_state16(bool for_backward, int64_t K, int64_t V, int64_t pairs, const a
   return 2 * pairs <= sm_count(dev.index());
 }
 
-// HORIZONSTREAM_GD_PREP = fp64 (default) | fp32: gd_prep_kernel's cumulative gates in fp64, or
-// in fp32 with the compact shared-memory layout (3 blocks per SM) for bf16 and fp16 inputs
-// (fp32 inputs keep fp64). Read at every call; anything else is an error. Opt-in until it has
-// run on a GPU.
-bool use_compact_prep() { return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_PREP", {"fp64", "fp32"}) == 1; }
+// HORIZONSTREAM_GD_PREP = fp64 (default) | fp32 | bf16: the UT transform by gd_prep_kernel
+// (cumulative gates in fp64), by gd_prep_compact_kernel (fp32 gates, 3 blocks per SM; bf16 and
+// fp16 inputs), or by gdprep16::gd_prep16_kernel (bf16 tensor cores; bf16 inputs with K = 64,
+// V a multiple of 8 and 16-byte aligned rows). Inputs a choice does not cover take
+// gd_prep_kernel, as the default does: the choice is a speed knob, every kernel computes the
+// same scratch. Read at every call; anything else is an error. Opt-in until timed on a GPU.
+enum class PrepKernel { kFp64, kCompact, kBf16 };
+template <typename T>
+PrepKernel choose_prep(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, int64_t K, int64_t V) {
+  const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_PREP", {"fp64", "fp32", "bf16"});
+  if (choice == 1 && !std::is_same<T, float>::value) return PrepKernel::kCompact;
+  if (choice == 2 && std::is_same<T, at::BFloat16>::value && K == gdprep16::kC && V % 8 == 0 &&
+      reinterpret_cast<uintptr_t>(q.data_ptr()) % 16 == 0 && reinterpret_cast<uintptr_t>(k.data_ptr()) % 16 == 0 &&
+      reinterpret_cast<uintptr_t>(v.data_ptr()) % 16 == 0)
+    return PrepKernel::kBf16;
+  return PrepKernel::kFp64;
+}
 
 template <typename T>
 void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
@@ -1295,14 +1308,25 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           for_backward ? sc.ke.data_ptr<float>() : nullptr);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
-    if constexpr (!std::is_same<T, float>::value) {
-      if (use_compact_prep()) {
-        launch_prep(gd_prep_compact_kernel<T, kP>, kPrepSmemCompact);
-      } else {
-        launch_prep(gd_prep_kernel<T, kP>, kPrepSmem);
+    const PrepKernel which = choose_prep<T>(q, k, v, K, V);
+    if constexpr (std::is_same<T, at::BFloat16>::value) {
+      if (which == PrepKernel::kBf16) {
+        using gdprep16::E;
+        allow_smem(gdprep16::gd_prep16_kernel, gdprep16::Smem::kBytes);
+        // g is fp32 and contiguous (kernel_inputs), so its rows of 64 are 256-byte aligned
+        gdprep16::gd_prep16_kernel<<<dim3(C, H), gdprep16::kNT, gdprep16::Smem::kBytes, stream>>>(
+            reinterpret_cast<const E*>(q.data_ptr<T>()), reinterpret_cast<const E*>(k.data_ptr<T>()),
+            reinterpret_cast<const E*>(v.data_ptr<T>()), g.data_ptr<float>(), beta.data_ptr<float>(),
+            plan.chunks.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), static_cast<float>(scale),
+            sc.qe.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), sc.u.data_ptr<float>(),
+            sc.A.data_ptr<float>(), sc.gamma.data_ptr<float>(), for_backward ? sc.M.data_ptr<float>() : nullptr,
+            for_backward ? sc.Tinv.data_ptr<float>() : nullptr, for_backward ? sc.ke.data_ptr<float>() : nullptr);
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
       }
-    } else {
-      use_compact_prep();  // read (and checked) at every call, whatever the dtype
+    }
+    if (which == PrepKernel::kCompact) {
+      if constexpr (!std::is_same<T, float>::value) launch_prep(gd_prep_compact_kernel<T, kP>, kPrepSmemCompact);
+    } else if (which == PrepKernel::kFp64) {
       launch_prep(gd_prep_kernel<T, kP>, kPrepSmem);
     }
   }

@@ -6,7 +6,8 @@
 // TF32 one; see its section below). The backward's state passes are on the TF32 kernels by default, or
 // on chunk_outer16_split_kernel / chunk_walk16_split_kernel (HORIZONSTREAM_GLA_BWD_STATES=
 // split16 / walk16; chunk_gla_bwd_cuda).
-// Included by gla.cu only.
+// Included by gla.cu, and by gated_delta_prep16.cuh for its tile helpers (only its templates
+// and inline device functions, so both translation units may include it).
 //
 // Why a second set of kernels: the first H100 timings put the TF32 forward at 0.36× fla at
 // (8, 2048, 16, 64, 64). Those kernels convert every tile to fp32 in shared memory (17 KB

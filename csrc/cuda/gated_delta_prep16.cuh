@@ -1,0 +1,362 @@
+// The UT transform of chunk_gated_delta (gd_prep_kernel's job) on bf16 tensor cores, for bf16
+// inputs with K = 64 and V a multiple of 8 (opt-in, HORIZONSTREAM_GD_PREP=bf16). Included by
+// gated_delta.cu only; it writes exactly gd_prep_kernel's fp32 scratch (the same layout, rows
+// ≥ L zero, Tinv's e_i), so the state and output passes and the backward read it unchanged.
+//
+// Why a second kernel: run 6/7's profiles put gd_prep_kernel at 1.57 of the 2.83 ms of the
+// release forward (1, 35490, 16, 64, 64), against a floor of ~0.36 ms for its bytes (8,880
+// blocks of one (chunk, head), each reading q, k, v, g once and writing qe, kdec, W, U, A, γ).
+// That kernel stages every tile in fp32 (element-wise conversion), forms the cumulative gate
+// in fp64, feeds TF32 m16n8k8 from scalar shared loads, and holds 104 KB of shared memory (2
+// blocks per SM), so it waits on latency. Here, per (chunk, head), 4 warps:
+//   - q, k, v arrive by 16-byte cp.async as bf16 tiles, the gate as fp32; the gate is scanned
+//     in place in fp32 relative to the chunk start (gla_mma16.cuh's two-level scan);
+//   - the pair products M = (K ⊙ e^b)(K ⊙ e^{−b})ᵀ and A = (Q ⊙ e^b)(K ⊙ e^{−b})ᵀ (causal) are
+//     mma.sync m16n8k16 on bf16 fragments read by ldmatrix from the raw tiles, with the decay
+//     applied to the fragments in registers: warp w owns rows 16w…16w+15 and factors
+//     e^{b_i − b_j} = e^{b_i − r_w} · e^{r_w − b_j} with its own reference r_w = b_{16w−1}
+//     (0 for w = 0): the row factor ≤ 1 and the column factor ≤ 1 outside the warp's
+//     diagonal 16×16 block for non-positive gates (as gd_prep_kernel's blocked factorisation,
+//     whose per-block references this is), so no staged column-scaled copies are needed;
+//   - Tinv = (I + diag(β) M)⁻¹ by 16×16 blocks in fp32 (gd_prep_kernel's order);
+//   - W = Tinv diag(β) (K ⊙ e^b) and U = Tinv diag(β) V as bf16 products with Tinv diag(β)
+//     split into bf16 hi + lo (two products: Tinv keeps ~16 bits, the other operand is K ⊙ e^b
+//     rounded to bf16 once, or V, exact);
+//   - 73 KB of shared memory, so 3 blocks per SM.
+// Chunks whose factors would leave e^{60} (or are NaN) take the exact pairwise form of M and A
+// (an exp per pair and channel, fp32), as in gd_prep_kernel.
+//
+// Rounding against gd_prep_kernel's bf16 path (TF32 products): the factored operands of M and
+// A are bf16 (2⁻⁹ relative, against TF32's 2⁻¹¹), as are K ⊙ e^b in W. The emulation of these
+// roundings (benchmarks/emulate_gd_state_rounding.py, "bf16 operands in the prep") keeps o
+// within the bf16 test bounds at the release length; the CUDA tests check this kernel against
+// the fp64 recurrence and against gd_prep_kernel's scratch.
+#pragma once
+
+#include <cuda_bf16.h>
+
+#include <cstdint>
+
+#include "cuda/gla_mma16.cuh"
+#include "cuda/mma16.cuh"
+
+namespace horizonstream::cuda::gdprep16 {
+
+namespace t16 = horizonstream::cuda::gla16;
+namespace m16 = horizonstream::cuda::mma16;
+using E = __nv_bfloat16;
+
+constexpr int kC = 64;            // tokens per chunk, and K
+constexpr int kNT = 128;          // 4 warps
+constexpr int kLd = t16::kLd;     // bf16 row stride (72)
+constexpr int kLdB = t16::kLdB;   // fp32 row stride (68)
+constexpr float kMaxFactorExp = 60.f;
+
+// Shared memory (bytes), regions reused as the kernel goes:
+//   R1: the gate, scanned in place into b (fp32 [64][68]); then the 16-row block-row buffer X
+//       of the Tinv solve (fp32 [16][68]); then Tinv diag(β) as bf16 hi, lo ([64][72] each);
+//   k: bf16 [64][72], raw for the pair products, then K ⊙ e^b for W;
+//   v: bf16 [64][72], one 64-column tile of V at a time;
+//   R4: q (bf16 [64][72]) for the pair products, then P' = diag(β) M (fp32 [64][68]);
+//   T: Tinv (fp32 [64][68]);
+//   the segment totals of the gate scan (fp32 [4][64]), the references r_w ([4][64]), β [64].
+struct Smem {
+  static constexpr size_t kTileF = sizeof(float) * kC * kLdB;  // 17,408
+  static constexpr size_t kTileE = sizeof(E) * kC * kLd;       // 9,216
+  static constexpr size_t kR1 = 0, kR1Bytes = 2 * kTileE > kTileF ? 2 * kTileE : kTileF;
+  static constexpr size_t kK = kR1 + kR1Bytes, kV = kK + kTileE, kR4 = kV + kTileE;
+  static constexpr size_t kT = kR4 + kTileF, kTot = kT + kTileF, kRef = kTot + sizeof(float) * 4 * kC;
+  static constexpr size_t kBeta = kRef + sizeof(float) * 4 * kC;
+  static constexpr size_t kBytes = kBeta + sizeof(float) * kC;
+};
+static_assert(3 * (Smem::kBytes + 1024) <= 228 * 1024, "three blocks per SM");
+static_assert(16 * kLdB * sizeof(float) <= Smem::kR1Bytes, "X fits R1");
+
+// acc[nt][j] (this warp's 16 × 64 fragments) += Σ_c x_ic k_jc e^{b_ic − b_jc} for j ≤ i (the
+// exact form; x = k for M, q for A), exponent in fp32.
+__device__ __forceinline__ void pairwise(float (&acc)[8][4], const E* sx, const E* sk, const float* sb) {
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int j = 0; j < 4; ++j) {
+      const int row = t16::frag_row(j), col = t16::frag_col(nt, j);
+      if (col > row) continue;
+      float s = 0.f;
+#pragma unroll 1
+      for (int ch = 0; ch < kC; ch += 2) {
+        const float2 xx = t16::load_pair(sx + row * kLd + ch), kk = t16::load_pair(sk + col * kLd + ch);
+        const float2 bi = *reinterpret_cast<const float2*>(sb + row * kLdB + ch);
+        const float2 bj = *reinterpret_cast<const float2*>(sb + col * kLdB + ch);
+        s += xx.x * kk.x * __expf(bi.x - bj.x) + xx.y * kk.y * __expf(bi.y - bj.y);
+      }
+      acc[nt][j] += s;
+    }
+}
+
+// Two bf16 of a fragment register times two factors, repacked.
+__device__ __forceinline__ uint32_t scale_pair(uint32_t packed, float fx, float fy) {
+  const float2 x = m16::unpack2<E>(packed);
+  return m16::pack2<E>(x.x * fx, x.y * fy);
+}
+
+// The factored causal pair products of this warp's rows (see the file comment): am += M, aa +=
+// Q Kᵀ (unscaled), over the n-tile pairs np ≤ warp. ref: this warp's r_w [64].
+__device__ __forceinline__ void pair_products(float (&am)[8][4], float (&aa)[8][4], const E* sq, const E* sk,
+                                              const float* sb, const float* ref) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
+  const int g = lane >> 2, t = lane & 3;
+  const int a_row = 16 * warp + (lane & 15), a_col = (lane >> 4) << 3;
+  const int b_row = (lane & 7) + ((lane >> 4) << 3), b_col = ((lane >> 3) & 1) << 3;
+#pragma unroll
+  for (int ks = 0; ks < kC / 16; ++ks) {
+    // A fragment registers: (row g, channels 2t, 2t+1), (g + 8, 2t…), (g, 2t + 8…), (g + 8, 2t + 8…)
+    const int c_lo = ks * 16 + 2 * t, c_hi = c_lo + 8;
+    const float2 r_lo = *reinterpret_cast<const float2*>(ref + c_lo);
+    const float2 r_hi = *reinterpret_cast<const float2*>(ref + c_hi);
+    float fa[8];
+    {
+      const int i0 = 16 * warp + g, i1 = i0 + 8;
+      const float2 b00 = *reinterpret_cast<const float2*>(sb + i0 * kLdB + c_lo);
+      const float2 b10 = *reinterpret_cast<const float2*>(sb + i1 * kLdB + c_lo);
+      const float2 b01 = *reinterpret_cast<const float2*>(sb + i0 * kLdB + c_hi);
+      const float2 b11 = *reinterpret_cast<const float2*>(sb + i1 * kLdB + c_hi);
+      fa[0] = __expf(b00.x - r_lo.x), fa[1] = __expf(b00.y - r_lo.y);
+      fa[2] = __expf(b10.x - r_lo.x), fa[3] = __expf(b10.y - r_lo.y);
+      fa[4] = __expf(b01.x - r_hi.x), fa[5] = __expf(b01.y - r_hi.y);
+      fa[6] = __expf(b11.x - r_hi.x), fa[7] = __expf(b11.y - r_hi.y);
+    }
+    uint32_t ak[4], aq[4];
+    m16::ldsm_x4(ak, sk + a_row * kLd + ks * 16 + a_col);
+    m16::ldsm_x4(aq, sq + a_row * kLd + ks * 16 + a_col);
+#pragma unroll
+    for (int r = 0; r < 4; ++r) {
+      ak[r] = scale_pair(ak[r], fa[2 * r], fa[2 * r + 1]);
+      aq[r] = scale_pair(aq[r], fa[2 * r], fa[2 * r + 1]);
+    }
+#pragma unroll
+    for (int np = 0; np < 4; ++np) {
+      if (np > warp) break;  // columns right of the warp's diagonal block: masked anyway
+      uint32_t bk[4];
+      m16::ldsm_x4(bk, sk + (np * 16 + b_row) * kLd + ks * 16 + b_col);
+      // bk[0]: (key row 16np + g, channels c_lo…), bk[1]: (16np + g, c_hi…), bk[2], bk[3]: row + 8
+#pragma unroll
+      for (int half = 0; half < 2; ++half) {
+        const int j = np * 16 + 8 * half + g;
+        const float2 bl = *reinterpret_cast<const float2*>(sb + j * kLdB + c_lo);
+        const float2 bh = *reinterpret_cast<const float2*>(sb + j * kLdB + c_hi);
+        bk[2 * half] = scale_pair(bk[2 * half], __expf(r_lo.x - bl.x), __expf(r_lo.y - bl.y));
+        bk[2 * half + 1] = scale_pair(bk[2 * half + 1], __expf(r_hi.x - bh.x), __expf(r_hi.y - bh.y));
+      }
+      m16::mma<E>(am[2 * np], ak, bk[0], bk[1]);
+      m16::mma<E>(am[2 * np + 1], ak, bk[2], bk[3]);
+      m16::mma<E>(aa[2 * np], aq, bk[0], bk[1]);
+      m16::mma<E>(aa[2 * np + 1], aq, bk[2], bk[3]);
+    }
+  }
+}
+
+// sT ← (I + P')⁻¹ for the strictly lower P' in sP (fp32 [64][68]), by 16×16 blocks:
+// gd_prep_kernel's solve for 128 threads (see there), with the block-row products in the
+// 16-row buffer sX. Ends with a barrier.
+__device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, float* sX) {
+  const int tid = static_cast<int>(threadIdx.x);
+  for (int idx = tid; idx < kC * kC; idx += kNT) {
+    const int i = idx / kC, j = idx % kC;
+    sT[i * kLdB + j] = i == j ? 1.f : 0.f;
+  }
+  __syncthreads();
+  {
+    // column j by 2 lanes (m split by parity); a warp's 16 columns are one diagonal block, so
+    // the loop over i is uniform across the warp and the shuffle sees every lane
+    const int j = tid >> 1, part = tid & 1, blk0 = j & ~15;
+    for (int i = blk0 + 1; i < blk0 + 16; ++i) {
+      float s = 0.f;
+      if (i > j)
+        for (int m = j + part; m < i; m += 2) s += sP[i * kLdB + m] * sT[m * kLdB + j];
+      s += __shfl_xor_sync(0xffffffffu, s, 1);
+      if (i > j && part == 0) sT[i * kLdB + j] = -s;
+      __syncwarp();
+    }
+  }
+  __syncthreads();
+  for (int bi = 1; bi < 4; ++bi) {
+    const int r0 = 16 * bi;  // rows r0…r0+15, columns 0…r0−1
+    for (int e = tid; e < 16 * r0; e += kNT) {
+      const int r = e / r0, c = e % r0;
+      float x = 0.f;
+      for (int m = 0; m < r0; ++m) x += sP[(r0 + r) * kLdB + m] * sT[m * kLdB + c];
+      sX[r * kLdB + c] = x;
+    }
+    __syncthreads();
+    for (int e = tid; e < 16 * r0; e += kNT) {
+      const int r = e / r0, c = e % r0;
+      float s = 0.f;
+      for (int m = 0; m < 16; ++m) s += sT[(r0 + r) * kLdB + r0 + m] * sX[m * kLdB + c];
+      sT[(r0 + r) * kLdB + c] = -s;
+    }
+    __syncthreads();
+  }
+}
+
+// Grid (chunks, H); kNT threads; Smem::kBytes of dynamic shared memory. Inputs: q, k [B·T][H][64]
+// and v [B·T][H][V] (bf16, rows 16-byte aligned), g [B·T][H][64] fp32 (the log decay), β
+// [B·T][H] fp32, the chunk table. Outputs as gd_prep_kernel's (fp32): qe, kdec, w, ke
+// [ch][64][64], u [ch][64][V], A, M, Tinv [ch][64][64], γ [ch][64], ch = chunk·H + h; M, Tinv
+// and ke only when given (the backward).
+__global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
+    const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v, const float* __restrict__ g,
+    const float* __restrict__ beta, const int64_t* __restrict__ chunks, int H, int V, float scale,
+    float* __restrict__ qe, float* __restrict__ kdec, float* __restrict__ w, float* __restrict__ u,
+    float* __restrict__ A_out, float* __restrict__ gamma, float* __restrict__ M_out, float* __restrict__ Tinv_out,
+    float* __restrict__ ke_out) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  float* sb = reinterpret_cast<float*>(smem + Smem::kR1);
+  float* sX = sb;                                          // after b is dead
+  E* sThi = reinterpret_cast<E*>(smem + Smem::kR1);        // after the solve
+  E* sTlo = sThi + kC * kLd;
+  E* sk = reinterpret_cast<E*>(smem + Smem::kK);
+  E* sv = reinterpret_cast<E*>(smem + Smem::kV);
+  E* sq = reinterpret_cast<E*>(smem + Smem::kR4);
+  float* sP = reinterpret_cast<float*>(smem + Smem::kR4);  // after the pair products
+  float* sT = reinterpret_cast<float*>(smem + Smem::kT);
+  float* tot = reinterpret_cast<float*>(smem + Smem::kTot);
+  float* rref = reinterpret_cast<float*>(smem + Smem::kRef);
+  float* sbeta = reinterpret_cast<float*>(smem + Smem::kBeta);
+
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int64_t ch = c * H + h;
+  const int tid = static_cast<int>(threadIdx.x), lane = tid % 32, warp = tid / 32, c2 = 2 * lane;
+  int64_t t0;
+  int L;
+  t16::chunk_span(chunks, c, t0, L);
+  const int64_t ldk = static_cast<int64_t>(H) * kC, ldv = static_cast<int64_t>(H) * V;
+
+  // group 0: the gate; group 1: k, q and the first V tile (rows ≥ L and columns ≥ V zero-filled)
+  t16::stage_tile16<float, kNT>(sb, kLdB, g + (t0 * H + h) * kC, ldk, L, kC);
+  m16::cp_async_commit();
+  t16::stage_tile16<E, kNT>(sk, kLd, k + (t0 * H + h) * kC, ldk, L, kC);
+  t16::stage_tile16<E, kNT>(sq, kLd, q + (t0 * H + h) * kC, ldk, L, kC);
+  t16::stage_tile16<E, kNT>(sv, kLd, v + t0 * ldv + static_cast<int64_t>(h) * V, ldv, L, V < kC ? V : kC);
+  m16::cp_async_commit();
+  if (tid < kC) sbeta[tid] = tid < L ? beta[(t0 + tid) * H + h] : 0.f;
+  t16::scan_while_tiles_land(sb, sb, tot);
+
+  // b = segment-relative sums + the offset of the warp's segment (= b at row 16w − 1, the
+  // warp's reference r_w); the element-wise outputs; the exact-path test: row factors
+  // e^{b_i − r_w} of this segment and column factors e^{r_w' − b_j} of its rows for every
+  // warp w' ≥ w must stay ≤ e^{60}.
+  const float2 total = t16::segment_offset(tot, 4);
+  float2 offs[4];
+#pragma unroll
+  for (int s = 0; s < 4; ++s) offs[s] = t16::segment_offset(tot, s);
+  const float2 off = t16::segment_offset(tot, warp);  // (not offs[warp]: a dynamic index puts offs in local memory)
+  *reinterpret_cast<float2*>(rref + warp * kC + c2) = off;
+  bool bad = false;
+  const float gl_x = __expf(total.x), gl_y = __expf(total.y);
+  float* qe_c = qe + ch * kC * kC;
+  float* kdec_c = kdec + ch * kC * kC;
+  float* ke_c = ke_out ? ke_out + ch * kC * kC : nullptr;
+  if (warp == 0) *reinterpret_cast<float2*>(gamma + ch * kC + c2) = make_float2(gl_x, gl_y);
+#pragma unroll 4
+  for (int i = 0; i < 16; ++i) {
+    const int r = 16 * warp + i;
+    float2 bb = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+    bad |= !(bb.x <= kMaxFactorExp) || !(bb.y <= kMaxFactorExp);  // NaN too
+    bb.x += off.x;
+    bb.y += off.y;
+#pragma unroll
+    for (int s = 0; s < 4; ++s)
+      if (s >= warp) bad |= !(offs[s].x - bb.x <= kMaxFactorExp) || !(offs[s].y - bb.y <= kMaxFactorExp);
+    *reinterpret_cast<float2*>(sb + r * kLdB + c2) = bb;
+    const float ex = __expf(bb.x), ey = __expf(bb.y);
+    const float2 kk = t16::load_pair(sk + r * kLd + c2), qq = t16::load_pair(sq + r * kLd + c2);
+    // rows ≥ L: exact zeros whatever the scale (an inf scale must not put NaN there)
+    const bool in = r < L;
+    *reinterpret_cast<float2*>(qe_c + r * kC + c2) =
+        in ? make_float2(scale * qq.x * ex, scale * qq.y * ey) : make_float2(0.f, 0.f);
+    *reinterpret_cast<float2*>(kdec_c + r * kC + c2) =
+        make_float2(kk.x * __expf(total.x - bb.x), kk.y * __expf(total.y - bb.y));
+    if (ke_c) *reinterpret_cast<float2*>(ke_c + r * kC + c2) = make_float2(kk.x * ex, kk.y * ey);
+  }
+  const bool exact = __syncthreads_or(bad) != 0;  // b and the references visible to all
+
+  float am[8][4], aa[8][4];
+  t16::zero(am);
+  t16::zero(aa);
+  if (exact) {
+    pairwise(am, sk, sk, sb);
+    pairwise(aa, sq, sk, sb);
+  } else {
+    pair_products(am, aa, sq, sk, sb, rref + warp * kC);
+  }
+  __syncthreads();  // every read of q (R4), k and b by the products done
+
+  // A (scaled, causal, rows ≥ L zero), M and P' = diag(β) M (strictly lower); k ← K ⊙ e^b
+  float* A_c = A_out + ch * kC * kC;
+#pragma unroll
+  for (int nt = 0; nt < 8; ++nt)
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int i = t16::frag_row(2 * half), j = t16::frag_col(nt, 0);
+      float2 a = make_float2(0.f, 0.f), m = make_float2(0.f, 0.f);
+      if (i < L) {
+        if (j <= i) a.x = scale * aa[nt][2 * half];
+        if (j + 1 <= i) a.y = scale * aa[nt][2 * half + 1];
+        if (j < i) m.x = am[nt][2 * half];
+        if (j + 1 < i) m.y = am[nt][2 * half + 1];
+      }
+      *reinterpret_cast<float2*>(A_c + i * kC + j) = a;
+      if (M_out) *reinterpret_cast<float2*>(M_out + ch * kC * kC + i * kC + j) = m;
+      *reinterpret_cast<float2*>(sP + i * kLdB + j) = make_float2(sbeta[i] * m.x, sbeta[i] * m.y);
+    }
+  for (int idx = tid; idx < kC * kC / 2; idx += kNT) {
+    const int r = idx / (kC / 2), cc = 2 * (idx % (kC / 2));
+    const float2 bb = *reinterpret_cast<const float2*>(sb + r * kLdB + cc);
+    const float2 kk = t16::load_pair(sk + r * kLd + cc);
+    t16::store_pair(sk + r * kLd + cc, kk.x * __expf(bb.x), kk.y * __expf(bb.y));
+  }
+  __syncthreads();  // P' and K ⊙ e^b complete; b dead (R1 becomes X)
+
+  invert_unit_lower(sP, sT, sX);
+  if (Tinv_out)
+    for (int idx = tid; idx < kC * kC; idx += kNT)
+      Tinv_out[ch * kC * kC + idx] = sT[(idx / kC) * kLdB + idx % kC];
+  // Tinv diag(β) as bf16 hi + lo (R1: X is dead after the solve's last barrier)
+  for (int idx = tid; idx < kC * kC / 2; idx += kNT) {
+    const int r = idx / (kC / 2), cc = 2 * (idx % (kC / 2));
+    const float x = sT[r * kLdB + cc] * sbeta[cc], y = sT[r * kLdB + cc + 1] * sbeta[cc + 1];
+    const float2 hi = m16::unpack2<E>(m16::pack2<E>(x, y));
+    t16::store_pair(sThi + r * kLd + cc, hi.x, hi.y);
+    t16::store_pair(sTlo + r * kLd + cc, x - hi.x, y - hi.y);
+  }
+  __syncthreads();
+
+  // W = (Tinv diag(β)) (K ⊙ e^b); Tinv is lower triangular: k-steps ≤ the warp's row block
+  {
+    float acc[8][4];
+    t16::zero(acc);
+    t16::mma_ab<false>(acc, sTlo, sk, nullptr, 0, warp);  // small terms first
+    t16::mma_ab<false>(acc, sThi, sk, nullptr, 0, warp);
+    t16::store_tile_frags(w + ch * kC * kC, acc, 0, 0, kC, kC);
+  }
+  // U = (Tinv diag(β)) V, one 64-column tile at a time (the first one staged above)
+  float* u_c = u + ch * kC * V;
+  for (int v0 = 0; v0 < V; v0 += kC) {
+    if (v0 > 0) {
+      __syncthreads();  // every read of the last tile done
+      t16::stage_tile16<E, kNT>(sv, kLd, v + t0 * ldv + static_cast<int64_t>(h) * V + v0, ldv, L,
+                                V - v0 < kC ? V - v0 : kC);
+      m16::cp_async_commit();
+      m16::cp_async_wait<0>();
+      __syncthreads();
+    }
+    float acc[8][4];
+    t16::zero(acc);
+    t16::mma_ab<false>(acc, sTlo, sv, nullptr, 0, warp);
+    t16::mma_ab<false>(acc, sThi, sv, nullptr, 0, warp);
+    t16::store_tile_frags(u_c, acc, 0, v0, kC, V);
+  }
+}
+
+}  // namespace horizonstream::cuda::gdprep16
