@@ -537,9 +537,9 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                               ("HORIZONSTREAM_GD_PREP", "fp32")))
             if dtype == torch.bfloat16:  # the bf16 forward state pass (K = 64): auto takes it where narrow
                 fits16 = lambda s: s[3] == 64 and s[4] % 16 == 0  # noqa: E731
-                # the opt-in UT transform on bf16 tensor cores (K = 64)
-                impls.append(("horizonstream (bf16 prep)", call(chunk_gated_delta, fla_kw),
-                              lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_PREP", "bf16")))
+                # the fp64-gate UT transform beside the default bf16 one (K = 64)
+                impls.append(("horizonstream (fp64 prep)", call(chunk_gated_delta, fla_kw),
+                              lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_PREP", "fp64")))
                 impls.append(("horizonstream (bf16 state pass)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits16(s) and not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE", "bf16")))
                 impls.append(("horizonstream (TF32 state pass)", call(chunk_gated_delta, fla_kw),

@@ -332,12 +332,12 @@ def test_compact_prep_varlen_against_the_default_and_bad_value(monkeypatch):
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
     monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp16")
     for inputs in (xs, xf):  # checked for every dtype, whether or not it applies
-        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREP must be fp64, fp32 or bf16, got 'fp16'"):
+        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREP must be auto, fp64, fp32 or bf16, got 'fp16'"):
             hk.chunk_gated_delta(*inputs[:5])
 
 
-# HORIZONSTREAM_GD_PREP=bf16: the UT transform on bf16 tensor cores (gated_delta_prep16.cuh;
-# bf16 inputs, K = 64, V a multiple of 8), forward and the backward's recomputation, against the
+# HORIZONSTREAM_GD_PREP=bf16 (and auto, the default, where it applies): the UT transform on
+# bf16 tensor cores (gated_delta_prep16.cuh; bf16 inputs, K = 64, V a multiple of 8), forward and the backward's recomputation, against the
 # fp64 recurrence: a partial chunk, resets (−inf, −1000, −60 gates), strong decay (the exact
 # pairwise path), weak decay over a long stream, V over several 64-column tiles and below one.
 PREP16_CASES = [
@@ -377,6 +377,9 @@ def test_bf16_prep_varlen_against_the_default_and_where_it_applies(monkeypatch):
     o64, h64 = run("fp64", xs)
     assert rel_err(o16, o64) < 1e-2 and rel_err(h16, h64) < 1e-2
     assert not torch.equal(h16, h64)
+    for default in ("auto", ""):  # auto (and unset) is bf16 where it applies
+        oa, ha = run(default, xs)
+        assert torch.equal(oa, o16) and torch.equal(ha, h16)
     # inputs it does not cover take the default kernel, bit for bit: fp16, fp32, K = 128, and
     # rows that are not 16-byte aligned (a contiguous view 2 bytes into its storage)
     others = [
@@ -394,8 +397,9 @@ def test_bf16_prep_varlen_against_the_default_and_where_it_applies(monkeypatch):
         shifted.append(y)
     others.append(shifted + xs[3:])
     for inputs in others:
-        a, b = run("bf16", inputs), run("fp64", inputs)
+        a, b, c = run("bf16", inputs), run("fp64", inputs), run("auto", inputs)
         assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+        assert torch.equal(c[0], b[0]) and torch.equal(c[1], b[1])
 
 
 def test_matches_cpu_kernel():

@@ -1256,18 +1256,20 @@ bool use_state16(bool for_backward, int64_t K, int64_t V, int64_t pairs, const a
   return 2 * pairs <= sm_count(dev.index());
 }
 
-// HORIZONSTREAM_GD_PREP = fp64 (default) | fp32 | bf16: the UT transform by gd_prep_kernel
-// (cumulative gates in fp64), by gd_prep_compact_kernel (fp32 gates, 3 blocks per SM; bf16 and
-// fp16 inputs), or by gdprep16::gd_prep16_kernel (bf16 tensor cores; bf16 inputs with K = 64,
-// V a multiple of 8 and 16-byte aligned rows). Inputs a choice does not cover take
-// gd_prep_kernel, as the default does: the choice is a speed knob, every kernel computes the
-// same scratch. Read at every call; anything else is an error. Opt-in until timed on a GPU.
+// HORIZONSTREAM_GD_PREP = auto (default) | fp64 | fp32 | bf16: the UT transform by
+// gd_prep_kernel (cumulative gates in fp64), by gd_prep_compact_kernel (fp32 gates, 3 blocks per
+// SM; bf16 and fp16 inputs), or by gdprep16::gd_prep16_kernel (bf16 tensor cores; bf16 inputs
+// with K = 64, V a multiple of 8 and 16-byte aligned rows). auto = bf16 where it applies, else
+// fp64. Inputs a choice does not cover take gd_prep_kernel: the choice is a speed knob, every
+// kernel computes the same scratch. Run 15 (H100, bf16), forward ms, fp64 / fp32 / bf16: the
+// release shape (1, 35490, 16, 64, 64) 2.816 / 2.508 / 2.070; (8, 2048, 16, 64, 64) 1.214 /
+// 1.092 / 0.917. Read at every call; anything else is an error.
 enum class PrepKernel { kFp64, kCompact, kBf16 };
 template <typename T>
 PrepKernel choose_prep(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, int64_t K, int64_t V) {
-  const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_PREP", {"fp64", "fp32", "bf16"});
-  if (choice == 1 && !std::is_same<T, float>::value) return PrepKernel::kCompact;
-  if (choice == 2 && std::is_same<T, at::BFloat16>::value && K == gdprep16::kC && V % 8 == 0 &&
+  const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_PREP", {"auto", "fp64", "fp32", "bf16"});
+  if (choice == 2 && !std::is_same<T, float>::value) return PrepKernel::kCompact;
+  if ((choice == 0 || choice == 3) && std::is_same<T, at::BFloat16>::value && K == gdprep16::kC && V % 8 == 0 &&
       reinterpret_cast<uintptr_t>(q.data_ptr()) % 16 == 0 && reinterpret_cast<uintptr_t>(k.data_ptr()) % 16 == 0 &&
       reinterpret_cast<uintptr_t>(v.data_ptr()) % 16 == 0)
     return PrepKernel::kBf16;

@@ -955,19 +955,27 @@ bool use_fused_walk(Walk choice, int64_t n_seqs, const GlaShapes& s, const at::D
   return n_seqs * s.H * tiles >= sm_count(dev.index());
 }
 
-// HORIZONSTREAM_GLA_BWD_STATES = tf32 (default) | split16 | walk16: the backward's two chunk
-// outer products (the recomputed ΔS_c and the ΔdS_c of the reverse walk) on the TF32 kernel;
-// or, for bf16 inputs (K, V multiples of 8, 16-byte aligned data), on chunk_outer16_split_kernel
-// (bf16 tensor cores, the gated operand as hi + lo) followed by the two state walks; or each
-// walk fused with its products (chunk_walk16_split_kernel: the same products, no fp32 chunk
-// terms through memory, a serial walk per (sequence, head, tile)). Run 14 (H100) has the TF32
-// pair at 0.55 of the 1.36 ms fwd+bwd at (8, 2048, 16, 64, 64), 0.93 of 2.35 at (1, 28854,
-// 16, 64, 64) and 2.04 of 7.18 at (4, 4096, 16, 128, 128). split16 and walk16 have not yet
-// run on a GPU (benchmarks/NOTES.md). Read at every call.
-enum class BwdStates { kTf32, kSplit16, kWalk16 };
+// HORIZONSTREAM_GLA_BWD_STATES = auto (default) | tf32 | split16 | walk16: the backward's two
+// chunk outer products (the recomputed ΔS_c and the ΔdS_c of the reverse walk) on the TF32
+// kernel; or, for bf16 inputs (K, V multiples of 8, 16-byte aligned data), on
+// chunk_outer16_split_kernel (bf16 tensor cores, the gated operand as hi + lo) followed by the
+// two state walks; or each walk fused with its products (chunk_walk16_split_kernel: the same
+// products, no fp32 chunk terms through memory, a serial walk per (sequence, head, tile)).
+// auto: for bf16 inputs, walk16 when the (sequence, head, 64×64 tile) triples fill at least
+// half the SMs, else split16; TF32 for other dtypes. Run 15 (H100, 132 SMs), fwd+bwd ms, tf32 /
+// split16 / walk16: (8, 2048, 16, 64, 64), 128 triples: 1.355 / 0.939 / 0.788; (1, 28854, 16,
+// 64, 64), 16 triples: 2.339 / 1.628 / 3.899; (4, 4096, 16, 128, 128) as 64-wide blocks, 256
+// triples: 6.405 / 4.957 / 4.094; (1, 16384, 8, 128, 128) as blocks, 32 triples: 3.465 /
+// 2.673 / 3.610. Read at every call.
+enum class BwdStates { kAuto, kTf32, kSplit16, kWalk16 };
 BwdStates bwd_states_choice() {
   return static_cast<BwdStates>(
-      env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD_STATES", {"tf32", "split16", "walk16"}));
+      env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD_STATES", {"auto", "tf32", "split16", "walk16"}));
+}
+bool walk_the_split_states(BwdStates choice, int64_t n_seqs, const GlaShapes& s, const at::Device& dev) {
+  if (choice != BwdStates::kAuto) return choice == BwdStates::kWalk16;
+  const int64_t tiles = ((s.K + kTile - 1) / kTile) * ((s.V + kTile - 1) / kTile);
+  return 2 * n_seqs * s.H * tiles >= sm_count(dev.index());
 }
 
 template <typename G>
@@ -1172,12 +1180,15 @@ GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const
                                  double scale, const std::optional<at::Tensor>& h0,
                                  const std::optional<at::Tensor>& cu, const GlaShapes& s);
 
-// HORIZONSTREAM_GLA_BWD128 = native (default) | blocks: the backward of bf16 inputs whose K or
-// V is a multiple of 64 above 64 (128: two tiles) on its own kernels (the TF32 chunk gradient
-// kernel: 3.4 of the 7.2 ms fwd+bwd at (4, 4096, 16, 128, 128), run 14), or as the K = V = 64
-// problems of its 64×64 state blocks, stacked as extra heads (chunk_gla_bwd_by_blocks).
-// Not yet run on a GPU (benchmarks/NOTES.md). Read at every call.
-bool want_blocks128() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD128", {"native", "blocks"}) == 1; }
+// HORIZONSTREAM_GLA_BWD128 = auto (default) | native | blocks: the backward of bf16 inputs
+// whose K or V is a multiple of 64 above 64 (128: two tiles) on its own kernels (the TF32
+// chunk gradient kernel: 3.4 of the 7.2 ms fwd+bwd at (4, 4096, 16, 128, 128), run 14), or as
+// the K = V = 64 problems of its 64×64 state blocks, stacked as extra heads
+// (chunk_gla_bwd_by_blocks). auto = blocks: faster at both K = 128 shapes of run 15 (H100)
+// with every state-pass choice, native → blocks fwd+bwd ms: (4, 4096, 16, 128, 128) 7.096 →
+// 6.405 (TF32 states), 4.615 → 4.094 (walk16); (1, 16384, 8, 128, 128) 3.709 → 3.465, 2.926 →
+// 2.673 (split16). Read at every call.
+bool want_blocks128() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD128", {"auto", "native", "blocks"}) != 1; }
 
 GlaGrads chunk_gla_bwd_cuda(
     const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
@@ -1219,7 +1230,7 @@ GlaGrads chunk_gla_bwd_cuda(
     // kernel, alone or inside the walks (HORIZONSTREAM_GLA_BWD_STATES=split16 | walk16).
     const bool split16 = std::is_same<T, at::BFloat16>::value && states_wanted != BwdStates::kTf32 &&
                          use_mma16(true, q, k, v, g, s) && aligned16(dout);
-    const bool split_walk = split16 && states_wanted == BwdStates::kWalk16;
+    const bool split_walk = split16 && walk_the_split_states(states_wanted, plan.n_seqs, s, q.device());
     StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state, false, false, split16, split_walk);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
