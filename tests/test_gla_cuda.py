@@ -321,6 +321,53 @@ def test_auto_backward_choices(monkeypatch):
             assert torch.equal(a, b) and torch.equal(a, c), (shape, named)
 
 
+@pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", [
+    (1, 3000, 2, 64, 64, "mild", False, True),       # 47 chunks: the bf16 increments summed
+    (2, 300, 3, 128, 48, "logsigmoid", True, True),  # several K tiles, a partial V tile
+    (2, 129, 2, 32, 64, "strong", False, False),     # exact-path chunks, a partial chunk
+])
+def test_bf16_state_deltas(monkeypatch, B, T, H, K, V, gate, gate_bf16, with_h0):
+    """HORIZONSTREAM_GLA_FWD_DELTAS=bf16: the forward's chunk increments ΔS in bf16 and the scan
+    writing the entering states over them, against the fp64 reference (output and final
+    state), beside the fp32 increments (another rounding: not bit for bit); a packed batch with
+    an empty sequence; where the fused walk runs, and for fp32 inputs, the choice changes
+    nothing; a bad value is an error."""
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GLA_WALK", "scan")
+    q, k, v, g, h0 = _bf16_inputs(B, T, H, K, V, gate, gate_bf16, seed=11 * T + K + V)
+    init = h0 if with_h0 else None
+    ro, rh = chunk_gla_reference(q.double(), k.double(), v.double(), g.double(),
+                                 initial_state=init.double() if with_h0 else None, output_final_state=True)
+    outs = {}
+    for deltas in ("fp32", "bf16"):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_FWD_DELTAS", deltas)
+        poison_cuda_cache("cuda")
+        outs[deltas] = hk.chunk_gla(q, k, v, g, initial_state=init, output_final_state=True)
+    o, ht = outs["bf16"]
+    assert o.dtype == torch.bfloat16 and ht.dtype == torch.float32
+    assert rel_err(o, ro) < FWD_TOL[torch.bfloat16] and rel_err(ht, rh) < FWD_TOL[torch.bfloat16]
+    assert not torch.equal(ht, outs["fp32"][1])  # the bf16 increments were used
+    # a packed batch: an empty sequence, a partial chunk, per-sequence initial states
+    cu = torch.tensor([0, 70, 70, min(T, 190)], device="cuda")
+    x = [t[:1, : int(cu[-1])] for t in (q, k, v, g)]
+    hp = torch.randn(3, H, K, V, device="cuda") * 0.1
+    ro, rh = chunk_gla_reference(*(t.double() for t in x), initial_state=hp.double(), output_final_state=True,
+                                 cu_seqlens=cu)
+    o, ht = hk.chunk_gla(*x, initial_state=hp, output_final_state=True, cu_seqlens=cu)
+    assert rel_err(o, ro) < FWD_TOL[torch.bfloat16] and rel_err(ht, rh) < FWD_TOL[torch.bfloat16]
+    # the fused walk and fp32 inputs write no increments: bit for bit the fp32 choice
+    for walk, inputs in (("fused", (q, k, v, g)), ("scan", (q.float(), k.float(), v.float(), g.float()))):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_WALK", walk)
+        got = {}
+        for deltas in ("fp32", "bf16"):
+            monkeypatch.setenv("HORIZONSTREAM_GLA_FWD_DELTAS", deltas)
+            got[deltas] = hk.chunk_gla(*inputs, initial_state=init, output_final_state=True)
+        assert torch.equal(got["fp32"][0], got["bf16"][0]) and torch.equal(got["fp32"][1], got["bf16"][1])
+    monkeypatch.setenv("HORIZONSTREAM_GLA_FWD_DELTAS", "fp16")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_FWD_DELTAS must be fp32 or bf16, got 'fp16'"):
+        hk.chunk_gla(q, k, v, g)
+
+
 # partial tiles inside K, V ≤ 64 (the bf16 gradient kernel's masking), exact-path chunks
 GRAD16_CASES = [
     (2, 129, 2, 32, 48, "mild", False, True),

@@ -1013,11 +1013,18 @@ void launch_walk_split(const at::Tensor& x, const at::Tensor& y, const at::Tenso
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
+// HORIZONSTREAM_GLA_FWD_DELTAS = fp32 (default) | bf16: the bf16 forward's chunk state
+// increments ΔS (chunk_outer16_kernel → the state scan) in fp32, or in bf16 with the scan
+// writing the entering states over them in place (gla16::state_scan16_kernel; V even); the
+// fused walk writes none and the backward recomputes its own in fp32. Opt-in until timed on
+// a GPU (benchmarks/NOTES.md). Read at every call.
+bool want_bf16_deltas() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_FWD_DELTAS", {"fp32", "bf16"}) == 1; }
+
 template <typename T, typename G>
 StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
                          const Plan& plan, const GlaShapes& s, at::Tensor& running,
                          bool mma16 = false, bool fused_walk = false, bool split16 = false,
-                         bool split_walk = false) {
+                         bool split_walk = false, bool bf16_deltas = false) {
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fopts = k.options().dtype(at::kFloat);
   const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
@@ -1038,6 +1045,29 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
           plan.chunks.data_ptr<int64_t>(), plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V,
           start.data_ptr<float>(), running.data_ptr<float>(),
           reinterpret_cast<__nv_bfloat16*>(sp.entering16.data_ptr()), sp.unsafe.data_ptr<uint8_t>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      return sp;
+    }
+    if (mma16 && bf16_deltas && s.V % 2 == 0 && plan.n_chunks > 0) {
+      // ΔS in bf16, then the scan writes each chunk's entering state over its ΔS
+      using G16 = gate16_t<G>;
+      sp.decay = at::empty({plan.n_chunks, s.H, s.K}, fopts);
+      sp.entering16 = at::empty({plan.n_chunks, s.H, s.K, s.V}, k.options().dtype(at::kBFloat16));
+      auto* io = reinterpret_cast<__nv_bfloat16*>(sp.entering16.data_ptr());
+      const size_t smem = gla16::OuterSmem<G16>::kBytes;
+      allow_smem(gla16::chunk_outer16_kernel<G16, __nv_bfloat16>, smem);
+      gla16::chunk_outer16_kernel<G16, __nv_bfloat16><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), gla16::kNT, smem, stream>>>(
+          reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()),
+          reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
+          plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, io, sp.decay.data_ptr<float>(),
+          sp.unsafe.data_ptr<uint8_t>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      const int64_t pairs = s.K * s.V / 2;
+      const at::Tensor start = running.clone();
+      gla16::state_scan16_kernel<8><<<dim3(plan.n_seqs * s.H, (pairs + gla16::kScanThreads - 1) / gla16::kScanThreads),
+                                      gla16::kScanThreads, 0, stream>>>(
+          io, sp.decay.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V, start.data_ptr<float>(),
+          running.data_ptr<float>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
       return sp;
     }
@@ -1132,6 +1162,7 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
   const GlaShapes s = check_inputs("chunk_gla_fwd", q_, k_, v_, g_);
   const bool mma16_wanted = want_mma16();  // read (and checked) once, for every dtype and length
   const Walk walk = walk_choice();           // likewise (it applies to the bf16 kernels only)
+  const bool bf16_deltas = want_bf16_deltas();  // likewise
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const Plan plan = make_plan("chunk_gla_fwd", s.B, s.T, cu, q.device(), kChunk);
@@ -1143,7 +1174,8 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
     using G = decltype(gate_tag);
     if (plan.n_chunks == 0) return;
     const bool mma16 = use_mma16(mma16_wanted, q, k, v, g, s);
-    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state, mma16, use_fused_walk(walk, plan.n_seqs, s, q.device()));
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, state, mma16, use_fused_walk(walk, plan.n_seqs, s, q.device()),
+                                        false, false, bf16_deltas);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_vt = (s.V + kTile - 1) / kTile;
     if constexpr (std::is_same<T, at::BFloat16>::value) {

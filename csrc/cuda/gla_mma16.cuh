@@ -375,10 +375,11 @@ struct OuterSmem {
 // head; the blocks of the first V tile also write exp(b_L) of their 64 channels into decay
 // and the flag unsafe[c, h, k-tile] (a cumulative gate outside [−60, 60], or NaN). Grid:
 // (chunks, H, K tiles · V tiles). Outputs are gla.cu's: fp32 ΔS in out_all, read by the scan.
-template <typename G>
+// Out = E (HORIZONSTREAM_GLA_FWD_DELTAS=bf16): ΔS rounded to bf16, for state_scan16_kernel.
+template <typename G, typename Out = float>
 __global__ void __launch_bounds__(kNT) chunk_outer16_kernel(
     const E* __restrict__ k, const E* __restrict__ v, const G* __restrict__ g,
-    const int64_t* __restrict__ chunks, int H, int K, int V, float* __restrict__ out_all,
+    const int64_t* __restrict__ chunks, int H, int K, int V, Out* __restrict__ out_all,
     float* __restrict__ decay, uint8_t* __restrict__ unsafe) {
   extern __shared__ __align__(16) unsigned char smem[];
   using S = OuterSmem<G>;
@@ -409,6 +410,53 @@ __global__ void __launch_bounds__(kNT) chunk_outer16_kernel(
   zero(acc);
   mma_ab<true>(acc, sk, sv, nullptr, 0, kC / 16 - 1);
   store_tile_frags(out_all + (c * H + h) * static_cast<int64_t>(K) * V, acc, k0, v0, K, V);
+}
+
+// The forward's state walk over bf16 ΔS (HORIZONSTREAM_GLA_FWD_DELTAS=bf16): state_scan_kernel
+// (gla.cu) with the chunk increments read as bf16 from `io` and each chunk's entering state
+// written over its increment, in place (both bf16: the output kernel's operand), two
+// adjacent state elements per thread. Each thread reads ΔS_c of its pair before it writes
+// S_c there, and no other thread touches the pair, so the in-place walk is race-free. The
+// state itself is carried in fp32. Grid: (sequences · H, ⌈K·V / (2 · kScanThreads)⌉); V even.
+// Why: at (1, 28854, 16, 64, 64) the fp32 ΔS is 118 MB written by chunk_outer16_kernel and read
+// back by the scan, a third of the forward's 354 MB; in bf16 it is half of that (run 14's
+// profile: outer 0.110 + scan 0.093 of the 0.343 ms). The price is one more bf16 rounding per
+// chunk increment (≈ 2⁻⁹ relative), summed in fp32 over the chunks.
+constexpr int kScanThreads = 128;
+template <int kAhead = 8>
+__global__ void __launch_bounds__(kScanThreads) state_scan16_kernel(E* __restrict__ io, const float* __restrict__ decay,
+                                                                    const int64_t* __restrict__ seqs, int H, int K,
+                                                                    int V, const float* __restrict__ start,
+                                                                    float* __restrict__ finish) {
+  const int nh = blockIdx.x;
+  const int n = nh / H, h = nh % H;
+  const int64_t e = 2 * (static_cast<int64_t>(blockIdx.y) * kScanThreads + threadIdx.x);
+  const int64_t KV = static_cast<int64_t>(K) * V;
+  if (e >= KV) return;
+  const int kk = static_cast<int>(e / V);  // e, e + 1 share the row (V even)
+  const int64_t first = seqs[n * 2], count = seqs[n * 2 + 1];
+  float2 s = start ? *reinterpret_cast<const float2*>(start + nh * KV + e) : make_float2(0.f, 0.f);
+  for (int64_t i0 = 0; i0 < count; i0 += kAhead) {
+    float2 delta[kAhead];
+    float dec[kAhead];
+#pragma unroll
+    for (int u = 0; u < kAhead; ++u) {
+      const int64_t c = first + i0 + u;
+      const bool live = i0 + u < count;
+      delta[u] = live ? load_pair(io + (c * H + h) * KV + e) : make_float2(0.f, 0.f);
+      dec[u] = live ? decay[(c * H + h) * K + kk] : 1.f;
+    }
+#pragma unroll
+    for (int u = 0; u < kAhead; ++u) {
+      if (i0 + u < count) {
+        const int64_t c = first + i0 + u;
+        store_pair(io + (c * H + h) * KV + e, s.x, s.y);
+        s.x = fmaf(dec[u], s.x, delta[u].x);
+        s.y = fmaf(dec[u], s.y, delta[u].y);
+      }
+    }
+  }
+  *reinterpret_cast<float2*>(finish + nh * KV + e) = s;
 }
 
 // The forward's state walk fused with the chunk outer products (opt-in,
