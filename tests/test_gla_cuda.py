@@ -327,7 +327,7 @@ def test_auto_backward_choices(monkeypatch):
     (2, 129, 2, 32, 64, "strong", False, False),     # exact-path chunks, a partial chunk
 ])
 def test_bf16_state_deltas(monkeypatch, B, T, H, K, V, gate, gate_bf16, with_h0):
-    """HORIZONSTREAM_GLA_FWD_DELTAS=bf16: the forward's chunk increments ΔS in bf16 and the scan
+    """HORIZONSTREAM_GLA_FWD_DELTAS=bf16 (and auto, the default): the forward's chunk increments ΔS in bf16 and the scan
     writing the entering states over them, against the fp64 reference (output and final
     state), beside the fp32 increments (another rounding: not bit for bit); a packed batch with
     an empty sequence; where the fused walk runs, and for fp32 inputs, the choice changes
@@ -347,6 +347,11 @@ def test_bf16_state_deltas(monkeypatch, B, T, H, K, V, gate, gate_bf16, with_h0)
     assert o.dtype == torch.bfloat16 and ht.dtype == torch.float32
     assert rel_err(o, ro) < FWD_TOL[torch.bfloat16] and rel_err(ht, rh) < FWD_TOL[torch.bfloat16]
     assert not torch.equal(ht, outs["fp32"][1])  # the bf16 increments were used
+    for default in ("auto", ""):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_FWD_DELTAS", default)
+        got = hk.chunk_gla(q, k, v, g, initial_state=init, output_final_state=True)
+        assert torch.equal(got[0], o) and torch.equal(got[1], ht)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_FWD_DELTAS", "bf16")
     # a packed batch: an empty sequence, a partial chunk, per-sequence initial states
     cu = torch.tensor([0, 70, 70, min(T, 190)], device="cuda")
     x = [t[:1, : int(cu[-1])] for t in (q, k, v, g)]
@@ -364,7 +369,7 @@ def test_bf16_state_deltas(monkeypatch, B, T, H, K, V, gate, gate_bf16, with_h0)
             got[deltas] = hk.chunk_gla(*inputs, initial_state=init, output_final_state=True)
         assert torch.equal(got["fp32"][0], got["bf16"][0]) and torch.equal(got["fp32"][1], got["bf16"][1])
     monkeypatch.setenv("HORIZONSTREAM_GLA_FWD_DELTAS", "fp16")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_FWD_DELTAS must be fp32 or bf16, got 'fp16'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_FWD_DELTAS must be auto, fp32 or bf16, got 'fp16'"):
         hk.chunk_gla(q, k, v, g)
 
 

@@ -1013,12 +1013,12 @@ void launch_walk_split(const at::Tensor& x, const at::Tensor& y, const at::Tenso
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// HORIZONSTREAM_GLA_FWD_DELTAS = fp32 (default) | bf16: the bf16 forward's chunk state
-// increments ΔS (chunk_outer16_kernel → the state scan) in fp32, or in bf16 with the scan
-// writing the entering states over them in place (gla16::state_scan16_kernel; V even); the
-// fused walk writes none and the backward recomputes its own in fp32. Opt-in until timed on
-// a GPU (benchmarks/NOTES.md). Read at every call.
-bool want_bf16_deltas() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_FWD_DELTAS", {"fp32", "bf16"}) == 1; }
+// HORIZONSTREAM_GLA_FWD_DELTAS = auto (default: bf16) | fp32 | bf16: the bf16 forward's chunk
+// state increments ΔS (chunk_outer16_kernel → the state scan) in fp32, or in bf16 with the scan
+// writing the entering states over them in place (gla16::state_scan16_kernel; V even): at
+// (1, 28854, 16, 64, 64) the fp32 ΔS is a third of the forward's bytes (benchmarks/NOTES.md).
+// The fused walk writes none, and the backward recomputes its own in fp32. Read at every call.
+bool want_bf16_deltas() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_FWD_DELTAS", {"auto", "fp32", "bf16"}) != 1; }
 
 template <typename T, typename G>
 StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
