@@ -238,6 +238,9 @@ def test_fused_state_walk_against_fp64_and_the_scan(monkeypatch, B, T, H, K, V, 
     q, k, v, g, h0 = _bf16_inputs(B, T, H, K, V, gate, gate_bf16, seed=5 * B * T + K + V)
     h0 = h0 if with_h0 else None
     monkeypatch.setenv("HORIZONSTREAM_GLA_BF16", "mma16")  # the walk is the bf16 kernels' pass
+    # against the scan over fp32 chunk increments (the default's bf16 ones round each, ≈ 2⁻⁹:
+    # test_bf16_state_deltas)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_FWD_DELTAS", "fp32")
     outs = {}
     for walk in ("scan", "fused"):
         monkeypatch.setenv("HORIZONSTREAM_GLA_WALK", walk)

@@ -1064,10 +1064,13 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
       C10_CUDA_KERNEL_LAUNCH_CHECK();
       const int64_t pairs = s.K * s.V / 2;
       const at::Tensor start = running.clone();
-      gla16::state_scan16_kernel<8><<<dim3(plan.n_seqs * s.H, (pairs + gla16::kScanThreads - 1) / gla16::kScanThreads),
-                                      gla16::kScanThreads, 0, stream>>>(
-          io, sp.decay.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V, start.data_ptr<float>(),
-          running.data_ptr<float>());
+      // the lookahead of every state walk (HORIZONSTREAM_GLA_SCAN, as launch_state_scan)
+      const int ahead = env_choice("chunk_gla", "HORIZONSTREAM_GLA_SCAN", {"8", "16", "32"});
+      auto* scan16 = ahead == 0 ? gla16::state_scan16_kernel<8>
+                     : ahead == 1 ? gla16::state_scan16_kernel<16> : gla16::state_scan16_kernel<32>;
+      scan16<<<dim3(plan.n_seqs * s.H, (pairs + gla16::kScanThreads - 1) / gla16::kScanThreads), gla16::kScanThreads,
+               0, stream>>>(io, sp.decay.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V,
+                            start.data_ptr<float>(), running.data_ptr<float>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
       return sp;
     }
