@@ -546,6 +546,9 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                               ("HORIZONSTREAM_GD_PREP", "fp32")))
             if dtype == torch.bfloat16:  # the bf16 forward state pass (K = 64): auto takes it where narrow
                 fits16 = lambda s: s[3] == 64 and s[4] % 16 == 0  # noqa: E731
+                # the backward's two state passes on bf16 tensor cores (opt-in, K = 64)
+                impls.append(("horizonstream (bwd: bf16 state passes)", call(chunk_gated_delta, fla_kw), fits16, 3,
+                              ("HORIZONSTREAM_GD_BWD_STATES", "bf16")))
                 # the fp64-gate UT transform beside the default bf16 one (K = 64)
                 impls.append(("horizonstream (fp64 prep)", call(chunk_gated_delta, fla_kw),
                               lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_PREP", "fp64")))

@@ -402,6 +402,63 @@ def test_bf16_prep_varlen_against_the_default_and_where_it_applies(monkeypatch):
         assert torch.equal(c[0], b[0]) and torch.equal(c[1], b[1])
 
 
+# HORIZONSTREAM_GD_BWD_STATES=bf16: the backward's two state passes (the recomputed forward one
+# and the reverse one) on gd_state16_kernel<false> / <true> (bf16 inputs, K = 64, V a multiple
+# of 16), every gradient against the fp64 recurrence: resets, strong decay, a long stream,
+# V over several 16-column blocks, with and without the final state's gradient.
+BWD16_CASES = [
+    # (B, T, H, K, V, strength, gate_mode, dht_too)
+    (2, 200, 3, 64, 64, 1.0, "plain", True),
+    (2, 300, 2, 64, 32, 0.5, "resets", True),
+    (2, 65, 2, 64, 64, 8.0, "plain", False),
+    (1, 3000, 2, 64, 64, 0.05, "plain", True),
+    (1, 130, 2, 64, 48, 2.0, "plain", False),
+]
+
+
+@pytest.mark.parametrize("B,T,H,K,V,strength,mode,dht_too", BWD16_CASES)
+def test_bf16_backward_state_passes(monkeypatch, B, T, H, K, V, strength, mode, dht_too):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", "bf16")
+    _check(torch.bfloat16, *_inputs(B, T, H, K, V, strength, torch.bfloat16, seed=B * T + 3 * V, gate_mode=mode),
+           dht_too=dht_too)
+
+
+def test_bf16_backward_state_passes_varlen_and_where_they_apply(monkeypatch):
+    require_kernel("cuda")
+    lens = [70, 0, 1, 128, 63, 200]
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=29, n_states=len(lens))
+    monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", "bf16")
+    _check(torch.bfloat16, *xs, cu=cu)
+
+    def grads(choice, inputs):
+        monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", choice)
+        leaves = [x.clone().requires_grad_() for x in inputs[:5]] + [inputs[5].clone().requires_grad_()]
+        o, ht = hk.chunk_gated_delta(*leaves[:5], initial_state=leaves[5], output_final_state=True, cu_seqlens=cu)
+        return torch.autograd.grad(o.float().sum() + ht.sum(), leaves)
+
+    # against the TF32 passes: the same gradients up to the bf16 operand rounding
+    a, b = grads("bf16", xs), grads("tf32", xs)
+    for x, y in zip(a, b):
+        assert rel_err(x, y) < 2e-2
+    assert any(not torch.equal(x, y) for x, y in zip(a, b))  # the bf16 passes ran
+    # inputs they do not cover take the TF32 passes, bit for bit: fp16, K = 128, V not a
+    # multiple of 16
+    others = [[x.half() if x.dtype == torch.bfloat16 else x for x in xs],
+              _inputs(1, sum(lens), 2, 128, 64, 1.0, torch.bfloat16, seed=30, n_states=len(lens)),
+              _inputs(1, sum(lens), 2, 64, 40, 1.0, torch.bfloat16, seed=31, n_states=len(lens))]
+    for inputs in others:
+        for x, y in zip(grads("bf16", inputs), grads("tf32", inputs)):
+            assert torch.equal(x, y)
+    monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", "tf32")
+    leaves = [x.clone().requires_grad_() for x in xs[:5]]
+    o, _ = hk.chunk_gated_delta(*leaves, cu_seqlens=cu)
+    monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", "fp16")  # read by the backward
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_BWD_STATES must be tf32 or bf16, got 'fp16'"):
+        o.float().sum().backward()
+
+
 def test_matches_cpu_kernel():
     require_kernel("cuda")
     xs = _inputs(2, 190, 2, 64, 64, 2.0, torch.float32, seed=21)

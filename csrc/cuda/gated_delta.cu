@@ -55,6 +55,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <initializer_list>
 #include <type_traits>
 
 #include "cuda/chunk_plan.h"
@@ -1236,22 +1237,48 @@ struct Scratch {
 
 // HORIZONSTREAM_GD_STATE = auto (default) | tf32 | bf16: the forward op's state pass on bf16
 // tensor cores (gated_delta_state16.cuh) for bf16 inputs with K = 64 and V a multiple of 16;
-// other shapes and dtypes, and the backward's recomputation, keep gd_state_kernel. Read at
-// every call; anything else is an error. auto takes bf16 where the state pass is the serial
-// critical path, the same test as by_state_cols (the (sequence, head) pairs at most half the
-// SMs): run 6 (H100, bf16) at the release shape, 16 pairs, forward 5.02 → 4.07 ms with it;
-// at (8, 2048), 128 pairs, 1.83 (TF32, 64 columns) against 1.88 ms, so not there.
+// other shapes and dtypes keep gd_state_kernel. auto takes bf16 where the state pass is the
+// serial critical path, the same test as by_state_cols (the (sequence, head) pairs at most
+// half the SMs): run 6 (H100, bf16) at the release shape, 16 pairs, forward 5.02 → 4.07 ms
+// with it; at (8, 2048), 128 pairs, 1.83 (TF32, 64 columns) against 1.88 ms, so not there.
+// HORIZONSTREAM_GD_BWD_STATES = tf32 (default) | bf16: the backward's two state passes (the
+// recomputed forward one and the reverse one) on gd_state16_kernel<false> / <true>, for the
+// same inputs; opt-in until run on a GPU. Run 16's profile at the release shape has them at
+// 1.59 + 1.69 of the 10.67 ms fwd+bwd (TF32, 16 columns), against 0.70 for the bf16 forward
+// pass. Both read at every call; anything else is an error.
+bool want_bwd_states16() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_BWD_STATES", {"tf32", "bf16"}) == 1;
+}
+
+// Whether gd_state16_kernel can run on these inputs (dtype, shape, the alignment of its
+// cp.async sources and float2 state accesses): the given tensors 16-byte aligned (cp.async
+// sources) or 8-byte aligned (state reads and writes); undefined ones pass.
+template <typename T>
+bool state16_eligible(int64_t K, int64_t V, std::initializer_list<const at::Tensor*> sources,
+                      std::initializer_list<const at::Tensor*> states) {
+  if constexpr (!std::is_same<T, at::BFloat16>::value) {
+    return false;
+  } else {
+    auto aligned = [](const at::Tensor* x, int bytes) {
+      return !x->defined() || reinterpret_cast<uintptr_t>(x->data_ptr()) % bytes == 0;
+    };
+    if (K != gd16::kC || V % gd16::kCols != 0) return false;
+    for (const at::Tensor* x : sources)
+      if (!aligned(x, 16)) return false;
+    for (const at::Tensor* x : states)
+      if (!aligned(x, 8)) return false;
+    return true;
+  }
+}
+
 template <typename T>
 bool use_state16(bool for_backward, int64_t K, int64_t V, int64_t pairs, const at::Device& dev, const Scratch& sc,
                  const at::Tensor& h0, const at::Tensor& final_state) {
   const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE", {"auto", "tf32", "bf16"});
-  auto aligned = [](const at::Tensor& x, int bytes) { return reinterpret_cast<uintptr_t>(x.data_ptr()) % bytes == 0; };
-  // 16 bytes for the cp.async sources, 8 for the float2 state reads and writes
-  const bool eligible = !for_backward && std::is_same<T, at::BFloat16>::value && K == gd16::kC &&
-                        V % gd16::kCols == 0 && aligned(sc.w, 16) && aligned(sc.kdec, 16) && aligned(sc.u, 16) &&
-                        aligned(sc.gamma, 16) && aligned(sc.states, 8) && aligned(final_state, 8) &&
-                        (!h0.defined() || aligned(h0, 8));
-  if (!eligible || choice == 1) return false;
+  const bool bwd16 = for_backward && want_bwd_states16();  // (the backward's knob, read there)
+  if (!state16_eligible<T>(K, V, {&sc.w, &sc.kdec, &sc.u, &sc.gamma}, {&sc.states, &final_state, &h0})) return false;
+  if (for_backward) return bwd16;
+  if (choice == 1) return false;
   if (choice == 2) return true;
   return 2 * pairs <= sm_count(dev.index());
 }
@@ -1334,9 +1361,9 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   }
   if (use_state16<T>(for_backward, K, V, plan.n_seqs * H, q.device(), sc, h0, final_state)) {
     const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
-    allow_smem(gd16::gd_state16_kernel, gd16::kSmem);
-    gd16::gd_state16_kernel<<<grid16, gd16::kNT, gd16::kSmem, stream>>>(
-        sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.u.data_ptr<float>(), sc.gamma.data_ptr<float>(),
+    allow_smem(gd16::gd_state16_kernel<false>, gd16::kSmem);
+    gd16::gd_state16_kernel<false><<<grid16, gd16::kNT, gd16::kSmem, stream>>>(
+        sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.u.data_ptr<float>(), nullptr, sc.gamma.data_ptr<float>(),
         plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
         h0.defined() ? h0.data_ptr<float>() : nullptr, sc.states.data_ptr<float>(), final_state.data_ptr<float>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -1426,18 +1453,29 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
             plan.chunks.data_ptr<int64_t>(), H, K, V, G.data_ptr<float>(), Cq.data_ptr<float>());
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       }
-      by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
-        constexpr int kVW = decltype(cols)::value;
-        const int n_sv = static_cast<int>((V + kVW - 1) / kVW);
-        const StateLayout lay = choose_state_layout(K, true, plan.n_seqs * H * n_sv, q.device());
-        allow_smem(gd_state_kernel<true, kP, kVW>, lay.bytes);
-        gd_state_kernel<true, kP, kVW><<<dim3(plan.n_seqs * H, n_sv), kThreads, lay.bytes, stream>>>(
+      // the reverse pass on bf16 tensor cores (opt-in, HORIZONSTREAM_GD_BWD_STATES=bf16)
+      if (want_bwd_states16() && state16_eligible<T>(K, V, {&sc.kdec, &sc.w, &G, &Cq, &sc.gamma}, {&dstates, &dht, &dh0})) {
+        const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
+        allow_smem(gd16::gd_state16_kernel<true>, gd16::kSmemRev);
+        gd16::gd_state16_kernel<true><<<grid16, gd16::kNT, gd16::kSmemRev, stream>>>(
             sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
-            sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V, lay.stages,
-            dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(),
-            dh0.data_ptr<float>());
+            sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
+            dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(), dh0.data_ptr<float>());
         C10_CUDA_KERNEL_LAUNCH_CHECK();
-      });
+      } else {
+        by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
+          constexpr int kVW = decltype(cols)::value;
+          const int n_sv = static_cast<int>((V + kVW - 1) / kVW);
+          const StateLayout lay = choose_state_layout(K, true, plan.n_seqs * H * n_sv, q.device());
+          allow_smem(gd_state_kernel<true, kP, kVW>, lay.bytes);
+          gd_state_kernel<true, kP, kVW><<<dim3(plan.n_seqs * H, n_sv), kThreads, lay.bytes, stream>>>(
+              sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
+              sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V, lay.stages,
+              dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(),
+              dh0.data_ptr<float>());
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        });
+      }
       if (C > 0) {
         allow_smem(gd_grad_kernel<T, kP>, kGradSmem);
         gd_grad_kernel<T, kP><<<dim3(C, H), kThreads, kGradSmem, stream>>>(

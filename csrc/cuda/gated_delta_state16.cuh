@@ -40,6 +40,9 @@ constexpr int kLdN = kCols + 8; // bf16 [64][24] tiles: 48-byte rows, likewise
 // then the bf16 tiles W16, kdec16 [64][72] and S16, nv16 [64][24].
 constexpr int kStageFloats = 2 * kC * kC + kC * kCols + kC;
 constexpr size_t kSmem = sizeof(float) * 2 * kStageFloats + sizeof(E) * (2 * kC * kLdK + 2 * kC * kLdN);
+// The reverse pass stages the Y tile ([64][16] fp32) too.
+constexpr int kStageFloatsRev = kStageFloats + kC * kCols;
+constexpr size_t kSmemRev = sizeof(float) * 2 * kStageFloatsRev + sizeof(E) * (2 * kC * kLdK + 2 * kC * kLdN);
 
 __device__ __forceinline__ void cp16(void* dst, const void* src) {
   asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(m16::smem_addr(dst)), "l"(src) : "memory");
@@ -50,24 +53,34 @@ __device__ __forceinline__ void wait_group() {
   asm volatile("cp.async.wait_group %0;\n" ::"n"(N) : "memory");
 }
 
-// P = W, Qm = kdec: [chunk·H + h][64][64]; X = U in, new_v out: [chunk·H + h][64][V]; gamma
-// [chunk·H + h][64]; seqs [N][2] = {first chunk, chunks}; start/finish [N·H][64][V] (start
-// may be nullptr); saved [chunk·H + h][64][V]: the state entering each chunk.
+// Forward (kReverse false): P = W, Qm = kdec: [chunk·H + h][64][64]; X = U in, new_v out:
+// [chunk·H + h][64][V]; Y unused; gamma [chunk·H + h][64]; seqs [N][2] = {first chunk,
+// chunks}; start/finish [N·H][64][V] (start may be nullptr); saved [chunk·H + h][64][V]: the
+// state entering each chunk.
+// Reverse (kReverse true; opt-in, HORIZONSTREAM_GD_BWD_STATES=bf16): the mirror pass of the
+// backward, gd_state_kernel<true>'s recurrence over the chunks from last to first, with P =
+// kdec, Qm = W, X = G in, dU out, Y = C = qeᵀ dO [chunk·H + h][64][V]:
+//   saved = dS;  dU = G + kdec dS;  dS ← diag(γ) dS + C − Wᵀ dU,
+// start = the final state's gradient (or nullptr), finish = the initial state's.
+template <bool kReverse = false>
 __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict__ P, const float* __restrict__ Qm,
-                                                         float* X, const float* __restrict__ gamma,
+                                                         float* X, const float* __restrict__ Y,
+                                                         const float* __restrict__ gamma,
                                                          const int64_t* __restrict__ seqs, int H, int V,
                                                          const float* __restrict__ start, float* __restrict__ saved,
                                                          float* __restrict__ finish) {
   extern __shared__ __align__(16) unsigned char smem[];
+  constexpr int kStage = kReverse ? kStageFloatsRev : kStageFloats;
   float* stage_base = reinterpret_cast<float*>(smem);
-  E* sW = reinterpret_cast<E*>(stage_base + 2 * kStageFloats);
+  E* sW = reinterpret_cast<E*>(stage_base + 2 * kStage);
   E* sKd = sW + kC * kLdK;
   E* sS = sKd + kC * kLdK;
   E* sN = sS + kC * kLdN;
-  auto st_w = [&](int st) { return stage_base + st * kStageFloats; };
+  auto st_w = [&](int st) { return stage_base + st * kStage; };
   auto st_k = [&](int st) { return st_w(st) + kC * kC; };
   auto st_u = [&](int st) { return st_k(st) + kC * kC; };
   auto st_g = [&](int st) { return st_u(st) + kC * kCols; };
+  auto st_y = [&](int st) { return st_g(st) + kC; };  // reverse only
 
   const int nh = blockIdx.x, n = nh / H, h = nh % H;
   const int v0 = blockIdx.y * kCols;
@@ -99,8 +112,9 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict
       *reinterpret_cast<float2*>(dst + static_cast<int64_t>(r_hi) * V + c) = make_float2(S[nt][2], S[nt][3]);
     }
   };
+  auto chunk_at = [&](int64_t it) { return kReverse ? first + count - 1 - it : first + it; };
   auto prefetch = [&](int64_t it, int st) {
-    const int64_t ch = (first + it) * H + h;
+    const int64_t ch = chunk_at(it) * H + h;
     const float* w = P + ch * kC * kC;
     const float* kd = Qm + ch * kC * kC;
     for (int idx = threadIdx.x; idx < kC * kC / 4; idx += kNT) {
@@ -110,6 +124,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict
     for (int idx = threadIdx.x; idx < kC * kCols / 4; idx += kNT) {
       const int i = idx / (kCols / 4), j = 4 * (idx % (kCols / 4));
       cp16(st_u(st) + i * kCols + j, X + ch * KV + static_cast<int64_t>(i) * V + v0 + j);
+      if (kReverse) cp16(st_y(st) + i * kCols + j, Y + ch * KV + static_cast<int64_t>(i) * V + v0 + j);
     }
     if (threadIdx.x < kC / 4) cp16(st_g(st) + 4 * threadIdx.x, gamma + ch * kC + 4 * threadIdx.x);
     commit();
@@ -132,7 +147,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict
       wait_group<0>();
     }
     __syncthreads();  // this chunk's copies visible; every warp past the last chunk's products
-    const int64_t ch = (first + it) * H + h;
+    const int64_t ch = chunk_at(it) * H + h;
     // W and kdec to bf16 tiles; S to its bf16 tile and, in fp32, to the saved entering states
     for (int idx = threadIdx.x; idx < kC * kC / 4; idx += kNT) {
       const int i = idx / (kC / 4), j = 4 * (idx % (kC / 4));
@@ -150,8 +165,19 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict
     }
     store_state(saved + ch * KV);
     const float g_lo = st_g(st)[r_lo], g_hi = st_g(st)[r_hi];  // read before the stage is reused
+    float y[2][4] = {};  // reverse: this lane's elements of C, likewise read now
+    if (kReverse) {
+#pragma unroll
+      for (int nt = 0; nt < 2; ++nt) {
+        const int c = 8 * nt + 2 * t;
+        y[nt][0] = st_y(st)[r_lo * kCols + c];
+        y[nt][1] = st_y(st)[r_lo * kCols + c + 1];
+        y[nt][2] = st_y(st)[r_hi * kCols + c];
+        y[nt][3] = st_y(st)[r_hi * kCols + c + 1];
+      }
+    }
     __syncthreads();  // W16, kdec16, S16 complete
-    // new_v[16·warp + ·][16 columns] = U − W · S
+    // new_v[16·warp + ·][16 columns] = U − W · S (reverse: dU = G + kdec · dS)
     float acc[2][4] = {};
 #pragma unroll
     for (int ks = 0; ks < kC / 16; ++ks) {
@@ -166,21 +192,34 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict
     for (int nt = 0; nt < 2; ++nt) {
       const int c = 8 * nt + 2 * t;
       const float* u = st_u(st);
-      const float n0 = u[r_lo * kCols + c] - acc[nt][0], n1 = u[r_lo * kCols + c + 1] - acc[nt][1];
-      const float n2 = u[r_hi * kCols + c] - acc[nt][2], n3 = u[r_hi * kCols + c + 1] - acc[nt][3];
+      float n0, n1, n2, n3;
+      if constexpr (kReverse) {
+        n0 = u[r_lo * kCols + c] + acc[nt][0], n1 = u[r_lo * kCols + c + 1] + acc[nt][1];
+        n2 = u[r_hi * kCols + c] + acc[nt][2], n3 = u[r_hi * kCols + c + 1] + acc[nt][3];
+      } else {
+        n0 = u[r_lo * kCols + c] - acc[nt][0], n1 = u[r_lo * kCols + c + 1] - acc[nt][1];
+        n2 = u[r_hi * kCols + c] - acc[nt][2], n3 = u[r_hi * kCols + c + 1] - acc[nt][3];
+      }
       *reinterpret_cast<float2*>(Xc + static_cast<int64_t>(r_lo) * V + v0 + c) = make_float2(n0, n1);
       *reinterpret_cast<float2*>(Xc + static_cast<int64_t>(r_hi) * V + v0 + c) = make_float2(n2, n3);
-      *reinterpret_cast<uint32_t*>(sN + r_lo * kLdN + c) = m16::pack2<E>(n0, n1);
-      *reinterpret_cast<uint32_t*>(sN + r_hi * kLdN + c) = m16::pack2<E>(n2, n3);
+      // reverse: −dU into the operand, so that the product below subtracts Wᵀ dU
+      constexpr float sgn = kReverse ? -1.f : 1.f;
+      *reinterpret_cast<uint32_t*>(sN + r_lo * kLdN + c) = m16::pack2<E>(sgn * n0, sgn * n1);
+      *reinterpret_cast<uint32_t*>(sN + r_hi * kLdN + c) = m16::pack2<E>(sgn * n2, sgn * n3);
     }
     __syncthreads();  // new_v16 complete; the stage's W, kdec, U, γ no longer read
-    // S ← diag(γ) S + kdecᵀ new_v (state rows are K indices: this lane's rows r_lo, r_hi)
+    // S ← diag(γ) S + kdecᵀ new_v (state rows are K indices: this lane's rows r_lo, r_hi);
+    // reverse: dS ← diag(γ) dS + C − Wᵀ dU
 #pragma unroll
     for (int nt = 0; nt < 2; ++nt) {
       S[nt][0] *= g_lo;
       S[nt][1] *= g_lo;
       S[nt][2] *= g_hi;
       S[nt][3] *= g_hi;
+      if constexpr (kReverse) {
+#pragma unroll
+        for (int j = 0; j < 4; ++j) S[nt][j] += y[nt][j];
+      }
     }
 #pragma unroll
     for (int ks = 0; ks < kC / 16; ++ks) {
