@@ -1388,12 +1388,19 @@ GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const
   };
   const GlaGrads sub = chunk_gla_bwd_cuda(keys(q), keys(k), values(v), keys(g), values(dout), state_blocks(dht),
                                           scale, state_blocks(h0), cu);
-  auto fold_keys = [&](const at::Tensor& x, at::ScalarType type) {  // Σ over vh, in fp32
-    return x.reshape({s.B, s.T, s.H, nk, nv, 64}).sum(4, false, at::kFloat).reshape({s.B, s.T, s.H, s.K}).to(type);
+  // Σ over vh (keys) or kh (values), accumulated in fp32. Where the partial gradients already
+  // have the output's dtype, one reduction in that dtype (torch accumulates bf16 and fp16 sums
+  // in fp32, then rounds once: the same values as an fp32 sum followed by a conversion) instead
+  // of an fp32 result and a second pass to convert it. At (4, 4096, 16, 128, 128) that is
+  // ~1 GB less traffic over the four gradients (run 16: the block backward ~1.2 ms over the sum
+  // of its block problems).
+  auto fold = [&](const at::Tensor& x, int64_t dim, int64_t last, at::ScalarType type) {
+    const at::Tensor blocks = x.reshape({s.B, s.T, s.H, nk, nv, 64});
+    if (x.scalar_type() == type) return blocks.sum(dim).reshape({s.B, s.T, s.H, last});
+    return blocks.sum(dim, false, at::kFloat).reshape({s.B, s.T, s.H, last}).to(type);
   };
-  auto fold_values = [&](const at::Tensor& x, at::ScalarType type) {  // Σ over kh, in fp32
-    return x.reshape({s.B, s.T, s.H, nk, nv, 64}).sum(3, false, at::kFloat).reshape({s.B, s.T, s.H, s.V}).to(type);
-  };
+  auto fold_keys = [&](const at::Tensor& x, at::ScalarType type) { return fold(x, 4, s.K, type); };
+  auto fold_values = [&](const at::Tensor& x, at::ScalarType type) { return fold(x, 3, s.V, type); };
   const at::Tensor& dh0 = std::get<4>(sub);
   const int64_t N = dh0.size(0);
   return {fold_keys(std::get<0>(sub), q.scalar_type()), fold_keys(std::get<1>(sub), k.scalar_type()),
