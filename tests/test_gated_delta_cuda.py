@@ -438,11 +438,18 @@ def test_bf16_backward_state_passes_varlen_and_where_they_apply(monkeypatch):
         o, ht = hk.chunk_gated_delta(*leaves[:5], initial_state=leaves[5], output_final_state=True, cu_seqlens=cu)
         return torch.autograd.grad(o.float().sum() + ht.sum(), leaves)
 
-    # against the TF32 passes: the same gradients up to the bf16 operand rounding
+    # against the TF32 passes: the same gradients up to the bf16 operand rounding (dg against
+    # the size of its q ⊙ dq − k ⊙ dk terms, as in _check)
     a, b = grads("bf16", xs), grads("tf32", xs)
-    for x, y in zip(a, b):
-        assert rel_err(x, y) < 2e-2
-    assert any(not torch.equal(x, y) for x, y in zip(a, b))  # the bf16 passes ran
+    for i, (x, y) in enumerate(zip(a, b)):
+        if i == 3:
+            ref = (xs[0].float() * b[0].float()).norm() + (xs[1].float() * b[1].float()).norm()
+            assert float((x.float() - y.float()).norm() / ref) < 2e-2
+        else:
+            assert rel_err(x, y) < 2e-2, i
+    # both passes ran: dq reads the recomputed states (not the reverse pass), dh0 is the reverse
+    # pass's result (not a function of the recomputed states)
+    assert not torch.equal(a[0], b[0]) and not torch.equal(a[5], b[5])
     # inputs they do not cover take the TF32 passes, bit for bit: fp16, K = 128, V not a
     # multiple of 16
     others = [[x.half() if x.dtype == torch.bfloat16 else x for x in xs],

@@ -1245,7 +1245,9 @@ struct Scratch {
 // recomputed forward one and the reverse one) on gd_state16_kernel<false> / <true>, for the
 // same inputs; opt-in until run on a GPU. Run 16's profile at the release shape has them at
 // 1.59 + 1.69 of the 10.67 ms fwd+bwd (TF32, 16 columns), against 0.70 for the bf16 forward
-// pass. Both read at every call; anything else is an error.
+// pass. The backward's recomputation follows this knob, not HORIZONSTREAM_GD_STATE: with bf16
+// here and a TF32 forward, the gradients are those of states rounded differently from the
+// forward's (both within the bf16 bounds). Both read at every call; anything else is an error.
 bool want_bwd_states16() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_BWD_STATES", {"tf32", "bf16"}) == 1;
 }

@@ -140,7 +140,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict
   for (int64_t it = 0; it < count; ++it) {
     const int st = static_cast<int>(it & 1);
     if (it + 1 < count) {
-      // stage st ^ 1 was last read (W, kdec, U, γ) before the third barrier of iteration it − 1
+      // stage st ^ 1 was last read (W, kdec, U, γ; reverse: C) before the third barrier of iteration it − 1
       prefetch(it + 1, st ^ 1);
       wait_group<1>();
     } else {
@@ -207,7 +207,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict
       *reinterpret_cast<uint32_t*>(sN + r_lo * kLdN + c) = m16::pack2<E>(sgn * n0, sgn * n1);
       *reinterpret_cast<uint32_t*>(sN + r_hi * kLdN + c) = m16::pack2<E>(sgn * n2, sgn * n3);
     }
-    __syncthreads();  // new_v16 complete; the stage's W, kdec, U, γ no longer read
+    __syncthreads();  // new_v16 complete; the stage's W, kdec, U, γ (reverse: C) no longer read
     // S ← diag(γ) S + kdecᵀ new_v (state rows are K indices: this lane's rows r_lo, r_hi);
     // reverse: dS ← diag(γ) dS + C − Wᵀ dU
 #pragma unroll
