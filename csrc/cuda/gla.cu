@@ -883,7 +883,9 @@ at::Tensor state_or_zeros(const std::optional<at::Tensor>& st, int64_t N, const 
 }
 
 // Steps 1–3: decay/flags, states entering every chunk, final state (in `running`). The bf16
-// forward (gla_mma16.cuh) leaves ΔS in `states` and the entering states in `entering16`.
+// forward (gla_mma16.cuh) leaves the entering states in `entering16`, and ΔS in `states` with
+// fp32 increments (HORIZONSTREAM_GLA_FWD_DELTAS=fp32); with bf16 increments and in the fused
+// walk, `states` stays undefined (the output kernel reads only `entering16` and `unsafe`).
 struct StatePass {
   at::Tensor decay, unsafe, states, entering16;
 };
@@ -924,14 +926,18 @@ bool use_mma16_grad(Grad16 wanted, const at::Tensor& q, const at::Tensor& k, con
          s.V % 8 == 0 && aligned16(q) && aligned16(k) && aligned16(v) && aligned16(g) && aligned16(dout);
 }
 
-// HORIZONSTREAM_GLA_SCAN = 8 (default) | 16 | 32: state_scan_kernel's kAhead, for every
-// state walk of chunk_gla (the forward's, the backward's recomputed one and its reverse dH
-// walk); read at every call for A/B timing. Not yet timed on a GPU: see benchmarks/NOTES.md.
+// HORIZONSTREAM_GLA_SCAN = 8 (default) | 16 | 32: the kAhead of state_scan_kernel and
+// gla16::state_scan16_kernel, for every state scan of chunk_gla (the forward's, the
+// backward's recomputed one and its reverse dH walk; the fused walks have none); read at
+// every call for A/B timing (run 14: 16 was 5–19% slower in every forward). Returns the
+// index of the choice.
+int scan_lookahead_choice() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_SCAN", {"8", "16", "32"}); }
+
 template <bool kReverse>
 void launch_state_scan(dim3 grid, cudaStream_t stream, float* states, const float* decay,
                        const int64_t* seqs, int H, int K, int V, const float* start, float* finish,
                        __nv_bfloat16* entering = nullptr) {
-  const int choice = env_choice("chunk_gla", "HORIZONSTREAM_GLA_SCAN", {"8", "16", "32"});
+  const int choice = scan_lookahead_choice();
   auto* kernel = choice == 0 ? state_scan_kernel<kReverse, 8>
                  : choice == 1 ? state_scan_kernel<kReverse, 16> : state_scan_kernel<kReverse, 32>;
   kernel<<<grid, kThreads, 0, stream>>>(states, decay, seqs, H, K, V, start, finish, entering);
@@ -1065,7 +1071,7 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
       const int64_t pairs = s.K * s.V / 2;
       const at::Tensor start = running.clone();
       // the lookahead of every state walk (HORIZONSTREAM_GLA_SCAN, as launch_state_scan)
-      const int ahead = env_choice("chunk_gla", "HORIZONSTREAM_GLA_SCAN", {"8", "16", "32"});
+      const int ahead = scan_lookahead_choice();
       auto* scan16 = ahead == 0 ? gla16::state_scan16_kernel<8>
                      : ahead == 1 ? gla16::state_scan16_kernel<16> : gla16::state_scan16_kernel<32>;
       scan16<<<dim3(plan.n_seqs * s.H, (pairs + gla16::kScanThreads - 1) / gla16::kScanThreads), gla16::kScanThreads,
