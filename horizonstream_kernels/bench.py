@@ -320,6 +320,10 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                     cases.append(("chunk_gla", "horizonstream (bwd: 64-wide blocks)", "fwd+bwd", shape, bb,
                                   lambda xs: _with_env("HORIZONSTREAM_GLA_BWD128", "blocks",
                                                        _fwd_bwd(chunk_gla)(xs))))
+                    # the same block problems stacked over the batch, q, k, g read in place (opt-in)
+                    cases.append(("chunk_gla", "horizonstream (bwd: blocks over the batch)", "fwd+bwd", shape, bb,
+                                  lambda xs: _with_env("HORIZONSTREAM_GLA_BWD128", "batch",
+                                                       _fwd_bwd(chunk_gla)(xs))))
                     for states in ("split16", "walk16"):
                         cases.append(("chunk_gla", f"horizonstream (bwd: 64-wide blocks, {states} states)", "fwd+bwd",
                                       shape, bb,

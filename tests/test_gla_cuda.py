@@ -697,13 +697,54 @@ def test_backward_by_64_wide_blocks(monkeypatch, states, B, T, H, K, V, gate, ga
         assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("states", ["split16", "walk16"])
+@pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", BLOCK_CASES)
+def test_backward_by_blocks_stacked_over_the_batch(monkeypatch, states, B, T, H, K, V, gate, gate_bf16, with_h0):
+    """HORIZONSTREAM_GLA_BWD128=batch: the same block problems as `blocks`, stacked over the batch
+    with q, k, g read in place (modulo B·T rows) instead of copied. Every block problem runs the
+    same kernels on the same values and the folds add the same two terms in the same order, so
+    the gradients equal `blocks`' bit for bit: dense with an initial state and the final state's
+    gradient, then a packed batch (an empty sequence, a partial chunk). With the 4-warp gradient
+    kernel (which cannot wrap rows) `batch` takes the copies."""
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", states)
+    q, k, v, g, h0 = _bf16_inputs(B, T, H, K, V, gate, gate_bf16, seed=17 * T + K + 5 * V)
+    n = 5 if with_h0 else 4
+    gen = torch.Generator(device="cuda").manual_seed(3)
+    do = torch.randn(B, T, H, V, device="cuda", generator=gen)
+    dht = torch.randn(B, H, K, V, device="cuda", generator=gen)
+
+    def grads(mode, xs, init, cu=None, dht_=None):
+        monkeypatch.setenv("HORIZONSTREAM_GLA_BWD128", mode)
+        leaves = [x.clone().requires_grad_() for x in (*xs, init)] if init is not None else \
+            [x.clone().requires_grad_() for x in xs]
+        o, ht = hk.chunk_gla(*leaves[:4], initial_state=leaves[4] if init is not None else None,
+                             output_final_state=True, cu_seqlens=cu)
+        loss = (o.float() * do[: o.shape[0], : o.shape[1]]).sum() + ((ht * dht_).sum() if dht_ is not None else 0)
+        poison_cuda_cache("cuda")
+        return torch.autograd.grad(loss, leaves)
+
+    dense = grads("batch", (q, k, v, g), h0 if with_h0 else None, dht_=dht)
+    assert len(dense) == n
+    for a, b in zip(dense, grads("blocks", (q, k, v, g), h0 if with_h0 else None, dht_=dht)):
+        assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
+    cu = torch.tensor([0, 70, 70, min(T, 190)], device="cuda")
+    x = [t[:1, : int(cu[-1])].clone() for t in (q, k, v, g)]
+    hp = torch.randn(3, H, K, V, device="cuda") * 0.1
+    for a, b in zip(grads("batch", x, hp, cu), grads("blocks", x, hp, cu)):
+        assert torch.equal(a, b)
+    monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", "mma16")
+    for a, b in zip(grads("batch", x, hp, cu), grads("blocks", x, hp, cu)):
+        assert torch.equal(a, b)
+
+
 def test_bad_block_backward_choice_raises(monkeypatch):
     require_kernel("cuda")
     q, k, v, g, _ = _inputs(64, 128, "mild", torch.bfloat16, seed=2)
     leaves = [x.clone().requires_grad_() for x in (q, k, v, g)]
     o, _ = hk.chunk_gla(*leaves)
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD128", "tiles")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD128 must be auto, native or blocks, got 'tiles'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GLA_BWD128 must be auto, native, blocks or batch, got 'tiles'"):
         o.float().sum().backward()
 
 

@@ -991,32 +991,47 @@ using gate16_t = std::conditional_t<std::is_same<G, float>::value, float, __nv_b
 // chunk_outer16_split_kernel over every (chunk, head, tile) — fp32 chunk terms into out
 // (kQuery false: also decay and the flags) — or chunk_walk16_split_kernel over every
 // (sequence, head, tile) — each chunk's state (kReverse: its gradient) into per_chunk.
+// key_rows > 0: x and g are key_rows rows read modulo (gla16::key_row; chunk_gla_bwd_by_blocks).
 template <typename G16, bool kQuery>
 void launch_outer_split(const at::Tensor& x, const at::Tensor& y, const at::Tensor& g, const Plan& plan,
                         const GlaShapes& s, float x_scale, float* out, float* decay, uint8_t* unsafe,
-                        cudaStream_t stream) {
+                        cudaStream_t stream, int64_t key_rows = 0) {
   const int n_tiles = ((s.K + kTile - 1) / kTile) * ((s.V + kTile - 1) / kTile);
   const size_t smem = gla16::OuterSplitSmem<G16>::kBytes;
-  allow_smem(gla16::chunk_outer16_split_kernel<G16, kQuery>, smem);
-  gla16::chunk_outer16_split_kernel<G16, kQuery><<<dim3(plan.n_chunks, s.H, n_tiles), gla16::kNT, smem, stream>>>(
-      reinterpret_cast<const __nv_bfloat16*>(x.data_ptr()), reinterpret_cast<const __nv_bfloat16*>(y.data_ptr()),
-      reinterpret_cast<const G16*>(g.data_ptr()), plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, x_scale, out,
-      decay, unsafe);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  auto launch = [&](auto kernel) {
+    allow_smem(kernel, smem);
+    kernel<<<dim3(plan.n_chunks, s.H, n_tiles), gla16::kNT, smem, stream>>>(
+        reinterpret_cast<const __nv_bfloat16*>(x.data_ptr()), reinterpret_cast<const __nv_bfloat16*>(y.data_ptr()),
+        reinterpret_cast<const G16*>(g.data_ptr()), plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, x_scale, out,
+        decay, unsafe, key_rows);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  if (key_rows > 0) {
+    launch(gla16::chunk_outer16_split_kernel<G16, kQuery, true>);
+  } else {
+    launch(gla16::chunk_outer16_split_kernel<G16, kQuery, false>);
+  }
 }
 
 template <typename G16, bool kReverse>
 void launch_walk_split(const at::Tensor& x, const at::Tensor& y, const at::Tensor& g, const Plan& plan,
                        const GlaShapes& s, float x_scale, const float* start, float* finish, float* per_chunk,
-                       float* decay, uint8_t* unsafe, cudaStream_t stream) {
+                       float* decay, uint8_t* unsafe, cudaStream_t stream, int64_t key_rows = 0) {
   const int n_tiles = ((s.K + kTile - 1) / kTile) * ((s.V + kTile - 1) / kTile);
   const size_t smem = gla16::SplitWalkSmem<G16>::kBytes;
-  allow_smem(gla16::chunk_walk16_split_kernel<G16, kReverse>, smem);
-  gla16::chunk_walk16_split_kernel<G16, kReverse><<<dim3(plan.n_seqs, s.H, n_tiles), gla16::kNT, smem, stream>>>(
-      reinterpret_cast<const __nv_bfloat16*>(x.data_ptr()), reinterpret_cast<const __nv_bfloat16*>(y.data_ptr()),
-      reinterpret_cast<const G16*>(g.data_ptr()), plan.chunks.data_ptr<int64_t>(), plan.seqs.data_ptr<int64_t>(),
-      s.H, s.K, s.V, x_scale, start, finish, per_chunk, decay, unsafe);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  auto launch = [&](auto kernel) {
+    allow_smem(kernel, smem);
+    kernel<<<dim3(plan.n_seqs, s.H, n_tiles), gla16::kNT, smem, stream>>>(
+        reinterpret_cast<const __nv_bfloat16*>(x.data_ptr()), reinterpret_cast<const __nv_bfloat16*>(y.data_ptr()),
+        reinterpret_cast<const G16*>(g.data_ptr()), plan.chunks.data_ptr<int64_t>(), plan.seqs.data_ptr<int64_t>(),
+        s.H, s.K, s.V, x_scale, start, finish, per_chunk, decay, unsafe, key_rows);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  if (key_rows > 0) {
+    launch(gla16::chunk_walk16_split_kernel<G16, kReverse, true>);
+  } else {
+    launch(gla16::chunk_walk16_split_kernel<G16, kReverse, false>);
+  }
 }
 
 // HORIZONSTREAM_GLA_FWD_DELTAS = auto (default: bf16) | fp32 | bf16: the bf16 forward's chunk
@@ -1030,10 +1045,11 @@ template <typename T, typename G>
 StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
                          const Plan& plan, const GlaShapes& s, at::Tensor& running,
                          bool mma16 = false, bool fused_walk = false, bool split16 = false,
-                         bool split_walk = false, bool bf16_deltas = false) {
+                         bool split_walk = false, bool bf16_deltas = false, int64_t key_rows = 0) {
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fopts = k.options().dtype(at::kFloat);
   const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
+  TORCH_INTERNAL_ASSERT(key_rows == 0 || split16, "chunk_gla: wrapped key rows need the split state kernels");
   StatePass sp;
   sp.unsafe = at::empty({plan.n_chunks, s.H, n_kt}, k.options().dtype(at::kByte));
   if constexpr (std::is_same<T, at::BFloat16>::value) {
@@ -1092,14 +1108,15 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
       const at::Tensor start = running.clone();
       launch_walk_split<gate16_t<G>, false>(k, v, g, plan, s, 1.f, start.data_ptr<float>(), running.data_ptr<float>(),
                                             sp.states.data_ptr<float>(), sp.decay.data_ptr<float>(),
-                                            sp.unsafe.data_ptr<uint8_t>(), stream);
+                                            sp.unsafe.data_ptr<uint8_t>(), stream, key_rows);
       return sp;
     }
     if (split16) {
       // the backward's recomputed states: fp32 out of the scan (no bf16 copy), their chunk
       // products with k̂ as hi + lo
       launch_outer_split<gate16_t<G>, false>(k, v, g, plan, s, 1.f, sp.states.data_ptr<float>(),
-                                             sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>(), stream);
+                                             sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>(), stream,
+                                             key_rows);
     } else if (mma16) {
       using G16 = gate16_t<G>;
       sp.entering16 = at::empty({plan.n_chunks, s.H, s.K, s.V}, k.options().dtype(at::kBFloat16));
@@ -1216,10 +1233,12 @@ std::tuple<at::Tensor, at::Tensor> chunk_gla_fwd_cuda(const at::Tensor& q_, cons
 
 using GlaGrads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
 
+enum class BlockReads { kAuto, kNative, kCopies, kBatch };
 GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                                  const at::Tensor& g, const at::Tensor& dout, const std::optional<at::Tensor>& dht,
                                  double scale, const std::optional<at::Tensor>& h0,
-                                 const std::optional<at::Tensor>& cu, const GlaShapes& s);
+                                 const std::optional<at::Tensor>& cu, const GlaShapes& s, Grad16 grad16_wanted,
+                                 BwdStates states_wanted, BlockReads how);
 
 // HORIZONSTREAM_GLA_BWD128 = auto (default) | native | blocks: the backward of bf16 inputs
 // whose K or V is a multiple of 64 above 64 (128: two tiles) on its own kernels (the TF32
@@ -1228,8 +1247,25 @@ GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const
 // (chunk_gla_bwd_by_blocks). auto = blocks: faster at both K = 128 shapes of run 15 (H100)
 // with every state-pass choice, native → blocks fwd+bwd ms: (4, 4096, 16, 128, 128) 7.096 →
 // 6.405 (TF32 states), 4.615 → 4.094 (walk16); (1, 16384, 8, 128, 128) 3.709 → 3.465, 2.926 →
-// 2.673 (split16). Read at every call.
-bool want_blocks128() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD128", {"auto", "native", "blocks"}) != 1; }
+// 2.673 (split16). batch (opt-in until run on a GPU): the same block problems stacked over the
+// batch instead (value block vh, batch entry b → block batch vh·B + b; heads (h, kh)), so that
+// q, k and g are read in place, as 64-wide heads, modulo B·T rows (gla16::key_row), and only v
+// and do are copied: at (4, 4096, 16, 128, 128) ~1 GB less copying (benchmarks/NOTES.md). It
+// needs the split state passes and the 8-warp gradient kernel (the defaults); other choices
+// take the stacked copies. Read at every call.
+BlockReads want_blocks128() {
+  return static_cast<BlockReads>(
+      env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD128", {"auto", "native", "blocks", "batch"}));
+}
+
+// The backward on shapes s. key_rows > 0: q, k and g hold key_rows rows of the B·T of s and are
+// read modulo (the block problems stacked over the batch, chunk_gla_bwd_by_blocks); the
+// caller has checked that the kernels which can read so are the ones taken here (the bf16
+// split state passes and chunk_grad16w_kernel).
+GlaGrads chunk_gla_bwd_run(const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
+                           const at::Tensor& do_, const std::optional<at::Tensor>& dht, double scale,
+                           const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu,
+                           const GlaShapes& s, Grad16 grad16_wanted, BwdStates states_wanted, int64_t key_rows);
 
 GlaGrads chunk_gla_bwd_cuda(
     const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
@@ -1239,11 +1275,19 @@ GlaGrads chunk_gla_bwd_cuda(
   TORCH_CHECK(do_.sizes() == v_.sizes(), "chunk_gla_bwd: do must have the shape of v");
   const Grad16 grad16_wanted = want_mma16_grad();  // read (and checked) once, for every dtype and length
   const BwdStates states_wanted = bwd_states_choice();  // likewise
-  const bool blocks_wanted = want_blocks128();    // likewise
-  if (blocks_wanted && q_.scalar_type() == at::kBFloat16 && grad16_wanted != Grad16::kTf32 &&
+  const BlockReads blocks_wanted = want_blocks128();    // likewise
+  if (blocks_wanted != BlockReads::kNative && q_.scalar_type() == at::kBFloat16 && grad16_wanted != Grad16::kTf32 &&
       (s.K > 64 || s.V > 64) && s.K % 64 == 0 && s.V % 64 == 0) {
-    return chunk_gla_bwd_by_blocks(q_, k_, v_, g_, do_, dht, scale, h0, cu, s);
+    return chunk_gla_bwd_by_blocks(q_, k_, v_, g_, do_, dht, scale, h0, cu, s, grad16_wanted, states_wanted,
+                                   blocks_wanted);
   }
+  return chunk_gla_bwd_run(q_, k_, v_, g_, do_, dht, scale, h0, cu, s, grad16_wanted, states_wanted, 0);
+}
+
+GlaGrads chunk_gla_bwd_run(const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
+                           const at::Tensor& do_, const std::optional<at::Tensor>& dht, double scale,
+                           const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu,
+                           const GlaShapes& s, Grad16 grad16_wanted, BwdStates states_wanted, int64_t key_rows) {
   const c10::cuda::CUDAGuard guard(q_.device());
   const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous();
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
@@ -1253,8 +1297,10 @@ GlaGrads chunk_gla_bwd_cuda(
   at::Tensor dstate = state_or_zeros(dht, plan.n_seqs, s, q.options());
   const bool has_dht = dht.has_value() && dht->defined();
   // No zero fill: the chunks tile every sequence, and the gradient kernels write every
-  // element of dq, dk, dv and dg of every chunk (rows < L, columns < K or V).
-  at::Tensor dq = at::empty_like(q), dk = at::empty_like(k), dv = at::empty_like(v);
+  // element of dq, dk, dv and dg of every chunk (rows < L, columns < K or V). Shapes from s:
+  // with key_rows, q and k are shorter than the problem.
+  at::Tensor dq = at::empty({s.B, s.T, s.H, s.K}, q.options()), dk = at::empty({s.B, s.T, s.H, s.K}, k.options());
+  at::Tensor dv = at::empty_like(v);
   at::Tensor dg = at::empty({s.B, s.T, s.H, s.K}, fopts);
   // the gate's gradient in its own dtype, written by dg_finish_kernel (fp32: dg itself)
   const at::ScalarType g_type = g_.scalar_type();
@@ -1272,7 +1318,11 @@ GlaGrads chunk_gla_bwd_cuda(
     const bool split16 = std::is_same<T, at::BFloat16>::value && states_wanted != BwdStates::kTf32 &&
                          use_mma16(true, q, k, v, g, s) && aligned16(dout);
     const bool split_walk = split16 && walk_the_split_states(states_wanted, plan.n_seqs, s, q.device());
-    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state, false, false, split16, split_walk);
+    TORCH_INTERNAL_ASSERT(key_rows == 0 || (split16 && grad16_wanted == Grad16::kMma16Wide &&
+                                            use_mma16_grad(grad16_wanted, q, k, v, g, dout, s)),
+                          "chunk_gla_bwd: wrapped key rows need the split state passes and the 8-warp gradient kernel");
+    StatePass sp = run_state_pass<T, G>(k, v, g, plan, s, final_state, false, false, split16, split_walk, false,
+                                        key_rows);
     const auto stream = c10::cuda::getCurrentCUDAStream();
     const int n_kt = (s.K + kTile - 1) / kTile, n_vt = (s.V + kTile - 1) / kTile;
     at::Tensor dstates = at::empty({plan.n_chunks, s.H, s.K, s.V}, fopts);
@@ -1284,10 +1334,10 @@ GlaGrads chunk_gla_bwd_cuda(
       if (split_walk) {  // dH_c and d initial by one reverse walking kernel
         launch_walk_split<gate16_t<G>, true>(q, dout, g, plan, s, static_cast<float>(scale),
                                              d_final.data_ptr<float>(), dstate.data_ptr<float>(),
-                                             dstates.data_ptr<float>(), nullptr, nullptr, stream);
+                                             dstates.data_ptr<float>(), nullptr, nullptr, stream, key_rows);
       } else if (split16) {
         launch_outer_split<gate16_t<G>, true>(q, dout, g, plan, s, static_cast<float>(scale),
-                                              dstates.data_ptr<float>(), nullptr, nullptr, stream);
+                                              dstates.data_ptr<float>(), nullptr, nullptr, stream, key_rows);
       }
     }
     if (!split16) {
@@ -1310,18 +1360,25 @@ GlaGrads chunk_gla_bwd_cuda(
         using G16 = gate16_t<G>;
         using B16 = __nv_bfloat16;
         const bool wide = grad16_wanted == Grad16::kMma16Wide;
-        auto* kernel = wide ? gla16::chunk_grad16w_kernel<G16> : gla16::chunk_grad16_kernel<G16>;
-        const size_t smem = wide ? gla16::Grad8Smem<G16>::kBytes : gla16::GradSmem<G16>::kBytes;
-        allow_smem(kernel, smem);
-        kernel<<<dim3(plan.n_chunks, s.H), wide ? gla16::kNT8 : gla16::kNT, smem, stream>>>(
-            reinterpret_cast<const B16*>(q.data_ptr()), reinterpret_cast<const B16*>(k.data_ptr()),
-            reinterpret_cast<const B16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
-            reinterpret_cast<const B16*>(dout.data_ptr()), plan.chunks.data_ptr<int64_t>(),
-            sp.unsafe.data_ptr<uint8_t>(), sp.states.data_ptr<float>(), dstates.data_ptr<float>(), s.H, s.K,
-            s.V, static_cast<float>(scale), reinterpret_cast<B16*>(dq.data_ptr()),
-            reinterpret_cast<B16*>(dk.data_ptr()), reinterpret_cast<B16*>(dv.data_ptr()),
-            dg.data_ptr<float>(), dg_total.data_ptr<float>());
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
+        auto launch = [&](auto kernel, size_t smem, int threads, auto... rows) {
+          allow_smem(kernel, smem);
+          kernel<<<dim3(plan.n_chunks, s.H), threads, smem, stream>>>(
+              reinterpret_cast<const B16*>(q.data_ptr()), reinterpret_cast<const B16*>(k.data_ptr()),
+              reinterpret_cast<const B16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
+              reinterpret_cast<const B16*>(dout.data_ptr()), plan.chunks.data_ptr<int64_t>(),
+              sp.unsafe.data_ptr<uint8_t>(), sp.states.data_ptr<float>(), dstates.data_ptr<float>(), s.H, s.K,
+              s.V, static_cast<float>(scale), reinterpret_cast<B16*>(dq.data_ptr()),
+              reinterpret_cast<B16*>(dk.data_ptr()), reinterpret_cast<B16*>(dv.data_ptr()),
+              dg.data_ptr<float>(), dg_total.data_ptr<float>(), rows...);
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        };
+        if (wide && key_rows > 0) {
+          launch(gla16::chunk_grad16w_kernel<G16, true>, gla16::Grad8Smem<G16>::kBytes, gla16::kNT8, key_rows);
+        } else if (wide) {
+          launch(gla16::chunk_grad16w_kernel<G16, false>, gla16::Grad8Smem<G16>::kBytes, gla16::kNT8, int64_t{0});
+        } else {
+          launch(gla16::chunk_grad16_kernel<G16>, gla16::GradSmem<G16>::kBytes, gla16::kNT);
+        }
         grad16 = true;
       }
     }
@@ -1374,10 +1431,22 @@ GlaGrads chunk_gla_bwd_cuda(
 // (≈ 2⁻⁹ relative each, inside the 2e-2 bound), and each block problem's intra-chunk
 // products A_kh = q̃_kh k̃_khᵀ (nv times) and dA_vh = do_vh v_vhᵀ (nk times) done once per
 // block instead of once per head.
+GlaGrads chunk_gla_bwd_by_batch(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
+                                const at::Tensor& dout, const std::optional<at::Tensor>& dht, double scale,
+                                const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu,
+                                const GlaShapes& s, Grad16 grad16_wanted, BwdStates states_wanted);
+
 GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                                  const at::Tensor& g, const at::Tensor& dout, const std::optional<at::Tensor>& dht,
                                  double scale, const std::optional<at::Tensor>& h0,
-                                 const std::optional<at::Tensor>& cu, const GlaShapes& s) {
+                                 const std::optional<at::Tensor>& cu, const GlaShapes& s, Grad16 grad16_wanted,
+                                 BwdStates states_wanted, BlockReads how) {
+  // the in-place reads need the kernels that can wrap the key rows, and q, k, g as they are
+  // (contiguous, 16-byte aligned); a gate in another dtype than q is converted to fp32 anyway
+  const bool in_place = how == BlockReads::kBatch && grad16_wanted == Grad16::kMma16Wide &&
+                        states_wanted != BwdStates::kTf32 && q.is_contiguous() && k.is_contiguous() &&
+                        g.is_contiguous() && aligned16(q) && aligned16(k) && aligned16(g);
+  if (in_place) return chunk_gla_bwd_by_batch(q, k, v, g, dout, dht, scale, h0, cu, s, grad16_wanted, states_wanted);
   const int64_t nk = s.K / 64, nv = s.V / 64, Hs = s.H * nk * nv;
   auto keys = [&](const at::Tensor& x) {  // [B, T, H, K] → [B, T, (h, kh, vh), 64]
     return x.reshape({s.B, s.T, s.H, nk, 1, 64}).expand({s.B, s.T, s.H, nk, nv, 64}).reshape({s.B, s.T, Hs, 64});
@@ -1412,6 +1481,63 @@ GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const
   return {fold_keys(std::get<0>(sub), q.scalar_type()), fold_keys(std::get<1>(sub), k.scalar_type()),
           fold_values(std::get<2>(sub), v.scalar_type()), fold_keys(std::get<3>(sub), std::get<3>(sub).scalar_type()),
           dh0.reshape({N, s.H, nk, nv, 64, 64}).permute({0, 1, 2, 4, 3, 5}).reshape({N, s.H, s.K, s.V})};
+}
+
+// chunk_gla_bwd_by_blocks with the block problems stacked over the batch (HORIZONSTREAM_GLA_BWD128
+// =batch): block problem (vh·B + b, h·nk + kh) is key block kh of head h of batch entry b against
+// value block vh. Its q, k, g are the inputs themselves viewed as [B, T, H·nk, 64], read at row
+// r mod B·T; v and do are copied into [nv·B, T, H·nk, 64]. Varlen (B = 1): the packed tokens
+// repeated nv times, cu_seqlens with them. Then dq, dk, dg are the sums over the leading nv
+// blocks of their results (contiguous), dv the sum over kh put back at columns vh·64 + ·, and
+// dS0 reassembled from the (vh, n, h, kh) blocks.
+GlaGrads chunk_gla_bwd_by_batch(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
+                                const at::Tensor& dout, const std::optional<at::Tensor>& dht, double scale,
+                                const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu,
+                                const GlaShapes& s, Grad16 grad16_wanted, BwdStates states_wanted) {
+  const int64_t nk = s.K / 64, nv = s.V / 64, Hk = s.H * nk;
+  const bool varlen = cu.has_value() && cu->defined();
+  GlaShapes sb = s;
+  sb.B = varlen ? s.B : nv * s.B;
+  sb.T = varlen ? nv * s.T : s.T;
+  sb.H = Hk;
+  sb.K = sb.V = 64;
+  auto key_view = [&](const at::Tensor& x) { return x.view({s.B, s.T, Hk, 64}); };  // no copy
+  auto value_blocks = [&](const at::Tensor& x) {  // [B, T, H, V] → [nv·B, T, (h, kh), 64] (a copy)
+    return x.reshape({s.B, s.T, s.H, 1, nv, 64})
+        .expand({s.B, s.T, s.H, nk, nv, 64})
+        .permute({4, 0, 1, 2, 3, 5})
+        .contiguous()
+        .view({sb.B, sb.T, Hk, 64});
+  };
+  auto state_blocks = [&](const std::optional<at::Tensor>& st) -> std::optional<at::Tensor> {
+    if (!st.has_value() || !st->defined()) return st;
+    TORCH_CHECK(st->dim() == 4 && st->size(1) == s.H && st->size(2) == s.K && st->size(3) == s.V,
+                "chunk_gla_bwd: state must be [N, H, K, V]");
+    const int64_t N = st->size(0);  // [N, H, K, V] → [(vh, n), (h, kh), 64, 64]
+    return st->reshape({N, s.H, nk, 64, nv, 64}).permute({4, 0, 1, 2, 3, 5}).contiguous().view({nv * N, Hk, 64, 64});
+  };
+  std::optional<at::Tensor> cu_blocks = cu;
+  if (varlen) {
+    std::vector<at::Tensor> parts{*cu};
+    for (int64_t vh = 1; vh < nv; ++vh) parts.push_back(cu->slice(0, 1) + vh * s.T);
+    cu_blocks = at::cat(parts);
+  }
+  const at::Tensor dout_v = dout.to(v.scalar_type());
+  const GlaGrads sub = chunk_gla_bwd_run(key_view(q), key_view(k), value_blocks(v), key_view(g), value_blocks(dout_v),
+                                         state_blocks(dht), scale, state_blocks(h0), cu_blocks, sb, grad16_wanted,
+                                         states_wanted, s.B * s.T);
+  // Σ over the value blocks of the key-side gradients: one reduction over the leading dim, in
+  // their own dtype (fp32 accumulation inside torch's sum)
+  auto fold_keys = [&](const at::Tensor& x) { return x.view({nv, s.B, s.T, s.H, s.K}).sum(0); };
+  const at::Tensor& dv_blocks = std::get<2>(sub);
+  at::Tensor dv = at::empty({s.B, s.T, s.H, nv, 64}, dv_blocks.options());
+  at::Tensor dv_out = dv.permute({3, 0, 1, 2, 4});  // [nv, B, T, H, 64], a view of dv
+  at::sum_out(dv_out, dv_blocks.view({nv, s.B, s.T, s.H, nk, 64}), {4});
+  const at::Tensor& dh0 = std::get<4>(sub);
+  const int64_t N = dh0.size(0) / nv;
+  return {fold_keys(std::get<0>(sub)), fold_keys(std::get<1>(sub)), dv.view({s.B, s.T, s.H, s.V}),
+          fold_keys(std::get<3>(sub)),
+          dh0.view({nv, N, s.H, nk, 64, 64}).permute({1, 2, 3, 4, 0, 5}).reshape({N, s.H, s.K, s.V})};
 }
 
 // HORIZONSTREAM_GLA_REC_GROUPS = 8 (default) | 4: the key groups per block of the token

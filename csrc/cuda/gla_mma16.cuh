@@ -732,6 +732,19 @@ __device__ __forceinline__ bool gate_rows_split(E* sx, E* sxlo, const float* sb,
   return bad;
 }
 
+// The input row of the key-side operands (q, k, g) for token row t0 of the problem. kWrap:
+// the 64-wide block problems of chunk_gla_bwd_by_blocks stacked over the batch, whose key-side
+// operands are the original tensors viewed as 64-wide heads (no copy): row t0 of block batch
+// vh·B + b reads row t0 mod key_rows (key_rows = B·T). Otherwise the row itself.
+template <bool kWrap>
+__device__ __forceinline__ int64_t key_row(int64_t t0, int64_t key_rows) {
+  if constexpr (kWrap) {
+    return t0 % key_rows;
+  } else {
+    return t0;
+  }
+}
+
 // Shared memory of the split outer kernel: the gated operand as hi + lo planes, the exact
 // operand (v or do), the gate buffers, the segment totals.
 template <typename G>
@@ -756,11 +769,11 @@ struct OuterSplitSmem {
 // 64) (fp32 tiles staged element by element, fp64 gate scan), against 0.064 ms for the
 // forward's bf16 outer kernel. Both factors are ≤ 1 for non-positive gates (no overflow, no
 // exact path). Grid: (chunks, H, K tiles · V tiles); outputs fp32 as gla.cu's.
-template <typename G, bool kQuery>
+template <typename G, bool kQuery, bool kWrap = false>
 __global__ void __launch_bounds__(kNT) chunk_outer16_split_kernel(
     const E* __restrict__ x, const E* __restrict__ y, const G* __restrict__ g,
     const int64_t* __restrict__ chunks, int H, int K, int V, float x_scale, float* __restrict__ out_all,
-    float* __restrict__ decay, uint8_t* __restrict__ unsafe) {
+    float* __restrict__ decay, uint8_t* __restrict__ unsafe, int64_t key_rows) {
   extern __shared__ __align__(16) unsigned char smem[];
   using S = OuterSplitSmem<G>;
   E* sx = reinterpret_cast<E*>(smem + S::kX);
@@ -777,9 +790,10 @@ __global__ void __launch_bounds__(kNT) chunk_outer16_split_kernel(
   int L;
   chunk_span(chunks, c, t0, L);
   const int64_t krow = static_cast<int64_t>(H) * K, vrow = static_cast<int64_t>(H) * V;
-  stage_tile16(sg, kLdG<G>, g + t0 * krow + h * K + k0, krow, L, K - k0);
+  const int64_t kt0 = key_row<kWrap>(t0, key_rows);
+  stage_tile16(sg, kLdG<G>, g + kt0 * krow + h * K + k0, krow, L, K - k0);
   cp_async_commit();
-  stage_tile16(sx, kLd, x + t0 * krow + h * K + k0, krow, L, K - k0);
+  stage_tile16(sx, kLd, x + kt0 * krow + h * K + k0, krow, L, K - k0);
   stage_tile16(sy, kLd, y + t0 * vrow + h * V + v0, vrow, L, V - v0);
   cp_async_commit();
   scan_while_tiles_land(sg, sb, tot);
@@ -815,12 +829,12 @@ struct SplitWalkSmem {
   static constexpr size_t kBytes = kDecay + sizeof(float) * kW;
 };
 
-template <typename G, bool kReverse>
+template <typename G, bool kReverse, bool kWrap = false>
 __global__ void __launch_bounds__(kNT) chunk_walk16_split_kernel(
     const E* __restrict__ x, const E* __restrict__ y, const G* __restrict__ g,
     const int64_t* __restrict__ chunks, const int64_t* __restrict__ seqs, int H, int K, int V, float x_scale,
     const float* __restrict__ start, float* __restrict__ finish, float* __restrict__ per_chunk,
-    float* __restrict__ decay, uint8_t* __restrict__ unsafe) {
+    float* __restrict__ decay, uint8_t* __restrict__ unsafe, int64_t key_rows) {
   extern __shared__ __align__(16) unsigned char smem[];
   using S = OuterSplitSmem<G>;
   using W = SplitWalkSmem<G>;
@@ -838,8 +852,9 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_split_kernel(
     int64_t t0;
     int L;
     chunk_span(chunks, c, t0, L);
-    stage_tile16(reinterpret_cast<G*>(base + S::kG), kLdG<G>, g + t0 * krow + h * K + k0, krow, L, K - k0);
-    stage_tile16(reinterpret_cast<E*>(base + S::kX), kLd, x + t0 * krow + h * K + k0, krow, L, K - k0);
+    const int64_t kt0 = key_row<kWrap>(t0, key_rows);
+    stage_tile16(reinterpret_cast<G*>(base + S::kG), kLdG<G>, g + kt0 * krow + h * K + k0, krow, L, K - k0);
+    stage_tile16(reinterpret_cast<E*>(base + S::kX), kLd, x + kt0 * krow + h * K + k0, krow, L, K - k0);
     stage_tile16(reinterpret_cast<E*>(base + S::kY), kLd, y + t0 * vrow + h * V + v0, vrow, L, V - v0);
     cp_async_commit();
   };
@@ -1260,13 +1275,13 @@ struct Grad8Smem {
 };
 
 // chunk_grad16_kernel's outputs (dq, dk, dv, dg_local, dg_total) with 8 warps. Grid: (chunks, H).
-template <typename G>
+template <typename G, bool kWrap = false>
 __global__ void __launch_bounds__(kNT8, 2) chunk_grad16w_kernel(
     const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v, const G* __restrict__ g,
     const E* __restrict__ dout, const int64_t* __restrict__ chunks, const uint8_t* __restrict__ unsafe,
     const float* __restrict__ states, const float* __restrict__ dstates, int H, int K, int V, float scale,
     E* __restrict__ dq, E* __restrict__ dk, E* __restrict__ dv, float* __restrict__ dg_local,
-    float* __restrict__ dg_total) {
+    float* __restrict__ dg_total, int64_t key_rows) {
   extern __shared__ __align__(16) unsigned char smem[];
   using S = Grad8Smem<G>;
   E* sq = reinterpret_cast<E*>(smem + S::kQ);
@@ -1293,10 +1308,11 @@ __global__ void __launch_bounds__(kNT8, 2) chunk_grad16w_kernel(
   const int rg = warp & 3, hc = warp >> 2;  // the warp's quadrant: row group, column half
   const int c2 = 2 * lane;
 
-  stage_tile16<G, kNT8>(sg, kLdG<G>, g + t0 * krow + h * K, krow, L, K);
+  const int64_t kt0 = key_row<kWrap>(t0, key_rows);  // the inputs' row; the outputs are at t0
+  stage_tile16<G, kNT8>(sg, kLdG<G>, g + kt0 * krow + h * K, krow, L, K);
   cp_async_commit();
-  stage_tile16<E, kNT8>(sq, kLd, q + t0 * krow + h * K, krow, L, K);
-  stage_tile16<E, kNT8>(sk, kLd, k + t0 * krow + h * K, krow, L, K);
+  stage_tile16<E, kNT8>(sq, kLd, q + kt0 * krow + h * K, krow, L, K);
+  stage_tile16<E, kNT8>(sk, kLd, k + kt0 * krow + h * K, krow, L, K);
   stage_tile16<E, kNT8>(sv, kLd, v + t0 * vrow + h * V, vrow, L, V);
   stage_tile16<E, kNT8>(sdo, kLd, dout + t0 * vrow + h * V, vrow, L, V);
   cp_async_commit();
