@@ -698,14 +698,19 @@ def test_backward_by_64_wide_blocks(monkeypatch, states, B, T, H, K, V, gate, ga
 
 
 @pytest.mark.parametrize("states", ["split16", "walk16"])
-@pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", BLOCK_CASES)
+@pytest.mark.parametrize("B,T,H,K,V,gate,gate_bf16,with_h0", BLOCK_CASES + [
+    (1, 300, 2, 64, 192, "mild", False, True),        # three value blocks
+    (1, 200, 1, 128, 256, "logsigmoid", True, False),  # 2 × 4 blocks
+])
 def test_backward_by_blocks_stacked_over_the_batch(monkeypatch, states, B, T, H, K, V, gate, gate_bf16, with_h0):
     """HORIZONSTREAM_GLA_BWD128=batch: the same block problems as `blocks`, stacked over the batch
     with q, k, g read in place (modulo B·T rows) instead of copied. Every block problem runs the
-    same kernels on the same values and the folds add the same two terms in the same order, so
-    the gradients equal `blocks`' bit for bit: dense with an initial state and the final state's
-    gradient, then a packed batch (an empty sequence, a partial chunk). With the 4-warp gradient
-    kernel (which cannot wrap rows) `batch` takes the copies."""
+    same kernels on the same values, and with two blocks per fold the folds add the same two
+    terms, so the gradients equal `blocks`' bit for bit (with more, the sums may be ordered
+    otherwise: within 1e-3): dense with an initial state and the final state's gradient, then a
+    packed batch (an empty sequence, a partial chunk). That `batch` ran shows in the peak memory
+    of the backward, which lacks the stacked copies of q and k (V > 64). With the 4-warp
+    gradient kernel, which cannot wrap rows, `batch` takes the copies: `blocks`' gradients."""
     require_kernel("cuda")
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD_STATES", states)
     q, k, v, g, h0 = _bf16_inputs(B, T, H, K, V, gate, gate_bf16, seed=17 * T + K + 5 * V)
@@ -713,26 +718,42 @@ def test_backward_by_blocks_stacked_over_the_batch(monkeypatch, states, B, T, H,
     gen = torch.Generator(device="cuda").manual_seed(3)
     do = torch.randn(B, T, H, V, device="cuda", generator=gen)
     dht = torch.randn(B, H, K, V, device="cuda", generator=gen)
+    peaks = {}
 
     def grads(mode, xs, init, cu=None, dht_=None):
         monkeypatch.setenv("HORIZONSTREAM_GLA_BWD128", mode)
-        leaves = [x.clone().requires_grad_() for x in (*xs, init)] if init is not None else \
-            [x.clone().requires_grad_() for x in xs]
+        leaves = [x.clone().requires_grad_() for x in xs] + ([init.clone().requires_grad_()] if init is not None else [])
         o, ht = hk.chunk_gla(*leaves[:4], initial_state=leaves[4] if init is not None else None,
                              output_final_state=True, cu_seqlens=cu)
         loss = (o.float() * do[: o.shape[0], : o.shape[1]]).sum() + ((ht * dht_).sum() if dht_ is not None else 0)
         poison_cuda_cache("cuda")
-        return torch.autograd.grad(loss, leaves)
+        torch.cuda.synchronize()
+        base = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        out = torch.autograd.grad(loss, leaves)
+        torch.cuda.synchronize()
+        peaks[mode] = torch.cuda.max_memory_allocated() - base
+        return out
 
-    dense = grads("batch", (q, k, v, g), h0 if with_h0 else None, dht_=dht)
-    assert len(dense) == n
-    for a, b in zip(dense, grads("blocks", (q, k, v, g), h0 if with_h0 else None, dht_=dht)):
-        assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
+    def same(a, b):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        if max(K, V) // 64 <= 2:
+            assert torch.equal(a, b)
+        else:
+            assert rel_err(a, b) < 1e-3
+
+    init = h0 if with_h0 else None
+    got = grads("batch", (q, k, v, g), init, dht_=dht)
+    assert len(got) == n
+    for a, b in zip(got, grads("blocks", (q, k, v, g), init, dht_=dht)):
+        same(a, b)
+    if V > 64:  # blocks copies q and k (V / 64 times each); batch reads them in place
+        assert peaks["blocks"] - peaks["batch"] >= 2 * q.numel() * q.element_size(), peaks
     cu = torch.tensor([0, 70, 70, min(T, 190)], device="cuda")
     x = [t[:1, : int(cu[-1])].clone() for t in (q, k, v, g)]
     hp = torch.randn(3, H, K, V, device="cuda") * 0.1
     for a, b in zip(grads("batch", x, hp, cu), grads("blocks", x, hp, cu)):
-        assert torch.equal(a, b)
+        same(a, b)
     monkeypatch.setenv("HORIZONSTREAM_GLA_BWD16", "mma16")
     for a, b in zip(grads("batch", x, hp, cu), grads("blocks", x, hp, cu)):
         assert torch.equal(a, b)

@@ -991,7 +991,7 @@ using gate16_t = std::conditional_t<std::is_same<G, float>::value, float, __nv_b
 // chunk_outer16_split_kernel over every (chunk, head, tile) — fp32 chunk terms into out
 // (kQuery false: also decay and the flags) — or chunk_walk16_split_kernel over every
 // (sequence, head, tile) — each chunk's state (kReverse: its gradient) into per_chunk.
-// key_rows > 0: x and g are key_rows rows read modulo (gla16::key_row; chunk_gla_bwd_by_blocks).
+// key_rows > 0: x and g are key_rows rows read modulo (gla16::key_row; chunk_gla_bwd_by_batch).
 template <typename G16, bool kQuery>
 void launch_outer_split(const at::Tensor& x, const at::Tensor& y, const at::Tensor& g, const Plan& plan,
                         const GlaShapes& s, float x_scale, float* out, float* decay, uint8_t* unsafe,
@@ -1259,7 +1259,7 @@ BlockReads want_blocks128() {
 }
 
 // The backward on shapes s. key_rows > 0: q, k and g hold key_rows rows of the B·T of s and are
-// read modulo (the block problems stacked over the batch, chunk_gla_bwd_by_blocks); the
+// read modulo (the block problems stacked over the batch, chunk_gla_bwd_by_batch); the
 // caller has checked that the kernels which can read so are the ones taken here (the bf16
 // split state passes and chunk_grad16w_kernel).
 GlaGrads chunk_gla_bwd_run(const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
@@ -1518,8 +1518,9 @@ GlaGrads chunk_gla_bwd_by_batch(const at::Tensor& q, const at::Tensor& k, const 
   };
   std::optional<at::Tensor> cu_blocks = cu;
   if (varlen) {
-    std::vector<at::Tensor> parts{*cu};
-    for (int64_t vh = 1; vh < nv; ++vh) parts.push_back(cu->slice(0, 1) + vh * s.T);
+    const at::Tensor cu64 = cu->to(at::kLong);  // the offsets reach nv·T: no narrow integer type
+    std::vector<at::Tensor> parts{cu64};
+    for (int64_t vh = 1; vh < nv; ++vh) parts.push_back(cu64.slice(0, 1) + vh * s.T);
     cu_blocks = at::cat(parts);
   }
   const at::Tensor dout_v = dout.to(v.scalar_type());
