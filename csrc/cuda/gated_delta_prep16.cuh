@@ -158,42 +158,83 @@ __device__ __forceinline__ void pair_products(float (&am)[8][4], float (&aa)[8][
 // sT ← (I + P')⁻¹ for the strictly lower P' in sP (fp32 [64][68]), by 16×16 blocks:
 // gd_prep_kernel's solve for 128 threads (see there), with the block-row products in the
 // 16-row buffer sX. Ends with a barrier.
+// Latency, not arithmetic, is what this costs per block (each chunk's solve is on the block's
+// critical path). So:
+// - the diagonal blocks' substitution keeps each column in registers (t[], fully unrolled), where
+//   a shared-memory version waits on a load of the previous row's result at every step;
+// - each thread's outputs of the block-row products are accumulated side by side (2, 4 or 6
+//   independent chains instead of one after another).
+// Every output keeps its order of summation, so the values are bit for bit those of the
+// one-at-a-time loops.
 __device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, float* sX) {
   const int tid = static_cast<int>(threadIdx.x);
   for (int idx = tid; idx < kC * kC; idx += kNT) {
     const int i = idx / kC, j = idx % kC;
     sT[i * kLdB + j] = i == j ? 1.f : 0.f;
   }
-  __syncthreads();
   {
     // column j by 2 lanes (m split by parity); a warp's 16 columns are one diagonal block, so
-    // the loop over i is uniform across the warp and the shuffle sees every lane
-    const int j = tid >> 1, part = tid & 1, blk0 = j & ~15;
-    for (int i = blk0 + 1; i < blk0 + 16; ++i) {
+    // the unrolled loop is uniform across the warp and the shuffle sees every lane. t[ii]:
+    // Tinv[blk0 + ii][j] (1 on the diagonal, 0 above it).
+    const int j = tid >> 1, part = tid & 1, blk0 = j & ~15, jl = j - blk0;
+    float t[16];
+#pragma unroll
+    for (int ii = 0; ii < 16; ++ii) t[ii] = ii == jl ? 1.f : 0.f;
+#pragma unroll
+    for (int ii = 1; ii < 16; ++ii) {
+      const float* prow = sP + (blk0 + ii) * kLdB + blk0;
       float s = 0.f;
-      if (i > j)
-        for (int m = j + part; m < i; m += 2) s += sP[i * kLdB + m] * sT[m * kLdB + j];
+#pragma unroll
+      for (int mm = 0; mm < ii; ++mm)
+        if (ii > jl && mm >= jl && ((mm - jl) & 1) == part) s += prow[mm] * t[mm];
       s += __shfl_xor_sync(0xffffffffu, s, 1);
-      if (i > j && part == 0) sT[i * kLdB + j] = -s;
-      __syncwarp();
+      if (ii > jl) t[ii] = -s;
+    }
+    __syncthreads();  // the identity fill above is complete before the columns go in
+    if (part == 0) {
+#pragma unroll
+      for (int ii = 0; ii < 16; ++ii)
+        if (ii > jl) sT[(blk0 + ii) * kLdB + j] = t[ii];
     }
   }
   __syncthreads();
+#pragma unroll
   for (int bi = 1; bi < 4; ++bi) {
-    const int r0 = 16 * bi;  // rows r0…r0+15, columns 0…r0−1
-    for (int e = tid; e < 16 * r0; e += kNT) {
-      const int r = e / r0, c = e % r0;
-      float x = 0.f;
-      for (int m = 0; m < r0; ++m) x += sP[(r0 + r) * kLdB + m] * sT[m * kLdB + c];
-      sX[r * kLdB + c] = x;
+    const int r0 = 16 * bi;           // rows r0…r0+15, columns 0…r0−1
+    constexpr int kMaxOut = 48 * 16 / kNT;
+    const int n_out = 16 * r0 / kNT;  // this thread's outputs: 2, 4 or 6
+    int rr[kMaxOut], cc[kMaxOut];
+    float x[kMaxOut];
+#pragma unroll
+    for (int o = 0; o < kMaxOut; ++o) {
+      const int e = tid + o * kNT;
+      rr[o] = e / r0;
+      cc[o] = e % r0;
+      x[o] = 0.f;
     }
+#pragma unroll 4
+    for (int m = 0; m < r0; ++m) {
+      const float* tm = sT + m * kLdB;
+#pragma unroll
+      for (int o = 0; o < kMaxOut; ++o)
+        if (o < n_out) x[o] += sP[(r0 + rr[o]) * kLdB + m] * tm[cc[o]];
+    }
+#pragma unroll
+    for (int o = 0; o < kMaxOut; ++o)
+      if (o < n_out) sX[rr[o] * kLdB + cc[o]] = x[o];
     __syncthreads();
-    for (int e = tid; e < 16 * r0; e += kNT) {
-      const int r = e / r0, c = e % r0;
-      float s = 0.f;
-      for (int m = 0; m < 16; ++m) s += sT[(r0 + r) * kLdB + r0 + m] * sX[m * kLdB + c];
-      sT[(r0 + r) * kLdB + c] = -s;
+#pragma unroll
+    for (int o = 0; o < kMaxOut; ++o) x[o] = 0.f;
+#pragma unroll
+    for (int m = 0; m < 16; ++m) {
+      const float* xm = sX + m * kLdB;
+#pragma unroll
+      for (int o = 0; o < kMaxOut; ++o)
+        if (o < n_out) x[o] += sT[(r0 + rr[o]) * kLdB + r0 + m] * xm[cc[o]];
     }
+#pragma unroll
+    for (int o = 0; o < kMaxOut; ++o)
+      if (o < n_out) sT[(r0 + rr[o]) * kLdB + cc[o]] = -x[o];
     __syncthreads();
   }
 }
