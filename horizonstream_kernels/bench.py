@@ -294,12 +294,11 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                 # the scan's chunk increments in fp32 beside the default bf16 ones
                 # (HORIZONSTREAM_GLA_FWD_DELTAS), with the scan forced (auto takes the fused walk
                 # for many triples, which writes none)
-                cases.append(("chunk_gla", "horizonstream (bf16 state deltas, scan)", "fwd", shape, fb,
-                              lambda xs: _with_env("HORIZONSTREAM_GLA_FWD_DELTAS", "bf16",
-                                                   _with_env("HORIZONSTREAM_GLA_WALK", "scan", lambda: chunk_gla(*xs)))))
-                cases.append(("chunk_gla", "horizonstream (fp32 state deltas, scan)", "fwd", shape, fb,
-                              lambda xs: _with_env("HORIZONSTREAM_GLA_FWD_DELTAS", "fp32",
-                                                   _with_env("HORIZONSTREAM_GLA_WALK", "scan", lambda: chunk_gla(*xs)))))
+                for deltas in ("bf16", "fp32"):
+                    cases.append(("chunk_gla", f"horizonstream ({deltas} state deltas, scan)", "fwd", shape, fb,
+                                  lambda xs, d=deltas: _with_env("HORIZONSTREAM_GLA_FWD_DELTAS", d,
+                                                                 _with_env("HORIZONSTREAM_GLA_WALK", "scan",
+                                                                           lambda: chunk_gla(*xs)))))
                 for ahead in ("16", "32"):
                     # the state walks' lookahead (HORIZONSTREAM_GLA_SCAN; default 8) for A/B
                     impl = f"horizonstream (scan lookahead {ahead})"

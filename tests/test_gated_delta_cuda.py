@@ -47,6 +47,17 @@ def _inputs(B, T, H, K, V, strength, dtype, seed, n_states=None, gate_mode="plai
     return [x.to(dtype) for x in (q, k, v)] + [g, beta, h0]
 
 
+# A packed batch: an empty sequence, a one-token one, partial chunks, two chunks and more.
+PACKED_LENS = [70, 0, 1, 128, 63, 200]
+
+
+def _packed(seed, dtype=torch.bfloat16, K=64, V=64):
+    """cu_seqlens over PACKED_LENS and _inputs for them (B = 1, H = 2, one initial state per
+    sequence): (cu, [q, k, v, g, beta, h0])."""
+    cu = torch.tensor([0] + list(torch.tensor(PACKED_LENS).cumsum(0)), device="cuda")
+    return cu, _inputs(1, sum(PACKED_LENS), 2, K, V, 1.0, dtype, seed=seed, n_states=len(PACKED_LENS))
+
+
 def _check(dtype, q, k, v, g, beta, h0, cu=None, with_state=True, dht_too=True,
            op=hk.chunk_gated_delta, **kw):
     """Forward and all gradients of `op` (the chunked or the token kernel) vs the fp64
@@ -110,9 +121,7 @@ def test_strong_decay_and_resets(strength, mode):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
 def test_varlen(dtype):
     require_kernel("cuda")
-    lens = [70, 0, 1, 128, 63, 200]
-    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
-    q, k, v, g, beta, h0 = _inputs(1, sum(lens), 2, 64, 64, 1.0, dtype, seed=3, n_states=len(lens))
+    cu, (q, k, v, g, beta, h0) = _packed(3, dtype)
     _check(dtype, q, k, v, g, beta, h0, cu=cu)
 
 
@@ -202,9 +211,7 @@ def test_state_pass_widths_varlen_and_long_stream(monkeypatch, cols):
     require_kernel("cuda")
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "tf32")  # as above: the TF32 pass's widths
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE_COLS", cols)
-    lens = [70, 0, 1, 128, 63, 200]
-    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
-    xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=3, n_states=len(lens))
+    cu, xs = _packed(3)
     _check(torch.bfloat16, *xs, cu=cu)
     # the empty sequence's final state with no initial state: the zeroed state is stored with
     # no barrier in between, so the same threads must write and store it
@@ -252,9 +259,7 @@ def test_bf16_state_pass(monkeypatch, B, T, H, V, strength, mode, with_state):
 def test_bf16_state_pass_varlen_and_bad_value(monkeypatch):
     require_kernel("cuda")
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "bf16")
-    lens = [70, 0, 1, 128, 63, 200]
-    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
-    xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=5, n_states=len(lens))
+    cu, xs = _packed(5)
     _check(torch.bfloat16, *xs, cu=cu)
     _check(torch.bfloat16, *xs, cu=cu, with_state=False)
     # against the TF32 pass: the same function, bf16 rounding apart
@@ -309,9 +314,7 @@ def test_compact_prep_layout(monkeypatch, dtype, B, T, H, K, V, strength, mode):
 
 def test_compact_prep_varlen_against_the_default_and_bad_value(monkeypatch):
     require_kernel("cuda")
-    lens = [70, 0, 1, 128, 63, 200]
-    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
-    xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=17, n_states=len(lens))
+    cu, xs = _packed(17)
     monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp32")
     _check(torch.bfloat16, *xs, cu=cu)
     # against the default layout, with the TF32 state pass (the bf16 one can absorb the gates'
@@ -360,9 +363,7 @@ def test_bf16_prep(monkeypatch, B, T, H, K, V, strength, mode):
 
 def test_bf16_prep_varlen_against_the_default_and_where_it_applies(monkeypatch):
     require_kernel("cuda")
-    lens = [70, 0, 1, 128, 63, 200]
-    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
-    xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=23, n_states=len(lens))
+    cu, xs = _packed(23)
     monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "bf16")
     _check(torch.bfloat16, *xs, cu=cu)
 
@@ -386,7 +387,7 @@ def test_bf16_prep_varlen_against_the_default_and_where_it_applies(monkeypatch):
         [x.half() if x.is_floating_point() and x.dtype == torch.bfloat16 else x for x in xs],
         [x.float() if x.is_floating_point() else x for x in xs],
     ]
-    wide = _inputs(1, sum(lens), 2, 128, 64, 1.0, torch.bfloat16, seed=24, n_states=len(lens))
+    wide = _packed(24, K=128, V=64)[1]
     others.append(wide)
     shifted = []
     for x in xs[:3]:
@@ -426,9 +427,7 @@ def test_bf16_backward_state_passes(monkeypatch, B, T, H, K, V, strength, mode, 
 
 def test_bf16_backward_state_passes_varlen_and_where_they_apply(monkeypatch):
     require_kernel("cuda")
-    lens = [70, 0, 1, 128, 63, 200]
-    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
-    xs = _inputs(1, sum(lens), 2, 64, 64, 1.0, torch.bfloat16, seed=29, n_states=len(lens))
+    cu, xs = _packed(29)
     monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", "bf16")
     _check(torch.bfloat16, *xs, cu=cu)
 
@@ -453,8 +452,8 @@ def test_bf16_backward_state_passes_varlen_and_where_they_apply(monkeypatch):
     # inputs they do not cover take the TF32 passes, bit for bit: fp16, K = 128, V not a
     # multiple of 16
     others = [[x.half() if x.dtype == torch.bfloat16 else x for x in xs],
-              _inputs(1, sum(lens), 2, 128, 64, 1.0, torch.bfloat16, seed=30, n_states=len(lens)),
-              _inputs(1, sum(lens), 2, 64, 40, 1.0, torch.bfloat16, seed=31, n_states=len(lens))]
+              _packed(30, K=128, V=64)[1],
+              _packed(31, K=64, V=40)[1]]
     for inputs in others:
         for x, y in zip(grads("bf16", inputs), grads("tf32", inputs)):
             assert torch.equal(x, y)

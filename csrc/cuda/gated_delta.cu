@@ -1252,6 +1252,11 @@ bool want_bwd_states16() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_BWD_STATES", {"tf32", "bf16"}) == 1;
 }
 
+// Whether x's data starts at a multiple of `bytes` (an undefined tensor passes).
+bool aligned_to(const at::Tensor& x, int bytes) {
+  return !x.defined() || reinterpret_cast<uintptr_t>(x.data_ptr()) % bytes == 0;
+}
+
 // Whether gd_state16_kernel can run on these inputs (dtype, shape, the alignment of its
 // cp.async sources and float2 state accesses): the given tensors 16-byte aligned (cp.async
 // sources) or 8-byte aligned (state reads and writes); undefined ones pass.
@@ -1261,25 +1266,23 @@ bool state16_eligible(int64_t K, int64_t V, std::initializer_list<const at::Tens
   if constexpr (!std::is_same<T, at::BFloat16>::value) {
     return false;
   } else {
-    auto aligned = [](const at::Tensor* x, int bytes) {
-      return !x->defined() || reinterpret_cast<uintptr_t>(x->data_ptr()) % bytes == 0;
-    };
     if (K != gd16::kC || V % gd16::kCols != 0) return false;
     for (const at::Tensor* x : sources)
-      if (!aligned(x, 16)) return false;
+      if (!aligned_to(*x, 16)) return false;
     for (const at::Tensor* x : states)
-      if (!aligned(x, 8)) return false;
+      if (!aligned_to(*x, 8)) return false;
     return true;
   }
 }
 
+// for_backward: the backward's recomputation, which follows bwd_states16 (its caller's reading
+// of HORIZONSTREAM_GD_BWD_STATES) instead of HORIZONSTREAM_GD_STATE.
 template <typename T>
-bool use_state16(bool for_backward, int64_t K, int64_t V, int64_t pairs, const at::Device& dev, const Scratch& sc,
-                 const at::Tensor& h0, const at::Tensor& final_state) {
+bool use_state16(bool for_backward, bool bwd_states16, int64_t K, int64_t V, int64_t pairs, const at::Device& dev,
+                 const Scratch& sc, const at::Tensor& h0, const at::Tensor& final_state) {
   const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE", {"auto", "tf32", "bf16"});
-  const bool bwd16 = for_backward && want_bwd_states16();  // (the backward's knob, read there)
   if (!state16_eligible<T>(K, V, {&sc.w, &sc.kdec, &sc.u, &sc.gamma}, {&sc.states, &final_state, &h0})) return false;
-  if (for_backward) return bwd16;
+  if (for_backward) return bwd_states16;
   if (choice == 1) return false;
   if (choice == 2) return true;
   return 2 * pairs <= sm_count(dev.index());
@@ -1299,8 +1302,7 @@ PrepKernel choose_prep(const at::Tensor& q, const at::Tensor& k, const at::Tenso
   const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_PREP", {"auto", "fp64", "fp32", "bf16"});
   if (choice == 2 && !std::is_same<T, float>::value) return PrepKernel::kCompact;
   if ((choice == 0 || choice == 3) && std::is_same<T, at::BFloat16>::value && K == gdprep16::kC && V % 8 == 0 &&
-      reinterpret_cast<uintptr_t>(q.data_ptr()) % 16 == 0 && reinterpret_cast<uintptr_t>(k.data_ptr()) % 16 == 0 &&
-      reinterpret_cast<uintptr_t>(v.data_ptr()) % 16 == 0)
+      aligned_to(q, 16) && aligned_to(k, 16) && aligned_to(v, 16))
     return PrepKernel::kBf16;
   return PrepKernel::kFp64;
 }
@@ -1309,7 +1311,7 @@ template <typename T>
 void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                         const at::Tensor& g, const at::Tensor& beta, double scale, const Plan& plan,
                         const Shapes& s, const at::Tensor& h0, at::Tensor& final_state,
-                        Scratch& sc, bool for_backward) {
+                        Scratch& sc, bool for_backward, bool bwd_states16 = false) {
   constexpr bool kP = kPreciseFor<T>;
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fo = q.options().dtype(at::kFloat);
@@ -1361,7 +1363,7 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       launch_prep(gd_prep_kernel<T, kP>, kPrepSmem);
     }
   }
-  if (use_state16<T>(for_backward, K, V, plan.n_seqs * H, q.device(), sc, h0, final_state)) {
+  if (use_state16<T>(for_backward, bwd_states16, K, V, plan.n_seqs * H, q.device(), sc, h0, final_state)) {
     const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
     allow_smem(gd16::gd_state16_kernel<false>, gd16::kSmem);
     gd16::gd_state16_kernel<false><<<grid16, gd16::kNT, gd16::kSmem, stream>>>(
@@ -1428,6 +1430,7 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
   const Inputs in = kernel_inputs(q_, k_, v_, g_, beta_);
   const at::Tensor &q = in.q, &k = in.k, &v = in.v, &g = in.g, &beta = in.beta;
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
+  const bool bwd_states16 = want_bwd_states16();  // read (and checked) once, for every dtype and shape
   const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
   const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
   const at::Tensor dht = state_or_zeros(op, "dht", dht_, plan.n_seqs, s, q);
@@ -1446,7 +1449,7 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
       const int n_vt = static_cast<int>((V + kC - 1) / kC);
       Scratch sc;
       at::Tensor final_state = at::empty({plan.n_seqs, H, K, V}, fo);
-      run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, true);
+      run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, true, bwd_states16);
       at::Tensor G = at::empty({C, H, kC, V}, fo), Cq = at::empty({C, H, K, V}, fo);
       at::Tensor dstates = at::empty({C, H, K, V}, fo);
       if (C > 0) {
@@ -1456,7 +1459,7 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       }
       // the reverse pass on bf16 tensor cores (opt-in, HORIZONSTREAM_GD_BWD_STATES=bf16)
-      if (want_bwd_states16() && state16_eligible<T>(K, V, {&sc.kdec, &sc.w, &G, &Cq, &sc.gamma}, {&dstates, &dht, &dh0})) {
+      if (bwd_states16 && state16_eligible<T>(K, V, {&sc.kdec, &sc.w, &G, &Cq, &sc.gamma}, {&dstates, &dht, &dh0})) {
         const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
         allow_smem(gd16::gd_state16_kernel<true>, gd16::kSmemRev);
         gd16::gd_state16_kernel<true><<<grid16, gd16::kNT, gd16::kSmemRev, stream>>>(

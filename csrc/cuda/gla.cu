@@ -1041,6 +1041,34 @@ void launch_walk_split(const at::Tensor& x, const at::Tensor& y, const at::Tenso
 // The fused walk writes none, and the backward recomputes its own in fp32. Read at every call.
 bool want_bf16_deltas() { return env_choice("chunk_gla", "HORIZONSTREAM_GLA_FWD_DELTAS", {"auto", "fp32", "bf16"}) != 1; }
 
+// The bf16 forward's chunk outer products (gla16::chunk_outer16_kernel) over every (chunk, head,
+// 64×64 tile): ΔS into out as Out (fp32, or bf16 for state_scan16_kernel), decay and flags.
+template <typename G16, typename Out>
+void launch_outer16(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g, const Plan& plan,
+                    const GlaShapes& s, Out* out, float* decay, uint8_t* unsafe, cudaStream_t stream) {
+  const int n_tiles = ((s.K + kTile - 1) / kTile) * ((s.V + kTile - 1) / kTile);
+  const size_t smem = gla16::OuterSmem<G16>::kBytes;
+  allow_smem(gla16::chunk_outer16_kernel<G16, Out>, smem);
+  gla16::chunk_outer16_kernel<G16, Out><<<dim3(plan.n_chunks, s.H, n_tiles), gla16::kNT, smem, stream>>>(
+      reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()), reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()),
+      reinterpret_cast<const G16*>(g.data_ptr()), plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, out, decay,
+      unsafe);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// gla16::state_scan16_kernel over the bf16 ΔS in io (entering states written over them), with
+// the lookahead of every state scan (HORIZONSTREAM_GLA_SCAN, as launch_state_scan). V even.
+void launch_state_scan16(const Plan& plan, const GlaShapes& s, __nv_bfloat16* io, const float* decay,
+                         const float* start, float* finish, cudaStream_t stream) {
+  const int ahead = scan_lookahead_choice();
+  auto* kernel = ahead == 0 ? gla16::state_scan16_kernel<8>
+                 : ahead == 1 ? gla16::state_scan16_kernel<16> : gla16::state_scan16_kernel<32>;
+  const int64_t pairs = s.K * s.V / 2;
+  kernel<<<dim3(plan.n_seqs * s.H, (pairs + gla16::kScanThreads - 1) / gla16::kScanThreads), gla16::kScanThreads, 0,
+           stream>>>(io, decay, plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V, start, finish);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
 template <typename T, typename G>
 StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
                          const Plan& plan, const GlaShapes& s, at::Tensor& running,
@@ -1070,30 +1098,16 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
       C10_CUDA_KERNEL_LAUNCH_CHECK();
       return sp;
     }
-    if (mma16 && bf16_deltas && s.V % 2 == 0 && plan.n_chunks > 0) {
+    if (mma16 && bf16_deltas && plan.n_chunks > 0) {  // (mma16: V is a multiple of 8)
       // ΔS in bf16, then the scan writes each chunk's entering state over its ΔS
-      using G16 = gate16_t<G>;
       sp.decay = at::empty({plan.n_chunks, s.H, s.K}, fopts);
       sp.entering16 = at::empty({plan.n_chunks, s.H, s.K, s.V}, k.options().dtype(at::kBFloat16));
       auto* io = reinterpret_cast<__nv_bfloat16*>(sp.entering16.data_ptr());
-      const size_t smem = gla16::OuterSmem<G16>::kBytes;
-      allow_smem(gla16::chunk_outer16_kernel<G16, __nv_bfloat16>, smem);
-      gla16::chunk_outer16_kernel<G16, __nv_bfloat16><<<dim3(plan.n_chunks, s.H, n_kt * n_vt), gla16::kNT, smem, stream>>>(
-          reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()),
-          reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
-          plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, io, sp.decay.data_ptr<float>(),
-          sp.unsafe.data_ptr<uint8_t>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-      const int64_t pairs = s.K * s.V / 2;
+      launch_outer16<gate16_t<G>>(k, v, g, plan, s, io, sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>(),
+                                  stream);
       const at::Tensor start = running.clone();
-      // the lookahead of every state walk (HORIZONSTREAM_GLA_SCAN, as launch_state_scan)
-      const int ahead = scan_lookahead_choice();
-      auto* scan16 = ahead == 0 ? gla16::state_scan16_kernel<8>
-                     : ahead == 1 ? gla16::state_scan16_kernel<16> : gla16::state_scan16_kernel<32>;
-      scan16<<<dim3(plan.n_seqs * s.H, (pairs + gla16::kScanThreads - 1) / gla16::kScanThreads), gla16::kScanThreads,
-               0, stream>>>(io, sp.decay.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), s.H, s.K, s.V,
-                            start.data_ptr<float>(), running.data_ptr<float>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      launch_state_scan16(plan, s, io, sp.decay.data_ptr<float>(), start.data_ptr<float>(), running.data_ptr<float>(),
+                          stream);
       return sp;
     }
   }
@@ -1118,17 +1132,10 @@ StatePass run_state_pass(const at::Tensor& k, const at::Tensor& v, const at::Ten
                                              sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>(), stream,
                                              key_rows);
     } else if (mma16) {
-      using G16 = gate16_t<G>;
       sp.entering16 = at::empty({plan.n_chunks, s.H, s.K, s.V}, k.options().dtype(at::kBFloat16));
       entering = reinterpret_cast<__nv_bfloat16*>(sp.entering16.data_ptr());
-      const size_t smem = gla16::OuterSmem<G16>::kBytes;
-      allow_smem(gla16::chunk_outer16_kernel<G16>, smem);
-      gla16::chunk_outer16_kernel<G16><<<grid_o, gla16::kNT, smem, stream>>>(
-          reinterpret_cast<const __nv_bfloat16*>(k.data_ptr()),
-          reinterpret_cast<const __nv_bfloat16*>(v.data_ptr()), reinterpret_cast<const G16*>(g.data_ptr()),
-          plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, sp.states.data_ptr<float>(),
-          sp.decay.data_ptr<float>(), sp.unsafe.data_ptr<uint8_t>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      launch_outer16<gate16_t<G>>(k, v, g, plan, s, sp.states.data_ptr<float>(), sp.decay.data_ptr<float>(),
+                                  sp.unsafe.data_ptr<uint8_t>(), stream);
     }
   } else {
     TORCH_CHECK(!mma16 && !split16, "chunk_gla: the bf16 kernels were asked for ", k.scalar_type(), " inputs");
@@ -1463,23 +1470,20 @@ GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const
   };
   const GlaGrads sub = chunk_gla_bwd_cuda(keys(q), keys(k), values(v), keys(g), values(dout), state_blocks(dht),
                                           scale, state_blocks(h0), cu);
-  // Σ over vh (keys) or kh (values), accumulated in fp32. Where the partial gradients already
-  // have the output's dtype, one reduction in that dtype (torch accumulates bf16 and fp16 sums
-  // in fp32, then rounds once: the same values as an fp32 sum followed by a conversion) instead
-  // of an fp32 result and a second pass to convert it. At (4, 4096, 16, 128, 128) that is
-  // ~1 GB less traffic over the four gradients (run 16: the block backward ~1.2 ms over the sum
-  // of its block problems).
-  auto fold = [&](const at::Tensor& x, int64_t dim, int64_t last, at::ScalarType type) {
-    const at::Tensor blocks = x.reshape({s.B, s.T, s.H, nk, nv, 64});
-    if (x.scalar_type() == type) return blocks.sum(dim).reshape({s.B, s.T, s.H, last});
-    return blocks.sum(dim, false, at::kFloat).reshape({s.B, s.T, s.H, last}).to(type);
+  // Σ over vh (keys) or kh (values), in the partial gradients' own dtype, which is already the
+  // output's (dq, dk, dv q's, dg the gate's): torch accumulates bf16 and fp16 sums in fp32 and
+  // rounds once, the values of an fp32 sum followed by a conversion, in one pass instead of two
+  // (at (4, 4096, 16, 128, 128) ~1 GB less traffic over the four gradients; run 16 had the block
+  // backward ~1.2 ms over the sum of its block problems).
+  auto fold = [&](const at::Tensor& x, int64_t dim, int64_t last) {
+    return x.reshape({s.B, s.T, s.H, nk, nv, 64}).sum(dim).reshape({s.B, s.T, s.H, last});
   };
-  auto fold_keys = [&](const at::Tensor& x, at::ScalarType type) { return fold(x, 4, s.K, type); };
-  auto fold_values = [&](const at::Tensor& x, at::ScalarType type) { return fold(x, 3, s.V, type); };
+  auto fold_keys = [&](const at::Tensor& x) { return fold(x, 4, s.K); };
+  auto fold_values = [&](const at::Tensor& x) { return fold(x, 3, s.V); };
   const at::Tensor& dh0 = std::get<4>(sub);
   const int64_t N = dh0.size(0);
-  return {fold_keys(std::get<0>(sub), q.scalar_type()), fold_keys(std::get<1>(sub), k.scalar_type()),
-          fold_values(std::get<2>(sub), v.scalar_type()), fold_keys(std::get<3>(sub), std::get<3>(sub).scalar_type()),
+  return {fold_keys(std::get<0>(sub)), fold_keys(std::get<1>(sub)), fold_values(std::get<2>(sub)),
+          fold_keys(std::get<3>(sub)),
           dh0.reshape({N, s.H, nk, nv, 64, 64}).permute({0, 1, 2, 4, 3, 5}).reshape({N, s.H, s.K, s.V})};
 }
 

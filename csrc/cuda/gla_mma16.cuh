@@ -902,6 +902,51 @@ __global__ void __launch_bounds__(kNT) chunk_walk16_split_kernel(
   store_tile_frags(finish + (static_cast<int64_t>(n) * H + h) * KV, acc, k0, v0, K, V);
 }
 
+// dg's reverse cumulative sum over one chunk, shared by the two gradient kernels: sb (fp32,
+// rows of kLdB) holds each row's term q ⊙ dq − k ⊙ dk for this lane's channels c2, c2 + 1.
+// Warp w walks its kRows rows (kRows · warps = 64) from the last up, its segment total goes to
+// tot[w], and after a barrier every row adds the totals of the segments below it. Rows < L go
+// to dg_rows (the chunk's first row; row stride krow), the chunk total (row 0) from warp 0 to
+// dg_tot. The summation order depends on kRows, so the 4- and 8-warp kernels agree to
+// rounding, not bit for bit. Block-wide (a barrier).
+template <int kRows>
+__device__ __forceinline__ void dg_reverse_cumsum(float* sb, float* tot, int warp, int c2, int L,
+                                                  float* __restrict__ dg_rows, int64_t krow,
+                                                  float* __restrict__ dg_tot, int K) {
+  constexpr int kSegs = kC / kRows;
+  {
+    float a0 = 0.f, a1 = 0.f;
+#pragma unroll
+    for (int i = kRows - 1; i >= 0; --i) {
+      const int r = kRows * warp + i;
+      float2 t = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+      a0 += t.x;
+      a1 += t.y;
+      *reinterpret_cast<float2*>(sb + r * kLdB + c2) = make_float2(a0, a1);
+    }
+    *reinterpret_cast<float2*>(tot + warp * kW + c2) = make_float2(a0, a1);
+  }
+  __syncthreads();
+  float o0 = 0.f, o1 = 0.f;
+  for (int s2 = warp + 1; s2 < kSegs; ++s2) {
+    o0 += tot[s2 * kW + c2];
+    o1 += tot[s2 * kW + c2 + 1];
+  }
+  for (int i = 0; i < kRows; ++i) {
+    const int r = kRows * warp + i;
+    if (r >= L) break;
+    const float2 t = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
+    float* dst = dg_rows + r * krow;
+    if (c2 < K) dst[c2] = t.x + o0;
+    if (c2 + 1 < K) dst[c2 + 1] = t.y + o1;
+  }
+  if (warp == 0) {
+    const float2 first = *reinterpret_cast<const float2*>(sb + c2);  // row 0: the chunk total
+    if (c2 < K) dg_tot[c2] = first.x + o0;
+    if (c2 + 1 < K) dg_tot[c2 + 1] = first.y + o1;
+  }
+}
+
 // Shared memory of the gradient kernel: q, k (raw, or their gated hi planes in place), the
 // lo planes of the gated q and k (the q plane later holds k̂), v (later A), do, X (S, then
 // dH) as hi + lo, dA, the gate buffers, the segment totals.
@@ -1119,41 +1164,9 @@ __global__ void __launch_bounds__(kNT, 2) chunk_grad16_kernel(
       *reinterpret_cast<float2*>(sb + frag_row(2 * half) * kLdB + frag_col(nt, 0)) =
           make_float2(term[nt][2 * half], term[nt][2 * half + 1]);
   __syncwarp();  // the scan below reads the warp's own rows only
-  // reverse cumulative sum over the chunk's rows: warp w walks rows 16w + 15 … 16w of its
-  // lane's two channels, then adds the totals of the segments below it
-  {
-    float a0 = 0.f, a1 = 0.f;
-#pragma unroll
-    for (int i = 15; i >= 0; --i) {
-      const int r = 16 * warp + i;
-      float2 t = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
-      a0 += t.x;
-      a1 += t.y;
-      *reinterpret_cast<float2*>(sb + r * kLdB + c2) = make_float2(a0, a1);
-    }
-    *reinterpret_cast<float2*>(tot + warp * kW + c2) = make_float2(a0, a1);
-  }
-  __syncthreads();
-  {
-    float o0 = 0.f, o1 = 0.f;
-    for (int s2 = warp + 1; s2 < 4; ++s2) {
-      o0 += tot[s2 * kW + c2];
-      o1 += tot[s2 * kW + c2 + 1];
-    }
-    for (int i = 0; i < 16; ++i) {
-      const int r = 16 * warp + i;
-      if (r >= L) break;
-      const float2 t = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
-      float* dst = dg_local + (t0 + r) * krow + h * K;
-      if (c2 < K) dst[c2] = t.x + o0;
-      if (c2 + 1 < K) dst[c2 + 1] = t.y + o1;
-    }
-    if (warp == 0) {
-      const float2 first = *reinterpret_cast<const float2*>(sb + c2);  // row 0: the chunk total
-      if (c2 < K) dg_total[(c * H + h) * K + c2] = first.x + o0;
-      if (c2 + 1 < K) dg_total[(c * H + h) * K + c2 + 1] = first.y + o1;
-    }
-  }
+  // dg's reverse cumulative sum over the chunk, in 16-row pieces
+  dg_reverse_cumsum<16>(sb, tot, warp, c2, L, dg_local + t0 * krow + h * K, krow,
+                        dg_total + (c * H + h) * static_cast<int64_t>(K), K);
   // dv = Aᵀ do + k̂ dH: A in sv (rows: queries), keys of the warp's rows see queries ≥ 16w
   float acc_v[8][4];
   zero(acc_v);
@@ -1473,42 +1486,9 @@ __global__ void __launch_bounds__(kNT8, 2) chunk_grad16w_kernel(
       *reinterpret_cast<float2*>(sb + quad_row(rg, 2 * half) * kLdB + quad_col(hc, nt, 0)) =
           make_float2(term[nt][2 * half], term[nt][2 * half + 1]);
   __syncthreads();
-  // dg's reverse cumulative sum over the chunk: warp w walks rows 8w + 7 … 8w, then adds
-  // the totals of the segments below it. Summation order differs from the 4-warp kernel's
-  // (8-row pieces, not 16), so dg agrees with it to rounding, not bit for bit.
-  {
-    float a0 = 0.f, a1 = 0.f;
-#pragma unroll
-    for (int i = 7; i >= 0; --i) {
-      const int r = 8 * warp + i;
-      float2 t = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
-      a0 += t.x;
-      a1 += t.y;
-      *reinterpret_cast<float2*>(sb + r * kLdB + c2) = make_float2(a0, a1);
-    }
-    *reinterpret_cast<float2*>(tot + warp * kW + c2) = make_float2(a0, a1);
-  }
-  __syncthreads();
-  {
-    float o0 = 0.f, o1 = 0.f;
-    for (int s2 = warp + 1; s2 < 8; ++s2) {
-      o0 += tot[s2 * kW + c2];
-      o1 += tot[s2 * kW + c2 + 1];
-    }
-    for (int i = 0; i < 8; ++i) {
-      const int r = 8 * warp + i;
-      if (r >= L) break;
-      const float2 t = *reinterpret_cast<const float2*>(sb + r * kLdB + c2);
-      float* dst = dg_local + (t0 + r) * krow + h * K;
-      if (c2 < K) dst[c2] = t.x + o0;
-      if (c2 + 1 < K) dst[c2 + 1] = t.y + o1;
-    }
-    if (warp == 0) {
-      const float2 first = *reinterpret_cast<const float2*>(sb + c2);
-      if (c2 < K) dg_total[(c * H + h) * K + c2] = first.x + o0;
-      if (c2 + 1 < K) dg_total[(c * H + h) * K + c2 + 1] = first.y + o1;
-    }
-  }
+  // dg's reverse cumulative sum over the chunk, in 8-row pieces
+  dg_reverse_cumsum<8>(sb, tot, warp, c2, L, dg_local + t0 * krow + h * K, krow,
+                       dg_total + (c * H + h) * static_cast<int64_t>(K), K);
   // dv = Aᵀ do + k̂ dH on the quadrant (rows: keys)
   float acc_v[4][4];
   zero4(acc_v);
