@@ -319,7 +319,7 @@ def run(device: torch.device, dtype: torch.dtype, full: bool, progress=print,
                     cases.append(("chunk_gla", "horizonstream (bwd: 64-wide blocks)", "fwd+bwd", shape, bb,
                                   lambda xs: _with_env("HORIZONSTREAM_GLA_BWD128", "blocks",
                                                        _fwd_bwd(chunk_gla)(xs))))
-                    # the same block problems stacked over the batch, q, k, g read in place (opt-in)
+                    # the same block problems stacked over the batch, q, k, g read in place (auto's choice)
                     cases.append(("chunk_gla", "horizonstream (bwd: blocks over the batch)", "fwd+bwd", shape, bb,
                                   lambda xs: _with_env("HORIZONSTREAM_GLA_BWD128", "batch",
                                                        _fwd_bwd(chunk_gla)(xs))))
@@ -549,9 +549,12 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                               ("HORIZONSTREAM_GD_PREP", "fp32")))
             if dtype == torch.bfloat16:  # the bf16 forward state pass (K = 64): auto takes it where narrow
                 fits16 = lambda s: s[3] == 64 and s[4] % 16 == 0  # noqa: E731
-                # the backward's two state passes on bf16 tensor cores (opt-in, K = 64)
-                impls.append(("horizonstream (bwd: bf16 state passes)", call(chunk_gated_delta, fla_kw), fits16, 3,
-                              ("HORIZONSTREAM_GD_BWD_STATES", "bf16")))
+                # the backward's two state passes on bf16 tensor cores (K = 64; auto takes them where
+                # narrow) and on TF32 (auto's choice elsewhere), each where auto does not
+                impls.append(("horizonstream (bwd: bf16 state passes)", call(chunk_gated_delta, fla_kw),
+                              lambda s: fits16(s) and not auto_narrow(s), 3, ("HORIZONSTREAM_GD_BWD_STATES", "bf16")))
+                impls.append(("horizonstream (bwd: TF32 state passes)", call(chunk_gated_delta, fla_kw),
+                              lambda s: fits16(s) and auto_narrow(s), 3, ("HORIZONSTREAM_GD_BWD_STATES", "tf32")))
                 # the fp64-gate UT transform beside the default bf16 one (K = 64)
                 impls.append(("horizonstream (fp64 prep)", call(chunk_gated_delta, fla_kw),
                               lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_PREP", "fp64")))

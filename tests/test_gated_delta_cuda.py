@@ -431,7 +431,7 @@ def test_bf16_backward_state_passes_varlen_and_where_they_apply(monkeypatch):
     monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", "bf16")
     _check(torch.bfloat16, *xs, cu=cu)
 
-    def grads(choice, inputs):
+    def grads(choice, inputs, cu=cu):
         monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", choice)
         leaves = [x.clone().requires_grad_() for x in inputs[:5]] + [inputs[5].clone().requires_grad_()]
         o, ht = hk.chunk_gated_delta(*leaves[:5], initial_state=leaves[5], output_final_state=True, cu_seqlens=cu)
@@ -457,11 +457,17 @@ def test_bf16_backward_state_passes_varlen_and_where_they_apply(monkeypatch):
     for inputs in others:
         for x, y in zip(grads("bf16", inputs), grads("tf32", inputs)):
             assert torch.equal(x, y)
+    # auto: bf16 where the (sequence, head) pairs are at most half the SMs, TF32 beyond, bit for bit
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
+    wide = _inputs(sms, 70, 2, 64, 32, 1.0, torch.bfloat16, seed=33)  # 2·sms pairs, no cu_seqlens
+    for inputs, cu_in, same_as in ((xs, cu, "bf16"), (wide, None, "tf32")):
+        for x, y in zip(grads("auto", inputs, cu_in), grads(same_as, inputs, cu_in)):
+            assert torch.equal(x, y)
     monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", "tf32")
     leaves = [x.clone().requires_grad_() for x in xs[:5]]
     o, _ = hk.chunk_gated_delta(*leaves, cu_seqlens=cu)
     monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", "fp16")  # read by the backward
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_BWD_STATES must be tf32 or bf16, got 'fp16'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_BWD_STATES must be auto, tf32 or bf16, got 'fp16'"):
         o.float().sum().backward()
 
 

@@ -304,14 +304,14 @@ def test_auto_state_walk_choice(monkeypatch):
 def test_auto_backward_choices(monkeypatch):
     """HORIZONSTREAM_GLA_BWD_STATES=auto (the default) takes walk16 when the (sequence, head,
     state tile) triples fill half the SMs, else split16; HORIZONSTREAM_GLA_BWD128=auto (the
-    default) takes the 64-wide blocks for K or V > 64, whose stacked heads then decide the
-    state passes: bit for bit the named choices (and unset is auto)."""
+    default) takes the 64-wide blocks stacked over the batch for K or V > 64, whose block
+    problems then decide the state passes: bit for bit the named choices (and unset is auto)."""
     require_kernel("cuda")
     sms = torch.cuda.get_device_properties(0).multi_processor_count
     many = (max(1, -(-sms // 32)), 130, 16, 64, 64)  # B · 16 heads ≥ SMs / 2
     few = (1, 130, 2, 64, 64)                          # 2 triples
     wide = (1, 130, 2, 128, 128)                       # 8 stacked heads: few
-    for shape, named in ((many, ("walk16", "native")), (few, ("split16", "native")), (wide, ("split16", "blocks"))):
+    for shape, named in ((many, ("walk16", "native")), (few, ("split16", "native")), (wide, ("split16", "batch"))):
         q, k, v, g, h0 = _bf16_inputs(*shape, "mild", False, seed=sum(shape) + 1)
         grads = {}
         for choice in (("auto", "auto"), named, ("", "")):

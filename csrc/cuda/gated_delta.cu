@@ -1241,15 +1241,22 @@ struct Scratch {
 // serial critical path, the same test as by_state_cols (the (sequence, head) pairs at most
 // half the SMs): run 6 (H100, bf16) at the release shape, 16 pairs, forward 5.02 → 4.07 ms
 // with it; at (8, 2048), 128 pairs, 1.83 (TF32, 64 columns) against 1.88 ms, so not there.
-// HORIZONSTREAM_GD_BWD_STATES = tf32 (default) | bf16: the backward's two state passes (the
-// recomputed forward one and the reverse one) on gd_state16_kernel<false> / <true>, for the
-// same inputs; opt-in until run on a GPU. Run 16's profile at the release shape has them at
-// 1.59 + 1.69 of the 10.67 ms fwd+bwd (TF32, 16 columns), against 0.70 for the bf16 forward
-// pass. The backward's recomputation follows this knob, not HORIZONSTREAM_GD_STATE: with bf16
-// here and a TF32 forward, the gradients are those of states rounded differently from the
-// forward's (both within the bf16 bounds). Both read at every call; anything else is an error.
-bool want_bwd_states16() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_BWD_STATES", {"tf32", "bf16"}) == 1;
+// HORIZONSTREAM_GD_BWD_STATES = auto (default) | tf32 | bf16: the backward's two state passes
+// (the recomputed forward one and the reverse one) on gd_state16_kernel<false> / <true>, for
+// the same inputs. auto = bf16 by the forward's test (the (sequence, head) pairs at most half
+// the SMs): run 17 (H100, bf16) fwd+bwd ms, tf32 → bf16: the release shape (1, 35490, 16, 64,
+// 64), 16 pairs, 10.404 → 8.799; (8, 2048, 16, 64, 64), 128 pairs, 3.951 → 4.042. The
+// backward's recomputation follows this knob, not HORIZONSTREAM_GD_STATE: with bf16 here and a
+// TF32 forward, the gradients are those of states rounded differently from the forward's (both
+// within the bf16 bounds). Read at every call; anything else is an error.
+enum class BwdStates16 { kAuto, kTf32, kBf16 };
+BwdStates16 want_bwd_states16() {
+  return static_cast<BwdStates16>(
+      env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_BWD_STATES", {"auto", "tf32", "bf16"}));
+}
+bool bwd_states16_for(BwdStates16 choice, int64_t pairs, const at::Device& dev) {
+  if (choice != BwdStates16::kAuto) return choice == BwdStates16::kBf16;
+  return 2 * pairs <= sm_count(dev.index());
 }
 
 // Whether x's data starts at a multiple of `bytes` (an undefined tensor passes).
@@ -1430,8 +1437,9 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
   const Inputs in = kernel_inputs(q_, k_, v_, g_, beta_);
   const at::Tensor &q = in.q, &k = in.k, &v = in.v, &g = in.g, &beta = in.beta;
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
-  const bool bwd_states16 = want_bwd_states16();  // read (and checked) once, for every dtype and shape
+  const BwdStates16 bwd_states_wanted = want_bwd_states16();  // read (and checked) once, for every dtype and shape
   const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
+  const bool bwd_states16 = bwd_states16_for(bwd_states_wanted, plan.n_seqs * s.H, q.device());
   const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
   const at::Tensor dht = state_or_zeros(op, "dht", dht_, plan.n_seqs, s, q);
   const auto fo = q.options().dtype(at::kFloat);
@@ -1458,7 +1466,7 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
             plan.chunks.data_ptr<int64_t>(), H, K, V, G.data_ptr<float>(), Cq.data_ptr<float>());
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       }
-      // the reverse pass on bf16 tensor cores (opt-in, HORIZONSTREAM_GD_BWD_STATES=bf16)
+      // the reverse pass on bf16 tensor cores (HORIZONSTREAM_GD_BWD_STATES)
       if (bwd_states16 && state16_eligible<T>(K, V, {&sc.kdec, &sc.w, &G, &Cq, &sc.gamma}, {&dstates, &dht, &dh0})) {
         const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
         allow_smem(gd16::gd_state16_kernel<true>, gd16::kSmemRev);

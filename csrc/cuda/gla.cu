@@ -1247,19 +1247,18 @@ GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const
                                  const std::optional<at::Tensor>& cu, const GlaShapes& s, Grad16 grad16_wanted,
                                  BwdStates states_wanted, BlockReads how);
 
-// HORIZONSTREAM_GLA_BWD128 = auto (default) | native | blocks: the backward of bf16 inputs
-// whose K or V is a multiple of 64 above 64 (128: two tiles) on its own kernels (the TF32
-// chunk gradient kernel: 3.4 of the 7.2 ms fwd+bwd at (4, 4096, 16, 128, 128), run 14), or as
-// the K = V = 64 problems of its 64×64 state blocks, stacked as extra heads
-// (chunk_gla_bwd_by_blocks). auto = blocks: faster at both K = 128 shapes of run 15 (H100)
-// with every state-pass choice, native → blocks fwd+bwd ms: (4, 4096, 16, 128, 128) 7.096 →
-// 6.405 (TF32 states), 4.615 → 4.094 (walk16); (1, 16384, 8, 128, 128) 3.709 → 3.465, 2.926 →
-// 2.673 (split16). batch (opt-in until run on a GPU): the same block problems stacked over the
-// batch instead (value block vh, batch entry b → block batch vh·B + b; heads (h, kh)), so that
-// q, k and g are read in place, as 64-wide heads, modulo B·T rows (gla16::key_row), and only v
-// and do are copied: at (4, 4096, 16, 128, 128) ~1 GB less copying (benchmarks/NOTES.md). It
-// needs the split state passes and the 8-warp gradient kernel (the defaults); other choices
-// take the stacked copies. Read at every call.
+// HORIZONSTREAM_GLA_BWD128 = auto (default) | native | blocks | batch: the backward of bf16
+// inputs whose K or V is a multiple of 64 above 64 (128: two tiles) on its own kernels (the
+// TF32 chunk gradient kernel: 3.4 of the 7.2 ms fwd+bwd at (4, 4096, 16, 128, 128), run 14), or
+// as the K = V = 64 problems of its 64×64 state blocks: `blocks` stacks them as extra heads
+// (copies of q, k, g, v and do; chunk_gla_bwd_by_blocks); `batch` stacks them over the batch
+// instead (value block vh, batch entry b → block batch vh·B + b; heads (h, kh)), so that q, k
+// and g are read in place, as 64-wide heads, modulo B·T rows (gla16::key_row), and only v and
+// do are copied. batch needs the split state passes and the 8-warp gradient kernel (the
+// defaults); with other choices it takes blocks' copies. auto = batch. H100 fwd+bwd ms: run 15,
+// native → blocks, (4, 4096, 16, 128, 128) 7.096 → 6.405 (TF32 states), 4.615 → 4.094 (walk16);
+// (1, 16384, 8, 128, 128) 3.709 → 3.465, 2.926 → 2.673 (split16); run 17, blocks → batch with
+// the default state passes, 3.768 → 3.281 and 2.435 → 2.161. Read at every call.
 BlockReads want_blocks128() {
   return static_cast<BlockReads>(
       env_choice("chunk_gla", "HORIZONSTREAM_GLA_BWD128", {"auto", "native", "blocks", "batch"}));
@@ -1450,7 +1449,8 @@ GlaGrads chunk_gla_bwd_by_blocks(const at::Tensor& q, const at::Tensor& k, const
                                  BwdStates states_wanted, BlockReads how) {
   // the in-place reads need the kernels that can wrap the key rows, and q, k, g as they are
   // (contiguous, 16-byte aligned); a gate in another dtype than q is converted to fp32 anyway
-  const bool in_place = how == BlockReads::kBatch && grad16_wanted == Grad16::kMma16Wide &&
+  const bool in_place = (how == BlockReads::kBatch || how == BlockReads::kAuto) &&
+                        grad16_wanted == Grad16::kMma16Wide &&
                         states_wanted != BwdStates::kTf32 && q.is_contiguous() && k.is_contiguous() &&
                         g.is_contiguous() && aligned16(q) && aligned16(k) && aligned16(g);
   if (in_place) return chunk_gla_bwd_by_batch(q, k, v, g, dout, dht, scale, h0, cu, s, grad16_wanted, states_wanted);
