@@ -562,6 +562,9 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                               lambda s: fits16(s) and not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE", "bf16")))
                 impls.append(("horizonstream (TF32 state pass)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits16(s) and auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE", "tf32")))
+            # the backward's two state passes one after the other on one stream (auto: side by side)
+            impls.append(("horizonstream (bwd: one stream)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,
+                          ("HORIZONSTREAM_GD_BWD_STREAMS", "1")))
     if token:
         impls.append(("horizonstream token recurrence", call(fused_recurrent_gated_delta, fla_kw),
                       lambda s: True, 3))

@@ -471,6 +471,44 @@ def test_bf16_backward_state_passes_varlen_and_where_they_apply(monkeypatch):
         o.float().sum().backward()
 
 
+# HORIZONSTREAM_GD_BWD_STREAMS: the backward's reverse state pass on a second stream beside the
+# recomputed forward one (auto = 2) or after it (1): the same kernels on the same inputs, so the
+# same gradients bit for bit, with the bf16 and the TF32 state passes, dense and packed, also
+# when the caller runs on a stream of its own; a bad value raises.
+@pytest.mark.parametrize("states", ["bf16", "tf32"])
+def test_backward_on_two_streams_is_the_one_stream_backward(monkeypatch, states):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", states)
+    cu, packed = _packed(41)
+    dense = _inputs(2, 700, 3, 64, 64, 1.0, torch.bfloat16, seed=42)
+
+    def grads(streams, inputs, cu=None):
+        monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STREAMS", streams)
+        leaves = [x.clone().requires_grad_() for x in inputs]
+        o, ht = hk.chunk_gated_delta(*leaves[:5], initial_state=leaves[5], output_final_state=True, cu_seqlens=cu)
+        poison_cuda_cache("cuda")
+        return torch.autograd.grad(o.float().sum() + (ht * ht).sum(), leaves)
+
+    for inputs, cu_in in ((dense, None), (packed, cu)):
+        one = grads("1", inputs, cu_in)
+        for streams in ("2", "auto", ""):
+            for a, b in zip(grads(streams, inputs, cu_in), one):
+                assert torch.equal(a, b), streams
+    user = torch.cuda.Stream()
+    user.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(user):
+        got = grads("2", dense)
+    torch.cuda.current_stream().wait_stream(user)
+    for a, b in zip(got, grads("1", dense)):
+        assert torch.equal(a, b)
+    monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STREAMS", "")
+    leaves = [x.clone().requires_grad_() for x in dense[:5]]
+    o, _ = hk.chunk_gated_delta(*leaves)
+    monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STREAMS", "3")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_BWD_STREAMS must be auto, 1 or 2, got '3'"):
+        o.float().sum().backward()
+
+
 def test_matches_cpu_kernel():
     require_kernel("cuda")
     xs = _inputs(2, 190, 2, 64, 64, 2.0, torch.float32, seed=21)

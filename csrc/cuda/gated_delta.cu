@@ -55,6 +55,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <functional>
 #include <initializer_list>
 #include <type_traits>
 
@@ -1259,6 +1260,32 @@ bool bwd_states16_for(BwdStates16 choice, int64_t pairs, const at::Device& dev) 
   return 2 * pairs <= sm_count(dev.index());
 }
 
+// HORIZONSTREAM_GD_BWD_STREAMS = auto (default) | 1 | 2: the backward's reverse state pass (and
+// gd_bwd_pre_kernel, which feeds it) on a second stream beside the recomputed forward state
+// pass, or after it on one stream. Neither pass reads the other's results; each is a serial
+// walk over the chunks with one block per (sequence, head, column tile), 64 blocks at the
+// release shape, so on one stream ~half the SMs idle through both (0.70 + ~0.8 ms, run 16/17).
+// The same kernels on the same inputs either way: the gradients are bit for bit the same.
+// auto = 2. Read at every call; anything else is an error.
+bool want_bwd_two_streams() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_BWD_STREAMS", {"auto", "1", "2"}) != 1;
+}
+
+// A timing-free CUDA event for a fork / join between two streams (cudaEventRecord and
+// cudaStreamWaitEvent, which CUDA graph capture records as edges).
+class StreamEvent {
+ public:
+  StreamEvent() { C10_CUDA_CHECK(cudaEventCreateWithFlags(&event_, cudaEventDisableTiming)); }
+  ~StreamEvent() { cudaEventDestroy(event_); }  // the work it marks need not be done (CUDA defers)
+  StreamEvent(const StreamEvent&) = delete;
+  StreamEvent& operator=(const StreamEvent&) = delete;
+  void record(cudaStream_t on) const { C10_CUDA_CHECK(cudaEventRecord(event_, on)); }
+  void block(cudaStream_t waiter) const { C10_CUDA_CHECK(cudaStreamWaitEvent(waiter, event_, 0)); }
+
+ private:
+  cudaEvent_t event_ = nullptr;
+};
+
 // Whether x's data starts at a multiple of `bytes` (an undefined tensor passes).
 bool aligned_to(const at::Tensor& x, int bytes) {
   return !x.defined() || reinterpret_cast<uintptr_t>(x.data_ptr()) % bytes == 0;
@@ -1318,7 +1345,8 @@ template <typename T>
 void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                         const at::Tensor& g, const at::Tensor& beta, double scale, const Plan& plan,
                         const Shapes& s, const at::Tensor& h0, at::Tensor& final_state,
-                        Scratch& sc, bool for_backward, bool bwd_states16 = false) {
+                        Scratch& sc, bool for_backward, bool bwd_states16 = false,
+                        const std::function<void()>& after_prep = {}) {
   constexpr bool kP = kPreciseFor<T>;
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fo = q.options().dtype(at::kFloat);
@@ -1370,6 +1398,7 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       launch_prep(gd_prep_kernel<T, kP>, kPrepSmem);
     }
   }
+  if (after_prep) after_prep();  // the backward forks its second stream here (chunked_backward)
   if (use_state16<T>(for_backward, bwd_states16, K, V, plan.n_seqs * H, q.device(), sc, h0, final_state)) {
     const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
     allow_smem(gd16::gd_state16_kernel<false>, gd16::kSmem);
@@ -1440,6 +1469,7 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
   const BwdStates16 bwd_states_wanted = want_bwd_states16();  // read (and checked) once, for every dtype and shape
   const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
   const bool bwd_states16 = bwd_states16_for(bwd_states_wanted, plan.n_seqs * s.H, q.device());
+  const bool two_streams = want_bwd_two_streams();  // likewise
   const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
   const at::Tensor dht = state_or_zeros(op, "dht", dht_, plan.n_seqs, s, q);
   const auto fo = q.options().dtype(at::kFloat);
@@ -1457,37 +1487,62 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
       const int n_vt = static_cast<int>((V + kC - 1) / kC);
       Scratch sc;
       at::Tensor final_state = at::empty({plan.n_seqs, H, K, V}, fo);
-      run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, true, bwd_states16);
       at::Tensor G = at::empty({C, H, kC, V}, fo), Cq = at::empty({C, H, K, V}, fo);
       at::Tensor dstates = at::empty({C, H, K, V}, fo);
-      if (C > 0) {
-        gd_bwd_pre_kernel<T, kP><<<dim3(C, H, n_vt), kThreads, kPairSmem, stream>>>(
-            dout.data_ptr<T>(), sc.A.data_ptr<float>(), sc.qe.data_ptr<float>(),
-            plan.chunks.data_ptr<int64_t>(), H, K, V, G.data_ptr<float>(), Cq.data_ptr<float>());
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-      }
-      // the reverse pass on bf16 tensor cores (HORIZONSTREAM_GD_BWD_STATES)
-      if (bwd_states16 && state16_eligible<T>(K, V, {&sc.kdec, &sc.w, &G, &Cq, &sc.gamma}, {&dstates, &dht, &dh0})) {
-        const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
-        allow_smem(gd16::gd_state16_kernel<true>, gd16::kSmemRev);
-        gd16::gd_state16_kernel<true><<<grid16, gd16::kNT, gd16::kSmemRev, stream>>>(
-            sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
-            sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
-            dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(), dh0.data_ptr<float>());
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-      } else {
-        by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
-          constexpr int kVW = decltype(cols)::value;
-          const int n_sv = static_cast<int>((V + kVW - 1) / kVW);
-          const StateLayout lay = choose_state_layout(K, true, plan.n_seqs * H * n_sv, q.device());
-          allow_smem(gd_state_kernel<true, kP, kVW>, lay.bytes);
-          gd_state_kernel<true, kP, kVW><<<dim3(plan.n_seqs * H, n_sv), kThreads, lay.bytes, stream>>>(
-              sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
-              sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V, lay.stages,
-              dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(),
-              dh0.data_ptr<float>());
+      // The reverse state pass and its inputs (G, Cq from gd_bwd_pre_kernel) read the UT
+      // transform's kdec, w, gamma but not the recomputed forward states, so they can run on
+      // `on` beside the forward state pass.
+      auto reverse_passes = [&](cudaStream_t on) {
+        if (C > 0) {
+          gd_bwd_pre_kernel<T, kP><<<dim3(C, H, n_vt), kThreads, kPairSmem, on>>>(
+              dout.data_ptr<T>(), sc.A.data_ptr<float>(), sc.qe.data_ptr<float>(),
+              plan.chunks.data_ptr<int64_t>(), H, K, V, G.data_ptr<float>(), Cq.data_ptr<float>());
           C10_CUDA_KERNEL_LAUNCH_CHECK();
-        });
+        }
+        // the reverse pass on bf16 tensor cores (HORIZONSTREAM_GD_BWD_STATES)
+        if (bwd_states16 &&
+            state16_eligible<T>(K, V, {&sc.kdec, &sc.w, &G, &Cq, &sc.gamma}, {&dstates, &dht, &dh0})) {
+          const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
+          allow_smem(gd16::gd_state16_kernel<true>, gd16::kSmemRev);
+          gd16::gd_state16_kernel<true><<<grid16, gd16::kNT, gd16::kSmemRev, on>>>(
+              sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
+              sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
+              dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(), dh0.data_ptr<float>());
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        } else {
+          by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
+            constexpr int kVW = decltype(cols)::value;
+            const int n_sv = static_cast<int>((V + kVW - 1) / kVW);
+            const StateLayout lay = choose_state_layout(K, true, plan.n_seqs * H * n_sv, q.device());
+            allow_smem(gd_state_kernel<true, kP, kVW>, lay.bytes);
+            gd_state_kernel<true, kP, kVW><<<dim3(plan.n_seqs * H, n_sv), kThreads, lay.bytes, on>>>(
+                sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
+                sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), H, K, V, lay.stages,
+                dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(),
+                dh0.data_ptr<float>());
+            C10_CUDA_KERNEL_LAUNCH_CHECK();
+          });
+        }
+      };
+      if (two_streams) {
+        // Fork after the UT transform: the forward state pass is launched first on the
+        // caller's stream (so that its few serial blocks are placed before gd_bwd_pre's
+        // thousands), the reverse passes on a pool stream that waits for the transform only;
+        // the caller's stream then waits for them. Every tensor the side stream touches is
+        // allocated before the fork and freed after the join, on the caller's stream, so the
+        // caching allocator cannot hand their memory to later work before the side stream is
+        // done with it.
+        const c10::cuda::CUDAStream side = c10::cuda::getStreamFromPool(false, q.device().index());
+        const StreamEvent prepped, reversed;
+        run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, true, bwd_states16,
+                              [&] { prepped.record(stream); });
+        prepped.block(side);
+        reverse_passes(side.stream());
+        reversed.record(side);
+        reversed.block(stream);
+      } else {
+        run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, true, bwd_states16);
+        reverse_passes(stream.stream());
       }
       if (C > 0) {
         allow_smem(gd_grad_kernel<T, kP>, kGradSmem);
