@@ -21,7 +21,13 @@
 #   HS_PROFILE=1     per-kernel device time of each op at its bar shapes
 #                    (`python -m horizonstream_kernels.profile`), under HS_PROFILE_TIMEOUT
 #                    (default 240 s); HS_PROFILE_ARGS are added (e.g. "--only chunk_gla").
-#   HS_ORDER         the steps in order, from "tests profile bench model" (the default;
+#   HS_NCU           a kernel-name regex: Nsight Compute's stall, occupancy and memory sections
+#                    for its first HS_NCU_COUNT (default 1) launches while
+#                    `python -m horizonstream_kernels.profile --device cuda $HS_NCU_ARGS` runs
+#                    (e.g. HS_NCU=gd_prep16 HS_NCU_ARGS="--only chunk_gated_delta"), under
+#                    HS_NCU_TIMEOUT (default 180 s); step "ncu" of HS_ORDER (appended when
+#                    HS_NCU is set and HS_ORDER is not).
+#   HS_ORDER         the steps in order, from "tests profile bench model ncu" (the default;
 #                    "bench tests ..." when timings matter most).
 #   HS_SKIP_TESTS=1  runs no tests.
 #   HORIZONSTREAM_CUDA_SOURCES=gla (setup.py) builds only those CUDA files: a quicker call
@@ -170,14 +176,31 @@ run_profile() {
   bundle
 }
 
+run_ncu() {
+  [ -z "${HS_NCU:-}" ] && return
+  say "== ncu -k regex:$HS_NCU ${HS_NCU_ARGS:-}"
+  # shellcheck disable=SC2086
+  timeout "${HS_NCU_TIMEOUT:-180}" ncu --target-processes all -k "regex:$HS_NCU" -c "${HS_NCU_COUNT:-1}" \
+    --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
+    --section SchedulerStats --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
+    python3 -m horizonstream_kernels.profile --device cuda ${HS_NCU_ARGS:-} > "$LOGS/ncu.log" 2>&1
+  [ $? = 124 ] && say "   (cut by HS_NCU_TIMEOUT)"
+  grep -E "^  [a-z_].*\(|Duration|Registers Per|Achieved Occupancy|Theoretical Occupancy|Block Limit|Warp Cycles Per Issued|Stall|No Eligible|Issued Warp|Compute \(SM\) Throughput|Memory Throughput|DRAM Throughput|L1/TEX Hit|L2 Hit|==ERROR|==WARNING" \
+    "$LOGS/ncu.log" | head -80 >> "$SUMMARY"
+  bundle
+}
+
 # HS_ORDER: the steps in order (default: the profile — our kernels only, no autotuning —
 # before the baselines' benchmarks, so a call cut by its time limit still returns it)
-for step in ${HS_ORDER:-tests profile bench model}; do
+default_order="tests profile bench model"
+[ -n "${HS_NCU:-}" ] && default_order="$default_order ncu"
+for step in ${HS_ORDER:-$default_order}; do
   case $step in
     tests) [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests ;;
     profile) run_profile ;;
     bench) run_benchmarks ;;
     model) run_model ;;
+    ncu) run_ncu ;;
     *) say "HS_ORDER: unknown step $step" ;;
   esac
 done
