@@ -1260,13 +1260,14 @@ bool bwd_states16_for(BwdStates16 choice, int64_t pairs, const at::Device& dev) 
   return 2 * pairs <= sm_count(dev.index());
 }
 
-// HORIZONSTREAM_GD_BWD_STREAMS = auto (default) | 1 | 2: the backward's reverse state pass (and
-// gd_bwd_pre_kernel, which feeds it) on a second stream beside the recomputed forward state
-// pass, or after it on one stream. Neither pass reads the other's results; each is a serial
-// walk over the chunks with one block per (sequence, head, column tile), 64 blocks at the
-// release shape, so on one stream ~half the SMs idle through both (0.70 + ~0.8 ms, run 16/17).
-// The same kernels on the same inputs either way: the gradients are bit for bit the same.
-// auto = 2. Read at every call; anything else is an error.
+// HORIZONSTREAM_GD_BWD_STREAMS = auto (default) | 1 | 2: the backward's reverse state pass on a
+// second stream beside the recomputed forward state pass, or after it on one stream. Neither
+// pass reads the other's results; each is a serial walk over the chunks with one block per
+// (sequence, head, column tile), 64 blocks at the release shape, so on one stream ~half the
+// SMs idle through both. The same kernels on the same inputs either way: the gradients are bit
+// for bit the same. Run 18 (H100), with gd_bwd_pre on the side stream as well: release fwd+bwd
+// 8.715 → 8.260 ms (bf16), 15.848 → 13.854 (fp32); (8, 2048, 16, 64, 64) unchanged. auto = 2.
+// Read at every call; anything else is an error.
 bool want_bwd_two_streams() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_BWD_STREAMS", {"auto", "1", "2"}) != 1;
 }
@@ -1489,16 +1490,18 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
       at::Tensor final_state = at::empty({plan.n_seqs, H, K, V}, fo);
       at::Tensor G = at::empty({C, H, kC, V}, fo), Cq = at::empty({C, H, K, V}, fo);
       at::Tensor dstates = at::empty({C, H, K, V}, fo);
-      // The reverse state pass and its inputs (G, Cq from gd_bwd_pre_kernel) read the UT
-      // transform's kdec, w, gamma but not the recomputed forward states, so they can run on
-      // `on` beside the forward state pass.
-      auto reverse_passes = [&](cudaStream_t on) {
+      // G, Cq (gd_bwd_pre_kernel) and the reverse state pass read the UT transform's scratch
+      // but not the recomputed forward states, so the reverse pass can run on `on` beside the
+      // forward state pass.
+      auto bwd_pre = [&](cudaStream_t on) {
         if (C > 0) {
           gd_bwd_pre_kernel<T, kP><<<dim3(C, H, n_vt), kThreads, kPairSmem, on>>>(
               dout.data_ptr<T>(), sc.A.data_ptr<float>(), sc.qe.data_ptr<float>(),
               plan.chunks.data_ptr<int64_t>(), H, K, V, G.data_ptr<float>(), Cq.data_ptr<float>());
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         }
+      };
+      auto reverse_pass = [&](cudaStream_t on) {
         // the reverse pass on bf16 tensor cores (HORIZONSTREAM_GD_BWD_STATES)
         if (bwd_states16 &&
             state16_eligible<T>(K, V, {&sc.kdec, &sc.w, &G, &Cq, &sc.gamma}, {&dstates, &dht, &dh0})) {
@@ -1525,24 +1528,29 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
         }
       };
       if (two_streams) {
-        // Fork after the UT transform: the forward state pass is launched first on the
-        // caller's stream (so that its few serial blocks are placed before gd_bwd_pre's
-        // thousands), the reverse passes on a pool stream that waits for the transform only;
-        // the caller's stream then waits for them. Every tensor the side stream touches is
+        // Fork after the UT transform and gd_bwd_pre, both on the whole GPU on the caller's
+        // stream: then the two serial passes, each a few blocks per (sequence, head), start
+        // together, the forward one on the caller's stream and the reverse one on a pool
+        // stream, which the caller's stream then waits for. (Run 18 had gd_bwd_pre on the side
+        // stream too, squeezed onto the SMs the forward pass left: 0.46 ms of its own became
+        // ~0.7 ms ahead of the reverse pass.) Every tensor the side stream touches is
         // allocated before the fork and freed after the join, on the caller's stream, so the
         // caching allocator cannot hand their memory to later work before the side stream is
         // done with it.
         const c10::cuda::CUDAStream side = c10::cuda::getStreamFromPool(false, q.device().index());
-        const StreamEvent prepped, reversed;
-        run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, true, bwd_states16,
-                              [&] { prepped.record(stream); });
-        prepped.block(side);
-        reverse_passes(side.stream());
+        const StreamEvent fork, reversed;
+        run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, true, bwd_states16, [&] {
+          bwd_pre(stream.stream());
+          fork.record(stream);
+        });
+        fork.block(side);
+        reverse_pass(side.stream());
         reversed.record(side);
         reversed.block(stream);
       } else {
         run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, true, bwd_states16);
-        reverse_passes(stream.stream());
+        bwd_pre(stream.stream());
+        reverse_pass(stream.stream());
       }
       if (C > 0) {
         allow_smem(gd_grad_kernel<T, kP>, kGradSmem);
