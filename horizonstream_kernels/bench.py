@@ -562,6 +562,11 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                               lambda s: fits16(s) and not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE", "bf16")))
                 impls.append(("horizonstream (TF32 state pass)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits16(s) and auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE", "tf32")))
+                # the bf16 state passes with more copy stages in flight (where auto takes them)
+                for stages in ("3", "4"):
+                    impls.append((f"horizonstream (bf16 state passes: {stages} stages)",
+                                  call(chunk_gated_delta, fla_kw), lambda s: fits16(s) and auto_narrow(s), 3,
+                                  ("HORIZONSTREAM_GD_STATE16_STAGES", stages)))
             # the backward's two state passes one after the other on one stream (auto: side by side)
             impls.append(("horizonstream (bwd: one stream)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,
                           ("HORIZONSTREAM_GD_BWD_STREAMS", "1")))

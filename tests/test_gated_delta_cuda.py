@@ -509,6 +509,37 @@ def test_backward_on_two_streams_is_the_one_stream_backward(monkeypatch, states)
         o.float().sum().backward()
 
 
+# HORIZONSTREAM_GD_STATE16_STAGES: the bf16 state passes with 3 or 4 copy stages in flight
+# instead of 2: the same arithmetic in the same order, so the output, final state and every
+# gradient bit for bit those of 2 stages, on walks shorter than the stages (1 and 2 chunks), a
+# long one, and a packed batch with an empty sequence; a bad value raises.
+def test_bf16_state_pass_stages_change_nothing(monkeypatch):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "bf16")
+    monkeypatch.setenv("HORIZONSTREAM_GD_BWD_STATES", "bf16")
+    cu, packed = _packed(51)
+    cases = [(_inputs(1, 40, 2, 64, 32, 1.0, torch.bfloat16, seed=52), None),
+             (_inputs(2, 100, 2, 64, 64, 1.0, torch.bfloat16, seed=53), None),
+             (_inputs(1, 1500, 3, 64, 48, 0.3, torch.bfloat16, seed=54), None),
+             (packed, cu)]
+
+    def run(stages, inputs, cu):
+        monkeypatch.setenv("HORIZONSTREAM_GD_STATE16_STAGES", stages)
+        leaves = [x.clone().requires_grad_() for x in inputs]
+        o, ht = hk.chunk_gated_delta(*leaves[:5], initial_state=leaves[5], output_final_state=True, cu_seqlens=cu)
+        poison_cuda_cache("cuda")
+        return (o, ht) + torch.autograd.grad(o.float().sum() + (ht * ht).sum(), leaves)
+
+    for inputs, cu_in in cases:
+        two = run("2", inputs, cu_in)
+        for stages in ("3", "4"):
+            for a, b in zip(run(stages, inputs, cu_in), two):
+                assert torch.equal(a, b), stages
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE16_STAGES", "5")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_STATE16_STAGES must be 2, 3 or 4, got '5'"):
+        hk.chunk_gated_delta(*cases[1][0][:5])
+
+
 def test_matches_cpu_kernel():
     require_kernel("cuda")
     xs = _inputs(2, 190, 2, 64, 64, 2.0, torch.float32, seed=21)

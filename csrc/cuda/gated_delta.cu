@@ -1272,6 +1272,24 @@ bool want_bwd_two_streams() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_BWD_STREAMS", {"auto", "1", "2"}) != 1;
 }
 
+// HORIZONSTREAM_GD_STATE16_STAGES = 2 (default) | 3 | 4: the copy stages of gd_state16_kernel,
+// forward and reverse (gated_delta_state16.cuh says why more may pay). The same arithmetic in
+// the same order at every value, so the same states bit for bit. Read at every launch;
+// anything else is an error.
+template <typename F>
+void with_state16_stages(F&& launch) {
+  switch (env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE16_STAGES", {"2", "3", "4"})) {
+    case 1:
+      launch(std::integral_constant<int, 3>{});
+      break;
+    case 2:
+      launch(std::integral_constant<int, 4>{});
+      break;
+    default:
+      launch(std::integral_constant<int, 2>{});
+  }
+}
+
 // A timing-free CUDA event for a fork / join between two streams (cudaEventRecord and
 // cudaStreamWaitEvent, which CUDA graph capture records as edges).
 class StreamEvent {
@@ -1402,12 +1420,16 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   if (after_prep) after_prep();  // the backward forks its second stream here (chunked_backward)
   if (use_state16<T>(for_backward, bwd_states16, K, V, plan.n_seqs * H, q.device(), sc, h0, final_state)) {
     const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
-    allow_smem(gd16::gd_state16_kernel<false>, gd16::kSmem);
-    gd16::gd_state16_kernel<false><<<grid16, gd16::kNT, gd16::kSmem, stream>>>(
-        sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.u.data_ptr<float>(), nullptr, sc.gamma.data_ptr<float>(),
-        plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
-        h0.defined() ? h0.data_ptr<float>() : nullptr, sc.states.data_ptr<float>(), final_state.data_ptr<float>());
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    with_state16_stages([&](auto stages) {
+      constexpr int kS = decltype(stages)::value;
+      constexpr size_t bytes = gd16::smem_bytes<false, kS>();
+      allow_smem(gd16::gd_state16_kernel<false, kS>, bytes);
+      gd16::gd_state16_kernel<false, kS><<<grid16, gd16::kNT, bytes, stream>>>(
+          sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.u.data_ptr<float>(), nullptr,
+          sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
+          h0.defined() ? h0.data_ptr<float>() : nullptr, sc.states.data_ptr<float>(), final_state.data_ptr<float>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
     return;
   }
   by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
@@ -1506,12 +1528,16 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
         if (bwd_states16 &&
             state16_eligible<T>(K, V, {&sc.kdec, &sc.w, &G, &Cq, &sc.gamma}, {&dstates, &dht, &dh0})) {
           const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
-          allow_smem(gd16::gd_state16_kernel<true>, gd16::kSmemRev);
-          gd16::gd_state16_kernel<true><<<grid16, gd16::kNT, gd16::kSmemRev, on>>>(
-              sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
-              sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
-              dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(), dh0.data_ptr<float>());
-          C10_CUDA_KERNEL_LAUNCH_CHECK();
+          with_state16_stages([&](auto stages) {
+            constexpr int kS = decltype(stages)::value;
+            constexpr size_t bytes = gd16::smem_bytes<true, kS>();
+            allow_smem(gd16::gd_state16_kernel<true, kS>, bytes);
+            gd16::gd_state16_kernel<true, kS><<<grid16, gd16::kNT, bytes, on>>>(
+                sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
+                sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
+                dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(), dh0.data_ptr<float>());
+            C10_CUDA_KERNEL_LAUNCH_CHECK();
+          });
         } else {
           by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
             constexpr int kVW = decltype(cols)::value;

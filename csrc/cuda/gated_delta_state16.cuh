@@ -36,13 +36,24 @@ constexpr int kNT = kWarps * 32;
 constexpr int kLdK = kC + 8;    // bf16 [64][72] tiles: 144-byte rows, ldmatrix phases on distinct banks
 constexpr int kLdN = kCols + 8; // bf16 [64][24] tiles: 48-byte rows, likewise
 
-// Shared memory: two stages of fp32 copies {W [64][64], kdec [64][64], U [64][16], γ [64]},
+// Shared memory: kStages stages of fp32 copies {W [64][64], kdec [64][64], U [64][16], γ [64]},
 // then the bf16 tiles W16, kdec16 [64][72] and S16, nv16 [64][24].
+//
+// Stages (HORIZONSTREAM_GD_STATE16_STAGES = 2 (default) | 3 | 4): the chunks whose copies are
+// in flight ahead of the one being walked, minus one. Why more than 2 may pay: at the release
+// shape a step takes ~1.28 µs (0.71 ms / 555 chunks, run 18) while its arithmetic and barriers
+// count to ~0.8 µs; each step's 36 KB come from DRAM (the scratch, 0.58 GB, is far past the
+// L2), and with one chunk of lookahead that copy has only one step's time to land, about its
+// DRAM latency plus its transfer at one SM's share of the bandwidth. Opt-in until timed.
 constexpr int kStageFloats = 2 * kC * kC + kC * kCols + kC;
-constexpr size_t kSmem = sizeof(float) * 2 * kStageFloats + sizeof(E) * (2 * kC * kLdK + 2 * kC * kLdN);
+constexpr size_t kTiles16 = sizeof(E) * (2 * kC * kLdK + 2 * kC * kLdN);
 // The reverse pass stages the Y tile ([64][16] fp32) too.
 constexpr int kStageFloatsRev = kStageFloats + kC * kCols;
-constexpr size_t kSmemRev = sizeof(float) * 2 * kStageFloatsRev + sizeof(E) * (2 * kC * kLdK + 2 * kC * kLdN);
+template <bool kReverse, int kStages>
+constexpr size_t smem_bytes() {
+  return sizeof(float) * kStages * (kReverse ? kStageFloatsRev : kStageFloats) + kTiles16;
+}
+static_assert(smem_bytes<true, 4>() <= 227 * 1024, "four reverse stages fit one SM's shared memory");
 
 __device__ __forceinline__ void cp16(void* dst, const void* src) {
   asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(m16::smem_addr(dst)), "l"(src) : "memory");
@@ -62,7 +73,7 @@ __device__ __forceinline__ void wait_group() {
 // kdec, Qm = W, X = G in, dU out, Y = C = qeᵀ dO [chunk·H + h][64][V]:
 //   saved = dS;  dU = G + kdec dS;  dS ← diag(γ) dS + C − Wᵀ dU,
 // start = the final state's gradient (or nullptr), finish = the initial state's.
-template <bool kReverse = false>
+template <bool kReverse = false, int kStages = 2>
 __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict__ P, const float* __restrict__ Qm,
                                                          float* X, const float* __restrict__ Y,
                                                          const float* __restrict__ gamma,
@@ -72,7 +83,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict
   extern __shared__ __align__(16) unsigned char smem[];
   constexpr int kStage = kReverse ? kStageFloatsRev : kStageFloats;
   float* stage_base = reinterpret_cast<float*>(smem);
-  E* sW = reinterpret_cast<E*>(stage_base + 2 * kStage);
+  E* sW = reinterpret_cast<E*>(stage_base + kStages * kStage);
   E* sKd = sW + kC * kLdK;
   E* sS = sKd + kC * kLdK;
   E* sN = sS + kC * kLdN;
@@ -136,15 +147,27 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const float* __restrict
   const int at_k = (lane & 7) + ((lane >> 4) << 3), at_m = 16 * warp + (((lane >> 3) & 1) << 3);
   const int b_row = lane & 15, b_col = (lane >> 4) << 3;
 
-  if (count > 0) prefetch(0, 0);
+  // chunks 0 … kStages − 2 in flight before the walk; one commit group per chunk, so that
+  // "all but the newest kStages − 1 groups done" means this chunk's copies are done
+  for (int64_t it = 0; it < kStages - 1 && it < count; ++it) prefetch(it, static_cast<int>(it));
   for (int64_t it = 0; it < count; ++it) {
-    const int st = static_cast<int>(it & 1);
-    if (it + 1 < count) {
-      // stage st ^ 1 was last read (W, kdec, U, γ; reverse: C) before the third barrier of iteration it − 1
-      prefetch(it + 1, st ^ 1);
-      wait_group<1>();
+    const int st = static_cast<int>(it % kStages);
+    const int64_t ahead = it + kStages - 1;
+    if (ahead < count) {
+      // stage ahead % kStages = (it − 1) % kStages was last read (W, kdec, U, γ; reverse: C)
+      // before the third barrier of iteration it − 1
+      prefetch(ahead, static_cast<int>(ahead % kStages));
+      wait_group<kStages - 1>();
     } else {
-      wait_group<0>();
+      // the groups still allowed in flight: those of the chunks after this one
+      const int64_t after = count - 1 - it;
+      if (after >= 2) {
+        wait_group<2>();
+      } else if (after == 1) {
+        wait_group<1>();
+      } else {
+        wait_group<0>();
+      }
     }
     __syncthreads();  // this chunk's copies visible; every warp past the last chunk's products
     const int64_t ch = chunk_at(it) * H + h;
