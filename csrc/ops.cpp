@@ -60,6 +60,14 @@ TORCH_LIBRARY(horizonstream, m) {
   m.def(
       "chunk_gated_delta_fwd(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, float scale, "
       "Tensor? initial_state, Tensor? cu_seqlens) -> (Tensor o, Tensor final_state)");
+  // chunk_gated_delta_fwd of gated_delta_prepare's outputs, that preparation done inside the
+  // chunk transform where the CUDA kernel can (bf16, K = 64), else the two ops; forward only
+  // (CUDA; chunk_gated_delta takes it for calls that need no gradient, when
+  // HORIZONSTREAM_GD_FUSED_PREPARE=on).
+  m.def(
+      "chunk_gated_delta_prepared_fwd(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, Tensor? A_log, "
+      "Tensor? dt_bias, float scale, Tensor? initial_state, Tensor? cu_seqlens, bool l2norm, bool gate) "
+      "-> (Tensor o, Tensor final_state)");
   m.def(
       "chunk_gated_delta_bwd(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, Tensor do, "
       "Tensor? dht, float scale, Tensor? initial_state, Tensor? cu_seqlens) "

@@ -460,6 +460,7 @@ GD_GPU_SHAPES = [(1, 35490, 16, 64, 64), (8, 2048, 16, 64, 64)]
 GD_CPU_SHAPES = [(1, 2048, 4, 64, 64), (1, 8192, 4, 64, 64)]
 # The plain-PyTorch chunked form takes seconds per call on the CPU: without --full it is
 # only timed up to this many tokens (with --full at every CPU shape).
+FUSED_PREPARE_ROW = "horizonstream (fused prepare)"  # forward only: the op has no backward
 GD_CPU_REFERENCE_MAX_TOKENS = 2048
 
 
@@ -567,6 +568,10 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                     impls.append((f"horizonstream (bf16 state passes: {stages} stages)",
                                   call(chunk_gated_delta, fla_kw), lambda s: fits16(s) and auto_narrow(s), 3,
                                   ("HORIZONSTREAM_GD_STATE16_STAGES", stages)))
+            # the in-op norm and gate inside the bf16 transform, for calls without gradients
+            # (HORIZONSTREAM_GD_FUSED_PREPARE=on; a forward-only row)
+            impls.append((FUSED_PREPARE_ROW, call(chunk_gated_delta, fla_kw), lambda s: True, 3,
+                          ("HORIZONSTREAM_GD_FUSED_PREPARE", "on")))
             # the backward's two state passes one after the other on one stream (auto: side by side)
             impls.append(("horizonstream (bwd: one stream)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,
                           ("HORIZONSTREAM_GD_BWD_STREAMS", "1")))
@@ -587,7 +592,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                 cases.append((name, fn, "fwd", shape, reps, env))
                 # the token recurrence's backward is the chunked one: on a GPU its fwd+bwd row
                 # would only repeat that timing
-                if not (on_gpu and name == "horizonstream token recurrence"):
+                if not (on_gpu and name == "horizonstream token recurrence") and name != FUSED_PREPARE_ROW:
                     cases.append((name, fn, "fwd+bwd", shape, reps, env))
         if shape[0] * shape[1] <= NAIVE_MAX_TOKENS and not on_gpu:
             cases.append(("naive recurrence", call(naive_recurrent_gated_delta, reference_kw), "fwd", shape, 1, []))

@@ -21,6 +21,7 @@ gradients).
 """
 from __future__ import annotations
 
+import os
 from typing import Optional
 
 import torch
@@ -54,6 +55,9 @@ CHUNK_KERNEL = "horizonstream::chunk_gated_delta_fwd"
 RECURRENT_KERNEL = "horizonstream::gated_delta_fwd"
 STEP_KERNEL = "horizonstream::gated_delta_step_"
 PREPARE_KERNEL = "horizonstream::gated_delta_prepare"
+# chunk_gated_delta_fwd with the in-op norm and gate done inside the chunk transform (CUDA,
+# forward only; see _prepared_forward_wanted)
+PREPARED_KERNEL = "horizonstream::chunk_gated_delta_prepared_fwd"
 
 
 def _register(fwd_name: str, bwd_name: str) -> None:
@@ -96,6 +100,12 @@ def _register(fwd_name: str, bwd_name: str) -> None:
 if _extension.extension_loaded():
     _register("gated_delta_fwd", "gated_delta_bwd")
     _register("chunk_gated_delta_fwd", "chunk_gated_delta_bwd")
+
+    @torch.library.register_fake(PREPARED_KERNEL)
+    def _prepared_fwd_fake(q, k, v, g, beta, A_log, dt_bias, scale, initial_state, cu_seqlens, l2norm, gate):
+        B, T, H, K = q.shape
+        N = B if cu_seqlens is None else cu_seqlens.shape[0] - 1
+        return v.new_empty(v.shape), q.new_empty(N, H, K, v.shape[-1], dtype=torch.float32)
 
     @torch.library.register_fake("horizonstream::gated_delta_step_")
     def _step_fake(q, k, v, g, beta, state, scale):
@@ -404,6 +414,25 @@ def chunk_gated_delta(
                         A_log, dt_bias, cu_seqlens, backend, check_gates, state_v_first)
 
 
+def _prepared_forward_wanted(kernel, q, k, v, g, beta, h0, A_log, dt_bias, l2norm) -> bool:
+    """Whether this chunk_gated_delta call takes chunk_gated_delta_prepared_fwd: the in-op norm
+    and gate inside the chunk transform (bit for bit the two-op result; it saves the separate
+    prepare pass). HORIZONSTREAM_GD_FUSED_PREPARE = off (default until timed on a GPU) | on;
+    only for CUDA calls that need no gradient (the op has no backward) and that the fused
+    prepare kernel's dtypes cover (otherwise the two ops run, as without it)."""
+    choice = os.environ.get("HORIZONSTREAM_GD_FUSED_PREPARE", "") or "off"
+    if choice not in ("off", "on"):
+        raise ValueError(f"chunk_gated_delta: HORIZONSTREAM_GD_FUSED_PREPARE must be off or on, got {choice!r}")
+    if choice == "off" or kernel != CHUNK_KERNEL or q.device.type != "cuda" or not (l2norm or A_log is not None):
+        return False
+    if not _extension.kernel_for(PREPARED_KERNEL, q.device):
+        return False
+    if q.dtype not in _FUSED_PREPARE_DTYPES or q.shape[-1] > 256 or g.dtype not in _FUSED_PREPARE_DTYPES:
+        return False
+    tensors = [x for x in (q, k, v, g, beta, h0, A_log, dt_bias) if x is not None]
+    return not (torch.is_grad_enabled() and any(x.requires_grad for x in tensors))
+
+
 def _gated_delta(op, kernel, reference_fn, q, k, v, g, beta, scale, initial_state, output_final_state,
                  use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens, backend, check_gates, state_v_first):
     """Validates, then runs `reference_fn` (on the raw arguments: it applies the gate and
@@ -417,10 +446,15 @@ def _gated_delta(op, kernel, reference_fn, q, k, v, g, beta, scale, initial_stat
                              use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens)
     else:
         q, k, v, g, beta, scale, h0, cu, A_log, dt_bias = checked
-        q, k, g = _prepare_inputs(q, k, g, A_log, dt_bias, use_qk_l2norm_in_kernel)
-        beta = beta.contiguous()
-        kernel_op = getattr(torch.ops.horizonstream, kernel.split("::")[1])
-        o, ht = kernel_op(q, k, v, g, beta, scale, h0, cu)
+        if _prepared_forward_wanted(kernel, q, k, v, g, beta, h0, A_log, dt_bias, use_qk_l2norm_in_kernel):
+            o, ht = torch.ops.horizonstream.chunk_gated_delta_prepared_fwd(
+                q, k, v, g, beta.contiguous(), A_log, dt_bias, scale, h0, cu,
+                bool(use_qk_l2norm_in_kernel), A_log is not None)
+        else:
+            q, k, g = _prepare_inputs(q, k, g, A_log, dt_bias, use_qk_l2norm_in_kernel)
+            beta = beta.contiguous()
+            kernel_op = getattr(torch.ops.horizonstream, kernel.split("::")[1])
+            o, ht = kernel_op(q, k, v, g, beta, scale, h0, cu)
     return o, (state_from_kv(ht, state_v_first) if output_final_state else None)
 
 

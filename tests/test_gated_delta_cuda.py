@@ -540,6 +540,76 @@ def test_bf16_state_pass_stages_change_nothing(monkeypatch):
         hk.chunk_gated_delta(*cases[1][0][:5])
 
 
+# HORIZONSTREAM_GD_FUSED_PREPARE=on: calls that need no gradient take
+# chunk_gated_delta_prepared_fwd, whose bf16 transform does the in-op L2 norm and gate itself
+# with gated_delta_prepare's arithmetic: the output and final state bit for bit those of the
+# two ops, for each combination of norm and gate, a bf16 and an fp32 raw gate, no dt_bias,
+# a packed batch with initial states, T off the chunk grid; inputs the fused kernel does not
+# cover (fp16, fp32, K = 128) take the two ops inside the same op (again bit for bit). Calls
+# that need gradients keep the autograd path; a bad value raises.
+def _raw_gate_inputs(B, T, H, K, V, dtype, g_dtype, seed, n_states=None):
+    gen = torch.Generator(device="cuda").manual_seed(seed)
+    r = lambda *s: torch.randn(*s, device="cuda", generator=gen)  # noqa: E731
+    q, k, v = r(B, T, H, K).to(dtype), r(B, T, H, K).to(dtype), r(B, T, H, V).to(dtype)
+    graw = r(B, T, H, K).to(g_dtype)
+    beta = torch.rand(B, T, H, device="cuda", generator=gen)
+    A_log = torch.empty(H, device="cuda").uniform_(1, 16, generator=gen).log()
+    dt = torch.exp(torch.empty(H * K, device="cuda").uniform_(0, 1, generator=gen) * 4.6 - 6.9)
+    dt_bias = dt + torch.log(-torch.expm1(-dt))
+    h0 = r(n_states or B, H, K, V) * 0.5
+    return q, k, v, graw, beta, A_log, dt_bias, h0
+
+
+@pytest.mark.parametrize("l2norm,gate,dt_too,g_dtype", [
+    (True, True, True, torch.bfloat16),   # the release's flags
+    (True, True, True, torch.float32),
+    (True, True, False, torch.bfloat16),
+    (False, True, True, torch.bfloat16),
+    (True, False, False, torch.bfloat16),  # g is then the log decay itself
+])
+def test_fused_prepare_forward_is_the_two_op_forward(monkeypatch, l2norm, gate, dt_too, g_dtype):
+    require_kernel("cuda")
+    lens = [70, 0, 1, 128, 63, 200]
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    dense = _raw_gate_inputs(2, 333, 3, 64, 64, torch.bfloat16, g_dtype, seed=61)
+    packed = _raw_gate_inputs(1, sum(lens), 2, 64, 48, torch.bfloat16, g_dtype, seed=62, n_states=len(lens))
+    others = [_raw_gate_inputs(1, 150, 2, 64, 64, torch.float16, g_dtype, seed=63),
+              _raw_gate_inputs(1, 150, 2, 64, 64, torch.float32, torch.float32, seed=64),
+              _raw_gate_inputs(1, 150, 2, 128, 64, torch.bfloat16, g_dtype, seed=65)]
+
+    def run(choice, xs, cu=None):
+        q, k, v, graw, beta, A_log, dt_bias, h0 = xs
+        g = graw if gate else -F.softplus(graw.float()).to(g_dtype)  # without the gate: a log decay
+        monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_PREPARE", choice)
+        poison_cuda_cache("cuda")
+        with torch.no_grad():
+            return hk.chunk_gated_delta(q, k, v, g, beta, initial_state=h0, output_final_state=True,
+                                        use_qk_l2norm_in_kernel=l2norm, A_log=A_log if gate else None,
+                                        dt_bias=dt_bias if gate and dt_too else None, cu_seqlens=cu)
+
+    for xs, cu_in in [(dense, None), (packed, cu)] + [(x, None) for x in others]:
+        a, b = run("on", xs, cu_in), run("off", xs, cu_in)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+        assert torch.isfinite(a[0]).all()
+    # the fused kernel ran: the same forward from the op itself, and the op is not the two-op
+    # path by accident (its fake kernel and schema are sound)
+    q, k, v, graw, beta, A_log, dt_bias, h0 = dense
+    torch.library.opcheck(torch.ops.horizonstream.chunk_gated_delta_prepared_fwd,
+                          (q, k, v, graw, beta, A_log if gate else None, dt_bias if gate and dt_too else None,
+                           0.125, h0, None, l2norm, gate),
+                          test_utils=("test_schema", "test_faketensor"))
+    # gradients: the autograd path, whatever the knob
+    monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_PREPARE", "on")
+    leaves = [x.clone().requires_grad_() for x in (q, k, v)]
+    o, _ = hk.chunk_gated_delta(*leaves, graw, beta, use_qk_l2norm_in_kernel=l2norm,
+                                A_log=A_log if gate else None, dt_bias=dt_bias if gate and dt_too else None)
+    assert all(gr is not None for gr in torch.autograd.grad(o.float().sum(), leaves))
+    monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_PREPARE", "yes")
+    with pytest.raises(ValueError, match="HORIZONSTREAM_GD_FUSED_PREPARE must be off or on, got 'yes'"):
+        with torch.no_grad():
+            hk.chunk_gated_delta(q, k, v, graw, beta, use_qk_l2norm_in_kernel=True, A_log=A_log)
+
+
 def test_matches_cpu_kernel():
     require_kernel("cuda")
     xs = _inputs(2, 190, 2, 64, 64, 2.0, torch.float32, seed=21)

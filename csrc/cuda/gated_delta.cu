@@ -47,6 +47,7 @@
 // ≈ fp32 accuracy) for fp32 and fp16 inputs, one product for bf16. No atomics: results are
 // deterministic.
 #include <ATen/ATen.h>
+#include <ATen/core/dispatch/Dispatcher.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
@@ -1350,6 +1351,14 @@ bool use_state16(bool for_backward, bool bwd_states16, int64_t K, int64_t V, int
 // release shape (1, 35490, 16, 64, 64) 2.816 / 2.508 / 2.070; (8, 2048, 16, 64, 64) 1.214 /
 // 1.092 / 0.917. Read at every call; anything else is an error.
 enum class PrepKernel { kFp64, kCompact, kBf16 };
+
+// The in-op norm and gate done inside gd_prep16 (chunk_gated_delta_prepared_fwd): then q and k
+// are the raw inputs and g the raw gate (fp32 or bf16).
+struct Prepared {
+  const float* A_log;    // [H] fp32, or nullptr without the gate
+  const float* dt_bias;  // [H·K] fp32, or nullptr
+  bool l2norm, gate;
+};
 template <typename T>
 PrepKernel choose_prep(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, int64_t K, int64_t V) {
   const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_PREP", {"auto", "fp64", "fp32", "bf16"});
@@ -1365,7 +1374,7 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
                         const at::Tensor& g, const at::Tensor& beta, double scale, const Plan& plan,
                         const Shapes& s, const at::Tensor& h0, at::Tensor& final_state,
                         Scratch& sc, bool for_backward, bool bwd_states16 = false,
-                        const std::function<void()>& after_prep = {}) {
+                        const std::function<void()>& after_prep = {}, const Prepared* prepared = nullptr) {
   constexpr bool kP = kPreciseFor<T>;
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fo = q.options().dtype(at::kFloat);
@@ -1396,19 +1405,33 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     const PrepKernel which = choose_prep<T>(q, k, v, K, V);
+    TORCH_CHECK(prepared == nullptr || which == PrepKernel::kBf16,
+                "chunk_gated_delta: internal error: raw inputs given to a transform without the in-op preparation");
     if constexpr (std::is_same<T, at::BFloat16>::value) {
       if (which == PrepKernel::kBf16) {
         using gdprep16::E;
-        allow_smem(gdprep16::gd_prep16_kernel, gdprep16::Smem::kBytes);
-        // g is fp32 and contiguous (kernel_inputs), so its rows of 64 are 256-byte aligned
-        gdprep16::gd_prep16_kernel<<<dim3(C, H), gdprep16::kNT, gdprep16::Smem::kBytes, stream>>>(
-            reinterpret_cast<const E*>(q.data_ptr<T>()), reinterpret_cast<const E*>(k.data_ptr<T>()),
-            reinterpret_cast<const E*>(v.data_ptr<T>()), g.data_ptr<float>(), beta.data_ptr<float>(),
-            plan.chunks.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), static_cast<float>(scale),
-            sc.qe.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), sc.u.data_ptr<float>(),
-            sc.A.data_ptr<float>(), sc.gamma.data_ptr<float>(), for_backward ? sc.M.data_ptr<float>() : nullptr,
-            for_backward ? sc.Tinv.data_ptr<float>() : nullptr, for_backward ? sc.ke.data_ptr<float>() : nullptr);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
+        // g is contiguous (kernel_inputs; the prepared op's raw gate likewise), so its rows of
+        // 64 are 128- or 256-byte aligned
+        auto launch16 = [&](auto kernel, const auto* gate_in) {
+          allow_smem(kernel, gdprep16::Smem::kBytes);
+          kernel<<<dim3(C, H), gdprep16::kNT, gdprep16::Smem::kBytes, stream>>>(
+              reinterpret_cast<const E*>(q.data_ptr<T>()), reinterpret_cast<const E*>(k.data_ptr<T>()),
+              reinterpret_cast<const E*>(v.data_ptr<T>()), gate_in, beta.data_ptr<float>(),
+              plan.chunks.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), static_cast<float>(scale),
+              sc.qe.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), sc.u.data_ptr<float>(),
+              sc.A.data_ptr<float>(), sc.gamma.data_ptr<float>(), for_backward ? sc.M.data_ptr<float>() : nullptr,
+              for_backward ? sc.Tinv.data_ptr<float>() : nullptr, for_backward ? sc.ke.data_ptr<float>() : nullptr,
+              prepared ? prepared->A_log : nullptr, prepared ? prepared->dt_bias : nullptr,
+              prepared != nullptr && prepared->l2norm, prepared != nullptr && prepared->gate);
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        };
+        if (prepared == nullptr) {
+          launch16(gdprep16::gd_prep16_kernel<float, false>, g.data_ptr<float>());
+        } else if (g.scalar_type() == at::kBFloat16) {
+          launch16(gdprep16::gd_prep16_kernel<E, true>, reinterpret_cast<const E*>(g.data_ptr<at::BFloat16>()));
+        } else {
+          launch16(gdprep16::gd_prep16_kernel<float, true>, g.data_ptr<float>());
+        }
       }
     }
     if (which == PrepKernel::kCompact) {
@@ -1472,6 +1495,72 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cuda(
         sc.states.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, o.data_ptr<T>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
+  return {o, final_state};
+}
+
+// chunk_gated_delta_fwd of gated_delta_prepare's outputs (the in-op L2 norm of q and k, the
+// A_log / dt_bias gate), with that preparation done inside gd_prep16 where it runs (bf16 q, k,
+// v with K = 64, V a multiple of 8, 16-byte aligned rows, a bf16 or fp32 gate, the bf16 transform
+// chosen): then q̂, k̂ and the decay never go through global memory, which saves
+// gated_delta_prepare's pass (0.25 of the 2.03 ms release forward, run 18). The in-kernel
+// arithmetic is that kernel's, operation for operation, so the results are bit for bit the two
+// ops'. Elsewhere it is those two ops. Forward only (no autograd: chunk_gated_delta takes it
+// for calls that need no gradient, when HORIZONSTREAM_GD_FUSED_PREPARE=on).
+std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_prepared_fwd_cuda(
+    const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
+    const at::Tensor& beta_, const std::optional<at::Tensor>& A_log_, const std::optional<at::Tensor>& dt_bias_,
+    double scale, const std::optional<at::Tensor>& h0_, const std::optional<at::Tensor>& cu, bool l2norm,
+    bool gate) {
+  constexpr const char* op = "chunk_gated_delta_prepared_fwd";
+  const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
+  const bool has_A = A_log_.has_value() && A_log_->defined();
+  const bool has_dt = dt_bias_.has_value() && dt_bias_->defined();
+  TORCH_CHECK(!gate || has_A, op, ": the gate needs A_log");
+  TORCH_CHECK(!has_dt || has_A, op, ": dt_bias needs A_log");
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const at::Tensor q = q_.contiguous(), k = k_.contiguous(), v = v_.contiguous(), g = g_.contiguous();
+  const auto gt = g.scalar_type();
+  const bool fused = q.scalar_type() == at::kBFloat16 && (gt == at::kBFloat16 || gt == at::kFloat) &&
+                     aligned_to(g, 16) && choose_prep<at::BFloat16>(q, k, v, s.K, s.V) == PrepKernel::kBf16;
+  if (!fused) {
+    static const auto prepare =
+        c10::Dispatcher::singleton()
+            .findSchemaOrThrow("horizonstream::gated_delta_prepare", "")
+            .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor>(
+                const at::Tensor&, const at::Tensor&, const at::Tensor&, const std::optional<at::Tensor>&,
+                const std::optional<at::Tensor>&, bool, bool)>();
+    const auto [qn, kn, g_eff] = prepare.call(q, k, g, A_log_, dt_bias_, l2norm, gate);
+    return chunk_gated_delta_fwd_cuda(l2norm ? qn : q, l2norm ? kn : k, v, gate ? g_eff : g, beta_, scale, h0_, cu);
+  }
+  at::Tensor A_log, dt_bias;
+  if (gate) {
+    TORCH_CHECK(A_log_->numel() == s.H && A_log_->device() == q.device(), op, ": A_log must be [H] on ", q.device());
+    A_log = A_log_->to(at::kFloat).contiguous();
+    if (has_dt) {
+      TORCH_CHECK(dt_bias_->numel() == s.H * s.K && dt_bias_->device() == q.device(), op,
+                  ": dt_bias must be [H·K] on ", q.device());
+      dt_bias = dt_bias_->to(at::kFloat).contiguous();
+    }
+  }
+  const at::Tensor beta = beta_.to(at::kFloat).contiguous();
+  const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
+  const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
+  at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
+  if (plan.n_seqs * s.H == 0) return {o, final_state};
+  const Prepared prepared{gate ? A_log.data_ptr<float>() : nullptr,
+                          gate && has_dt ? dt_bias.data_ptr<float>() : nullptr, l2norm, gate};
+  using T = at::BFloat16;
+  constexpr bool kP = kPreciseFor<T>;
+  Scratch sc;
+  run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, false, false, {}, &prepared);
+  if (plan.n_chunks > 0) {
+    gd_output_kernel<T, kP><<<dim3(plan.n_chunks, s.H, (s.V + kC - 1) / kC), kThreads, kPairSmem,
+                              c10::cuda::getCurrentCUDAStream()>>>(
+        sc.qe.data_ptr<float>(), sc.A.data_ptr<float>(), sc.u.data_ptr<float>(), sc.states.data_ptr<float>(),
+        plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, o.data_ptr<T>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
   return {o, final_state};
 }
 
@@ -1692,6 +1781,7 @@ at::Tensor gated_delta_step_cuda(const at::Tensor& q_, const at::Tensor& k_, con
 
 TORCH_LIBRARY_IMPL(horizonstream, CUDA, m) {
   m.impl("chunk_gated_delta_fwd", &horizonstream::cuda::gd::chunk_gated_delta_fwd_cuda);
+  m.impl("chunk_gated_delta_prepared_fwd", &horizonstream::cuda::gd::chunk_gated_delta_prepared_fwd_cuda);
   m.impl("chunk_gated_delta_bwd", &horizonstream::cuda::gd::chunk_gated_delta_bwd_cuda);
   m.impl("gated_delta_fwd", &horizonstream::cuda::gd::gated_delta_fwd_cuda);
   m.impl("gated_delta_bwd", &horizonstream::cuda::gd::gated_delta_bwd_cuda);

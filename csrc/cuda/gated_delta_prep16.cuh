@@ -36,6 +36,7 @@
 #include <cuda_bf16.h>
 
 #include <cstdint>
+#include <type_traits>
 
 #include "cuda/gla_mma16.cuh"
 #include "cuda/mma16.cuh"
@@ -239,17 +240,73 @@ __device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, fl
   }
 }
 
+// The in-op preparation inside the transform (kPrepared; chunk_gated_delta_prepared_fwd):
+// gated_delta_prepare.cu's arithmetic, written out again here operation for operation, so that
+// the tiles come out bit for bit as that kernel's outputs would land: the gate g ← −exp(A_log[h])
+// · softplus(g + dt_bias[h, c]) in fp32, and the per-row L2 norm x · rsqrt(Σx² + 1e-6) with Σ
+// in that kernel's order (each lane's channels c, c + 32 by fma, then the xor butterfly 16 … 1),
+// rounded to bf16. (Its loop over 8 channels per lane adds fma(0, 0, ·) for channels ≥ 64,
+// which leaves the sum as it is.)
+__device__ __forceinline__ float softplus_as_prepare(float x) { return x > 20.f ? x : log1pf(expf(x)); }
+
+// sb (fp32 [64][kLdB]) ← the log decay of the chunk's rows < L (rows ≥ L stay 0): from the raw
+// gate in sb itself (GRaw fp32) or in sraw (bf16 [64][kLd]), through the A_log / dt_bias gate
+// when `gate`, else as it is. Each element is read and written by one thread.
+template <typename GRaw>
+__device__ __forceinline__ void prepare_gate(float* sb, const E* sraw, int L, int h, const float* A_log,
+                                             const float* dt_bias, bool gate) {
+  const float neg_a = gate ? -expf(A_log[h]) : 0.f;
+  for (int idx = static_cast<int>(threadIdx.x); idx < kC * kC; idx += kNT) {
+    const int r = idx / kC, c = idx % kC;
+    float x;
+    if constexpr (std::is_same<GRaw, float>::value) {
+      x = sb[r * kLdB + c];
+    } else {
+      x = __bfloat162float(sraw[r * kLd + c]);
+    }
+    if (gate) {
+      float u = x;
+      if (dt_bias) u += dt_bias[h * kC + c];
+      x = r < L ? neg_a * softplus_as_prepare(u) : 0.f;
+    }
+    sb[r * kLdB + c] = x;
+  }
+}
+
+// Each row of the bf16 tile s ([64][kLd]) L2-normalised in place; warp w takes rows 16w … 16w + 15.
+__device__ __forceinline__ void normalize_rows(E* s) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
+#pragma unroll 4
+  for (int i = 0; i < 16; ++i) {
+    E* row = s + (16 * warp + i) * kLd;
+    const float x0 = __bfloat162float(row[lane]), x1 = __bfloat162float(row[lane + 32]);
+    float ss = fmaf(x0, x0, 0.f);
+    ss = fmaf(x1, x1, ss);
+#pragma unroll
+    for (int o = 16; o > 0; o >>= 1) ss += __shfl_xor_sync(0xffffffffu, ss, o);
+    const float r = rsqrtf(ss + 1e-6f);
+    row[lane] = __float2bfloat16_rn(x0 * r);
+    row[lane + 32] = __float2bfloat16_rn(x1 * r);
+  }
+}
+
 // Grid (chunks, H); kNT threads; Smem::kBytes of dynamic shared memory. Inputs: q, k [B·T][H][64]
 // and v [B·T][H][V] (bf16, rows 16-byte aligned), g [B·T][H][64] fp32 (the log decay), β
 // [B·T][H] fp32, the chunk table. Outputs as gd_prep_kernel's (fp32): qe, kdec, w, ke
 // [ch][64][64], u [ch][64][V], A, M, Tinv [ch][64][64], γ [ch][64], ch = chunk·H + h; M, Tinv
 // and ke only when given (the backward).
+// kPrepared: q and k are the raw inputs, L2-normalised here when l2norm, and g is the raw gate
+// (fp32 or bf16, GRaw), turned into the log decay here when gate (A_log [H], dt_bias [H·64] or
+// nullptr, fp32); otherwise g is the fp32 log decay and the last four arguments are unused.
+template <typename GRaw = float, bool kPrepared = false>
 __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
-    const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v, const float* __restrict__ g,
+    const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v, const GRaw* __restrict__ g,
     const float* __restrict__ beta, const int64_t* __restrict__ chunks, int H, int V, float scale,
     float* __restrict__ qe, float* __restrict__ kdec, float* __restrict__ w, float* __restrict__ u,
     float* __restrict__ A_out, float* __restrict__ gamma, float* __restrict__ M_out, float* __restrict__ Tinv_out,
-    float* __restrict__ ke_out) {
+    float* __restrict__ ke_out, const float* __restrict__ A_log = nullptr, const float* __restrict__ dt_bias = nullptr,
+    bool l2norm = false, bool gate = false) {
+  static_assert(kPrepared || std::is_same<GRaw, float>::value, "an unprepared gate is the fp32 log decay");
   extern __shared__ __align__(16) unsigned char smem[];
   float* sb = reinterpret_cast<float*>(smem + Smem::kR1);
   float* sX = sb;                                          // after b is dead
@@ -273,15 +330,36 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
   t16::chunk_span(chunks, c, t0, L);
   const int64_t ldk = static_cast<int64_t>(H) * kC, ldv = static_cast<int64_t>(H) * V;
 
-  // group 0: the gate; group 1: k, q and the first V tile (rows ≥ L and columns ≥ V zero-filled)
-  t16::stage_tile16<float, kNT>(sb, kLdB, g + (t0 * H + h) * kC, ldk, L, kC);
+  // group 0: the gate; group 1: k, q and the first V tile (rows ≥ L and columns ≥ V zero-filled).
+  // A bf16 raw gate lands in T, which is free until the solve.
+  E* sraw = reinterpret_cast<E*>(smem + Smem::kT);
+  if constexpr (std::is_same<GRaw, float>::value) {
+    t16::stage_tile16<float, kNT>(sb, kLdB, g + (t0 * H + h) * kC, ldk, L, kC);
+  } else {
+    t16::stage_tile16<E, kNT>(sraw, kLd, g + (t0 * H + h) * kC, ldk, L, kC);
+  }
   m16::cp_async_commit();
   t16::stage_tile16<E, kNT>(sk, kLd, k + (t0 * H + h) * kC, ldk, L, kC);
   t16::stage_tile16<E, kNT>(sq, kLd, q + (t0 * H + h) * kC, ldk, L, kC);
   t16::stage_tile16<E, kNT>(sv, kLd, v + t0 * ldv + static_cast<int64_t>(h) * V, ldv, L, V < kC ? V : kC);
   m16::cp_async_commit();
   if (tid < kC) sbeta[tid] = tid < L ? beta[(t0 + tid) * H + h] : 0.f;
-  t16::scan_while_tiles_land(sb, sb, tot);
+  if constexpr (kPrepared) {
+    m16::cp_async_wait<1>();
+    __syncthreads();  // the raw gate landed
+    prepare_gate<GRaw>(sb, sraw, L, h, A_log, dt_bias, gate);
+    __syncthreads();
+    t16::scan_segments(sb, sb, tot);
+    m16::cp_async_wait<0>();
+    __syncthreads();  // k, q landed; b and the segment totals visible
+    if (l2norm) {
+      normalize_rows(sk);
+      normalize_rows(sq);
+      __syncthreads();
+    }
+  } else {
+    t16::scan_while_tiles_land(sb, sb, tot);
+  }
 
   // b = segment-relative sums + the offset of the warp's segment (= b at row 16w − 1, the
   // warp's reference r_w); the element-wise outputs; the exact-path test: row factors
