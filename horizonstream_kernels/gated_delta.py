@@ -107,6 +107,15 @@ if _extension.extension_loaded():
         N = B if cu_seqlens is None else cu_seqlens.shape[0] - 1
         return v.new_empty(v.shape), q.new_empty(N, H, K, v.shape[-1], dtype=torch.float32)
 
+    def _prepared_fwd_setup(ctx, inputs, output):
+        pass
+
+    def _prepared_fwd_backward(ctx, do, dht):
+        raise RuntimeError("chunk_gated_delta_prepared_fwd has no backward: for gradients call "
+                           "chunk_gated_delta with them enabled (it then takes the differentiable ops)")
+
+    torch.library.register_autograd(PREPARED_KERNEL, _prepared_fwd_backward, setup_context=_prepared_fwd_setup)
+
     @torch.library.register_fake("horizonstream::gated_delta_step_")
     def _step_fake(q, k, v, g, beta, state, scale):
         return v.new_empty(v.shape)
@@ -420,10 +429,12 @@ def _prepared_forward_wanted(kernel, q, k, v, g, beta, h0, A_log, dt_bias, l2nor
     prepare pass). HORIZONSTREAM_GD_FUSED_PREPARE = off (default until timed on a GPU) | on;
     only for CUDA calls that need no gradient (the op has no backward) and that the fused
     prepare kernel's dtypes cover (otherwise the two ops run, as without it)."""
+    if kernel != CHUNK_KERNEL or q.device.type != "cuda" or not (l2norm or A_log is not None):
+        return False
     choice = os.environ.get("HORIZONSTREAM_GD_FUSED_PREPARE", "") or "off"
     if choice not in ("off", "on"):
         raise ValueError(f"chunk_gated_delta: HORIZONSTREAM_GD_FUSED_PREPARE must be off or on, got {choice!r}")
-    if choice == "off" or kernel != CHUNK_KERNEL or q.device.type != "cuda" or not (l2norm or A_log is not None):
+    if choice == "off":
         return False
     if not _extension.kernel_for(PREPARED_KERNEL, q.device):
         return False

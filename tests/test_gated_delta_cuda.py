@@ -591,8 +591,27 @@ def test_fused_prepare_forward_is_the_two_op_forward(monkeypatch, l2norm, gate, 
         a, b = run("on", xs, cu_in), run("off", xs, cu_in)
         assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
         assert torch.isfinite(a[0]).all()
-    # the fused kernel ran: the same forward from the op itself, and the op is not the two-op
-    # path by accident (its fake kernel and schema are sound)
+
+    def kernels(choice, xs, cu=None):
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+            run(choice, xs, cu)
+            torch.cuda.synchronize()
+        return [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+
+    # the comparison above was fused against two ops: with "on" the transform took the raw
+    # inputs (its prepared instantiation, and no prepare kernel), with "off" the two ops ran;
+    # inputs the fused kernel does not cover (here: the fp64-gate transform forced) keep the
+    # prepare kernel under "on" too
+    for xs, cu_in in ((dense, None), (packed, cu)):
+        on, off = kernels("on", xs, cu_in), kernels("off", xs, cu_in)
+        assert any("gd_prep16_kernel" in n and "true>" in n for n in on), on
+        assert not any("prepare_kernel" in n for n in on), on
+        assert any("prepare_kernel" in n for n in off) and not any("true>" in n and "gd_prep16" in n for n in off)
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp64")
+    forced = kernels("on", dense)
+    assert any("prepare_kernel" in n for n in forced) and not any("gd_prep16" in n for n in forced), forced
+    monkeypatch.delenv("HORIZONSTREAM_GD_PREP")
+    # the op's fake kernel and schema
     q, k, v, graw, beta, A_log, dt_bias, h0 = dense
     torch.library.opcheck(torch.ops.horizonstream.chunk_gated_delta_prepared_fwd,
                           (q, k, v, graw, beta, A_log if gate else None, dt_bias if gate and dt_too else None,

@@ -1301,9 +1301,37 @@ class StreamEvent {
   StreamEvent& operator=(const StreamEvent&) = delete;
   void record(cudaStream_t on) const { C10_CUDA_CHECK(cudaEventRecord(event_, on)); }
   void block(cudaStream_t waiter) const { C10_CUDA_CHECK(cudaStreamWaitEvent(waiter, event_, 0)); }
+  // record + block without throwing: for a join on the way out of an exception
+  void join_quietly(cudaStream_t from, cudaStream_t into) const noexcept {
+    if (cudaEventRecord(event_, from) == cudaSuccess) cudaStreamWaitEvent(into, event_, 0);
+  }
 
  private:
   cudaEvent_t event_ = nullptr;
+};
+
+// Joins stream `from` back into `into` when it goes out of scope, also when a launch check
+// throws in between: a fork left open would invalidate a CUDA graph being captured, and the
+// caller's stream could reuse memory the other stream still reads.
+// join() is the checked join of the normal path.
+class JoinOnExit {
+ public:
+  JoinOnExit(const StreamEvent& ev, cudaStream_t from, cudaStream_t into) : ev_(ev), from_(from), into_(into) {}
+  ~JoinOnExit() {
+    if (!joined_) ev_.join_quietly(from_, into_);
+  }
+  void join() {
+    joined_ = true;
+    ev_.record(from_);
+    ev_.block(into_);
+  }
+  JoinOnExit(const JoinOnExit&) = delete;
+  JoinOnExit& operator=(const JoinOnExit&) = delete;
+
+ private:
+  const StreamEvent& ev_;
+  cudaStream_t from_, into_;
+  bool joined_ = false;
 };
 
 // Whether x's data starts at a multiple of `bytes` (an undefined tensor passes).
@@ -1504,7 +1532,8 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cuda(
 // chosen): then q̂, k̂ and the decay never go through global memory, which saves
 // gated_delta_prepare's pass (0.25 of the 2.03 ms release forward, run 18). The in-kernel
 // arithmetic is that kernel's, operation for operation, so the results are bit for bit the two
-// ops'. Elsewhere it is those two ops. Forward only (no autograd: chunk_gated_delta takes it
+// ops' (as long as both files are compiled with the same nvcc flags: setup.py gives every .cu
+// --use_fast_math, under which expf is __expf in both). Elsewhere it is those two ops. Forward only (no autograd: chunk_gated_delta takes it
 // for calls that need no gradient, when HORIZONSTREAM_GD_FUSED_PREPARE=on).
 std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_prepared_fwd_cuda(
     const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
@@ -1659,9 +1688,9 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
           fork.record(stream);
         });
         fork.block(side);
+        JoinOnExit join(reversed, side.stream(), stream.stream());
         reverse_pass(side.stream());
-        reversed.record(side);
-        reversed.block(stream);
+        join.join();
       } else {
         run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, true, bwd_states16);
         bwd_pre(stream.stream());

@@ -246,7 +246,8 @@ __device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, fl
 // · softplus(g + dt_bias[h, c]) in fp32, and the per-row L2 norm x · rsqrt(Σx² + 1e-6) with Σ
 // in that kernel's order (each lane's channels c, c + 32 by fma, then the xor butterfly 16 … 1),
 // rounded to bf16. (Its loop over 8 channels per lane adds fma(0, 0, ·) for channels ≥ 64,
-// which leaves the sum as it is.)
+// which leaves the sum as it is.) Both files must be compiled with the same nvcc flags (setup.py
+// passes --use_fast_math to every .cu, which makes expf __expf in both).
 __device__ __forceinline__ float softplus_as_prepare(float x) { return x > 20.f ? x : log1pf(expf(x)); }
 
 // sb (fp32 [64][kLdB]) ← the log decay of the chunk's rows < L (rows ≥ L stay 0): from the raw

@@ -11,7 +11,9 @@
 // (reference.gated_delta.l2_normalize / gate_from_logits): fp32, x · rsqrt(Σx² + 1e-6),
 // outputs q̂, k̂ in q's dtype and g_eff in fp32. The backward (prepare_bwd_kernel below,
 // called by the op's autograd in horizonstream_kernels/gated_delta.py) recomputes from the
-// saved inputs in one pass as well.
+// saved inputs in one pass as well. gated_delta_prep16.cuh repeats the forward's arithmetic
+// operation for operation (chunk_gated_delta_prepared_fwd, bit for bit the same values): a
+// change here must be made there too, and both files compiled with the same nvcc flags.
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
