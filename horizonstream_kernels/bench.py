@@ -461,6 +461,7 @@ GD_CPU_SHAPES = [(1, 2048, 4, 64, 64), (1, 8192, 4, 64, 64)]
 # The plain-PyTorch chunked form takes seconds per call on the CPU: without --full it is
 # only timed up to this many tokens (with --full at every CPU shape).
 FUSED_PREPARE_ROW = "horizonstream (fused prepare)"  # forward only: the op has no backward
+PREPARE_BWD_ROW = "horizonstream (bwd: vec4 prepare backward)"  # fwd+bwd only: the forward is the default's
 GD_CPU_REFERENCE_MAX_TOKENS = 2048
 
 
@@ -572,6 +573,9 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
             # (HORIZONSTREAM_GD_FUSED_PREPARE=on; a forward-only row)
             impls.append((FUSED_PREPARE_ROW, call(chunk_gated_delta, fla_kw), lambda s: True, 3,
                           ("HORIZONSTREAM_GD_FUSED_PREPARE", "on")))
+            # the in-op norm and gate's backward with a half-warp per row (K = 64)
+            impls.append((PREPARE_BWD_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
+                          ("HORIZONSTREAM_GD_PREPARE_BWD", "vec4")))
             # the backward's two state passes one after the other on one stream (auto: side by side)
             impls.append(("horizonstream (bwd: one stream)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,
                           ("HORIZONSTREAM_GD_BWD_STREAMS", "1")))
@@ -589,7 +593,8 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
     for shape in shapes:
         for name, fn, fits, reps, *env in impls:
             if fits(shape):
-                cases.append((name, fn, "fwd", shape, reps, env))
+                if name != PREPARE_BWD_ROW:
+                    cases.append((name, fn, "fwd", shape, reps, env))
                 # the token recurrence's backward is the chunked one: on a GPU its fwd+bwd row
                 # would only repeat that timing
                 if not (on_gpu and name == "horizonstream token recurrence") and name != FUSED_PREPARE_ROW:

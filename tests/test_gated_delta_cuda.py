@@ -813,14 +813,18 @@ def test_fused_prepare_matches_the_cpu_definition(dtype, K):
                           test_utils=("test_schema", "test_faketensor", "test_autograd_registration"))
 
 
+@pytest.mark.parametrize("kernel", ["scalar", "vec4"])
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 @pytest.mark.parametrize("l2norm,gate", [(True, False), (False, True), (True, True)], ids=["norm", "gate", "both"])
-def test_fused_prepare_backward_kernel(dtype, l2norm, gate):
+def test_fused_prepare_backward_kernel(monkeypatch, kernel, dtype, l2norm, gate):
     """gated_delta_prepare's CUDA backward (gated_delta_prepare_bwd) against the PyTorch
     formula of the CPU path, for the norm alone, the gate alone and both; T long enough that
     the A_log / dt_bias sums span many token ranges (partials). The partials are summed in a
-    fixed order: two calls give identical gradients. opcheck of the backward op."""
+    fixed order: two calls give identical gradients. opcheck of the backward op. Both kernels
+    (HORIZONSTREAM_GD_PREPARE_BWD: the scalar one, and vec4, a half-warp per row at K = 64),
+    each shown to have run by the profiler."""
     require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREPARE_BWD", kernel)
     op = torch.ops.horizonstream.gated_delta_prepare
     gen = torch.Generator(device="cuda").manual_seed(7)
     r = lambda *s: torch.randn(*s, device="cuda", generator=gen)  # noqa: E731
@@ -836,7 +840,12 @@ def test_fused_prepare_backward_kernel(dtype, l2norm, gate):
         loss = sum((o.float() * torch.randn(o.shape, generator=w).to(device)).sum() for o in outs if o.numel())
         return torch.autograd.grad(loss, [leaves[i] for i in wrt])
 
-    got, again, want = grads("cuda"), grads("cuda"), grads("cpu")
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+        got = grads("cuda")
+        torch.cuda.synchronize()
+    names = [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+    assert any("prepare_bwd_vec4_kernel" in n for n in names) == (kernel == "vec4"), names
+    again, want = grads("cuda"), grads("cpu")
     for i, a, a2, b in zip(wrt, got, again, want):
         assert a.dtype == b.dtype and a.shape == b.shape, i
         assert torch.equal(a, a2), f"input {i}: the fused backward is not deterministic"
@@ -847,6 +856,16 @@ def test_fused_prepare_backward_kernel(dtype, l2norm, gate):
     torch.library.opcheck(torch.ops.horizonstream.gated_delta_prepare_bwd,
                           (q, k, g, A_log, dt_bias, dqn, dkn, dge, l2norm, gate),
                           test_utils=("test_schema", "test_faketensor"))
+
+
+def test_bad_prepare_backward_choice_raises(monkeypatch):
+    require_kernel("cuda")
+    q = torch.randn(1, 20, 2, 64, device="cuda", requires_grad=True)
+    k = torch.randn(1, 20, 2, 64, device="cuda", requires_grad=True)
+    qn, kn, _ = torch.ops.horizonstream.gated_delta_prepare(q, k, q.detach(), None, None, True, False)
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREPARE_BWD", "simd")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREPARE_BWD must be scalar or vec4, got 'simd'"):
+        (qn.sum() + kn.sum()).backward()
 
 
 def test_reference_backend_on_cuda_takes_fp64_with_the_in_op_gate():

@@ -24,6 +24,8 @@
 #include <cstdint>
 #include <tuple>
 
+#include "cuda/env_choice.h"
+
 namespace horizonstream::cuda::gdp {
 namespace {
 
@@ -277,6 +279,130 @@ __global__ void __launch_bounds__(kWarps * 32) prepare_bwd_kernel(
   }
 }
 
+// The same backward for K = 64 with 16-byte aligned tensors, a half-warp per row (lane l of
+// the half: channels 4l … 4l + 3, one 8- or 16-byte access per tensor instead of two 2- or
+// 4-byte ones per lane, sums over 16 lanes by xor 8 … 1), two rows per warp at a time
+// (HORIZONSTREAM_GD_PREPARE_BWD = scalar (default) | vec4; opt-in until timed). Why: run 18's
+// profile has prepare_bwd_kernel at 0.52 ms of the release fwd+bwd for ~730 MB of traffic
+// (0.24 ms at 3 TB/s); a warp there walks its ~70 rows one after another, each behind four
+// 5-step shuffle reductions, with 64-byte accesses. The sums are ordered otherwise (4
+// channels per lane, then 16 lanes), so the gradients match the scalar kernel's to rounding,
+// not bit for bit; they are still a fixed function of the inputs (deterministic), and the
+// A_log / dt_bias partials have the same shape and meaning.
+constexpr int kVecK = 64;
+
+template <typename X>
+struct alignas(4 * sizeof(X)) Quad {
+  X e[4];
+};
+
+template <typename X>
+__device__ __forceinline__ void load4(const X* p, float (&out)[4]) {
+  const Quad<X> v = *reinterpret_cast<const Quad<X>*>(p);
+#pragma unroll
+  for (int m = 0; m < 4; ++m) out[m] = static_cast<float>(v.e[m]);
+}
+
+template <typename X>
+__device__ __forceinline__ void store4(X* p, const float (&in)[4]) {
+  Quad<X> v;
+#pragma unroll
+  for (int m = 0; m < 4; ++m) v.e[m] = static_cast<X>(in[m]);
+  *reinterpret_cast<Quad<X>*>(p) = v;
+}
+
+__device__ __forceinline__ float half_warp_sum(float x) {
+#pragma unroll
+  for (int o = 8; o > 0; o >>= 1) x += __shfl_xor_sync(0xffffffffu, x, o);
+  return x;
+}
+
+template <typename T, typename G>
+__global__ void __launch_bounds__(kWarps * 32) prepare_bwd_vec4_kernel(
+    const T* __restrict__ q, const T* __restrict__ k, const G* __restrict__ g,
+    const float* __restrict__ A_log, const float* __restrict__ dt_bias, const T* __restrict__ dqn,
+    const T* __restrict__ dkn, const float* __restrict__ dg_eff, int64_t tokens, int64_t span, int H,
+    bool l2norm, bool gate, T* __restrict__ dq, T* __restrict__ dk, G* __restrict__ dg,
+    float* __restrict__ dA_parts, float* __restrict__ ddt_parts) {
+  __shared__ float red[kWarps][kVecK + 1];  // per warp: ddt partials, then the dA partial
+  const int lane = static_cast<int>(threadIdx.x) & 31, warp = static_cast<int>(threadIdx.x) >> 5;
+  const int half = lane >> 4, c0 = 4 * (lane & 15);
+  const int h = static_cast<int>(blockIdx.y);
+  const int64_t t_begin = static_cast<int64_t>(blockIdx.x) * span;
+  const int64_t t_end = t_begin + span < tokens ? t_begin + span : tokens;
+  const float neg_a = gate ? -expf(A_log[h]) : 0.f;
+  float ddt_acc[4] = {0.f, 0.f, 0.f, 0.f}, dA_acc = 0.f;
+  // the shuffles run on every lane: a half past the range computes on zeros and stores nothing
+  auto norm_grad = [&](const T* x_in, const T* dy_in, T* dx_out, int64_t base, bool active) {
+    float x[4] = {0.f, 0.f, 0.f, 0.f}, dy[4] = {0.f, 0.f, 0.f, 0.f};
+    if (active) {
+      load4(x_in + base + c0, x);
+      load4(dy_in + base + c0, dy);
+    }
+    float ss = 0.f;
+#pragma unroll
+    for (int m = 0; m < 4; ++m) ss = fmaf(x[m], x[m], ss);
+    const float r = rsqrtf(half_warp_sum(ss) + kNormEps);
+    float yd = 0.f;
+#pragma unroll
+    for (int m = 0; m < 4; ++m) yd = fmaf(x[m] * r, dy[m], yd);
+    yd = half_warp_sum(yd);
+    float out[4];
+#pragma unroll
+    for (int m = 0; m < 4; ++m) out[m] = r * (dy[m] - x[m] * r * yd);
+    if (active) store4(dx_out + base + c0, out);
+  };
+  for (int64_t t0 = t_begin + 2 * warp; t0 < t_end; t0 += 2 * kWarps) {  // warp-uniform
+    const int64_t t = t0 + half;
+    const bool active = t < t_end;
+    const int64_t base = (t * H + h) * kVecK;
+    if (l2norm) {
+      norm_grad(q, dqn, dq, base, active);
+      norm_grad(k, dkn, dk, base, active);
+    }
+    if (gate && active) {
+      float gr[4], de[4], out[4];
+      load4(g + base + c0, gr);
+      load4(dg_eff + base + c0, de);
+#pragma unroll
+      for (int m = 0; m < 4; ++m) {
+        float u = gr[m];
+        if (dt_bias) u += dt_bias[h * kVecK + c0 + m];
+        const float d = de[m] * neg_a;
+        out[m] = d / (1.f + expf(-u));  // d·σ(u)
+        ddt_acc[m] += out[m];
+        dA_acc = fmaf(d, softplus(u), dA_acc);
+      }
+      store4(dg + base + c0, out);
+    }
+  }
+  if (!gate) return;  // uniform: no barrier is skipped by part of the block
+#pragma unroll
+  for (int m = 0; m < 4; ++m) ddt_acc[m] += __shfl_xor_sync(0xffffffffu, ddt_acc[m], 16);
+  if (half == 0) {
+#pragma unroll
+    for (int m = 0; m < 4; ++m) red[warp][c0 + m] = ddt_acc[m];
+  }
+  dA_acc = warp_sum(dA_acc);
+  if (lane == 0) red[warp][kVecK] = dA_acc;
+  __syncthreads();
+  float* ddt_row = ddt_parts + (static_cast<int64_t>(blockIdx.x) * H + h) * kVecK;
+  for (int c = threadIdx.x; c < kVecK; c += kWarps * 32) {
+    float s = 0.f;
+    for (int w = 0; w < kWarps; ++w) s += red[w][c];
+    ddt_row[c] = s;
+  }
+  if (threadIdx.x == 0) {
+    float s = 0.f;
+    for (int w = 0; w < kWarps; ++w) s += red[w][kVecK];
+    dA_parts[static_cast<int64_t>(blockIdx.x) * H + h] = s;
+  }
+}
+
+bool aligned16(const at::Tensor& x) {
+  return x.numel() == 0 || reinterpret_cast<uintptr_t>(x.data_ptr()) % 16 == 0;
+}
+
 constexpr int64_t kBwdBlocks = 1024;
 int64_t prepare_bwd_groups(int64_t tokens, int64_t H) {
   return std::max<int64_t>(1, std::min<int64_t>((kBwdBlocks + H - 1) / H, (tokens + 7) / 8));
@@ -318,9 +444,27 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> gated_del
   at::Tensor ddt_parts = gate ? partials({groups, H, K}) : at::empty({0}, f32);
   if (tokens > 0 && (l2norm || gate)) {
     const dim3 grid(static_cast<unsigned>(groups), static_cast<unsigned>(H));
+    const bool vec4 =
+        horizonstream::cuda::env_choice("gated_delta_prepare_bwd", "HORIZONSTREAM_GD_PREPARE_BWD",
+                                        {"scalar", "vec4"}) == 1 &&
+        K == kVecK && (!l2norm || (aligned16(q) && aligned16(k) && aligned16(dqn) && aligned16(dkn) &&
+                                   aligned16(dq) && aligned16(dk))) &&
+        (!gate || (aligned16(g) && aligned16(dg_eff) && aligned16(dg)));
     dispatch_prepare(q.scalar_type(), in.native, [&](auto t_tag, auto g_tag) {
       using TT = decltype(t_tag);
       using GG = decltype(g_tag);
+      if (vec4) {
+        prepare_bwd_vec4_kernel<TT, GG><<<grid, kWarps * 32, 0, c10::cuda::getCurrentCUDAStream()>>>(
+            q.data_ptr<TT>(), k.data_ptr<TT>(), gate ? g.data_ptr<GG>() : nullptr,
+            gate ? in.A_log.data_ptr<float>() : nullptr,
+            in.dt_bias.defined() ? in.dt_bias.data_ptr<float>() : nullptr, dqn.data_ptr<TT>(), dkn.data_ptr<TT>(),
+            gate ? dg_eff.data_ptr<float>() : nullptr, tokens, span, static_cast<int>(H), l2norm, gate,
+            l2norm ? dq.data_ptr<TT>() : nullptr, l2norm ? dk.data_ptr<TT>() : nullptr,
+            gate ? dg.data_ptr<GG>() : nullptr, gate ? dA_parts.data_ptr<float>() : nullptr,
+            gate ? ddt_parts.data_ptr<float>() : nullptr);
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+        return;
+      }
       prepare_bwd_kernel<TT, GG><<<grid, kWarps * 32, 0, c10::cuda::getCurrentCUDAStream()>>>(
           q.data_ptr<TT>(), k.data_ptr<TT>(), gate ? g.data_ptr<GG>() : nullptr,
           gate ? in.A_log.data_ptr<float>() : nullptr, in.dt_bias.defined() ? in.dt_bias.data_ptr<float>() : nullptr,
