@@ -813,13 +813,23 @@ def test_fused_prepare_matches_the_cpu_definition(dtype, K):
                           test_utils=("test_schema", "test_faketensor", "test_autograd_registration"))
 
 
+def _prepare_bwd_kernels_run(fn):
+    """The CUDA kernel names launched by fn()."""
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+        out = fn()
+        torch.cuda.synchronize()
+    return out, [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+
+
 @pytest.mark.parametrize("kernel", ["scalar", "vec4"])
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 @pytest.mark.parametrize("l2norm,gate", [(True, False), (False, True), (True, True)], ids=["norm", "gate", "both"])
 def test_fused_prepare_backward_kernel(monkeypatch, kernel, dtype, l2norm, gate):
     """gated_delta_prepare's CUDA backward (gated_delta_prepare_bwd) against the PyTorch
-    formula of the CPU path, for the norm alone, the gate alone and both; T long enough that
-    the A_log / dt_bias sums span many token ranges (partials). The partials are summed in a
+    formula of the CPU path, for the norm alone, the gate alone and both, the gate in q's dtype
+    with dt_bias and in fp32 without; T long enough that the A_log / dt_bias sums span many
+    token ranges (partials), here 9 tokens each, so that vec4's last row pair of a range is half
+    empty (as at the release shape), and a few ranges are empty. The partials are summed in a
     fixed order: two calls give identical gradients. opcheck of the backward op. Both kernels
     (HORIZONSTREAM_GD_PREPARE_BWD: the scalar one, and vec4, a half-warp per row at K = 64),
     each shown to have run by the profiler."""
@@ -828,34 +838,56 @@ def test_fused_prepare_backward_kernel(monkeypatch, kernel, dtype, l2norm, gate)
     op = torch.ops.horizonstream.gated_delta_prepare
     gen = torch.Generator(device="cuda").manual_seed(7)
     r = lambda *s: torch.randn(*s, device="cuda", generator=gen)  # noqa: E731
-    B, T, H, K = 2, 700, 3, 64
-    q, k, g = r(B, T, H, K).to(dtype), r(B, T, H, K).to(dtype), r(B, T, H, K).to(dtype)
+    B, T, H, K = 2, 1500, 3, 64
+    q, k = r(B, T, H, K).to(dtype), r(B, T, H, K).to(dtype)
     A_log, dt_bias = r(H) * 0.5, r(H * K) * 0.5
-    wrt = ([0, 1] if l2norm else []) + ([2, 3, 4] if gate else [])
+    variants = [(dtype, True), (torch.float32, False)] if gate else [(dtype, True)]
+    for g_dtype, with_dt in variants:
+        g = r(B, T, H, K).to(g_dtype)
+        inputs = [q, k, g, A_log, dt_bias if with_dt else None]
+        wrt = ([0, 1] if l2norm else []) + ([2, 3] if gate else []) + ([4] if gate and with_dt else [])
 
-    def grads(device):
-        leaves = [x.detach().to(device).requires_grad_() for x in (q, k, g, A_log, dt_bias)]
-        outs = op(*leaves, l2norm, gate)
-        w = torch.Generator().manual_seed(1)
-        loss = sum((o.float() * torch.randn(o.shape, generator=w).to(device)).sum() for o in outs if o.numel())
-        return torch.autograd.grad(loss, [leaves[i] for i in wrt])
+        def grads(device):
+            leaves = [x.detach().to(device).requires_grad_() if x is not None else None for x in inputs]
+            outs = op(*leaves, l2norm, gate)
+            w = torch.Generator().manual_seed(1)
+            loss = sum((o.float() * torch.randn(o.shape, generator=w).to(device)).sum() for o in outs if o.numel())
+            return torch.autograd.grad(loss, [leaves[i] for i in wrt])
 
-    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
-        got = grads("cuda")
-        torch.cuda.synchronize()
-    names = [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
-    assert any("prepare_bwd_vec4_kernel" in n for n in names) == (kernel == "vec4"), names
-    again, want = grads("cuda"), grads("cpu")
-    for i, a, a2, b in zip(wrt, got, again, want):
-        assert a.dtype == b.dtype and a.shape == b.shape, i
-        assert torch.equal(a, a2), f"input {i}: the fused backward is not deterministic"
-        assert rel_err(a.cpu(), b) < (1e-5 if dtype == torch.float32 else 2e-2), i
+        got, names = _prepare_bwd_kernels_run(lambda: grads("cuda"))
+        if kernel == "vec4":
+            assert any("prepare_bwd_vec4_kernel" in n for n in names), names
+        else:
+            assert any("prepare_bwd_kernel" in n for n in names), names
+            assert not any("prepare_bwd_vec4_kernel" in n for n in names), names
+        again, want = grads("cuda"), grads("cpu")
+        for i, a, a2, b in zip(wrt, got, again, want):
+            assert a.dtype == b.dtype and a.shape == b.shape, i
+            assert torch.equal(a, a2), f"input {i}: the fused backward is not deterministic"
+            assert rel_err(a.cpu(), b) < (1e-5 if dtype == torch.float32 else 2e-2), (i, g_dtype, with_dt)
     empty = q.new_empty(0)
     dqn, dkn = (r(B, T, H, K).to(dtype), r(B, T, H, K).to(dtype)) if l2norm else (empty, empty)
     dge = r(B, T, H, K) if gate else empty.float()
     torch.library.opcheck(torch.ops.horizonstream.gated_delta_prepare_bwd,
                           (q, k, g, A_log, dt_bias, dqn, dkn, dge, l2norm, gate),
                           test_utils=("test_schema", "test_faketensor"))
+
+
+def test_vec4_prepare_backward_takes_the_scalar_kernel_off_k64(monkeypatch):
+    """vec4 covers K = 64 only: K = 128 runs the scalar kernel, with its gradients."""
+    require_kernel("cuda")
+    q = torch.randn(1, 300, 2, 128, device="cuda", requires_grad=True)
+    k = torch.randn(1, 300, 2, 128, device="cuda", requires_grad=True)
+
+    def grads(choice):
+        monkeypatch.setenv("HORIZONSTREAM_GD_PREPARE_BWD", choice)
+        qn, kn, _ = torch.ops.horizonstream.gated_delta_prepare(q, k, q.detach(), None, None, True, False)
+        return torch.autograd.grad(qn.sum() + (kn * kn).sum(), [q, k])
+
+    got, names = _prepare_bwd_kernels_run(lambda: grads("vec4"))
+    assert any("prepare_bwd_kernel" in n for n in names) and not any("vec4" in n for n in names), names
+    for a, b in zip(got, grads("scalar")):
+        assert torch.equal(a, b)
 
 
 def test_bad_prepare_backward_choice_raises(monkeypatch):

@@ -332,6 +332,11 @@ __global__ void __launch_bounds__(kWarps * 32) prepare_bwd_vec4_kernel(
   const int64_t t_end = t_begin + span < tokens ? t_begin + span : tokens;
   const float neg_a = gate ? -expf(A_log[h]) : 0.f;
   float ddt_acc[4] = {0.f, 0.f, 0.f, 0.f}, dA_acc = 0.f;
+  float dtb[4] = {0.f, 0.f, 0.f, 0.f};  // this lane's dt_bias, the same for every row
+  if (gate && dt_bias) {
+#pragma unroll
+    for (int m = 0; m < 4; ++m) dtb[m] = dt_bias[h * kVecK + c0 + m];
+  }
   // the shuffles run on every lane: a half past the range computes on zeros and stores nothing
   auto norm_grad = [&](const T* x_in, const T* dy_in, T* dx_out, int64_t base, bool active) {
     float x[4] = {0.f, 0.f, 0.f, 0.f}, dy[4] = {0.f, 0.f, 0.f, 0.f};
@@ -367,7 +372,7 @@ __global__ void __launch_bounds__(kWarps * 32) prepare_bwd_vec4_kernel(
 #pragma unroll
       for (int m = 0; m < 4; ++m) {
         float u = gr[m];
-        if (dt_bias) u += dt_bias[h * kVecK + c0 + m];
+        if (dt_bias) u += dtb[m];
         const float d = de[m] * neg_a;
         out[m] = d / (1.f + expf(-u));  // d·σ(u)
         ddt_acc[m] += out[m];
