@@ -1,5 +1,5 @@
 // The UT transform of chunk_gated_delta (gd_prep_kernel's job) on bf16 tensor cores, for bf16
-// inputs with K = 64 and V a multiple of 8 (opt-in, HORIZONSTREAM_GD_PREP=bf16). Included by
+// inputs with K = 64 and V a multiple of 8 (HORIZONSTREAM_GD_PREP=auto, the default, or bf16). Included by
 // gated_delta.cu only; it writes exactly gd_prep_kernel's fp32 scratch (the same layout, rows
 // ≥ L zero, Tinv's e_i), so the state and output passes and the backward read it unchanged.
 //

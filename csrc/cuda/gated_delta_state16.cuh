@@ -1,5 +1,6 @@
-// The forward state pass of chunk_gated_delta on bf16 tensor cores (opt-in,
-// HORIZONSTREAM_GD_STATE=bf16; bf16 inputs, K = 64, V a multiple of 16). Included by
+// The forward state pass of chunk_gated_delta on bf16 tensor cores (HORIZONSTREAM_GD_STATE:
+// auto, the default, takes it where the (sequence, head) pairs are at most half the SMs, or
+// bf16; bf16 inputs, K = 64, V a multiple of 16), and its mirror for the backward. Included by
 // gated_delta.cu only.
 //
 // Per (sequence, head, 16 value columns), serial over the chunks, like gd_state_kernel:
@@ -68,7 +69,7 @@ __device__ __forceinline__ void wait_group() {
 // [chunk·H + h][64][V]; Y unused; gamma [chunk·H + h][64]; seqs [N][2] = {first chunk,
 // chunks}; start/finish [N·H][64][V] (start may be nullptr); saved [chunk·H + h][64][V]: the
 // state entering each chunk.
-// Reverse (kReverse true; opt-in, HORIZONSTREAM_GD_BWD_STATES=bf16): the mirror pass of the
+// Reverse (kReverse true; HORIZONSTREAM_GD_BWD_STATES, auto as GD_STATE): the mirror pass of the
 // backward, gd_state_kernel<true>'s recurrence over the chunks from last to first, with P =
 // kdec, Qm = W, X = G in, dU out, Y = C = qeᵀ dO [chunk·H + h][64][V]:
 //   saved = dS;  dU = G + kdec dS;  dS ← diag(γ) dS + C − Wᵀ dU,
