@@ -343,6 +343,13 @@ def _check_inputs(op, q, k, v, g, beta, scale, initial_state, cu_seqlens,
 _FUSED_PREPARE_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 
 
+def _fused_prepare_takes(q, g, gate: bool) -> bool:
+    """Whether gated_delta_prepare's CUDA kernel covers these inputs: fp32/fp16/bf16 q (and g
+    when the gate reads it), K ≤ 256."""
+    return (q.dtype in _FUSED_PREPARE_DTYPES and q.shape[-1] <= 256
+            and (not gate or g.dtype in _FUSED_PREPARE_DTYPES))
+
+
 def _prepare_inputs(q, k, g, A_log, dt_bias, l2norm: bool):
     """The in-op norm and gate for the compiled kernels (the reference paths apply them
     themselves). On CUDA one fused pass (csrc/cuda/gated_delta_prepare.cu) where its kernel
@@ -350,8 +357,7 @@ def _prepare_inputs(q, k, g, A_log, dt_bias, l2norm: bool):
     gate = A_log is not None
     if gate or l2norm:
         fused = (q.device.type == "cuda" and _extension.kernel_for(PREPARE_KERNEL, q.device)
-                 and q.dtype in _FUSED_PREPARE_DTYPES and q.shape[-1] <= 256
-                 and (not gate or g.dtype in _FUSED_PREPARE_DTYPES))
+                 and _fused_prepare_takes(q, g, gate))
         prepare = torch.ops.horizonstream.gated_delta_prepare if fused else _prepare_reference
         qn, kn, g_eff = prepare(q, k, g, A_log, dt_bias, bool(l2norm), gate)
         if l2norm:
@@ -438,7 +444,7 @@ def _prepared_forward_wanted(kernel, q, k, v, g, beta, h0, A_log, dt_bias, l2nor
         return False
     if not _extension.kernel_for(PREPARED_KERNEL, q.device):
         return False
-    if q.dtype not in _FUSED_PREPARE_DTYPES or q.shape[-1] > 256 or g.dtype not in _FUSED_PREPARE_DTYPES:
+    if not _fused_prepare_takes(q, g, A_log is not None):
         return False
     tensors = [x for x in (q, k, v, g, beta, h0, A_log, dt_bias) if x is not None]
     return not (torch.is_grad_enabled() and any(x.requires_grad for x in tensors))

@@ -58,6 +58,14 @@ def _packed(seed, dtype=torch.bfloat16, K=64, V=64):
     return cu, _inputs(1, sum(PACKED_LENS), 2, K, V, 1.0, dtype, seed=seed, n_states=len(PACKED_LENS))
 
 
+def _cuda_kernels_run(fn):
+    """fn()'s result and the names of the CUDA kernels it launched."""
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+        out = fn()
+        torch.cuda.synchronize()
+    return out, [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+
+
 def _check(dtype, q, k, v, g, beta, h0, cu=None, with_state=True, dht_too=True,
            op=hk.chunk_gated_delta, **kw):
     """Forward and all gradients of `op` (the chunked or the token kernel) vs the fp64
@@ -593,10 +601,7 @@ def test_fused_prepare_forward_is_the_two_op_forward(monkeypatch, l2norm, gate, 
         assert torch.isfinite(a[0]).all()
 
     def kernels(choice, xs, cu=None):
-        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
-            run(choice, xs, cu)
-            torch.cuda.synchronize()
-        return [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+        return _cuda_kernels_run(lambda: run(choice, xs, cu))[1]
 
     # the comparison above was fused against two ops: with "on" the transform took the raw
     # inputs (its prepared instantiation, and no prepare kernel), with "off" the two ops ran;
@@ -813,14 +818,6 @@ def test_fused_prepare_matches_the_cpu_definition(dtype, K):
                           test_utils=("test_schema", "test_faketensor", "test_autograd_registration"))
 
 
-def _prepare_bwd_kernels_run(fn):
-    """The CUDA kernel names launched by fn()."""
-    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
-        out = fn()
-        torch.cuda.synchronize()
-    return out, [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
-
-
 @pytest.mark.parametrize("kernel", ["scalar", "vec4"])
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 @pytest.mark.parametrize("l2norm,gate", [(True, False), (False, True), (True, True)], ids=["norm", "gate", "both"])
@@ -854,7 +851,7 @@ def test_fused_prepare_backward_kernel(monkeypatch, kernel, dtype, l2norm, gate)
             loss = sum((o.float() * torch.randn(o.shape, generator=w).to(device)).sum() for o in outs if o.numel())
             return torch.autograd.grad(loss, [leaves[i] for i in wrt])
 
-        got, names = _prepare_bwd_kernels_run(lambda: grads("cuda"))
+        got, names = _cuda_kernels_run(lambda: grads("cuda"))
         if kernel == "vec4":
             assert any("prepare_bwd_vec4_kernel" in n for n in names), names
         else:
@@ -884,7 +881,7 @@ def test_vec4_prepare_backward_takes_the_scalar_kernel_off_k64(monkeypatch):
         qn, kn, _ = torch.ops.horizonstream.gated_delta_prepare(q, k, q.detach(), None, None, True, False)
         return torch.autograd.grad(qn.sum() + (kn * kn).sum(), [q, k])
 
-    got, names = _prepare_bwd_kernels_run(lambda: grads("vec4"))
+    got, names = _cuda_kernels_run(lambda: grads("vec4"))
     assert any("prepare_bwd_kernel" in n for n in names) and not any("vec4" in n for n in names), names
     for a, b in zip(got, grads("scalar")):
         assert torch.equal(a, b)

@@ -1199,12 +1199,16 @@ static_assert(state_layout(kMaxDim, true, 1).bytes <= 227 * 1024 &&
 // four blocks per pair fill them. Run 5 (H100, 132 SMs, bf16): 16 pairs (the release shape)
 // forward 5.30 → 3.68 ms, fwd+bwd 17.59 → 13.03 ms with 16 columns; 128 pairs ((8, 2048))
 // forward 1.22 (64) against 1.37 ms (16). f(std::integral_constant<int, kVW>{}).
+// The auto test of the serial passes' choices (GD_STATE_COLS, GD_STATE, GD_BWD_STATES): the
+// (sequence, head) pairs at most half the SMs, so that the walk is the critical path.
+bool few_pairs(int64_t pairs, const at::Device& dev) { return 2 * pairs <= sm_count(dev.index()); }
+
 template <typename F>
 void by_state_cols(int64_t pairs, const at::Device& dev, F&& f) {
   const int choice = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE_COLS", {"auto", "64", "16"});
   bool narrow = choice == 2;
   if (choice == 0) {
-    narrow = 2 * pairs <= sm_count(dev.index());
+    narrow = few_pairs(pairs, dev);
   }
   if (narrow) {
     f(std::integral_constant<int, 16>{});
@@ -1258,7 +1262,7 @@ BwdStates16 want_bwd_states16() {
 }
 bool bwd_states16_for(BwdStates16 choice, int64_t pairs, const at::Device& dev) {
   if (choice != BwdStates16::kAuto) return choice == BwdStates16::kBf16;
-  return 2 * pairs <= sm_count(dev.index());
+  return few_pairs(pairs, dev);
 }
 
 // HORIZONSTREAM_GD_BWD_STREAMS = auto (default) | 1 | 2: the backward's reverse state pass on a
@@ -1289,6 +1293,23 @@ void with_state16_stages(F&& launch) {
     default:
       launch(std::integral_constant<int, 2>{});
   }
+}
+
+// gd_state16_kernel<kReverse> over the plan's (sequence, head) pairs and 16-column tiles, with
+// the HORIZONSTREAM_GD_STATE16_STAGES copy stages (arguments: gated_delta_state16.cuh).
+template <bool kReverse>
+void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, const float* P, const float* Qm,
+                    float* X, const float* Y, const float* gamma, const float* start, float* saved, float* finish) {
+  const dim3 grid(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
+  with_state16_stages([&](auto stages) {
+    constexpr int kS = decltype(stages)::value;
+    constexpr size_t bytes = gd16::smem_bytes<kReverse, kS>();
+    allow_smem(gd16::gd_state16_kernel<kReverse, kS>, bytes);
+    gd16::gd_state16_kernel<kReverse, kS><<<grid, gd16::kNT, bytes, on>>>(
+        P, Qm, X, Y, gamma, plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), start, saved,
+        finish);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
 }
 
 // A timing-free CUDA event for a fork / join between two streams (cudaEventRecord and
@@ -1367,7 +1388,7 @@ bool use_state16(bool for_backward, bool bwd_states16, int64_t K, int64_t V, int
   if (for_backward) return bwd_states16;
   if (choice == 1) return false;
   if (choice == 2) return true;
-  return 2 * pairs <= sm_count(dev.index());
+  return few_pairs(pairs, dev);
 }
 
 // HORIZONSTREAM_GD_PREP = auto (default) | fp64 | fp32 | bf16: the UT transform by
@@ -1470,17 +1491,10 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   }
   if (after_prep) after_prep();  // the backward forks its second stream here (chunked_backward)
   if (use_state16<T>(for_backward, bwd_states16, K, V, plan.n_seqs * H, q.device(), sc, h0, final_state)) {
-    const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
-    with_state16_stages([&](auto stages) {
-      constexpr int kS = decltype(stages)::value;
-      constexpr size_t bytes = gd16::smem_bytes<false, kS>();
-      allow_smem(gd16::gd_state16_kernel<false, kS>, bytes);
-      gd16::gd_state16_kernel<false, kS><<<grid16, gd16::kNT, bytes, stream>>>(
-          sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.u.data_ptr<float>(), nullptr,
-          sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
-          h0.defined() ? h0.data_ptr<float>() : nullptr, sc.states.data_ptr<float>(), final_state.data_ptr<float>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    });
+    launch_state16<false>(plan, H, V, stream, sc.w.data_ptr<float>(), sc.kdec.data_ptr<float>(),
+                          sc.u.data_ptr<float>(), nullptr, sc.gamma.data_ptr<float>(),
+                          h0.defined() ? h0.data_ptr<float>() : nullptr, sc.states.data_ptr<float>(),
+                          final_state.data_ptr<float>());
     return;
   }
   by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
@@ -1497,6 +1511,32 @@ void run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   });
 }
 
+// The chunked forward on kernel-ready inputs (q, k, v contiguous; g and β contiguous fp32, or
+// with `prepared` the raw q, k and gate of chunk_gated_delta_prepared_fwd): the plan, the
+// passes of run_forward_passes, then the output kernel.
+template <typename T>
+std::tuple<at::Tensor, at::Tensor> chunked_forward(const char* op, const Shapes& s, const at::Tensor& q,
+                                                   const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
+                                                   const at::Tensor& beta, double scale,
+                                                   const std::optional<at::Tensor>& h0_,
+                                                   const std::optional<at::Tensor>& cu, const Prepared* prepared) {
+  const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
+  const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
+  at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
+  if (plan.n_seqs * s.H == 0) return {o, final_state};
+  Scratch sc;
+  run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, false, false, {}, prepared);
+  if (plan.n_chunks > 0) {
+    gd_output_kernel<T, kPreciseFor<T>><<<dim3(plan.n_chunks, s.H, (s.V + kC - 1) / kC), kThreads, kPairSmem,
+                                          c10::cuda::getCurrentCUDAStream()>>>(
+        sc.qe.data_ptr<float>(), sc.A.data_ptr<float>(), sc.u.data_ptr<float>(), sc.states.data_ptr<float>(),
+        plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, o.data_ptr<T>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  return {o, final_state};
+}
+
 std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cuda(
     const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
     const at::Tensor& beta_, double scale, const std::optional<at::Tensor>& h0_,
@@ -1505,25 +1545,11 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cuda(
   const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
   const c10::cuda::CUDAGuard guard(q_.device());
   const Inputs in = kernel_inputs(q_, k_, v_, g_, beta_);
-  const at::Tensor &q = in.q, &k = in.k, &v = in.v, &g = in.g, &beta = in.beta;
-  const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
-  const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
-  at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
-  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
-  if (plan.n_seqs * s.H == 0) return {o, final_state};
-  dispatch(q.scalar_type(), [&](auto tag) {
-    using T = decltype(tag);
-    constexpr bool kP = kPreciseFor<T>;
-    Scratch sc;
-    run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, false);
-    if (plan.n_chunks == 0) return;
-    gd_output_kernel<T, kP><<<dim3(plan.n_chunks, s.H, (s.V + kC - 1) / kC), kThreads, kPairSmem,
-                              c10::cuda::getCurrentCUDAStream()>>>(
-        sc.qe.data_ptr<float>(), sc.A.data_ptr<float>(), sc.u.data_ptr<float>(),
-        sc.states.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, o.data_ptr<T>());
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  std::tuple<at::Tensor, at::Tensor> out;
+  dispatch(in.q.scalar_type(), [&](auto tag) {
+    out = chunked_forward<decltype(tag)>(op, s, in.q, in.k, in.v, in.g, in.beta, scale, h0_, cu, nullptr);
   });
-  return {o, final_state};
+  return out;
 }
 
 // chunk_gated_delta_fwd of gated_delta_prepare's outputs (the in-op L2 norm of q and k, the
@@ -1533,8 +1559,9 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_fwd_cuda(
 // gated_delta_prepare's pass (0.25 of the 2.03 ms release forward, run 18). The in-kernel
 // arithmetic is that kernel's, operation for operation, so the results are bit for bit the two
 // ops' (as long as both files are compiled with the same nvcc flags: setup.py gives every .cu
-// --use_fast_math, under which expf is __expf in both). Elsewhere it is those two ops. Forward only (no autograd: chunk_gated_delta takes it
-// for calls that need no gradient, when HORIZONSTREAM_GD_FUSED_PREPARE=on).
+// --use_fast_math, under which expf is __expf in both). Elsewhere it is those two ops. Forward
+// only (no autograd: chunk_gated_delta takes it for calls that need no gradient, when
+// HORIZONSTREAM_GD_FUSED_PREPARE=on).
 std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_prepared_fwd_cuda(
     const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
     const at::Tensor& beta_, const std::optional<at::Tensor>& A_log_, const std::optional<at::Tensor>& dt_bias_,
@@ -1571,26 +1598,10 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_prepared_fwd_cuda(
       dt_bias = dt_bias_->to(at::kFloat).contiguous();
     }
   }
-  const at::Tensor beta = beta_.to(at::kFloat).contiguous();
-  const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
-  const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
-  at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
-  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
-  if (plan.n_seqs * s.H == 0) return {o, final_state};
   const Prepared prepared{gate ? A_log.data_ptr<float>() : nullptr,
                           gate && has_dt ? dt_bias.data_ptr<float>() : nullptr, l2norm, gate};
-  using T = at::BFloat16;
-  constexpr bool kP = kPreciseFor<T>;
-  Scratch sc;
-  run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, false, false, {}, &prepared);
-  if (plan.n_chunks > 0) {
-    gd_output_kernel<T, kP><<<dim3(plan.n_chunks, s.H, (s.V + kC - 1) / kC), kThreads, kPairSmem,
-                              c10::cuda::getCurrentCUDAStream()>>>(
-        sc.qe.data_ptr<float>(), sc.A.data_ptr<float>(), sc.u.data_ptr<float>(), sc.states.data_ptr<float>(),
-        plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, o.data_ptr<T>());
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  }
-  return {o, final_state};
+  return chunked_forward<at::BFloat16>(op, s, q, k, v, g, beta_.to(at::kFloat).contiguous(), scale, h0_, cu,
+                                       &prepared);
 }
 
 using Grads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
@@ -1645,17 +1656,10 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
         // the reverse pass on bf16 tensor cores (HORIZONSTREAM_GD_BWD_STATES)
         if (bwd_states16 &&
             state16_eligible<T>(K, V, {&sc.kdec, &sc.w, &G, &Cq, &sc.gamma}, {&dstates, &dht, &dh0})) {
-          const dim3 grid16(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
-          with_state16_stages([&](auto stages) {
-            constexpr int kS = decltype(stages)::value;
-            constexpr size_t bytes = gd16::smem_bytes<true, kS>();
-            allow_smem(gd16::gd_state16_kernel<true, kS>, bytes);
-            gd16::gd_state16_kernel<true, kS><<<grid16, gd16::kNT, bytes, on>>>(
-                sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), G.data_ptr<float>(), Cq.data_ptr<float>(),
-                sc.gamma.data_ptr<float>(), plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V),
-                dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(), dh0.data_ptr<float>());
-            C10_CUDA_KERNEL_LAUNCH_CHECK();
-          });
+          launch_state16<true>(plan, H, V, on, sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(),
+                               G.data_ptr<float>(), Cq.data_ptr<float>(), sc.gamma.data_ptr<float>(),
+                               dht.defined() ? dht.data_ptr<float>() : nullptr, dstates.data_ptr<float>(),
+                               dh0.data_ptr<float>());
         } else {
           by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {
             constexpr int kVW = decltype(cols)::value;

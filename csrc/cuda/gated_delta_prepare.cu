@@ -197,6 +197,26 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> gated_delta_prepare_cuda(
 // Block (x, h): head h, tokens x·span … (x+1)·span − 1, one token per warp at a time; the
 // A_log / dt_bias sums stay in registers (lane: channels lane + 32·m) and are reduced over
 // the block's warps in a fixed order into dA_parts[x][h], ddt_parts[x][h][:].
+// The block's partial sums, once every warp w has put its ddt partials in red[w][0, K) and
+// its dA partial in red[w][kCols − 1]: summed over the warps in order (deterministic) into
+// ddt_parts[blockIdx.x][h][0, K) and dA_parts[blockIdx.x][h]. Starts with a barrier.
+template <int kCols>
+__device__ __forceinline__ void write_block_partials(const float (&red)[kWarps][kCols], int K, int H, int h,
+                                                     float* __restrict__ dA_parts, float* __restrict__ ddt_parts) {
+  __syncthreads();
+  float* ddt_row = ddt_parts + (static_cast<int64_t>(blockIdx.x) * H + h) * K;
+  for (int c = threadIdx.x; c < K; c += kWarps * 32) {
+    float s = 0.f;
+    for (int w = 0; w < kWarps; ++w) s += red[w][c];
+    ddt_row[c] = s;
+  }
+  if (threadIdx.x == 0) {
+    float s = 0.f;
+    for (int w = 0; w < kWarps; ++w) s += red[w][kCols - 1];
+    dA_parts[static_cast<int64_t>(blockIdx.x) * H + h] = s;
+  }
+}
+
 template <typename T, typename G>
 __global__ void __launch_bounds__(kWarps * 32) prepare_bwd_kernel(
     const T* __restrict__ q, const T* __restrict__ k, const G* __restrict__ g,
@@ -265,18 +285,7 @@ __global__ void __launch_bounds__(kWarps * 32) prepare_bwd_kernel(
   }
   dA_acc = warp_sum(dA_acc);
   if (lane == 0) red[warp][kMaxK] = dA_acc;
-  __syncthreads();
-  float* ddt_row = ddt_parts + (static_cast<int64_t>(blockIdx.x) * H + h) * K;
-  for (int c = threadIdx.x; c < K; c += kWarps * 32) {
-    float s = 0.f;
-    for (int w = 0; w < kWarps; ++w) s += red[w][c];
-    ddt_row[c] = s;
-  }
-  if (threadIdx.x == 0) {
-    float s = 0.f;
-    for (int w = 0; w < kWarps; ++w) s += red[w][kMaxK];
-    dA_parts[static_cast<int64_t>(blockIdx.x) * H + h] = s;
-  }
+  write_block_partials(red, K, H, h, dA_parts, ddt_parts);
 }
 
 // The same backward for K = 64 with 16-byte aligned tensors, a half-warp per row (lane l of
@@ -390,18 +399,7 @@ __global__ void __launch_bounds__(kWarps * 32) prepare_bwd_vec4_kernel(
   }
   dA_acc = warp_sum(dA_acc);
   if (lane == 0) red[warp][kVecK] = dA_acc;
-  __syncthreads();
-  float* ddt_row = ddt_parts + (static_cast<int64_t>(blockIdx.x) * H + h) * kVecK;
-  for (int c = threadIdx.x; c < kVecK; c += kWarps * 32) {
-    float s = 0.f;
-    for (int w = 0; w < kWarps; ++w) s += red[w][c];
-    ddt_row[c] = s;
-  }
-  if (threadIdx.x == 0) {
-    float s = 0.f;
-    for (int w = 0; w < kWarps; ++w) s += red[w][kVecK];
-    dA_parts[static_cast<int64_t>(blockIdx.x) * H + h] = s;
-  }
+  write_block_partials(red, kVecK, H, h, dA_parts, ddt_parts);
 }
 
 bool aligned16(const at::Tensor& x) {
