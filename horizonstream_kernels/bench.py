@@ -580,6 +580,11 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                 impls.append(("horizonstream (walk after the transform)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits16(s) and s[0] * s[2] * s[4] // 16 < sms, 3,
                               ("HORIZONSTREAM_GD_OVERLAP", "off")))
+                # the overlapped kernels at the driver's shared-memory carveout (run 23's) instead of
+                # the largest shared-memory configuration
+                impls.append(("horizonstream (driver's carveout)", call(chunk_gated_delta, fla_kw),
+                              lambda s: fits16(s) and s[0] * s[2] * s[4] // 16 < sms, 3,
+                              ("HORIZONSTREAM_GD_CARVEOUT", "driver")))
                 # the bf16 state passes with more copy stages in flight (where auto takes them)
                 for stages in ("3", "4"):
                     impls.append((f"horizonstream (bf16 state passes: {stages} stages)",

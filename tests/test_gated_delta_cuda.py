@@ -884,8 +884,9 @@ def test_fused_output_forward(monkeypatch):
 
 
 # The overlapped walk at the release's head count and column blocks (16 × 4 = 64 blocks, fewer
-# than the SMs of an H100 / H200), through the fused-prepare forward, repeated: the fused
-# values every time, bit for bit (no race on the flags); a bad value raises.
+# than the SMs of an H100 / H200), through the fused-prepare forward, repeated, at both
+# shared-memory carveouts (HORIZONSTREAM_GD_CARVEOUT, which moves blocks between SMs): the fused
+# values every time, bit for bit (no race on the flags); bad values raise.
 def test_overlapped_walk_at_the_release_width(monkeypatch):
     require_kernel("cuda")
     if torch.cuda.get_device_properties(0).multi_processor_count <= 64:
@@ -899,11 +900,16 @@ def test_overlapped_walk_at_the_release_width(monkeypatch):
 
     o1, h1 = release()
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
-    for _ in range(3):
+    for carveout in ("max", "driver", "max", "", "driver"):
+        monkeypatch.setenv("HORIZONSTREAM_GD_CARVEOUT", carveout)
         poison_cuda_cache("cuda")
         (o2, h2), names = _cuda_kernels_run(release)
-        assert any("FillFunctor<int>" in n for n in names), names
-        assert torch.equal(o2, o1) and torch.equal(h2, h1)
+        assert any("FillFunctor<int>" in n for n in names), (carveout, names)
+        assert torch.equal(o2, o1) and torch.equal(h2, h1), carveout
+    monkeypatch.setenv("HORIZONSTREAM_GD_CARVEOUT", "most")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_CARVEOUT must be max or driver, got 'most'"):
+        release()
+    monkeypatch.delenv("HORIZONSTREAM_GD_CARVEOUT")
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "maybe")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OVERLAP must be on, off or force, got 'maybe'"):
         release()

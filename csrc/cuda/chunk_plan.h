@@ -217,4 +217,29 @@ void allow_smem(Kernel kernel, size_t bytes) {
   opted_in->emplace(key, limit);
 }
 
+// Sets `kernel`'s preferred shared-memory carveout (cudaFuncAttributePreferredSharedMemoryCarveout:
+// a percentage of the SM's largest shared-memory configuration, or -1, the driver's own
+// choice). Why it matters for kernels that share SMs: the L1 / shared split of an SM is fixed
+// while blocks are resident, and by default the driver sizes it for the kernel being launched
+// alone. A kernel launched first with one 80 KB block per SM (gd_state16's fused walk) can thus
+// leave its SMs at a configuration too small for the blocks of a second kernel that is meant to
+// run beside it. Set only when it changes (a lookup otherwise), so that calls can switch it.
+template <typename Kernel>
+void prefer_carveout(Kernel kernel, int percent) {
+  int dev = 0;
+  C10_CUDA_CHECK(cudaGetDevice(&dev));
+  static std::mutex mutex;
+  static auto* set = new std::map<std::pair<const void*, int>, int>();  // → the percentage set
+  const std::pair<const void*, int> key{reinterpret_cast<const void*>(kernel), dev};
+  const std::lock_guard<std::mutex> lock(mutex);
+  const auto it = set->find(key);
+  if (it != set->end() && it->second == percent) return;
+  if (it == set->end() && percent == -1) {
+    (*set)[key] = -1;  // the attribute's initial value
+    return;
+  }
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout, percent));
+  (*set)[key] = percent;
+}
+
 }  // namespace horizonstream::cuda

@@ -1346,6 +1346,21 @@ Overlap want_overlap() {
   return static_cast<Overlap>(env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP", {"on", "off", "force"}));
 }
 
+// HORIZONSTREAM_GD_CARVEOUT = max (default) | driver: the shared-memory carveout of the two
+// overlapped kernels (prefer_carveout, chunk_plan.h). max: both prefer the SM's largest
+// shared-memory configuration (228 KB on H100), so that the SMs that hold a walk block keep room
+// for the two transform blocks that the static_assert above counts on. driver: the driver's
+// default choice, which run 23 had: sized for the walk alone (two 81 KB blocks: presumably the
+// 196 KB configuration, where one transform block fits beside a walk block), it would explain
+// the transform's 1.55× slowdown beside the walk (0.89 → 1.38 ms) against the 1.19× that two
+// blocks per walk SM predict. Where the kernels are not overlapped, both are left at the
+// driver's choice. Read at every forward call; anything else is an error.
+int overlap_carveout() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_CARVEOUT", {"max", "driver"}) == 0
+             ? static_cast<int>(cudaSharedmemCarveoutMaxShared)
+             : static_cast<int>(cudaSharedmemCarveoutDefault);
+}
+
 // HORIZONSTREAM_GD_BWD_STREAMS = auto (default) | 1 | 2: the backward's reverse state pass on a
 // second stream beside the recomputed forward state pass, or after it on one stream. Neither
 // pass reads the other's results; each is a serial walk over the chunks with one block per
@@ -1380,12 +1395,14 @@ void with_state16_stages(F&& launch) {
 // the HORIZONSTREAM_GD_STATE16_STAGES copy stages (arguments: gated_delta_state16.cuh); split:
 // its bf16x3 form (fp32 and fp16 inputs, HORIZONSTREAM_GD_STATE32).
 // P and Qm are bf16 (kW16) when w16, else fp32. fused: the forward pass's kOut form (w16 only;
-// sc's qe16 and A16, the plan's chunk table, O written to o).
+// sc's qe16 and A16, the plan's chunk table, O written to o). carveout: the kernel's preferred
+// shared-memory carveout (overlap_carveout when overlapped, else the driver's choice).
 template <bool kReverse>
 void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, const void* P, const void* Qm,
                     float* X, const float* Y, const float* gamma, const float* start, float* saved, float* finish,
                     bool split = false, bool w16 = false, const gd16::E* qe16 = nullptr, const gd16::E* A16 = nullptr,
-                    gd16::E* o = nullptr, const int* ready = nullptr) {
+                    gd16::E* o = nullptr, const int* ready = nullptr,
+                    int carveout = cudaSharedmemCarveoutDefault) {
   TORCH_CHECK(!(split && w16), "chunk_gated_delta: internal error: the split state pass takes fp32 W and kdec");
   const bool fused = o != nullptr;
   TORCH_CHECK(!fused || (w16 && !kReverse && qe16 != nullptr && A16 != nullptr),
@@ -1398,6 +1415,7 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
     constexpr bool kOut = decltype(out_tag)::value && !kReverse;
     constexpr size_t bytes = gd16::smem_bytes<kReverse, kS, kSplit, kW16, kOut>();
     allow_smem(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut>, bytes);
+    prefer_carveout(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut>, carveout);
     gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut><<<grid, gd16::kNT, bytes, on>>>(
         P, Qm, X, Y, gamma, plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), start, saved,
         finish, qe16, A16, kOut ? plan.chunks.data_ptr<int64_t>() : nullptr, o, ready);
@@ -1588,7 +1606,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   }
   // the forward state pass (gd_state16_kernel), on `on`, waiting on the transform's flags when
   // given (the overlapped walk)
-  auto launch_state16_forward = [&](cudaStream_t on, const int* ready) {
+  auto launch_state16_forward = [&](cudaStream_t on, const int* ready, int carveout) {
     using gd16::E;
     auto bf16_ptr = [](at::Tensor& x) { return reinterpret_cast<E*>(x.data_ptr<at::BFloat16>()); };
     launch_state16<false>(plan, H, V, on, sc.bf16_wk() ? sc.w16.data_ptr() : sc.w.data_ptr(),
@@ -1596,7 +1614,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
                           sc.gamma.data_ptr<float>(), h0.defined() ? h0.data_ptr<float>() : nullptr,
                           fused ? nullptr : sc.states.data_ptr<float>(), final_state.data_ptr<float>(),
                           !std::is_same<T, at::BFloat16>::value, sc.bf16_wk(), fused ? bf16_ptr(sc.qe16) : nullptr,
-                          fused ? bf16_ptr(sc.A16) : nullptr, fused ? bf16_ptr(*fused_o) : nullptr, ready);
+                          fused ? bf16_ptr(sc.A16) : nullptr, fused ? bf16_ptr(*fused_o) : nullptr, ready,
+                          carveout);
   };
   // f(kernel, gate): gd_prep16's instantiation for these inputs (the fp32 log decay, or with
   // `prepared` the raw bf16 or fp32 gate) and its gate pointer (bf16 inputs only)
@@ -1632,6 +1651,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
               capture == cudaStreamCaptureStatusNone;
   }
   at::Tensor ready;
+  int carveout = cudaSharedmemCarveoutDefault;  // of the walk and the transform (overlap_carveout)
   std::optional<c10::cuda::CUDAStream> side;
   std::optional<StreamEvent> fork, walked;  // (created only when overlapped)
   std::optional<JoinOnExit> join;
@@ -1643,15 +1663,19 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   if (overlap) {
     // everything that can throw before the transform's launch is done before the walk's (a walk
     // waiting on a transform that never comes would trap)
+    carveout = overlap_carveout();
     if constexpr (std::is_same<T, at::BFloat16>::value)
-      with_prep16([](auto kernel, const auto*) { allow_smem(kernel, gdprep16::Smem::kBytes); });
+      with_prep16([&](auto kernel, const auto*) {
+        allow_smem(kernel, gdprep16::Smem::kBytes);
+        prefer_carveout(kernel, carveout);
+      });
     ready = at::zeros({C * H}, q.options().dtype(at::kInt));
     fork.emplace();
     walked.emplace();
     fork->record(stream);
     fork->block(*side);
     join.emplace(*walked, side->stream(), stream.stream());
-    launch_state16_forward(side->stream(), ready.data_ptr<int>());
+    launch_state16_forward(side->stream(), ready.data_ptr<int>(), carveout);
   }
   if (C > 0) {
     auto launch_prep = [&](auto kernel, size_t bytes) {
@@ -1675,6 +1699,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         // 64 are 128- or 256-byte aligned
         auto launch16 = [&](auto kernel, const auto* gate_in) {
           allow_smem(kernel, gdprep16::Smem::kBytes);
+          prefer_carveout(kernel, carveout);
           // (overlapped: a 1-D grid in chunk-major order, see gd_prep16_kernel's `ready`)
           const dim3 grid = overlap ? dim3(static_cast<unsigned>(C * H)) : dim3(C, H);
           kernel<<<grid, gdprep16::kNT, gdprep16::Smem::kBytes, stream>>>(
@@ -1708,7 +1733,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     return true;
   }
   if (use16) {
-    launch_state16_forward(stream.stream(), nullptr);
+    launch_state16_forward(stream.stream(), nullptr, carveout);
     return fused;
   }
   TORCH_CHECK(!sc.bf16_wk(), "chunk_gated_delta: internal error: bf16 W and kdec for the TF32 state pass");
