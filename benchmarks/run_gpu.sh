@@ -31,7 +31,11 @@
 #                    (benchmarks/gd_accuracy_vs_fla.py, fp32 and bf16, release flags), under
 #                    HS_ACCURACY_TIMEOUT (default 120 s), HS_ACCURACY_ARGS added (--T, --H);
 #                    step "accuracy" of HS_ORDER (appended when HS_ACCURACY=1 and HS_ORDER is not).
-#   HS_ORDER         the steps in order, from "tests profile bench model ncu accuracy" (the default;
+#   HS_TRACE=1       the block-by-block trace of the bf16 release forward (the transform beside
+#                    the walk, before it, and plain: `python -m horizonstream_kernels.gd_trace`),
+#                    under HS_TRACE_TIMEOUT (default 120 s), HS_TRACE_ARGS added; step "trace" of
+#                    HS_ORDER (appended when HS_TRACE=1 and HS_ORDER is not).
+#   HS_ORDER         the steps in order, from "tests profile bench model ncu accuracy trace" (the default;
 #                    "bench tests ..." when timings matter most).
 #   HS_SKIP_TESTS=1  runs no tests.
 #   HORIZONSTREAM_CUDA_SOURCES=gla (setup.py) builds only those CUDA files: a quicker call
@@ -212,11 +216,23 @@ run_accuracy() {
   bundle
 }
 
+run_trace() {
+  [ "${HS_TRACE:-0}" = 1 ] || return
+  say "== trace: the bf16 release forward block by block ${HS_TRACE_ARGS:-}"
+  # shellcheck disable=SC2086
+  timeout "${HS_TRACE_TIMEOUT:-120}" python3 -m horizonstream_kernels.gd_trace ${HS_TRACE_ARGS:-} \
+    --json "$LOGS/gd_trace.json" > "$LOGS/gd_trace.log" 2>&1
+  [ $? = 124 ] && say "   (cut by HS_TRACE_TIMEOUT)"
+  grep -v "^$" "$LOGS/gd_trace.log" | tail -20 >> "$SUMMARY"
+  bundle
+}
+
 # HS_ORDER: the steps in order (default: the profile — our kernels only, no autotuning —
 # before the baselines' benchmarks, so a call cut by its time limit still returns it)
 default_order="tests profile bench model"
 [ -n "${HS_NCU:-}" ] && default_order="$default_order ncu"
 [ "${HS_ACCURACY:-0}" = 1 ] && default_order="$default_order accuracy"
+[ "${HS_TRACE:-0}" = 1 ] && default_order="$default_order trace"
 for step in ${HS_ORDER:-$default_order}; do
   case $step in
     tests) [ "${HS_SKIP_TESTS:-0}" = 1 ] || run_tests ;;
@@ -225,6 +241,7 @@ for step in ${HS_ORDER:-$default_order}; do
     model) run_model ;;
     ncu) run_ncu ;;
     accuracy) run_accuracy ;;
+    trace) run_trace ;;
     *) say "HS_ORDER: unknown step $step" ;;
   esac
 done

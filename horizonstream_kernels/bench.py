@@ -585,6 +585,14 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                 impls.append(("horizonstream (driver's carveout)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits16(s) and s[0] * s[2] * s[4] // 16 < sms, 3,
                               ("HORIZONSTREAM_GD_CARVEOUT", "driver")))
+                # the overlap's transform (1-D chunk-major grid, flags) with the walk after it: the
+                # grid order and the flags timed without the concurrency (a diagnostic)
+                impls.append(("horizonstream (overlap's transform, walk after)", call(chunk_gated_delta, fla_kw),
+                              lambda s: fits16(s) and s[0] * s[2] * s[4] // 16 < sms, 3,
+                              ("HORIZONSTREAM_GD_OVERLAP", "serial")))
+                # the transform's solve by register tiles (the same values)
+                impls.append(("horizonstream (tiled solve)", call(chunk_gated_delta, fla_kw),
+                              lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_SOLVE", "tiled")))
                 # the bf16 state passes with more copy stages in flight (where auto takes them)
                 for stages in ("3", "4"):
                     impls.append((f"horizonstream (bf16 state passes: {stages} stages)",

@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 
 import horizonstream_kernels as hk
+from horizonstream_kernels import gd_trace
 from horizonstream_kernels.reference import naive_recurrent_gated_delta
 
 from .conftest import poison_cuda_cache, require_kernel
@@ -838,7 +839,8 @@ def test_fused_output_forward(monkeypatch):
         o_f, _ = forward("on", xs, cu_in)
         for env in ({}, {"HORIZONSTREAM_GD_STATE16_STAGES": "3"}, {"HORIZONSTREAM_GD_STATE16_STAGES": "4"},
                     {"HORIZONSTREAM_GD_W16": "on"}, {"HORIZONSTREAM_GD_OVERLAP": "on"},
-                    {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_STATE16_STAGES": "3"}):
+                    {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_STATE16_STAGES": "3"},
+                    {"HORIZONSTREAM_GD_OVERLAP": "serial"}):
             (o1, h1), names = _cuda_kernels_run(lambda: forward("on", xs, cu_in, **env))
             assert _state16_fused_outputs(names) == [True], (env, names)
             assert not any("gd_output_kernel" in n for n in names), names
@@ -887,7 +889,7 @@ def test_fused_output_forward(monkeypatch):
 # than the SMs of an H100 / H200), through the fused-prepare forward, repeated, at both
 # shared-memory carveouts (HORIZONSTREAM_GD_CARVEOUT, which moves blocks between SMs): the fused
 # values every time, bit for bit (no race on the flags); bad values raise.
-def test_overlapped_walk_at_the_release_width(monkeypatch):
+def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
     require_kernel("cuda")
     if torch.cuda.get_device_properties(0).multi_processor_count <= 64:
         # the op overlaps only where the walk's blocks are fewer than the SMs: here it never does
@@ -910,8 +912,29 @@ def test_overlapped_walk_at_the_release_width(monkeypatch):
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_CARVEOUT must be max or driver, got 'most'"):
         release()
     monkeypatch.delenv("HORIZONSTREAM_GD_CARVEOUT")
+    # the diagnostic serial form (the overlap's transform, then the walk) and the trace
+    monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "serial")
+    o2, h2 = release()
+    assert torch.equal(o2, o1) and torch.equal(h2, h1)
+    for mode in ("on", "serial", "off"):
+        monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", mode)
+        path = tmp_path / f"trace_{mode}.bin"
+        monkeypatch.setenv("HORIZONSTREAM_GD_TRACE", str(path))
+        o2, h2 = release()
+        monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
+        assert torch.equal(o2, o1) and torch.equal(h2, h1), mode
+        trace = gd_trace.read_trace(path)
+        chunks = -(-5000 // 64)
+        assert trace.overlapped == (mode == "on") and trace.prep.shape == (chunks * 16, 8), mode
+        assert trace.walk.shape == (16 * 4, 4)
+        sms = torch.cuda.get_device_properties(0).multi_processor_count
+        for rec in (trace.prep, trace.walk):
+            assert (rec[:, 0] < sms).all() and (rec[:, 2] > rec[:, 1]).all() and (rec[:, 1] > 0).all(), mode
+        assert (trace.prep[:, 3:] > 0).all(), mode
+        if mode != "on":  # one after the other: the walk starts after the last transform block ends
+            assert trace.walk[:, 1].min() >= trace.prep[:, 2].max(), mode
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "maybe")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OVERLAP must be on, off or force, got 'maybe'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OVERLAP must be on, off, force or serial, got 'maybe'"):
         release()
 
 
@@ -1333,3 +1356,32 @@ def test_reference_backend_on_cuda_takes_fp64_with_the_in_op_gate():
     o32, _ = hk.chunk_gated_delta(q.float(), k.float(), v.float(), g, beta.float(),
                                   use_qk_l2norm_in_kernel=True, A_log=A_log.float(), dt_bias=dt_bias.float())
     assert rel_err(o32, ro) < FWD_TOL[torch.float32]
+
+
+# HORIZONSTREAM_GD_SOLVE=tiled (the transform's block-row products by register tiles) adds each
+# output's terms in the same order as the default row form: every output and gradient is the
+# same bit for bit, through the plain and the exact (reset gates) paths of the transform, the
+# overlapped fused forward, a packed batch and the backward's recomputation; a bad value raises.
+def test_tiled_solve_is_the_row_solve(monkeypatch):
+    require_kernel("cuda")
+    cu, packed = _packed(111)
+    cases = [(_inputs(2, 300, 2, 64, 64, 1.0, torch.bfloat16, seed=112), None),
+             (_inputs(1, 500, 3, 64, 32, 0.5, torch.bfloat16, seed=113, gate_mode="resets"), None),
+             (packed, cu)]
+    for xs, cu_in in cases:
+        for env in ({}, {"HORIZONSTREAM_GD_FUSED_OUTPUT": "on", "HORIZONSTREAM_GD_OVERLAP": "on"}):
+            rows = _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": "rows", **env})
+            tiled, names = _cuda_kernels_run(
+                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": "tiled", **env}))
+            assert any("gd_prep16_kernel" in n for n in names), names
+            for a, b in zip(rows, tiled):
+                assert torch.equal(a, b), env
+    raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.bfloat16, torch.bfloat16, seed=114)
+    monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "rows")
+    o0, h0_ = _release_forward(raw)
+    monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "tiled")
+    o1, h1 = _release_forward(raw)
+    assert torch.equal(o0, o1) and torch.equal(h0_, h1)
+    monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "blocks")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_SOLVE must be rows or tiled, got 'blocks'"):
+        _release_forward(raw)

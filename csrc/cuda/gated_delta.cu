@@ -54,6 +54,7 @@
 #include <torch/library.h>
 
 #include <cstdint>
+#include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <functional>
@@ -1341,9 +1342,20 @@ static_assert(gd16::smem_bytes<false, 2, false, true, true>() + 1024 + 2 * (gdpr
               "two gd_prep16 blocks beside a fused walk block");
 // force: also under an injected CUDA tool (for an Nsight Systems timeline of the overlap; never
 // under Nsight Compute, which serialises kernels: the walk would trap).
-enum class Overlap { kOn, kOff, kForce };
+// serial (a diagnostic, HORIZONSTREAM_GD_TRACE's companion): the overlap's transform, with its
+// 1-D grid and flags, then the walk after it on the caller's stream.
+enum class Overlap { kOn, kOff, kForce, kSerial };
 Overlap want_overlap() {
-  return static_cast<Overlap>(env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP", {"on", "off", "force"}));
+  return static_cast<Overlap>(
+      env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP", {"on", "off", "force", "serial"}));
+}
+
+// HORIZONSTREAM_GD_SOLVE = rows (default) | tiled: gd_prep16's triangular solve with each
+// thread's block-row outputs taken along a row (2 shared loads per fma) or as a 2 × bi register
+// tile (2 + bi loads per 2 bi fma; gdprep16::block_row_tiled). The same values bit for bit; a
+// speed knob until timed. Read at every call; anything else is an error.
+bool want_tiled_solve() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SOLVE", {"rows", "tiled"}) == 1;
 }
 
 // HORIZONSTREAM_GD_CARVEOUT = max (default) | driver: the shared-memory carveout of the two
@@ -1396,13 +1408,14 @@ void with_state16_stages(F&& launch) {
 // its bf16x3 form (fp32 and fp16 inputs, HORIZONSTREAM_GD_STATE32).
 // P and Qm are bf16 (kW16) when w16, else fp32. fused: the forward pass's kOut form (w16 only;
 // sc's qe16 and A16, the plan's chunk table, O written to o). carveout: the kernel's preferred
-// shared-memory carveout (overlap_carveout when overlapped, else the driver's choice).
+// shared-memory carveout (overlap_carveout when overlapped, else the driver's choice). trace:
+// HORIZONSTREAM_GD_TRACE's per-block record (gd_state16_kernel), or nullptr.
 template <bool kReverse>
 void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, const void* P, const void* Qm,
                     float* X, const float* Y, const float* gamma, const float* start, float* saved, float* finish,
                     bool split = false, bool w16 = false, const gd16::E* qe16 = nullptr, const gd16::E* A16 = nullptr,
                     gd16::E* o = nullptr, const int* ready = nullptr,
-                    int carveout = cudaSharedmemCarveoutDefault) {
+                    int carveout = cudaSharedmemCarveoutDefault, unsigned long long* trace = nullptr) {
   TORCH_CHECK(!(split && w16), "chunk_gated_delta: internal error: the split state pass takes fp32 W and kdec");
   const bool fused = o != nullptr;
   TORCH_CHECK(!fused || (w16 && !kReverse && qe16 != nullptr && A16 != nullptr),
@@ -1418,7 +1431,7 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
     prefer_carveout(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut>, carveout);
     gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut><<<grid, gd16::kNT, bytes, on>>>(
         P, Qm, X, Y, gamma, plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), start, saved,
-        finish, qe16, A16, kOut ? plan.chunks.data_ptr<int64_t>() : nullptr, o, ready);
+        finish, qe16, A16, kOut ? plan.chunks.data_ptr<int64_t>() : nullptr, o, ready, trace);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   with_state16_stages([&](auto stages) {
@@ -1604,6 +1617,37 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     sc.A = at::empty({C, H, kC, kC}, fo);
     sc.states = at::empty({C, H, K, V}, fo);
   }
+  // HORIZONSTREAM_GD_TRACE=<file> (a diagnostic; README, benchmarks/gd_overlap_trace.py): where
+  // the bf16 transform and the bf16 forward state pass run (not the backward's recomputation),
+  // each block of both records its SM, its start and end on the global ns timer and its phases
+  // (the kernels' `trace`), and the forward writes them to <file> after a synchronisation: a
+  // header of 5 int64 (0x48534754, the transform's blocks, the walk's blocks, 1 if overlapped,
+  // the SM clock in kHz), then the transform's [C·H][9] and the walk's [blocks][4] records, int64.
+  const char* trace_path = std::getenv("HORIZONSTREAM_GD_TRACE");
+  const bool tracing = trace_path != nullptr && *trace_path != '\0' && std::is_same<T, at::BFloat16>::value &&
+                       which == PrepKernel::kBf16 && use16 && !for_backward;
+  at::Tensor prep_trace, walk_trace;
+  if (tracing) {
+    prep_trace = at::zeros({C * H, 9}, q.options().dtype(at::kLong));
+    walk_trace = at::zeros({plan.n_seqs * H * (V / gd16::kCols), 4}, q.options().dtype(at::kLong));
+  }
+  auto trace_ptr = [](at::Tensor& x) {
+    return x.defined() ? reinterpret_cast<unsigned long long*>(x.data_ptr<int64_t>()) : nullptr;
+  };
+  auto write_trace = [&](bool overlapped) {
+    if (!tracing) return;
+    const at::Tensor pt = prep_trace.cpu(), wt = walk_trace.cpu();  // (the caller's stream: the walk joined it)
+    int khz = 0;
+    C10_CUDA_CHECK(cudaDeviceGetAttribute(&khz, cudaDevAttrClockRate, q.device().index()));
+    std::FILE* f = std::fopen(trace_path, "wb");
+    TORCH_CHECK(f != nullptr, "chunk_gated_delta: HORIZONSTREAM_GD_TRACE: cannot write '", trace_path, "'");
+    const int64_t header[5] = {0x48534754, pt.size(0), wt.size(0), overlapped ? 1 : 0, khz};
+    bool ok = std::fwrite(header, sizeof(int64_t), 5, f) == 5;
+    ok = ok && std::fwrite(pt.data_ptr<int64_t>(), sizeof(int64_t), pt.numel(), f) == static_cast<size_t>(pt.numel());
+    ok = ok && std::fwrite(wt.data_ptr<int64_t>(), sizeof(int64_t), wt.numel(), f) == static_cast<size_t>(wt.numel());
+    ok = std::fclose(f) == 0 && ok;
+    TORCH_CHECK(ok, "chunk_gated_delta: HORIZONSTREAM_GD_TRACE: writing '", trace_path, "' failed");
+  };
   // the forward state pass (gd_state16_kernel), on `on`, waiting on the transform's flags when
   // given (the overlapped walk)
   auto launch_state16_forward = [&](cudaStream_t on, const int* ready, int carveout) {
@@ -1615,7 +1659,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
                           fused ? nullptr : sc.states.data_ptr<float>(), final_state.data_ptr<float>(),
                           !std::is_same<T, at::BFloat16>::value, sc.bf16_wk(), fused ? bf16_ptr(sc.qe16) : nullptr,
                           fused ? bf16_ptr(sc.A16) : nullptr, fused ? bf16_ptr(*fused_o) : nullptr, ready,
-                          carveout);
+                          carveout, trace_ptr(walk_trace));
   };
   // f(kernel, gate): gd_prep16's instantiation for these inputs (the fp32 log decay, or with
   // `prepared` the raw bf16 or fp32 gate) and its gate pointer (bf16 inputs only)
@@ -1638,10 +1682,13 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   // own (the pool hands its streams out in turn). A walk that never gets its flags traps, and the
   // CUDA context is lost; a serialising tool without that variable (compute-sanitizer, cuda-gdb
   // stepping) would do that too (README: turn the knob off there).
+  // serial (a diagnostic): the overlap's transform (1-D grid, flags) with the walk after it on
+  // the caller's stream, so the grid order and the flags are timed without the concurrency
   const Overlap overlap_choice = fused_o != nullptr ? want_overlap() : Overlap::kOff;
+  const bool serial = overlap_choice == Overlap::kSerial;
   bool overlap = overlap_choice != Overlap::kOff && fused && C > 0 &&
                  plan.n_seqs * H * (V / gd16::kCols) < sm_count(q.device().index()) && after_prep == nullptr;
-  if (overlap) {
+  if (overlap && !serial) {
     const char* blocking = std::getenv("CUDA_LAUNCH_BLOCKING");
     const char* injected = std::getenv("CUDA_INJECTION64_PATH");
     cudaStreamCaptureStatus capture = cudaStreamCaptureStatusNone;
@@ -1655,7 +1702,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   std::optional<c10::cuda::CUDAStream> side;
   std::optional<StreamEvent> fork, walked;  // (created only when overlapped)
   std::optional<JoinOnExit> join;
-  if (overlap) {
+  if (overlap && !serial) {
     side.emplace(c10::cuda::getStreamFromPool(true, q.device().index()));
     if (side->stream() == stream.stream()) side.emplace(c10::cuda::getStreamFromPool(true, q.device().index()));
     overlap = side->stream() != stream.stream();
@@ -1670,12 +1717,14 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         prefer_carveout(kernel, carveout);
       });
     ready = at::zeros({C * H}, q.options().dtype(at::kInt));
-    fork.emplace();
-    walked.emplace();
-    fork->record(stream);
-    fork->block(*side);
-    join.emplace(*walked, side->stream(), stream.stream());
-    launch_state16_forward(side->stream(), ready.data_ptr<int>(), carveout);
+    if (!serial) {
+      fork.emplace();
+      walked.emplace();
+      fork->record(stream);
+      fork->block(*side);
+      join.emplace(*walked, side->stream(), stream.stream());
+      launch_state16_forward(side->stream(), ready.data_ptr<int>(), carveout);
+    }
   }
   if (C > 0) {
     auto launch_prep = [&](auto kernel, size_t bytes) {
@@ -1697,6 +1746,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         using gdprep16::E;
         // g is contiguous (kernel_inputs; the prepared op's raw gate likewise), so its rows of
         // 64 are 128- or 256-byte aligned
+        const bool tiled_solve = want_tiled_solve();
         auto launch16 = [&](auto kernel, const auto* gate_in) {
           allow_smem(kernel, gdprep16::Smem::kBytes);
           prefer_carveout(kernel, carveout);
@@ -1715,7 +1765,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
               sc.bf16_wk() ? reinterpret_cast<E*>(sc.kdec16.data_ptr<at::BFloat16>()) : nullptr,
               sc.fused_output() ? reinterpret_cast<E*>(sc.qe16.data_ptr<at::BFloat16>()) : nullptr,
               sc.fused_output() ? reinterpret_cast<E*>(sc.A16.data_ptr<at::BFloat16>()) : nullptr,
-              overlap ? ready.data_ptr<int>() : nullptr);
+              overlap ? ready.data_ptr<int>() : nullptr, trace_ptr(prep_trace), tiled_solve);
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         };
         with_prep16(launch16);
@@ -1729,11 +1779,17 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   }
   if (after_prep) after_prep();  // the backward forks its second stream here (chunked_backward)
   if (overlap) {
-    join->join();  // the caller's stream waits for the walk
+    if (serial) {
+      launch_state16_forward(stream.stream(), ready.data_ptr<int>(), carveout);  // (every flag set)
+    } else {
+      join->join();  // the caller's stream waits for the walk
+    }
+    write_trace(!serial);
     return true;
   }
   if (use16) {
     launch_state16_forward(stream.stream(), nullptr, carveout);
+    write_trace(false);
     return fused;
   }
   TORCH_CHECK(!sc.bf16_wk(), "chunk_gated_delta: internal error: bf16 W and kdec for the TF32 state pass");

@@ -167,7 +167,59 @@ __device__ __forceinline__ void pair_products(float (&am)[8][4], float (&aa)[8][
 //   independent chains instead of one after another).
 // Every output keeps its order of summation, so the values are bit for bit those of the
 // one-at-a-time loops.
-__device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, float* sX) {
+// One block row bi of the solve's off-diagonal part (rows r0 … r0 + 15, r0 = 16 bi, columns
+// 0 … r0 − 1), by register tiles (HORIZONSTREAM_GD_SOLVE=tiled): each thread takes 2 rows
+// (i0, i0 + 1) × bi columns (cg, cg + 16, …), so that a step m loads 2 + bi values for 2 bi
+// fma instead of 2 per fma (the loop below: run 20's ncu had the transform's L1 72% busy).
+// Each output's terms are added in the same order as there: the values are bit for bit the
+// same. The two 16-thread halves of a warp share their tm / xm loads, and its 4 rows of sP
+// fall in 4 banks (row stride 68), so every load is one wavefront.
+template <int kBi>
+__device__ __forceinline__ void block_row_tiled(const float* sP, float* sT, float* sX) {
+  constexpr int r0 = 16 * kBi;
+  const int tid = static_cast<int>(threadIdx.x), i0 = 2 * (tid / 16), cg = tid % 16;
+  float x[2][kBi];
+#pragma unroll
+  for (int j = 0; j < kBi; ++j) x[0][j] = x[1][j] = 0.f;
+#pragma unroll 4
+  for (int m = 0; m < r0; ++m) {
+    const float p0 = sP[(r0 + i0) * kLdB + m], p1 = sP[(r0 + i0 + 1) * kLdB + m];
+    const float* tm = sT + m * kLdB;
+#pragma unroll
+    for (int j = 0; j < kBi; ++j) {
+      const float tv = tm[cg + 16 * j];
+      x[0][j] += p0 * tv;
+      x[1][j] += p1 * tv;
+    }
+  }
+#pragma unroll
+  for (int j = 0; j < kBi; ++j) {
+    sX[i0 * kLdB + cg + 16 * j] = x[0][j];
+    sX[(i0 + 1) * kLdB + cg + 16 * j] = x[1][j];
+  }
+  __syncthreads();
+#pragma unroll
+  for (int j = 0; j < kBi; ++j) x[0][j] = x[1][j] = 0.f;
+#pragma unroll
+  for (int m = 0; m < 16; ++m) {
+    const float d0 = sT[(r0 + i0) * kLdB + r0 + m], d1 = sT[(r0 + i0 + 1) * kLdB + r0 + m];
+    const float* xm = sX + m * kLdB;
+#pragma unroll
+    for (int j = 0; j < kBi; ++j) {
+      const float xv = xm[cg + 16 * j];
+      x[0][j] += d0 * xv;
+      x[1][j] += d1 * xv;
+    }
+  }
+#pragma unroll
+  for (int j = 0; j < kBi; ++j) {
+    sT[(r0 + i0) * kLdB + cg + 16 * j] = -x[0][j];
+    sT[(r0 + i0 + 1) * kLdB + cg + 16 * j] = -x[1][j];
+  }
+  __syncthreads();
+}
+
+__device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, float* sX, bool tiled = false) {
   const int tid = static_cast<int>(threadIdx.x);
   for (int idx = tid; idx < kC * kC; idx += kNT) {
     const int i = idx / kC, j = idx % kC;
@@ -199,6 +251,12 @@ __device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, fl
     }
   }
   __syncthreads();
+  if (tiled) {
+    block_row_tiled<1>(sP, sT, sX);
+    block_row_tiled<2>(sP, sT, sX);
+    block_row_tiled<3>(sP, sT, sX);
+    return;
+  }
 #pragma unroll
   for (int bi = 1; bi < 4; ++bi) {
     const int r0 = 16 * bi;           // rows r0…r0+15, columns 0…r0−1
@@ -310,6 +368,13 @@ __device__ __forceinline__ void normalize_rows(E* s) {
 // dispatched chunk by chunk, as the state pass consumes them, and each block sets ready[ch] = 1
 // (release, after all its stores) when its scratch is complete. The forward state pass, running
 // at the same time on another stream, waits on these flags (gated_delta_state16.cuh).
+// trace (HORIZONSTREAM_GD_TRACE, a diagnostic): [C·H][9] per block, by thread 0: the SM, the
+// global ns timer at the block's start and end, and the SM cycle counter (clock64) at the start
+// and after each phase: the loads with the gate scan and element-wise outputs, the pair
+// products, the solve with Tinv's split, W and U, the flag. (Each value is stored when taken,
+// so that the trace holds no registers across the kernel.)
+// tiled_solve (HORIZONSTREAM_GD_SOLVE=tiled): the solve's block-row products by register tiles
+// (block_row_tiled), the same values.
 template <typename GRaw = float, bool kPrepared = false>
 __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v, const GRaw* __restrict__ g,
@@ -318,8 +383,19 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     float* __restrict__ A_out, float* __restrict__ gamma, float* __restrict__ M_out, float* __restrict__ Tinv_out,
     float* __restrict__ ke_out, const float* __restrict__ A_log = nullptr, const float* __restrict__ dt_bias = nullptr,
     bool l2norm = false, bool gate = false, E* __restrict__ w16 = nullptr, E* __restrict__ kdec16 = nullptr,
-    E* __restrict__ qe16 = nullptr, E* __restrict__ A16 = nullptr, int* __restrict__ ready = nullptr) {
+    E* __restrict__ qe16 = nullptr, E* __restrict__ A16 = nullptr, int* __restrict__ ready = nullptr,
+    unsigned long long* __restrict__ trace = nullptr, bool tiled_solve = false) {
   static_assert(kPrepared || std::is_same<GRaw, float>::value, "an unprepared gate is the fp32 log decay");
+  const bool tracing = trace != nullptr && threadIdx.x == 0;
+  // (at the block's (chunk, head) index, ch below)
+  unsigned long long* rec =
+      tracing ? trace + 9 * (ready != nullptr ? static_cast<int64_t>(blockIdx.x)
+                                              : static_cast<int64_t>(blockIdx.x) * H + blockIdx.y)
+              : nullptr;
+  if (tracing) {
+    rec[1] = m16::global_ns();
+    rec[3] = clock64();
+  }
   extern __shared__ __align__(16) unsigned char smem[];
   float* sb = reinterpret_cast<float*>(smem + Smem::kR1);
   float* sX = sb;                                          // after b is dead
@@ -420,6 +496,7 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     if (ke_c) *reinterpret_cast<float2*>(ke_c + r * kC + c2) = make_float2(kk.x * ex, kk.y * ey);
   }
   const bool exact = __syncthreads_or(bad) != 0;  // b and the references visible to all
+  if (tracing) rec[4] = clock64();
 
   float am[8][4], aa[8][4];
   t16::zero(am);
@@ -431,6 +508,7 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     pair_products(am, aa, sq, sk, sb, rref + warp * kC);
   }
   __syncthreads();  // every read of q (R4), k and b by the products done
+  if (tracing) rec[5] = clock64();
 
   // A (scaled, causal, rows ≥ L zero), M and P' = diag(β) M (strictly lower); k ← K ⊙ e^b
   float* A_c = A16 != nullptr ? nullptr : A_out + ch * kC * kC;
@@ -462,7 +540,7 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
   }
   __syncthreads();  // P' and K ⊙ e^b complete; b dead (R1 becomes X)
 
-  invert_unit_lower(sP, sT, sX);
+  invert_unit_lower(sP, sT, sX, tiled_solve);
   if (Tinv_out)
     for (int idx = tid; idx < kC * kC; idx += kNT)
       Tinv_out[ch * kC * kC + idx] = sT[(idx / kC) * kLdB + idx % kC];
@@ -475,6 +553,7 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     t16::store_pair(sTlo + r * kLd + cc, x - hi.x, y - hi.y);
   }
   __syncthreads();
+  if (tracing) rec[6] = clock64();
 
   // W = (Tinv diag(β)) (K ⊙ e^b); Tinv is lower triangular: k-steps ≤ the warp's row block
   {
@@ -505,12 +584,18 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     t16::mma_ab<false>(acc, sThi, sv, nullptr, 0, warp);
     t16::store_tile_frags(u_c, acc, 0, v0, kC, V);
   }
+  if (tracing) rec[7] = clock64();
   if (ready != nullptr) {
     // every thread's stores ordered before the flag at GPU scope (each thread's fence, then the
     // barrier, then one release store): the consumer acquires the flag and then copies
     __threadfence();
     __syncthreads();
     if (tid == 0) m16::store_release_gpu(ready + ch, 1);
+  }
+  if (tracing) {
+    rec[8] = clock64();
+    rec[0] = m16::sm_id();
+    rec[2] = m16::global_ns();
   }
 }
 

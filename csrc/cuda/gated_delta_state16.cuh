@@ -210,6 +210,9 @@ __device__ __forceinline__ void wait_group() {
 // the walk follows the transform chunk by chunk instead of starting after it. Only where the
 // pass's blocks are fewer than the SMs (the host's test): an SM without one is always left to
 // the transform, so the waits cannot hold the transform out.
+// trace (HORIZONSTREAM_GD_TRACE, a diagnostic): [blocks][4] by thread 0 (block blockIdx.y ·
+// gridDim.x + blockIdx.x): the SM, the global ns timer at the start and the end, and the SM
+// cycles spent polling flags.
 template <bool kReverse = false, int kStages = 2, bool kSplit = false, bool kW16 = false, bool kOut = false>
 __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict__ P_, const void* __restrict__ Qm_,
                                                          float* X, const float* __restrict__ Y,
@@ -220,7 +223,8 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
                                                          const E* __restrict__ A16 = nullptr,
                                                          const int64_t* __restrict__ chunks = nullptr,
                                                          E* __restrict__ o = nullptr,
-                                                         const int* __restrict__ ready = nullptr) {
+                                                         const int* __restrict__ ready = nullptr,
+                                                         unsigned long long* __restrict__ trace = nullptr) {
   static_assert(!(kSplit && kW16), "the split form takes fp32 operands");
   static_assert(!kOut || (kW16 && !kReverse), "the fused output is the bf16-W forward pass's");
   // kW16: a stage's W and kdec slots are [64][72] bf16 tiles, 16-byte aligned (cp.async, ldmatrix)
@@ -311,15 +315,22 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   const int b_row = lane & 15, b_col = (lane >> 4) << 3;
 
   // (ready: the transform of chunk `it` is complete; thread 0 waits, a barrier follows)
+  const bool tracing = trace != nullptr && threadIdx.x == 0;
+  unsigned long long* rec =
+      tracing ? trace + 4 * (static_cast<int64_t>(blockIdx.y) * gridDim.x + blockIdx.x) : nullptr;
+  if (tracing) rec[1] = m16::global_ns();
+  unsigned long long wait_cycles = 0;
   auto wait_ready = [&](int64_t it) {
     if (kW16 && ready != nullptr && threadIdx.x == 0) {
       const int* flag = ready + chunk_at(it) * H + h;
+      const long long c0 = tracing ? clock64() : 0;
       // bounded (~2^24 polls, seconds): a flag that never comes (a bug) ends the kernel with an
       // error instead of hanging the device
       for (uint32_t polls = 0; m16::load_acquire_gpu(flag) == 0; ++polls) {
         if (polls == (1u << 24)) __trap();
         __nanosleep(200);
       }
+      if (tracing) wait_cycles += clock64() - c0;
     }
   };
   // chunks 0 … kStages − 2 in flight before the walk; one commit group per chunk, so that
@@ -505,6 +516,11 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
     }
   }
   store_state(finish + nh * KV);
+  if (tracing) {
+    rec[0] = m16::sm_id();
+    rec[2] = m16::global_ns();
+    rec[3] = wait_cycles;
+  }
 }
 
 }  // namespace horizonstream::cuda::gd16

@@ -101,4 +101,17 @@ __device__ __forceinline__ int load_acquire_gpu(const int* p) {
   return v;
 }
 
+// The trace of HORIZONSTREAM_GD_TRACE: the GPU-wide nanosecond timer (comparable across SMs),
+// and the SM a block runs on.
+__device__ __forceinline__ unsigned long long global_ns() {
+  unsigned long long t;
+  asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+  return t;
+}
+__device__ __forceinline__ unsigned sm_id() {
+  unsigned id;
+  asm volatile("mov.u32 %0, %%smid;\n" : "=r"(id));
+  return id;
+}
+
 }  // namespace horizonstream::cuda::mma16

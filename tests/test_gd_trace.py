@@ -1,0 +1,59 @@
+"""horizonstream_kernels.gd_trace's reader and summary on a synthetic HORIZONSTREAM_GD_TRACE
+file (the CUDA side, which writes real ones, is tested in test_gated_delta_cuda.py)."""
+
+import pytest
+import torch
+
+from horizonstream_kernels import gd_trace
+
+
+def _write(path, prep, walk, overlapped, khz, magic=gd_trace.MAGIC, extra=0):
+    """prep as read_trace returns it (phase cycles); the file holds the cycle counter at the
+    phases' bounds (from an arbitrary origin)."""
+    header = torch.tensor([magic, prep.shape[0], walk.shape[0], int(overlapped), khz], dtype=torch.int64)
+    counter = torch.cat([torch.full((prep.shape[0], 1), 12345, dtype=torch.int64), prep[:, 3:]], dim=1).cumsum(1)
+    raw = torch.cat([prep[:, :3], counter], dim=1)
+    data = torch.cat([header, raw.reshape(-1), walk.reshape(-1), torch.zeros(extra, dtype=torch.int64)])
+    path.write_bytes(data.numpy().tobytes())
+
+
+def test_read_and_summarize(tmp_path):
+    # SM 0 holds the walk block; SM 1 does not. Times in ns; 1 GHz, so a cycle is a ns.
+    prep = torch.tensor([
+        # sm, start, end, five phases (cycles)
+        [0, 1000, 5000, 1000, 1000, 1000, 500, 500],
+        [0, 5000, 9000, 1000, 1000, 1000, 500, 500],
+        [1, 1000, 3000, 500, 500, 500, 250, 250],
+        [1, 1000, 3000, 500, 500, 500, 250, 250],
+        [1, 3000, 5000, 500, 500, 500, 250, 250],
+    ], dtype=torch.int64)
+    walk = torch.tensor([[0, 500, 10000, 3000]], dtype=torch.int64)
+    path = tmp_path / "t.bin"
+    _write(path, prep, walk, True, 1_000_000)
+    t = gd_trace.read_trace(path)
+    assert t.overlapped and t.clock_khz == 1_000_000
+    assert torch.equal(t.prep, prep) and torch.equal(t.walk, walk)
+    s = gd_trace.summarize(t)
+    assert s["prep_span_us"] == pytest.approx(8.0) and s["walk_span_us"] == pytest.approx(9.5)
+    assert s["walk_start_us"] == 0 and s["prep_start_us"] == pytest.approx(0.5)
+    assert s["walk_end_after_prep_us"] == pytest.approx(1.0) and s["walk_poll_us"] == pytest.approx(3.0)
+    beside, elsewhere = s["groups"]["beside a walk block"], s["groups"]["elsewhere"]
+    assert (beside["sms"], beside["blocks"], elsewhere["sms"], elsewhere["blocks"]) == (1, 2, 1, 3)
+    assert beside["block_us"] == pytest.approx(4.0) and elsewhere["block_us"] == pytest.approx(2.0)
+    assert beside["resident_per_sm"] == pytest.approx(1.0) and elsewhere["resident_per_sm"] == pytest.approx(0.75)
+    assert beside["phases_us"]["solve"] == pytest.approx(1.0) and elsewhere["phases_us"]["flag"] == pytest.approx(0.25)
+    # not overlapped: every transform block is "elsewhere"
+    _write(path, prep, walk, False, 1_000_000)
+    assert list(gd_trace.summarize(gd_trace.read_trace(path))["groups"]) == ["elsewhere"]
+
+
+def test_bad_files(tmp_path):
+    prep = torch.zeros(2, 8, dtype=torch.int64)
+    walk = torch.zeros(1, 4, dtype=torch.int64)
+    path = tmp_path / "t.bin"
+    _write(path, prep, walk, True, 1, magic=7)
+    with pytest.raises(ValueError, match="not a HORIZONSTREAM_GD_TRACE file"):
+        gd_trace.read_trace(path)
+    _write(path, prep, walk, True, 1, extra=3)
+    with pytest.raises(ValueError, match="30 values, the header announces 27"):
+        gd_trace.read_trace(path)
