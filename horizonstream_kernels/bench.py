@@ -590,9 +590,10 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                 impls.append(("horizonstream (overlap's transform, walk after)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits16(s) and s[0] * s[2] * s[4] // 16 < sms, 3,
                               ("HORIZONSTREAM_GD_OVERLAP", "serial")))
-                # the transform's solve by register tiles (the same values)
-                impls.append(("horizonstream (tiled solve)", call(chunk_gated_delta, fla_kw),
-                              lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_SOLVE", "tiled")))
+                # the transform's solve along rows (the default since run 26: by register tiles;
+                # the same values)
+                impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw),
+                              lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_SOLVE", "rows")))
                 # the bf16 state passes with more copy stages in flight (where auto takes them)
                 for stages in ("3", "4"):
                     impls.append((f"horizonstream (bf16 state passes: {stages} stages)",

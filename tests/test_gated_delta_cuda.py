@@ -844,8 +844,8 @@ def test_fused_output_forward(monkeypatch):
             (o1, h1), names = _cuda_kernels_run(lambda: forward("on", xs, cu_in, **env))
             assert _state16_fused_outputs(names) == [True], (env, names)
             assert not any("gd_output_kernel" in n for n in names), names
-            # the overlapped walk allocates its flags (an int fill) and changes no value
-            assert any("FillFunctor<int>" in n for n in names) == ("HORIZONSTREAM_GD_OVERLAP" in env), names
+            # the overlapped walk allocates its flags (a byte fill) and changes no value
+            assert any("FillFunctor<unsigned char>" in n for n in names) == ("HORIZONSTREAM_GD_OVERLAP" in env), names
             assert torch.equal(h1, h0_) and torch.equal(o1, o_f), env
             assert o1.dtype == o0.dtype and o1.shape == o0.shape
             assert rel_err(o1, o0) < 1e-2, (env, rel_err(o1, o0))
@@ -906,7 +906,7 @@ def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
         monkeypatch.setenv("HORIZONSTREAM_GD_CARVEOUT", carveout)
         poison_cuda_cache("cuda")
         (o2, h2), names = _cuda_kernels_run(release)
-        assert any("FillFunctor<int>" in n for n in names), (carveout, names)
+        assert any("FillFunctor<unsigned char>" in n for n in names), (carveout, names)
         assert torch.equal(o2, o1) and torch.equal(h2, h1), carveout
     monkeypatch.setenv("HORIZONSTREAM_GD_CARVEOUT", "most")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_CARVEOUT must be max or driver, got 'most'"):
@@ -940,7 +940,7 @@ def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
 
 # The defaults since run 23, unpinned (the autouse fixture leaves test_the_defaults_* alone):
 # bf16 inputs at few (sequence, head) pairs take the fused output and the overlapped walk (no
-# output kernel; the flags' int fill where the walk's blocks are fewer than the SMs), bit for
+# output kernel; the flags' byte fill where the walk's blocks are fewer than the SMs), bit for
 # bit the values of those knobs set explicitly; fp32 inputs take the compact transform and, at
 # few pairs, the split state passes (3 launches, forward, recomputed forward, reverse), fp16
 # inputs the fp64-gate transform and the split passes, each within its bounds of the fp64
@@ -961,7 +961,7 @@ def test_the_defaults_bf16(monkeypatch):
     assert _state16_fused_outputs(names) == [True] and not any("gd_output_kernel" in n for n in names), names
     walk_blocks = 1 * 8 * 64 // 16
     overlapped = walk_blocks < torch.cuda.get_device_properties(0).multi_processor_count
-    assert any("FillFunctor<int>" in n for n in names) == overlapped, names
+    assert any("FillFunctor<unsigned char>" in n for n in names) == overlapped, names
     o1, h1 = release(HORIZONSTREAM_GD_FUSED_OUTPUT="on", HORIZONSTREAM_GD_OVERLAP="on")
     assert torch.equal(o, o1) and torch.equal(ht, h1)
     # and with gradients (the autograd forward takes the same fused walk) against fp64
@@ -1358,8 +1358,8 @@ def test_reference_backend_on_cuda_takes_fp64_with_the_in_op_gate():
     assert rel_err(o32, ro) < FWD_TOL[torch.float32]
 
 
-# HORIZONSTREAM_GD_SOLVE=tiled (the transform's block-row products by register tiles) adds each
-# output's terms in the same order as the default row form: every output and gradient is the
+# HORIZONSTREAM_GD_SOLVE=tiled (the default since run 26: the transform's block-row products by
+# register tiles) adds each output's terms in the same order as the row form (GD_SOLVE=rows): every output and gradient is the
 # same bit for bit, through the plain and the exact (reset gates) paths of the transform, the
 # overlapped fused forward, a packed batch and the backward's recomputation; a bad value raises.
 def test_tiled_solve_is_the_row_solve(monkeypatch):
@@ -1383,5 +1383,5 @@ def test_tiled_solve_is_the_row_solve(monkeypatch):
     o1, h1 = _release_forward(raw)
     assert torch.equal(o0, o1) and torch.equal(h0_, h1)
     monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "blocks")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_SOLVE must be rows or tiled, got 'blocks'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_SOLVE must be tiled or rows, got 'blocks'"):
         _release_forward(raw)

@@ -1350,12 +1350,14 @@ Overlap want_overlap() {
       env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP", {"on", "off", "force", "serial"}));
 }
 
-// HORIZONSTREAM_GD_SOLVE = rows (default) | tiled: gd_prep16's triangular solve with each
-// thread's block-row outputs taken along a row (2 shared loads per fma) or as a 2 × bi register
-// tile (2 + bi loads per 2 bi fma; gdprep16::block_row_tiled). The same values bit for bit; a
-// speed knob until timed. Read at every call; anything else is an error.
+// HORIZONSTREAM_GD_SOLVE = tiled (default) | rows: gd_prep16's triangular solve with each
+// thread's block-row outputs as a 2 × bi register tile (2 + bi shared loads per 2 bi fma;
+// gdprep16::block_row_tiled) or taken along a row (2 loads per fma). The same values bit for
+// bit. Run 26 (H200, bf16, rows → tiled): release forward 1.362 → 1.328 ms, fwd+bwd 7.425 →
+// 7.271; (8, 2048) 0.843 → 0.809, 3.847 → 3.743 (its trace: the solve was 42% of a transform
+// block, 14.3 of 33.9 µs). Read at every call; anything else is an error.
 bool want_tiled_solve() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SOLVE", {"rows", "tiled"}) == 1;
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SOLVE", {"tiled", "rows"}) == 0;
 }
 
 // HORIZONSTREAM_GD_CARVEOUT = max (default) | driver: the shared-memory carveout of the two
@@ -1414,7 +1416,7 @@ template <bool kReverse>
 void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, const void* P, const void* Qm,
                     float* X, const float* Y, const float* gamma, const float* start, float* saved, float* finish,
                     bool split = false, bool w16 = false, const gd16::E* qe16 = nullptr, const gd16::E* A16 = nullptr,
-                    gd16::E* o = nullptr, const int* ready = nullptr,
+                    gd16::E* o = nullptr, const unsigned char* ready = nullptr, int ready_ld = 0,
                     int carveout = cudaSharedmemCarveoutDefault, unsigned long long* trace = nullptr) {
   TORCH_CHECK(!(split && w16), "chunk_gated_delta: internal error: the split state pass takes fp32 W and kdec");
   const bool fused = o != nullptr;
@@ -1431,7 +1433,7 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
     prefer_carveout(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut>, carveout);
     gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut><<<grid, gd16::kNT, bytes, on>>>(
         P, Qm, X, Y, gamma, plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), start, saved,
-        finish, qe16, A16, kOut ? plan.chunks.data_ptr<int64_t>() : nullptr, o, ready, trace);
+        finish, qe16, A16, kOut ? plan.chunks.data_ptr<int64_t>() : nullptr, o, ready, ready_ld, trace);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   with_state16_stages([&](auto stages) {
@@ -1650,7 +1652,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   };
   // the forward state pass (gd_state16_kernel), on `on`, waiting on the transform's flags when
   // given (the overlapped walk)
-  auto launch_state16_forward = [&](cudaStream_t on, const int* ready, int carveout) {
+  auto launch_state16_forward = [&](cudaStream_t on, const unsigned char* ready, int ready_ld, int carveout) {
     using gd16::E;
     auto bf16_ptr = [](at::Tensor& x) { return reinterpret_cast<E*>(x.data_ptr<at::BFloat16>()); };
     launch_state16<false>(plan, H, V, on, sc.bf16_wk() ? sc.w16.data_ptr() : sc.w.data_ptr(),
@@ -1659,7 +1661,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
                           fused ? nullptr : sc.states.data_ptr<float>(), final_state.data_ptr<float>(),
                           !std::is_same<T, at::BFloat16>::value, sc.bf16_wk(), fused ? bf16_ptr(sc.qe16) : nullptr,
                           fused ? bf16_ptr(sc.A16) : nullptr, fused ? bf16_ptr(*fused_o) : nullptr, ready,
-                          carveout, trace_ptr(walk_trace));
+                          ready_ld, carveout, trace_ptr(walk_trace));
   };
   // f(kernel, gate): gd_prep16's instantiation for these inputs (the fp32 log decay, or with
   // `prepared` the raw bf16 or fp32 gate) and its gate pointer (bf16 inputs only)
@@ -1697,7 +1699,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
               (injected == nullptr || *injected == 0 || overlap_choice == Overlap::kForce) &&
               capture == cudaStreamCaptureStatusNone;
   }
-  at::Tensor ready;
+  at::Tensor ready;  // the transform's flags, [H][ready_ld] bytes (gd_prep16_kernel)
+  const int ready_ld = static_cast<int>((C + 15) / 16 * 16);
   int carveout = cudaSharedmemCarveoutDefault;  // of the walk and the transform (overlap_carveout)
   std::optional<c10::cuda::CUDAStream> side;
   std::optional<StreamEvent> fork, walked;  // (created only when overlapped)
@@ -1716,14 +1719,14 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         allow_smem(kernel, gdprep16::Smem::kBytes);
         prefer_carveout(kernel, carveout);
       });
-    ready = at::zeros({C * H}, q.options().dtype(at::kInt));
+    ready = at::zeros({H, ready_ld}, q.options().dtype(at::kByte));
     if (!serial) {
       fork.emplace();
       walked.emplace();
       fork->record(stream);
       fork->block(*side);
       join.emplace(*walked, side->stream(), stream.stream());
-      launch_state16_forward(side->stream(), ready.data_ptr<int>(), carveout);
+      launch_state16_forward(side->stream(), ready.data_ptr<uint8_t>(), ready_ld, carveout);
     }
   }
   if (C > 0) {
@@ -1765,7 +1768,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
               sc.bf16_wk() ? reinterpret_cast<E*>(sc.kdec16.data_ptr<at::BFloat16>()) : nullptr,
               sc.fused_output() ? reinterpret_cast<E*>(sc.qe16.data_ptr<at::BFloat16>()) : nullptr,
               sc.fused_output() ? reinterpret_cast<E*>(sc.A16.data_ptr<at::BFloat16>()) : nullptr,
-              overlap ? ready.data_ptr<int>() : nullptr, trace_ptr(prep_trace), tiled_solve);
+              overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, trace_ptr(prep_trace), tiled_solve);
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         };
         with_prep16(launch16);
@@ -1780,7 +1783,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   if (after_prep) after_prep();  // the backward forks its second stream here (chunked_backward)
   if (overlap) {
     if (serial) {
-      launch_state16_forward(stream.stream(), ready.data_ptr<int>(), carveout);  // (every flag set)
+      launch_state16_forward(stream.stream(), ready.data_ptr<uint8_t>(), ready_ld, carveout);  // (every flag set)
     } else {
       join->join();  // the caller's stream waits for the walk
     }
@@ -1788,7 +1791,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     return true;
   }
   if (use16) {
-    launch_state16_forward(stream.stream(), nullptr, carveout);
+    launch_state16_forward(stream.stream(), nullptr, 0, carveout);
     write_trace(false);
     return fused;
   }

@@ -363,10 +363,12 @@ __device__ __forceinline__ void normalize_rows(E* s) {
 // qe16, A16 (HORIZONSTREAM_GD_FUSED_OUTPUT): qe and A likewise written as bf16 [ch][64][64] (RN)
 // instead of as fp32 to qe and A_out, when the forward state pass computes the output from them
 // (gated_delta_state16.cuh, kOut).
-// ready (HORIZONSTREAM_GD_OVERLAP): [chunks·H] int32, zero on entry; the grid is then 1-D, C·H
-// blocks in chunk-major order (block b: chunk b / H, head b % H), so that the blocks are
-// dispatched chunk by chunk, as the state pass consumes them, and each block sets ready[ch] = 1
-// (release, after all its stores) when its scratch is complete. The forward state pass, running
+// ready (HORIZONSTREAM_GD_OVERLAP): [H][ready_ld] bytes (ready_ld ≥ chunks, a multiple of 16),
+// zero on entry; the grid is then 1-D, C·H blocks in chunk-major order (block b: chunk b / H,
+// head b % H), so that the blocks are dispatched chunk by chunk, as the state pass consumes
+// them, and each block sets ready[h][c] = 1 (release, after all its stores) when its scratch is
+// complete. (Bytes, head-major: a head's 16 consecutive chunks are one 16-byte load for the
+// waiting walk.) The forward state pass, running
 // at the same time on another stream, waits on these flags (gated_delta_state16.cuh).
 // trace (HORIZONSTREAM_GD_TRACE, a diagnostic): [C·H][9] per block, by thread 0: the SM, the
 // global ns timer at the block's start and end, and the SM cycle counter (clock64) at the start
@@ -383,8 +385,8 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     float* __restrict__ A_out, float* __restrict__ gamma, float* __restrict__ M_out, float* __restrict__ Tinv_out,
     float* __restrict__ ke_out, const float* __restrict__ A_log = nullptr, const float* __restrict__ dt_bias = nullptr,
     bool l2norm = false, bool gate = false, E* __restrict__ w16 = nullptr, E* __restrict__ kdec16 = nullptr,
-    E* __restrict__ qe16 = nullptr, E* __restrict__ A16 = nullptr, int* __restrict__ ready = nullptr,
-    unsigned long long* __restrict__ trace = nullptr, bool tiled_solve = false) {
+    E* __restrict__ qe16 = nullptr, E* __restrict__ A16 = nullptr, unsigned char* __restrict__ ready = nullptr,
+    int ready_ld = 0, unsigned long long* __restrict__ trace = nullptr, bool tiled_solve = false) {
   static_assert(kPrepared || std::is_same<GRaw, float>::value, "an unprepared gate is the fp32 log decay");
   const bool tracing = trace != nullptr && threadIdx.x == 0;
   // (at the block's (chunk, head) index, ch below)
@@ -590,7 +592,7 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     // barrier, then one release store): the consumer acquires the flag and then copies
     __threadfence();
     __syncthreads();
-    if (tid == 0) m16::store_release_gpu(ready + ch, 1);
+    if (tid == 0) m16::store_release_gpu_u8(ready + static_cast<int64_t>(h) * ready_ld + c, 1);
   }
   if (tracing) {
     rec[8] = clock64();

@@ -204,10 +204,13 @@ __device__ __forceinline__ void wait_group() {
 // ({sequence, first token, tokens, ·}, as plan.chunks) and o [tokens][H][V] bf16, written at
 // this block's columns for the chunk's rows; X is then read only (new_v is not written back)
 // and saved unused (may be nullptr).
-// ready (kW16; HORIZONSTREAM_GD_OVERLAP): [chunks·H] flags that gd_prep16, running at the same
-// time on another stream, sets when a (chunk, head)'s scratch is complete: thread 0 waits for
-// a chunk's flag (acquire) before the barrier after which the block copies that chunk, so
-// the walk follows the transform chunk by chunk instead of starting after it. Only where the
+// ready (kW16; HORIZONSTREAM_GD_OVERLAP): [H][ready_ld] byte flags that gd_prep16, running at
+// the same time on another stream, sets when a (chunk, head)'s scratch is complete: thread 0
+// waits for a chunk's flag (acquire) before the barrier after which the block copies that
+// chunk, so the walk follows the transform chunk by chunk instead of starting after it. One
+// 16-byte load reads the flags of 16 chunks, and the run of set ones from the chunk waited for
+// is remembered: an L2 round trip (~0.3 µs, on the walk's serial path: run 26's trace) every
+// few chunks instead of at every step. Only where the
 // pass's blocks are fewer than the SMs (the host's test): an SM without one is always left to
 // the transform, so the waits cannot hold the transform out.
 // trace (HORIZONSTREAM_GD_TRACE, a diagnostic): [blocks][4] by thread 0 (block blockIdx.y ·
@@ -223,7 +226,8 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
                                                          const E* __restrict__ A16 = nullptr,
                                                          const int64_t* __restrict__ chunks = nullptr,
                                                          E* __restrict__ o = nullptr,
-                                                         const int* __restrict__ ready = nullptr,
+                                                         const unsigned char* __restrict__ ready = nullptr,
+                                                         int ready_ld = 0,
                                                          unsigned long long* __restrict__ trace = nullptr) {
   static_assert(!(kSplit && kW16), "the split form takes fp32 operands");
   static_assert(!kOut || (kW16 && !kReverse), "the fused output is the bf16-W forward pass's");
@@ -320,13 +324,30 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       tracing ? trace + 4 * (static_cast<int64_t>(blockIdx.y) * gridDim.x + blockIdx.x) : nullptr;
   if (tracing) rec[1] = m16::global_ns();
   unsigned long long wait_cycles = 0;
+  int64_t known_ready = -1;  // thread 0: the flags of chunks chunk_at(it) … known_ready were seen set
   auto wait_ready = [&](int64_t it) {
-    if (kW16 && ready != nullptr && threadIdx.x == 0) {
-      const int* flag = ready + chunk_at(it) * H + h;
+    if (kW16 && !kReverse && ready != nullptr && threadIdx.x == 0) {
+      const int64_t c = chunk_at(it);  // (increasing with it: the forward walk)
+      if (c <= known_ready) return;
+      const int64_t base = c & ~int64_t{15};
+      const int skip = static_cast<int>(c - base);
+      const unsigned char* group = ready + static_cast<int64_t>(h) * ready_ld + base;
       const long long c0 = tracing ? clock64() : 0;
+      // the 4-bit mask of a word's nonzero bytes
+      auto set_bytes = [](uint32_t x) {
+        const uint32_t b = __vcmpne4(x, 0u);  // 0xff per nonzero byte
+        return (b & 1u) | ((b >> 7) & 2u) | ((b >> 14) & 4u) | ((b >> 21) & 8u);
+      };
       // bounded (~2^24 polls, seconds): a flag that never comes (a bug) ends the kernel with an
       // error instead of hanging the device
-      for (uint32_t polls = 0; m16::load_acquire_gpu(flag) == 0; ++polls) {
+      for (uint32_t polls = 0;; ++polls) {
+        const uint4 f = m16::load_acquire_gpu_v4(group);
+        const uint32_t mask = set_bytes(f.x) | set_bytes(f.y) << 4 | set_bytes(f.z) << 8 | set_bytes(f.w) << 12;
+        const int run = __ffs(~(mask >> skip)) - 1;  // set flags from chunk c on, in a row
+        if (run > 0) {
+          known_ready = c + run - 1;
+          break;
+        }
         if (polls == (1u << 24)) __trap();
         __nanosleep(200);
       }

@@ -95,6 +95,18 @@ __device__ __forceinline__ float2 unpack2<__half>(uint32_t u) {
 __device__ __forceinline__ void store_release_gpu(int* p, int v) {
   asm volatile("st.release.gpu.global.b32 [%0], %1;\n" ::"l"(p), "r"(v) : "memory");
 }
+__device__ __forceinline__ void store_release_gpu_u8(unsigned char* p, unsigned v) {
+  asm volatile("st.release.gpu.global.b8 [%0], %1;\n" ::"l"(p), "h"(static_cast<unsigned short>(v)) : "memory");
+}
+// 16 bytes (16-byte aligned) in one acquire load: each byte is read as by its own acquire
+__device__ __forceinline__ uint4 load_acquire_gpu_v4(const void* p) {
+  uint4 v;
+  asm volatile("ld.acquire.gpu.global.v4.b32 {%0, %1, %2, %3}, [%4];\n"
+               : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
+               : "l"(p)
+               : "memory");
+  return v;
+}
 __device__ __forceinline__ int load_acquire_gpu(const int* p) {
   int v;
   asm volatile("ld.acquire.gpu.global.b32 %0, [%1];\n" : "=r"(v) : "l"(p) : "memory");
