@@ -657,6 +657,23 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                                       _gd_flops(pass_, shape) / (ms * 1e-3) / 1e12,
                                       B * T / (ms * 1e-3), gbs, gbs / bw)))
         progress(f"    {ms:.4f} ms  {report.rows[-1]['tflops']:.2f} TFLOP/s  {gbs:.0f} GB/s")
+        # the defaults and fla also replayed from a CUDA graph: the GPU's time without the host's
+        # launches between kernels. Why: fla's eager fwd+bwd at (8, 2048) moved from 2.8 to 6.8 ms
+        # between machines (runs 23–27) while ours moved by 5%, the mark of a call the host's
+        # launch rate bounds. (Under capture our forward runs the walk after the transform: the
+        # overlap is never captured, see HORIZONSTREAM_GD_OVERLAP.)
+        if on_gpu and impl in ("horizonstream", "fla chunk_kda"):
+            with torch.set_grad_enabled(needs_grad):
+                ms_graph = time_ms_graph(run_once, device)
+            if ms_graph is None:
+                progress("    (not capturable in a CUDA graph)")
+            else:
+                gbs = _gd_bytes(pass_, shape, itemsize) / (ms_graph * 1e-3) / 1e9
+                report.rows.append(asdict(Row("chunk_gated_delta", impl + GRAPH_SUFFIX, pass_, tuple(shape),
+                                              report.dtype, ms_graph,
+                                              _gd_flops(pass_, shape) / (ms_graph * 1e-3) / 1e12,
+                                              B * T / (ms_graph * 1e-3), gbs, gbs / bw)))
+                progress(f"    {ms_graph:.4f} ms from a CUDA graph")
         if checkpoint is not None:
             checkpoint(report)
         del xs, run_once
@@ -709,13 +726,21 @@ def _step_fla(fla_fused_recurrent_gla):
     return make
 
 
+GRAPH_SUFFIX = " [CUDA graph]"
+
+
 def _speedups(rows) -> dict:
-    """horizonstream's time against every other implementation of the same op, pass, shape."""
-    ours = {(r["op"], r["pass_"], tuple(r["shape"])): r["ms"] for r in rows if r["impl"] == "horizonstream"}
+    """horizonstream's time against every other implementation of the same op, pass, shape;
+    rows timed from a CUDA graph (GRAPH_SUFFIX) against ours timed so."""
+    def mode(impl):
+        return GRAPH_SUFFIX if impl.endswith(GRAPH_SUFFIX) else ""
+
+    ours = {(r["op"], r["pass_"], tuple(r["shape"]), mode(r["impl"])): r["ms"] for r in rows
+            if r["impl"] == "horizonstream" + mode(r["impl"])}
     out = {}
     for r in rows:
-        key = (r["op"], r["pass_"], tuple(r["shape"]))
-        if r["impl"] != "horizonstream" and key in ours:
+        key = (r["op"], r["pass_"], tuple(r["shape"]), mode(r["impl"]))
+        if r["impl"] != "horizonstream" + key[3] and key in ours:
             out[f"{r['op']} {r['pass_']} {tuple(r['shape'])} vs {r['impl']}"] = r["ms"] / ours[key]
     return out
 

@@ -1334,7 +1334,12 @@ bool want_fused_output() {
 // test keeps an SM free of waiting blocks, so the transform always progresses. Never under
 // CUDA_LAUNCH_BLOCKING=1, graph capture or an injected CUDA tool (run_forward_passes). Run 23
 // (H100, bf16, the release shape): forward 1.719 → 1.377 ms (the transform 0.89 → 1.38 ms of
-// its own time beside the walk, which trails it), fwd+bwd 7.574 → 7.460. Read at every forward
+// its own time beside the walk, which trails it), fwd+bwd 7.574 → 7.460. Run 26's trace (H200,
+// HORIZONSTREAM_GD_TRACE): of the transform's slowdown, the chunk-major grid and the flags
+// account for 7% (its span 851 → 916 µs with the walk after it), the blocks beside a walk block
+// run 29% slower and the others 13%; and the walk's flag reads, one L2 round trip per step on
+// its serial path, cost it 155 µs, which the byte flags read 16 at a time took off (run 27:
+// 153 → 11 µs of polling per block with the walk after the transform). Read at every forward
 // call; anything else is an error.
 // (two transform blocks fit beside a 2-stage fused walk block: 228 KB per SM, 1 KB reserved per block)
 static_assert(gd16::smem_bytes<false, 2, false, true, true>() + 1024 + 2 * (gdprep16::Smem::kBytes + 1024) <=
@@ -1364,11 +1369,14 @@ bool want_tiled_solve() {
 // overlapped kernels (prefer_carveout, chunk_plan.h). max: both prefer the SM's largest
 // shared-memory configuration (228 KB on H100), so that the SMs that hold a walk block keep room
 // for the two transform blocks that the static_assert above counts on. driver: the driver's
-// default choice, which run 23 had: sized for the walk alone (two 81 KB blocks: presumably the
-// 196 KB configuration, where one transform block fits beside a walk block), it would explain
-// the transform's 1.55× slowdown beside the walk (0.89 → 1.38 ms) against the 1.19× that two
-// blocks per walk SM predict. Where the kernels are not overlapped, both are left at the
-// driver's choice. Read at every forward call; anything else is an error.
+// default choice, which run 23 had. The guess was that the driver sized the walk's SMs for the
+// walk alone (one transform block beside it instead of two), which would have explained the
+// transform's 1.55× slowdown beside the walk; run 25 (H100) timed no difference (release
+// forward 1.391 ms with max, 1.371 with driver), and run 26's trace found the SMs holding 1.8
+// transform blocks beside the walk either way (of 2; 2.6 of 3 elsewhere, the gaps between
+// blocks). max stays, as the guarantee the static_assert assumes. Where the kernels are not
+// overlapped, both are left at the driver's choice. Read at every forward call; anything else
+// is an error.
 int overlap_carveout() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_CARVEOUT", {"max", "driver"}) == 0
              ? static_cast<int>(cudaSharedmemCarveoutMaxShared)
