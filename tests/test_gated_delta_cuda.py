@@ -1358,24 +1358,35 @@ def test_reference_backend_on_cuda_takes_fp64_with_the_in_op_gate():
     assert rel_err(o32, ro) < FWD_TOL[torch.float32]
 
 
-# HORIZONSTREAM_GD_SOLVE=tiled (the default since run 26: the transform's block-row products by
-# register tiles) adds each output's terms in the same order as the row form (GD_SOLVE=rows): every output and gradient is the
-# same bit for bit, through the plain and the exact (reset gates) paths of the transform, the
-# overlapped fused forward, a packed batch and the backward's recomputation; a bad value raises.
-def test_tiled_solve_is_the_row_solve(monkeypatch):
+# HORIZONSTREAM_GD_SOLVE: the UT transform's solve by register tiles (tiled; auto's choice in
+# the bf16 transform since run 26) adds each output's terms in the same order as the row form
+# (rows; auto's choice in the fp32-gate transforms): every output and gradient is the same bit
+# for bit, in each of the three transforms (bf16; compact, auto's for fp32 inputs; fp64-gate,
+# auto's for fp16), through the plain and the exact (reset gates) paths, the overlapped fused
+# forward, a packed batch and the backward's recomputation; a bad value raises.
+@pytest.mark.parametrize("dtype,prep", [(torch.bfloat16, "auto"), (torch.bfloat16, "fp32"), (torch.bfloat16, "fp64"),
+                                        (torch.float32, "auto"), (torch.float16, "auto")], ids=str)
+def test_tiled_solve_is_the_row_solve(monkeypatch, dtype, prep):
     require_kernel("cuda")
-    cu, packed = _packed(111)
-    cases = [(_inputs(2, 300, 2, 64, 64, 1.0, torch.bfloat16, seed=112), None),
-             (_inputs(1, 500, 3, 64, 32, 0.5, torch.bfloat16, seed=113, gate_mode="resets"), None),
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP", prep)
+    kernel = {"auto": "gd_prep16_kernel" if dtype == torch.bfloat16 else
+              "gd_prep_compact_kernel" if dtype == torch.float32 else "gd_prep_kernel",
+              "fp32": "gd_prep_compact_kernel", "fp64": "gd_prep_kernel"}[prep]
+    cu, packed = _packed(111, dtype=dtype)
+    cases = [(_inputs(2, 300, 2, 64, 64, 1.0, dtype, seed=112), None),
+             (_inputs(1, 500, 3, 64, 32, 0.5, dtype, seed=113, gate_mode="resets"), None),
              (packed, cu)]
     for xs, cu_in in cases:
         for env in ({}, {"HORIZONSTREAM_GD_FUSED_OUTPUT": "on", "HORIZONSTREAM_GD_OVERLAP": "on"}):
             rows = _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": "rows", **env})
-            tiled, names = _cuda_kernels_run(
-                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": "tiled", **env}))
-            assert any("gd_prep16_kernel" in n for n in names), names
-            for a, b in zip(rows, tiled):
-                assert torch.equal(a, b), env
+            for choice in ("tiled", "auto"):
+                other, names = _cuda_kernels_run(
+                    lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": choice, **env}))
+                assert any(kernel in n for n in names), (kernel, names)
+                for a, b in zip(rows, other):
+                    assert torch.equal(a, b), (choice, env)
+    if dtype != torch.bfloat16 or prep != "auto":
+        return
     raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.bfloat16, torch.bfloat16, seed=114)
     monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "rows")
     o0, h0_ = _release_forward(raw)
@@ -1383,5 +1394,5 @@ def test_tiled_solve_is_the_row_solve(monkeypatch):
     o1, h1 = _release_forward(raw)
     assert torch.equal(o0, o1) and torch.equal(h0_, h1)
     monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "blocks")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_SOLVE must be tiled or rows, got 'blocks'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_SOLVE must be auto, tiled or rows, got 'blocks'"):
         _release_forward(raw)

@@ -270,13 +270,50 @@ __device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs
 // release length (1.6e-5 with 5% resets), against the bf16 bound of 1.5e-2; chunks whose factors leave e^{±60} still
 // take the exact path.
 //
+// Block row bi of the solve below by register tiles (HORIZONSTREAM_GD_SOLVE=tiled): rows r0 …
+// r0 + 15 (r0 = 16 bi), columns 0 … r0 − 1, thread t on row r0 + t / 16 and columns t % 16 +
+// 16 j (j < bi), so that a step m loads 1 + bi values for bi independent fma chains, where the
+// row form loads 2 per fma and runs a thread's outputs one after another. Each output's terms
+// are added in the row form's order: the same values bit for bit. A warp's 2 rows of P' fall in
+// different banks (stride 68) and its 16 columns of Tinv / X are consecutive: one wavefront per
+// load. P' in sP, Tinv in sT, X (rows r0 … r0 + 15) in sX, all [64][kLd]; ends with a barrier.
+template <int kBi>
+__device__ __forceinline__ void block_row_tiled(const float* sP, float* sT, float* sX) {
+  constexpr int r0 = 16 * kBi;
+  const int r = r0 + static_cast<int>(threadIdx.x) / 16, cg = static_cast<int>(threadIdx.x) % 16;
+  float x[kBi];
+#pragma unroll
+  for (int j = 0; j < kBi; ++j) x[j] = 0.f;
+#pragma unroll 4
+  for (int m = 0; m < r0; ++m) {
+    const float p = sP[r * kLd + m];
+#pragma unroll
+    for (int j = 0; j < kBi; ++j) x[j] += p * sT[m * kLd + cg + 16 * j];
+  }
+#pragma unroll
+  for (int j = 0; j < kBi; ++j) sX[r * kLd + cg + 16 * j] = x[j];
+  __syncthreads();
+#pragma unroll
+  for (int j = 0; j < kBi; ++j) x[j] = 0.f;
+#pragma unroll
+  for (int m = r0; m < r0 + 16; ++m) {
+    const float d = sT[r * kLd + m];
+#pragma unroll
+    for (int j = 0; j < kBi; ++j) x[j] += d * sX[m * kLd + cg + 16 * j];
+  }
+#pragma unroll
+  for (int j = 0; j < kBi; ++j) sT[r * kLd + cg + 16 * j] = -x[j];
+  __syncthreads();
+}
+static_assert(kThreads == 256, "block_row_tiled: 16 rows × 16 column groups");
+
 // prep_body is the body of both kernels (they differ only in Bt and their launch bounds).
 template <typename T, bool kP, typename Bt>
 __device__ __forceinline__ void prep_body(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
-    float* gamma, float* M_out, float* Tinv_out, float* ke_out) {
+    float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve) {
   extern __shared__ __align__(16) unsigned char smem[];
   constexpr bool kCompact = std::is_same<Bt, float>::value;
   Bt* sb = reinterpret_cast<Bt*>(smem);
@@ -376,7 +413,14 @@ __device__ __forceinline__ void prep_body(
     }
   }
   __syncthreads();
-  for (int bi = 1; bi < 4; ++bi) {
+  // (tiled_solve, HORIZONSTREAM_GD_SOLVE=tiled: the block rows by register tiles, the same
+  // values; block_row_tiled)
+  if (tiled_solve) {
+    block_row_tiled<1>(sxr, sT, sx);
+    block_row_tiled<2>(sxr, sT, sx);
+    block_row_tiled<3>(sxr, sT, sx);
+  }
+  for (int bi = 1; bi < 4 && !tiled_solve; ++bi) {
     const int r0 = 16 * bi;  // rows r0…r0+15, columns 0…r0−1; sx holds X (free until W below)
     for (int e = threadIdx.x; e < 16 * r0; e += kThreads) {
       const int r = r0 + e / r0, c = e % r0;
@@ -438,9 +482,9 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
-    float* gamma, float* M_out, float* Tinv_out, float* ke_out) {
+    float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve) {
   prep_body<T, kP, double>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
-                           Tinv_out, ke_out);
+                           Tinv_out, ke_out, tiled_solve);
 }
 
 // The compact layout (HORIZONSTREAM_GD_PREP=fp32): at most 80 registers, so that 3 blocks fit
@@ -450,9 +494,9 @@ __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
-    float* gamma, float* M_out, float* Tinv_out, float* ke_out) {
+    float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve) {
   prep_body<T, kP, float>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
-                          Tinv_out, ke_out);
+                          Tinv_out, ke_out, tiled_solve);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1355,14 +1399,18 @@ Overlap want_overlap() {
       env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP", {"on", "off", "force", "serial"}));
 }
 
-// HORIZONSTREAM_GD_SOLVE = tiled (default) | rows: gd_prep16's triangular solve with each
-// thread's block-row outputs as a 2 × bi register tile (2 + bi shared loads per 2 bi fma;
-// gdprep16::block_row_tiled) or taken along a row (2 loads per fma). The same values bit for
-// bit. Run 26 (H200, bf16, rows → tiled): release forward 1.362 → 1.328 ms, fwd+bwd 7.425 →
-// 7.271; (8, 2048) 0.843 → 0.809, 3.847 → 3.743 (its trace: the solve was 42% of a transform
-// block, 14.3 of 33.9 µs). Read at every call; anything else is an error.
-bool want_tiled_solve() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SOLVE", {"tiled", "rows"}) == 0;
+// HORIZONSTREAM_GD_SOLVE = auto (default) | tiled | rows: the UT transform's triangular solve
+// with each thread's block-row outputs as a register tile (gd_prep16: 2 rows × bi columns, 2 + bi
+// shared loads per 2 bi fma, gdprep16::block_row_tiled; the fp32-gate kernels: 1 row × bi
+// columns, 1 + bi loads per bi fma, block_row_tiled) or along a row (2 loads per fma). The same
+// values bit for bit. auto: tiled in gd_prep16, rows in the fp32-gate kernels (their tiled form
+// is compiled and tested on the CPU's side only: not yet run on a GPU). Run 26 (H200, bf16,
+// gd_prep16 rows → tiled): release forward 1.362 → 1.328 ms, fwd+bwd 7.425 → 7.271; (8, 2048)
+// 0.843 → 0.809, 3.847 → 3.743 (its trace: the solve was 42% of a transform block, 14.3 of
+// 33.9 µs). Read at every call; anything else is an error.
+enum class Solve { kAuto, kTiled, kRows };
+Solve want_solve() {
+  return static_cast<Solve>(env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SOLVE", {"auto", "tiled", "rows"}));
 }
 
 // HORIZONSTREAM_GD_CARVEOUT = max (default) | driver: the shared-memory carveout of the two
@@ -1738,6 +1786,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     }
   }
   if (C > 0) {
+    const Solve solve = want_solve();
     auto launch_prep = [&](auto kernel, size_t bytes) {
       allow_smem(kernel, bytes);
       kernel<<<dim3(C, H), kThreads, bytes, stream>>>(
@@ -1747,7 +1796,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           sc.u.data_ptr<float>(), sc.A.data_ptr<float>(), sc.gamma.data_ptr<float>(),
           for_backward ? sc.M.data_ptr<float>() : nullptr,
           for_backward ? sc.Tinv.data_ptr<float>() : nullptr,
-          for_backward ? sc.ke.data_ptr<float>() : nullptr);
+          for_backward ? sc.ke.data_ptr<float>() : nullptr, solve == Solve::kTiled);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     TORCH_CHECK(prepared == nullptr || which == PrepKernel::kBf16,
@@ -1757,7 +1806,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         using gdprep16::E;
         // g is contiguous (kernel_inputs; the prepared op's raw gate likewise), so its rows of
         // 64 are 128- or 256-byte aligned
-        const bool tiled_solve = want_tiled_solve();
+        const bool tiled_solve = solve != Solve::kRows;
         auto launch16 = [&](auto kernel, const auto* gate_in) {
           allow_smem(kernel, gdprep16::Smem::kBytes);
           prefer_carveout(kernel, carveout);
