@@ -34,11 +34,15 @@ PREP_PHASES = ("loads + scan", "pair products", "solve", "W and U", "flag")
 @dataclass
 class Trace:
     """One traced forward. prep: [C·H, 8] int64 per transform block (SM, start ns, end ns, the
-    cycles of PREP_PHASES; the file has the SM's cycle counter at the phases' bounds); walk: [blocks, 4] int64 per walk block (SM, start ns, end ns, cycles
-    polling flags); overlapped: whether the walk ran beside the transform; clock_khz: the SM
-    clock the device reports (cycles → time at that clock)."""
+    cycles of PREP_PHASES; the file has the SM's cycle counter at the phases' bounds);
+    prep_tiled: [C·H] bool, whether the block solved by register tiles (HORIZONSTREAM_GD_SOLVE);
+    walk: [blocks, 4] int64 per walk block (SM, start ns, end ns, cycles polling flags);
+    overlapped: whether the walk ran beside the transform; clock_khz: the SM clock the device
+    reports, its maximum (cycles → time at that clock: a lower bound of the real time when
+    the SMs ran slower)."""
 
     prep: torch.Tensor
+    prep_tiled: torch.Tensor
     walk: torch.Tensor
     overlapped: bool
     clock_khz: int
@@ -46,16 +50,22 @@ class Trace:
 
 def read_trace(path) -> Trace:
     """The Trace in a file written under HORIZONSTREAM_GD_TRACE."""
-    data = torch.frombuffer(bytearray(open(path, "rb").read()), dtype=torch.int64)
-    if data.numel() < 5 or int(data[0]) != MAGIC:
+    with open(path, "rb") as f:
+        raw_bytes = bytearray(f.read())
+    if len(raw_bytes) % 8 != 0 or len(raw_bytes) < 40:
+        raise ValueError(f"{path}: not a HORIZONSTREAM_GD_TRACE file ({len(raw_bytes)} bytes)")
+    data = torch.frombuffer(raw_bytes, dtype=torch.int64)
+    if int(data[0]) != MAGIC:
         raise ValueError(f"{path}: not a HORIZONSTREAM_GD_TRACE file")
     n_prep, n_walk, overlapped, khz = (int(x) for x in data[1:5])
     if data.numel() != 5 + 9 * n_prep + 4 * n_walk:
         raise ValueError(f"{path}: {data.numel()} values, the header announces {5 + 9 * n_prep + 4 * n_walk}")
     raw = data[5:5 + 9 * n_prep].view(n_prep, 9)
-    prep = torch.cat([raw[:, :3], raw[:, 4:] - raw[:, 3:-1]], dim=1)  # cycle counter → phase cycles
+    sm = raw[:, :1] & 0xFFFFFFFF
+    tiled = (raw[:, 0] >> 32) & 1 == 1
+    prep = torch.cat([sm, raw[:, 1:3], raw[:, 4:] - raw[:, 3:-1]], dim=1)  # cycle counter → phase cycles
     walk = data[5 + 9 * n_prep:].view(n_walk, 4).clone()
-    return Trace(prep, walk, bool(overlapped), khz)
+    return Trace(prep, tiled, walk, bool(overlapped), khz)
 
 
 def summarize(trace: Trace) -> dict:
@@ -63,6 +73,8 @@ def summarize(trace: Trace) -> dict:
     the others: per group the SMs, the blocks, a block's mean duration, the mean number resident
     at a time per SM (Σ durations / the transform's span) and the mean µs of each phase (cycles
     at the reported clock); the spans of both kernels and the walk's mean µs polling."""
+    if trace.prep.shape[0] == 0:
+        raise ValueError("the trace has no transform blocks (a forward over no chunks)")
     prep, walk = trace.prep.double(), trace.walk.double()
     t0 = min(prep[:, 1].min().item(), walk[:, 1].min().item()) if walk.numel() else prep[:, 1].min().item()
     prep_span = (prep[:, 2].max() - prep[:, 1].min()).item() / 1e3
@@ -106,7 +118,7 @@ def _print(mode: str, s: dict) -> None:
     for name, g in s["groups"].items():
         phases = ", ".join(f"{p} {us:.2f}" for p, us in g["phases_us"].items())
         print(f"   transform blocks {name}: {g['sms']} SMs, {g['blocks']} blocks, {g['block_us']:.2f} µs each, "
-              f"{g['resident_per_sm']:.2f} resident per SM; phases (µs at the reported clock): {phases}")
+              f"{g['resident_per_sm']:.2f} resident per SM; phases (µs at the reported maximum clock): {phases}")
 
 
 def main(argv=None) -> None:
@@ -123,6 +135,7 @@ def main(argv=None) -> None:
         raise SystemExit("gd_trace needs a CUDA GPU")
     q, k, v, g, beta, A_log, dt_bias = _gated_delta_inputs((1, args.T, args.H, 64, 64), torch.bfloat16, "cuda")
     results = {}
+    saved = {var: os.environ.get(var) for var in ("HORIZONSTREAM_GD_OVERLAP", "HORIZONSTREAM_GD_TRACE")}
     with tempfile.TemporaryDirectory() as tmp:
         for mode in ("on", "serial", "off"):
             path = os.path.join(tmp, f"{mode}.bin")
@@ -134,8 +147,11 @@ def main(argv=None) -> None:
                         hk.chunk_gated_delta(q, k, v, g, beta, A_log=A_log, dt_bias=dt_bias,
                                              use_qk_l2norm_in_kernel=True, use_gate_in_kernel=True)
             finally:
-                del os.environ["HORIZONSTREAM_GD_TRACE"]
-                del os.environ["HORIZONSTREAM_GD_OVERLAP"]
+                for var, value in saved.items():  # the caller's values back
+                    if value is None:
+                        os.environ.pop(var, None)
+                    else:
+                        os.environ[var] = value
             results[mode] = summarize(read_trace(path))
             _print(mode, results[mode])
     if args.json:

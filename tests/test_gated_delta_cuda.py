@@ -929,10 +929,31 @@ def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
         assert trace.walk.shape == (16 * 4, 4)
         sms = torch.cuda.get_device_properties(0).multi_processor_count
         for rec in (trace.prep, trace.walk):
-            assert (rec[:, 0] < sms).all() and (rec[:, 2] > rec[:, 1]).all() and (rec[:, 1] > 0).all(), mode
-        assert (trace.prep[:, 3:] > 0).all(), mode
-        if mode != "on":  # one after the other: the walk starts after the last transform block ends
+            # (SM ids need not be contiguous: only their count is bounded)
+            assert len(set(rec[:, 0].tolist())) <= sms and (rec[:, 2] > rec[:, 1]).all() and (rec[:, 1] > 0).all()
+        assert (trace.prep[:, 3:] > 0).all() and trace.prep_tiled.all(), mode  # (auto: tiled in gd_prep16)
+        if mode == "on":  # side by side: the walk starts before the transform's last block ends
+            assert trace.walk[:, 1].min() < trace.prep[:, 2].max()
+        else:  # one after the other: the walk starts after the last transform block ends
             assert trace.walk[:, 1].min() >= trace.prep[:, 2].max(), mode
+    # the solve's knob reaches the transform (and a bad value raises before the overlapped
+    # walk is launched: the calls after it run)
+    monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
+    for choice in ("rows", "tiled"):
+        monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", choice)
+        path = tmp_path / f"trace_{choice}.bin"
+        monkeypatch.setenv("HORIZONSTREAM_GD_TRACE", str(path))
+        o2, h2 = release()
+        monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
+        assert torch.equal(o2, o1) and torch.equal(h2, h1), choice
+        assert (gd_trace.read_trace(path).prep_tiled == (choice == "tiled")).all(), choice
+    for var, bad in (("HORIZONSTREAM_GD_SOLVE", "blocks"), ("HORIZONSTREAM_GD_CARVEOUT", "most")):
+        monkeypatch.setenv(var, bad)
+        with pytest.raises(RuntimeError, match=f"{var} must be"):
+            release()
+        monkeypatch.delenv(var)
+        o2, h2 = release()
+        assert torch.equal(o2, o1) and torch.equal(h2, h1)
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "maybe")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OVERLAP must be on, off, force or serial, got 'maybe'"):
         release()

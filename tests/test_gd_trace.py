@@ -7,12 +7,14 @@ import torch
 from horizonstream_kernels import gd_trace
 
 
-def _write(path, prep, walk, overlapped, khz, magic=gd_trace.MAGIC, extra=0):
+def _write(path, prep, walk, overlapped, khz, magic=gd_trace.MAGIC, extra=0, tiled=None):
     """prep as read_trace returns it (phase cycles); the file holds the cycle counter at the
-    phases' bounds (from an arbitrary origin)."""
+    phases' bounds (from an arbitrary origin), and the tiled-solve bit above the SM."""
     header = torch.tensor([magic, prep.shape[0], walk.shape[0], int(overlapped), khz], dtype=torch.int64)
     counter = torch.cat([torch.full((prep.shape[0], 1), 12345, dtype=torch.int64), prep[:, 3:]], dim=1).cumsum(1)
     raw = torch.cat([prep[:, :3], counter], dim=1)
+    if tiled is not None:
+        raw[:, 0] |= tiled.long() << 32
     data = torch.cat([header, raw.reshape(-1), walk.reshape(-1), torch.zeros(extra, dtype=torch.int64)])
     path.write_bytes(data.numpy().tobytes())
 
@@ -29,10 +31,11 @@ def test_read_and_summarize(tmp_path):
     ], dtype=torch.int64)
     walk = torch.tensor([[0, 500, 10000, 3000]], dtype=torch.int64)
     path = tmp_path / "t.bin"
-    _write(path, prep, walk, True, 1_000_000)
+    tiled = torch.tensor([True, False, True, True, False])
+    _write(path, prep, walk, True, 1_000_000, tiled=tiled)
     t = gd_trace.read_trace(path)
     assert t.overlapped and t.clock_khz == 1_000_000
-    assert torch.equal(t.prep, prep) and torch.equal(t.walk, walk)
+    assert torch.equal(t.prep, prep) and torch.equal(t.walk, walk) and torch.equal(t.prep_tiled, tiled)
     s = gd_trace.summarize(t)
     assert s["prep_span_us"] == pytest.approx(8.0) and s["walk_span_us"] == pytest.approx(9.5)
     assert s["walk_start_us"] == 0 and s["prep_start_us"] == pytest.approx(0.5)
@@ -57,3 +60,9 @@ def test_bad_files(tmp_path):
     _write(path, prep, walk, True, 1, extra=3)
     with pytest.raises(ValueError, match="30 values, the header announces 27"):
         gd_trace.read_trace(path)
+    path.write_bytes(b"\0" * 44)
+    with pytest.raises(ValueError, match="44 bytes"):
+        gd_trace.read_trace(path)
+    _write(path, torch.zeros(0, 8, dtype=torch.int64), walk, True, 1)
+    with pytest.raises(ValueError, match="no transform blocks"):
+        gd_trace.summarize(gd_trace.read_trace(path))

@@ -223,7 +223,10 @@ void allow_smem(Kernel kernel, size_t bytes) {
 // while blocks are resident, and by default the driver sizes it for the kernel being launched
 // alone. A kernel launched first with one 80 KB block per SM (gd_state16's fused walk) can thus
 // leave its SMs at a configuration too small for the blocks of a second kernel that is meant to
-// run beside it. Set only when it changes (a lookup otherwise), so that calls can switch it.
+// run beside it. Set only when it changes (a lookup otherwise), so that calls can switch it; an
+// instantiation launched both overlapped and not (e.g. by a forward and by the backward's
+// recomputation) pays two cudaFuncSetAttribute calls per switch, which are not stream
+// operations (a graph capture does not record them).
 template <typename Kernel>
 void prefer_carveout(Kernel kernel, int percent) {
   int dev = 0;

@@ -1675,15 +1675,20 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     sc.A = at::empty({C, H, kC, kC}, fo);
     sc.states = at::empty({C, H, K, V}, fo);
   }
-  // HORIZONSTREAM_GD_TRACE=<file> (a diagnostic; README, benchmarks/gd_overlap_trace.py): where
+  // HORIZONSTREAM_GD_TRACE=<file> (a diagnostic; README, horizonstream_kernels/gd_trace.py): where
   // the bf16 transform and the bf16 forward state pass run (not the backward's recomputation),
   // each block of both records its SM, its start and end on the global ns timer and its phases
   // (the kernels' `trace`), and the forward writes them to <file> after a synchronisation: a
   // header of 5 int64 (0x48534754, the transform's blocks, the walk's blocks, 1 if overlapped,
   // the SM clock in kHz), then the transform's [C·H][9] and the walk's [blocks][4] records, int64.
   const char* trace_path = std::getenv("HORIZONSTREAM_GD_TRACE");
+  // (never under graph capture: the trace is copied to the host at the end of the call)
+  cudaStreamCaptureStatus trace_capture = cudaStreamCaptureStatusNone;
+  if (trace_path != nullptr && *trace_path != '\0')
+    C10_CUDA_CHECK(cudaStreamIsCapturing(stream.stream(), &trace_capture));
   const bool tracing = trace_path != nullptr && *trace_path != '\0' && std::is_same<T, at::BFloat16>::value &&
-                       which == PrepKernel::kBf16 && use16 && !for_backward;
+                       which == PrepKernel::kBf16 && use16 && !for_backward &&
+                       trace_capture == cudaStreamCaptureStatusNone;
   at::Tensor prep_trace, walk_trace;
   if (tracing) {
     prep_trace = at::zeros({C * H, 9}, q.options().dtype(at::kLong));
@@ -1743,6 +1748,11 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   // serial (a diagnostic): the overlap's transform (1-D grid, flags) with the walk after it on
   // the caller's stream, so the grid order and the flags are timed without the concurrency
   const Overlap overlap_choice = fused_o != nullptr ? want_overlap() : Overlap::kOff;
+  // the knobs read (and checked) here, before anything is launched: an error between the
+  // overlapped walk's launch and the transform's would leave the walk waiting on flags that
+  // never come (it traps, and the CUDA context is lost)
+  const Solve solve = want_solve();
+  const int carveout_wanted = overlap_carveout();
   const bool serial = overlap_choice == Overlap::kSerial;
   bool overlap = overlap_choice != Overlap::kOff && fused && C > 0 &&
                  plan.n_seqs * H * (V / gd16::kCols) < sm_count(q.device().index()) && after_prep == nullptr;
@@ -1769,13 +1779,16 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   if (overlap) {
     // everything that can throw before the transform's launch is done before the walk's (a walk
     // waiting on a transform that never comes would trap)
-    carveout = overlap_carveout();
+    // (serial: the driver's carveout, as the walk after the 2-D transform has, so that the
+    // diagnostic differs from `off` only by the grid and the flags)
+    carveout = serial ? static_cast<int>(cudaSharedmemCarveoutDefault) : carveout_wanted;
     if constexpr (std::is_same<T, at::BFloat16>::value)
       with_prep16([&](auto kernel, const auto*) {
         allow_smem(kernel, gdprep16::Smem::kBytes);
         prefer_carveout(kernel, carveout);
       });
     ready = at::zeros({H, ready_ld}, q.options().dtype(at::kByte));
+    TORCH_CHECK(aligned_to(ready, 16), "chunk_gated_delta: internal error: the flags must be 16-byte aligned");
     if (!serial) {
       fork.emplace();
       walked.emplace();
@@ -1786,7 +1799,6 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     }
   }
   if (C > 0) {
-    const Solve solve = want_solve();
     auto launch_prep = [&](auto kernel, size_t bytes) {
       allow_smem(kernel, bytes);
       kernel<<<dim3(C, H), kThreads, bytes, stream>>>(

@@ -176,6 +176,7 @@ __device__ __forceinline__ void pair_products(float (&am)[8][4], float (&aa)[8][
 // fall in 4 banks (row stride 68), so every load is one wavefront.
 template <int kBi>
 __device__ __forceinline__ void block_row_tiled(const float* sP, float* sT, float* sX) {
+  static_assert(kNT == 128, "8 row pairs × 16 column groups");
   constexpr int r0 = 16 * kBi;
   const int tid = static_cast<int>(threadIdx.x), i0 = 2 * (tid / 16), cg = tid % 16;
   float x[2][kBi];
@@ -370,7 +371,8 @@ __device__ __forceinline__ void normalize_rows(E* s) {
 // complete. (Bytes, head-major: a head's 16 consecutive chunks are one 16-byte load for the
 // waiting walk.) The forward state pass, running
 // at the same time on another stream, waits on these flags (gated_delta_state16.cuh).
-// trace (HORIZONSTREAM_GD_TRACE, a diagnostic): [C·H][9] per block, by thread 0: the SM, the
+// trace (HORIZONSTREAM_GD_TRACE, a diagnostic): [C·H][9] per block, by thread 0: the SM (with
+// bit 32 set for the tiled solve), the
 // global ns timer at the block's start and end, and the SM cycle counter (clock64) at the start
 // and after each phase: the loads with the gate scan and element-wise outputs, the pair
 // products, the solve with Tinv's split, W and U, the flag. (Each value is stored when taken,
@@ -592,11 +594,11 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     // barrier, then one release store): the consumer acquires the flag and then copies
     __threadfence();
     __syncthreads();
-    if (tid == 0) m16::store_release_gpu_u8(ready + static_cast<int64_t>(h) * ready_ld + c, 1);
+    if (tid == 0) m16::set_flag_byte_release_gpu(ready + static_cast<int64_t>(h) * ready_ld + c);
   }
   if (tracing) {
     rec[8] = clock64();
-    rec[0] = m16::sm_id();
+    rec[0] = m16::sm_id() | (tiled_solve ? 1ull << 32 : 0ull);  // (the variant above the SM)
     rec[2] = m16::global_ns();
   }
 }

@@ -90,26 +90,25 @@ __device__ __forceinline__ float2 unpack2<__half>(uint32_t u) {
   return __half22float2(*reinterpret_cast<const __half2*>(&u));
 }
 
-// A flag between two kernels running at the same time (gated delta's overlapped forward): the
-// producer's release store after its data, the consumer's acquire load before it reads them.
-__device__ __forceinline__ void store_release_gpu(int* p, int v) {
-  asm volatile("st.release.gpu.global.b32 [%0], %1;\n" ::"l"(p), "r"(v) : "memory");
+// Flags between two kernels running at the same time (gated delta's overlapped forward): the
+// producer's release after its data, the consumer's acquire before it reads them. Byte flags,
+// read 16 at a time: the producer sets byte b of a 4-byte-aligned word
+// by a release OR on the whole word, so that each 32-bit element of the consumer's vector acquire
+// load overlaps the flag's write completely (the PTX memory model's morally-strong pairs must;
+// a byte store against a word load would be a data race there, however it behaves in hardware).
+__device__ __forceinline__ void set_flag_byte_release_gpu(unsigned char* p) {
+  const uintptr_t a = reinterpret_cast<uintptr_t>(p);
+  unsigned* word = reinterpret_cast<unsigned*>(a & ~uintptr_t{3});
+  const unsigned bit = 1u << (8 * static_cast<unsigned>(a & 3));
+  asm volatile("red.release.gpu.global.or.b32 [%0], %1;\n" ::"l"(word), "r"(bit) : "memory");
 }
-__device__ __forceinline__ void store_release_gpu_u8(unsigned char* p, unsigned v) {
-  asm volatile("st.release.gpu.global.b8 [%0], %1;\n" ::"l"(p), "h"(static_cast<unsigned short>(v)) : "memory");
-}
-// 16 bytes (16-byte aligned) in one acquire load: each byte is read as by its own acquire
+// 16 bytes (16-byte aligned) in one acquire load: four 32-bit acquire reads
 __device__ __forceinline__ uint4 load_acquire_gpu_v4(const void* p) {
   uint4 v;
   asm volatile("ld.acquire.gpu.global.v4.b32 {%0, %1, %2, %3}, [%4];\n"
                : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
                : "l"(p)
                : "memory");
-  return v;
-}
-__device__ __forceinline__ int load_acquire_gpu(const int* p) {
-  int v;
-  asm volatile("ld.acquire.gpu.global.b32 %0, [%1];\n" : "=r"(v) : "l"(p) : "memory");
   return v;
 }
 
