@@ -573,24 +573,23 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                 # W and kdec written in bf16 for the bf16 state passes (where auto takes them)
                 impls.append(("horizonstream (bf16 W, kdec)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits16(s) and auto_narrow(s), 3, ("HORIZONSTREAM_GD_W16", "on")))
+                # where the fused walk runs beside the transform: its blocks fewer than the SMs
+                overlaps = lambda s: fits16(s) and s[0] * s[2] * s[4] // 16 < sms  # noqa: E731
                 # the default output computed in the forward walk (since run 23), against the
                 # output kernel after it; and the walk after the transform instead of beside it
                 impls.append(("horizonstream (output kernel)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits16(s) and auto_narrow(s), 3, ("HORIZONSTREAM_GD_FUSED_OUTPUT", "off")))
                 impls.append(("horizonstream (walk after the transform)", call(chunk_gated_delta, fla_kw),
-                              lambda s: fits16(s) and s[0] * s[2] * s[4] // 16 < sms, 3,
-                              ("HORIZONSTREAM_GD_OVERLAP", "off")))
+                              overlaps, 3, ("HORIZONSTREAM_GD_OVERLAP", "off")))
                 # the overlapped kernels at the driver's shared-memory carveout (run 23's) instead of
                 # the largest shared-memory configuration
                 impls.append(("horizonstream (driver's carveout)", call(chunk_gated_delta, fla_kw),
-                              lambda s: fits16(s) and s[0] * s[2] * s[4] // 16 < sms, 3,
-                              ("HORIZONSTREAM_GD_CARVEOUT", "driver")))
+                              overlaps, 3, ("HORIZONSTREAM_GD_CARVEOUT", "driver")))
                 # the overlap's transform (1-D chunk-major grid, flags) with the walk after it: the
                 # grid order and the flags timed without the concurrency (a diagnostic)
                 impls.append(("horizonstream (overlap's transform, walk after)", call(chunk_gated_delta, fla_kw),
-                              lambda s: fits16(s) and s[0] * s[2] * s[4] // 16 < sms, 3,
-                              ("HORIZONSTREAM_GD_OVERLAP", "serial")))
-                # the transform's solve along rows (the default since run 26: by register tiles;
+                              overlaps, 3, ("HORIZONSTREAM_GD_OVERLAP", "serial")))
+                # the bf16 transform's solve along rows (auto's since run 26: by register tiles;
                 # the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw),
                               lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_SOLVE", "rows")))
@@ -656,10 +655,15 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
         with torch.set_grad_enabled(needs_grad):
             ms = time_ms(run_once, device, min_reps=reps)
         B, T = shape[0], shape[1]
-        gbs = _gd_bytes(pass_, shape, itemsize) / (ms * 1e-3) / 1e9
-        report.rows.append(asdict(Row("chunk_gated_delta", impl, pass_, tuple(shape), report.dtype, ms,
-                                      _gd_flops(pass_, shape) / (ms * 1e-3) / 1e12,
-                                      B * T / (ms * 1e-3), gbs, gbs / bw)))
+
+        def add_row(name, ms):
+            gbs = _gd_bytes(pass_, shape, itemsize) / (ms * 1e-3) / 1e9
+            report.rows.append(asdict(Row("chunk_gated_delta", name, pass_, tuple(shape), report.dtype, ms,
+                                          _gd_flops(pass_, shape) / (ms * 1e-3) / 1e12,
+                                          B * T / (ms * 1e-3), gbs, gbs / bw)))
+            return gbs
+
+        gbs = add_row(impl, ms)
         progress(f"    {ms:.4f} ms  {report.rows[-1]['tflops']:.2f} TFLOP/s  {gbs:.0f} GB/s")
         # the defaults and fla also replayed from a CUDA graph: the GPU's time without the host's
         # launches between kernels. Why: fla's eager fwd+bwd at (8, 2048) moved from 2.8 to 6.8 ms
@@ -672,11 +676,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
             if ms_graph is None:
                 progress("    (not capturable in a CUDA graph)")
             else:
-                gbs = _gd_bytes(pass_, shape, itemsize) / (ms_graph * 1e-3) / 1e9
-                report.rows.append(asdict(Row("chunk_gated_delta", impl + GRAPH_SUFFIX, pass_, tuple(shape),
-                                              report.dtype, ms_graph,
-                                              _gd_flops(pass_, shape) / (ms_graph * 1e-3) / 1e12,
-                                              B * T / (ms_graph * 1e-3), gbs, gbs / bw)))
+                add_row(impl + GRAPH_SUFFIX, ms_graph)
                 progress(f"    {ms_graph:.4f} ms from a CUDA graph")
         if checkpoint is not None:
             checkpoint(report)

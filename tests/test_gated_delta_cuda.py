@@ -916,18 +916,22 @@ def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "serial")
     o2, h2 = release()
     assert torch.equal(o2, o1) and torch.equal(h2, h1)
-    for mode in ("on", "serial", "off"):
-        monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", mode)
-        path = tmp_path / f"trace_{mode}.bin"
+    def traced_release(name):
+        """release() under HORIZONSTREAM_GD_TRACE: its values (checked to be o1, h1's) and trace."""
+        path = tmp_path / f"trace_{name}.bin"
         monkeypatch.setenv("HORIZONSTREAM_GD_TRACE", str(path))
         o2, h2 = release()
         monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
-        assert torch.equal(o2, o1) and torch.equal(h2, h1), mode
-        trace = gd_trace.read_trace(path)
-        chunks = -(-5000 // 64)
+        assert torch.equal(o2, o1) and torch.equal(h2, h1), name
+        return gd_trace.read_trace(path)
+
+    chunks = -(-5000 // 64)
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
+    for mode in ("on", "serial", "off"):
+        monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", mode)
+        trace = traced_release(mode)
         assert trace.overlapped == (mode == "on") and trace.prep.shape == (chunks * 16, 8), mode
         assert trace.walk.shape == (16 * 4, 4)
-        sms = torch.cuda.get_device_properties(0).multi_processor_count
         for rec in (trace.prep, trace.walk):
             # (SM ids need not be contiguous: only their count is bounded)
             assert len(set(rec[:, 0].tolist())) <= sms and (rec[:, 2] > rec[:, 1]).all() and (rec[:, 1] > 0).all()
@@ -941,12 +945,7 @@ def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
     for choice in ("rows", "tiled"):
         monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", choice)
-        path = tmp_path / f"trace_{choice}.bin"
-        monkeypatch.setenv("HORIZONSTREAM_GD_TRACE", str(path))
-        o2, h2 = release()
-        monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
-        assert torch.equal(o2, o1) and torch.equal(h2, h1), choice
-        assert (gd_trace.read_trace(path).prep_tiled == (choice == "tiled")).all(), choice
+        assert (traced_release(choice).prep_tiled == (choice == "tiled")).all(), choice
     for var, bad in (("HORIZONSTREAM_GD_SOLVE", "blocks"), ("HORIZONSTREAM_GD_CARVEOUT", "most")):
         monkeypatch.setenv(var, bad)
         with pytest.raises(RuntimeError, match=f"{var} must be"):

@@ -270,43 +270,6 @@ __device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs
 // release length (1.6e-5 with 5% resets), against the bf16 bound of 1.5e-2; chunks whose factors leave e^{±60} still
 // take the exact path.
 //
-// Block row bi of the solve below by register tiles (HORIZONSTREAM_GD_SOLVE=tiled): rows r0 …
-// r0 + 15 (r0 = 16 bi), columns 0 … r0 − 1, thread t on row r0 + t / 16 and columns t % 16 +
-// 16 j (j < bi), so that a step m loads 1 + bi values for bi independent fma chains, where the
-// row form loads 2 per fma and runs a thread's outputs one after another. Each output's terms
-// are added in the row form's order: the same values bit for bit. A warp's 2 rows of P' fall in
-// different banks (stride 68) and its 16 columns of Tinv / X are consecutive: one wavefront per
-// load. P' in sP, Tinv in sT, X (rows r0 … r0 + 15) in sX, all [64][kLd]; ends with a barrier.
-template <int kBi>
-__device__ __forceinline__ void block_row_tiled(const float* sP, float* sT, float* sX) {
-  constexpr int r0 = 16 * kBi;
-  const int r = r0 + static_cast<int>(threadIdx.x) / 16, cg = static_cast<int>(threadIdx.x) % 16;
-  float x[kBi];
-#pragma unroll
-  for (int j = 0; j < kBi; ++j) x[j] = 0.f;
-#pragma unroll 4
-  for (int m = 0; m < r0; ++m) {
-    const float p = sP[r * kLd + m];
-#pragma unroll
-    for (int j = 0; j < kBi; ++j) x[j] += p * sT[m * kLd + cg + 16 * j];
-  }
-#pragma unroll
-  for (int j = 0; j < kBi; ++j) sX[r * kLd + cg + 16 * j] = x[j];
-  __syncthreads();
-#pragma unroll
-  for (int j = 0; j < kBi; ++j) x[j] = 0.f;
-#pragma unroll
-  for (int m = r0; m < r0 + 16; ++m) {
-    const float d = sT[r * kLd + m];
-#pragma unroll
-    for (int j = 0; j < kBi; ++j) x[j] += d * sX[m * kLd + cg + 16 * j];
-  }
-#pragma unroll
-  for (int j = 0; j < kBi; ++j) sT[r * kLd + cg + 16 * j] = -x[j];
-  __syncthreads();
-}
-static_assert(kThreads == 256, "block_row_tiled: 16 rows × 16 column groups");
-
 // prep_body is the body of both kernels (they differ only in Bt and their launch bounds).
 template <typename T, bool kP, typename Bt>
 __device__ __forceinline__ void prep_body(
@@ -414,11 +377,11 @@ __device__ __forceinline__ void prep_body(
   }
   __syncthreads();
   // (tiled_solve, HORIZONSTREAM_GD_SOLVE=tiled: the block rows by register tiles, the same
-  // values; block_row_tiled)
+  // values; block_row_tiled, gated_delta_tiles.cuh; X in sx's rows of the block row)
   if (tiled_solve) {
-    block_row_tiled<1>(sxr, sT, sx);
-    block_row_tiled<2>(sxr, sT, sx);
-    block_row_tiled<3>(sxr, sT, sx);
+    block_row_tiled<1, kThreads>(sxr, sT, sx + 16 * kLd);
+    block_row_tiled<2, kThreads>(sxr, sT, sx + 32 * kLd);
+    block_row_tiled<3, kThreads>(sxr, sT, sx + 48 * kLd);
   }
   for (int bi = 1; bi < 4 && !tiled_solve; ++bi) {
     const int r0 = 16 * bi;  // rows r0…r0+15, columns 0…r0−1; sx holds X (free until W below)
@@ -1400,9 +1363,9 @@ Overlap want_overlap() {
 }
 
 // HORIZONSTREAM_GD_SOLVE = auto (default) | tiled | rows: the UT transform's triangular solve
-// with each thread's block-row outputs as a register tile (gd_prep16: 2 rows × bi columns, 2 + bi
-// shared loads per 2 bi fma, gdprep16::block_row_tiled; the fp32-gate kernels: 1 row × bi
-// columns, 1 + bi loads per bi fma, block_row_tiled) or along a row (2 loads per fma). The same
+// with each thread's block-row outputs as a register tile (block_row_tiled, gated_delta_tiles.cuh:
+// gd_prep16 2 rows × bi columns, 2 + bi shared loads per 2 bi fma; the fp32-gate kernels 1 row ×
+// bi columns, 1 + bi loads per bi fma) or along a row (2 loads per fma). The same
 // values bit for bit. auto: tiled in gd_prep16, rows in the fp32-gate kernels (their tiled form
 // is compiled and tested on the CPU's side only: not yet run on a GPU). Run 26 (H200, bf16,
 // gd_prep16 rows → tiled): release forward 1.362 → 1.328 ms, fwd+bwd 7.425 → 7.271; (8, 2048)
@@ -1681,14 +1644,16 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   // (the kernels' `trace`), and the forward writes them to <file> after a synchronisation: a
   // header of 5 int64 (0x48534754, the transform's blocks, the walk's blocks, 1 if overlapped,
   // the SM clock in kHz), then the transform's [C·H][9] and the walk's [blocks][4] records, int64.
+  // (under graph capture neither the trace, which is copied to the host at the end of the call,
+  // nor the overlap, below)
+  auto capturing = [&] {
+    cudaStreamCaptureStatus capture = cudaStreamCaptureStatusNone;
+    C10_CUDA_CHECK(cudaStreamIsCapturing(stream.stream(), &capture));
+    return capture != cudaStreamCaptureStatusNone;
+  };
   const char* trace_path = std::getenv("HORIZONSTREAM_GD_TRACE");
-  // (never under graph capture: the trace is copied to the host at the end of the call)
-  cudaStreamCaptureStatus trace_capture = cudaStreamCaptureStatusNone;
-  if (trace_path != nullptr && *trace_path != '\0')
-    C10_CUDA_CHECK(cudaStreamIsCapturing(stream.stream(), &trace_capture));
   const bool tracing = trace_path != nullptr && *trace_path != '\0' && std::is_same<T, at::BFloat16>::value &&
-                       which == PrepKernel::kBf16 && use16 && !for_backward &&
-                       trace_capture == cudaStreamCaptureStatusNone;
+                       which == PrepKernel::kBf16 && use16 && !for_backward && !capturing();
   at::Tensor prep_trace, walk_trace;
   if (tracing) {
     prep_trace = at::zeros({C * H, 9}, q.options().dtype(at::kLong));
@@ -1759,11 +1724,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   if (overlap && !serial) {
     const char* blocking = std::getenv("CUDA_LAUNCH_BLOCKING");
     const char* injected = std::getenv("CUDA_INJECTION64_PATH");
-    cudaStreamCaptureStatus capture = cudaStreamCaptureStatusNone;
-    C10_CUDA_CHECK(cudaStreamIsCapturing(stream.stream(), &capture));
     overlap = (blocking == nullptr || std::strcmp(blocking, "1") != 0) &&
-              (injected == nullptr || *injected == 0 || overlap_choice == Overlap::kForce) &&
-              capture == cudaStreamCaptureStatusNone;
+              (injected == nullptr || *injected == 0 || overlap_choice == Overlap::kForce) && !capturing();
   }
   at::Tensor ready;  // the transform's flags, [H][ready_ld] bytes (gd_prep16_kernel)
   const int ready_ld = static_cast<int>((C + 15) / 16 * 16);

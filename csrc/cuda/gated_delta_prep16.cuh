@@ -38,6 +38,7 @@
 #include <cstdint>
 #include <type_traits>
 
+#include "cuda/gated_delta_tiles.cuh"
 #include "cuda/gla_mma16.cuh"
 #include "cuda/mma16.cuh"
 
@@ -72,6 +73,7 @@ struct Smem {
 };
 static_assert(3 * (Smem::kBytes + 1024) <= 228 * 1024, "three blocks per SM");
 static_assert(16 * kLdB * sizeof(float) <= Smem::kR1Bytes, "X fits R1");
+static_assert(kLdB == gd::kLd, "the fp32 tiles' stride is the one gd::block_row_tiled assumes");
 
 // acc[nt][j] (this warp's 16 × 64 fragments) += Σ_c x_ic k_jc e^{b_ic − b_jc} for j ≤ i (the
 // exact form; x = k for M, q for A), exponent in fp32.
@@ -167,59 +169,6 @@ __device__ __forceinline__ void pair_products(float (&am)[8][4], float (&aa)[8][
 //   independent chains instead of one after another).
 // Every output keeps its order of summation, so the values are bit for bit those of the
 // one-at-a-time loops.
-// One block row bi of the solve's off-diagonal part (rows r0 … r0 + 15, r0 = 16 bi, columns
-// 0 … r0 − 1), by register tiles (HORIZONSTREAM_GD_SOLVE=tiled): each thread takes 2 rows
-// (i0, i0 + 1) × bi columns (cg, cg + 16, …), so that a step m loads 2 + bi values for 2 bi
-// fma instead of 2 per fma (the loop below: run 20's ncu had the transform's L1 72% busy).
-// Each output's terms are added in the same order as there: the values are bit for bit the
-// same. The two 16-thread halves of a warp share their tm / xm loads, and its 4 rows of sP
-// fall in 4 banks (row stride 68), so every load is one wavefront.
-template <int kBi>
-__device__ __forceinline__ void block_row_tiled(const float* sP, float* sT, float* sX) {
-  static_assert(kNT == 128, "8 row pairs × 16 column groups");
-  constexpr int r0 = 16 * kBi;
-  const int tid = static_cast<int>(threadIdx.x), i0 = 2 * (tid / 16), cg = tid % 16;
-  float x[2][kBi];
-#pragma unroll
-  for (int j = 0; j < kBi; ++j) x[0][j] = x[1][j] = 0.f;
-#pragma unroll 4
-  for (int m = 0; m < r0; ++m) {
-    const float p0 = sP[(r0 + i0) * kLdB + m], p1 = sP[(r0 + i0 + 1) * kLdB + m];
-    const float* tm = sT + m * kLdB;
-#pragma unroll
-    for (int j = 0; j < kBi; ++j) {
-      const float tv = tm[cg + 16 * j];
-      x[0][j] += p0 * tv;
-      x[1][j] += p1 * tv;
-    }
-  }
-#pragma unroll
-  for (int j = 0; j < kBi; ++j) {
-    sX[i0 * kLdB + cg + 16 * j] = x[0][j];
-    sX[(i0 + 1) * kLdB + cg + 16 * j] = x[1][j];
-  }
-  __syncthreads();
-#pragma unroll
-  for (int j = 0; j < kBi; ++j) x[0][j] = x[1][j] = 0.f;
-#pragma unroll
-  for (int m = 0; m < 16; ++m) {
-    const float d0 = sT[(r0 + i0) * kLdB + r0 + m], d1 = sT[(r0 + i0 + 1) * kLdB + r0 + m];
-    const float* xm = sX + m * kLdB;
-#pragma unroll
-    for (int j = 0; j < kBi; ++j) {
-      const float xv = xm[cg + 16 * j];
-      x[0][j] += d0 * xv;
-      x[1][j] += d1 * xv;
-    }
-  }
-#pragma unroll
-  for (int j = 0; j < kBi; ++j) {
-    sT[(r0 + i0) * kLdB + cg + 16 * j] = -x[0][j];
-    sT[(r0 + i0 + 1) * kLdB + cg + 16 * j] = -x[1][j];
-  }
-  __syncthreads();
-}
-
 __device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, float* sX, bool tiled = false) {
   const int tid = static_cast<int>(threadIdx.x);
   for (int idx = tid; idx < kC * kC; idx += kNT) {
@@ -252,10 +201,10 @@ __device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, fl
     }
   }
   __syncthreads();
-  if (tiled) {
-    block_row_tiled<1>(sP, sT, sX);
-    block_row_tiled<2>(sP, sT, sX);
-    block_row_tiled<3>(sP, sT, sX);
+  if (tiled) {  // (HORIZONSTREAM_GD_SOLVE: by register tiles, the same values; gated_delta_tiles.cuh)
+    gd::block_row_tiled<1, kNT>(sP, sT, sX);
+    gd::block_row_tiled<2, kNT>(sP, sT, sX);
+    gd::block_row_tiled<3, kNT>(sP, sT, sX);
     return;
   }
 #pragma unroll
@@ -378,7 +327,7 @@ __device__ __forceinline__ void normalize_rows(E* s) {
 // products, the solve with Tinv's split, W and U, the flag. (Each value is stored when taken,
 // so that the trace holds no registers across the kernel.)
 // tiled_solve (HORIZONSTREAM_GD_SOLVE=tiled): the solve's block-row products by register tiles
-// (block_row_tiled), the same values.
+// (gd::block_row_tiled), the same values.
 template <typename GRaw = float, bool kPrepared = false>
 __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v, const GRaw* __restrict__ g,
@@ -390,16 +339,6 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     E* __restrict__ qe16 = nullptr, E* __restrict__ A16 = nullptr, unsigned char* __restrict__ ready = nullptr,
     int ready_ld = 0, unsigned long long* __restrict__ trace = nullptr, bool tiled_solve = false) {
   static_assert(kPrepared || std::is_same<GRaw, float>::value, "an unprepared gate is the fp32 log decay");
-  const bool tracing = trace != nullptr && threadIdx.x == 0;
-  // (at the block's (chunk, head) index, ch below)
-  unsigned long long* rec =
-      tracing ? trace + 9 * (ready != nullptr ? static_cast<int64_t>(blockIdx.x)
-                                              : static_cast<int64_t>(blockIdx.x) * H + blockIdx.y)
-              : nullptr;
-  if (tracing) {
-    rec[1] = m16::global_ns();
-    rec[3] = clock64();
-  }
   extern __shared__ __align__(16) unsigned char smem[];
   float* sb = reinterpret_cast<float*>(smem + Smem::kR1);
   float* sX = sb;                                          // after b is dead
@@ -418,6 +357,12 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
   const int h = ready != nullptr ? static_cast<int>(blockIdx.x % H) : static_cast<int>(blockIdx.y);
   const int64_t ch = c * H + h;
   const int tid = static_cast<int>(threadIdx.x), lane = tid % 32, warp = tid / 32, c2 = 2 * lane;
+  const bool tracing = trace != nullptr && tid == 0;
+  unsigned long long* rec = tracing ? trace + 9 * ch : nullptr;
+  if (tracing) {
+    rec[1] = m16::global_ns();
+    rec[3] = clock64();
+  }
   int64_t t0;
   int L;
   t16::chunk_span(chunks, c, t0, L);

@@ -318,13 +318,13 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   const int at_k = (lane & 7) + ((lane >> 4) << 3), at_m = 16 * warp + (((lane >> 3) & 1) << 3);
   const int b_row = lane & 15, b_col = (lane >> 4) << 3;
 
-  // (ready: the transform of chunk `it` is complete; thread 0 waits, a barrier follows)
   const bool tracing = trace != nullptr && threadIdx.x == 0;
   unsigned long long* rec =
       tracing ? trace + 4 * (static_cast<int64_t>(blockIdx.y) * gridDim.x + blockIdx.x) : nullptr;
   if (tracing) rec[1] = m16::global_ns();
   unsigned long long wait_cycles = 0;
   int64_t known_ready = -1;  // thread 0: the flags of chunks chunk_at(it) … known_ready were seen set
+  // (ready: the transform of chunk `it` is complete; thread 0 waits, a barrier follows)
   auto wait_ready = [&](int64_t it) {
     if (kW16 && !kReverse && ready != nullptr && threadIdx.x == 0) {
       const int64_t c = chunk_at(it);  // (increasing with it: the forward walk)

@@ -145,4 +145,59 @@ __device__ __forceinline__ void mask_lower(Acc& acc, bool strict) {
     }
 }
 
+// The UT transform's triangular solve by register tiles (HORIZONSTREAM_GD_SOLVE=tiled), shared
+// by gd_prep16 (128 threads) and the fp32-gate transforms (256): block row bi of Tinv = (I +
+// P')⁻¹, rows r0 … r0 + 15 (r0 = 16 bi) and columns 0 … r0 − 1, is X = P'[rows, :r0] Tinv[:r0,
+// :r0], then Tinv[rows, :r0] = −Tinv[rows, rows] X. Thread t takes kRows = 256 / kNThreads rows
+// (kRows · (t / 16) …) and the bi columns t % 16 + 16 j, so that a step m loads kRows + bi values
+// for kRows · bi independent fma chains, where the row form loads 2 per fma. Each output's terms
+// are added in the row form's order (m ascending, one fma each): the same values bit for bit.
+// A warp's rows of P' fall in distinct banks (stride 68 ≡ 4 mod 32) and its 16 columns of Tinv
+// and X are consecutive: one wavefront per load. P' in sP and Tinv in sT, [64][kLd]; sX: this
+// block row's 16 rows of X, stride kLd. Ends with a barrier.
+//
+// x[r][j] += Σ_{m < kN} a[r·kLd + m] · b[m·kLd + cg + 16 j] (kUnroll: the m loop's unrolling)
+template <int kRows, int kBi, int kN, int kUnroll>
+__device__ __forceinline__ void tile_products(float (&x)[kRows][kBi], const float* a, const float* b, int cg) {
+#pragma unroll kUnroll
+  for (int m = 0; m < kN; ++m) {
+    float p[kRows];
+#pragma unroll
+    for (int r = 0; r < kRows; ++r) p[r] = a[r * kLd + m];
+#pragma unroll
+    for (int j = 0; j < kBi; ++j) {
+      const float tv = b[m * kLd + cg + 16 * j];
+#pragma unroll
+      for (int r = 0; r < kRows; ++r) x[r][j] += p[r] * tv;
+    }
+  }
+}
+template <int kBi, int kNThreads>
+__device__ __forceinline__ void block_row_tiled(const float* sP, float* sT, float* sX) {
+  static_assert(256 % kNThreads == 0 && kNThreads >= 16, "16 rows × 16 column groups over the threads");
+  constexpr int kRows = 256 / kNThreads, r0 = 16 * kBi;
+  const int tid = static_cast<int>(threadIdx.x), i0 = kRows * (tid / 16), cg = tid % 16;
+  float x[kRows][kBi];
+  auto zero_x = [&] {
+#pragma unroll
+    for (int r = 0; r < kRows; ++r)
+#pragma unroll
+      for (int j = 0; j < kBi; ++j) x[r][j] = 0.f;
+  };
+  zero_x();
+  tile_products<kRows, kBi, r0, 4>(x, sP + (r0 + i0) * kLd, sT, cg);
+#pragma unroll
+  for (int r = 0; r < kRows; ++r)
+#pragma unroll
+    for (int j = 0; j < kBi; ++j) sX[(i0 + r) * kLd + cg + 16 * j] = x[r][j];
+  __syncthreads();
+  zero_x();
+  tile_products<kRows, kBi, 16, 16>(x, sT + (r0 + i0) * kLd + r0, sX, cg);
+#pragma unroll
+  for (int r = 0; r < kRows; ++r)
+#pragma unroll
+    for (int j = 0; j < kBi; ++j) sT[(r0 + i0 + r) * kLd + cg + 16 * j] = -x[r][j];
+  __syncthreads();
+}
+
 }  // namespace horizonstream::cuda::gd
