@@ -604,10 +604,10 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                               lambda s: fits_split(s) and not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE32", "bf16x3")))
                 impls.append(("horizonstream (3xTF32 state passes)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits_split(s) and auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE32", "tf32")))
-                # the fp32-gate transforms' solve by register tiles (auto keeps rows there until
-                # timed; the same values)
-                impls.append(("horizonstream (tiled solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,
-                              ("HORIZONSTREAM_GD_SOLVE", "tiled")))
+                # the fp32-gate transforms' solve along rows (auto's since run 28: by register
+                # tiles; the same values)
+                impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,
+                              ("HORIZONSTREAM_GD_SOLVE", "rows")))
             # the in-op norm and gate as a separate pass before the transform (the default,
             # HORIZONSTREAM_GD_FUSED_PREPARE=on, fuses it for calls without gradients; a
             # forward-only row)

@@ -1379,8 +1379,8 @@ def test_reference_backend_on_cuda_takes_fp64_with_the_in_op_gate():
 
 
 # HORIZONSTREAM_GD_SOLVE: the UT transform's solve by register tiles (tiled; auto's choice in
-# the bf16 transform since run 26) adds each output's terms in the same order as the row form
-# (rows; auto's choice in the fp32-gate transforms): every output and gradient is the same bit
+# every transform since run 28) adds each output's terms in the same order as the row form
+# (rows): every output and gradient is the same bit
 # for bit, in each of the three transforms (bf16; compact, auto's for fp32 inputs; fp64-gate,
 # auto's for fp16), through the plain and the exact (reset gates) paths, the overlapped fused
 # forward, a packed batch and the backward's recomputation; a bad value raises.

@@ -1366,11 +1366,12 @@ Overlap want_overlap() {
 // with each thread's block-row outputs as a register tile (block_row_tiled, gated_delta_tiles.cuh:
 // gd_prep16 2 rows × bi columns, 2 + bi shared loads per 2 bi fma; the fp32-gate kernels 1 row ×
 // bi columns, 1 + bi loads per bi fma) or along a row (2 loads per fma). The same
-// values bit for bit. auto: tiled in gd_prep16, rows in the fp32-gate kernels (their tiled form
-// is compiled and tested on the CPU's side only: not yet run on a GPU). Run 26 (H200, bf16,
-// gd_prep16 rows → tiled): release forward 1.362 → 1.328 ms, fwd+bwd 7.425 → 7.271; (8, 2048)
-// 0.843 → 0.809, 3.847 → 3.743 (its trace: the solve was 42% of a transform block, 14.3 of
-// 33.9 µs). Read at every call; anything else is an error.
+// values bit for bit. auto: tiled everywhere. Run 26 (H200, bf16, gd_prep16 rows → tiled):
+// release forward 1.362 → 1.328 ms, fwd+bwd 7.425 → 7.271; (8, 2048) 0.843 → 0.809, 3.847 →
+// 3.743 (its trace: the solve was 42% of a transform block, 14.3 of 33.9 µs). Run 28 (H200,
+// fp32 inputs, the compact transform rows → tiled): release forward 3.081 → 3.001 ms, fwd+bwd
+// 10.394 → 10.290; (8, 2048) 1.211 → 1.173, 4.749 → 4.667. Read at every call; anything else
+// is an error.
 enum class Solve { kAuto, kTiled, kRows };
 Solve want_solve() {
   return static_cast<Solve>(env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SOLVE", {"auto", "tiled", "rows"}));
@@ -1770,7 +1771,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           sc.u.data_ptr<float>(), sc.A.data_ptr<float>(), sc.gamma.data_ptr<float>(),
           for_backward ? sc.M.data_ptr<float>() : nullptr,
           for_backward ? sc.Tinv.data_ptr<float>() : nullptr,
-          for_backward ? sc.ke.data_ptr<float>() : nullptr, solve == Solve::kTiled);
+          for_backward ? sc.ke.data_ptr<float>() : nullptr, solve != Solve::kRows);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     TORCH_CHECK(prepared == nullptr || which == PrepKernel::kBf16,
