@@ -72,6 +72,19 @@ TORCH_LIBRARY(horizonstream, m) {
       "chunk_gated_delta_bwd(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, Tensor do, "
       "Tensor? dht, float scale, Tensor? initial_state, Tensor? cu_seqlens) "
       "-> (Tensor dq, Tensor dk, Tensor dv, Tensor dg, Tensor dbeta, Tensor dh0)");
+  // chunk_gated_delta_fwd that also returns the fp32 scratch its backward reads (CUDA;
+  // chunk_gated_delta takes the pair for calls that need gradients, when
+  // HORIZONSTREAM_GD_SAVE_SCRATCH=on, the default): saved is ten fp32 tensors of [rows, H, ·]
+  // (qe, kdec, w, new_v, A, gamma, states, M, Tinv, ke; rows = B·⌈T/64⌉, or with cu_seqlens
+  // ⌊(T_total + 63·N) / 64⌋), and chunk_gated_delta_bwd_saved takes them instead of
+  // recomputing the UT transform and the forward state pass.
+  m.def(
+      "chunk_gated_delta_fwd_saving(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, float scale, "
+      "Tensor? initial_state, Tensor? cu_seqlens) -> (Tensor o, Tensor final_state, Tensor[] saved)");
+  m.def(
+      "chunk_gated_delta_bwd_saved(Tensor q, Tensor k, Tensor v, Tensor g, Tensor beta, Tensor do, "
+      "Tensor? dht, float scale, Tensor? initial_state, Tensor? cu_seqlens, Tensor[] saved) "
+      "-> (Tensor dq, Tensor dk, Tensor dv, Tensor dg, Tensor dbeta, Tensor dh0)");
   // Geometric local attention, kernels.md §3: softmax over the keys of the last `window`
   // frames, q/k rotated by 3D RoPE from integer (t, y, x) positions (none when q_pos is None),
   // output multiplied by head_gate ([B, H] or [B, Nq, H]). lse [B, H, Nq] (fp32; fp64 for fp64 inputs) is saved for

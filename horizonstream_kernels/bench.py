@@ -462,6 +462,7 @@ GD_CPU_SHAPES = [(1, 2048, 4, 64, 64), (1, 8192, 4, 64, 64)]
 # only timed up to this many tokens (with --full at every CPU shape).
 TWO_OP_PREPARE_ROW = "horizonstream (two-op prepare)"  # forward only: the backward is the default's
 PREPARE_BWD_ROW = "horizonstream (bwd: scalar prepare backward)"  # fwd+bwd only: the forward is the default's
+RECOMPUTING_BWD_ROW = "horizonstream (bwd: recomputed scratch)"  # fwd+bwd only: the forward is the default's
 GD_CPU_REFERENCE_MAX_TOKENS = 2048
 
 
@@ -617,6 +618,10 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
             # vec4, a half-warp per row)
             impls.append((PREPARE_BWD_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
                           ("HORIZONSTREAM_GD_PREPARE_BWD", "scalar")))
+            # the backward recomputing the UT transform and the forward walk instead of reading the
+            # forward's saved scratch (the default, HORIZONSTREAM_GD_SAVE_SCRATCH=on, since run 29)
+            impls.append((RECOMPUTING_BWD_ROW, call(chunk_gated_delta, fla_kw), lambda s: True, 3,
+                          ("HORIZONSTREAM_GD_SAVE_SCRATCH", "off")))
             # the backward's two state passes one after the other on one stream (auto: side by side)
             impls.append(("horizonstream (bwd: one stream)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,
                           ("HORIZONSTREAM_GD_BWD_STREAMS", "1")))
@@ -634,7 +639,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
     for shape in shapes:
         for name, fn, fits, reps, *env in impls:
             if fits(shape):
-                if name != PREPARE_BWD_ROW:
+                if name not in (PREPARE_BWD_ROW, RECOMPUTING_BWD_ROW):
                     cases.append((name, fn, "fwd", shape, reps, env))
                 # the token recurrence's backward is the chunked one: on a GPU its fwd+bwd row
                 # would only repeat that timing

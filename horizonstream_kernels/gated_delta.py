@@ -58,6 +58,27 @@ PREPARE_KERNEL = "horizonstream::gated_delta_prepare"
 # chunk_gated_delta_fwd with the in-op norm and gate done inside the chunk transform (CUDA,
 # forward only; see _prepared_forward_wanted)
 PREPARED_KERNEL = "horizonstream::chunk_gated_delta_prepared_fwd"
+# chunk_gated_delta_fwd / _bwd with the forward's fp32 scratch kept for the backward (CUDA, calls
+# that need gradients: _saving_forward_wanted)
+SAVING_KERNEL = "horizonstream::chunk_gated_delta_fwd_saving"
+# the ten tensors of chunk_gated_delta_fwd_saving's `saved`, in order: the last dims of each
+# ([rows, H, *dims]; K and V the inputs' head dims, C = 64 the chunk)
+SAVED_SCRATCH = ("qe", "kdec", "w", "new_v", "A", "gamma", "states", "M", "Tinv", "ke")
+
+
+def saved_chunk_rows(B: int, T: int, cu_seqlens: Optional[torch.Tensor]) -> int:
+    """The chunk rows of chunk_gated_delta_fwd_saving's scratch: B·⌈T/64⌉ without cu_seqlens,
+    else ⌊(T + 63·N) / 64⌋ (N sequences), a bound on Σ⌈len_i / 64⌉ that needs no offsets' values
+    (the rows past the chunks are never read)."""
+    if cu_seqlens is None:
+        return B * ((T + 63) // 64)
+    return (B * T + 63 * (cu_seqlens.shape[0] - 1)) // 64
+
+
+def _saved_shapes(rows: int, H: int, K: int, V: int) -> list:
+    dims = {"qe": (64, K), "kdec": (64, K), "w": (64, K), "new_v": (64, V), "A": (64, 64), "gamma": (K,),
+            "states": (K, V), "M": (64, 64), "Tinv": (64, 64), "ke": (64, K)}
+    return [(rows, H) + dims[name] for name in SAVED_SCRATCH]
 
 
 def _register(fwd_name: str, bwd_name: str) -> None:
@@ -100,6 +121,42 @@ def _register(fwd_name: str, bwd_name: str) -> None:
 if _extension.extension_loaded():
     _register("gated_delta_fwd", "gated_delta_bwd")
     _register("chunk_gated_delta_fwd", "chunk_gated_delta_bwd")
+
+    @torch.library.register_fake(SAVING_KERNEL)
+    def _saving_fwd_fake(q, k, v, g, beta, scale, initial_state, cu_seqlens):
+        B, T, H, K = q.shape
+        N = B if cu_seqlens is None else cu_seqlens.shape[0] - 1
+        rows = saved_chunk_rows(B, T, cu_seqlens)
+        saved = [q.new_empty(shape, dtype=torch.float32) for shape in _saved_shapes(rows, H, K, v.shape[-1])]
+        return v.new_empty(v.shape), q.new_empty(N, H, K, v.shape[-1], dtype=torch.float32), saved
+
+    @torch.library.register_fake("horizonstream::chunk_gated_delta_bwd_saved")
+    def _bwd_saved_fake(q, k, v, g, beta, do, dht, scale, initial_state, cu_seqlens, saved):
+        B, T, H, K = q.shape
+        N = B if cu_seqlens is None else cu_seqlens.shape[0] - 1
+        h0_dtype = initial_state.dtype if initial_state is not None else torch.float32
+        return (q.new_empty(q.shape), k.new_empty(k.shape), v.new_empty(v.shape),
+                g.new_empty(g.shape), beta.new_empty(beta.shape),
+                q.new_empty(N, H, K, v.shape[-1], dtype=h0_dtype))
+
+    def _saving_setup(ctx, inputs, output):
+        q, k, v, g, beta, scale, initial_state, cu_seqlens = inputs
+        saved = output[2]
+        # the scratch has no gradient; without materialising, its grads stay None (not 1.45 GB
+        # of zeros at the release shape), and so may the others'
+        ctx.mark_non_differentiable(*saved)
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(q, k, v, g, beta, initial_state, cu_seqlens, *saved)
+        ctx.scale = scale
+
+    def _saving_backward(ctx, do, dht, _dsaved):
+        q, k, v, g, beta, initial_state, cu_seqlens, *saved = ctx.saved_tensors
+        do = torch.zeros_like(v) if do is None else do.contiguous()
+        dq, dk, dv, dg, dbeta, dh0 = torch.ops.horizonstream.chunk_gated_delta_bwd_saved(
+            q, k, v, g, beta, do, dht, ctx.scale, initial_state, cu_seqlens, saved)
+        return dq, dk, dv, dg, dbeta, None, (dh0 if initial_state is not None else None), None
+
+    torch.library.register_autograd(SAVING_KERNEL, _saving_backward, setup_context=_saving_setup)
 
     @torch.library.register_fake(PREPARED_KERNEL)
     def _prepared_fwd_fake(q, k, v, g, beta, A_log, dt_bias, scale, initial_state, cu_seqlens, l2norm, gate):
@@ -451,6 +508,23 @@ def _prepared_forward_wanted(kernel, q, k, v, g, beta, h0, A_log, dt_bias, l2nor
     return not (torch.is_grad_enabled() and any(x.requires_grad for x in tensors))
 
 
+def _saving_forward_wanted(kernel, q, tensors) -> bool:
+    """Whether this chunk_gated_delta call takes chunk_gated_delta_fwd_saving / _bwd_saved: CUDA
+    calls that need gradients, when HORIZONSTREAM_GD_SAVE_SCRATCH = on (default) | off. The
+    forward then keeps the fp32 scratch the backward reads (ten tensors of ⌈T/64⌉·H·64·64 floats
+    for K = V = 64: 1.45 GB at the release shape (1, 35490, 16, 64, 64), held from the forward to
+    the backward), and the backward skips recomputing the UT transform and the forward state
+    pass. off: the recomputing pair (chunk_gated_delta_fwd / _bwd), for memory."""
+    if kernel != CHUNK_KERNEL or q.device.type != "cuda":
+        return False
+    choice = os.environ.get("HORIZONSTREAM_GD_SAVE_SCRATCH", "") or "on"
+    if choice not in ("on", "off"):
+        raise ValueError(f"chunk_gated_delta: HORIZONSTREAM_GD_SAVE_SCRATCH must be on or off, got {choice!r}")
+    if choice == "off" or not _extension.kernel_for(SAVING_KERNEL, q.device):
+        return False
+    return torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors)
+
+
 def _gated_delta(op, kernel, reference_fn, q, k, v, g, beta, scale, initial_state, output_final_state,
                  use_qk_l2norm_in_kernel, A_log, dt_bias, cu_seqlens, backend, check_gates, state_v_first):
     """Validates, then runs `reference_fn` (on the raw arguments: it applies the gate and
@@ -471,8 +545,11 @@ def _gated_delta(op, kernel, reference_fn, q, k, v, g, beta, scale, initial_stat
         else:
             q, k, g = _prepare_inputs(q, k, g, A_log, dt_bias, use_qk_l2norm_in_kernel)
             beta = beta.contiguous()
-            kernel_op = getattr(torch.ops.horizonstream, kernel.split("::")[1])
-            o, ht = kernel_op(q, k, v, g, beta, scale, h0, cu)
+            if _saving_forward_wanted(kernel, q, (q, k, v, g, beta, h0)):
+                o, ht, _ = torch.ops.horizonstream.chunk_gated_delta_fwd_saving(q, k, v, g, beta, scale, h0, cu)
+            else:
+                kernel_op = getattr(torch.ops.horizonstream, kernel.split("::")[1])
+                o, ht = kernel_op(q, k, v, g, beta, scale, h0, cu)
     return o, (state_from_kv(ht, state_v_first) if output_final_state else None)
 
 

@@ -42,11 +42,17 @@ def _pre_run23_defaults(monkeypatch, request):
     own tests set them as they need); test_the_defaults_* check the defaults themselves. (The
     fourth change, the compact transform for fp32 inputs under GD_PREP=auto, cannot be pinned
     without pinning the bf16 transform too: so the fp32 cases here run it where they ran the
-    fp64-gate one in run 23, which passed its own fp32 cases, GD_PREP=fp32, at K = 64 and 128.)"""
-    if not request.node.name.startswith("test_the_defaults"):
+    fp64-gate one in run 23, which passed its own fp32 cases, GD_PREP=fp32, at K = 64 and 128.)
+    Likewise HORIZONSTREAM_GD_SAVE_SCRATCH (on since run 29: the autograd forward keeps the
+    scratch and the backward reads it): the tests of the backward's own passes (its recomputed
+    transform and walk, its streams) pin it off; test_saving_* compare the two backwards."""
+    name = request.node.name
+    if not name.startswith("test_the_defaults"):
         monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_OUTPUT", "off")
         monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "off")
         monkeypatch.setenv("HORIZONSTREAM_GD_STATE32", "tf32")
+        if not name.startswith("test_saving"):
+            monkeypatch.setenv("HORIZONSTREAM_GD_SAVE_SCRATCH", "off")
 BWD_TOL = {torch.float32: 1e-3, torch.bfloat16: 3e-2, torch.float16: 8e-3}
 
 
@@ -962,7 +968,8 @@ def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
 # bf16 inputs at few (sequence, head) pairs take the fused output and the overlapped walk (no
 # output kernel; the flags' byte fill where the walk's blocks are fewer than the SMs), bit for
 # bit the values of those knobs set explicitly; fp32 inputs take the compact transform and, at
-# few pairs, the split state passes (3 launches, forward, recomputed forward, reverse), fp16
+# few pairs, the split state passes (2 launches, forward and reverse: the backward reads the
+# forward's states), fp16
 # inputs the fp64-gate transform and the split passes, each within its bounds of the fp64
 # recurrence, gradients included.
 def test_the_defaults_bf16(monkeypatch):
@@ -998,7 +1005,8 @@ def test_the_defaults_fp32_and_fp16(monkeypatch, dtype):
         monkeypatch.delenv(var, raising=False)
     xs = _inputs(1, 300, 2, 64, 64, 1.0, dtype, seed=103)
     _, names = _cuda_kernels_run(lambda: _check(dtype, *xs))
-    assert _state16_launches(names) == (0, 3), names
+    # the forward and the reverse pass (the backward reads the forward's states: SAVE_SCRATCH)
+    assert _state16_launches(names) == (0, 2), names
     assert not any("gd_state_kernel" in n for n in names), names
     compact = any("gd_prep_compact_kernel" in n for n in names)
     assert compact == (dtype == torch.float32), names
@@ -1151,6 +1159,128 @@ def test_opcheck():
                           (q.detach(), k.detach(), v.detach(), g.detach(), beta.detach(), do, None,
                            0.125, h0.detach(), None),
                           test_utils=("test_schema", "test_faketensor"))
+
+
+# HORIZONSTREAM_GD_SAVE_SCRATCH=on (the default since run 29): a call that needs gradients runs
+# chunk_gated_delta_fwd_saving, whose backward (chunk_gated_delta_bwd_saved) reads the forward's
+# fp32 scratch instead of recomputing the UT transform and the forward walk. The forward's passes
+# are the forward op's, and the saved values are those the recomputation makes (the same kernels
+# on the same inputs; the fused walk's bf16 W rounded as the plain walk rounds fp32 W), so the
+# output, the final state and every gradient are the recomputing pair's bit for bit: for each
+# transform (bf16, compact fp32, fp64-gate at K = 128 and for fp16) and state pass (bf16 plain,
+# fused, overlapped; TF32; split), dense with T off the chunk grid and packed with an empty
+# sequence; and the transform runs once per forward + backward.
+SAVE = "HORIZONSTREAM_GD_SAVE_SCRATCH"
+SAVING_CASES = [
+    # (dtype, env, B, T, H, K, V, strength, gate_mode)
+    (torch.bfloat16, {}, 1, 300, 2, 64, 64, 1.0, "plain"),  # the fused, overlapped walk
+    (torch.bfloat16, {}, 1, 3000, 16, 64, 64, 0.3, "plain"),  # the release's width
+    (torch.bfloat16, {"HORIZONSTREAM_GD_OVERLAP": "off"}, 2, 300, 2, 64, 32, 0.5, "resets"),
+    (torch.bfloat16, {"HORIZONSTREAM_GD_FUSED_OUTPUT": "off"}, 2, 200, 3, 64, 64, 1.0, "plain"),
+    (torch.bfloat16, {"HORIZONSTREAM_GD_STATE": "tf32", "HORIZONSTREAM_GD_BWD_STATES": "tf32"}, 2, 130, 2, 64, 48,
+     8.0, "plain"),
+    (torch.bfloat16, {}, 1, 150, 2, 128, 64, 1.5, "plain"),
+    (torch.float32, {}, 2, 300, 2, 64, 64, 1.0, "plain"),
+    (torch.float32, {"HORIZONSTREAM_GD_STATE32": "tf32"}, 1, 200, 2, 64, 64, 0.5, "resets"),
+    (torch.float16, {}, 2, 100, 2, 64, 64, 1.0, "plain"),
+]
+
+
+@pytest.mark.parametrize("case", range(len(SAVING_CASES)))
+def test_saving_backward_is_the_recomputing_backward(monkeypatch, case):
+    require_kernel("cuda")
+    for var in ("HORIZONSTREAM_GD_FUSED_OUTPUT", "HORIZONSTREAM_GD_OVERLAP", "HORIZONSTREAM_GD_STATE32"):
+        monkeypatch.delenv(var, raising=False)
+    dtype, env, B, T, H, K, V, strength, mode = SAVING_CASES[case]
+    xs = _inputs(B, T, H, K, V, strength, dtype, seed=200 + case, gate_mode=mode)
+    cu, packed = _packed(210 + case, dtype=dtype, K=K, V=V)
+    for inputs, cu_in in ((xs, None), (packed, cu)):
+        off = _outputs_and_grads(monkeypatch, inputs, cu_in, {**env, SAVE: "off"})
+        on, names = _cuda_kernels_run(lambda: _outputs_and_grads(monkeypatch, inputs, cu_in, {**env, SAVE: "on"}))
+        for i, (a, b) in enumerate(zip(on, off)):
+            assert torch.equal(a, b), (case, i, float((a.float() - b.float()).abs().max()))
+        transforms = [n for n in names if re.search(r"gd_prep(16|_compact)?_kernel", n)]
+        assert len(transforms) == 1, names
+    with monkeypatch.context() as mp:
+        for key, val in env.items():
+            mp.setenv(key, val)
+        _check(dtype, *xs)
+
+
+def test_saving_backward_with_one_output_in_the_loss(monkeypatch):
+    """Only o or only the final state in the loss: the other's gradient reaches the backward as
+    None (the saving op does not materialise gradients), the same as zeros."""
+    require_kernel("cuda")
+    xs = _inputs(2, 150, 2, 64, 64, 1.0, torch.bfloat16, seed=230)
+    for loss in (lambda o, ht: o.float().sum(), lambda o, ht: (ht * ht).sum()):
+        per = {}
+        for save in ("on", "off"):
+            monkeypatch.setenv(SAVE, save)
+            leaves = [x.clone().requires_grad_() for x in xs]
+            o, ht = hk.chunk_gated_delta(*leaves[:5], initial_state=leaves[5], output_final_state=True)
+            per[save] = torch.autograd.grad(loss(o, ht), leaves)
+        for a, b in zip(per["on"], per["off"]):
+            assert torch.equal(a, b)
+
+
+def test_saving_ops_opcheck_and_saved_list():
+    """opcheck of both ops (the fake's scratch rows: B·⌈T/64⌉, or the cu_seqlens bound), the
+    saved list's shapes, and the backward op on it against the recomputing backward op."""
+    require_kernel("cuda")
+    from horizonstream_kernels.gated_delta import _saved_shapes, saved_chunk_rows
+    fwd = torch.ops.horizonstream.chunk_gated_delta_fwd_saving
+    bwd = torch.ops.horizonstream.chunk_gated_delta_bwd_saved
+    cu, packed = _packed(240, dtype=torch.bfloat16, K=64, V=48)
+    for xs, cu_in in ((_inputs(1, 70, 2, 64, 64, 1.0, torch.float32, seed=241), None), (packed, cu)):
+        q, k, v, g, beta, h0 = xs
+        args = [x.clone().requires_grad_() for x in (q, k, v, g, beta)]
+        torch.library.opcheck(fwd, (*args, 0.125, h0.clone().requires_grad_(), cu_in),
+                              test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+        o, ht, saved = fwd(q, k, v, g, beta, 0.125, h0, cu_in)
+        rows = saved_chunk_rows(q.shape[0], q.shape[1], cu_in)
+        assert [tuple(x.shape) for x in saved] == _saved_shapes(rows, q.shape[2], q.shape[3], v.shape[3])
+        assert all(x.dtype == torch.float32 and x.is_contiguous() for x in saved)
+        o_ref, ht_ref = torch.ops.horizonstream.chunk_gated_delta_fwd(q, k, v, g, beta, 0.125, h0, cu_in)
+        assert torch.equal(o, o_ref) and torch.equal(ht, ht_ref)
+        do, dht = torch.randn_like(v), torch.randn_like(ht)
+        torch.library.opcheck(bwd, (q, k, v, g, beta, do, dht, 0.125, h0, cu_in, saved),
+                              test_utils=("test_schema", "test_faketensor"))
+        got = bwd(q, k, v, g, beta, do, dht, 0.125, h0, cu_in, saved)
+        want = torch.ops.horizonstream.chunk_gated_delta_bwd(q, k, v, g, beta, do, dht, 0.125, h0, cu_in)
+        for a, b in zip(got, want):
+            assert torch.equal(a, b)
+    # the bound over PACKED_LENS' 2 + 0 + 1 + 2 + 1 + 4 = 10 chunks
+    assert saved_chunk_rows(1, sum(PACKED_LENS), cu) == (462 + 63 * 6) // 64 == 13
+
+
+def test_saving_rejects_bad_saved_lists_and_values(monkeypatch):
+    require_kernel("cuda")
+    q, k, v, g, beta, h0 = _inputs(1, 100, 2, 64, 64, 1.0, torch.bfloat16, seed=250)
+    _, _, saved = torch.ops.horizonstream.chunk_gated_delta_fwd_saving(q, k, v, g, beta, 0.125, h0, None)
+    bwd = torch.ops.horizonstream.chunk_gated_delta_bwd_saved
+    do = torch.randn_like(v)
+    with pytest.raises(RuntimeError, match="saved must be the 10 tensors that chunk_gated_delta_fwd_saving returns"):
+        bwd(q, k, v, g, beta, do, None, 0.125, h0, None, saved[:9])
+    for i, bad, name in ((3, saved[3].half(), "new_v"), (6, saved[6][:, :1].contiguous(), "states"),
+                         (7, saved[7].transpose(-1, -2), "M"), (0, saved[0].cpu(), "qe")):
+        wrong = list(saved)
+        wrong[i] = bad
+        with pytest.raises(RuntimeError, match=rf"saved\[{i}\] \({name}\) must be a contiguous, 16-byte aligned fp32"):
+            bwd(q, k, v, g, beta, do, None, 0.125, h0, None, wrong)
+    leaves = [x.clone().requires_grad_() for x in (q, k, v, g, beta)]
+    monkeypatch.setenv(SAVE, "maybe")
+    with pytest.raises(ValueError, match="HORIZONSTREAM_GD_SAVE_SCRATCH must be on or off, got 'maybe'"):
+        hk.chunk_gated_delta(*leaves)
+    # on: the saving op runs (and its transform once); off: the recomputing pair (twice)
+    for save, transforms in (("on", 1), ("off", 2)):
+        monkeypatch.setenv(SAVE, save)
+
+        def step():
+            o, _ = hk.chunk_gated_delta(*leaves)
+            o.float().sum().backward()
+
+        _, names = _cuda_kernels_run(step)
+        assert len([n for n in names if "gd_prep16_kernel" in n]) == transforms, (save, names)
 
 
 # ---- token recurrence (gated_delta_fwd: own forward kernel, the chunked backward) and step

@@ -1250,9 +1250,14 @@ void dispatch(at::ScalarType t, F&& f) {
 // as bf16 in w16 and kdec16 instead (w and kdec then empty): only the state passes read them.
 // With HORIZONSTREAM_GD_FUSED_OUTPUT (the forward op; W16's conditions) qe and A live as bf16
 // in qe16 and A16 (qe, A and states then empty): the state pass writes O itself.
+// With saving (the forward that keeps its scratch for the backward, chunk_gated_delta_fwd_saving)
+// the fp32 qe, kdec, w, u (new_v after the walk), A, γ, states, M, Tinv and ke are all written,
+// with `rows` (≥ the plan's chunks: saved_chunk_rows) chunk rows, beside any bf16 copies that the
+// fused walk reads.
 struct Scratch {
   at::Tensor qe, kdec, w, u, A, gamma, states, M, Tinv, ke;
   at::Tensor w16, kdec16, qe16, A16;
+  int64_t rows = 0;
   bool bf16_wk() const { return w16.defined(); }
   bool fused_output() const { return qe16.defined(); }
 };
@@ -1517,6 +1522,10 @@ bool aligned_to(const at::Tensor& x, int bytes) {
   return !x.defined() || reinterpret_cast<uintptr_t>(x.data_ptr()) % bytes == 0;
 }
 
+// an fp32 scratch tensor's data, or nullptr where it has no elements (not written: gd_prep16
+// writes each of its fp32 outputs only where given)
+float* f32_or_null(at::Tensor& x) { return x.defined() && x.numel() > 0 ? x.data_ptr<float>() : nullptr; }
+
 // Whether gd_state16_kernel can run on these inputs (shape, the alignment of its cp.async
 // sources and float2 state accesses): the given tensors 16-byte aligned (cp.async sources) or
 // 8-byte aligned (state reads and writes); undefined ones pass. Any input dtype: the kernel
@@ -1592,52 +1601,58 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
                         const Shapes& s, const at::Tensor& h0, at::Tensor& final_state,
                         Scratch& sc, bool for_backward, bool states16 = false,
                         const std::function<void()>& after_prep = {}, const Prepared* prepared = nullptr,
-                        bool reverse16_fits = true, at::Tensor* fused_o = nullptr) {
+                        bool reverse16_fits = true, at::Tensor* fused_o = nullptr, bool saving = false) {
   // reverse16_fits: the backward's reverse pass can take gd_state16_kernel (its own tensors'
   // alignment), which bf16 W and kdec need: no other kernel reads them
+  // saving (with for_backward; chunk_gated_delta_fwd_saving): the forward op's passes (its state
+  // pass, fused output and overlap, by its knobs; states16 unused), writing as well every fp32
+  // tensor the backward reads (Scratch), with sc.rows chunk rows. fused_o as for the forward op.
+  TORCH_CHECK(!saving || for_backward, "chunk_gated_delta: internal error: saving is a for_backward forward");
   constexpr bool kP = kPreciseFor<T>;
   const bool bf16_wk_wanted = want_bf16_wk();
   const bool fused_wanted = fused_o != nullptr && want_fused_output();
   const auto stream = c10::cuda::getCurrentCUDAStream();
   const auto fo = q.options().dtype(at::kFloat);
   const int64_t C = plan.n_chunks, H = s.H, K = s.K, V = s.V;
-  sc.u = at::empty({C, H, kC, V}, fo);
-  sc.gamma = at::empty({C, H, K}, fo);
+  const int64_t R = saving ? std::max(C, sc.rows) : C;  // chunk rows of the fp32 scratch
+  sc.u = at::empty({R, H, kC, V}, fo);
+  sc.gamma = at::empty({R, H, K}, fo);
   if (for_backward) {
-    sc.M = at::empty({C, H, kC, kC}, fo);
-    sc.Tinv = at::empty({C, H, kC, kC}, fo);
-    sc.ke = at::empty({C, H, kC, K}, fo);
+    sc.M = at::empty({R, H, kC, kC}, fo);
+    sc.Tinv = at::empty({R, H, kC, kC}, fo);
+    sc.ke = at::empty({R, H, kC, K}, fo);
   }
   // (W, kdec, qe, A and the saved states are allocated below, in one precision: undefined here,
   // they pass use_state16's alignment test, as the allocator's blocks would)
   const PrepKernel which = choose_prep<T>(q, k, v, K, V);
-  const bool use16 = use_state16<T>(for_backward, states16, K, V, plan.n_seqs * H, q.device(), sc, h0, final_state);
+  const bool use16 =
+      use_state16<T>(for_backward && !saving, states16, K, V, plan.n_seqs * H, q.device(), sc, h0, final_state);
   // W and kdec in bf16 (HORIZONSTREAM_GD_W16, or the fused output): the bf16 transform writes
   // them so, and every state pass that reads them is the plain bf16 one; else fp32
   const bool bf16_wk_fits =
       std::is_same<T, at::BFloat16>::value && which == PrepKernel::kBf16 && use16 && reverse16_fits;
-  const bool fused = bf16_wk_fits && fused_wanted && !for_backward;
+  const bool fused = bf16_wk_fits && fused_wanted && (!for_backward || saving);
   const auto bo = q.options().dtype(at::kBFloat16);
   if (bf16_wk_fits && (bf16_wk_wanted || fused)) {
     sc.w16 = at::empty({C, H, kC, K}, bo);
     sc.kdec16 = at::empty({C, H, kC, K}, bo);
-    sc.w = at::empty({0}, fo);
-    sc.kdec = at::empty({0}, fo);
+    sc.w = at::empty({saving ? R : 0, H, kC, K}, fo);  // (saving: fp32 too, for the backward)
+    sc.kdec = at::empty({saving ? R : 0, H, kC, K}, fo);
   } else {
-    sc.w = at::empty({C, H, kC, K}, fo);
-    sc.kdec = at::empty({C, H, kC, K}, fo);
+    sc.w = at::empty({R, H, kC, K}, fo);
+    sc.kdec = at::empty({R, H, kC, K}, fo);
   }
   // the fused output: qe and A in bf16, no saved states (only gd_output_kernel read them)
   if (fused) {
     sc.qe16 = at::empty({C, H, kC, K}, bo);
     sc.A16 = at::empty({C, H, kC, kC}, bo);
-    sc.qe = at::empty({0}, fo);
-    sc.A = at::empty({0}, fo);
-    sc.states = at::empty({0}, fo);
+    sc.qe = at::empty({saving ? R : 0, H, kC, K}, fo);  // (saving: fp32 too, and the states)
+    sc.A = at::empty({saving ? R : 0, H, kC, kC}, fo);
+    sc.states = at::empty({saving ? R : 0, H, K, V}, fo);
   } else {
-    sc.qe = at::empty({C, H, kC, K}, fo);
-    sc.A = at::empty({C, H, kC, kC}, fo);
-    sc.states = at::empty({C, H, K, V}, fo);
+    sc.qe = at::empty({R, H, kC, K}, fo);
+    sc.A = at::empty({R, H, kC, kC}, fo);
+    sc.states = at::empty({R, H, K, V}, fo);
   }
   // HORIZONSTREAM_GD_TRACE=<file> (a diagnostic; README, horizonstream_kernels/gd_trace.py): where
   // the bf16 transform and the bf16 forward state pass run (not the backward's recomputation),
@@ -1685,7 +1700,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     launch_state16<false>(plan, H, V, on, sc.bf16_wk() ? sc.w16.data_ptr() : sc.w.data_ptr(),
                           sc.bf16_wk() ? sc.kdec16.data_ptr() : sc.kdec.data_ptr(), sc.u.data_ptr<float>(), nullptr,
                           sc.gamma.data_ptr<float>(), h0.defined() ? h0.data_ptr<float>() : nullptr,
-                          fused ? nullptr : sc.states.data_ptr<float>(), final_state.data_ptr<float>(),
+                          fused && !saving ? nullptr : sc.states.data_ptr<float>(), final_state.data_ptr<float>(),
                           !std::is_same<T, at::BFloat16>::value, sc.bf16_wk(), fused ? bf16_ptr(sc.qe16) : nullptr,
                           fused ? bf16_ptr(sc.A16) : nullptr, fused ? bf16_ptr(*fused_o) : nullptr, ready,
                           ready_ld, carveout, trace_ptr(walk_trace));
@@ -1791,8 +1806,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
               reinterpret_cast<const E*>(q.data_ptr<T>()), reinterpret_cast<const E*>(k.data_ptr<T>()),
               reinterpret_cast<const E*>(v.data_ptr<T>()), gate_in, beta.data_ptr<float>(),
               plan.chunks.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), static_cast<float>(scale),
-              sc.qe.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(), sc.u.data_ptr<float>(),
-              sc.A.data_ptr<float>(), sc.gamma.data_ptr<float>(), for_backward ? sc.M.data_ptr<float>() : nullptr,
+              f32_or_null(sc.qe), f32_or_null(sc.kdec), f32_or_null(sc.w), sc.u.data_ptr<float>(),
+              f32_or_null(sc.A), sc.gamma.data_ptr<float>(), for_backward ? sc.M.data_ptr<float>() : nullptr,
               for_backward ? sc.Tinv.data_ptr<float>() : nullptr, for_backward ? sc.ke.data_ptr<float>() : nullptr,
               prepared ? prepared->A_log : nullptr, prepared ? prepared->dt_bias : nullptr,
               prepared != nullptr && prepared->l2norm, prepared != nullptr && prepared->gate,
@@ -1937,13 +1952,123 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_prepared_fwd_cuda(
                                        &prepared);
 }
 
+// HORIZONSTREAM_GD_SAVE_SCRATCH (gated_delta.py; default on): a CUDA chunk_gated_delta call that
+// needs gradients runs chunk_gated_delta_fwd_saving, which returns beside O and the final state
+// the fp32 scratch that the backward reads, and the backward (chunk_gated_delta_bwd_saved) starts
+// from it instead of recomputing the UT transform and the forward walk. Why: at the release
+// shape the recomputation is the transform (~0.95 ms) and a walk (~0.72 ms) that shares the GPU
+// with the reverse pass (run 25's profile, H100, bf16): the backward's whole critical path
+// before its reverse pass. The forward then writes M, Tinv, ke, the fp32 qe, kdec, w, A, the
+// entering states and new_v as well (the fused walk writes the last two as it goes), ~10 fp32
+// tensors of C·H·64·64, 1.45 GB at the release shape, held until the backward.
+// The scratch, in this order, [rows, H, ·]: qe, kdec, w [·][64][K]; new_v [·][64][V]; A [·][64][64];
+// γ [·][K]; the entering states [·][K][V]; M, Tinv [·][64][64]; ke [·][64][K].
+constexpr int kSavedCount = 10;
+constexpr const char* kSavedNames[kSavedCount] = {"qe", "kdec", "w", "new_v", "A", "gamma", "states", "M", "Tinv", "ke"};
+
+// The scratch's chunk rows: the plan's chunks without cu_seqlens (B·⌈T/64⌉); with them the bound
+// ⌊(T_total + 63·N) / 64⌋ ≥ Σ ⌈len_i / 64⌉ (a function of the shapes alone, as the op's fake
+// kernel must be: gated_delta.py; the rows past the plan's chunks are never read).
+int64_t saved_chunk_rows(const Shapes& s, const std::optional<at::Tensor>& cu) {
+  if (!cu.has_value() || !cu->defined()) return s.B * ((s.T + kC - 1) / kC);
+  return (s.B * s.T + (kC - 1) * (cu->numel() - 1)) / kC;
+}
+
+std::vector<int64_t> saved_shape(int i, int64_t rows, const Shapes& s) {
+  switch (i) {
+    case 3: return {rows, s.H, kC, s.V};
+    case 4: case 7: case 8: return {rows, s.H, kC, kC};
+    case 5: return {rows, s.H, s.K};
+    case 6: return {rows, s.H, s.K, s.V};
+    default: return {rows, s.H, kC, s.K};
+  }
+}
+
+// The saved list of a saving forward's scratch (allocated where no pass ran: no sequence or
+// head, nothing to save but the shapes).
+std::vector<at::Tensor> saved_list(Scratch& sc, int64_t rows, const Shapes& s, const at::TensorOptions& fo) {
+  at::Tensor* fields[kSavedCount] = {&sc.qe, &sc.kdec, &sc.w, &sc.u, &sc.A, &sc.gamma, &sc.states, &sc.M, &sc.Tinv, &sc.ke};
+  std::vector<at::Tensor> out;
+  for (int i = 0; i < kSavedCount; ++i) {
+    const std::vector<int64_t> shape = saved_shape(i, rows, s);
+    if (!fields[i]->defined()) *fields[i] = at::empty(shape, fo);
+    TORCH_CHECK(fields[i]->sizes() == at::IntArrayRef(shape) && fields[i]->scalar_type() == at::kFloat,
+                "chunk_gated_delta_fwd_saving: internal error: ", kSavedNames[i], " has shape ", fields[i]->sizes(),
+                ", not ", at::IntArrayRef(shape));
+    out.push_back(*fields[i]);
+  }
+  return out;
+}
+
+// chunk_gated_delta_fwd, and the scratch for chunk_gated_delta_bwd_saved (above). The passes
+// are the forward op's, by its knobs (the state pass, the fused output and the overlap where
+// they apply), so O and the final state are chunk_gated_delta_fwd's bit for bit; the backward
+// reads the states of that state pass (not those of HORIZONSTREAM_GD_BWD_STATES's choice, which
+// then picks only its reverse pass: the recomputing backward's auto makes the same choice).
+std::tuple<at::Tensor, at::Tensor, std::vector<at::Tensor>> chunk_gated_delta_fwd_saving_cuda(
+    const at::Tensor& q_, const at::Tensor& k_, const at::Tensor& v_, const at::Tensor& g_,
+    const at::Tensor& beta_, double scale, const std::optional<at::Tensor>& h0_,
+    const std::optional<at::Tensor>& cu) {
+  constexpr const char* op = "chunk_gated_delta_fwd_saving";
+  const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
+  const c10::cuda::CUDAGuard guard(q_.device());
+  const Inputs in = kernel_inputs(q_, k_, v_, g_, beta_);
+  const Plan plan = make_plan(op, s.B, s.T, cu, in.q.device(), kC);
+  const int64_t rows = saved_chunk_rows(s, cu);
+  TORCH_CHECK(plan.n_chunks <= rows, op, ": internal error: ", plan.n_chunks, " chunks over the bound ", rows);
+  const int64_t pairs = plan.n_seqs * s.H;
+  const auto fo = in.q.options().dtype(at::kFloat);
+  const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, in.q);
+  at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, fo);
+  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, in.v.options());
+  Scratch sc;
+  sc.rows = rows;
+  if (pairs > 0) {
+    dispatch(in.q.scalar_type(), [&](auto tag) {
+      using T = decltype(tag);
+      const bool o_written = run_forward_passes<T>(in.q, in.k, in.v, in.g, in.beta, scale, plan, s, h0, final_state,
+                                                   sc, true, false, {}, nullptr, true, &o, true);
+      if (plan.n_chunks > 0 && !o_written) {
+        gd_output_kernel<T, kPreciseFor<T>><<<dim3(plan.n_chunks, s.H, (s.V + kC - 1) / kC), kThreads, kPairSmem,
+                                              c10::cuda::getCurrentCUDAStream()>>>(
+            sc.qe.data_ptr<float>(), sc.A.data_ptr<float>(), sc.u.data_ptr<float>(), sc.states.data_ptr<float>(),
+            plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, o.data_ptr<T>());
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      }
+    });
+  }
+  return {o, final_state, saved_list(sc, rows, s, fo)};
+}
+
+// The saved list as chunk_gated_delta_fwd_saving returns it (a caller may hand anything to the
+// op): each tensor fp32, contiguous, 16-byte aligned (the state passes' cp.async) on the inputs'
+// device, of its shape.
+void check_saved(const char* op, const std::vector<at::Tensor>& saved, int64_t rows, const Shapes& s,
+                 const at::Device& dev) {
+  TORCH_CHECK(static_cast<int>(saved.size()) == kSavedCount, op, ": saved must be the ", kSavedCount,
+              " tensors that chunk_gated_delta_fwd_saving returns, got ", saved.size());
+  for (int i = 0; i < kSavedCount; ++i) {
+    const at::Tensor& x = saved[i];
+    const std::vector<int64_t> shape = saved_shape(i, rows, s);
+    TORCH_CHECK(x.defined() && x.scalar_type() == at::kFloat && x.device() == dev && x.is_contiguous() &&
+                    x.sizes() == at::IntArrayRef(shape) && aligned_to(x, 16),
+                op, ": saved[", i, "] (", kSavedNames[i], ") must be a contiguous, 16-byte aligned fp32 tensor of shape ",
+                at::IntArrayRef(shape), " on ", dev, " (as chunk_gated_delta_fwd_saving returns it), got ",
+                x.defined() ? x.sizes() : at::IntArrayRef{}, " ", x.defined() ? x.scalar_type() : at::kFloat, " on ",
+                x.defined() ? x.device() : dev);
+  }
+}
+
 using Grads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
 
 // The chunked backward, for chunk_gated_delta_bwd and gated_delta_bwd (`op` names errors).
 Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k_,
                        const at::Tensor& v_, const at::Tensor& g_, const at::Tensor& beta_,
                        const at::Tensor& do_, const std::optional<at::Tensor>& dht_, double scale,
-                       const std::optional<at::Tensor>& h0_, const std::optional<at::Tensor>& cu) {
+                       const std::optional<at::Tensor>& h0_, const std::optional<at::Tensor>& cu,
+                       const std::vector<at::Tensor>* saved = nullptr) {
+  // saved: chunk_gated_delta_fwd_saving's scratch (chunk_gated_delta_bwd_saved), read instead of
+  // recomputing the transform and the forward walk
   const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
   TORCH_CHECK(do_.sizes() == v_.sizes(), op, ": do must have the shape of v");
   TORCH_CHECK(do_.device() == q_.device(), op, ": do must be on ", q_.device());
@@ -1953,6 +2078,7 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
   const at::Tensor dout = do_.to(v.scalar_type()).contiguous();
   const BwdStates16 bwd_states_wanted = want_bwd_states16();  // read (and checked) once, for every dtype and shape
   const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
+  if (saved != nullptr) check_saved(op, *saved, saved_chunk_rows(s, cu), s, q.device());
   const bool bwd_states16 = bwd_states16_for(bwd_states_wanted, plan.n_seqs * s.H, q.device());
   const bool split_states = split_states_for(plan.n_seqs * s.H, q.device());  // fp32 / fp16 inputs
   const bool two_streams = want_bwd_two_streams();  // likewise
@@ -1975,6 +2101,11 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
       constexpr bool kSplitStates = !std::is_same<T, at::BFloat16>::value;
       const bool states16 = kSplitStates ? split_states : bwd_states16;
       Scratch sc;
+      if (saved != nullptr) {
+        at::Tensor* fields[kSavedCount] = {&sc.qe, &sc.kdec, &sc.w,      &sc.u,    &sc.A,
+                                           &sc.gamma, &sc.states, &sc.M, &sc.Tinv, &sc.ke};
+        for (int i = 0; i < kSavedCount; ++i) *fields[i] = (*saved)[i];
+      }
       at::Tensor final_state = at::empty({plan.n_seqs, H, K, V}, fo);
       at::Tensor G = at::empty({C, H, kC, V}, fo), Cq = at::empty({C, H, K, V}, fo);
       at::Tensor dstates = at::empty({C, H, K, V}, fo);
@@ -2016,7 +2147,11 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
           });
         }
       };
-      if (two_streams) {
+      if (saved != nullptr) {
+        // (the transform and the forward walk ran in the forward: only the reverse pass is serial)
+        bwd_pre(stream.stream());
+        reverse_pass(stream.stream());
+      } else if (two_streams) {
         // Fork after the UT transform and gd_bwd_pre, both on the whole GPU on the caller's
         // stream: then the two serial passes, each a few blocks per (sequence, head), start
         // together, the forward one on the caller's stream and the reverse one on a pool
@@ -2066,6 +2201,15 @@ Grads chunk_gated_delta_bwd_cuda(const at::Tensor& q, const at::Tensor& k, const
                                  const std::optional<at::Tensor>& h0,
                                  const std::optional<at::Tensor>& cu) {
   return chunked_backward("chunk_gated_delta_bwd", q, k, v, g, beta, dout, dht, scale, h0, cu);
+}
+
+Grads chunk_gated_delta_bwd_saved_cuda(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                       const at::Tensor& g, const at::Tensor& beta, const at::Tensor& dout,
+                                       const std::optional<at::Tensor>& dht, double scale,
+                                       const std::optional<at::Tensor>& h0, const std::optional<at::Tensor>& cu,
+                                       at::TensorList saved) {
+  const std::vector<at::Tensor> list(saved.begin(), saved.end());
+  return chunked_backward("chunk_gated_delta_bwd_saved", q, k, v, g, beta, dout, dht, scale, h0, cu, &list);
 }
 
 // The token recurrence's backward on CUDA is the chunked one: the same function of the same
@@ -2158,6 +2302,8 @@ TORCH_LIBRARY_IMPL(horizonstream, CUDA, m) {
   m.impl("chunk_gated_delta_fwd", &horizonstream::cuda::gd::chunk_gated_delta_fwd_cuda);
   m.impl("chunk_gated_delta_prepared_fwd", &horizonstream::cuda::gd::chunk_gated_delta_prepared_fwd_cuda);
   m.impl("chunk_gated_delta_bwd", &horizonstream::cuda::gd::chunk_gated_delta_bwd_cuda);
+  m.impl("chunk_gated_delta_fwd_saving", &horizonstream::cuda::gd::chunk_gated_delta_fwd_saving_cuda);
+  m.impl("chunk_gated_delta_bwd_saved", &horizonstream::cuda::gd::chunk_gated_delta_bwd_saved_cuda);
   m.impl("gated_delta_fwd", &horizonstream::cuda::gd::gated_delta_fwd_cuda);
   m.impl("gated_delta_bwd", &horizonstream::cuda::gd::gated_delta_bwd_cuda);
   m.impl("gated_delta_step_", &horizonstream::cuda::gd::gated_delta_step_cuda);

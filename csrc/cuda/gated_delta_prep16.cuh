@@ -308,11 +308,13 @@ __device__ __forceinline__ void normalize_rows(E* s) {
 // (fp32 or bf16, GRaw), turned into the log decay here when gate (A_log [H], dt_bias [H·64] or
 // nullptr, fp32); otherwise g is the fp32 log decay and A_log … gate are unused.
 // w16, kdec16 (HORIZONSTREAM_GD_W16): W and kdec written as bf16 [ch][64][64] there (RN, as
-// gd_state16_kernel rounds them) instead of as fp32 to w and kdec, when only the bf16 state
-// passes read them (gated_delta_state16.cuh, kW16).
-// qe16, A16 (HORIZONSTREAM_GD_FUSED_OUTPUT): qe and A likewise written as bf16 [ch][64][64] (RN)
-// instead of as fp32 to qe and A_out, when the forward state pass computes the output from them
-// (gated_delta_state16.cuh, kOut).
+// gd_state16_kernel rounds them), when the bf16 state passes read them (gated_delta_state16.cuh,
+// kW16).
+// qe16, A16 (HORIZONSTREAM_GD_FUSED_OUTPUT): qe and A likewise written as bf16 [ch][64][64] (RN),
+// when the forward state pass computes the output from them (gated_delta_state16.cuh, kOut).
+// Each of qe, kdec, w and A_out is written in fp32 where its pointer is given and in bf16
+// where its bf16 pointer is given: one or both (both: the forward that saves the fp32 scratch
+// for the backward, HORIZONSTREAM_GD_SAVE_SCRATCH, while its walk reads the bf16 copies).
 // ready (HORIZONSTREAM_GD_OVERLAP): [H][ready_ld] bytes (ready_ld ≥ chunks, a multiple of 16),
 // zero on entry; the grid is then 1-D, C·H blocks in chunk-major order (block b: chunk b / H,
 // head b % H), so that the blocks are dispatched chunk by chunk, as the state pass consumes
@@ -411,8 +413,8 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
   *reinterpret_cast<float2*>(rref + warp * kC + c2) = off;
   bool bad = false;
   const float gl_x = __expf(total.x), gl_y = __expf(total.y);
-  float* qe_c = qe16 != nullptr ? nullptr : qe + ch * kC * kC;
-  float* kdec_c = kdec16 != nullptr ? nullptr : kdec + ch * kC * kC;
+  float* qe_c = qe != nullptr ? qe + ch * kC * kC : nullptr;
+  float* kdec_c = kdec != nullptr ? kdec + ch * kC * kC : nullptr;
   float* ke_c = ke_out ? ke_out + ch * kC * kC : nullptr;
   if (warp == 0) *reinterpret_cast<float2*>(gamma + ch * kC + c2) = make_float2(gl_x, gl_y);
 #pragma unroll 4
@@ -431,17 +433,11 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     // rows ≥ L: exact zeros whatever the scale (an inf scale must not put NaN there)
     const bool in = r < L;
     const float2 qv = in ? make_float2(scale * qq.x * ex, scale * qq.y * ey) : make_float2(0.f, 0.f);
-    if (qe16 != nullptr) {
-      t16::store_pair(qe16 + ch * kC * kC + r * kC + c2, qv.x, qv.y);
-    } else {
-      *reinterpret_cast<float2*>(qe_c + r * kC + c2) = qv;
-    }
+    if (qe16 != nullptr) t16::store_pair(qe16 + ch * kC * kC + r * kC + c2, qv.x, qv.y);
+    if (qe_c != nullptr) *reinterpret_cast<float2*>(qe_c + r * kC + c2) = qv;
     const float2 kd = make_float2(kk.x * __expf(total.x - bb.x), kk.y * __expf(total.y - bb.y));
-    if (kdec16 != nullptr) {
-      t16::store_pair(kdec16 + ch * kC * kC + r * kC + c2, kd.x, kd.y);
-    } else {
-      *reinterpret_cast<float2*>(kdec_c + r * kC + c2) = kd;
-    }
+    if (kdec16 != nullptr) t16::store_pair(kdec16 + ch * kC * kC + r * kC + c2, kd.x, kd.y);
+    if (kdec_c != nullptr) *reinterpret_cast<float2*>(kdec_c + r * kC + c2) = kd;
     if (ke_c) *reinterpret_cast<float2*>(ke_c + r * kC + c2) = make_float2(kk.x * ex, kk.y * ey);
   }
   const bool exact = __syncthreads_or(bad) != 0;  // b and the references visible to all
@@ -460,7 +456,7 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
   if (tracing) rec[5] = clock64();
 
   // A (scaled, causal, rows ≥ L zero), M and P' = diag(β) M (strictly lower); k ← K ⊙ e^b
-  float* A_c = A16 != nullptr ? nullptr : A_out + ch * kC * kC;
+  float* A_c = A_out != nullptr ? A_out + ch * kC * kC : nullptr;
 #pragma unroll
   for (int nt = 0; nt < 8; ++nt)
 #pragma unroll
@@ -473,11 +469,8 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
         if (j < i) m.x = am[nt][2 * half];
         if (j + 1 < i) m.y = am[nt][2 * half + 1];
       }
-      if (A16 != nullptr) {
-        t16::store_pair(A16 + ch * kC * kC + i * kC + j, a.x, a.y);
-      } else {
-        *reinterpret_cast<float2*>(A_c + i * kC + j) = a;
-      }
+      if (A16 != nullptr) t16::store_pair(A16 + ch * kC * kC + i * kC + j, a.x, a.y);
+      if (A_c != nullptr) *reinterpret_cast<float2*>(A_c + i * kC + j) = a;
       if (M_out) *reinterpret_cast<float2*>(M_out + ch * kC * kC + i * kC + j) = m;
       *reinterpret_cast<float2*>(sP + i * kLdB + j) = make_float2(sbeta[i] * m.x, sbeta[i] * m.y);
     }
@@ -510,11 +503,8 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     t16::zero(acc);
     t16::mma_ab<false>(acc, sTlo, sk, nullptr, 0, warp);  // small terms first
     t16::mma_ab<false>(acc, sThi, sk, nullptr, 0, warp);
-    if (w16 != nullptr) {
-      t16::store_tile_frags(w16 + ch * kC * kC, acc, 0, 0, kC, kC);
-    } else {
-      t16::store_tile_frags(w + ch * kC * kC, acc, 0, 0, kC, kC);
-    }
+    if (w16 != nullptr) t16::store_tile_frags(w16 + ch * kC * kC, acc, 0, 0, kC, kC);
+    if (w != nullptr) t16::store_tile_frags(w + ch * kC * kC, acc, 0, 0, kC, kC);
   }
   // U = (Tinv diag(β)) V, one 64-column tile at a time (the first one staged above)
   float* u_c = u + ch * kC * V;

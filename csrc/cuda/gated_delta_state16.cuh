@@ -202,8 +202,10 @@ __device__ __forceinline__ void wait_group() {
 // kW16: P and Qm are bf16 (E), else fp32.
 // kOut (forward, kW16): qe16, A16 [chunk·H + h][64][64] bf16, the chunk table chunks [chunks][4]
 // ({sequence, first token, tokens, ·}, as plan.chunks) and o [tokens][H][V] bf16, written at
-// this block's columns for the chunk's rows; X is then read only (new_v is not written back)
-// and saved unused (may be nullptr).
+// this block's columns for the chunk's rows. With saved nullptr, X is then read only (new_v is
+// not written back); with saved given (the forward that keeps its scratch for the backward,
+// HORIZONSTREAM_GD_SAVE_SCRATCH), the entering states go to saved and new_v back into X as in
+// the plain pass (chunk it's U is overwritten after chunk it + 1's was loaded: no overlap).
 // ready (kW16; HORIZONSTREAM_GD_OVERLAP): [H][ready_ld] byte flags that gd_prep16, running at
 // the same time on another stream, sets when a (chunk, head)'s scratch is complete: thread 0
 // waits for a chunk's flag (acquire) before the barrier after which the block copies that
@@ -438,7 +440,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       store_split<kSplit>(sS, r_lo * kLdN + c, S[nt][0], S[nt][1]);
       store_split<kSplit>(sS, r_hi * kLdN + c, S[nt][2], S[nt][3]);
     }
-    if constexpr (!kOut) store_state(saved + ch * KV);
+    if (!kOut || saved != nullptr) store_state(saved + ch * KV);
     const float g_lo = st_g(st)[r_lo], g_hi = st_g(st)[r_hi];  // read before the stage is reused
     float y[2][4] = {};  // reverse: this lane's elements of C, likewise read now
     if (kReverse) {
@@ -482,7 +484,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
         n0 = u[r_lo * kCols + c] - acc[nt][0], n1 = u[r_lo * kCols + c + 1] - acc[nt][1];
         n2 = u[r_hi * kCols + c] - acc[nt][2], n3 = u[r_hi * kCols + c + 1] - acc[nt][3];
       }
-      if constexpr (!kOut) {  // (kOut: only O reads new_v, and from nv16 below)
+      if (!kOut || saved != nullptr) {  // (kOut without saving: only O reads new_v, from nv16 below)
         *reinterpret_cast<float2*>(Xc + static_cast<int64_t>(r_lo) * V + v0 + c) = make_float2(n0, n1);
         *reinterpret_cast<float2*>(Xc + static_cast<int64_t>(r_hi) * V + v0 + c) = make_float2(n2, n3);
       }
