@@ -142,7 +142,7 @@ if _extension.extension_loaded():
     def _saving_setup(ctx, inputs, output):
         q, k, v, g, beta, scale, initial_state, cu_seqlens = inputs
         saved = output[2]
-        # the scratch has no gradient; without materialising, its grads stay None (not 1.45 GB
+        # the scratch has no gradient; without materialising, its grads stay None (not 1.31 GB
         # of zeros at the release shape), and so may the others'
         ctx.mark_non_differentiable(*saved)
         ctx.set_materialize_grads(False)
@@ -512,7 +512,7 @@ def _saving_forward_wanted(kernel, q, tensors) -> bool:
     """Whether this chunk_gated_delta call takes chunk_gated_delta_fwd_saving / _bwd_saved: CUDA
     calls that need gradients, when HORIZONSTREAM_GD_SAVE_SCRATCH = on (default) | off. The
     forward then keeps the fp32 scratch the backward reads (ten tensors of ⌈T/64⌉·H·64·64 floats
-    for K = V = 64: 1.45 GB at the release shape (1, 35490, 16, 64, 64), held from the forward to
+    for K = V = 64: 1.31 GB at the release shape (1, 35490, 16, 64, 64), held from the forward to
     the backward), and the backward skips recomputing the UT transform and the forward state
     pass. off: the recomputing pair (chunk_gated_delta_fwd / _bwd), for memory."""
     if kernel != CHUNK_KERNEL or q.device.type != "cuda":

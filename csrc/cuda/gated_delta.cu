@@ -1960,7 +1960,10 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_prepared_fwd_cuda(
 // with the reverse pass (run 25's profile, H100, bf16): the backward's whole critical path
 // before its reverse pass. The forward then writes M, Tinv, ke, the fp32 qe, kdec, w, A, the
 // entering states and new_v as well (the fused walk writes the last two as it goes), ~10 fp32
-// tensors of C·H·64·64, 1.45 GB at the release shape, held until the backward.
+// tensors of C·H·64·64, 1.31 GB at the release shape (555 chunks: 9 × 145.5 MB and γ), held
+// until the backward. Runs 29–30 (H200, same process, fwd+bwd ms, recomputing → saving): bf16
+// release 7.260 → 6.842, (8, 2048) 3.756 → 3.126; fp32 release 10.376 → 8.982, (8, 2048)
+// 4.716 → 3.807.
 // The scratch, in this order, [rows, H, ·]: qe, kdec, w [·][64][K]; new_v [·][64][V]; A [·][64][64];
 // γ [·][K]; the entering states [·][K][V]; M, Tinv [·][64][64]; ke [·][64][K].
 constexpr int kSavedCount = 10;
