@@ -605,6 +605,13 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                               lambda s: fits_split(s) and not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE32", "bf16x3")))
                 impls.append(("horizonstream (3xTF32 state passes)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits_split(s) and auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE32", "tf32")))
+                # the split state pass beside the compact transform on flags (opt-in,
+                # HORIZONSTREAM_GD_OVERLAP32; fp32 inputs, where the split pass runs and its blocks
+                # are fewer than the SMs)
+                if dtype == torch.float32:
+                    impls.append(("horizonstream (fp32 overlap)", call(chunk_gated_delta, fla_kw),
+                                  lambda s: fits_split(s) and auto_narrow(s) and s[0] * s[2] * s[4] // 16 < sms, 3,
+                                  ("HORIZONSTREAM_GD_OVERLAP32", "on")))
                 # the fp32-gate transforms' solve along rows (auto's since run 28: by register
                 # tiles; the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,

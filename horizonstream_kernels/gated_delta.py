@@ -61,7 +61,8 @@ PREPARED_KERNEL = "horizonstream::chunk_gated_delta_prepared_fwd"
 # chunk_gated_delta_fwd / _bwd with the forward's fp32 scratch kept for the backward (CUDA, calls
 # that need gradients: _saving_forward_wanted)
 SAVING_KERNEL = "horizonstream::chunk_gated_delta_fwd_saving"
-# the ten tensors of chunk_gated_delta_fwd_saving's `saved`, in order: the last dims of each
+# the ten tensors of chunk_gated_delta_fwd_saving's `saved` (nine of [rows, H, 64, 64] at K = V =
+# 64, and γ), in order: the last dims of each
 # ([rows, H, *dims]; K and V the inputs' head dims, C = 64 the chunk)
 SAVED_SCRATCH = ("qe", "kdec", "w", "new_v", "A", "gamma", "states", "M", "Tinv", "ke")
 
@@ -508,19 +509,25 @@ def _prepared_forward_wanted(kernel, q, k, v, g, beta, h0, A_log, dt_bias, l2nor
     return not (torch.is_grad_enabled() and any(x.requires_grad for x in tensors))
 
 
-def _saving_forward_wanted(kernel, q, tensors) -> bool:
+def _saving_forward_wanted(kernel, q, tensors, cu_seqlens=None) -> bool:
     """Whether this chunk_gated_delta call takes chunk_gated_delta_fwd_saving / _bwd_saved: CUDA
     calls that need gradients, when HORIZONSTREAM_GD_SAVE_SCRATCH = on (default) | off. The
-    forward then keeps the fp32 scratch the backward reads (ten tensors of ⌈T/64⌉·H·64·64 floats
-    for K = V = 64: 1.31 GB at the release shape (1, 35490, 16, 64, 64), held from the forward to
-    the backward), and the backward skips recomputing the UT transform and the forward state
-    pass. off: the recomputing pair (chunk_gated_delta_fwd / _bwd), for memory."""
+    forward then keeps the fp32 scratch the backward reads (nine tensors of C·H·64·64 floats and
+    γ, C·H·K, for K = V = 64, C the chunks: 1.31 GB at the release shape (1, 35490, 16, 64, 64),
+    held from the forward to the backward, per call), and the backward skips recomputing the UT
+    transform and the forward state pass. off: the recomputing pair (chunk_gated_delta_fwd /
+    _bwd), for memory. With cu_seqlens the scratch has saved_chunk_rows' bound of rows, up to
+    one row per sequence more than the chunks (a shape-only size, as the fake kernel needs): so
+    packs whose sequences average under 512 tokens (where that could waste more than 1/8 of the
+    scratch) keep the recomputing pair."""
     if kernel != CHUNK_KERNEL or q.device.type != "cuda":
         return False
     choice = os.environ.get("HORIZONSTREAM_GD_SAVE_SCRATCH", "") or "on"
     if choice not in ("on", "off"):
         raise ValueError(f"chunk_gated_delta: HORIZONSTREAM_GD_SAVE_SCRATCH must be on or off, got {choice!r}")
     if choice == "off" or not _extension.kernel_for(SAVING_KERNEL, q.device):
+        return False
+    if cu_seqlens is not None and 512 * (cu_seqlens.shape[0] - 1) > q.shape[0] * q.shape[1]:
         return False
     return torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors)
 
@@ -545,7 +552,7 @@ def _gated_delta(op, kernel, reference_fn, q, k, v, g, beta, scale, initial_stat
         else:
             q, k, g = _prepare_inputs(q, k, g, A_log, dt_bias, use_qk_l2norm_in_kernel)
             beta = beta.contiguous()
-            if _saving_forward_wanted(kernel, q, (q, k, v, g, beta, h0)):
+            if _saving_forward_wanted(kernel, q, (q, k, v, g, beta, h0), cu):
                 o, ht, _ = torch.ops.horizonstream.chunk_gated_delta_fwd_saving(q, k, v, g, beta, scale, h0, cu)
             else:
                 kernel_op = getattr(torch.ops.horizonstream, kernel.split("::")[1])

@@ -1169,7 +1169,8 @@ def test_opcheck():
 # output, the final state and every gradient are the recomputing pair's bit for bit: for each
 # transform (bf16, compact fp32, fp64-gate at K = 128 and for fp16) and state pass (bf16 plain,
 # fused, overlapped; TF32; split), dense with T off the chunk grid and packed with an empty
-# sequence; and the transform runs once per forward + backward.
+# sequence; and the transform runs once per forward + backward (twice for packs of short
+# sequences, which keep the recomputing pair).
 SAVE = "HORIZONSTREAM_GD_SAVE_SCRATCH"
 SAVING_CASES = [
     # (dtype, env, B, T, H, K, V, strength, gate_mode)
@@ -1193,14 +1194,19 @@ def test_saving_backward_is_the_recomputing_backward(monkeypatch, case):
         monkeypatch.delenv(var, raising=False)
     dtype, env, B, T, H, K, V, strength, mode = SAVING_CASES[case]
     xs = _inputs(B, T, H, K, V, strength, dtype, seed=200 + case, gate_mode=mode)
+    # a pack of long sequences (≥ 512 tokens each on average: the saving pair) and PACKED_LENS
+    # (shorter: the recomputing pair, whose scratch the row bound would oversize)
+    lens = [2000, 0, 1, 500, 63]
+    cu_long = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    long_pack = _inputs(1, sum(lens), 2, K, V, strength, dtype, seed=220 + case, n_states=len(lens))
     cu, packed = _packed(210 + case, dtype=dtype, K=K, V=V)
-    for inputs, cu_in in ((xs, None), (packed, cu)):
+    for inputs, cu_in, saving in ((xs, None, True), (long_pack, cu_long, True), (packed, cu, False)):
         off = _outputs_and_grads(monkeypatch, inputs, cu_in, {**env, SAVE: "off"})
         on, names = _cuda_kernels_run(lambda: _outputs_and_grads(monkeypatch, inputs, cu_in, {**env, SAVE: "on"}))
         for i, (a, b) in enumerate(zip(on, off)):
             assert torch.equal(a, b), (case, i, float((a.float() - b.float()).abs().max()))
         transforms = [n for n in names if re.search(r"gd_prep(16|_compact)?_kernel", n)]
-        assert len(transforms) == 1, names
+        assert len(transforms) == (1 if saving else 2), names
     with monkeypatch.context() as mp:
         for key, val in env.items():
             mp.setenv(key, val)
@@ -1281,6 +1287,60 @@ def test_saving_rejects_bad_saved_lists_and_values(monkeypatch):
 
         _, names = _cuda_kernels_run(step)
         assert len([n for n in names if "gd_prep16_kernel" in n]) == transforms, (save, names)
+
+
+# HORIZONSTREAM_GD_OVERLAP32=on (opt-in): fp32 inputs' split state pass beside the compact
+# transform, following its byte flags: the same output, final state and gradients bit for bit as
+# off (the same kernels' values; the walk only waits), at the release width (64 walk blocks),
+# with resets and packed, with and without gradients and the saved scratch, and the serial
+# diagnostic; the flags were filled (the overlap ran); fp16 inputs (the fp64-gate transform) and
+# bf16 ones are not affected; a bad value raises.
+OV32 = "HORIZONSTREAM_GD_OVERLAP32"
+
+
+def test_overlap32_is_the_forward_without_it(monkeypatch):
+    require_kernel("cuda")
+    for var in ("HORIZONSTREAM_GD_FUSED_OUTPUT", "HORIZONSTREAM_GD_STATE32"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
+    cu, packed = _packed(260, dtype=torch.float32)
+    cases = [(_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=261), None),
+             (_inputs(2, 300, 2, 64, 32, 0.5, torch.float32, seed=262, gate_mode="resets"), None),
+             (packed, cu)]
+
+    def forward(choice, xs, cu_in, **env):
+        with monkeypatch.context() as mp:
+            for key, val in {OV32: choice, **env}.items():
+                mp.setenv(key, val)
+            with torch.no_grad():
+                return hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu_in)
+
+    flags = lambda names: any("FillFunctor<unsigned char>" in n for n in names)  # noqa: E731
+    for xs, cu_in in cases:
+        off = forward("off", xs, cu_in)
+        got, names = _cuda_kernels_run(lambda: forward("on", xs, cu_in))
+        assert flags(names) and any("gd_prep_compact_kernel" in n for n in names), names
+        assert torch.equal(got[0], off[0]) and torch.equal(got[1], off[1])
+        got = forward("on", xs, cu_in, HORIZONSTREAM_GD_OVERLAP="serial")
+        assert torch.equal(got[0], off[0]) and torch.equal(got[1], off[1])
+        for save in ("on", "off"):
+            want = _outputs_and_grads(monkeypatch, xs, cu_in, {OV32: "off", SAVE: save})
+            got, names = _cuda_kernels_run(lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {OV32: "on", SAVE: save}))
+            assert flags(names), (save, names)
+            for a, b in zip(got, want):
+                assert torch.equal(a, b), save
+    # fp16 (the fp64-gate transform) and bf16 inputs: nothing changes, no flags for fp16
+    xs = cases[1][0]
+    for dtype in (torch.float16, torch.bfloat16):
+        ys = [x.to(dtype) if x.dtype == torch.float32 and i < 3 else x for i, x in enumerate(xs)]
+        off = forward("off", ys, None)
+        got, names = _cuda_kernels_run(lambda: forward("on", ys, None))
+        assert torch.equal(got[0], off[0]) and torch.equal(got[1], off[1])
+        if dtype == torch.float16:
+            assert not flags(names), names
+    monkeypatch.setenv(OV32, "yes")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OVERLAP32 must be off or on, got 'yes'"):
+        hk.chunk_gated_delta(*xs[:5])
 
 
 # ---- token recurrence (gated_delta_fwd: own forward kernel, the chunked backward) and step

@@ -60,6 +60,8 @@
 #include <functional>
 #include <initializer_list>
 #include <optional>
+#include <sstream>
+#include <string>
 #include <type_traits>
 
 #include "cuda/chunk_plan.h"
@@ -271,12 +273,18 @@ __device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs
 // take the exact path.
 //
 // prep_body is the body of both kernels (they differ only in Bt and their launch bounds).
-template <typename T, bool kP, typename Bt>
+// ready (HORIZONSTREAM_GD_OVERLAP32, the compact kernel): as gd_prep16_kernel's
+// (gated_delta_prep16.cuh): a 1-D grid of C·H blocks in chunk-major order, and each block sets
+// its byte flag ready[h][c] (release, after all its stores) for the split state pass that
+// follows on another stream. kFlags: compiled in (the default kernels are without it, as before:
+// the compact kernel's 80 registers leave no room to spare).
+template <typename T, bool kP, typename Bt, bool kFlags = false>
 __device__ __forceinline__ void prep_body(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
-    float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve) {
+    float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
+    unsigned char* __restrict__ ready = nullptr, int ready_ld = 0) {
   extern __shared__ __align__(16) unsigned char smem[];
   constexpr bool kCompact = std::is_same<Bt, float>::value;
   Bt* sb = reinterpret_cast<Bt*>(smem);
@@ -286,8 +294,8 @@ __device__ __forceinline__ void prep_body(
   float* sxr = sy + kTF;
   float* sT = kCompact ? sy : sxr + kTF;  // compact: sy (k) is last read by the pair products
   float* sbeta = sxr + (kCompact ? 1 : 2) * kTF;
-  const int64_t c = blockIdx.x;
-  const int h = blockIdx.y;
+  const int64_t c = kFlags ? blockIdx.x / H : blockIdx.x;
+  const int h = kFlags ? static_cast<int>(blockIdx.x % H) : static_cast<int>(blockIdx.y);
   const int64_t ch = c * H + h;
   const ChunkRow row = chunk_row(chunks, c);
   const int L = static_cast<int>(row.len);
@@ -438,6 +446,13 @@ __device__ __forceinline__ void prep_body(
       }
     __syncthreads();
   }
+  if constexpr (kFlags) {
+    // every thread's stores ordered before the flag at GPU scope (each thread's fence, the
+    // barrier, one release by thread 0), as in gd_prep16_kernel
+    __threadfence();
+    __syncthreads();
+    if (threadIdx.x == 0) mma16::set_flag_byte_release_gpu(ready + static_cast<int64_t>(h) * ready_ld + c);
+  }
 }
 
 template <typename T, bool kP>
@@ -445,21 +460,23 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
-    float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve) {
+    float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
+    unsigned char* __restrict__ ready = nullptr, int ready_ld = 0) {
   prep_body<T, kP, double>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
                            Tinv_out, ke_out, tiled_solve);
 }
 
 // The compact layout (HORIZONSTREAM_GD_PREP=fp32): at most 80 registers, so that 3 blocks fit
 // an SM (ptxas: 80 registers and ~120 B of spills, against 128 registers for the default).
-template <typename T, bool kP>
+template <typename T, bool kP, bool kFlags = false>
 __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
-    float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve) {
-  prep_body<T, kP, float>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
-                          Tinv_out, ke_out, tiled_solve);
+    float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
+    unsigned char* __restrict__ ready = nullptr, int ready_ld = 0) {
+  prep_body<T, kP, float, kFlags>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
+                                  Tinv_out, ke_out, tiled_solve, ready, ready_ld);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1377,6 +1394,20 @@ Overlap want_overlap() {
 // fp32 inputs, the compact transform rows → tiled): release forward 3.081 → 3.001 ms, fwd+bwd
 // 10.394 → 10.290; (8, 2048) 1.211 → 1.173, 4.749 → 4.667. Read at every call; anything else
 // is an error.
+// HORIZONSTREAM_GD_OVERLAP32 = off (default) | on: GD_OVERLAP's walk beside the transform for
+// fp32 inputs: the compact transform (gd_prep_compact_kernel, auto's for fp32) in a 1-D
+// chunk-major grid setting byte flags, and the split state pass (bf16x3, GD_STATE32) launched
+// first on the high-priority stream, following the flags; the output kernel after it. Where
+// GD_OVERLAP is not off and would overlap (fewer walk blocks than SMs, no graph capture, …: the
+// same tests). Why: the fp32 release forward is the compact transform (~1.3 ms) and the split
+// pass (~1.2 ms) one after the other (runs 23–30). Residency: a split walk block takes 124 KB
+// of shared memory, so one compact block (69 KB) fits beside it (three elsewhere). The same
+// values bit for bit. Opt-in until timed (compiled, not yet run). Read at every forward call;
+// anything else is an error.
+bool want_overlap32() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP32", {"off", "on"}) == 1;
+}
+
 enum class Solve { kAuto, kTiled, kRows };
 Solve want_solve() {
   return static_cast<Solve>(env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SOLVE", {"auto", "tiled", "rows"}));
@@ -1447,7 +1478,8 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
   const bool fused = o != nullptr;
   TORCH_CHECK(!fused || (w16 && !kReverse && qe16 != nullptr && A16 != nullptr),
               "chunk_gated_delta: internal error: the fused output needs the bf16-W forward pass");
-  TORCH_CHECK(ready == nullptr || fused, "chunk_gated_delta: internal error: the overlapped walk is the fused one");
+  TORCH_CHECK(ready == nullptr || (!kReverse && (fused || split)),
+              "chunk_gated_delta: internal error: the overlapped walk is the fused or the split forward one");
   const dim3 grid(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
   auto launch = [&](auto stages, auto split_tag, auto w16_tag, auto out_tag) {
     constexpr int kS = decltype(stages)::value;
@@ -1622,7 +1654,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     sc.Tinv = at::empty({R, H, kC, kC}, fo);
     sc.ke = at::empty({R, H, kC, K}, fo);
   }
-  // (W, kdec, qe, A and the saved states are allocated below, in one precision: undefined here,
+  // (W, kdec, qe, A and the saved states are allocated below, in one precision or, saving with
+  // the fused walk, in both: undefined here,
   // they pass use_state16's alignment test, as the allocator's blocks would)
   const PrepKernel which = choose_prep<T>(q, k, v, K, V);
   const bool use16 =
@@ -1642,7 +1675,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     sc.w = at::empty({R, H, kC, K}, fo);
     sc.kdec = at::empty({R, H, kC, K}, fo);
   }
-  // the fused output: qe and A in bf16, no saved states (only gd_output_kernel read them)
+  // the fused output: qe and A in bf16, no saved states (only gd_output_kernel read them);
+  // saving: the fp32 ones too, and the states, for the backward
   if (fused) {
     sc.qe16 = at::empty({C, H, kC, K}, bo);
     sc.A16 = at::empty({C, H, kC, kC}, bo);
@@ -1669,7 +1703,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   };
   const char* trace_path = std::getenv("HORIZONSTREAM_GD_TRACE");
   const bool tracing = trace_path != nullptr && *trace_path != '\0' && std::is_same<T, at::BFloat16>::value &&
-                       which == PrepKernel::kBf16 && use16 && !for_backward && !capturing();
+                       which == PrepKernel::kBf16 && use16 && (!for_backward || saving) && !capturing();
   at::Tensor prep_trace, walk_trace;
   if (tracing) {
     prep_trace = at::zeros({C * H, 9}, q.options().dtype(at::kLong));
@@ -1735,7 +1769,11 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const Solve solve = want_solve();
   const int carveout_wanted = overlap_carveout();
   const bool serial = overlap_choice == Overlap::kSerial;
-  bool overlap = overlap_choice != Overlap::kOff && fused && C > 0 &&
+  // the split walk beside the compact transform (fp32 inputs, HORIZONSTREAM_GD_OVERLAP32)
+  const bool overlap32_wanted = want_overlap32();
+  const bool split_overlap = overlap32_wanted && !std::is_same<T, at::BFloat16>::value && use16 &&
+                             which == PrepKernel::kCompact && !sc.bf16_wk();
+  bool overlap = overlap_choice != Overlap::kOff && (fused || split_overlap) && C > 0 &&
                  plan.n_seqs * H * (V / gd16::kCols) < sm_count(q.device().index()) && after_prep == nullptr;
   if (overlap && !serial) {
     const char* blocking = std::getenv("CUDA_LAUNCH_BLOCKING");
@@ -1765,6 +1803,10 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         allow_smem(kernel, gdprep16::Smem::kBytes);
         prefer_carveout(kernel, carveout);
       });
+    if (which == PrepKernel::kCompact) {
+      allow_smem(gd_prep_compact_kernel<T, kP, true>, kPrepSmemCompact);
+      prefer_carveout(gd_prep_compact_kernel<T, kP, true>, carveout);
+    }
     ready = at::zeros({H, ready_ld}, q.options().dtype(at::kByte));
     TORCH_CHECK(aligned_to(ready, 16), "chunk_gated_delta: internal error: the flags must be 16-byte aligned");
     if (!serial) {
@@ -1779,14 +1821,17 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   if (C > 0) {
     auto launch_prep = [&](auto kernel, size_t bytes) {
       allow_smem(kernel, bytes);
-      kernel<<<dim3(C, H), kThreads, bytes, stream>>>(
+      // (overlapped: a 1-D grid in chunk-major order, see prep_body's `ready`)
+      const dim3 grid = overlap ? dim3(static_cast<unsigned>(C * H)) : dim3(C, H);
+      kernel<<<grid, kThreads, bytes, stream>>>(
           q.data_ptr<T>(), k.data_ptr<T>(), v.data_ptr<T>(), g.data_ptr<float>(),
           beta.data_ptr<float>(), plan.chunks.data_ptr<int64_t>(), H, K, V, static_cast<float>(scale),
           sc.qe.data_ptr<float>(), sc.kdec.data_ptr<float>(), sc.w.data_ptr<float>(),
           sc.u.data_ptr<float>(), sc.A.data_ptr<float>(), sc.gamma.data_ptr<float>(),
           for_backward ? sc.M.data_ptr<float>() : nullptr,
           for_backward ? sc.Tinv.data_ptr<float>() : nullptr,
-          for_backward ? sc.ke.data_ptr<float>() : nullptr, solve != Solve::kRows);
+          for_backward ? sc.ke.data_ptr<float>() : nullptr, solve != Solve::kRows,
+          overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     TORCH_CHECK(prepared == nullptr || which == PrepKernel::kBf16,
@@ -1797,6 +1842,12 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         // g is contiguous (kernel_inputs; the prepared op's raw gate likewise), so its rows of
         // 64 are 128- or 256-byte aligned
         const bool tiled_solve = solve != Solve::kRows;
+        // every one of qe, kdec, W and A has a destination (gd_prep16 writes each where given)
+        TORCH_CHECK((f32_or_null(sc.qe) != nullptr || sc.qe16.defined()) &&
+                        (f32_or_null(sc.kdec) != nullptr || sc.kdec16.defined()) &&
+                        (f32_or_null(sc.w) != nullptr || sc.w16.defined()) &&
+                        (f32_or_null(sc.A) != nullptr || sc.A16.defined()),
+                    "chunk_gated_delta: internal error: a transform output without a destination");
         auto launch16 = [&](auto kernel, const auto* gate_in) {
           allow_smem(kernel, gdprep16::Smem::kBytes);
           prefer_carveout(kernel, carveout);
@@ -1822,7 +1873,11 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       }
     }
     if (which == PrepKernel::kCompact) {
-      launch_prep(gd_prep_compact_kernel<T, kP>, kPrepSmemCompact);
+      if (overlap) {
+        launch_prep(gd_prep_compact_kernel<T, kP, true>, kPrepSmemCompact);
+      } else {
+        launch_prep(gd_prep_compact_kernel<T, kP>, kPrepSmemCompact);
+      }
     } else if (which == PrepKernel::kFp64) {
       launch_prep(gd_prep_kernel<T, kP>, kPrepSmem);
     }
@@ -1835,7 +1890,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       join->join();  // the caller's stream waits for the walk
     }
     write_trace(!serial);
-    return true;
+    return fused;  // (the split walk: the output kernel follows)
   }
   if (use16) {
     launch_state16_forward(stream.stream(), nullptr, 0, carveout);
@@ -1959,9 +2014,9 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_prepared_fwd_cuda(
 // shape the recomputation is the transform (~0.95 ms) and a walk (~0.72 ms) that shares the GPU
 // with the reverse pass (run 25's profile, H100, bf16): the backward's whole critical path
 // before its reverse pass. The forward then writes M, Tinv, ke, the fp32 qe, kdec, w, A, the
-// entering states and new_v as well (the fused walk writes the last two as it goes), ~10 fp32
-// tensors of C·H·64·64, 1.31 GB at the release shape (555 chunks: 9 × 145.5 MB and γ), held
-// until the backward. Runs 29–30 (H200, same process, fwd+bwd ms, recomputing → saving): bf16
+// entering states and new_v as well (the fused walk writes the last two as it goes): nine fp32
+// tensors of C·H·64·64 and γ, 1.31 GB at the release shape (555 chunks: 9 × 145.5 MB and γ),
+// held until the backward. Runs 29–30 (H200, same process, fwd+bwd ms, recomputing → saving): bf16
 // release 7.260 → 6.842, (8, 2048) 3.756 → 3.126; fp32 release 10.376 → 8.982, (8, 2048)
 // 4.716 → 3.807.
 // The scratch, in this order, [rows, H, ·]: qe, kdec, w [·][64][K]; new_v [·][64][V]; A [·][64][64];
@@ -2043,6 +2098,14 @@ std::tuple<at::Tensor, at::Tensor, std::vector<at::Tensor>> chunk_gated_delta_fw
   return {o, final_state, saved_list(sc, rows, s, fo)};
 }
 
+// what check_saved found: shape, dtype, device, contiguity, alignment
+std::string describe(const at::Tensor& x) {
+  std::ostringstream out;
+  out << x.sizes() << " " << x.scalar_type() << " on " << x.device() << (x.is_contiguous() ? ", contiguous" : ", not contiguous")
+      << (aligned_to(x, 16) ? ", 16-byte aligned" : ", not 16-byte aligned");
+  return out.str();
+}
+
 // The saved list as chunk_gated_delta_fwd_saving returns it (a caller may hand anything to the
 // op): each tensor fp32, contiguous, 16-byte aligned (the state passes' cp.async) on the inputs'
 // device, of its shape.
@@ -2057,8 +2120,7 @@ void check_saved(const char* op, const std::vector<at::Tensor>& saved, int64_t r
                     x.sizes() == at::IntArrayRef(shape) && aligned_to(x, 16),
                 op, ": saved[", i, "] (", kSavedNames[i], ") must be a contiguous, 16-byte aligned fp32 tensor of shape ",
                 at::IntArrayRef(shape), " on ", dev, " (as chunk_gated_delta_fwd_saving returns it), got ",
-                x.defined() ? x.sizes() : at::IntArrayRef{}, " ", x.defined() ? x.scalar_type() : at::kFloat, " on ",
-                x.defined() ? x.device() : dev);
+                x.defined() ? describe(x) : std::string("an undefined tensor"));
   }
 }
 
