@@ -463,6 +463,11 @@ GD_CPU_SHAPES = [(1, 2048, 4, 64, 64), (1, 8192, 4, 64, 64)]
 TWO_OP_PREPARE_ROW = "horizonstream (two-op prepare)"  # forward only: the backward is the default's
 PREPARE_BWD_ROW = "horizonstream (bwd: scalar prepare backward)"  # fwd+bwd only: the forward is the default's
 RECOMPUTING_BWD_ROW = "horizonstream (bwd: recomputed scratch)"  # fwd+bwd only: the forward is the default's
+# the fp32 in-op preparation inside the compact transform (opt-in, HORIZONSTREAM_GD_FUSED_PREPARE32;
+# forward only: calls with gradients keep the prepare op), alone and with the fp32 overlap
+FUSED_PREPARE32_ROW = "horizonstream (fp32 fused prepare)"
+OVERLAP32_PREPARE32_ROW = "horizonstream (fp32 overlap + fused prepare)"
+FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW, OVERLAP32_PREPARE32_ROW)
 GD_CPU_REFERENCE_MAX_TOKENS = 2048
 
 
@@ -609,9 +614,13 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                 # HORIZONSTREAM_GD_OVERLAP32; fp32 inputs, where the split pass runs and its blocks
                 # are fewer than the SMs)
                 if dtype == torch.float32:
-                    impls.append(("horizonstream (fp32 overlap)", call(chunk_gated_delta, fla_kw),
-                                  lambda s: fits_split(s) and auto_narrow(s) and s[0] * s[2] * s[4] // 16 < sms, 3,
+                    overlaps32 = lambda s: fits_split(s) and auto_narrow(s) and s[0] * s[2] * s[4] // 16 < sms  # noqa: E731
+                    impls.append(("horizonstream (fp32 overlap)", call(chunk_gated_delta, fla_kw), overlaps32, 3,
                                   ("HORIZONSTREAM_GD_OVERLAP32", "on")))
+                    impls.append((FUSED_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
+                                  ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
+                    impls.append((OVERLAP32_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), overlaps32, 3,
+                                  ("HORIZONSTREAM_GD_OVERLAP32", "on"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
                 # the fp32-gate transforms' solve along rows (auto's since run 28: by register
                 # tiles; the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,
@@ -650,7 +659,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                     cases.append((name, fn, "fwd", shape, reps, env))
                 # the token recurrence's backward is the chunked one: on a GPU its fwd+bwd row
                 # would only repeat that timing
-                if not (on_gpu and name == "horizonstream token recurrence") and name != TWO_OP_PREPARE_ROW:
+                if not (on_gpu and name == "horizonstream token recurrence") and name not in FORWARD_ONLY_ROWS:
                     cases.append((name, fn, "fwd+bwd", shape, reps, env))
         if shape[0] * shape[1] <= NAIVE_MAX_TOKENS and not on_gpu:
             cases.append(("naive recurrence", call(naive_recurrent_gated_delta, reference_kw), "fwd", shape, 1, []))

@@ -1107,6 +1107,61 @@ def test_fused_prepare_forward_is_the_two_op_forward(monkeypatch, l2norm, gate, 
             hk.chunk_gated_delta(q, k, v, graw, beta, use_qk_l2norm_in_kernel=True, A_log=A_log)
 
 
+# HORIZONSTREAM_GD_FUSED_PREPARE32=on (opt-in): for fp32 inputs with K = 64 and an fp32 gate, the
+# in-op norm and gate inside the compact transform: the output and final state bit for bit the
+# two ops' (each combination of norm and gate, a packed batch with initial states, T off the
+# chunk grid, the release width, also beside the overlapped split walk of GD_OVERLAP32), with
+# no prepare kernel; inputs it does not cover (a bf16 gate, K = 128, fp16) keep the two ops; a
+# bad value raises.
+@pytest.mark.parametrize("l2norm,gate,dt_too", [(True, True, True), (True, True, False), (False, True, True),
+                                                (True, False, False)])
+def test_fused_prepare32_is_the_two_op_forward(monkeypatch, l2norm, gate, dt_too):
+    require_kernel("cuda")
+    monkeypatch.delenv("HORIZONSTREAM_GD_STATE32", raising=False)
+    lens = [70, 0, 1, 128, 63, 200]
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    f32 = torch.float32
+    dense = _raw_gate_inputs(2, 333, 3, 64, 64, f32, f32, seed=271)
+    packed = _raw_gate_inputs(1, sum(lens), 2, 64, 48, f32, f32, seed=272, n_states=len(lens))
+    wide = _raw_gate_inputs(1, 3000, 16, 64, 64, f32, f32, seed=273)
+
+    def run(choice, xs, cu=None, **env):
+        q, k, v, graw, beta, A_log, dt_bias, h0 = xs
+        if not l2norm:  # unit rows, as in test_fused_prepare_forward_is_the_two_op_forward
+            q, k = (F.normalize(x.float(), dim=-1).to(x.dtype) for x in (q, k))
+        g = graw if gate else -F.softplus(graw.float()).to(graw.dtype)
+        with monkeypatch.context() as mp:
+            for key, val in {"HORIZONSTREAM_GD_FUSED_PREPARE32": choice, **env}.items():
+                mp.setenv(key, val)
+            poison_cuda_cache("cuda")
+            with torch.no_grad():
+                return hk.chunk_gated_delta(q, k, v, g, beta, initial_state=h0, output_final_state=True,
+                                            use_qk_l2norm_in_kernel=l2norm, A_log=A_log if gate else None,
+                                            dt_bias=dt_bias if gate and dt_too else None, cu_seqlens=cu)
+
+    for xs, cu_in in ((dense, None), (packed, cu), (wide, None)):
+        for env in ({}, {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_OVERLAP32": "on"}):
+            off = run("off", xs, cu_in, **env)
+            on, names = _cuda_kernels_run(lambda: run("on", xs, cu_in, **env))
+            assert torch.equal(on[0], off[0]) and torch.equal(on[1], off[1]), env
+            assert torch.isfinite(on[0]).all()
+            assert not any("prepare_kernel" in n for n in names), names
+            assert any("gd_prep_compact_kernel" in n for n in names), names
+    others = [_raw_gate_inputs(1, 150, 2, 64, 64, f32, torch.bfloat16, seed=274),
+              _raw_gate_inputs(1, 150, 2, 128, 64, f32, f32, seed=275),
+              _raw_gate_inputs(1, 150, 2, 64, 64, torch.float16, torch.float16, seed=276)]
+    for xs in others:
+        off = run("off", xs)
+        on, names = _cuda_kernels_run(lambda: run("on", xs))
+        assert torch.equal(on[0], off[0]) and torch.equal(on[1], off[1])
+        assert any("prepare_kernel" in n for n in names), names
+    q, k, v, graw, beta, A_log, dt_bias, h0 = dense
+    monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "yes")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_FUSED_PREPARE32 must be off or on, got 'yes'"):
+        with torch.no_grad():
+            hk.chunk_gated_delta(q, k, v, graw, beta, use_qk_l2norm_in_kernel=True, A_log=A_log)
+
+
 def test_matches_cpu_kernel():
     require_kernel("cuda")
     xs = _inputs(2, 190, 2, 64, 64, 2.0, torch.float32, seed=21)

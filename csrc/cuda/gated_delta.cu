@@ -150,11 +150,27 @@ __device__ void store_block(const float* tile, int rows, int cols, int r0, int c
 // layout) for channels k0.. of the chunk; rows ≥ L repeat b_{L−1}, channels ≥ K are 0. All
 // inputs are staged first (loads in flight together), then each column is scanned in 4
 // segments of 16 rows by 4 × 64 threads. Ends with a barrier.
-template <typename Bt>
+// kGate (the compact transform's in-op preparation, prep_body's kPrepared): g is the raw gate,
+// turned into the log decay as gated_delta_prepare does (when `gate`: −exp(A_log[h]) ·
+// softplus(g + dt_bias[h, c]), neg_a = −exp(A_log[h])) before the floor and the scan.
+template <typename Bt, bool kGate = false>
 __device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int H, int h, int K,
-                            int k0, Bt* b) {
+                            int k0, Bt* b, bool gate = false, float neg_a = 0.f,
+                            const float* __restrict__ dt_bias = nullptr) {
   stage_tile<kLd>(
-      b, [&](int i, int jj) { return (i < L && k0 + jj < K) ? g[((t0 + i) * H + h) * K + k0 + jj] : 0.f; },
+      b,
+      [&](int i, int jj) {
+        if (!(i < L && k0 + jj < K)) return 0.f;
+        const float x = g[((t0 + i) * H + h) * K + k0 + jj];
+        if constexpr (kGate) {
+          if (gate) {
+            float u = x;
+            if (dt_bias != nullptr) u += dt_bias[h * K + k0 + jj];
+            return neg_a * gdprep16::softplus_as_prepare(u);
+          }
+        }
+        return x;
+      },
       [](float x) { return x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x); });  // NaN passes
   __syncthreads();
   const int j = threadIdx.x % kC, seg = threadIdx.x / kC, first = seg * 16;
@@ -272,19 +288,44 @@ __device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs
 // release length (1.6e-5 with 5% resets), against the bf16 bound of 1.5e-2; chunks whose factors leave e^{±60} still
 // take the exact path.
 //
+// Each row of the fp32 tile s ([64][kLd], 64 channels) L2-normalised in place, then multiplied by
+// mul: gated_delta_prepare.cu's normalize_row (each lane's channels c, c + 32 by fma, the xor
+// butterfly 16 … 1, x · rsqrt(Σ + 1e-6)), whose fp32 q̂ the transform then scales (mul · q̂, as
+// load_input). Warp w of 8 takes rows w, w + 8, ….
+__device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, warp = static_cast<int>(threadIdx.x) / 32;
+  for (int i = warp; i < L; i += kThreads / 32) {  // (rows ≥ L stay exact zeros, whatever mul is)
+    float* row = s + i * kLd;
+    const float x0 = row[lane], x1 = row[lane + 32];
+    float ss = fmaf(x0, x0, 0.f);
+    ss = fmaf(x1, x1, ss);
+#pragma unroll
+    for (int o = 16; o > 0; o >>= 1) ss += __shfl_xor_sync(0xffffffffu, ss, o);
+    const float r = rsqrtf(ss + 1e-6f);
+    row[lane] = mul * (x0 * r);
+    row[lane + 32] = mul * (x1 * r);
+  }
+}
+
 // prep_body is the body of both kernels (they differ only in Bt and their launch bounds).
 // ready (HORIZONSTREAM_GD_OVERLAP32, the compact kernel): as gd_prep16_kernel's
 // (gated_delta_prep16.cuh): a 1-D grid of C·H blocks in chunk-major order, and each block sets
 // its byte flag ready[h][c] (release, after all its stores) for the split state pass that
 // follows on another stream. kFlags: compiled in (the default kernels are without it, as before:
 // the compact kernel's 80 registers leave no room to spare).
-template <typename T, bool kP, typename Bt, bool kFlags = false>
+// kPrepared (HORIZONSTREAM_GD_FUSED_PREPARE32, chunk_gated_delta_prepared_fwd; fp32 inputs, K =
+// 64): q, k and g are the raw inputs, L2-normalised here when l2norm and the gate turned into the
+// log decay here when gate (A_log [H], dt_bias [H·64] or nullptr), with gated_delta_prepare's
+// arithmetic operation for operation (as gd_prep16's kPrepared: normalize_rows32, gate_cumsum's
+// kGate), so the scratch is the two ops' bit for bit.
+template <typename T, bool kP, typename Bt, bool kFlags = false, bool kPrepared = false>
 __device__ __forceinline__ void prep_body(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
-    unsigned char* __restrict__ ready = nullptr, int ready_ld = 0) {
+    unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
+    const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false) {
   extern __shared__ __align__(16) unsigned char smem[];
   constexpr bool kCompact = std::is_same<Bt, float>::value;
   Bt* sb = reinterpret_cast<Bt*>(smem);
@@ -309,9 +350,20 @@ __device__ __forceinline__ void prep_body(
   zero(am);
   zero(aa);
   for (int k0 = 0; k0 < K; k0 += kC) {
-    load_input(k, row.t0, L, H, h, K, k0, sy);
-    load_input(q, row.t0, L, H, h, K, k0, sx, scale);
-    gate_cumsum(g, row.t0, L, H, h, K, k0, sb);
+    if constexpr (kPrepared) {
+      // (K = 64, the host's test: one tile holds the whole rows the norm sums over)
+      load_input(k, row.t0, L, H, h, K, k0, sy);
+      load_input(q, row.t0, L, H, h, K, k0, sx, l2norm ? 1.f : scale);
+      gate_cumsum<Bt, true>(g, row.t0, L, H, h, K, k0, sb, gate, gate ? -expf(A_log[h]) : 0.f, dt_bias);
+      if (l2norm) {  // (the tiles are complete: gate_cumsum's barriers; make_refs' orders these writes)
+        normalize_rows32(sy, 1.f, L);
+        normalize_rows32(sx, scale, L);
+      }
+    } else {
+      load_input(k, row.t0, L, H, h, K, k0, sy);
+      load_input(q, row.t0, L, H, h, K, k0, sx, scale);
+      gate_cumsum(g, row.t0, L, H, h, K, k0, sb);
+    }
     make_refs(sb, rref);
     const bool exact = needs_exact(sb, rref);
     for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
@@ -461,22 +513,26 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
-    unsigned char* __restrict__ ready = nullptr, int ready_ld = 0) {
+    unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
+    const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false) {
+  // (ready … gate: unused, the compact kernel's; one launch helper serves both)
   prep_body<T, kP, double>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
                            Tinv_out, ke_out, tiled_solve);
 }
 
 // The compact layout (HORIZONSTREAM_GD_PREP=fp32): at most 80 registers, so that 3 blocks fit
 // an SM (ptxas: 80 registers and ~120 B of spills, against 128 registers for the default).
-template <typename T, bool kP, bool kFlags = false>
+template <typename T, bool kP, bool kFlags = false, bool kPrepared = false>
 __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
-    unsigned char* __restrict__ ready = nullptr, int ready_ld = 0) {
-  prep_body<T, kP, float, kFlags>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
-                                  Tinv_out, ke_out, tiled_solve, ready, ready_ld);
+    unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
+    const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false) {
+  prep_body<T, kP, float, kFlags, kPrepared>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out,
+                                             gamma, M_out, Tinv_out, ke_out, tiled_solve, ready, ready_ld, A_log,
+                                             dt_bias, l2norm, gate);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1404,6 +1460,16 @@ Overlap want_overlap() {
 // of shared memory, so one compact block (69 KB) fits beside it (three elsewhere). The same
 // values bit for bit. Opt-in until timed (compiled, not yet run). Read at every forward call;
 // anything else is an error.
+// HORIZONSTREAM_GD_FUSED_PREPARE32 = off (default) | on: chunk_gated_delta_prepared_fwd (calls
+// without gradients, GD_FUSED_PREPARE) for fp32 inputs with K = 64 and an fp32 gate does the in-op
+// norm and gate inside the compact transform (prep_body's kPrepared) instead of as
+// gated_delta_prepare's pass before it: the same values bit for bit, one pass over q, k and g
+// (3 × 145 MB read and written at the release shape) fewer. Opt-in until timed (compiled, not
+// yet run). Read at every such call; anything else is an error.
+bool want_fused_prepare32() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_PREPARE32", {"off", "on"}) == 1;
+}
+
 bool want_overlap32() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP32", {"off", "on"}) == 1;
 }
@@ -1781,6 +1847,25 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     overlap = (blocking == nullptr || std::strcmp(blocking, "1") != 0) &&
               (injected == nullptr || *injected == 0 || overlap_choice == Overlap::kForce) && !capturing();
   }
+  // f(kernel): the compact transform's instantiation for this call (the flags when overlapped;
+  // the in-op preparation with `prepared`, fp32 inputs only)
+  auto with_compact = [&](auto&& f) {
+    if constexpr (std::is_same<T, float>::value) {
+      if (prepared != nullptr) {
+        if (overlap) {
+          f(gd_prep_compact_kernel<T, kP, true, true>);
+        } else {
+          f(gd_prep_compact_kernel<T, kP, false, true>);
+        }
+        return;
+      }
+    }
+    if (overlap) {
+      f(gd_prep_compact_kernel<T, kP, true>);
+    } else {
+      f(gd_prep_compact_kernel<T, kP>);
+    }
+  };
   at::Tensor ready;  // the transform's flags, [H][ready_ld] bytes (gd_prep16_kernel)
   const int ready_ld = static_cast<int>((C + 15) / 16 * 16);
   int carveout = cudaSharedmemCarveoutDefault;  // of the walk and the transform (overlap_carveout)
@@ -1803,10 +1888,11 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         allow_smem(kernel, gdprep16::Smem::kBytes);
         prefer_carveout(kernel, carveout);
       });
-    if (which == PrepKernel::kCompact) {
-      allow_smem(gd_prep_compact_kernel<T, kP, true>, kPrepSmemCompact);
-      prefer_carveout(gd_prep_compact_kernel<T, kP, true>, carveout);
-    }
+    if (which == PrepKernel::kCompact)
+      with_compact([&](auto kernel) {
+        allow_smem(kernel, kPrepSmemCompact);
+        prefer_carveout(kernel, carveout);
+      });
     ready = at::zeros({H, ready_ld}, q.options().dtype(at::kByte));
     TORCH_CHECK(aligned_to(ready, 16), "chunk_gated_delta: internal error: the flags must be 16-byte aligned");
     if (!serial) {
@@ -1831,10 +1917,13 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           for_backward ? sc.M.data_ptr<float>() : nullptr,
           for_backward ? sc.Tinv.data_ptr<float>() : nullptr,
           for_backward ? sc.ke.data_ptr<float>() : nullptr, solve != Solve::kRows,
-          overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld);
+          overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, prepared ? prepared->A_log : nullptr,
+          prepared ? prepared->dt_bias : nullptr, prepared != nullptr && prepared->l2norm,
+          prepared != nullptr && prepared->gate);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
-    TORCH_CHECK(prepared == nullptr || which == PrepKernel::kBf16,
+    TORCH_CHECK(prepared == nullptr || which == PrepKernel::kBf16 ||
+                    (which == PrepKernel::kCompact && std::is_same<T, float>::value && K == kC),
                 "chunk_gated_delta: internal error: raw inputs given to a transform without the in-op preparation");
     if constexpr (std::is_same<T, at::BFloat16>::value) {
       if (which == PrepKernel::kBf16) {
@@ -1873,11 +1962,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       }
     }
     if (which == PrepKernel::kCompact) {
-      if (overlap) {
-        launch_prep(gd_prep_compact_kernel<T, kP, true>, kPrepSmemCompact);
-      } else {
-        launch_prep(gd_prep_compact_kernel<T, kP>, kPrepSmemCompact);
-      }
+      with_compact([&](auto kernel) { launch_prep(kernel, kPrepSmemCompact); });
     } else if (which == PrepKernel::kFp64) {
       launch_prep(gd_prep_kernel<T, kP>, kPrepSmem);
     }
@@ -1981,7 +2066,11 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_prepared_fwd_cuda(
   const auto gt = g.scalar_type();
   const bool fused = q.scalar_type() == at::kBFloat16 && (gt == at::kBFloat16 || gt == at::kFloat) &&
                      aligned_to(g, 16) && choose_prep<at::BFloat16>(q, k, v, s.K, s.V) == PrepKernel::kBf16;
-  if (!fused) {
+  // fp32 inputs (HORIZONSTREAM_GD_FUSED_PREPARE32): inside the compact transform, K = 64, an fp32
+  // gate (the raw one, or the log decay without the gate)
+  const bool fused32 = want_fused_prepare32() && q.scalar_type() == at::kFloat && gt == at::kFloat && s.K == kC &&
+                       choose_prep<float>(q, k, v, s.K, s.V) == PrepKernel::kCompact;
+  if (!fused && !fused32) {
     static const auto prepare =
         c10::Dispatcher::singleton()
             .findSchemaOrThrow("horizonstream::gated_delta_prepare", "")
@@ -2003,6 +2092,8 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_prepared_fwd_cuda(
   }
   const Prepared prepared{gate ? A_log.data_ptr<float>() : nullptr,
                           gate && has_dt ? dt_bias.data_ptr<float>() : nullptr, l2norm, gate};
+  if (fused32)
+    return chunked_forward<float>(op, s, q, k, v, g, beta_.to(at::kFloat).contiguous(), scale, h0_, cu, &prepared);
   return chunked_forward<at::BFloat16>(op, s, q, k, v, g, beta_.to(at::kFloat).contiguous(), scale, h0_, cu,
                                        &prepared);
 }
