@@ -1347,21 +1347,27 @@ def test_saving_rejects_bad_saved_lists_and_values(monkeypatch):
 # HORIZONSTREAM_GD_OVERLAP32=on (opt-in): fp32 inputs' split state pass beside the compact
 # transform, following its byte flags: the same output, final state and gradients bit for bit as
 # off (the same kernels' values; the walk only waits), at the release width (64 walk blocks),
-# with resets and packed, with and without gradients and the saved scratch, and the serial
-# diagnostic; the flags were filled (the overlap ran); fp16 inputs (the fp64-gate transform) and
-# bf16 ones are not affected; a bad value raises.
+# with resets and packed (short sequences, and long ones that take the saved scratch), with
+# and without gradients and the saved scratch, and the serial diagnostic; the flags were filled
+# (the overlap ran); not with 3 or 4 copy stages; fp16 and bf16 inputs are not affected; a bad
+# value raises.
 OV32 = "HORIZONSTREAM_GD_OVERLAP32"
 
 
 def test_overlap32_is_the_forward_without_it(monkeypatch):
     require_kernel("cuda")
-    for var in ("HORIZONSTREAM_GD_FUSED_OUTPUT", "HORIZONSTREAM_GD_STATE32"):
-        monkeypatch.delenv(var, raising=False)
+    if torch.cuda.get_device_properties(0).multi_processor_count <= 64:
+        pytest.skip("the release width's 64 walk blocks need more SMs to overlap")
+    monkeypatch.delenv("HORIZONSTREAM_GD_FUSED_OUTPUT", raising=False)
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE32", "bf16x3")
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
     cu, packed = _packed(260, dtype=torch.float32)
+    lens = [2000, 0, 1, 500, 63]  # long sequences: the saved scratch applies to the pack too
+    cu_long = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    long_pack = _inputs(1, sum(lens), 2, 64, 64, 0.5, torch.float32, seed=263, n_states=len(lens))
     cases = [(_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=261), None),
              (_inputs(2, 300, 2, 64, 32, 0.5, torch.float32, seed=262, gate_mode="resets"), None),
-             (packed, cu)]
+             (packed, cu), (long_pack, cu_long)]
 
     def forward(choice, xs, cu_in, **env):
         with monkeypatch.context() as mp:
@@ -1384,15 +1390,22 @@ def test_overlap32_is_the_forward_without_it(monkeypatch):
             assert flags(names), (save, names)
             for a, b in zip(got, want):
                 assert torch.equal(a, b), save
-    # fp16 (the fp64-gate transform) and bf16 inputs: nothing changes, no flags for fp16
+    # 3 or 4 copy stages (no compact block would fit beside a walk block): not overlapped, the
+    # same values
     xs = cases[1][0]
-    for dtype in (torch.float16, torch.bfloat16):
+    for stages in ("3", "4"):
+        off = forward("off", xs, None, HORIZONSTREAM_GD_STATE16_STAGES=stages)
+        got, names = _cuda_kernels_run(lambda: forward("on", xs, None, HORIZONSTREAM_GD_STATE16_STAGES=stages))
+        assert not flags(names) and torch.equal(got[0], off[0]) and torch.equal(got[1], off[1]), stages
+    # fp16 (the fp64-gate transform, or the compact one under GD_PREP=fp32) and bf16 inputs:
+    # nothing changes, no flags for fp16
+    for dtype, env in ((torch.float16, {}), (torch.float16, {"HORIZONSTREAM_GD_PREP": "fp32"}), (torch.bfloat16, {})):
         ys = [x.to(dtype) if x.dtype == torch.float32 and i < 3 else x for i, x in enumerate(xs)]
-        off = forward("off", ys, None)
-        got, names = _cuda_kernels_run(lambda: forward("on", ys, None))
+        off = forward("off", ys, None, **env)
+        got, names = _cuda_kernels_run(lambda: forward("on", ys, None, **env))
         assert torch.equal(got[0], off[0]) and torch.equal(got[1], off[1])
         if dtype == torch.float16:
-            assert not flags(names), names
+            assert not flags(names), (env, names)
     monkeypatch.setenv(OV32, "yes")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OVERLAP32 must be off or on, got 'yes'"):
         hk.chunk_gated_delta(*xs[:5])

@@ -1267,6 +1267,9 @@ at::Tensor state_or_zeros(const char* op, const char* what, const std::optional<
 constexpr size_t kPrepSmem = (kTF + 4 * kC) * sizeof(double) + 4 * kTileBytes + kC * sizeof(float);
 constexpr size_t kPrepSmemCompact = (kTF + 4 * kC) * sizeof(float) + 3 * kTileBytes + kC * sizeof(float);
 static_assert(3 * (kPrepSmemCompact + 1024) <= 228 * 1024, "the compact prep layout fits 3 blocks per SM");
+// (HORIZONSTREAM_GD_OVERLAP32: a compact block beside a 2-stage split walk block)
+static_assert(gd16::smem_bytes<false, 2, true, false, false>() + 1024 + kPrepSmemCompact + 1024 <= 228 * 1024,
+              "a compact transform block beside a 2-stage split walk block");
 constexpr size_t kGradSmem = (kTF + 4 * kC) * sizeof(double) + 7 * kTileBytes + 4 * kC * sizeof(float);
 constexpr size_t kPairSmem = 2 * kTileBytes;
 // Two stages (prefetch) when they fit and the grid is too small to hide the copies' latency
@@ -1457,8 +1460,9 @@ Overlap want_overlap() {
 // GD_OVERLAP is not off and would overlap (fewer walk blocks than SMs, no graph capture, …: the
 // same tests). Why: the fp32 release forward is the compact transform (~1.3 ms) and the split
 // pass (~1.2 ms) one after the other (runs 23–30). Residency: a split walk block takes 124 KB
-// of shared memory, so one compact block (69 KB) fits beside it (three elsewhere). The same
-// values bit for bit. Opt-in until timed (compiled, not yet run). Read at every forward call;
+// of shared memory at 2 copy stages, so one compact block (69 KB) fits beside it (three
+// elsewhere; with 3 or 4 stages none would, so the overlap is off there). The same values bit
+// for bit. Opt-in until timed (compiled, not yet run). Read at every forward call;
 // anything else is an error.
 // HORIZONSTREAM_GD_FUSED_PREPARE32 = off (default) | on: chunk_gated_delta_prepared_fwd (calls
 // without gradients, GD_FUSED_PREPARE) for fp32 inputs with K = 64 and an fp32 gate does the in-op
@@ -1837,8 +1841,11 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool serial = overlap_choice == Overlap::kSerial;
   // the split walk beside the compact transform (fp32 inputs, HORIZONSTREAM_GD_OVERLAP32)
   const bool overlap32_wanted = want_overlap32();
-  const bool split_overlap = overlap32_wanted && !std::is_same<T, at::BFloat16>::value && use16 &&
-                             which == PrepKernel::kCompact && !sc.bf16_wk();
+  // (fp32 inputs only, and 2 copy stages: only then does a compact block fit beside a split walk
+  // block, the static_assert below; the stage knob read here as launch_state16 reads it)
+  const bool two_stages = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE16_STAGES", {"2", "3", "4"}) == 0;
+  const bool split_overlap = overlap32_wanted && std::is_same<T, float>::value && use16 &&
+                             which == PrepKernel::kCompact && !sc.bf16_wk() && two_stages;
   bool overlap = overlap_choice != Overlap::kOff && (fused || split_overlap) && C > 0 &&
                  plan.n_seqs * H * (V / gd16::kCols) < sm_count(q.device().index()) && after_prep == nullptr;
   if (overlap && !serial) {
@@ -1860,12 +1867,26 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         return;
       }
     }
-    if (overlap) {
-      f(gd_prep_compact_kernel<T, kP, true>);
-    } else {
-      f(gd_prep_compact_kernel<T, kP>);
+    if constexpr (std::is_same<T, float>::value) {
+      if (overlap) {
+        f(gd_prep_compact_kernel<T, kP, true>);
+        return;
+      }
     }
+    f(gd_prep_compact_kernel<T, kP>);  // (overlapped only for fp32: split_overlap)
   };
+  // internal checks, here: nothing may throw between the overlapped walk's launch and the
+  // transform's (the walk would wait on flags that never come)
+  TORCH_CHECK(C == 0 || prepared == nullptr || which == PrepKernel::kBf16 ||
+                  (which == PrepKernel::kCompact && std::is_same<T, float>::value && K == kC),
+              "chunk_gated_delta: internal error: raw inputs given to a transform without the in-op preparation");
+  // every one of qe, kdec, W and A has a destination (gd_prep16 writes each where given)
+  TORCH_CHECK(C == 0 || which != PrepKernel::kBf16 ||
+                  ((f32_or_null(sc.qe) != nullptr || sc.qe16.defined()) &&
+                   (f32_or_null(sc.kdec) != nullptr || sc.kdec16.defined()) &&
+                   (f32_or_null(sc.w) != nullptr || sc.w16.defined()) &&
+                   (f32_or_null(sc.A) != nullptr || sc.A16.defined())),
+              "chunk_gated_delta: internal error: a transform output without a destination");
   at::Tensor ready;  // the transform's flags, [H][ready_ld] bytes (gd_prep16_kernel)
   const int ready_ld = static_cast<int>((C + 15) / 16 * 16);
   int carveout = cudaSharedmemCarveoutDefault;  // of the walk and the transform (overlap_carveout)
@@ -1922,21 +1943,12 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           prepared != nullptr && prepared->gate);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
-    TORCH_CHECK(prepared == nullptr || which == PrepKernel::kBf16 ||
-                    (which == PrepKernel::kCompact && std::is_same<T, float>::value && K == kC),
-                "chunk_gated_delta: internal error: raw inputs given to a transform without the in-op preparation");
     if constexpr (std::is_same<T, at::BFloat16>::value) {
       if (which == PrepKernel::kBf16) {
         using gdprep16::E;
         // g is contiguous (kernel_inputs; the prepared op's raw gate likewise), so its rows of
         // 64 are 128- or 256-byte aligned
         const bool tiled_solve = solve != Solve::kRows;
-        // every one of qe, kdec, W and A has a destination (gd_prep16 writes each where given)
-        TORCH_CHECK((f32_or_null(sc.qe) != nullptr || sc.qe16.defined()) &&
-                        (f32_or_null(sc.kdec) != nullptr || sc.kdec16.defined()) &&
-                        (f32_or_null(sc.w) != nullptr || sc.w16.defined()) &&
-                        (f32_or_null(sc.A) != nullptr || sc.A16.defined()),
-                    "chunk_gated_delta: internal error: a transform output without a destination");
         auto launch16 = [&](auto kernel, const auto* gate_in) {
           allow_smem(kernel, gdprep16::Smem::kBytes);
           prefer_carveout(kernel, carveout);

@@ -209,7 +209,7 @@ __device__ __forceinline__ void wait_group() {
 // columns of chunk it + 1's: disjoint addresses).
 // ready (the forward pass: kW16, HORIZONSTREAM_GD_OVERLAP, or kSplit, HORIZONSTREAM_GD_OVERLAP32,
 // whose flags the compact transform sets; an extra barrier per step there, the copies being
-// issued at the top of the step): [H][ready_ld] byte flags that gd_prep16, running at
+// issued at the top of the step; compiled only into those forms): [H][ready_ld] byte flags that gd_prep16, running at
 // the same time on another stream, sets when a (chunk, head)'s scratch is complete: thread 0
 // waits for a chunk's flag (acquire) before the barrier after which the block copies that
 // chunk, so the walk follows the transform chunk by chunk instead of starting after it. One
@@ -331,7 +331,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   int64_t known_ready = -1;  // thread 0: the flags of chunks chunk_at(it) … known_ready were seen set
   // (ready: the transform of chunk `it` is complete; thread 0 waits, a barrier follows)
   auto wait_ready = [&](int64_t it) {
-    if (!kReverse && ready != nullptr && threadIdx.x == 0) {
+    if ((kW16 || kSplit) && !kReverse && ready != nullptr && threadIdx.x == 0) {
       const int64_t c = chunk_at(it);  // (increasing with it: the forward walk)
       if (c <= known_ready) return;
       const int64_t base = c & ~int64_t{15};
@@ -361,7 +361,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   };
   // chunks 0 … kStages − 2 in flight before the walk; one commit group per chunk, so that
   // "all but the newest kStages − 1 groups done" means this chunk's copies are done
-  if (!kReverse && ready != nullptr) {
+  if ((kW16 || kSplit) && !kReverse && ready != nullptr) {
     for (int64_t it = 0; it < kStages - 1 && it < count; ++it) wait_ready(it);
     __syncthreads();
   }
@@ -403,7 +403,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
     } else if (ahead < count) {
       // (ready, the split forward pass of HORIZONSTREAM_GD_OVERLAP32: thread 0 waits for the
       // chunk's flag, the barrier orders that before every thread's copies)
-      if (!kReverse && ready != nullptr) {
+      if (kSplit && !kReverse && ready != nullptr) {
         wait_ready(ahead);
         __syncthreads();
       }
