@@ -60,7 +60,8 @@ export PYTHONUNBUFFERED=1
 export TRITON_CACHE_DIR="$PWD/.triton_cache" TRITON_CACHE_AUTOTUNING=1
 export TORCHINDUCTOR_CACHE_DIR="$PWD/.inductor_cache"
 mkdir -p "$TRITON_CACHE_DIR" "$TORCHINDUCTOR_CACHE_DIR"
-# fla's Triton autotuning results from earlier H100 runs (benchmarks/triton_autotune_h100.tar.gz,
+# fla's Triton autotuning results from earlier runs (benchmarks/triton_autotune_h100.tar.gz: H100
+# runs, and one fp32 backward kernel tuned on an H200 in run 30,
 # committed: a few KB of *.autotune.json) seed the cache, so that fla's first call of a shape
 # picks its configuration without re-timing every candidate (its fp32 backward took > 250 s of
 # a call to autotune, and cut the row). Files already in .triton_cache are kept. Triton still
