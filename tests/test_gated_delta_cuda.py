@@ -76,11 +76,15 @@ def _inputs(B, T, H, K, V, strength, dtype, seed, n_states=None, gate_mode="plai
 PACKED_LENS = [70, 0, 1, 128, 63, 200]
 
 
-def _packed(seed, dtype=torch.bfloat16, K=64, V=64):
-    """cu_seqlens over PACKED_LENS and _inputs for them (B = 1, H = 2, one initial state per
-    sequence): (cu, [q, k, v, g, beta, h0])."""
-    cu = torch.tensor([0] + list(torch.tensor(PACKED_LENS).cumsum(0)), device="cuda")
-    return cu, _inputs(1, sum(PACKED_LENS), 2, K, V, 1.0, dtype, seed=seed, n_states=len(PACKED_LENS))
+def _packed(seed, dtype=torch.bfloat16, K=64, V=64, lens=PACKED_LENS, strength=1.0):
+    """cu_seqlens over `lens` (PACKED_LENS) and _inputs for them (B = 1, H = 2, one initial state
+    per sequence): (cu, [q, k, v, g, beta, h0])."""
+    cu = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
+    return cu, _inputs(1, sum(lens), 2, K, V, strength, dtype, seed=seed, n_states=len(lens))
+
+
+# a pack of long sequences (over 512 tokens each on average: the saved scratch takes it)
+LONG_PACKED_LENS = [2000, 0, 1, 500, 63]
 
 
 def _cuda_kernels_run(fn):
@@ -1251,9 +1255,7 @@ def test_saving_backward_is_the_recomputing_backward(monkeypatch, case):
     xs = _inputs(B, T, H, K, V, strength, dtype, seed=200 + case, gate_mode=mode)
     # a pack of long sequences (≥ 512 tokens each on average: the saving pair) and PACKED_LENS
     # (shorter: the recomputing pair, whose scratch the row bound would oversize)
-    lens = [2000, 0, 1, 500, 63]
-    cu_long = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
-    long_pack = _inputs(1, sum(lens), 2, K, V, strength, dtype, seed=220 + case, n_states=len(lens))
+    cu_long, long_pack = _packed(220 + case, dtype=dtype, K=K, V=V, lens=LONG_PACKED_LENS, strength=strength)
     cu, packed = _packed(210 + case, dtype=dtype, K=K, V=V)
     for inputs, cu_in, saving in ((xs, None, True), (long_pack, cu_long, True), (packed, cu, False)):
         off = _outputs_and_grads(monkeypatch, inputs, cu_in, {**env, SAVE: "off"})
@@ -1362,9 +1364,8 @@ def test_overlap32_is_the_forward_without_it(monkeypatch):
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE32", "bf16x3")
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
     cu, packed = _packed(260, dtype=torch.float32)
-    lens = [2000, 0, 1, 500, 63]  # long sequences: the saved scratch applies to the pack too
-    cu_long = torch.tensor([0] + list(torch.tensor(lens).cumsum(0)), device="cuda")
-    long_pack = _inputs(1, sum(lens), 2, 64, 64, 0.5, torch.float32, seed=263, n_states=len(lens))
+    # long sequences: the saved scratch applies to the pack too
+    cu_long, long_pack = _packed(263, dtype=torch.float32, lens=LONG_PACKED_LENS, strength=0.5)
     cases = [(_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=261), None),
              (_inputs(2, 300, 2, 64, 32, 0.5, torch.float32, seed=262, gate_mode="resets"), None),
              (packed, cu), (long_pack, cu_long)]

@@ -53,6 +53,7 @@
 #include <c10/cuda/CUDAStream.h>
 #include <torch/library.h>
 
+#include <array>
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
@@ -1517,13 +1518,16 @@ bool want_bwd_two_streams() {
 // forward and reverse (gated_delta_state16.cuh says why more may pay). The same arithmetic in
 // the same order at every value, so the same states bit for bit. Read at every launch;
 // anything else is an error.
+int state16_stages() {
+  return 2 + env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE16_STAGES", {"2", "3", "4"});
+}
 template <typename F>
 void with_state16_stages(F&& launch) {
-  switch (env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE16_STAGES", {"2", "3", "4"})) {
-    case 1:
+  switch (state16_stages()) {
+    case 3:
       launch(std::integral_constant<int, 3>{});
       break;
-    case 2:
+    case 4:
       launch(std::integral_constant<int, 4>{});
       break;
     default:
@@ -1842,10 +1846,9 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   // the split walk beside the compact transform (fp32 inputs, HORIZONSTREAM_GD_OVERLAP32)
   const bool overlap32_wanted = want_overlap32();
   // (fp32 inputs only, and 2 copy stages: only then does a compact block fit beside a split walk
-  // block, the static_assert below; the stage knob read here as launch_state16 reads it)
-  const bool two_stages = env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE16_STAGES", {"2", "3", "4"}) == 0;
+  // block, the static_assert above)
   const bool split_overlap = overlap32_wanted && std::is_same<T, float>::value && use16 &&
-                             which == PrepKernel::kCompact && !sc.bf16_wk() && two_stages;
+                             which == PrepKernel::kCompact && !sc.bf16_wk() && state16_stages() == 2;
   bool overlap = overlap_choice != Overlap::kOff && (fused || split_overlap) && C > 0 &&
                  plan.n_seqs * H * (V / gd16::kCols) < sm_count(q.device().index()) && after_prep == nullptr;
   if (overlap && !serial) {
@@ -2012,21 +2015,28 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
 
 // The chunked forward on kernel-ready inputs (q, k, v contiguous; g and β contiguous fp32, or
 // with `prepared` the raw q, k and gate of chunk_gated_delta_prepared_fwd): the plan, the
-// passes of run_forward_passes, then the output kernel.
+// passes of run_forward_passes, then the output kernel. keep (chunk_gated_delta_fwd_saving):
+// the forward that also writes the backward's fp32 scratch into *keep, with keep->rows chunk
+// rows (saved_chunk_rows; left unallocated where no pass runs).
 template <typename T>
 std::tuple<at::Tensor, at::Tensor> chunked_forward(const char* op, const Shapes& s, const at::Tensor& q,
                                                    const at::Tensor& k, const at::Tensor& v, const at::Tensor& g,
                                                    const at::Tensor& beta, double scale,
                                                    const std::optional<at::Tensor>& h0_,
-                                                   const std::optional<at::Tensor>& cu, const Prepared* prepared) {
+                                                   const std::optional<at::Tensor>& cu, const Prepared* prepared,
+                                                   Scratch* keep = nullptr) {
   const Plan plan = make_plan(op, s.B, s.T, cu, q.device(), kC);
+  TORCH_CHECK(keep == nullptr || plan.n_chunks <= keep->rows, op, ": internal error: ", plan.n_chunks,
+              " chunks over the bound ", keep ? keep->rows : 0);
   const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
   at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
   if (plan.n_seqs * s.H == 0) return {o, final_state};
-  Scratch sc;
-  const bool o_written =
-      run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, false, false, {}, prepared, true, &o);
+  Scratch local;
+  Scratch& sc = keep != nullptr ? *keep : local;
+  const bool saving = keep != nullptr;
+  const bool o_written = run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, saving, false,
+                                               {}, prepared, true, &o, saving);
   if (plan.n_chunks > 0 && !o_written) {
     gd_output_kernel<T, kPreciseFor<T>><<<dim3(plan.n_chunks, s.H, (s.V + kC - 1) / kC), kThreads, kPairSmem,
                                           c10::cuda::getCurrentCUDAStream()>>>(
@@ -2127,6 +2137,11 @@ std::tuple<at::Tensor, at::Tensor> chunk_gated_delta_prepared_fwd_cuda(
 constexpr int kSavedCount = 10;
 constexpr const char* kSavedNames[kSavedCount] = {"qe", "kdec", "w", "new_v", "A", "gamma", "states", "M", "Tinv", "ke"};
 
+// the Scratch fields of the saved list, in its order
+std::array<at::Tensor*, kSavedCount> saved_fields(Scratch& sc) {
+  return {&sc.qe, &sc.kdec, &sc.w, &sc.u, &sc.A, &sc.gamma, &sc.states, &sc.M, &sc.Tinv, &sc.ke};
+}
+
 // The scratch's chunk rows: the plan's chunks without cu_seqlens (B·⌈T/64⌉); with them the bound
 // ⌊(T_total + 63·N) / 64⌋ ≥ Σ ⌈len_i / 64⌉ (a function of the shapes alone, as the op's fake
 // kernel must be: gated_delta.py; the rows past the plan's chunks are never read).
@@ -2148,7 +2163,7 @@ std::vector<int64_t> saved_shape(int i, int64_t rows, const Shapes& s) {
 // The saved list of a saving forward's scratch (allocated where no pass ran: no sequence or
 // head, nothing to save but the shapes).
 std::vector<at::Tensor> saved_list(Scratch& sc, int64_t rows, const Shapes& s, const at::TensorOptions& fo) {
-  at::Tensor* fields[kSavedCount] = {&sc.qe, &sc.kdec, &sc.w, &sc.u, &sc.A, &sc.gamma, &sc.states, &sc.M, &sc.Tinv, &sc.ke};
+  const std::array<at::Tensor*, kSavedCount> fields = saved_fields(sc);
   std::vector<at::Tensor> out;
   for (int i = 0; i < kSavedCount; ++i) {
     const std::vector<int64_t> shape = saved_shape(i, rows, s);
@@ -2174,31 +2189,13 @@ std::tuple<at::Tensor, at::Tensor, std::vector<at::Tensor>> chunk_gated_delta_fw
   const Shapes s = check_inputs(op, q_, k_, v_, g_, beta_);
   const c10::cuda::CUDAGuard guard(q_.device());
   const Inputs in = kernel_inputs(q_, k_, v_, g_, beta_);
-  const Plan plan = make_plan(op, s.B, s.T, cu, in.q.device(), kC);
-  const int64_t rows = saved_chunk_rows(s, cu);
-  TORCH_CHECK(plan.n_chunks <= rows, op, ": internal error: ", plan.n_chunks, " chunks over the bound ", rows);
-  const int64_t pairs = plan.n_seqs * s.H;
-  const auto fo = in.q.options().dtype(at::kFloat);
-  const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, in.q);
-  at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, fo);
-  at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, in.v.options());
   Scratch sc;
-  sc.rows = rows;
-  if (pairs > 0) {
-    dispatch(in.q.scalar_type(), [&](auto tag) {
-      using T = decltype(tag);
-      const bool o_written = run_forward_passes<T>(in.q, in.k, in.v, in.g, in.beta, scale, plan, s, h0, final_state,
-                                                   sc, true, false, {}, nullptr, true, &o, true);
-      if (plan.n_chunks > 0 && !o_written) {
-        gd_output_kernel<T, kPreciseFor<T>><<<dim3(plan.n_chunks, s.H, (s.V + kC - 1) / kC), kThreads, kPairSmem,
-                                              c10::cuda::getCurrentCUDAStream()>>>(
-            sc.qe.data_ptr<float>(), sc.A.data_ptr<float>(), sc.u.data_ptr<float>(), sc.states.data_ptr<float>(),
-            plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, o.data_ptr<T>());
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-      }
-    });
-  }
-  return {o, final_state, saved_list(sc, rows, s, fo)};
+  sc.rows = saved_chunk_rows(s, cu);
+  std::tuple<at::Tensor, at::Tensor> out;
+  dispatch(in.q.scalar_type(), [&](auto tag) {
+    out = chunked_forward<decltype(tag)>(op, s, in.q, in.k, in.v, in.g, in.beta, scale, h0_, cu, nullptr, &sc);
+  });
+  return {std::get<0>(out), std::get<1>(out), saved_list(sc, sc.rows, s, in.q.options().dtype(at::kFloat))};
 }
 
 // what check_saved found: shape, dtype, device, contiguity, alignment
@@ -2270,8 +2267,7 @@ Grads chunked_backward(const char* op, const at::Tensor& q_, const at::Tensor& k
       const bool states16 = kSplitStates ? split_states : bwd_states16;
       Scratch sc;
       if (saved != nullptr) {
-        at::Tensor* fields[kSavedCount] = {&sc.qe, &sc.kdec, &sc.w,      &sc.u,    &sc.A,
-                                           &sc.gamma, &sc.states, &sc.M, &sc.Tinv, &sc.ke};
+        const std::array<at::Tensor*, kSavedCount> fields = saved_fields(sc);
         for (int i = 0; i < kSavedCount; ++i) *fields[i] = (*saved)[i];
       }
       at::Tensor final_state = at::empty({plan.n_seqs, H, K, V}, fo);
