@@ -464,10 +464,11 @@ TWO_OP_PREPARE_ROW = "horizonstream (two-op prepare)"  # forward only: the backw
 PREPARE_BWD_ROW = "horizonstream (bwd: scalar prepare backward)"  # fwd+bwd only: the forward is the default's
 RECOMPUTING_BWD_ROW = "horizonstream (bwd: recomputed scratch)"  # fwd+bwd only: the forward is the default's
 # the fp32 in-op preparation inside the compact transform (opt-in, HORIZONSTREAM_GD_FUSED_PREPARE32;
-# forward only: calls with gradients keep the prepare op), alone and with the fp32 overlap
+# forward only: calls with gradients keep the prepare op), alone and with the split walk's fused
+# output (opt-in, HORIZONSTREAM_GD_FUSED_OUTPUT32)
 FUSED_PREPARE32_ROW = "horizonstream (fp32 fused prepare)"
-OVERLAP32_PREPARE32_ROW = "horizonstream (fp32 overlap + fused prepare)"
-FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW, OVERLAP32_PREPARE32_ROW)
+OUTPUT32_PREPARE32_ROW = "horizonstream (fp32 fused output + fused prepare)"
+FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW, OUTPUT32_PREPARE32_ROW)
 GD_CPU_REFERENCE_MAX_TOKENS = 2048
 
 
@@ -610,17 +611,21 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                               lambda s: fits_split(s) and not auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE32", "bf16x3")))
                 impls.append(("horizonstream (3xTF32 state passes)", call(chunk_gated_delta, fla_kw),
                               lambda s: fits_split(s) and auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE32", "tf32")))
-                # the split state pass beside the compact transform on flags (opt-in,
-                # HORIZONSTREAM_GD_OVERLAP32; fp32 inputs, where the split pass runs and its blocks
-                # are fewer than the SMs)
+                # fp32 inputs: the split state pass after the compact transform instead of beside
+                # it on flags (HORIZONSTREAM_GD_OVERLAP32, on by default since run 31, where the split
+                # pass runs and its blocks are fewer than the SMs); the in-op preparation inside
+                # the transform and the split walk's fused output (both opt-in)
                 if dtype == torch.float32:
                     overlaps32 = lambda s: fits_split(s) and auto_narrow(s) and s[0] * s[2] * s[4] // 16 < sms  # noqa: E731
-                    impls.append(("horizonstream (fp32 overlap)", call(chunk_gated_delta, fla_kw), overlaps32, 3,
-                                  ("HORIZONSTREAM_GD_OVERLAP32", "on")))
+                    impls.append(("horizonstream (fp32 no overlap)", call(chunk_gated_delta, fla_kw), overlaps32, 3,
+                                  ("HORIZONSTREAM_GD_OVERLAP32", "off")))
                     impls.append((FUSED_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
                                   ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
-                    impls.append((OVERLAP32_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), overlaps32, 3,
-                                  ("HORIZONSTREAM_GD_OVERLAP32", "on"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
+                    splits = lambda s: fits_split(s) and auto_narrow(s)  # noqa: E731
+                    impls.append(("horizonstream (fp32 fused output)", call(chunk_gated_delta, fla_kw), splits, 3,
+                                  ("HORIZONSTREAM_GD_FUSED_OUTPUT32", "on")))
+                    impls.append((OUTPUT32_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), splits, 3,
+                                  ("HORIZONSTREAM_GD_FUSED_OUTPUT32", "on"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
                 # the fp32-gate transforms' solve along rows (auto's since run 28: by register
                 # tiles; the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,

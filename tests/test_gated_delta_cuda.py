@@ -1005,7 +1005,7 @@ def test_the_defaults_bf16(monkeypatch):
 def test_the_defaults_fp32_and_fp16(monkeypatch, dtype):
     require_kernel("cuda")
     for var in ("HORIZONSTREAM_GD_FUSED_OUTPUT", "HORIZONSTREAM_GD_OVERLAP", "HORIZONSTREAM_GD_STATE32",
-                "HORIZONSTREAM_GD_PREP"):
+                "HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_OVERLAP32"):
         monkeypatch.delenv(var, raising=False)
     xs = _inputs(1, 300, 2, 64, 64, 1.0, dtype, seed=103)
     _, names = _cuda_kernels_run(lambda: _check(dtype, *xs))
@@ -1014,6 +1014,9 @@ def test_the_defaults_fp32_and_fp16(monkeypatch, dtype):
     assert not any("gd_state_kernel" in n for n in names), names
     compact = any("gd_prep_compact_kernel" in n for n in names)
     assert compact == (dtype == torch.float32), names
+    # fp32: the split walk beside the flagged compact transform (GD_OVERLAP32, on since run 31)
+    flags = any("FillFunctor<unsigned char>" in n for n in names)
+    assert flags == (dtype == torch.float32), names
     cu, packed = _packed(104, dtype=dtype)
     _check(dtype, *packed, cu=cu)
     _check(dtype, *_inputs(2, 300, 2, 64, 64, 0.5, dtype, seed=105, gate_mode="resets"))
@@ -1346,7 +1349,7 @@ def test_saving_rejects_bad_saved_lists_and_values(monkeypatch):
         assert len([n for n in names if "gd_prep16_kernel" in n]) == transforms, (save, names)
 
 
-# HORIZONSTREAM_GD_OVERLAP32=on (opt-in): fp32 inputs' split state pass beside the compact
+# HORIZONSTREAM_GD_OVERLAP32=on (the default since run 31): fp32 inputs' split state pass beside the compact
 # transform, following its byte flags: the same output, final state and gradients bit for bit as
 # off (the same kernels' values; the walk only waits), at the release width (64 walk blocks),
 # with resets and packed (short sequences, and long ones that take the saved scratch), with
@@ -1408,7 +1411,76 @@ def test_overlap32_is_the_forward_without_it(monkeypatch):
         if dtype == torch.float16:
             assert not flags(names), (env, names)
     monkeypatch.setenv(OV32, "yes")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OVERLAP32 must be off or on, got 'yes'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OVERLAP32 must be on or off, got 'yes'"):
+        hk.chunk_gated_delta(*xs[:5])
+
+
+# HORIZONSTREAM_GD_FUSED_OUTPUT32=on (opt-in): fp32 inputs' split walk computes O itself (bf16x3
+# products, written in fp32) and no gd_output_kernel runs: O within the fp32 bound of the fp64
+# recurrence (gradients too) and close to off's; the final state, and with gradients every
+# gradient, bit for bit off's (the recurrence's products are the same instructions; the
+# backward reads the same saved scratch, or recomputes it); with the overlap (the walk beside
+# the flagged transform) and without, serial, at 3 copy stages, dense with T off the chunk
+# grid, resets, packed (short and long sequences), with and without the saved scratch; the
+# TF32 state pass, fp16 and bf16 inputs are not affected; a bad value raises.
+FO32 = "HORIZONSTREAM_GD_FUSED_OUTPUT32"
+
+
+def test_fused_output32_is_the_split_walk_with_its_output(monkeypatch):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE32", "bf16x3")
+    cu, packed = _packed(270, dtype=torch.float32)
+    cu_long, long_pack = _packed(271, dtype=torch.float32, lens=LONG_PACKED_LENS, strength=0.5)
+    cases = [(_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=272), None),
+             (_inputs(2, 301, 2, 64, 32, 0.5, torch.float32, seed=273, gate_mode="resets"), None),
+             (_inputs(1, 190, 3, 64, 48, 8.0, torch.float32, seed=274), None),
+             (packed, cu), (long_pack, cu_long)]
+
+    def forward(choice, xs, cu_in, **env):
+        with monkeypatch.context() as mp:
+            for key, val in {FO32: choice, **env}.items():
+                mp.setenv(key, val)
+            with torch.no_grad():
+                return hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu_in)
+
+    output_kernel = lambda names: any("gd_output_kernel" in n for n in names)  # noqa: E731
+    envs = ({"HORIZONSTREAM_GD_OVERLAP": "off"}, {"HORIZONSTREAM_GD_OVERLAP": "on"},
+            {"HORIZONSTREAM_GD_OVERLAP": "serial"}, {"HORIZONSTREAM_GD_STATE16_STAGES": "3"})
+    for n_case, (xs, cu_in) in enumerate(cases):
+        for env in envs if n_case < 2 else envs[:2]:
+            off, names = _cuda_kernels_run(lambda: forward("off", xs, cu_in, **env))
+            assert output_kernel(names), names
+            got, names = _cuda_kernels_run(lambda: forward("on", xs, cu_in, **env))
+            assert not output_kernel(names) and _state16_launches(names) == (0, 1), (env, names)
+            assert got[0].dtype == torch.float32 and torch.isfinite(got[0]).all()
+            assert torch.equal(got[1], off[1]), env
+            assert rel_err(got[0], off[0]) < 2e-5, (env, rel_err(got[0], off[0]))
+        # against the fp64 recurrence, gradients included (the default saved scratch, and without)
+        with monkeypatch.context() as mp:
+            mp.setenv(FO32, "on")
+            mp.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
+            for save in ("on", "off"):
+                mp.setenv(SAVE, save)
+                _check(torch.float32, *xs, cu=cu_in)
+        for save in ("on", "off"):
+            want = _outputs_and_grads(monkeypatch, xs, cu_in, {FO32: "off", SAVE: save})
+            got, names = _cuda_kernels_run(lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {FO32: "on", SAVE: save}))
+            assert not output_kernel(names), (save, names)
+            assert rel_err(got[0], want[0]) < 2e-5, save
+            for a, b in zip(got[1:], want[1:]):
+                assert torch.equal(a, b), save
+    # the TF32 state pass (its output kernel stays), fp16 and bf16 inputs: nothing changes
+    xs = cases[1][0]
+    off = forward("off", xs, None, HORIZONSTREAM_GD_STATE32="tf32")
+    got, names = _cuda_kernels_run(lambda: forward("on", xs, None, HORIZONSTREAM_GD_STATE32="tf32"))
+    assert output_kernel(names) and torch.equal(got[0], off[0]) and torch.equal(got[1], off[1])
+    for dtype in (torch.float16, torch.bfloat16):
+        ys = [x.to(dtype) if x.dtype == torch.float32 and i < 3 else x for i, x in enumerate(xs)]
+        off = forward("off", ys, None)
+        got = forward("on", ys, None)
+        assert torch.equal(got[0], off[0]) and torch.equal(got[1], off[1]), dtype
+    monkeypatch.setenv(FO32, "yes")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_FUSED_OUTPUT32 must be off or on, got 'yes'"):
         hk.chunk_gated_delta(*xs[:5])
 
 

@@ -1271,6 +1271,8 @@ static_assert(3 * (kPrepSmemCompact + 1024) <= 228 * 1024, "the compact prep lay
 // (HORIZONSTREAM_GD_OVERLAP32: a compact block beside a 2-stage split walk block)
 static_assert(gd16::smem_bytes<false, 2, true, false, false>() + 1024 + kPrepSmemCompact + 1024 <= 228 * 1024,
               "a compact transform block beside a 2-stage split walk block");
+static_assert(gd16::smem_bytes<false, 2, true, false, true>() == gd16::smem_bytes<false, 2, true, false, false>(),
+              "the split walk's fused output (GD_FUSED_OUTPUT32) stages nothing more");
 constexpr size_t kGradSmem = (kTF + 4 * kC) * sizeof(double) + 7 * kTileBytes + 4 * kC * sizeof(float);
 constexpr size_t kPairSmem = 2 * kTileBytes;
 // Two stages (prefetch) when they fit and the grid is too small to hide the copies' latency
@@ -1409,6 +1411,17 @@ bool want_bf16_wk() {
 bool want_fused_output() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_OUTPUT", {"on", "off"}) == 0;
 }
+// HORIZONSTREAM_GD_FUSED_OUTPUT32 = off (default) | on: the same for fp32 inputs where the forward
+// op's state pass is the split one (GD_STATE32, K = 64): the split walk computes O itself, in its
+// bf16x3 precision (gated_delta_state16.cuh, kOut with kSplit, says why), written in fp32, and
+// gd_output_kernel goes, with the fp32 states and new_v it read (they are still written when the
+// forward keeps its scratch for the backward, GD_SAVE_SCRATCH). The final state and the saved
+// scratch are the same bit for bit; O is rounded differently (bf16x3 products instead of
+// gd_output_kernel's 3×TF32 ones). Independent of GD_FUSED_OUTPUT (bf16 inputs). Opt-in until
+// timed (compiled, not yet run). Read at every forward call; anything else is an error.
+bool want_fused_output32() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_OUTPUT32", {"off", "on"}) == 1;
+}
 
 // HORIZONSTREAM_GD_OVERLAP = on (default) | off | force: where the fused output
 // runs (above) and the state pass's blocks are fewer than the SMs (the release shape: 64 blocks
@@ -1454,7 +1467,7 @@ Overlap want_overlap() {
 // fp32 inputs, the compact transform rows → tiled): release forward 3.081 → 3.001 ms, fwd+bwd
 // 10.394 → 10.290; (8, 2048) 1.211 → 1.173, 4.749 → 4.667. Read at every call; anything else
 // is an error.
-// HORIZONSTREAM_GD_OVERLAP32 = off (default) | on: GD_OVERLAP's walk beside the transform for
+// HORIZONSTREAM_GD_OVERLAP32 = on (default) | off: GD_OVERLAP's walk beside the transform for
 // fp32 inputs: the compact transform (gd_prep_compact_kernel, auto's for fp32) in a 1-D
 // chunk-major grid setting byte flags, and the split state pass (bf16x3, GD_STATE32) launched
 // first on the high-priority stream, following the flags; the output kernel after it. Where
@@ -1463,8 +1476,9 @@ Overlap want_overlap() {
 // pass (~1.2 ms) one after the other (runs 23–30). Residency: a split walk block takes 124 KB
 // of shared memory at 2 copy stages, so one compact block (69 KB) fits beside it (three
 // elsewhere; with 3 or 4 stages none would, so the overlap is off there). The same values bit
-// for bit. Opt-in until timed (compiled, not yet run). Read at every forward call;
-// anything else is an error.
+// for bit. Run 31 (H200, fp32, ms, off → on): release forward 2.972 → 2.415 (predicted ~2.5),
+// fwd+bwd 8.892 → 8.386; its test passed (the same values bit for bit as off). Read at every
+// forward call; anything else is an error.
 // HORIZONSTREAM_GD_FUSED_PREPARE32 = off (default) | on: chunk_gated_delta_prepared_fwd (calls
 // without gradients, GD_FUSED_PREPARE) for fp32 inputs with K = 64 and an fp32 gate does the in-op
 // norm and gate inside the compact transform (prep_body's kPrepared) instead of as
@@ -1476,7 +1490,7 @@ bool want_fused_prepare32() {
 }
 
 bool want_overlap32() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP32", {"off", "on"}) == 1;
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP32", {"on", "off"}) == 0;
 }
 
 enum class Solve { kAuto, kTiled, kRows };
@@ -1538,20 +1552,21 @@ void with_state16_stages(F&& launch) {
 // gd_state16_kernel<kReverse> over the plan's (sequence, head) pairs and 16-column tiles, with
 // the HORIZONSTREAM_GD_STATE16_STAGES copy stages (arguments: gated_delta_state16.cuh); split:
 // its bf16x3 form (fp32 and fp16 inputs, HORIZONSTREAM_GD_STATE32).
-// P and Qm are bf16 (kW16) when w16, else fp32. fused: the forward pass's kOut form (w16 only;
-// sc's qe16 and A16, the plan's chunk table, O written to o). carveout: the kernel's preferred
+// P and Qm are bf16 (kW16) when w16, else fp32. fused: the forward pass's kOut form (o given;
+// with w16, sc's bf16 qe16 and A16 and a bf16 o; with split, the fp32 qe and A and an fp32 o;
+// the plan's chunk table). carveout: the kernel's preferred
 // shared-memory carveout (overlap_carveout when overlapped, else the driver's choice). trace:
 // HORIZONSTREAM_GD_TRACE's per-block record (gd_state16_kernel), or nullptr.
 template <bool kReverse>
 void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, const void* P, const void* Qm,
                     float* X, const float* Y, const float* gamma, const float* start, float* saved, float* finish,
-                    bool split = false, bool w16 = false, const gd16::E* qe16 = nullptr, const gd16::E* A16 = nullptr,
-                    gd16::E* o = nullptr, const unsigned char* ready = nullptr, int ready_ld = 0,
+                    bool split = false, bool w16 = false, const void* qe_out = nullptr, const void* A_out = nullptr,
+                    void* o = nullptr, const unsigned char* ready = nullptr, int ready_ld = 0,
                     int carveout = cudaSharedmemCarveoutDefault, unsigned long long* trace = nullptr) {
   TORCH_CHECK(!(split && w16), "chunk_gated_delta: internal error: the split state pass takes fp32 W and kdec");
   const bool fused = o != nullptr;
-  TORCH_CHECK(!fused || (w16 && !kReverse && qe16 != nullptr && A16 != nullptr),
-              "chunk_gated_delta: internal error: the fused output needs the bf16-W forward pass");
+  TORCH_CHECK(!fused || ((w16 || split) && !kReverse && qe_out != nullptr && A_out != nullptr),
+              "chunk_gated_delta: internal error: the fused output needs the bf16-W or split forward pass");
   TORCH_CHECK(ready == nullptr || (!kReverse && (fused || split)),
               "chunk_gated_delta: internal error: the overlapped walk is the fused or the split forward one");
   const dim3 grid(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
@@ -1564,11 +1579,13 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
     prefer_carveout(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut>, carveout);
     gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut><<<grid, gd16::kNT, bytes, on>>>(
         P, Qm, X, Y, gamma, plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), start, saved,
-        finish, qe16, A16, kOut ? plan.chunks.data_ptr<int64_t>() : nullptr, o, ready, ready_ld, trace);
+        finish, qe_out, A_out, kOut ? plan.chunks.data_ptr<int64_t>() : nullptr, o, ready, ready_ld, trace);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   with_state16_stages([&](auto stages) {
-    if (split) {
+    if (split && fused) {
+      if constexpr (!kReverse) launch(stages, std::true_type{}, std::false_type{}, std::true_type{});
+    } else if (split) {
       launch(stages, std::true_type{}, std::false_type{}, std::false_type{});
     } else if (w16 && fused) {
       if constexpr (!kReverse) launch(stages, std::false_type{}, std::true_type{}, std::true_type{});
@@ -1698,7 +1715,7 @@ PrepKernel choose_prep(const at::Tensor& q, const at::Tensor& k, const at::Tenso
   return PrepKernel::kFp64;
 }
 
-// fused_o (the forward op, HORIZONSTREAM_GD_FUSED_OUTPUT=on): where the fused output applies,
+// fused_o (the forward op, HORIZONSTREAM_GD_FUSED_OUTPUT=on for bf16, GD_FUSED_OUTPUT32=on for fp32): where the fused output applies,
 // the state pass writes O into *fused_o and this returns true (the caller then launches no
 // output kernel); otherwise, and without fused_o, false.
 template <typename T>
@@ -1739,6 +1756,10 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool bf16_wk_fits =
       std::is_same<T, at::BFloat16>::value && which == PrepKernel::kBf16 && use16 && reverse16_fits;
   const bool fused = bf16_wk_fits && fused_wanted && (!for_backward || saving);
+  // the split walk's fused output (fp32 inputs, HORIZONSTREAM_GD_FUSED_OUTPUT32): qe and A stay
+  // fp32 (the walk reads them from L2), no saved states unless saving
+  const bool fused32_wanted = fused_o != nullptr && want_fused_output32();
+  const bool fused32 = std::is_same<T, float>::value && use16 && fused32_wanted && (!for_backward || saving);
   const auto bo = q.options().dtype(at::kBFloat16);
   if (bf16_wk_fits && (bf16_wk_wanted || fused)) {
     sc.w16 = at::empty({C, H, kC, K}, bo);
@@ -1760,7 +1781,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   } else {
     sc.qe = at::empty({R, H, kC, K}, fo);
     sc.A = at::empty({R, H, kC, kC}, fo);
-    sc.states = at::empty({R, H, K, V}, fo);
+    sc.states = at::empty({fused32 && !saving ? 0 : R, H, K, V}, fo);
   }
   // HORIZONSTREAM_GD_TRACE=<file> (a diagnostic; README, horizonstream_kernels/gd_trace.py): where
   // the bf16 transform and the bf16 forward state pass run (not the backward's recomputation),
@@ -1808,10 +1829,12 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     launch_state16<false>(plan, H, V, on, sc.bf16_wk() ? sc.w16.data_ptr() : sc.w.data_ptr(),
                           sc.bf16_wk() ? sc.kdec16.data_ptr() : sc.kdec.data_ptr(), sc.u.data_ptr<float>(), nullptr,
                           sc.gamma.data_ptr<float>(), h0.defined() ? h0.data_ptr<float>() : nullptr,
-                          fused && !saving ? nullptr : sc.states.data_ptr<float>(), final_state.data_ptr<float>(),
-                          !std::is_same<T, at::BFloat16>::value, sc.bf16_wk(), fused ? bf16_ptr(sc.qe16) : nullptr,
-                          fused ? bf16_ptr(sc.A16) : nullptr, fused ? bf16_ptr(*fused_o) : nullptr, ready,
-                          ready_ld, carveout, trace_ptr(walk_trace));
+                          (fused || fused32) && !saving ? nullptr : sc.states.data_ptr<float>(),
+                          final_state.data_ptr<float>(), !std::is_same<T, at::BFloat16>::value, sc.bf16_wk(),
+                          fused ? static_cast<const void*>(bf16_ptr(sc.qe16)) : fused32 ? sc.qe.data_ptr() : nullptr,
+                          fused ? static_cast<const void*>(bf16_ptr(sc.A16)) : fused32 ? sc.A.data_ptr() : nullptr,
+                          fused || fused32 ? fused_o->data_ptr() : nullptr, ready, ready_ld, carveout,
+                          trace_ptr(walk_trace));
   };
   // f(kernel, gate): gd_prep16's instantiation for these inputs (the fp32 log decay, or with
   // `prepared` the raw bf16 or fp32 gate) and its gate pointer (bf16 inputs only)
@@ -1990,12 +2013,12 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       join->join();  // the caller's stream waits for the walk
     }
     write_trace(!serial);
-    return fused;  // (the split walk: the output kernel follows)
+    return fused || fused32;  // (the split walk without its fused output: the output kernel follows)
   }
   if (use16) {
     launch_state16_forward(stream.stream(), nullptr, 0, carveout);
     write_trace(false);
-    return fused;
+    return fused || fused32;
   }
   TORCH_CHECK(!sc.bf16_wk(), "chunk_gated_delta: internal error: bf16 W and kdec for the TF32 state pass");
   by_state_cols(plan.n_seqs * H, q.device(), [&](auto cols) {

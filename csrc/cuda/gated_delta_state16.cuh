@@ -54,6 +54,19 @@
 // already bf16 operands here; qe and A become bf16 as well, the precision class of fla's
 // chunk_fwd_o, which multiplies bf16 q, h and v_new. The states, and so the final state, are
 // those of kW16 bit for bit; O is not gd_output_kernel's (TF32 products on fp32 operands).
+//
+// kOut with kSplit (fp32 inputs; HORIZONSTREAM_GD_FUSED_OUTPUT32): the same output inside the
+// split walk, in its precision: O = qe S_c + A new_v, each product as hi·hi + hi·lo + lo·hi on
+// bf16 pairs, written in fp32. Here the stage is left as it is (W, kdec, U and γ in fp32: a
+// compact transform block, 69 KB, must still fit beside a walk block, GD_OVERLAP32), and each
+// lane loads its own A-fragment values of the chunk's fp32 qe and A (2 × 32 floats: rows r_lo,
+// r_hi; at every k-step columns 2t, 2t + 1, 2t + 8, 2t + 9) from L2 at the top of the step, after
+// the barrier that follows the chunk's flag; they are split into bf16 pairs where the two
+// output products use them, beside the recurrence's products on the same B fragments (S16 and
+// nv16, hi and lo). Why: the fp32 release forward with GD_OVERLAP32 is the compact transform
+// beside this walk (~1.9 ms, the walk waiting on it: it alone takes ~1.2) followed by
+// gd_output_kernel (~0.25): the walk has the slack for the output, and the output kernel's pass
+// over qe, A, the states and new_v (4 × 145 MB) and the walk's writes of the last two go.
 #pragma once
 
 #include <cuda_bf16.h>
@@ -95,9 +108,12 @@ template <bool kW16>
 constexpr int wk_floats() {
   return kW16 ? 2 * (kC * kLdK * static_cast<int>(sizeof(E)) / static_cast<int>(sizeof(float))) : 2 * kC * kC;
 }
+// (kOut changes the stage only with kW16: the split form's output reads qe and A from L2)
 template <bool kReverse, bool kW16, bool kOut = false>
 constexpr int stage_floats() {
-  return wk_floats<kW16>() + (kOut ? 0 : kC * kCols) + kC + (kReverse ? kC * kCols : 0) + (kOut ? wk_floats<true>() : 0);
+  constexpr bool kStagedOut = kOut && kW16;
+  return wk_floats<kW16>() + (kStagedOut ? 0 : kC * kCols) + kC + (kReverse ? kC * kCols : 0) +
+         (kStagedOut ? wk_floats<true>() : 0);
 }
 template <bool kReverse, int kStages, bool kSplit = false, bool kW16 = false, bool kOut = false>
 constexpr size_t smem_bytes() {
@@ -181,6 +197,46 @@ __device__ __forceinline__ void products_shared_b(float (&acc1)[2][4], LoadA1&& 
   }
 }
 
+// The split form's output beside a recurrence product (kOut with kSplit): acc += A · B in split
+// form as product_k64<true> (load_a(frag, ks, offset): hi tile at 0, lo at kLo), and out += X · B
+// with X's A fragments from fp32 values in registers: x[ks] holds this lane's 8 values of k-step
+// ks in the mma's A order (rows g, g + 8; columns 2t, 2t + 1, then 2t + 8, 2t + 9: {r_lo c, r_lo
+// c + 1, r_hi c, r_hi c + 1, r_lo c + 8, r_lo c + 9, r_hi c + 8, r_hi c + 9}), split into bf16
+// pairs here. Both products share each k-step's B fragments (hi and lo). The output's three
+// terms go into `out` directly: that chain feeds nothing in the walk, so its length is not on
+// the serial path.
+template <typename LoadA>
+__device__ __forceinline__ void products_split_out(float (&acc)[2][4], LoadA&& load_a, float (&out)[2][4],
+                                                   const float (&x)[kC / 16][8], const E* B, int b_row, int b_col) {
+  float c_hl[2][4] = {}, c_lh[2][4] = {};
+#pragma unroll
+  for (int ks = 0; ks < kC / 16; ++ks) {
+    uint32_t af[4], al[4], bf[4], bl[4], xh[4], xl[4];
+    load_a(af, ks, 0);
+    load_a(al, ks, kLo);
+    m16::ldsm_x4_trans(bf, B + (ks * 16 + b_row) * kLdN + b_col);
+    m16::ldsm_x4_trans(bl, B + kLo + (ks * 16 + b_row) * kLdN + b_col);
+#pragma unroll
+    for (int r = 0; r < 4; ++r) pack_split<true>(x[ks][2 * r], x[ks][2 * r + 1], xh[r], xl[r]);
+    m16::mma<E>(acc[0], af, bf[0], bf[1]);
+    m16::mma<E>(acc[1], af, bf[2], bf[3]);
+    m16::mma<E>(c_hl[0], af, bl[0], bl[1]);
+    m16::mma<E>(c_hl[1], af, bl[2], bl[3]);
+    m16::mma<E>(c_lh[0], al, bf[0], bf[1]);
+    m16::mma<E>(c_lh[1], al, bf[2], bf[3]);
+    m16::mma<E>(out[0], xh, bf[0], bf[1]);
+    m16::mma<E>(out[1], xh, bf[2], bf[3]);
+    m16::mma<E>(out[0], xh, bl[0], bl[1]);
+    m16::mma<E>(out[1], xh, bl[2], bl[3]);
+    m16::mma<E>(out[0], xl, bf[0], bf[1]);
+    m16::mma<E>(out[1], xl, bf[2], bf[3]);
+  }
+#pragma unroll
+  for (int nt = 0; nt < 2; ++nt)
+#pragma unroll
+    for (int j = 0; j < 4; ++j) acc[nt][j] += c_hl[nt][j] + c_lh[nt][j];
+}
+
 __device__ __forceinline__ void cp16(void* dst, const void* src) {
   asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(m16::smem_addr(dst)), "l"(src) : "memory");
 }
@@ -200,9 +256,10 @@ __device__ __forceinline__ void wait_group() {
 //   saved = dS;  dU = G + kdec dS;  dS ← diag(γ) dS + C − Wᵀ dU,
 // start = the final state's gradient (or nullptr), finish = the initial state's.
 // kW16: P and Qm are bf16 (E), else fp32.
-// kOut (forward, kW16): qe16, A16 [chunk·H + h][64][64] bf16, the chunk table chunks [chunks][4]
-// ({sequence, first token, tokens, ·}, as plan.chunks) and o [tokens][H][V] bf16, written at
-// this block's columns for the chunk's rows. With saved nullptr, X is then read only (new_v is
+// kOut (forward, kW16): qe_, A_ [chunk·H + h][64][64] bf16, the chunk table chunks [chunks][4]
+// ({sequence, first token, tokens, ·}, as plan.chunks) and o_ [tokens][H][V] bf16, written at
+// this block's columns for the chunk's rows; with kSplit instead of kW16, qe_, A_ and o_ are
+// fp32 (K = 64: qe is [·][64][64] too). With saved nullptr, X is then read only (new_v is
 // not written back); with saved given (the forward that keeps its scratch for the backward,
 // HORIZONSTREAM_GD_SAVE_SCRATCH), the entering states go to saved and new_v back into X as in
 // the plain pass (each block writes only its own columns of chunk it's U and reads only its own
@@ -227,15 +284,19 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
                                                          const float* __restrict__ gamma,
                                                          const int64_t* __restrict__ seqs, int H, int V,
                                                          const float* __restrict__ start, float* __restrict__ saved,
-                                                         float* __restrict__ finish, const E* __restrict__ qe16 = nullptr,
-                                                         const E* __restrict__ A16 = nullptr,
+                                                         float* __restrict__ finish, const void* __restrict__ qe_ = nullptr,
+                                                         const void* __restrict__ A_ = nullptr,
                                                          const int64_t* __restrict__ chunks = nullptr,
-                                                         E* __restrict__ o = nullptr,
+                                                         void* __restrict__ o_ = nullptr,
                                                          const unsigned char* __restrict__ ready = nullptr,
                                                          int ready_ld = 0,
                                                          unsigned long long* __restrict__ trace = nullptr) {
   static_assert(!(kSplit && kW16), "the split form takes fp32 operands");
-  static_assert(!kOut || (kW16 && !kReverse), "the fused output is the bf16-W forward pass's");
+  static_assert(!kOut || ((kW16 || kSplit) && !kReverse), "the fused output is the bf16-W or split forward pass's");
+  constexpr bool kOut16 = kOut && kW16, kOut32 = kOut && kSplit;  // (bf16 tiles staged / fp32 from L2)
+  const E* qe16 = static_cast<const E*>(qe_);
+  const E* A16 = static_cast<const E*>(A_);
+  E* o = static_cast<E*>(o_);
   // kW16: a stage's W and kdec slots are [64][72] bf16 tiles, 16-byte aligned (cp.async, ldmatrix)
   static_assert(wk_floats<kW16>() / 2 % 4 == 0 && stage_floats<kReverse, kW16, kOut>() % 4 == 0, "16-byte slots");
   extern __shared__ __align__(16) unsigned char smem[];
@@ -248,7 +309,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   auto st_w = [&](int st) { return stage_base + st * kStage; };
   auto st_k = [&](int st) { return st_w(st) + wk_floats<kW16>() / 2; };
   auto st_u = [&](int st) { return st_w(st) + wk_floats<kW16>(); };
-  auto st_g = [&](int st) { return st_u(st) + (kOut ? 0 : kC * kCols); };  // (kOut: no U slot)
+  auto st_g = [&](int st) { return st_u(st) + (kOut16 ? 0 : kC * kCols); };  // (kOut16: no U slot)
   auto st_y = [&](int st) { return st_g(st) + kC; };  // reverse only
   auto st_w16 = [&](int st) { return reinterpret_cast<E*>(st_w(st)); };  // kW16
   auto st_k16 = [&](int st) { return reinterpret_cast<E*>(st_k(st)); };
@@ -295,7 +356,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
         const int i = idx / (kC / 8), j = 8 * (idx % (kC / 8));
         cp16(st_w16(st) + i * kLdK + j, w + i * kC + j);
         cp16(st_k16(st) + i * kLdK + j, kd + i * kC + j);
-        if constexpr (kOut) {
+        if constexpr (kOut16) {
           cp16(st_q16(st) + i * kLdK + j, qe16 + ch * kC * kC + i * kC + j);
           cp16(st_a16(st) + i * kLdK + j, A16 + ch * kC * kC + i * kC + j);
         }
@@ -308,7 +369,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
         cp16(st_k(st) + 4 * idx, kd + 4 * idx);
       }
     }
-    for (int idx = threadIdx.x; !kOut && idx < kC * kCols / 4; idx += kNT) {
+    for (int idx = threadIdx.x; !kOut16 && idx < kC * kCols / 4; idx += kNT) {
       const int i = idx / (kCols / 4), j = 4 * (idx % (kCols / 4));
       cp16(st_u(st) + i * kCols + j, X + ch * KV + static_cast<int64_t>(i) * V + v0 + j);
       if (kReverse) cp16(st_y(st) + i * kCols + j, Y + ch * KV + static_cast<int64_t>(i) * V + v0 + j);
@@ -379,7 +440,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       dst[nt][0] = lo.x, dst[nt][1] = lo.y, dst[nt][2] = hi.x, dst[nt][3] = hi.y;
     }
   };
-  if (kOut && count > 0) load_u(0, u_cur);
+  if (kOut16 && count > 0) load_u(0, u_cur);
   for (int64_t it = 0; it < count; ++it) {
     const int st = static_cast<int>(it % kStages);
     const int64_t ahead = it + kStages - 1;
@@ -399,7 +460,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       // chunk's products, which every warp has left (the barrier above)
       if (ahead < count) prefetch(ahead, static_cast<int>(ahead % kStages));
       // (chunk it + 1's flag was waited for at this step or before, ahead of a barrier)
-      if (kOut && it + 1 < count) load_u(it + 1, u_nxt);
+      if (kOut16 && it + 1 < count) load_u(it + 1, u_nxt);
     } else if (ahead < count) {
       // (ready, the split forward pass of HORIZONSTREAM_GD_OVERLAP32: thread 0 waits for the
       // chunk's flag, the barrier orders that before every thread's copies)
@@ -424,6 +485,27 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
     }
     if constexpr (!kW16) __syncthreads();  // this chunk's copies visible; every warp past the last chunk's products
     const int64_t ch = chunk_at(it) * H + h;
+    // kOut32: this lane's A-fragment values of the chunk's fp32 qe and A (the chunk's flag was
+    // waited for before an earlier barrier; .cg: from L2), issued now, used by the two products
+    float xq[kC / 16][8], xa[kC / 16][8];
+    if constexpr (kOut32) {
+      const float* qe_c = static_cast<const float*>(qe_) + ch * kC * kC;
+      const float* A_c = static_cast<const float*>(A_) + ch * kC * kC;
+#pragma unroll
+      for (int ks = 0; ks < kC / 16; ++ks)
+#pragma unroll
+        for (int half = 0; half < 2; ++half) {
+          const int col = 16 * ks + 8 * half + 2 * t;
+          const float2 q_lo = __ldcg(reinterpret_cast<const float2*>(qe_c + r_lo * kC + col));
+          const float2 q_hi = __ldcg(reinterpret_cast<const float2*>(qe_c + r_hi * kC + col));
+          const float2 a_lo = __ldcg(reinterpret_cast<const float2*>(A_c + r_lo * kC + col));
+          const float2 a_hi = __ldcg(reinterpret_cast<const float2*>(A_c + r_hi * kC + col));
+          xq[ks][4 * half] = q_lo.x, xq[ks][4 * half + 1] = q_lo.y, xq[ks][4 * half + 2] = q_hi.x,
+          xq[ks][4 * half + 3] = q_hi.y;
+          xa[ks][4 * half] = a_lo.x, xa[ks][4 * half + 1] = a_lo.y, xa[ks][4 * half + 2] = a_hi.x,
+          xa[ks][4 * half + 3] = a_hi.y;
+        }
+    }
     const E* tW = kW16 ? st_w16(st) : sW;  // the operand tiles of this step
     const E* tK = kW16 ? st_k16(st) : sKd;
     // W and kdec to bf16 tiles (kW16: they came as such); S to its bf16 tile and, in fp32, to
@@ -466,7 +548,12 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
     // new_v[16·warp + ·][16 columns] = U − W · S (reverse: dU = G + kdec · dS)
     float acc[2][4] = {};
     float oacc[2][4] = {};  // kOut: this warp's 16 rows of O at the block's columns
-    if constexpr (kOut) {
+    if constexpr (kOut32) {
+      // and O = qe · S_c in split form, on the same B fragments of S16 (hi and lo)
+      products_split_out(
+          acc, [&](uint32_t(&f)[4], int ks, int off) { m16::ldsm_x4(f, tW + off + a_row * kLdK + ks * 16 + a_col); },
+          oacc, xq, sS, b_row, b_col);
+    } else if constexpr (kOut16) {
       // and O = qe · S_c, on the same B fragments of S16
       products_shared_b(
           acc, [&](uint32_t(&f)[4], int ks) { m16::ldsm_x4(f, tW + a_row * kLdK + ks * 16 + a_col); }, oacc,
@@ -483,7 +570,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       const int c = 8 * nt + 2 * t;
       const float* u = st_u(st);
       float n0, n1, n2, n3;
-      if constexpr (kOut) {
+      if constexpr (kOut16) {
         n0 = u_cur[nt][0] - acc[nt][0], n1 = u_cur[nt][1] - acc[nt][1];
         n2 = u_cur[nt][2] - acc[nt][2], n3 = u_cur[nt][3] - acc[nt][3];
       } else if constexpr (kReverse) {
@@ -516,7 +603,27 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
         for (int j = 0; j < 4; ++j) S[nt][j] += y[nt][j];
       }
     }
-    if constexpr (kOut) {
+    if constexpr (kOut32) {
+      // and O += A · new_v in split form, on the same B fragments of nv16 (hi and lo)
+      products_split_out(
+          S,
+          [&](uint32_t(&f)[4], int ks, int off) { m16::ldsm_x4_trans(f, tK + off + (ks * 16 + at_k) * kLdK + at_m); },
+          oacc, xa, sN, b_row, b_col);
+      // O's rows of this chunk, in fp32 (as kOut16 below)
+      const int64_t c_global = chunk_at(it), t0 = chunks[4 * c_global + 1];
+      const int len = static_cast<int>(chunks[4 * c_global + 2]);
+      float* o32 = static_cast<float*>(o_);
+#pragma unroll
+      for (int nt = 0; nt < 2; ++nt) {
+        const int col = v0 + 8 * nt + 2 * t;
+        if (r_lo < len)
+          *reinterpret_cast<float2*>(o32 + ((t0 + r_lo) * H + h) * static_cast<int64_t>(V) + col) =
+              make_float2(oacc[nt][0], oacc[nt][1]);
+        if (r_hi < len)
+          *reinterpret_cast<float2*>(o32 + ((t0 + r_hi) * H + h) * static_cast<int64_t>(V) + col) =
+              make_float2(oacc[nt][2], oacc[nt][3]);
+      }
+    } else if constexpr (kOut16) {
       // and O += A · new_v, on the same B fragments of nv16
       products_shared_b(
           S, [&](uint32_t(&f)[4], int ks) { m16::ldsm_x4_trans(f, tK + (ks * 16 + at_k) * kLdK + at_m); }, oacc,
