@@ -465,9 +465,9 @@ PREPARE_BWD_ROW = "horizonstream (bwd: scalar prepare backward)"  # fwd+bwd only
 RECOMPUTING_BWD_ROW = "horizonstream (bwd: recomputed scratch)"  # fwd+bwd only: the forward is the default's
 # the fp32 in-op preparation inside the compact transform (opt-in, HORIZONSTREAM_GD_FUSED_PREPARE32;
 # forward only: calls with gradients keep the prepare op), alone and with the split walk's fused
-# output (opt-in, HORIZONSTREAM_GD_FUSED_OUTPUT32)
+# output in its direct form (opt-in, HORIZONSTREAM_GD_FUSED_OUTPUT32=direct)
 FUSED_PREPARE32_ROW = "horizonstream (fp32 fused prepare)"
-OUTPUT32_PREPARE32_ROW = "horizonstream (fp32 fused output + fused prepare)"
+OUTPUT32_PREPARE32_ROW = "horizonstream (fp32 fused output direct + fused prepare)"
 FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW, OUTPUT32_PREPARE32_ROW)
 GD_CPU_REFERENCE_MAX_TOKENS = 2048
 
@@ -622,10 +622,12 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                     impls.append((FUSED_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
                                   ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
                     splits = lambda s: fits_split(s) and auto_narrow(s)  # noqa: E731
-                    impls.append(("horizonstream (fp32 fused output)", call(chunk_gated_delta, fla_kw), splits, 3,
-                                  ("HORIZONSTREAM_GD_FUSED_OUTPUT32", "on")))
+                    for choice in ("on", "direct"):
+                        impls.append((f"horizonstream (fp32 fused output{'' if choice == 'on' else ' direct'})",
+                                      call(chunk_gated_delta, fla_kw), splits, 3,
+                                      ("HORIZONSTREAM_GD_FUSED_OUTPUT32", choice)))
                     impls.append((OUTPUT32_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), splits, 3,
-                                  ("HORIZONSTREAM_GD_FUSED_OUTPUT32", "on"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
+                                  ("HORIZONSTREAM_GD_FUSED_OUTPUT32", "direct"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
                 # the fp32-gate transforms' solve along rows (auto's since run 28: by register
                 # tiles; the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,

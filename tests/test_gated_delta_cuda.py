@@ -622,13 +622,13 @@ STATE32_CASES = [
 
 def _state16_kinds(names):
     """The (kSplit, kW16) template arguments of every gd_state16_kernel launch in profiler
-    kernel names (gd_state16_kernel<kReverse, kStages, kSplit, kW16, kOut>)."""
+    kernel names (gd_state16_kernel<kReverse, kStages, kSplit, kW16, kOut, kDirect>)."""
     kinds = []
     for n in names:
         m = re.search(r"gd_state16_kernel<([^>]*)>", n)
         if m:
             args = [a.strip() for a in m.group(1).split(",")]
-            assert len(args) == 5, n
+            assert len(args) == 6, n
             kinds.append((args[2] in ("true", "1"), args[3] in ("true", "1")))
     return kinds
 
@@ -1415,8 +1415,9 @@ def test_overlap32_is_the_forward_without_it(monkeypatch):
         hk.chunk_gated_delta(*xs[:5])
 
 
-# HORIZONSTREAM_GD_FUSED_OUTPUT32=on (opt-in): fp32 inputs' split walk computes O itself (bf16x3
-# products, written in fp32) and no gd_output_kernel runs: O within the fp32 bound of the fp64
+# HORIZONSTREAM_GD_FUSED_OUTPUT32=on / direct (opt-in): fp32 inputs' split walk computes O itself
+# (bf16x3 products, written in fp32; direct: W's and kdec's fragments straight from the fp32
+# stage, the same values bit for bit as on) and no gd_output_kernel runs: O within the fp32 bound of the fp64
 # recurrence (gradients too) and close to off's; the final state, and with gradients every
 # gradient, bit for bit off's (the recurrence's products are the same instructions; the
 # backward reads the same saved scratch, or recomputes it); with the overlap (the walk beside
@@ -1446,29 +1447,39 @@ def test_fused_output32_is_the_split_walk_with_its_output(monkeypatch):
     output_kernel = lambda names: any("gd_output_kernel" in n for n in names)  # noqa: E731
     envs = ({"HORIZONSTREAM_GD_OVERLAP": "off"}, {"HORIZONSTREAM_GD_OVERLAP": "on"},
             {"HORIZONSTREAM_GD_OVERLAP": "serial"}, {"HORIZONSTREAM_GD_STATE16_STAGES": "3"})
+    def direct(names):  # a gd_state16_kernel launch with kDirect
+        args = [[a.strip() for a in m.group(1).split(",")]
+                for m in (re.search(r"gd_state16_kernel<([^>]*)>", n) for n in names) if m]
+        return any(a[5] in ("true", "1") for a in args)
     for n_case, (xs, cu_in) in enumerate(cases):
         for env in envs if n_case < 2 else envs[:2]:
             off, names = _cuda_kernels_run(lambda: forward("off", xs, cu_in, **env))
             assert output_kernel(names), names
             got, names = _cuda_kernels_run(lambda: forward("on", xs, cu_in, **env))
-            assert not output_kernel(names) and _state16_launches(names) == (0, 1), (env, names)
+            assert not output_kernel(names) and _state16_launches(names) == (0, 1) and not direct(names), (env, names)
             assert got[0].dtype == torch.float32 and torch.isfinite(got[0]).all()
             assert torch.equal(got[1], off[1]), env
             assert rel_err(got[0], off[0]) < 2e-5, (env, rel_err(got[0], off[0]))
+            got_d, names = _cuda_kernels_run(lambda: forward("direct", xs, cu_in, **env))
+            assert not output_kernel(names) and direct(names), (env, names)
+            assert torch.equal(got_d[0], got[0]) and torch.equal(got_d[1], got[1]), env
         # against the fp64 recurrence, gradients included (the default saved scratch, and without)
         with monkeypatch.context() as mp:
-            mp.setenv(FO32, "on")
             mp.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
-            for save in ("on", "off"):
-                mp.setenv(SAVE, save)
-                _check(torch.float32, *xs, cu=cu_in)
+            for choice in ("on", "direct"):
+                mp.setenv(FO32, choice)
+                for save in ("on", "off"):
+                    mp.setenv(SAVE, save)
+                    _check(torch.float32, *xs, cu=cu_in)
         for save in ("on", "off"):
             want = _outputs_and_grads(monkeypatch, xs, cu_in, {FO32: "off", SAVE: save})
-            got, names = _cuda_kernels_run(lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {FO32: "on", SAVE: save}))
+            on = _outputs_and_grads(monkeypatch, xs, cu_in, {FO32: "on", SAVE: save})
+            got, names = _cuda_kernels_run(lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {FO32: "direct", SAVE: save}))
             assert not output_kernel(names), (save, names)
             assert rel_err(got[0], want[0]) < 2e-5, save
-            for a, b in zip(got[1:], want[1:]):
-                assert torch.equal(a, b), save
+            assert torch.equal(got[0], on[0]), save
+            for a, b, c in zip(got[1:], want[1:], on[1:]):
+                assert torch.equal(a, b) and torch.equal(c, b), save
     # the TF32 state pass (its output kernel stays), fp16 and bf16 inputs: nothing changes
     xs = cases[1][0]
     off = forward("off", xs, None, HORIZONSTREAM_GD_STATE32="tf32")
@@ -1477,10 +1488,11 @@ def test_fused_output32_is_the_split_walk_with_its_output(monkeypatch):
     for dtype in (torch.float16, torch.bfloat16):
         ys = [x.to(dtype) if x.dtype == torch.float32 and i < 3 else x for i, x in enumerate(xs)]
         off = forward("off", ys, None)
-        got = forward("on", ys, None)
-        assert torch.equal(got[0], off[0]) and torch.equal(got[1], off[1]), dtype
+        for choice in ("on", "direct"):
+            got = forward(choice, ys, None)
+            assert torch.equal(got[0], off[0]) and torch.equal(got[1], off[1]), (dtype, choice)
     monkeypatch.setenv(FO32, "yes")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_FUSED_OUTPUT32 must be off or on, got 'yes'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_FUSED_OUTPUT32 must be off, on or direct, got 'yes'"):
         hk.chunk_gated_delta(*xs[:5])
 
 

@@ -1273,6 +1273,9 @@ static_assert(gd16::smem_bytes<false, 2, true, false, false>() + 1024 + kPrepSme
               "a compact transform block beside a 2-stage split walk block");
 static_assert(gd16::smem_bytes<false, 2, true, false, true>() == gd16::smem_bytes<false, 2, true, false, false>(),
               "the split walk's fused output (GD_FUSED_OUTPUT32) stages nothing more");
+static_assert(gd16::smem_bytes<false, 2, true, false, true, true>() + 1024 + 2 * (kPrepSmemCompact + 1024) <=
+                  228 * 1024,
+              "two compact transform blocks beside a 2-stage direct split walk block (GD_FUSED_OUTPUT32=direct)");
 constexpr size_t kGradSmem = (kTF + 4 * kC) * sizeof(double) + 7 * kTileBytes + 4 * kC * sizeof(float);
 constexpr size_t kPairSmem = 2 * kTileBytes;
 // Two stages (prefetch) when they fit and the grid is too small to hide the copies' latency
@@ -1411,7 +1414,7 @@ bool want_bf16_wk() {
 bool want_fused_output() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_OUTPUT", {"on", "off"}) == 0;
 }
-// HORIZONSTREAM_GD_FUSED_OUTPUT32 = off (default) | on: the same for fp32 inputs where the forward
+// HORIZONSTREAM_GD_FUSED_OUTPUT32 = off (default) | on | direct: the same for fp32 inputs where the forward
 // op's state pass is the split one (GD_STATE32, K = 64): the split walk computes O itself, in its
 // bf16x3 precision (gated_delta_state16.cuh, kOut with kSplit, says why), written in fp32, and
 // gd_output_kernel goes, with the fp32 states and new_v it read (they are still written when the
@@ -1419,8 +1422,14 @@ bool want_fused_output() {
 // scratch are the same bit for bit; O is rounded differently (bf16x3 products instead of
 // gd_output_kernel's 3×TF32 ones). Independent of GD_FUSED_OUTPUT (bf16 inputs). Opt-in until
 // timed (compiled, not yet run). Read at every forward call; anything else is an error.
-bool want_fused_output32() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_OUTPUT32", {"off", "on"}) == 1;
+// direct: the same, with the walk's W and kdec fragments built straight from its fp32 stage
+// (gated_delta_state16.cuh, kDirect: no bf16 tiles of them; 82.5 KB instead of 120.5, so that
+// two compact transform blocks fit beside a walk block under GD_OVERLAP32); the same values bit
+// for bit as on.
+enum class FusedOutput32 { kOff, kOn, kDirect };
+FusedOutput32 want_fused_output32() {
+  return static_cast<FusedOutput32>(
+      env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_OUTPUT32", {"off", "on", "direct"}));
 }
 
 // HORIZONSTREAM_GD_OVERLAP = on (default) | off | force: where the fused output
@@ -1562,7 +1571,10 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
                     float* X, const float* Y, const float* gamma, const float* start, float* saved, float* finish,
                     bool split = false, bool w16 = false, const void* qe_out = nullptr, const void* A_out = nullptr,
                     void* o = nullptr, const unsigned char* ready = nullptr, int ready_ld = 0,
-                    int carveout = cudaSharedmemCarveoutDefault, unsigned long long* trace = nullptr) {
+                    int carveout = cudaSharedmemCarveoutDefault, unsigned long long* trace = nullptr,
+                    bool direct = false) {
+  TORCH_CHECK(!direct || (split && o != nullptr && !kReverse),
+              "chunk_gated_delta: internal error: the direct operands are the split fused output's");
   TORCH_CHECK(!(split && w16), "chunk_gated_delta: internal error: the split state pass takes fp32 W and kdec");
   const bool fused = o != nullptr;
   TORCH_CHECK(!fused || ((w16 || split) && !kReverse && qe_out != nullptr && A_out != nullptr),
@@ -1570,29 +1582,32 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
   TORCH_CHECK(ready == nullptr || (!kReverse && (fused || split)),
               "chunk_gated_delta: internal error: the overlapped walk is the fused or the split forward one");
   const dim3 grid(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
-  auto launch = [&](auto stages, auto split_tag, auto w16_tag, auto out_tag) {
+  auto launch = [&](auto stages, auto split_tag, auto w16_tag, auto out_tag, auto direct_tag) {
     constexpr int kS = decltype(stages)::value;
     constexpr bool kSplit = decltype(split_tag)::value, kW16 = decltype(w16_tag)::value;
     constexpr bool kOut = decltype(out_tag)::value && !kReverse;
-    constexpr size_t bytes = gd16::smem_bytes<kReverse, kS, kSplit, kW16, kOut>();
-    allow_smem(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut>, bytes);
-    prefer_carveout(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut>, carveout);
-    gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut><<<grid, gd16::kNT, bytes, on>>>(
+    constexpr bool kDirect = decltype(direct_tag)::value && kOut;
+    constexpr size_t bytes = gd16::smem_bytes<kReverse, kS, kSplit, kW16, kOut, kDirect>();
+    allow_smem(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect>, bytes);
+    prefer_carveout(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect>, carveout);
+    gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect><<<grid, gd16::kNT, bytes, on>>>(
         P, Qm, X, Y, gamma, plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), start, saved,
         finish, qe_out, A_out, kOut ? plan.chunks.data_ptr<int64_t>() : nullptr, o, ready, ready_ld, trace);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   with_state16_stages([&](auto stages) {
-    if (split && fused) {
-      if constexpr (!kReverse) launch(stages, std::true_type{}, std::false_type{}, std::true_type{});
+    if (split && fused && direct) {
+      if constexpr (!kReverse) launch(stages, std::true_type{}, std::false_type{}, std::true_type{}, std::true_type{});
+    } else if (split && fused) {
+      if constexpr (!kReverse) launch(stages, std::true_type{}, std::false_type{}, std::true_type{}, std::false_type{});
     } else if (split) {
-      launch(stages, std::true_type{}, std::false_type{}, std::false_type{});
+      launch(stages, std::true_type{}, std::false_type{}, std::false_type{}, std::false_type{});
     } else if (w16 && fused) {
-      if constexpr (!kReverse) launch(stages, std::false_type{}, std::true_type{}, std::true_type{});
+      if constexpr (!kReverse) launch(stages, std::false_type{}, std::true_type{}, std::true_type{}, std::false_type{});
     } else if (w16) {
-      launch(stages, std::false_type{}, std::true_type{}, std::false_type{});
+      launch(stages, std::false_type{}, std::true_type{}, std::false_type{}, std::false_type{});
     } else {
-      launch(stages, std::false_type{}, std::false_type{}, std::false_type{});
+      launch(stages, std::false_type{}, std::false_type{}, std::false_type{}, std::false_type{});
     }
   });
 }
@@ -1758,7 +1773,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool fused = bf16_wk_fits && fused_wanted && (!for_backward || saving);
   // the split walk's fused output (fp32 inputs, HORIZONSTREAM_GD_FUSED_OUTPUT32): qe and A stay
   // fp32 (the walk reads them from L2), no saved states unless saving
-  const bool fused32_wanted = fused_o != nullptr && want_fused_output32();
+  const FusedOutput32 fused32_choice = fused_o != nullptr ? want_fused_output32() : FusedOutput32::kOff;
+  const bool fused32_wanted = fused32_choice != FusedOutput32::kOff;
   const bool fused32 = std::is_same<T, float>::value && use16 && fused32_wanted && (!for_backward || saving);
   const auto bo = q.options().dtype(at::kBFloat16);
   if (bf16_wk_fits && (bf16_wk_wanted || fused)) {
@@ -1834,7 +1850,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
                           fused ? static_cast<const void*>(bf16_ptr(sc.qe16)) : fused32 ? sc.qe.data_ptr() : nullptr,
                           fused ? static_cast<const void*>(bf16_ptr(sc.A16)) : fused32 ? sc.A.data_ptr() : nullptr,
                           fused || fused32 ? fused_o->data_ptr() : nullptr, ready, ready_ld, carveout,
-                          trace_ptr(walk_trace));
+                          trace_ptr(walk_trace), fused32 && fused32_choice == FusedOutput32::kDirect);
   };
   // f(kernel, gate): gd_prep16's instantiation for these inputs (the fp32 log decay, or with
   // `prepared` the raw bf16 or fp32 gate) and its gate pointer (bf16 inputs only)

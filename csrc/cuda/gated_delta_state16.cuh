@@ -67,6 +67,18 @@
 // beside this walk (~1.9 ms, the walk waiting on it: it alone takes ~1.2) followed by
 // gd_output_kernel (~0.25): the walk has the slack for the output, and the output kernel's pass
 // over qe, A, the states and new_v (4 × 145 MB) and the walk's writes of the last two go.
+//
+// kDirect (with kOut and kSplit; HORIZONSTREAM_GD_FUSED_OUTPUT32=direct): no bf16 tiles of W and
+// kdec. Each lane builds its A fragments of W (float2 loads, rows r_lo, r_hi) and of kdecᵀ
+// (scalar loads: the k pairs lie in different rows) straight from the fp32 stage and splits them
+// into bf16 pairs where the product uses them, as kOut32 does for qe and A; U comes a step ahead
+// in registers (as kOut16), so the stage is {W [64][72], kdec [64][68], γ [64]} fp32 (the row
+// strides put a warp's fragment loads on distinct banks). Every value and every mma is the one
+// of the tiled form, in the same order, so states, O and the saved scratch are kOut32's bit for
+// bit. Why: the footprint, 82.5 KB at 2 stages against 120.5, lets two compact transform blocks
+// (70 KB each) sit beside a walk block instead of one, so that the overlapped fp32 transform
+// runs on 332 block slots instead of 268 (GD_OVERLAP32); and the conversion pass (16 float4
+// loads, 32 packs and 32 stores per thread, before a barrier) leaves the step.
 #pragma once
 
 #include <cuda_bf16.h>
@@ -86,6 +98,10 @@ constexpr int kWarps = 4;
 constexpr int kNT = kWarps * 32;
 constexpr int kLdK = kC + 8;    // bf16 [64][72] tiles: 144-byte rows, ldmatrix phases on distinct banks
 constexpr int kLdN = kCols + 8; // bf16 [64][24] tiles: 48-byte rows, likewise
+// kDirect: the stage's fp32 row strides of W and kdec (16-byte multiples, for cp.async): a warp's
+// float2 loads of W's rows g (stride 72 ≡ 8 mod 32) and scalar loads of kdec's rows 2t (2 · 68 ≡
+// 8 mod 32) each land on distinct banks
+constexpr int kLdWd = kC + 8, kLdKd = kC + 4;
 
 // Shared memory: kStages stages of fp32 copies {W [64][64], kdec [64][64], U [64][16], γ [64]},
 // then the bf16 tiles W16, kdec16 [64][72] and S16, nv16 [64][24] (kSplit: and their lo
@@ -108,23 +124,32 @@ template <bool kW16>
 constexpr int wk_floats() {
   return kW16 ? 2 * (kC * kLdK * static_cast<int>(sizeof(E)) / static_cast<int>(sizeof(float))) : 2 * kC * kC;
 }
-// (kOut changes the stage only with kW16: the split form's output reads qe and A from L2)
-template <bool kReverse, bool kW16, bool kOut = false>
+// (kOut changes the stage only with kW16: the split form's output reads qe and A from L2;
+// kDirect: W [64][72] and kdec [64][68] fp32, no U slot)
+template <bool kReverse, bool kW16, bool kOut = false, bool kDirect = false>
 constexpr int stage_floats() {
   constexpr bool kStagedOut = kOut && kW16;
+  if constexpr (kDirect) return kC * kLdWd + kC * kLdKd + kC;
   return wk_floats<kW16>() + (kStagedOut ? 0 : kC * kCols) + kC + (kReverse ? kC * kCols : 0) +
          (kStagedOut ? wk_floats<true>() : 0);
 }
-template <bool kReverse, int kStages, bool kSplit = false, bool kW16 = false, bool kOut = false>
+template <bool kReverse, int kStages, bool kSplit = false, bool kW16 = false, bool kOut = false, bool kDirect = false>
 constexpr size_t smem_bytes() {
-  const size_t tiles = kW16 ? sizeof(E) * 2 * kC * kLdN : (kSplit ? 2 : 1) * kTiles16;
-  return sizeof(float) * kStages * stage_floats<kReverse, kW16, kOut>() + tiles;
+  const size_t tiles = kDirect ? 2 * sizeof(E) * 2 * kC * kLdN
+                               : (kW16 ? sizeof(E) * 2 * kC * kLdN : (kSplit ? 2 : 1) * kTiles16);
+  return sizeof(float) * kStages * stage_floats<kReverse, kW16, kOut, kDirect>() + tiles;
 }
 static_assert(smem_bytes<false, 4, false, true, true>() <= 227 * 1024, "four fused-output stages fit one SM's shared memory");
 static_assert(smem_bytes<true, 4, true>() <= 227 * 1024, "four reverse split stages fit one SM's shared memory");
 
 // kSplit: the lo halves of the bf16 tiles, laid out as the hi tiles, kLo elements on from each
 constexpr int kLo = 2 * kC * kLdK + 2 * kC * kLdN;
+// kDirect: only S16 and nv16 are bf16 tiles, their lo halves kLoDirect elements on
+constexpr int kLoDirect = 2 * kC * kLdN;
+template <bool kDirect>
+constexpr int lo_offset() {
+  return kDirect ? kLoDirect : kLo;
+}
 
 // x as a bf16 pair: the packed hi halves of (a, b) and, for kSplit, the packed lo = RN(x − hi)
 template <bool kSplit>
@@ -136,13 +161,13 @@ __device__ __forceinline__ void pack_split(float a, float b, uint32_t& hi, uint3
   }
 }
 
-// (a, b) packed into tile[at] (kSplit: and the lo halves into tile[kLo + at])
-template <bool kSplit>
+// (a, b) packed into tile[at] (kSplit: and the lo halves into tile[kLoOff + at])
+template <bool kSplit, int kLoOff = kLo>
 __device__ __forceinline__ void store_split(E* tile, int at, float a, float b) {
   uint32_t hi, lo = 0;
   pack_split<kSplit>(a, b, hi, lo);
   *reinterpret_cast<uint32_t*>(tile + at) = hi;
-  if constexpr (kSplit) *reinterpret_cast<uint32_t*>(tile + kLo + at) = lo;
+  if constexpr (kSplit) *reinterpret_cast<uint32_t*>(tile + kLoOff + at) = lo;
 }
 
 // acc += A · B for this warp's 16 rows and both 8-column n-tiles, over the 64-long k axis:
@@ -198,24 +223,24 @@ __device__ __forceinline__ void products_shared_b(float (&acc1)[2][4], LoadA1&& 
 }
 
 // The split form's output beside a recurrence product (kOut with kSplit): acc += A · B in split
-// form as product_k64<true> (load_a(frag, ks, offset): hi tile at 0, lo at kLo), and out += X · B
+// form as product_k64<true> (load_a(hi, lo, ks): A's fragments of k-step ks, from the hi and lo
+// tiles, or kDirect from the fp32 stage; B's lo half kLoB elements on), and out += X · B
 // with X's A fragments from fp32 values in registers: x[ks] holds this lane's 8 values of k-step
 // ks in the mma's A order (rows g, g + 8; columns 2t, 2t + 1, then 2t + 8, 2t + 9: {r_lo c, r_lo
 // c + 1, r_hi c, r_hi c + 1, r_lo c + 8, r_lo c + 9, r_hi c + 8, r_hi c + 9}), split into bf16
 // pairs here. Both products share each k-step's B fragments (hi and lo). The output's three
 // terms go into `out` directly: that chain feeds nothing in the walk, so its length is not on
 // the serial path.
-template <typename LoadA>
+template <int kLoB, typename LoadA>
 __device__ __forceinline__ void products_split_out(float (&acc)[2][4], LoadA&& load_a, float (&out)[2][4],
                                                    const float (&x)[kC / 16][8], const E* B, int b_row, int b_col) {
   float c_hl[2][4] = {}, c_lh[2][4] = {};
 #pragma unroll
   for (int ks = 0; ks < kC / 16; ++ks) {
     uint32_t af[4], al[4], bf[4], bl[4], xh[4], xl[4];
-    load_a(af, ks, 0);
-    load_a(al, ks, kLo);
+    load_a(af, al, ks);
     m16::ldsm_x4_trans(bf, B + (ks * 16 + b_row) * kLdN + b_col);
-    m16::ldsm_x4_trans(bl, B + kLo + (ks * 16 + b_row) * kLdN + b_col);
+    m16::ldsm_x4_trans(bl, B + kLoB + (ks * 16 + b_row) * kLdN + b_col);
 #pragma unroll
     for (int r = 0; r < 4; ++r) pack_split<true>(x[ks][2 * r], x[ks][2 * r + 1], xh[r], xl[r]);
     m16::mma<E>(acc[0], af, bf[0], bf[1]);
@@ -278,7 +303,8 @@ __device__ __forceinline__ void wait_group() {
 // trace (HORIZONSTREAM_GD_TRACE, a diagnostic): [blocks][4] by thread 0 (block blockIdx.y ·
 // gridDim.x + blockIdx.x): the SM, the global ns timer at the start and the end, and the SM
 // cycles spent polling flags.
-template <bool kReverse = false, int kStages = 2, bool kSplit = false, bool kW16 = false, bool kOut = false>
+template <bool kReverse = false, int kStages = 2, bool kSplit = false, bool kW16 = false, bool kOut = false,
+          bool kDirect = false>
 __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict__ P_, const void* __restrict__ Qm_,
                                                          float* X, const float* __restrict__ Y,
                                                          const float* __restrict__ gamma,
@@ -294,22 +320,27 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   static_assert(!(kSplit && kW16), "the split form takes fp32 operands");
   static_assert(!kOut || ((kW16 || kSplit) && !kReverse), "the fused output is the bf16-W or split forward pass's");
   constexpr bool kOut16 = kOut && kW16, kOut32 = kOut && kSplit;  // (bf16 tiles staged / fp32 from L2)
+  static_assert(!kDirect || kOut32, "the direct operands are the split fused output's form");
+  constexpr bool kUReg = kOut16 || kDirect;  // U a step ahead in registers, not in the stage
+  constexpr int kLoT = lo_offset<kDirect>();  // the lo halves of the bf16 tiles
   const E* qe16 = static_cast<const E*>(qe_);
   const E* A16 = static_cast<const E*>(A_);
   E* o = static_cast<E*>(o_);
   // kW16: a stage's W and kdec slots are [64][72] bf16 tiles, 16-byte aligned (cp.async, ldmatrix)
-  static_assert(wk_floats<kW16>() / 2 % 4 == 0 && stage_floats<kReverse, kW16, kOut>() % 4 == 0, "16-byte slots");
+  static_assert(wk_floats<kW16>() / 2 % 4 == 0 && stage_floats<kReverse, kW16, kOut, kDirect>() % 4 == 0 &&
+                    kC * kLdWd % 4 == 0,
+                "16-byte slots");
   extern __shared__ __align__(16) unsigned char smem[];
-  constexpr int kStage = stage_floats<kReverse, kW16, kOut>();
+  constexpr int kStage = stage_floats<kReverse, kW16, kOut, kDirect>();
   float* stage_base = reinterpret_cast<float*>(smem);
-  E* sW = reinterpret_cast<E*>(stage_base + kStages * kStage);  // (kW16: unused, the stages hold them)
+  E* sW = reinterpret_cast<E*>(stage_base + kStages * kStage);  // (kW16, kDirect: unused)
   E* sKd = sW + kC * kLdK;
-  E* sS = kW16 ? sW : sKd + kC * kLdK;
+  E* sS = kW16 || kDirect ? sW : sKd + kC * kLdK;
   E* sN = sS + kC * kLdN;
   auto st_w = [&](int st) { return stage_base + st * kStage; };
-  auto st_k = [&](int st) { return st_w(st) + wk_floats<kW16>() / 2; };
-  auto st_u = [&](int st) { return st_w(st) + wk_floats<kW16>(); };
-  auto st_g = [&](int st) { return st_u(st) + (kOut16 ? 0 : kC * kCols); };  // (kOut16: no U slot)
+  auto st_k = [&](int st) { return st_w(st) + (kDirect ? kC * kLdWd : wk_floats<kW16>() / 2); };
+  auto st_u = [&](int st) { return st_w(st) + (kDirect ? kC * kLdWd + kC * kLdKd : wk_floats<kW16>()); };
+  auto st_g = [&](int st) { return st_u(st) + (kUReg ? 0 : kC * kCols); };  // (kOut16, kDirect: no U slot)
   auto st_y = [&](int st) { return st_g(st) + kC; };  // reverse only
   auto st_w16 = [&](int st) { return reinterpret_cast<E*>(st_w(st)); };  // kW16
   auto st_k16 = [&](int st) { return reinterpret_cast<E*>(st_k(st)); };
@@ -365,11 +396,17 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       const float* w = static_cast<const float*>(P_) + ch * kC * kC;
       const float* kd = static_cast<const float*>(Qm_) + ch * kC * kC;
       for (int idx = threadIdx.x; idx < kC * kC / 4; idx += kNT) {
-        cp16(st_w(st) + 4 * idx, w + 4 * idx);
-        cp16(st_k(st) + 4 * idx, kd + 4 * idx);
+        if constexpr (kDirect) {  // (rows of 64 into the padded strides)
+          const int i = idx / (kC / 4), j = 4 * (idx % (kC / 4));
+          cp16(st_w(st) + i * kLdWd + j, w + 4 * idx);
+          cp16(st_k(st) + i * kLdKd + j, kd + 4 * idx);
+        } else {
+          cp16(st_w(st) + 4 * idx, w + 4 * idx);
+          cp16(st_k(st) + 4 * idx, kd + 4 * idx);
+        }
       }
     }
-    for (int idx = threadIdx.x; !kOut16 && idx < kC * kCols / 4; idx += kNT) {
+    for (int idx = threadIdx.x; !kUReg && idx < kC * kCols / 4; idx += kNT) {
       const int i = idx / (kCols / 4), j = 4 * (idx % (kCols / 4));
       cp16(st_u(st) + i * kCols + j, X + ch * KV + static_cast<int64_t>(i) * V + v0 + j);
       if (kReverse) cp16(st_y(st) + i * kCols + j, Y + ch * KV + static_cast<int64_t>(i) * V + v0 + j);
@@ -440,7 +477,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       dst[nt][0] = lo.x, dst[nt][1] = lo.y, dst[nt][2] = hi.x, dst[nt][3] = hi.y;
     }
   };
-  if (kOut16 && count > 0) load_u(0, u_cur);
+  if (kUReg && count > 0) load_u(0, u_cur);
   for (int64_t it = 0; it < count; ++it) {
     const int st = static_cast<int>(it % kStages);
     const int64_t ahead = it + kStages - 1;
@@ -463,8 +500,10 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       if (kOut16 && it + 1 < count) load_u(it + 1, u_nxt);
     } else if (ahead < count) {
       // (ready, the split forward pass of HORIZONSTREAM_GD_OVERLAP32: thread 0 waits for the
-      // chunk's flag, the barrier orders that before every thread's copies)
-      if (kSplit && !kReverse && ready != nullptr) {
+      // chunk's flag, the barrier orders that before every thread's copies; kDirect: the stage's
+      // kdec was read by the last step's second product, after its last barrier, so the barrier
+      // is there without flags too)
+      if (kSplit && !kReverse && (ready != nullptr || kDirect)) {
         wait_ready(ahead);
         __syncthreads();
       }
@@ -483,6 +522,8 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
         wait_group<0>();
       }
     }
+    // kDirect: the next chunk's U (its flag was waited for before a barrier already passed)
+    if (kDirect && it + 1 < count) load_u(it + 1, u_nxt);
     if constexpr (!kW16) __syncthreads();  // this chunk's copies visible; every warp past the last chunk's products
     const int64_t ch = chunk_at(it) * H + h;
     // kOut32: this lane's A-fragment values of the chunk's fp32 qe and A (the chunk's flag was
@@ -510,7 +551,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
     const E* tK = kW16 ? st_k16(st) : sKd;
     // W and kdec to bf16 tiles (kW16: they came as such); S to its bf16 tile and, in fp32, to
     // the saved entering states
-    for (int idx = threadIdx.x; !kW16 && idx < kC * kC / 4; idx += kNT) {
+    for (int idx = threadIdx.x; !kW16 && !kDirect && idx < kC * kC / 4; idx += kNT) {
       const int i = idx / (kC / 4), j = 4 * (idx % (kC / 4));
       const float4 w = *reinterpret_cast<const float4*>(st_w(st) + 4 * idx);
       const float4 kd = *reinterpret_cast<const float4*>(st_k(st) + 4 * idx);
@@ -528,8 +569,8 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
 #pragma unroll
     for (int nt = 0; nt < 2; ++nt) {
       const int c = 8 * nt + 2 * t;
-      store_split<kSplit>(sS, r_lo * kLdN + c, S[nt][0], S[nt][1]);
-      store_split<kSplit>(sS, r_hi * kLdN + c, S[nt][2], S[nt][3]);
+      store_split<kSplit, kLoT>(sS, r_lo * kLdN + c, S[nt][0], S[nt][1]);
+      store_split<kSplit, kLoT>(sS, r_hi * kLdN + c, S[nt][2], S[nt][3]);
     }
     if (!kOut || saved != nullptr) store_state(saved + ch * KV);
     const float g_lo = st_g(st)[r_lo], g_hi = st_g(st)[r_hi];  // read before the stage is reused
@@ -548,10 +589,32 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
     // new_v[16·warp + ·][16 columns] = U − W · S (reverse: dU = G + kdec · dS)
     float acc[2][4] = {};
     float oacc[2][4] = {};  // kOut: this warp's 16 rows of O at the block's columns
-    if constexpr (kOut32) {
+    if constexpr (kDirect) {
+      // W's fragments from the fp32 stage (rows r_lo, r_hi; columns 16 ks + 2t, +1, +8, +9), and
+      // O = qe · S_c beside, as kOut32 below
+      const float* wst = st_w(st);
+      products_split_out<kLoT>(
+          acc,
+          [&](uint32_t(&hi)[4], uint32_t(&lo)[4], int ks) {
+            const int col = 16 * ks + 2 * t;
+            const float2 x0 = *reinterpret_cast<const float2*>(wst + r_lo * kLdWd + col);
+            const float2 x1 = *reinterpret_cast<const float2*>(wst + r_hi * kLdWd + col);
+            const float2 x2 = *reinterpret_cast<const float2*>(wst + r_lo * kLdWd + col + 8);
+            const float2 x3 = *reinterpret_cast<const float2*>(wst + r_hi * kLdWd + col + 8);
+            pack_split<true>(x0.x, x0.y, hi[0], lo[0]);
+            pack_split<true>(x1.x, x1.y, hi[1], lo[1]);
+            pack_split<true>(x2.x, x2.y, hi[2], lo[2]);
+            pack_split<true>(x3.x, x3.y, hi[3], lo[3]);
+          },
+          oacc, xq, sS, b_row, b_col);
+    } else if constexpr (kOut32) {
       // and O = qe · S_c in split form, on the same B fragments of S16 (hi and lo)
-      products_split_out(
-          acc, [&](uint32_t(&f)[4], int ks, int off) { m16::ldsm_x4(f, tW + off + a_row * kLdK + ks * 16 + a_col); },
+      products_split_out<kLo>(
+          acc,
+          [&](uint32_t(&hi)[4], uint32_t(&lo)[4], int ks) {
+            m16::ldsm_x4(hi, tW + a_row * kLdK + ks * 16 + a_col);
+            m16::ldsm_x4(lo, tW + kLo + a_row * kLdK + ks * 16 + a_col);
+          },
           oacc, xq, sS, b_row, b_col);
     } else if constexpr (kOut16) {
       // and O = qe · S_c, on the same B fragments of S16
@@ -570,7 +633,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       const int c = 8 * nt + 2 * t;
       const float* u = st_u(st);
       float n0, n1, n2, n3;
-      if constexpr (kOut16) {
+      if constexpr (kUReg) {
         n0 = u_cur[nt][0] - acc[nt][0], n1 = u_cur[nt][1] - acc[nt][1];
         n2 = u_cur[nt][2] - acc[nt][2], n3 = u_cur[nt][3] - acc[nt][3];
       } else if constexpr (kReverse) {
@@ -586,8 +649,8 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       }
       // reverse: −dU into the operand, so that the product below subtracts Wᵀ dU
       constexpr float sgn = kReverse ? -1.f : 1.f;
-      store_split<kSplit>(sN, r_lo * kLdN + c, sgn * n0, sgn * n1);
-      store_split<kSplit>(sN, r_hi * kLdN + c, sgn * n2, sgn * n3);
+      store_split<kSplit, kLoT>(sN, r_lo * kLdN + c, sgn * n0, sgn * n1);
+      store_split<kSplit, kLoT>(sN, r_hi * kLdN + c, sgn * n2, sgn * n3);
     }
     __syncthreads();  // new_v16 complete; the stage's W, kdec, U, γ (reverse: C) no longer read
     // S ← diag(γ) S + kdecᵀ new_v (state rows are K indices: this lane's rows r_lo, r_hi);
@@ -604,10 +667,24 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       }
     }
     if constexpr (kOut32) {
-      // and O += A · new_v in split form, on the same B fragments of nv16 (hi and lo)
-      products_split_out(
+      // and O += A · new_v in split form, on the same B fragments of nv16 (hi and lo); kDirect:
+      // kdecᵀ's fragments from the fp32 stage (element [m][k] = kdec[k][m]: rows k = 16 ks + 2t,
+      // +1, +8, +9 of columns r_lo, r_hi)
+      const float* kst = st_k(st);
+      products_split_out<kLoT>(
           S,
-          [&](uint32_t(&f)[4], int ks, int off) { m16::ldsm_x4_trans(f, tK + off + (ks * 16 + at_k) * kLdK + at_m); },
+          [&](uint32_t(&hi)[4], uint32_t(&lo)[4], int ks) {
+            if constexpr (kDirect) {
+              const float* k0 = kst + (16 * ks + 2 * t) * kLdKd;
+              pack_split<true>(k0[r_lo], k0[kLdKd + r_lo], hi[0], lo[0]);
+              pack_split<true>(k0[r_hi], k0[kLdKd + r_hi], hi[1], lo[1]);
+              pack_split<true>(k0[8 * kLdKd + r_lo], k0[9 * kLdKd + r_lo], hi[2], lo[2]);
+              pack_split<true>(k0[8 * kLdKd + r_hi], k0[9 * kLdKd + r_hi], hi[3], lo[3]);
+            } else {
+              m16::ldsm_x4_trans(hi, tK + (ks * 16 + at_k) * kLdK + at_m);
+              m16::ldsm_x4_trans(lo, tK + kLo + (ks * 16 + at_k) * kLdK + at_m);
+            }
+          },
           oacc, xa, sN, b_row, b_col);
       // O's rows of this chunk, in fp32 (as kOut16 below)
       const int64_t c_global = chunk_at(it), t0 = chunks[4 * c_global + 1];
@@ -622,6 +699,12 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
         if (r_hi < len)
           *reinterpret_cast<float2*>(o32 + ((t0 + r_hi) * H + h) * static_cast<int64_t>(V) + col) =
               make_float2(oacc[nt][2], oacc[nt][3]);
+      }
+      if constexpr (kDirect) {
+#pragma unroll
+        for (int nt = 0; nt < 2; ++nt)
+#pragma unroll
+          for (int j = 0; j < 4; ++j) u_cur[nt][j] = u_nxt[nt][j];
       }
     } else if constexpr (kOut16) {
       // and O += A · new_v, on the same B fragments of nv16
