@@ -464,11 +464,11 @@ TWO_OP_PREPARE_ROW = "horizonstream (two-op prepare)"  # forward only: the backw
 PREPARE_BWD_ROW = "horizonstream (bwd: scalar prepare backward)"  # fwd+bwd only: the forward is the default's
 RECOMPUTING_BWD_ROW = "horizonstream (bwd: recomputed scratch)"  # fwd+bwd only: the forward is the default's
 # the fp32 in-op preparation inside the compact transform (opt-in, HORIZONSTREAM_GD_FUSED_PREPARE32;
-# forward only: calls with gradients keep the prepare op), alone and with the split walk's fused
-# output in its direct form (opt-in, HORIZONSTREAM_GD_FUSED_OUTPUT32=direct)
+# forward only: calls with gradients keep the prepare op), alone and with the split walk's direct
+# operands (opt-in, HORIZONSTREAM_GD_SPLIT_OPERANDS=direct)
 FUSED_PREPARE32_ROW = "horizonstream (fp32 fused prepare)"
-OUTPUT32_PREPARE32_ROW = "horizonstream (fp32 fused output direct + fused prepare)"
-FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW, OUTPUT32_PREPARE32_ROW)
+DIRECT_PREPARE32_ROW = "horizonstream (fp32 direct operands + fused prepare)"
+FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW, DIRECT_PREPARE32_ROW)
 GD_CPU_REFERENCE_MAX_TOKENS = 2048
 
 
@@ -614,7 +614,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                 # fp32 inputs: the split state pass after the compact transform instead of beside
                 # it on flags (HORIZONSTREAM_GD_OVERLAP32, on by default since run 31, where the split
                 # pass runs and its blocks are fewer than the SMs); the in-op preparation inside
-                # the transform and the split walk's fused output (both opt-in)
+                # the transform, the split walk's fused output and its direct operands (opt-in)
                 if dtype == torch.float32:
                     overlaps32 = lambda s: fits_split(s) and auto_narrow(s) and s[0] * s[2] * s[4] // 16 < sms  # noqa: E731
                     impls.append(("horizonstream (fp32 no overlap)", call(chunk_gated_delta, fla_kw), overlaps32, 3,
@@ -622,12 +622,12 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                     impls.append((FUSED_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
                                   ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
                     splits = lambda s: fits_split(s) and auto_narrow(s)  # noqa: E731
-                    for choice in ("on", "direct"):
-                        impls.append((f"horizonstream (fp32 fused output{'' if choice == 'on' else ' direct'})",
-                                      call(chunk_gated_delta, fla_kw), splits, 3,
-                                      ("HORIZONSTREAM_GD_FUSED_OUTPUT32", choice)))
-                    impls.append((OUTPUT32_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), splits, 3,
-                                  ("HORIZONSTREAM_GD_FUSED_OUTPUT32", "direct"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
+                    impls.append(("horizonstream (fp32 fused output)", call(chunk_gated_delta, fla_kw), splits, 3,
+                                  ("HORIZONSTREAM_GD_FUSED_OUTPUT32", "on")))
+                    impls.append(("horizonstream (fp32 direct operands)", call(chunk_gated_delta, fla_kw), splits, 3,
+                                  ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "direct")))
+                    impls.append((DIRECT_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), splits, 3,
+                                  ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "direct"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
                 # the fp32-gate transforms' solve along rows (auto's since run 28: by register
                 # tiles; the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,

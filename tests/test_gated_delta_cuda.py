@@ -1415,19 +1415,28 @@ def test_overlap32_is_the_forward_without_it(monkeypatch):
         hk.chunk_gated_delta(*xs[:5])
 
 
-# HORIZONSTREAM_GD_FUSED_OUTPUT32=on / direct (opt-in): fp32 inputs' split walk computes O itself
-# (bf16x3 products, written in fp32; direct: W's and kdec's fragments straight from the fp32
-# stage, the same values bit for bit as on) and no gd_output_kernel runs: O within the fp32 bound of the fp64
-# recurrence (gradients too) and close to off's; the final state, and with gradients every
-# gradient, bit for bit off's (the recurrence's products are the same instructions; the
-# backward reads the same saved scratch, or recomputes it); with the overlap (the walk beside
-# the flagged transform) and without, serial, at 3 copy stages, dense with T off the chunk
-# grid, resets, packed (short and long sequences), with and without the saved scratch; the
-# TF32 state pass, fp16 and bf16 inputs are not affected; a bad value raises.
+# HORIZONSTREAM_GD_FUSED_OUTPUT32=on (opt-in): fp32 inputs' split walk computes O itself (bf16x3
+# products, written in fp32) and no gd_output_kernel runs; HORIZONSTREAM_GD_SPLIT_OPERANDS=direct
+# (opt-in): the split forward walk's W and kdec fragments straight from its fp32 stage, with or
+# without the fused output. The fused output: O within the fp32 bound of the fp64 recurrence
+# (gradients too) and close to off's, the final state and every gradient bit for bit off's (the
+# recurrence's products are the same instructions; the backward reads the same saved scratch, or
+# recomputes it). direct: everything bit for bit the tiles' form's, both ways. With the overlap
+# (the walk beside the flagged transform) and without, serial, at 3 copy stages, dense with T
+# off the chunk grid, resets, packed (short and long sequences), with and without the saved
+# scratch; the TF32 state pass, fp16 and bf16 inputs are not affected; bad values raise.
 FO32 = "HORIZONSTREAM_GD_FUSED_OUTPUT32"
+OPERANDS = "HORIZONSTREAM_GD_SPLIT_OPERANDS"
 
 
-def test_fused_output32_is_the_split_walk_with_its_output(monkeypatch):
+def _state16_direct(names):
+    """Whether a gd_state16_kernel launch in `names` has kDirect (its sixth template argument)."""
+    args = [[a.strip() for a in m.group(1).split(",")]
+            for m in (re.search(r"gd_state16_kernel<([^>]*)>", n) for n in names) if m]
+    return any(a[5] in ("true", "1") for a in args)
+
+
+def test_fused_output32_and_direct_operands(monkeypatch):
     require_kernel("cuda")
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE32", "bf16x3")
     cu, packed = _packed(270, dtype=torch.float32)
@@ -1437,9 +1446,9 @@ def test_fused_output32_is_the_split_walk_with_its_output(monkeypatch):
              (_inputs(1, 190, 3, 64, 48, 8.0, torch.float32, seed=274), None),
              (packed, cu), (long_pack, cu_long)]
 
-    def forward(choice, xs, cu_in, **env):
+    def forward(choice, operands, xs, cu_in, **env):
         with monkeypatch.context() as mp:
-            for key, val in {FO32: choice, **env}.items():
+            for key, val in {FO32: choice, OPERANDS: operands, **env}.items():
                 mp.setenv(key, val)
             with torch.no_grad():
                 return hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu_in)
@@ -1447,52 +1456,63 @@ def test_fused_output32_is_the_split_walk_with_its_output(monkeypatch):
     output_kernel = lambda names: any("gd_output_kernel" in n for n in names)  # noqa: E731
     envs = ({"HORIZONSTREAM_GD_OVERLAP": "off"}, {"HORIZONSTREAM_GD_OVERLAP": "on"},
             {"HORIZONSTREAM_GD_OVERLAP": "serial"}, {"HORIZONSTREAM_GD_STATE16_STAGES": "3"})
-    def direct(names):  # a gd_state16_kernel launch with kDirect
-        args = [[a.strip() for a in m.group(1).split(",")]
-                for m in (re.search(r"gd_state16_kernel<([^>]*)>", n) for n in names) if m]
-        return any(a[5] in ("true", "1") for a in args)
     for n_case, (xs, cu_in) in enumerate(cases):
         for env in envs if n_case < 2 else envs[:2]:
-            off, names = _cuda_kernels_run(lambda: forward("off", xs, cu_in, **env))
-            assert output_kernel(names), names
-            got, names = _cuda_kernels_run(lambda: forward("on", xs, cu_in, **env))
-            assert not output_kernel(names) and _state16_launches(names) == (0, 1) and not direct(names), (env, names)
+            off, names = _cuda_kernels_run(lambda: forward("off", "tiles", xs, cu_in, **env))
+            assert output_kernel(names) and not _state16_direct(names), names
+            got, names = _cuda_kernels_run(lambda: forward("on", "tiles", xs, cu_in, **env))
+            assert not output_kernel(names) and _state16_launches(names) == (0, 1), (env, names)
+            assert not _state16_direct(names), names
             assert got[0].dtype == torch.float32 and torch.isfinite(got[0]).all()
             assert torch.equal(got[1], off[1]), env
             assert rel_err(got[0], off[0]) < 2e-5, (env, rel_err(got[0], off[0]))
-            got_d, names = _cuda_kernels_run(lambda: forward("direct", xs, cu_in, **env))
-            assert not output_kernel(names) and direct(names), (env, names)
-            assert torch.equal(got_d[0], got[0]) and torch.equal(got_d[1], got[1]), env
+            for choice, want in (("off", off), ("on", got)):
+                got_d, names = _cuda_kernels_run(lambda: forward(choice, "direct", xs, cu_in, **env))
+                assert output_kernel(names) == (choice == "off") and _state16_direct(names), (env, choice, names)
+                assert torch.equal(got_d[0], want[0]) and torch.equal(got_d[1], want[1]), (env, choice)
         # against the fp64 recurrence, gradients included (the default saved scratch, and without)
         with monkeypatch.context() as mp:
             mp.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
-            for choice in ("on", "direct"):
+            for choice, operands in (("on", "tiles"), ("on", "direct"), ("off", "direct")):
                 mp.setenv(FO32, choice)
+                mp.setenv(OPERANDS, operands)
                 for save in ("on", "off"):
                     mp.setenv(SAVE, save)
                     _check(torch.float32, *xs, cu=cu_in)
         for save in ("on", "off"):
-            want = _outputs_and_grads(monkeypatch, xs, cu_in, {FO32: "off", SAVE: save})
-            on = _outputs_and_grads(monkeypatch, xs, cu_in, {FO32: "on", SAVE: save})
-            got, names = _cuda_kernels_run(lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {FO32: "direct", SAVE: save}))
-            assert not output_kernel(names), (save, names)
-            assert rel_err(got[0], want[0]) < 2e-5, save
+            run = lambda choice, operands: _outputs_and_grads(  # noqa: E731
+                monkeypatch, xs, cu_in, {FO32: choice, OPERANDS: operands, SAVE: save})
+            want, on = run("off", "tiles"), run("on", "tiles")
+            got, names = _cuda_kernels_run(lambda: run("on", "direct"))
+            assert not output_kernel(names) and _state16_direct(names), (save, names)
+            assert rel_err(on[0], want[0]) < 2e-5, save
             assert torch.equal(got[0], on[0]), save
             for a, b, c in zip(got[1:], want[1:], on[1:]):
                 assert torch.equal(a, b) and torch.equal(c, b), save
-    # the TF32 state pass (its output kernel stays), fp16 and bf16 inputs: nothing changes
+            got = run("off", "direct")
+            for a, b in zip(got, want):
+                assert torch.equal(a, b), save
+    # the TF32 state pass (its output kernel stays), fp16 (direct applies: the same values) and
+    # bf16 inputs (neither applies)
     xs = cases[1][0]
-    off = forward("off", xs, None, HORIZONSTREAM_GD_STATE32="tf32")
-    got, names = _cuda_kernels_run(lambda: forward("on", xs, None, HORIZONSTREAM_GD_STATE32="tf32"))
-    assert output_kernel(names) and torch.equal(got[0], off[0]) and torch.equal(got[1], off[1])
+    off = forward("off", "tiles", xs, None, HORIZONSTREAM_GD_STATE32="tf32")
+    for choice, operands in (("on", "tiles"), ("off", "direct")):
+        got, names = _cuda_kernels_run(lambda: forward(choice, operands, xs, None, HORIZONSTREAM_GD_STATE32="tf32"))
+        assert output_kernel(names) and not _state16_direct(names), names
+        assert torch.equal(got[0], off[0]) and torch.equal(got[1], off[1])
     for dtype in (torch.float16, torch.bfloat16):
         ys = [x.to(dtype) if x.dtype == torch.float32 and i < 3 else x for i, x in enumerate(xs)]
-        off = forward("off", ys, None)
-        for choice in ("on", "direct"):
-            got = forward(choice, ys, None)
-            assert torch.equal(got[0], off[0]) and torch.equal(got[1], off[1]), (dtype, choice)
+        off = forward("off", "tiles", ys, None)
+        for choice, operands in (("on", "tiles"), ("off", "direct"), ("on", "direct")):
+            got, names = _cuda_kernels_run(lambda: forward(choice, operands, ys, None))
+            assert _state16_direct(names) == (dtype == torch.float16 and operands == "direct"), (dtype, names)
+            assert torch.equal(got[0], off[0]) and torch.equal(got[1], off[1]), (dtype, choice, operands)
     monkeypatch.setenv(FO32, "yes")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_FUSED_OUTPUT32 must be off, on or direct, got 'yes'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_FUSED_OUTPUT32 must be off or on, got 'yes'"):
+        hk.chunk_gated_delta(*xs[:5])
+    monkeypatch.setenv(FO32, "off")
+    monkeypatch.setenv(OPERANDS, "yes")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_SPLIT_OPERANDS must be tiles or direct, got 'yes'"):
         hk.chunk_gated_delta(*xs[:5])
 
 

@@ -1273,9 +1273,11 @@ static_assert(gd16::smem_bytes<false, 2, true, false, false>() + 1024 + kPrepSme
               "a compact transform block beside a 2-stage split walk block");
 static_assert(gd16::smem_bytes<false, 2, true, false, true>() == gd16::smem_bytes<false, 2, true, false, false>(),
               "the split walk's fused output (GD_FUSED_OUTPUT32) stages nothing more");
-static_assert(gd16::smem_bytes<false, 2, true, false, true, true>() + 1024 + 2 * (kPrepSmemCompact + 1024) <=
-                  228 * 1024,
-              "two compact transform blocks beside a 2-stage direct split walk block (GD_FUSED_OUTPUT32=direct)");
+static_assert(gd16::smem_bytes<false, 2, true, false, false, true>() + 1024 + 2 * (kPrepSmemCompact + 1024) <=
+                      228 * 1024 &&
+                  gd16::smem_bytes<false, 2, true, false, true, true>() ==
+                      gd16::smem_bytes<false, 2, true, false, false, true>(),
+              "two compact transform blocks beside a 2-stage direct split walk block (GD_SPLIT_OPERANDS=direct)");
 constexpr size_t kGradSmem = (kTF + 4 * kC) * sizeof(double) + 7 * kTileBytes + 4 * kC * sizeof(float);
 constexpr size_t kPairSmem = 2 * kTileBytes;
 // Two stages (prefetch) when they fit and the grid is too small to hide the copies' latency
@@ -1414,22 +1416,29 @@ bool want_bf16_wk() {
 bool want_fused_output() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_OUTPUT", {"on", "off"}) == 0;
 }
-// HORIZONSTREAM_GD_FUSED_OUTPUT32 = off (default) | on | direct: the same for fp32 inputs where the forward
+// HORIZONSTREAM_GD_FUSED_OUTPUT32 = off (default) | on: the same for fp32 inputs where the forward
 // op's state pass is the split one (GD_STATE32, K = 64): the split walk computes O itself, in its
 // bf16x3 precision (gated_delta_state16.cuh, kOut with kSplit, says why), written in fp32, and
 // gd_output_kernel goes, with the fp32 states and new_v it read (they are still written when the
 // forward keeps its scratch for the backward, GD_SAVE_SCRATCH). The final state and the saved
 // scratch are the same bit for bit; O is rounded differently (bf16x3 products instead of
-// gd_output_kernel's 3×TF32 ones). Independent of GD_FUSED_OUTPUT (bf16 inputs). Opt-in until
-// timed (compiled, not yet run). Read at every forward call; anything else is an error.
-// direct: the same, with the walk's W and kdec fragments built straight from its fp32 stage
-// (gated_delta_state16.cuh, kDirect: no bf16 tiles of them; 82.5 KB instead of 120.5, so that
-// two compact transform blocks fit beside a walk block under GD_OVERLAP32); the same values bit
-// for bit as on.
-enum class FusedOutput32 { kOff, kOn, kDirect };
-FusedOutput32 want_fused_output32() {
-  return static_cast<FusedOutput32>(
-      env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_OUTPUT32", {"off", "on", "direct"}));
+// gd_output_kernel's 3×TF32 ones). Independent of GD_FUSED_OUTPUT (bf16 inputs). Read at every
+// forward call; anything else is an error.
+// Run 34 (H200, fp32 release forward, ms): off 2.420, on 2.696 (fwd+bwd 8.444 → 8.792): with
+// the output products and the qe / A loads in each step, the walk outlasts the transform it
+// followed (it was ~0.6 ms under its pace), so it stays off.
+bool want_fused_output32() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_OUTPUT32", {"off", "on"}) == 1;
+}
+// HORIZONSTREAM_GD_SPLIT_OPERANDS = tiles (default) | direct: the split forward walk (fp32 and
+// fp16 inputs, GD_STATE32; the forward op, the saving forward and the backward's recomputed
+// forward) with its W and kdec fragments built straight from its fp32 stage
+// (gated_delta_state16.cuh, kDirect: no bf16 tiles of them, 82.5 KB of shared memory instead of
+// 120.5, so that two compact transform blocks fit beside a walk block under GD_OVERLAP32). The
+// same values bit for bit. Opt-in until timed (compiled, not yet run). Read at every forward
+// call; anything else is an error.
+bool want_split_direct() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SPLIT_OPERANDS", {"tiles", "direct"}) == 1;
 }
 
 // HORIZONSTREAM_GD_OVERLAP = on (default) | off | force: where the fused output
@@ -1573,8 +1582,8 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
                     void* o = nullptr, const unsigned char* ready = nullptr, int ready_ld = 0,
                     int carveout = cudaSharedmemCarveoutDefault, unsigned long long* trace = nullptr,
                     bool direct = false) {
-  TORCH_CHECK(!direct || (split && o != nullptr && !kReverse),
-              "chunk_gated_delta: internal error: the direct operands are the split fused output's");
+  TORCH_CHECK(!direct || (split && !kReverse),
+              "chunk_gated_delta: internal error: the direct operands are the split forward pass's");
   TORCH_CHECK(!(split && w16), "chunk_gated_delta: internal error: the split state pass takes fp32 W and kdec");
   const bool fused = o != nullptr;
   TORCH_CHECK(!fused || ((w16 || split) && !kReverse && qe_out != nullptr && A_out != nullptr),
@@ -1586,7 +1595,7 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
     constexpr int kS = decltype(stages)::value;
     constexpr bool kSplit = decltype(split_tag)::value, kW16 = decltype(w16_tag)::value;
     constexpr bool kOut = decltype(out_tag)::value && !kReverse;
-    constexpr bool kDirect = decltype(direct_tag)::value && kOut;
+    constexpr bool kDirect = decltype(direct_tag)::value && kSplit && !kReverse;
     constexpr size_t bytes = gd16::smem_bytes<kReverse, kS, kSplit, kW16, kOut, kDirect>();
     allow_smem(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect>, bytes);
     prefer_carveout(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect>, carveout);
@@ -1600,6 +1609,8 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
       if constexpr (!kReverse) launch(stages, std::true_type{}, std::false_type{}, std::true_type{}, std::true_type{});
     } else if (split && fused) {
       if constexpr (!kReverse) launch(stages, std::true_type{}, std::false_type{}, std::true_type{}, std::false_type{});
+    } else if (split && direct) {
+      if constexpr (!kReverse) launch(stages, std::true_type{}, std::false_type{}, std::false_type{}, std::true_type{});
     } else if (split) {
       launch(stages, std::true_type{}, std::false_type{}, std::false_type{}, std::false_type{});
     } else if (w16 && fused) {
@@ -1773,8 +1784,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool fused = bf16_wk_fits && fused_wanted && (!for_backward || saving);
   // the split walk's fused output (fp32 inputs, HORIZONSTREAM_GD_FUSED_OUTPUT32): qe and A stay
   // fp32 (the walk reads them from L2), no saved states unless saving
-  const FusedOutput32 fused32_choice = fused_o != nullptr ? want_fused_output32() : FusedOutput32::kOff;
-  const bool fused32_wanted = fused32_choice != FusedOutput32::kOff;
+  const bool fused32_wanted = fused_o != nullptr && want_fused_output32();
+  const bool split_direct_wanted = want_split_direct();
   const bool fused32 = std::is_same<T, float>::value && use16 && fused32_wanted && (!for_backward || saving);
   const auto bo = q.options().dtype(at::kBFloat16);
   if (bf16_wk_fits && (bf16_wk_wanted || fused)) {
@@ -1850,7 +1861,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
                           fused ? static_cast<const void*>(bf16_ptr(sc.qe16)) : fused32 ? sc.qe.data_ptr() : nullptr,
                           fused ? static_cast<const void*>(bf16_ptr(sc.A16)) : fused32 ? sc.A.data_ptr() : nullptr,
                           fused || fused32 ? fused_o->data_ptr() : nullptr, ready, ready_ld, carveout,
-                          trace_ptr(walk_trace), fused32 && fused32_choice == FusedOutput32::kDirect);
+                          trace_ptr(walk_trace), split_direct_wanted && !std::is_same<T, at::BFloat16>::value);
   };
   // f(kernel, gate): gd_prep16's instantiation for these inputs (the fp32 log decay, or with
   // `prepared` the raw bf16 or fp32 gate) and its gate pointer (bf16 inputs only)

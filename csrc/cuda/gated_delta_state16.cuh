@@ -68,17 +68,20 @@
 // gd_output_kernel (~0.25): the walk has the slack for the output, and the output kernel's pass
 // over qe, A, the states and new_v (4 × 145 MB) and the walk's writes of the last two go.
 //
-// kDirect (with kOut and kSplit; HORIZONSTREAM_GD_FUSED_OUTPUT32=direct): no bf16 tiles of W and
-// kdec. Each lane builds its A fragments of W (float2 loads, rows r_lo, r_hi) and of kdecᵀ
-// (scalar loads: the k pairs lie in different rows) straight from the fp32 stage and splits them
-// into bf16 pairs where the product uses them, as kOut32 does for qe and A; U comes a step ahead
-// in registers (as kOut16), so the stage is {W [64][72], kdec [64][68], γ [64]} fp32 (the row
-// strides put a warp's fragment loads on distinct banks). Every value and every mma is the one
-// of the tiled form, in the same order, so states, O and the saved scratch are kOut32's bit for
-// bit. Why: the footprint, 82.5 KB at 2 stages against 120.5, lets two compact transform blocks
-// (70 KB each) sit beside a walk block instead of one, so that the overlapped fp32 transform
-// runs on 332 block slots instead of 268 (GD_OVERLAP32); and the conversion pass (16 float4
-// loads, 32 packs and 32 stores per thread, before a barrier) leaves the step.
+// kDirect (the split forward pass, with or without kOut; HORIZONSTREAM_GD_SPLIT_OPERANDS=direct):
+// no bf16 tiles of W and kdec. Each lane builds its A fragments of W (float2 loads, rows r_lo,
+// r_hi) and of kdecᵀ (scalar loads: the k pairs lie in different rows) straight from the fp32
+// stage and splits them into bf16 pairs where the product uses them, as kOut32 does for qe and
+// A; U comes a step ahead in registers (as kOut16), so the stage is {W [64][72], kdec [64][68],
+// γ [64]} fp32 (the row strides put a warp's fragment loads on distinct banks). Every value and
+// every mma is the one of the tiled form, in the same order, so states, O and the saved scratch
+// are the tiled form's bit for bit. Why: the footprint, 82.5 KB at 2 stages against 120.5, lets
+// two compact transform blocks (70 KB each) sit beside a walk block instead of one, so that the
+// overlapped fp32 transform runs on 332 block slots instead of 268 (GD_OVERLAP32); and the
+// conversion pass (16 float4 loads, 32 packs and 32 stores per thread, before a barrier) leaves
+// the step. Run 34 (H200, with kOut): release forward 2.908 ms against 2.696 tiled (and 2.420
+// for the default, no kOut): with the output in the walk, the walk is the critical path, and the
+// scalar fragment loads lengthen it.
 #pragma once
 
 #include <cuda_bf16.h>
@@ -231,30 +234,34 @@ __device__ __forceinline__ void products_shared_b(float (&acc1)[2][4], LoadA1&& 
 // pairs here. Both products share each k-step's B fragments (hi and lo). The output's three
 // terms go into `out` directly: that chain feeds nothing in the walk, so its length is not on
 // the serial path.
-template <int kLoB, typename LoadA>
+// kWithOut false (kDirect without kOut): the recurrence product alone (out and x unread).
+template <int kLoB, bool kWithOut, typename LoadA>
 __device__ __forceinline__ void products_split_out(float (&acc)[2][4], LoadA&& load_a, float (&out)[2][4],
                                                    const float (&x)[kC / 16][8], const E* B, int b_row, int b_col) {
   float c_hl[2][4] = {}, c_lh[2][4] = {};
 #pragma unroll
   for (int ks = 0; ks < kC / 16; ++ks) {
-    uint32_t af[4], al[4], bf[4], bl[4], xh[4], xl[4];
+    uint32_t af[4], al[4], bf[4], bl[4];
     load_a(af, al, ks);
     m16::ldsm_x4_trans(bf, B + (ks * 16 + b_row) * kLdN + b_col);
     m16::ldsm_x4_trans(bl, B + kLoB + (ks * 16 + b_row) * kLdN + b_col);
-#pragma unroll
-    for (int r = 0; r < 4; ++r) pack_split<true>(x[ks][2 * r], x[ks][2 * r + 1], xh[r], xl[r]);
     m16::mma<E>(acc[0], af, bf[0], bf[1]);
     m16::mma<E>(acc[1], af, bf[2], bf[3]);
     m16::mma<E>(c_hl[0], af, bl[0], bl[1]);
     m16::mma<E>(c_hl[1], af, bl[2], bl[3]);
     m16::mma<E>(c_lh[0], al, bf[0], bf[1]);
     m16::mma<E>(c_lh[1], al, bf[2], bf[3]);
-    m16::mma<E>(out[0], xh, bf[0], bf[1]);
-    m16::mma<E>(out[1], xh, bf[2], bf[3]);
-    m16::mma<E>(out[0], xh, bl[0], bl[1]);
-    m16::mma<E>(out[1], xh, bl[2], bl[3]);
-    m16::mma<E>(out[0], xl, bf[0], bf[1]);
-    m16::mma<E>(out[1], xl, bf[2], bf[3]);
+    if constexpr (kWithOut) {
+      uint32_t xh[4], xl[4];
+#pragma unroll
+      for (int r = 0; r < 4; ++r) pack_split<true>(x[ks][2 * r], x[ks][2 * r + 1], xh[r], xl[r]);
+      m16::mma<E>(out[0], xh, bf[0], bf[1]);
+      m16::mma<E>(out[1], xh, bf[2], bf[3]);
+      m16::mma<E>(out[0], xh, bl[0], bl[1]);
+      m16::mma<E>(out[1], xh, bl[2], bl[3]);
+      m16::mma<E>(out[0], xl, bf[0], bf[1]);
+      m16::mma<E>(out[1], xl, bf[2], bf[3]);
+    }
   }
 #pragma unroll
   for (int nt = 0; nt < 2; ++nt)
@@ -320,7 +327,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   static_assert(!(kSplit && kW16), "the split form takes fp32 operands");
   static_assert(!kOut || ((kW16 || kSplit) && !kReverse), "the fused output is the bf16-W or split forward pass's");
   constexpr bool kOut16 = kOut && kW16, kOut32 = kOut && kSplit;  // (bf16 tiles staged / fp32 from L2)
-  static_assert(!kDirect || kOut32, "the direct operands are the split fused output's form");
+  static_assert(!kDirect || (kSplit && !kReverse), "the direct operands are the split forward pass's form");
   constexpr bool kUReg = kOut16 || kDirect;  // U a step ahead in registers, not in the stage
   constexpr int kLoT = lo_offset<kDirect>();  // the lo halves of the bf16 tiles
   const E* qe16 = static_cast<const E*>(qe_);
@@ -528,7 +535,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
     const int64_t ch = chunk_at(it) * H + h;
     // kOut32: this lane's A-fragment values of the chunk's fp32 qe and A (the chunk's flag was
     // waited for before an earlier barrier; .cg: from L2), issued now, used by the two products
-    float xq[kC / 16][8], xa[kC / 16][8];
+    float xq[kC / 16][8] = {}, xa[kC / 16][8] = {};  // (kDirect without kOut: unread)
     if constexpr (kOut32) {
       const float* qe_c = static_cast<const float*>(qe_) + ch * kC * kC;
       const float* A_c = static_cast<const float*>(A_) + ch * kC * kC;
@@ -593,7 +600,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       // W's fragments from the fp32 stage (rows r_lo, r_hi; columns 16 ks + 2t, +1, +8, +9), and
       // O = qe · S_c beside, as kOut32 below
       const float* wst = st_w(st);
-      products_split_out<kLoT>(
+      products_split_out<kLoT, kOut32>(
           acc,
           [&](uint32_t(&hi)[4], uint32_t(&lo)[4], int ks) {
             const int col = 16 * ks + 2 * t;
@@ -609,7 +616,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
           oacc, xq, sS, b_row, b_col);
     } else if constexpr (kOut32) {
       // and O = qe · S_c in split form, on the same B fragments of S16 (hi and lo)
-      products_split_out<kLo>(
+      products_split_out<kLo, true>(
           acc,
           [&](uint32_t(&hi)[4], uint32_t(&lo)[4], int ks) {
             m16::ldsm_x4(hi, tW + a_row * kLdK + ks * 16 + a_col);
@@ -666,12 +673,12 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
         for (int j = 0; j < 4; ++j) S[nt][j] += y[nt][j];
       }
     }
-    if constexpr (kOut32) {
-      // and O += A · new_v in split form, on the same B fragments of nv16 (hi and lo); kDirect:
-      // kdecᵀ's fragments from the fp32 stage (element [m][k] = kdec[k][m]: rows k = 16 ks + 2t,
-      // +1, +8, +9 of columns r_lo, r_hi)
+    if constexpr (kOut32 || kDirect) {
+      // kdecᵀ · new_v and (kOut32) O += A · new_v in split form, on the same B fragments of nv16
+      // (hi and lo); kDirect: kdecᵀ's fragments from the fp32 stage (element [m][k] = kdec[k][m]:
+      // rows k = 16 ks + 2t, +1, +8, +9 of columns r_lo, r_hi)
       const float* kst = st_k(st);
-      products_split_out<kLoT>(
+      products_split_out<kLoT, kOut32>(
           S,
           [&](uint32_t(&hi)[4], uint32_t(&lo)[4], int ks) {
             if constexpr (kDirect) {
@@ -686,19 +693,21 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
             }
           },
           oacc, xa, sN, b_row, b_col);
-      // O's rows of this chunk, in fp32 (as kOut16 below)
-      const int64_t c_global = chunk_at(it), t0 = chunks[4 * c_global + 1];
-      const int len = static_cast<int>(chunks[4 * c_global + 2]);
-      float* o32 = static_cast<float*>(o_);
+      if constexpr (kOut32) {
+        // O's rows of this chunk, in fp32 (as kOut16 below)
+        const int64_t c_global = chunk_at(it), t0 = chunks[4 * c_global + 1];
+        const int len = static_cast<int>(chunks[4 * c_global + 2]);
+        float* o32 = static_cast<float*>(o_);
 #pragma unroll
-      for (int nt = 0; nt < 2; ++nt) {
-        const int col = v0 + 8 * nt + 2 * t;
-        if (r_lo < len)
-          *reinterpret_cast<float2*>(o32 + ((t0 + r_lo) * H + h) * static_cast<int64_t>(V) + col) =
-              make_float2(oacc[nt][0], oacc[nt][1]);
-        if (r_hi < len)
-          *reinterpret_cast<float2*>(o32 + ((t0 + r_hi) * H + h) * static_cast<int64_t>(V) + col) =
-              make_float2(oacc[nt][2], oacc[nt][3]);
+        for (int nt = 0; nt < 2; ++nt) {
+          const int col = v0 + 8 * nt + 2 * t;
+          if (r_lo < len)
+            *reinterpret_cast<float2*>(o32 + ((t0 + r_lo) * H + h) * static_cast<int64_t>(V) + col) =
+                make_float2(oacc[nt][0], oacc[nt][1]);
+          if (r_hi < len)
+            *reinterpret_cast<float2*>(o32 + ((t0 + r_hi) * H + h) * static_cast<int64_t>(V) + col) =
+                make_float2(oacc[nt][2], oacc[nt][3]);
+        }
       }
       if constexpr (kDirect) {
 #pragma unroll
