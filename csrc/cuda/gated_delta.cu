@@ -1435,8 +1435,8 @@ bool want_fused_output32() {
 // forward) with its W and kdec fragments built straight from its fp32 stage
 // (gated_delta_state16.cuh, kDirect: no bf16 tiles of them, 82.5 KB of shared memory instead of
 // 120.5, so that two compact transform blocks fit beside a walk block under GD_OVERLAP32). The
-// same values bit for bit. Opt-in until timed (compiled, not yet run). Read at every forward
-// call; anything else is an error.
+// same values bit for bit (its test passed in run 35, H100). Opt-in until timed. Read at every
+// forward call; anything else is an error.
 bool want_split_direct() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SPLIT_OPERANDS", {"tiles", "direct"}) == 1;
 }
