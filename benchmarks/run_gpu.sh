@@ -32,7 +32,8 @@
 #                    HS_ACCURACY_TIMEOUT (default 120 s), HS_ACCURACY_ARGS added (--T, --H);
 #                    step "accuracy" of HS_ORDER (appended when HS_ACCURACY=1 and HS_ORDER is not).
 #   HS_TRACE=1       the block-by-block trace of the bf16 release forward (the transform beside
-#                    the walk, before it, and plain: `python -m horizonstream_kernels.gd_trace`),
+#                    the walk, before it, and plain: `python -m horizonstream_kernels.gd_trace`;
+#                    HS_TRACE_ARGS="--dtype float32": the fp32 one),
 #                    under HS_TRACE_TIMEOUT (default 120 s), HS_TRACE_ARGS added; step "trace" of
 #                    HS_ORDER (appended when HS_TRACE=1 and HS_ORDER is not).
 #   HS_ORDER         the steps in order, from "tests profile bench model ncu accuracy trace" (the default;
@@ -219,7 +220,7 @@ run_accuracy() {
 
 run_trace() {
   [ "${HS_TRACE:-0}" = 1 ] || return
-  say "== trace: the bf16 release forward block by block ${HS_TRACE_ARGS:-}"
+  say "== trace: the release forward block by block ${HS_TRACE_ARGS:-}"
   # shellcheck disable=SC2086
   timeout "${HS_TRACE_TIMEOUT:-120}" python3 -m horizonstream_kernels.gd_trace ${HS_TRACE_ARGS:-} \
     --json "$LOGS/gd_trace.json" > "$LOGS/gd_trace.log" 2>&1

@@ -1,16 +1,18 @@
-"""Where the time of chunk_gated_delta's bf16 forward goes, block by block (a diagnostic).
+"""Where the time of chunk_gated_delta's forward goes, block by block (a diagnostic).
 
 With ``HORIZONSTREAM_GD_TRACE=<file>`` set, a CUDA forward that runs the bf16 UT transform
-(gd_prep16) and the bf16 forward state pass (gd_state16, "the walk") records, for every block
-of both kernels, the SM it ran on and its start and end on the GPU's global nanosecond timer;
+(gd_prep16) and the bf16 forward state pass (gd_state16, "the walk"), or for fp32 inputs the
+compact transform (K = 64, without the in-op preparation inside it) and the split walk, records,
+for every block of both kernels, the SM it ran on and its start and end on the GPU's global nanosecond timer;
 the transform's blocks also record the SM cycles of their five phases, the walk's blocks the
 cycles spent polling the transform's flags (HORIZONSTREAM_GD_OVERLAP). The op writes them to
 <file> after synchronising (csrc/cuda/gated_delta.cu, run_forward_passes). This module reads
 such a file and summarises it; run as a script on a GPU, it traces the release forward
-(1, 35490, 16, 64, 64, bf16) with the walk beside the transform (``on``), after the
-transform's overlap form (``serial``) and after the plain transform (``off``)::
+(1, 35490, 16, 64, 64, bf16 or with ``--dtype float32`` fp32) with the walk beside the
+transform (``on``), after the transform's overlap form (``serial``) and after the plain
+transform (``off``)::
 
-    python -m horizonstream_kernels.gd_trace [--T 35490] [--json out.json]
+    python -m horizonstream_kernels.gd_trace [--T 35490] [--dtype float32] [--json out.json]
 
 What it answers: whether the transform's blocks run slower beside a walk block (the SMs that
 hold one) or everywhere (memory), how many of them an SM holds at a time, and in which phase a
@@ -125,6 +127,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--T", type=int, default=35490)
     ap.add_argument("--H", type=int, default=16)
+    ap.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
     ap.add_argument("--reps", type=int, default=3, help="traced forwards per mode (the last is kept)")
     ap.add_argument("--json", help="write the summaries here")
     args = ap.parse_args(argv)
@@ -133,14 +136,18 @@ def main(argv=None) -> None:
 
     if not torch.cuda.is_available():
         raise SystemExit("gd_trace needs a CUDA GPU")
-    q, k, v, g, beta, A_log, dt_bias = _gated_delta_inputs((1, args.T, args.H, 64, 64), torch.bfloat16, "cuda")
+    dtype = getattr(torch, args.dtype)
+    q, k, v, g, beta, A_log, dt_bias = _gated_delta_inputs((1, args.T, args.H, 64, 64), dtype, "cuda")
     results = {}
-    saved = {var: os.environ.get(var) for var in ("HORIZONSTREAM_GD_OVERLAP", "HORIZONSTREAM_GD_TRACE")}
+    saved = {var: os.environ.get(var) for var in ("HORIZONSTREAM_GD_OVERLAP", "HORIZONSTREAM_GD_TRACE",
+                                                   "HORIZONSTREAM_GD_FUSED_PREPARE32")}
     with tempfile.TemporaryDirectory() as tmp:
         for mode in ("on", "serial", "off"):
             path = os.path.join(tmp, f"{mode}.bin")
             os.environ["HORIZONSTREAM_GD_OVERLAP"] = mode
             os.environ["HORIZONSTREAM_GD_TRACE"] = path
+            # (fp32: the traced transform is the one without the in-op preparation inside it)
+            os.environ["HORIZONSTREAM_GD_FUSED_PREPARE32"] = "off"
             try:
                 for _ in range(args.reps):
                     with torch.no_grad():
@@ -156,8 +163,9 @@ def main(argv=None) -> None:
             _print(mode, results[mode])
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"device": torch.cuda.get_device_name(), "T": args.T, "H": args.H, "modes": results}, f,
-                      indent=2)
+            summary = {"device": torch.cuda.get_device_name(), "dtype": args.dtype, "T": args.T, "H": args.H,
+                       "modes": results}
+            json.dump(summary, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -1415,6 +1415,48 @@ def test_overlap32_is_the_forward_without_it(monkeypatch):
         hk.chunk_gated_delta(*xs[:5])
 
 
+# HORIZONSTREAM_GD_TRACE for fp32 inputs (the compact transform's traced instantiations and the
+# split walk) at the release width: the same values as untraced, one record per transform block
+# with every phase's cycles, and the walk beside the transform (on) or after it (serial, off);
+# the tiled-solve bit follows HORIZONSTREAM_GD_SOLVE; with the in-op preparation inside the
+# transform (GD_FUSED_PREPARE32) nothing is traced (no file written).
+def test_fp32_trace_at_the_release_width(monkeypatch, tmp_path):
+    require_kernel("cuda")
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
+    if sms <= 64:
+        pytest.skip("the release width's 64 walk blocks need more SMs to overlap")
+    monkeypatch.delenv("HORIZONSTREAM_GD_STATE32", raising=False)  # (auto: the split walk at 16 pairs)
+    raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.float32, torch.float32, seed=281)
+    o1, h1 = _release_forward(raw)
+
+    def traced(name, **env):
+        path = tmp_path / f"trace32_{name}.bin"
+        with monkeypatch.context() as mp:
+            for key, val in {"HORIZONSTREAM_GD_TRACE": str(path), **env}.items():
+                mp.setenv(key, val)
+            o2, h2 = _release_forward(raw)
+        assert torch.equal(o2, o1) and torch.equal(h2, h1), name
+        return path
+
+    chunks = -(-3000 // 64)
+    for mode in ("on", "serial", "off"):
+        trace = gd_trace.read_trace(traced(mode, HORIZONSTREAM_GD_OVERLAP=mode))
+        assert trace.overlapped == (mode == "on") and trace.prep.shape == (chunks * 16, 8), mode
+        assert trace.walk.shape == (16 * 4, 4), mode
+        for rec in (trace.prep, trace.walk):
+            assert len(set(rec[:, 0].tolist())) <= sms and (rec[:, 2] > rec[:, 1]).all() and (rec[:, 1] > 0).all()
+        assert (trace.prep[:, 3:] > 0).all() and trace.prep_tiled.all(), mode
+        if mode == "on":
+            assert trace.walk[:, 1].min() < trace.prep[:, 2].max()
+        else:
+            assert trace.walk[:, 1].min() >= trace.prep[:, 2].max(), mode
+        gd_trace.summarize(trace)
+    trace = gd_trace.read_trace(traced("rows", HORIZONSTREAM_GD_OVERLAP="on", HORIZONSTREAM_GD_SOLVE="rows"))
+    assert not trace.prep_tiled.any()
+    path = traced("prepared", HORIZONSTREAM_GD_OVERLAP="on", HORIZONSTREAM_GD_FUSED_PREPARE32="on")
+    assert not path.exists()
+
+
 # HORIZONSTREAM_GD_FUSED_OUTPUT32=on (opt-in): fp32 inputs' split walk computes O itself (bf16x3
 # products, written in fp32) and no gd_output_kernel runs; HORIZONSTREAM_GD_SPLIT_OPERANDS=direct
 # (opt-in): the split forward walk's W and kdec fragments straight from its fp32 stage, with or

@@ -319,14 +319,20 @@ __device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
 // log decay here when gate (A_log [H], dt_bias [H·64] or nullptr), with gated_delta_prepare's
 // arithmetic operation for operation (as gd_prep16's kPrepared: normalize_rows32, gate_cumsum's
 // kGate), so the scratch is the two ops' bit for bit.
-template <typename T, bool kP, typename Bt, bool kFlags = false, bool kPrepared = false>
+// kTrace (HORIZONSTREAM_GD_TRACE, a diagnostic; the compact kernel at K = 64 only, separate
+// instantiations so that the default ones hold no more registers): trace [C·H][9] as
+// gd_prep16_kernel's (the SM with bit 32 for the tiled solve, the global ns timer at the start
+// and the end, the SM cycle counter at the start and after each phase: the loads with the gate
+// scan and the element-wise outputs, the pair products, the solve, W and U, the flag).
+template <typename T, bool kP, typename Bt, bool kFlags = false, bool kPrepared = false, bool kTrace = false>
 __device__ __forceinline__ void prep_body(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
-    const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false) {
+    const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
+    unsigned long long* __restrict__ trace = nullptr) {
   extern __shared__ __align__(16) unsigned char smem[];
   constexpr bool kCompact = std::is_same<Bt, float>::value;
   Bt* sb = reinterpret_cast<Bt*>(smem);
@@ -339,6 +345,16 @@ __device__ __forceinline__ void prep_body(
   const int64_t c = kFlags ? blockIdx.x / H : blockIdx.x;
   const int h = kFlags ? static_cast<int>(blockIdx.x % H) : static_cast<int>(blockIdx.y);
   const int64_t ch = c * H + h;
+  // (each value stored when taken: no register held across the kernel but the pointer)
+  auto stamp = [&](int at) {
+    if constexpr (kTrace) {
+      if (threadIdx.x == 0) trace[9 * ch + at] = clock64();
+    }
+  };
+  if constexpr (kTrace) {
+    if (threadIdx.x == 0) trace[9 * ch + 1] = mma16::global_ns();
+  }
+  stamp(3);
   const ChunkRow row = chunk_row(chunks, c);
   const int L = static_cast<int>(row.len);
   const Frag f = frag();
@@ -389,12 +405,14 @@ __device__ __forceinline__ void prep_body(
       }
     }
     __syncthreads();
+    stamp(4);  // (K = 64 under kTrace: one pass of this loop)
     if (exact) {
       pair_fwd_exact(am, aa, sy, sx, sb);
     } else {
       pair_fwd_mma<kP>(am, aa, sxr, sx, sy, sb, rref);
     }
     __syncthreads();
+    stamp(5);
   }
   mask_lower(am, true);
   mask_lower(aa, false);
@@ -464,6 +482,7 @@ __device__ __forceinline__ void prep_body(
   if (Tinv_out)
     for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads)
       Tinv_out[ch * kC * kC + idx] = sT[(idx / kC) * kLd + idx % kC];
+  stamp(6);
   // W = Tinv · diag(β) (K ⊙ e^b), in place over the staged K ⊙ e^b
   for (int k0 = 0; k0 < K; k0 += kC) {
     load_scratch(w_c, K, k0, K, sx, sbeta);
@@ -499,12 +518,20 @@ __device__ __forceinline__ void prep_body(
       }
     __syncthreads();
   }
+  stamp(7);
   if constexpr (kFlags) {
     // every thread's stores ordered before the flag at GPU scope (each thread's fence, the
     // barrier, one release by thread 0), as in gd_prep16_kernel
     __threadfence();
     __syncthreads();
     if (threadIdx.x == 0) mma16::set_flag_byte_release_gpu(ready + static_cast<int64_t>(h) * ready_ld + c);
+  }
+  stamp(8);
+  if constexpr (kTrace) {
+    if (threadIdx.x == 0) {
+      trace[9 * ch] = mma16::sm_id() | (tiled_solve ? 1ull << 32 : 0ull);
+      trace[9 * ch + 2] = mma16::global_ns();
+    }
   }
 }
 
@@ -515,25 +542,27 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
-    const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false) {
-  // (ready … gate: unused, the compact kernel's; one launch helper serves both)
+    const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
+    unsigned long long* __restrict__ trace = nullptr) {
+  // (ready … trace: unused, the compact kernel's; one launch helper serves both)
   prep_body<T, kP, double>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
                            Tinv_out, ke_out, tiled_solve);
 }
 
 // The compact layout (HORIZONSTREAM_GD_PREP=fp32): at most 80 registers, so that 3 blocks fit
 // an SM (ptxas: 80 registers and ~120 B of spills, against 128 registers for the default).
-template <typename T, bool kP, bool kFlags = false, bool kPrepared = false>
+template <typename T, bool kP, bool kFlags = false, bool kPrepared = false, bool kTrace = false>
 __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
     int H, int K, int V, float scale, float* qe, float* kdec, float* w, float* u, float* A_out,
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
-    const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false) {
-  prep_body<T, kP, float, kFlags, kPrepared>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out,
-                                             gamma, M_out, Tinv_out, ke_out, tiled_solve, ready, ready_ld, A_log,
-                                             dt_bias, l2norm, gate);
+    const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
+    unsigned long long* __restrict__ trace = nullptr) {
+  prep_body<T, kP, float, kFlags, kPrepared, kTrace>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u,
+                                                     A_out, gamma, M_out, Tinv_out, ke_out, tiled_solve, ready,
+                                                     ready_ld, A_log, dt_bias, l2norm, gate, trace);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1811,7 +1840,9 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     sc.states = at::empty({fused32 && !saving ? 0 : R, H, K, V}, fo);
   }
   // HORIZONSTREAM_GD_TRACE=<file> (a diagnostic; README, horizonstream_kernels/gd_trace.py): where
-  // the bf16 transform and the bf16 forward state pass run (not the backward's recomputation),
+  // the bf16 transform and the bf16 forward state pass run, or for fp32 inputs the compact
+  // transform (K = 64, not the in-op preparation's form) and the split one (not the backward's
+  // recomputation),
   // each block of both records its SM, its start and end on the global ns timer and its phases
   // (the kernels' `trace`), and the forward writes them to <file> after a synchronisation: a
   // header of 5 int64 (0x48534754, the transform's blocks, the walk's blocks, 1 if overlapped,
@@ -1824,8 +1855,13 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     return capture != cudaStreamCaptureStatusNone;
   };
   const char* trace_path = std::getenv("HORIZONSTREAM_GD_TRACE");
-  const bool tracing = trace_path != nullptr && *trace_path != '\0' && std::is_same<T, at::BFloat16>::value &&
-                       which == PrepKernel::kBf16 && use16 && (!for_backward || saving) && !capturing();
+  // (fp32 inputs: the compact transform at K = 64 without the in-op preparation, and the split
+  // walk)
+  const bool traced_kernels =
+      (std::is_same<T, at::BFloat16>::value && which == PrepKernel::kBf16) ||
+      (std::is_same<T, float>::value && which == PrepKernel::kCompact && K == kC && prepared == nullptr);
+  const bool tracing = trace_path != nullptr && *trace_path != '\0' && traced_kernels && use16 &&
+                       (!for_backward || saving) && !capturing();
   at::Tensor prep_trace, walk_trace;
   if (tracing) {
     prep_trace = at::zeros({C * H, 9}, q.options().dtype(at::kLong));
@@ -1921,6 +1957,14 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       }
     }
     if constexpr (std::is_same<T, float>::value) {
+      if (tracing) {  // (HORIZONSTREAM_GD_TRACE: the traced instantiations)
+        if (overlap) {
+          f(gd_prep_compact_kernel<T, kP, true, false, true>);
+        } else {
+          f(gd_prep_compact_kernel<T, kP, false, false, true>);
+        }
+        return;
+      }
       if (overlap) {
         f(gd_prep_compact_kernel<T, kP, true>);
         return;
@@ -1993,7 +2037,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           for_backward ? sc.ke.data_ptr<float>() : nullptr, solve != Solve::kRows,
           overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, prepared ? prepared->A_log : nullptr,
           prepared ? prepared->dt_bias : nullptr, prepared != nullptr && prepared->l2norm,
-          prepared != nullptr && prepared->gate);
+          prepared != nullptr && prepared->gate, trace_ptr(prep_trace));
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if constexpr (std::is_same<T, at::BFloat16>::value) {
