@@ -1451,11 +1451,10 @@ bool want_fused_output() {
 // gd_output_kernel goes, with the fp32 states and new_v it read (they are still written when the
 // forward keeps its scratch for the backward, GD_SAVE_SCRATCH). The final state and the saved
 // scratch are the same bit for bit; O is rounded differently (bf16x3 products instead of
-// gd_output_kernel's 3×TF32 ones). Independent of GD_FUSED_OUTPUT (bf16 inputs). Read at every
-// forward call; anything else is an error.
-// Run 34 (H200, fp32 release forward, ms): off 2.420, on 2.696 (fwd+bwd 8.444 → 8.792): with
-// the output products and the qe / A loads in each step, the walk outlasts the transform it
-// followed (it was ~0.6 ms under its pace), so it stays off.
+// gd_output_kernel's 3×TF32 ones). Independent of GD_FUSED_OUTPUT (bf16 inputs). Run 34 (H200,
+// fp32 release forward, ms): off 2.420, on 2.696 (fwd+bwd 8.444 → 8.792): with the output
+// products and the qe / A loads in each step, the walk outlasts the transform it followed (it was
+// ~0.6 ms under its pace), so it stays off. Read at every forward call; anything else is an error.
 bool want_fused_output32() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_OUTPUT32", {"off", "on"}) == 1;
 }
@@ -1770,9 +1769,9 @@ PrepKernel choose_prep(const at::Tensor& q, const at::Tensor& k, const at::Tenso
   return PrepKernel::kFp64;
 }
 
-// fused_o (the forward op, HORIZONSTREAM_GD_FUSED_OUTPUT=on for bf16, GD_FUSED_OUTPUT32=on for fp32): where the fused output applies,
-// the state pass writes O into *fused_o and this returns true (the caller then launches no
-// output kernel); otherwise, and without fused_o, false.
+// fused_o (the forward op; HORIZONSTREAM_GD_FUSED_OUTPUT=on for bf16 inputs, GD_FUSED_OUTPUT32=on
+// for fp32 ones): where the fused output applies, the state pass writes O into *fused_o and this
+// returns true (the caller then launches no output kernel); otherwise, and without fused_o, false.
 template <typename T>
 bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                         const at::Tensor& g, const at::Tensor& beta, double scale, const Plan& plan,

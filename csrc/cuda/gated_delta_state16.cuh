@@ -659,7 +659,9 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       store_split<kSplit, kLoT>(sN, r_lo * kLdN + c, sgn * n0, sgn * n1);
       store_split<kSplit, kLoT>(sN, r_hi * kLdN + c, sgn * n2, sgn * n3);
     }
-    __syncthreads();  // new_v16 complete; the stage's W, kdec, U, γ (reverse: C) no longer read
+    // new_v16 complete; the stage's W, kdec, U, γ (reverse: C) no longer read (kDirect: kdec is,
+    // by the product below, so its next copy waits for the next step's first barrier)
+    __syncthreads();
     // S ← diag(γ) S + kdecᵀ new_v (state rows are K indices: this lane's rows r_lo, r_hi);
     // reverse: dS ← diag(γ) dS + C − Wᵀ dU
 #pragma unroll
