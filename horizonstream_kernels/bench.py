@@ -628,6 +628,13 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                                   ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "direct")))
                     impls.append((DIRECT_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), splits, 3,
                                   ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "direct"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
+                    # the compact transform's W and U on bf16 pairs (opt-in, HORIZONSTREAM_GD_COMPACT_WU),
+                    # alone and with the direct operands
+                    impls.append(("horizonstream (fp32 bf16x3 W and U)", call(chunk_gated_delta, fla_kw),
+                                  lambda s: True, 3, ("HORIZONSTREAM_GD_COMPACT_WU", "bf16x3")))
+                    impls.append(("horizonstream (fp32 direct operands + bf16x3 W and U)",
+                                  call(chunk_gated_delta, fla_kw), splits, 3,
+                                  ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "direct"), ("HORIZONSTREAM_GD_COMPACT_WU", "bf16x3")))
                 # the fp32-gate transforms' solve along rows (auto's since run 28: by register
                 # tiles; the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,

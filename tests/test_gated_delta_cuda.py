@@ -1415,6 +1415,79 @@ def test_overlap32_is_the_forward_without_it(monkeypatch):
         hk.chunk_gated_delta(*xs[:5])
 
 
+# HORIZONSTREAM_GD_COMPACT_WU=bf16x3 (opt-in): the compact transform's W and U on bf16 pairs for
+# fp32 inputs: forward and every gradient within the fp32 bounds of the fp64 recurrence, o and
+# the final state close to tf32x3's, at the release width (overlapped and not), with resets, K =
+# 128 (two k tiles) and 32, V = 48, packed, with and without the saved scratch, and traced;
+# fp16 and bf16 inputs and the in-op preparation's transform (GD_FUSED_PREPARE32) unchanged bit
+# for bit; a bad value raises.
+WU = "HORIZONSTREAM_GD_COMPACT_WU"
+
+
+def _compact_wu16_launched(names):
+    """Whether a gd_prep_compact_kernel launch in `names` has kWU16 (its sixth template argument)."""
+    args = [[a.strip() for a in m.group(1).split(",")]
+            for m in (re.search(r"gd_prep_compact_kernel<([^>]*)>", n) for n in names) if m]
+    return any(len(a) == 6 and a[5] in ("true", "1") for a in args)
+
+
+def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
+    require_kernel("cuda")
+    cu, packed = _packed(290, dtype=torch.float32)
+    cases = [(_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=291), None, {"HORIZONSTREAM_GD_OVERLAP": "on"}),
+             (_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=291), None, {}),
+             (_inputs(2, 301, 2, 64, 48, 0.5, torch.float32, seed=292, gate_mode="resets"), None,
+              {"HORIZONSTREAM_GD_STATE32": "bf16x3"}),
+             (_inputs(1, 200, 2, 128, 64, 1.0, torch.float32, seed=293), None, {}),
+             (_inputs(2, 150, 3, 32, 64, 1.5, torch.float32, seed=294), None, {}),
+             (packed, cu, {"HORIZONSTREAM_GD_STATE32": "bf16x3"})]
+
+    def forward(choice, xs, cu_in, **env):
+        with monkeypatch.context() as mp:
+            for key, val in {WU: choice, **env}.items():
+                mp.setenv(key, val)
+            with torch.no_grad():
+                return hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu_in)
+
+    for xs, cu_in, env in cases:
+        want = forward("tf32x3", xs, cu_in, **env)
+        got, names = _cuda_kernels_run(lambda: forward("bf16x3", xs, cu_in, **env))
+        assert _compact_wu16_launched(names), (env, names)
+        assert rel_err(got[0], want[0]) < 1e-4 and rel_err(got[1], want[1]) < 1e-4, env
+        with monkeypatch.context() as mp:
+            for key, val in {WU: "bf16x3", **env}.items():
+                mp.setenv(key, val)
+            for save in ("on", "off"):
+                mp.setenv(SAVE, save)
+                _check(torch.float32, *xs, cu=cu_in)
+    # traced (the traced instantiations with kWU16)
+    xs = cases[0][0]
+    path = tmp_path / "wu16.bin"
+    got = forward("bf16x3", xs, None, HORIZONSTREAM_GD_OVERLAP="on", HORIZONSTREAM_GD_STATE32="bf16x3",
+                  HORIZONSTREAM_GD_TRACE=str(path))
+    want = forward("bf16x3", xs, None, HORIZONSTREAM_GD_OVERLAP="on", HORIZONSTREAM_GD_STATE32="bf16x3")
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    trace = gd_trace.read_trace(path)
+    assert trace.overlapped and (trace.prep[:, 3:] > 0).all()
+    # other dtypes and the in-op preparation's transform: unchanged
+    xs = cases[2][0]
+    for dtype in (torch.float16, torch.bfloat16):
+        ys = [x.to(dtype) if x.dtype == torch.float32 and i < 3 else x for i, x in enumerate(xs)]
+        want = forward("tf32x3", ys, None, HORIZONSTREAM_GD_PREP="fp32")
+        got, names = _cuda_kernels_run(lambda: forward("bf16x3", ys, None, HORIZONSTREAM_GD_PREP="fp32"))
+        assert not _compact_wu16_launched(names) and torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    raw = _raw_gate_inputs(1, 500, 4, 64, 64, torch.float32, torch.float32, seed=295)
+    with monkeypatch.context() as mp:
+        mp.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")
+        want = _release_forward(raw)
+        mp.setenv(WU, "bf16x3")
+        got, names = _cuda_kernels_run(lambda: _release_forward(raw))
+    assert not _compact_wu16_launched(names) and torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    monkeypatch.setenv(WU, "tf16")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_COMPACT_WU must be tf32x3 or bf16x3, got 'tf16'"):
+        hk.chunk_gated_delta(*xs[:5])
+
+
 # HORIZONSTREAM_GD_TRACE for fp32 inputs (the compact transform's traced instantiations and the
 # split walk) at the release width: the same values as untraced, one record per transform block
 # with every phase's cycles, and the walk beside the transform (on) or after it (serial, off);

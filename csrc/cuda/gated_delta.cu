@@ -269,6 +269,64 @@ __device__ void pair_fwd_exact(Acc& am, Acc& aa, const float* k, const float* qs
     }
 }
 
+// The compact transform's W and U products in bf16x3 (HORIZONSTREAM_GD_COMPACT_WU=bf16x3, fp32
+// inputs): each operand as a bf16 pair hi = RN(x), lo = RN(x − hi) in [64][kLd16] tiles (the lo
+// tile kC·kLd16 elements after the hi one), each product as lo·hi + hi·lo + hi·hi on mma.sync
+// m16n8k16 with ldmatrix fragments, instead of 3×TF32 on m16n8k8 from scalar shared loads with
+// two TF32 conversions per element and use (mma_tile). The split walk's precision class
+// (gated_delta_state16.cuh: a product within ~2⁻¹⁵ relative, median ~2⁻¹⁸·⁶), for W and U,
+// which only the state pass and the output read.
+constexpr int kLd16 = kC + 8;  // 144-byte rows: a ldmatrix phase's 8 rows on distinct banks
+constexpr size_t kSplitTileBytes = 2 * kC * kLd16 * sizeof(__nv_bfloat16);  // hi + lo
+using E16 = __nv_bfloat16;
+
+// dst (hi, then lo) ← the split of the fp32 tile src [64][kLd], rows times row_mul[i] when given
+// (the product rounded once, then split). No barrier.
+__device__ __forceinline__ void split_tile16(const float* src, E16* dst, const float* row_mul = nullptr) {
+  for (int idx = threadIdx.x; idx < kC * kC / 2; idx += kThreads) {
+    const int i = idx / (kC / 2), j = 2 * (idx % (kC / 2));
+    float a = src[i * kLd + j], b = src[i * kLd + j + 1];
+    if (row_mul != nullptr) {
+      a *= row_mul[i];
+      b *= row_mul[i];
+    }
+    const uint32_t hi = mma16::pack2<E16>(a, b);
+    const float2 h = mma16::unpack2<E16>(hi);  // (a − h.x is exact: Sterbenz)
+    *reinterpret_cast<uint32_t*>(dst + i * kLd16 + j) = hi;
+    *reinterpret_cast<uint32_t*>(dst + kC * kLd16 + i * kLd16 + j) = mma16::pack2<E16>(a - h.x, b - h.y);
+  }
+}
+
+// acc += A · B in bf16x3 from split tiles, A lower triangular [64][kLd16] row-major (the k-steps
+// past the warp's row block are zero and skipped), B in [k][n] storage; acc in the 64×64 layout
+// of gated_delta_tiles.cuh (warp w: rows 16·(w/2)…, columns 32·(w%2)…; acc[n][r] its n-tile n
+// in the m16n8 C order, which is the m16n8k16 one). The three products go into acc small terms
+// first, as mma_pre does.
+__device__ __forceinline__ void mma_lower16x3(Acc& acc, const E16* A, const E16* B) {
+  const int warp = static_cast<int>(threadIdx.x) >> 5, lane = static_cast<int>(threadIdx.x) & 31;
+  const int r0 = (warp >> 1) * 16, c0 = (warp & 1) * 32;
+  const int a_row = r0 + (lane & 15), a_col = (lane >> 4) << 3;
+  const int b_row = lane & 15, b_col = (lane >> 4) << 3;
+  for (int ks = 0; ks <= (warp >> 1); ++ks) {  // (warp-uniform)
+    uint32_t ah[4], al[4];
+    mma16::ldsm_x4(ah, A + a_row * kLd16 + ks * 16 + a_col);
+    mma16::ldsm_x4(al, A + kC * kLd16 + a_row * kLd16 + ks * 16 + a_col);
+#pragma unroll
+    for (int np = 0; np < 2; ++np) {  // n-tiles 2 np and 2 np + 1
+      uint32_t bh[4], bl[4];
+      const E16* b = B + (ks * 16 + b_row) * kLd16 + c0 + 16 * np + b_col;
+      mma16::ldsm_x4_trans(bh, b);
+      mma16::ldsm_x4_trans(bl, b + kC * kLd16);
+      mma16::mma<E16>(acc[2 * np], al, bh[0], bh[1]);
+      mma16::mma<E16>(acc[2 * np + 1], al, bh[2], bh[3]);
+      mma16::mma<E16>(acc[2 * np], ah, bl[0], bl[1]);
+      mma16::mma<E16>(acc[2 * np + 1], ah, bl[2], bl[3]);
+      mma16::mma<E16>(acc[2 * np], ah, bh[0], bh[1]);
+      mma16::mma<E16>(acc[2 * np + 1], ah, bh[2], bh[3]);
+    }
+  }
+}
+
 // ---------------------------------------------------------------------------------------
 // 1. Per-chunk preparation. Scratch layout per (chunk c, head h), ch = c·H + h:
 //   qe, kdec, w: [ch][64][K]; u: [ch][64][V]; A, M, Tinv: [ch][64][64]; gamma: [ch][K].
@@ -324,7 +382,12 @@ __device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
 // gd_prep16_kernel's (the SM with bit 32 for the tiled solve, the global ns timer at the start
 // and the end, the SM cycle counter at the start and after each phase: the loads with the gate
 // scan and the element-wise outputs, the pair products, the solve, W and U, the flag).
-template <typename T, bool kP, typename Bt, bool kFlags = false, bool kPrepared = false, bool kTrace = false>
+// kWU16 (HORIZONSTREAM_GD_COMPACT_WU=bf16x3; the compact kernel, fp32 inputs): W and U by
+// mma_lower16x3, with Tinv's split tiles where b and the references were (dead after the pair
+// products: kTF + 4·kC floats, exactly the two bf16 tiles) and the other operand's where Tinv
+// and the first kC·kLd16·2 − kTileBytes bytes of the P' tile were (dead once Tinv is split).
+template <typename T, bool kP, typename Bt, bool kFlags = false, bool kPrepared = false, bool kTrace = false,
+          bool kWU16 = false>
 __device__ __forceinline__ void prep_body(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
@@ -483,8 +546,53 @@ __device__ __forceinline__ void prep_body(
     for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads)
       Tinv_out[ch * kC * kC + idx] = sT[(idx / kC) * kLd + idx % kC];
   stamp(6);
+  if constexpr (kWU16) {
+    static_assert(kCompact && (kTF + 4 * kC) * sizeof(float) == kSplitTileBytes &&
+                      kSplitTileBytes <= 2 * kTileBytes,
+                  "the split tiles fit where b, the references, Tinv and P' were");
+    E16* t16 = reinterpret_cast<E16*>(sb);  // Tinv's hi, lo
+    E16* x16 = reinterpret_cast<E16*>(sy);  // the other operand's hi, lo (over Tinv, then P')
+    split_tile16(sT, t16);
+    // W = Tinv · diag(β) (K ⊙ e^b), in place over the staged K ⊙ e^b
+    for (int k0 = 0; k0 < K; k0 += kC) {
+      load_scratch(w_c, K, k0, K, sx, sbeta);
+      __syncthreads();  // the staged tile and Tinv's split complete; Tinv's fp32 tile read for the last time
+      split_tile16(sx, x16);
+      __syncthreads();
+      Acc acc;
+      zero(acc);
+      mma_lower16x3(acc, t16, x16);
+#pragma unroll
+      for (int n = 0; n < 4; ++n)
+#pragma unroll
+        for (int r = 0; r < 4; ++r) {
+          const int i = acc_row(f, r), j = acc_col(f, n, r);
+          if (k0 + j < K) w_c[i * K + k0 + j] = acc[n][r];
+        }
+      __syncthreads();  // x16 read before the next split
+    }
+    // U = Tinv · diag(β) V
+    float* u_c = u + ch * kC * V;
+    for (int v0 = 0; v0 < V; v0 += kC) {
+      load_input(v, row.t0, L, H, h, V, v0, sx);
+      __syncthreads();
+      split_tile16(sx, x16, sbeta);
+      __syncthreads();
+      Acc acc;
+      zero(acc);
+      mma_lower16x3(acc, t16, x16);
+#pragma unroll
+      for (int n = 0; n < 4; ++n)
+#pragma unroll
+        for (int r = 0; r < 4; ++r) {
+          const int i = acc_row(f, r), j = acc_col(f, n, r);
+          if (v0 + j < V) u_c[i * V + v0 + j] = acc[n][r];
+        }
+      __syncthreads();
+    }
+  }
   // W = Tinv · diag(β) (K ⊙ e^b), in place over the staged K ⊙ e^b
-  for (int k0 = 0; k0 < K; k0 += kC) {
+  for (int k0 = 0; k0 < K && !kWU16; k0 += kC) {
     load_scratch(w_c, K, k0, K, sx, sbeta);
     __syncthreads();
     Acc acc;
@@ -501,7 +609,7 @@ __device__ __forceinline__ void prep_body(
   }
   // U = Tinv · diag(β) V
   float* u_c = u + ch * kC * V;
-  for (int v0 = 0; v0 < V; v0 += kC) {
+  for (int v0 = 0; v0 < V && !kWU16; v0 += kC) {
     load_input(v, row.t0, L, H, h, V, v0, sx);
     __syncthreads();
     for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) sx[(idx / kC) * kLd + idx % kC] *= sbeta[idx / kC];
@@ -551,7 +659,7 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
 
 // The compact layout (HORIZONSTREAM_GD_PREP=fp32): at most 80 registers, so that 3 blocks fit
 // an SM (ptxas: 80 registers and ~120 B of spills, against 128 registers for the default).
-template <typename T, bool kP, bool kFlags = false, bool kPrepared = false, bool kTrace = false>
+template <typename T, bool kP, bool kFlags = false, bool kPrepared = false, bool kTrace = false, bool kWU16 = false>
 __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
@@ -560,9 +668,10 @@ __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
     unsigned long long* __restrict__ trace = nullptr) {
-  prep_body<T, kP, float, kFlags, kPrepared, kTrace>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u,
-                                                     A_out, gamma, M_out, Tinv_out, ke_out, tiled_solve, ready,
-                                                     ready_ld, A_log, dt_bias, l2norm, gate, trace);
+  prep_body<T, kP, float, kFlags, kPrepared, kTrace, kWU16>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec,
+                                                            w, u, A_out, gamma, M_out, Tinv_out, ke_out,
+                                                            tiled_solve, ready, ready_ld, A_log, dt_bias, l2norm,
+                                                            gate, trace);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1465,6 +1574,15 @@ bool want_fused_output32() {
 // 120.5, so that two compact transform blocks fit beside a walk block under GD_OVERLAP32). The
 // same values bit for bit (its test passed in run 35, H100). Opt-in until timed. Read at every
 // forward call; anything else is an error.
+// HORIZONSTREAM_GD_COMPACT_WU = tf32x3 (default) | bf16x3: the compact transform's W and U
+// products for fp32 inputs (not with GD_FUSED_PREPARE32's in-op preparation) on bf16 pairs with
+// ldmatrix fragments (prep_body's kWU16, mma_lower16x3) instead of 3×TF32 from scalar loads.
+// W and U differ by rounding (within the split walk's precision class); everything else is the
+// same. Opt-in until timed (compiled, not yet run). Read at every forward call; anything else is
+// an error.
+bool want_compact_wu16() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_WU", {"tf32x3", "bf16x3"}) == 1;
+}
 bool want_split_direct() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SPLIT_OPERANDS", {"tiles", "direct"}) == 1;
 }
@@ -1814,6 +1932,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   // fp32 (the walk reads them from L2), no saved states unless saving
   const bool fused32_wanted = fused_o != nullptr && want_fused_output32();
   const bool split_direct_wanted = want_split_direct();
+  const bool compact_wu16 = want_compact_wu16() && std::is_same<T, float>::value;
   const bool fused32 = std::is_same<T, float>::value && use16 && fused32_wanted && (!for_backward || saving);
   const auto bo = q.options().dtype(at::kBFloat16);
   if (bf16_wk_fits && (bf16_wk_wanted || fused)) {
@@ -1956,20 +2075,27 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       }
     }
     if constexpr (std::is_same<T, float>::value) {
-      if (tracing) {  // (HORIZONSTREAM_GD_TRACE: the traced instantiations)
-        if (overlap) {
-          f(gd_prep_compact_kernel<T, kP, true, false, true>);
+      // (the flags when overlapped; HORIZONSTREAM_GD_TRACE's traced forms; GD_COMPACT_WU's)
+      auto pick = [&](auto wu_tag) {
+        constexpr bool kW = decltype(wu_tag)::value;
+        if (tracing && overlap) {
+          f(gd_prep_compact_kernel<T, kP, true, false, true, kW>);
+        } else if (tracing) {
+          f(gd_prep_compact_kernel<T, kP, false, false, true, kW>);
+        } else if (overlap) {
+          f(gd_prep_compact_kernel<T, kP, true, false, false, kW>);
         } else {
-          f(gd_prep_compact_kernel<T, kP, false, false, true>);
+          f(gd_prep_compact_kernel<T, kP, false, false, false, kW>);
         }
-        return;
+      };
+      if (compact_wu16) {
+        pick(std::true_type{});
+      } else {
+        pick(std::false_type{});
       }
-      if (overlap) {
-        f(gd_prep_compact_kernel<T, kP, true>);
-        return;
-      }
+      return;
     }
-    f(gd_prep_compact_kernel<T, kP>);  // (overlapped only for fp32: split_overlap)
+    f(gd_prep_compact_kernel<T, kP>);  // (not overlapped: split_overlap is for fp32 only)
   };
   // internal checks, here: nothing may throw between the overlapped walk's launch and the
   // transform's (the walk would wait on flags that never come)
