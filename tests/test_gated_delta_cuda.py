@@ -1433,6 +1433,8 @@ def _compact_wu16_launched(names):
 
 def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
     require_kernel("cuda")
+    for var in ("HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_STATE16_STAGES", "HORIZONSTREAM_GD_OVERLAP32"):
+        monkeypatch.delenv(var, raising=False)
     cu, packed = _packed(290, dtype=torch.float32)
     cases = [(_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=291), None, {"HORIZONSTREAM_GD_OVERLAP": "on"}),
              (_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=291), None, {}),
@@ -1498,7 +1500,11 @@ def test_fp32_trace_at_the_release_width(monkeypatch, tmp_path):
     sms = torch.cuda.get_device_properties(0).multi_processor_count
     if sms <= 64:
         pytest.skip("the release width's 64 walk blocks need more SMs to overlap")
-    monkeypatch.delenv("HORIZONSTREAM_GD_STATE32", raising=False)  # (auto: the split walk at 16 pairs)
+    # (the defaults of what decides the traced kernels: auto takes the split walk at 16 pairs, the
+    # compact transform for fp32, tiles for the solve, the overlap at 2 stages)
+    for var in ("HORIZONSTREAM_GD_STATE32", "HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_SOLVE",
+                "HORIZONSTREAM_GD_STATE16_STAGES", "HORIZONSTREAM_GD_OVERLAP32"):
+        monkeypatch.delenv(var, raising=False)
     raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.float32, torch.float32, seed=281)
     o1, h1 = _release_forward(raw)
 
@@ -1570,20 +1576,27 @@ def test_fused_output32_and_direct_operands(monkeypatch):
 
     output_kernel = lambda names: any("gd_output_kernel" in n for n in names)  # noqa: E731
     envs = ({"HORIZONSTREAM_GD_OVERLAP": "off"}, {"HORIZONSTREAM_GD_OVERLAP": "on"},
-            {"HORIZONSTREAM_GD_OVERLAP": "serial"}, {"HORIZONSTREAM_GD_STATE16_STAGES": "3"})
+            {"HORIZONSTREAM_GD_OVERLAP": "serial"}, {"HORIZONSTREAM_GD_STATE16_STAGES": "3"},
+            {"HORIZONSTREAM_GD_STATE16_STAGES": "4"})
+    # the walk beside the transform on its flags (GD_OVERLAP32: fewer walk blocks than SMs, 2 stages)
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
+    flags = lambda names: any("FillFunctor<unsigned char>" in n for n in names)  # noqa: E731
     for n_case, (xs, cu_in) in enumerate(cases):
+        walk_blocks = (xs[0].shape[0] if cu_in is None else len(cu_in) - 1) * xs[0].shape[2] * xs[2].shape[3] // 16
         for env in envs if n_case < 2 else envs[:2]:
+            overlapped = env.get("HORIZONSTREAM_GD_OVERLAP") == "on" and walk_blocks < sms
             off, names = _cuda_kernels_run(lambda: forward("off", "tiles", xs, cu_in, **env))
             assert output_kernel(names) and not _state16_direct(names), names
             got, names = _cuda_kernels_run(lambda: forward("on", "tiles", xs, cu_in, **env))
             assert not output_kernel(names) and _state16_launches(names) == (0, 1), (env, names)
-            assert not _state16_direct(names), names
-            assert got[0].dtype == torch.float32 and torch.isfinite(got[0]).all()
+            assert not _state16_direct(names) and flags(names) == overlapped, (env, names)
+            assert torch.isfinite(got[0]).all()
             assert torch.equal(got[1], off[1]), env
             assert rel_err(got[0], off[0]) < 2e-5, (env, rel_err(got[0], off[0]))
             for choice, want in (("off", off), ("on", got)):
                 got_d, names = _cuda_kernels_run(lambda: forward(choice, "direct", xs, cu_in, **env))
                 assert output_kernel(names) == (choice == "off") and _state16_direct(names), (env, choice, names)
+                assert flags(names) == overlapped, (env, choice, names)
                 assert torch.equal(got_d[0], want[0]) and torch.equal(got_d[1], want[1]), (env, choice)
         # against the fp64 recurrence, gradients included (the default saved scratch, and without)
         with monkeypatch.context() as mp:

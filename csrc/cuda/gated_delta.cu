@@ -1572,8 +1572,9 @@ bool want_fused_output32() {
 // forward) with its W and kdec fragments built straight from its fp32 stage
 // (gated_delta_state16.cuh, kDirect: no bf16 tiles of them, 82.5 KB of shared memory instead of
 // 120.5, so that two compact transform blocks fit beside a walk block under GD_OVERLAP32). The
-// same values bit for bit (its test passed in run 35, H100). Opt-in until timed. Read at every
-// forward call; anything else is an error.
+// same values bit for bit (its test passed in run 35, H100). Timed only with
+// GD_FUSED_OUTPUT32 (run 34: 2.908 ms against 2.696 tiled, the walk the critical path there);
+// opt-in until timed alone. Read at every forward call; anything else is an error.
 // HORIZONSTREAM_GD_COMPACT_WU = tf32x3 (default) | bf16x3: the compact transform's W and U
 // products for fp32 inputs (not with GD_FUSED_PREPARE32's in-op preparation) on bf16 pairs with
 // ldmatrix fragments (prep_body's kWU16, mma_lower16x3) instead of 3×TF32 from scalar loads.

@@ -106,7 +106,9 @@ constexpr int kLdN = kCols + 8; // bf16 [64][24] tiles: 48-byte rows, likewise
 // 8 mod 32) each land on distinct banks
 constexpr int kLdWd = kC + 8, kLdKd = kC + 4;
 
-// Shared memory: kStages stages of fp32 copies {W [64][64], kdec [64][64], U [64][16], γ [64]},
+// Shared memory (kDirect: kStages stages of {W [64][72], kdec [64][68], γ [64]} fp32, then S16
+// and nv16 [64][24] with their lo halves; otherwise as follows): kStages stages of fp32 copies
+// {W [64][64], kdec [64][64], U [64][16], γ [64]},
 // then the bf16 tiles W16, kdec16 [64][72] and S16, nv16 [64][24] (kSplit: and their lo
 // halves). kW16: the stages hold bf16 {W16, kdec16 [64][72]} with the fp32 U and γ, the
 // operand tiles themselves, followed by S16 and nv16 only. kOut: each stage also holds the bf16
