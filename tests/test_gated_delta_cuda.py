@@ -620,17 +620,27 @@ STATE32_CASES = [
 ]
 
 
+def _template_args(names, kernel, count):
+    """The template arguments (strings) of every launch of `kernel` in profiler kernel names,
+    each list checked to have `count` of them."""
+    found = []
+    for n in names:
+        m = re.search(kernel + r"<([^>]*)>", n)
+        if m:
+            args = [a.strip() for a in m.group(1).split(",")]
+            assert len(args) == count, n
+            found.append(args)
+    return found
+
+
+def _is_true(arg):
+    return arg in ("true", "1")
+
+
 def _state16_kinds(names):
     """The (kSplit, kW16) template arguments of every gd_state16_kernel launch in profiler
     kernel names (gd_state16_kernel<kReverse, kStages, kSplit, kW16, kOut, kDirect>)."""
-    kinds = []
-    for n in names:
-        m = re.search(r"gd_state16_kernel<([^>]*)>", n)
-        if m:
-            args = [a.strip() for a in m.group(1).split(",")]
-            assert len(args) == 6, n
-            kinds.append((args[2] in ("true", "1"), args[3] in ("true", "1")))
-    return kinds
+    return [(_is_true(a[2]), _is_true(a[3])) for a in _template_args(names, "gd_state16_kernel", 6)]
 
 
 def _state16_fused_outputs(names):
@@ -1362,7 +1372,8 @@ OV32 = "HORIZONSTREAM_GD_OVERLAP32"
 def test_overlap32_is_the_forward_without_it(monkeypatch):
     require_kernel("cuda")
     if torch.cuda.get_device_properties(0).multi_processor_count <= 64:
-        pytest.skip("the release width's 64 walk blocks need more SMs to overlap")
+        pytest.skip("the op overlaps only where its walk has fewer blocks than the GPU has SMs: "
+                    "the release width's 64 never do here (an H100 or H200 has 132)")
     monkeypatch.delenv("HORIZONSTREAM_GD_FUSED_OUTPUT", raising=False)
     monkeypatch.setenv("HORIZONSTREAM_GD_STATE32", "bf16x3")
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
@@ -1426,9 +1437,7 @@ WU = "HORIZONSTREAM_GD_COMPACT_WU"
 
 def _compact_wu16_launched(names):
     """Whether a gd_prep_compact_kernel launch in `names` has kWU16 (its sixth template argument)."""
-    args = [[a.strip() for a in m.group(1).split(",")]
-            for m in (re.search(r"gd_prep_compact_kernel<([^>]*)>", n) for n in names) if m]
-    return any(len(a) == 6 and a[5] in ("true", "1") for a in args)
+    return any(_is_true(a[5]) for a in _template_args(names, "gd_prep_compact_kernel", 6))
 
 
 def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
@@ -1499,7 +1508,8 @@ def test_fp32_trace_at_the_release_width(monkeypatch, tmp_path):
     require_kernel("cuda")
     sms = torch.cuda.get_device_properties(0).multi_processor_count
     if sms <= 64:
-        pytest.skip("the release width's 64 walk blocks need more SMs to overlap")
+        pytest.skip("the op overlaps only where its walk has fewer blocks than the GPU has SMs: "
+                    "the release width's 64 never do here (an H100 or H200 has 132)")
     # (the defaults of what decides the traced kernels: auto takes the split walk at 16 pairs, the
     # compact transform for fp32, tiles for the solve, the overlap at 2 stages)
     for var in ("HORIZONSTREAM_GD_STATE32", "HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_SOLVE",
@@ -1552,9 +1562,7 @@ OPERANDS = "HORIZONSTREAM_GD_SPLIT_OPERANDS"
 
 def _state16_direct(names):
     """Whether a gd_state16_kernel launch in `names` has kDirect (its sixth template argument)."""
-    args = [[a.strip() for a in m.group(1).split(",")]
-            for m in (re.search(r"gd_state16_kernel<([^>]*)>", n) for n in names) if m]
-    return any(a[5] in ("true", "1") for a in args)
+    return any(_is_true(a[5]) for a in _template_args(names, "gd_state16_kernel", 6))
 
 
 def test_fused_output32_and_direct_operands(monkeypatch):

@@ -383,9 +383,7 @@ __device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
 // and the end, the SM cycle counter at the start and after each phase: the loads with the gate
 // scan and the element-wise outputs, the pair products, the solve, W and U, the flag).
 // kWU16 (HORIZONSTREAM_GD_COMPACT_WU=bf16x3; the compact kernel, fp32 inputs): W and U by
-// mma_lower16x3, with Tinv's split tiles where b and the references were (dead after the pair
-// products: kTF + 4·kC floats, exactly the two bf16 tiles) and the other operand's where Tinv
-// and the first kC·kLd16·2 − kTileBytes bytes of the P' tile were (dead once Tinv is split).
+// mma_lower16x3 on split tiles (tinv_times_staged below says where they live).
 template <typename T, bool kP, typename Bt, bool kFlags = false, bool kPrepared = false, bool kTrace = false,
           bool kWU16 = false>
 __device__ __forceinline__ void prep_body(
@@ -546,84 +544,61 @@ __device__ __forceinline__ void prep_body(
     for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads)
       Tinv_out[ch * kC * kC + idx] = sT[(idx / kC) * kLd + idx % kC];
   stamp(6);
+  // kWU16: Tinv's split tiles where b and the references were (dead after the pair products),
+  // each staged operand's over Tinv's fp32 tile and the first bytes of P''s (dead once Tinv is
+  // split)
+  E16* t16 = reinterpret_cast<E16*>(sb);
+  E16* x16 = reinterpret_cast<E16*>(sy);
   if constexpr (kWU16) {
     static_assert(kCompact && (kTF + 4 * kC) * sizeof(float) == kSplitTileBytes &&
                       kSplitTileBytes <= 2 * kTileBytes,
                   "the split tiles fit where b, the references, Tinv and P' were");
-    E16* t16 = reinterpret_cast<E16*>(sb);  // Tinv's hi, lo
-    E16* x16 = reinterpret_cast<E16*>(sy);  // the other operand's hi, lo (over Tinv, then P')
     split_tile16(sT, t16);
-    // W = Tinv · diag(β) (K ⊙ e^b), in place over the staged K ⊙ e^b
-    for (int k0 = 0; k0 < K; k0 += kC) {
-      load_scratch(w_c, K, k0, K, sx, sbeta);
-      __syncthreads();  // the staged tile and Tinv's split complete; Tinv's fp32 tile read for the last time
-      split_tile16(sx, x16);
-      __syncthreads();
-      Acc acc;
-      zero(acc);
-      mma_lower16x3(acc, t16, x16);
-#pragma unroll
-      for (int n = 0; n < 4; ++n)
-#pragma unroll
-        for (int r = 0; r < 4; ++r) {
-          const int i = acc_row(f, r), j = acc_col(f, n, r);
-          if (k0 + j < K) w_c[i * K + k0 + j] = acc[n][r];
-        }
-      __syncthreads();  // x16 read before the next split
-    }
-    // U = Tinv · diag(β) V
-    float* u_c = u + ch * kC * V;
-    for (int v0 = 0; v0 < V; v0 += kC) {
-      load_input(v, row.t0, L, H, h, V, v0, sx);
-      __syncthreads();
-      split_tile16(sx, x16, sbeta);
-      __syncthreads();
-      Acc acc;
-      zero(acc);
-      mma_lower16x3(acc, t16, x16);
-#pragma unroll
-      for (int n = 0; n < 4; ++n)
-#pragma unroll
-        for (int r = 0; r < 4; ++r) {
-          const int i = acc_row(f, r), j = acc_col(f, n, r);
-          if (v0 + j < V) u_c[i * V + v0 + j] = acc[n][r];
-        }
-      __syncthreads();
-    }
   }
-  // W = Tinv · diag(β) (K ⊙ e^b), in place over the staged K ⊙ e^b
-  for (int k0 = 0; k0 < K && !kWU16; k0 += kC) {
-    load_scratch(w_c, K, k0, K, sx, sbeta);
-    __syncthreads();
-    Acc acc;
+  // acc = Tinv · X for the tile X staged in sx (a barrier passed since), its rows times β first
+  // with beta_rows (std::true_type): 3×TF32 from the fp32 tiles, or kWU16 from the split ones
+  auto tinv_times_staged = [&](Acc& acc, auto beta_rows) {
+    constexpr bool kBeta = decltype(beta_rows)::value;
     zero(acc);
-    mma_tile<false, false, kP>(acc, sT, sx);
+    if constexpr (kWU16) {
+      split_tile16(sx, x16, kBeta ? sbeta : nullptr);  // (after Tinv's fp32 tile was last read)
+      __syncthreads();
+      mma_lower16x3(acc, t16, x16);
+    } else {
+      if constexpr (kBeta) {
+        for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) sx[(idx / kC) * kLd + idx % kC] *= sbeta[idx / kC];
+        __syncthreads();
+      }
+      mma_tile<false, false, kP>(acc, sT, sx);
+    }
+  };
+  // dst[i·ld + c0 + j] = acc[i][j] for c0 + j < cols
+  auto store_cols = [&](const Acc& acc, float* dst, int ld, int c0, int cols) {
     #pragma unroll
     for (int n = 0; n < 4; ++n)
       #pragma unroll
       for (int r = 0; r < 4; ++r) {
         const int i = acc_row(f, r), j = acc_col(f, n, r);
-        if (k0 + j < K) w_c[i * K + k0 + j] = acc[n][r];
+        if (c0 + j < cols) dst[i * ld + c0 + j] = acc[n][r];
       }
+  };
+  // W = Tinv · diag(β) (K ⊙ e^b), in place over the staged K ⊙ e^b
+  for (int k0 = 0; k0 < K; k0 += kC) {
+    load_scratch(w_c, K, k0, K, sx, sbeta);
+    __syncthreads();
+    Acc acc;
+    tinv_times_staged(acc, std::false_type{});  // (β is applied by the staging)
+    store_cols(acc, w_c, K, k0, K);
     __syncthreads();
   }
   // U = Tinv · diag(β) V
   float* u_c = u + ch * kC * V;
-  for (int v0 = 0; v0 < V && !kWU16; v0 += kC) {
+  for (int v0 = 0; v0 < V; v0 += kC) {
     load_input(v, row.t0, L, H, h, V, v0, sx);
     __syncthreads();
-    for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) sx[(idx / kC) * kLd + idx % kC] *= sbeta[idx / kC];
-    __syncthreads();
     Acc acc;
-    zero(acc);
-    mma_tile<false, false, kP>(acc, sT, sx);
-    #pragma unroll
-    for (int n = 0; n < 4; ++n)
-      #pragma unroll
-      for (int r = 0; r < 4; ++r) {
-        const int i = acc_row(f, r), j = acc_col(f, n, r);
-        if (v0 + j < V) u_c[i * V + v0 + j] = acc[n][r];
-      }
+    tinv_times_staged(acc, std::true_type{});
+    store_cols(acc, u_c, V, v0, V);
     __syncthreads();
   }
   stamp(7);
