@@ -464,11 +464,11 @@ TWO_OP_PREPARE_ROW = "horizonstream (two-op prepare)"  # forward only: the backw
 PREPARE_BWD_ROW = "horizonstream (bwd: scalar prepare backward)"  # fwd+bwd only: the forward is the default's
 RECOMPUTING_BWD_ROW = "horizonstream (bwd: recomputed scratch)"  # fwd+bwd only: the forward is the default's
 # the fp32 in-op preparation inside the compact transform (opt-in, HORIZONSTREAM_GD_FUSED_PREPARE32;
-# forward only: calls with gradients keep the prepare op), alone and with the split walk's direct
-# operands (opt-in, HORIZONSTREAM_GD_SPLIT_OPERANDS=direct)
+# forward only: calls with gradients keep the prepare op), alone and with the compact transform's
+# L2 prefetch (opt-in, HORIZONSTREAM_GD_L2_PREFETCH)
 FUSED_PREPARE32_ROW = "horizonstream (fp32 fused prepare)"
-DIRECT_PREPARE32_ROW = "horizonstream (fp32 direct operands + fused prepare)"
-FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW, DIRECT_PREPARE32_ROW)
+PREFETCH_PREPARE32_ROW = "horizonstream (fp32 L2 prefetch + fused prepare)"
+FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW, PREFETCH_PREPARE32_ROW)
 GD_CPU_REFERENCE_MAX_TOKENS = 2048
 
 
@@ -614,7 +614,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                 # fp32 inputs: the split state pass after the compact transform instead of beside
                 # it on flags (HORIZONSTREAM_GD_OVERLAP32, on by default since run 31, where the split
                 # pass runs and its blocks are fewer than the SMs); the in-op preparation inside
-                # the transform, the split walk's fused output and its direct operands (opt-in)
+                # the transform and the split walk's fused output (opt-in)
                 if dtype == torch.float32:
                     overlaps32 = lambda s: fits_split(s) and auto_narrow(s) and s[0] * s[2] * s[4] // 16 < sms  # noqa: E731
                     impls.append(("horizonstream (fp32 no overlap)", call(chunk_gated_delta, fla_kw), overlaps32, 3,
@@ -624,17 +624,18 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                     splits = lambda s: fits_split(s) and auto_narrow(s)  # noqa: E731
                     impls.append(("horizonstream (fp32 fused output)", call(chunk_gated_delta, fla_kw), splits, 3,
                                   ("HORIZONSTREAM_GD_FUSED_OUTPUT32", "on")))
-                    impls.append(("horizonstream (fp32 direct operands)", call(chunk_gated_delta, fla_kw), splits, 3,
-                                  ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "direct")))
-                    impls.append((DIRECT_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), splits, 3,
-                                  ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "direct"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
-                    # the compact transform's W and U on bf16 pairs (opt-in, HORIZONSTREAM_GD_COMPACT_WU),
-                    # alone and with the direct operands
-                    impls.append(("horizonstream (fp32 bf16x3 W and U)", call(chunk_gated_delta, fla_kw),
-                                  lambda s: True, 3, ("HORIZONSTREAM_GD_COMPACT_WU", "bf16x3")))
-                    impls.append(("horizonstream (fp32 direct operands + bf16x3 W and U)",
-                                  call(chunk_gated_delta, fla_kw), splits, 3,
-                                  ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "direct"), ("HORIZONSTREAM_GD_COMPACT_WU", "bf16x3")))
+                    # the split walk's W and kdec through bf16 tiles, and the compact transform's W
+                    # and U by 3xTF32 (the defaults until run 36: direct operands and bf16x3 W and U)
+                    impls.append(("horizonstream (fp32 tiled operands)", call(chunk_gated_delta, fla_kw), splits, 3,
+                                  ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "tiles")))
+                    impls.append(("horizonstream (fp32 tf32x3 W and U)", call(chunk_gated_delta, fla_kw),
+                                  lambda s: True, 3, ("HORIZONSTREAM_GD_COMPACT_WU", "tf32x3")))
+                    # the compact transform's input rows prefetched into L2 (opt-in,
+                    # HORIZONSTREAM_GD_L2_PREFETCH), alone and with the in-op preparation
+                    impls.append(("horizonstream (fp32 L2 prefetch)", call(chunk_gated_delta, fla_kw),
+                                  lambda s: True, 3, ("HORIZONSTREAM_GD_L2_PREFETCH", "on")))
+                    impls.append((PREFETCH_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
+                                  ("HORIZONSTREAM_GD_L2_PREFETCH", "on"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
                 # the fp32-gate transforms' solve along rows (auto's since run 28: by register
                 # tiles; the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,

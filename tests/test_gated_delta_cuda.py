@@ -1157,7 +1157,8 @@ def test_fused_prepare32_is_the_two_op_forward(monkeypatch, l2norm, gate, dt_too
                                             dt_bias=dt_bias if gate and dt_too else None, cu_seqlens=cu)
 
     for xs, cu_in in ((dense, None), (packed, cu), (wide, None)):
-        for env in ({}, {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_OVERLAP32": "on"}):
+        for env in ({}, {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_OVERLAP32": "on"},
+                    {"HORIZONSTREAM_GD_COMPACT_WU": "tf32x3"}):
             off = run("off", xs, cu_in, **env)
             on, names = _cuda_kernels_run(lambda: run("on", xs, cu_in, **env))
             assert torch.equal(on[0], off[0]) and torch.equal(on[1], off[1]), env
@@ -1426,12 +1427,12 @@ def test_overlap32_is_the_forward_without_it(monkeypatch):
         hk.chunk_gated_delta(*xs[:5])
 
 
-# HORIZONSTREAM_GD_COMPACT_WU=bf16x3 (opt-in): the compact transform's W and U on bf16 pairs for
-# fp32 inputs: forward and every gradient within the fp32 bounds of the fp64 recurrence, o and
+# HORIZONSTREAM_GD_COMPACT_WU=bf16x3 (the default): the compact transform's W and U on bf16 pairs
+# for fp32 inputs: forward and every gradient within the fp32 bounds of the fp64 recurrence, o and
 # the final state close to tf32x3's, at the release width (overlapped and not), with resets, K =
 # 128 (two k tiles) and 32, V = 48, packed, with and without the saved scratch, and traced;
-# fp16 and bf16 inputs and the in-op preparation's transform (GD_FUSED_PREPARE32) unchanged bit
-# for bit; a bad value raises.
+# fp16 and bf16 inputs unchanged bit for bit; the in-op preparation's transform (GD_FUSED_PREPARE32)
+# follows the knob, bit for bit the two ops' under each choice; a bad value raises.
 WU = "HORIZONSTREAM_GD_COMPACT_WU"
 
 
@@ -1488,15 +1489,64 @@ def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
         got, names = _cuda_kernels_run(lambda: forward("bf16x3", ys, None, HORIZONSTREAM_GD_PREP="fp32"))
         assert not _compact_wu16_launched(names) and torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
     raw = _raw_gate_inputs(1, 500, 4, 64, 64, torch.float32, torch.float32, seed=295)
+    for choice in ("tf32x3", "bf16x3"):
+        with monkeypatch.context() as mp:
+            mp.setenv(WU, choice)
+            mp.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "off")
+            want = _release_forward(raw)
+            mp.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")
+            got, names = _cuda_kernels_run(lambda: _release_forward(raw))
+        assert not any("prepare_kernel" in n for n in names), names
+        assert _compact_wu16_launched(names) == (choice == "bf16x3"), (choice, names)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), choice
+    monkeypatch.setenv(WU, "tf16")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_COMPACT_WU must be bf16x3 or tf32x3, got 'tf16'"):
+        hk.chunk_gated_delta(*xs[:5])
+
+
+# HORIZONSTREAM_GD_L2_PREFETCH=on (opt-in): the compact transform prefetches its chunk's input rows
+# into L2; nothing else changes, so o, the final state and every gradient are bit for bit off's:
+# the release width (overlapped and not), resets with V = 48 (rows that straddle a cache line),
+# K = 128 (two k tiles) and 32, packed, with and without the saved scratch (the backward's
+# recomputed transform), fp16 inputs through HORIZONSTREAM_GD_PREP=fp32 (128-byte rows), and the
+# in-op preparation's transform; a bad value raises.
+PREFETCH = "HORIZONSTREAM_GD_L2_PREFETCH"
+
+
+def test_l2_prefetch_is_bit_for_bit(monkeypatch):
+    require_kernel("cuda")
+    for var in ("HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_STATE16_STAGES", "HORIZONSTREAM_GD_OVERLAP32"):
+        monkeypatch.delenv(var, raising=False)
+    cu, packed = _packed(300, dtype=torch.float32)
+    wide = _inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=301)
+    cases = [(wide, None, {"HORIZONSTREAM_GD_OVERLAP": "on"}), (wide, None, {"HORIZONSTREAM_GD_OVERLAP": "off"}),
+             (_inputs(2, 301, 2, 64, 48, 0.5, torch.float32, seed=302, gate_mode="resets"), None, {}),
+             (_inputs(1, 200, 2, 128, 64, 1.0, torch.float32, seed=303), None, {}),
+             (_inputs(2, 150, 3, 32, 64, 1.5, torch.float32, seed=304), None, {}),
+             (packed, cu, {})]
+    half = [x.half() if i < 3 else x for i, x in enumerate(cases[2][0])]
+    cases.append((half, None, {"HORIZONSTREAM_GD_PREP": "fp32"}))
+    for xs, cu_in, env in cases:
+        for save in ("on", "off"):
+            want = _outputs_and_grads(monkeypatch, xs, cu_in, {PREFETCH: "off", SAVE: save, **env})
+            got, names = _cuda_kernels_run(
+                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {PREFETCH: "on", SAVE: save, **env}))
+            assert any("gd_prep_compact_kernel" in n for n in names), (env, names)
+            for a, b in zip(got, want):
+                assert torch.equal(a, b), (env, save)
+            assert torch.isfinite(got[0]).all()
+    raw = _raw_gate_inputs(1, 500, 4, 64, 64, torch.float32, torch.float32, seed=305)
     with monkeypatch.context() as mp:
         mp.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")
+        mp.setenv(PREFETCH, "off")
         want = _release_forward(raw)
-        mp.setenv(WU, "bf16x3")
+        mp.setenv(PREFETCH, "on")
         got, names = _cuda_kernels_run(lambda: _release_forward(raw))
-    assert not _compact_wu16_launched(names) and torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
-    monkeypatch.setenv(WU, "tf16")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_COMPACT_WU must be tf32x3 or bf16x3, got 'tf16'"):
-        hk.chunk_gated_delta(*xs[:5])
+    assert not any("prepare_kernel" in n for n in names), names
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    monkeypatch.setenv(PREFETCH, "yes")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_L2_PREFETCH must be off or on, got 'yes'"):
+        hk.chunk_gated_delta(*wide[:5])
 
 
 # HORIZONSTREAM_GD_TRACE for fp32 inputs (the compact transform's traced instantiations and the
@@ -1592,7 +1642,8 @@ def test_fused_output32_and_direct_operands(monkeypatch):
     for n_case, (xs, cu_in) in enumerate(cases):
         walk_blocks = (xs[0].shape[0] if cu_in is None else len(cu_in) - 1) * xs[0].shape[2] * xs[2].shape[3] // 16
         for env in envs if n_case < 2 else envs[:2]:
-            overlapped = env.get("HORIZONSTREAM_GD_OVERLAP") == "on" and walk_blocks < sms
+            # (serial too sets the flags: the overlap's transform, with the walk after it)
+            overlapped = env.get("HORIZONSTREAM_GD_OVERLAP") in ("on", "serial") and walk_blocks < sms
             off, names = _cuda_kernels_run(lambda: forward("off", "tiles", xs, cu_in, **env))
             assert output_kernel(names) and not _state16_direct(names), names
             got, names = _cuda_kernels_run(lambda: forward("on", "tiles", xs, cu_in, **env))
@@ -1648,7 +1699,7 @@ def test_fused_output32_and_direct_operands(monkeypatch):
         hk.chunk_gated_delta(*xs[:5])
     monkeypatch.setenv(FO32, "off")
     monkeypatch.setenv(OPERANDS, "yes")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_SPLIT_OPERANDS must be tiles or direct, got 'yes'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_SPLIT_OPERANDS must be direct or tiles, got 'yes'"):
         hk.chunk_gated_delta(*xs[:5])
 
 

@@ -366,6 +366,22 @@ __device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
   }
 }
 
+// Requests into L2 (prefetch.global.L2: no register or shared memory is written, nothing waits)
+// every 128-byte line of the rows src[((t0 + i)·H + h)·D …+ D) for i < L, by the block's threads
+// in turn: 2 lines per row of 64 fp32 channels, ~2 per thread for each input at the release shape.
+template <typename T>
+__device__ __forceinline__ void prefetch_rows_l2(const T* src, int64_t t0, int L, int H, int h, int D) {
+  const int64_t bytes = static_cast<int64_t>(D) * sizeof(T);
+  const int lines = static_cast<int>((bytes + 127) / 128) + 1;  // (+1: a row that straddles a line)
+  for (int idx = threadIdx.x; idx < L * lines; idx += kThreads) {
+    const int i = idx / lines, l = idx % lines;
+    const char* first = reinterpret_cast<const char*>(src + ((t0 + i) * H + h) * D);
+    const uintptr_t line = (reinterpret_cast<uintptr_t>(first) & ~static_cast<uintptr_t>(127)) + 128u * l;
+    if (line < reinterpret_cast<uintptr_t>(first) + bytes)
+      asm volatile("prefetch.global.L2 [%0];\n" ::"l"(line));
+  }
+}
+
 // prep_body is the body of both kernels (they differ only in Bt and their launch bounds).
 // ready (HORIZONSTREAM_GD_OVERLAP32, the compact kernel): as gd_prep16_kernel's
 // (gated_delta_prep16.cuh): a 1-D grid of C·H blocks in chunk-major order, and each block sets
@@ -393,7 +409,7 @@ __device__ __forceinline__ void prep_body(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr) {
+    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false) {
   extern __shared__ __align__(16) unsigned char smem[];
   constexpr bool kCompact = std::is_same<Bt, float>::value;
   Bt* sb = reinterpret_cast<Bt*>(smem);
@@ -419,6 +435,15 @@ __device__ __forceinline__ void prep_body(
   const ChunkRow row = chunk_row(chunks, c);
   const int L = static_cast<int>(row.len);
   const Frag f = frag();
+  if (l2_prefetch) {
+    // (HORIZONSTREAM_GD_L2_PREFETCH: every row this block will read from its inputs, k, q, g and
+    // v, requested into L2 at once, so that the tile loads below, one after the other with
+    // their products between, wait on L2 instead of DRAM after the first)
+    prefetch_rows_l2(k, row.t0, L, H, h, K);
+    prefetch_rows_l2(q, row.t0, L, H, h, K);
+    prefetch_rows_l2(g, row.t0, L, H, h, K);
+    prefetch_rows_l2(v, row.t0, L, H, h, V);
+  }
   if (threadIdx.x < kC)
     sbeta[threadIdx.x] = threadIdx.x < L ? beta[(row.t0 + threadIdx.x) * H + h] : 0.f;
   float* qe_c = qe + ch * kC * K;
@@ -626,8 +651,8 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr) {
-  // (ready … trace: unused, the compact kernel's; one launch helper serves both)
+    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false) {
+  // (ready … l2_prefetch: unused, the compact kernel's; one launch helper serves both)
   prep_body<T, kP, double>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
                            Tinv_out, ke_out, tiled_solve);
 }
@@ -642,11 +667,11 @@ __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr) {
+    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false) {
   prep_body<T, kP, float, kFlags, kPrepared, kTrace, kWU16>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec,
                                                             w, u, A_out, gamma, M_out, Tinv_out, ke_out,
                                                             tiled_solve, ready, ready_ld, A_log, dt_bias, l2norm,
-                                                            gate, trace);
+                                                            gate, trace, l2_prefetch);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1542,25 +1567,38 @@ bool want_fused_output() {
 bool want_fused_output32() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_OUTPUT32", {"off", "on"}) == 1;
 }
-// HORIZONSTREAM_GD_SPLIT_OPERANDS = tiles (default) | direct: the split forward walk (fp32 and
+// HORIZONSTREAM_GD_SPLIT_OPERANDS = direct (default) | tiles: the split forward walk (fp32 and
 // fp16 inputs, GD_STATE32; the forward op, the saving forward and the backward's recomputed
 // forward) with its W and kdec fragments built straight from its fp32 stage
 // (gated_delta_state16.cuh, kDirect: no bf16 tiles of them, 82.5 KB of shared memory instead of
 // 120.5, so that two compact transform blocks fit beside a walk block under GD_OVERLAP32). The
-// same values bit for bit (its test passed in run 35, H100). Timed only with
-// GD_FUSED_OUTPUT32 (run 34: 2.908 ms against 2.696 tiled, the walk the critical path there);
-// opt-in until timed alone. Read at every forward call; anything else is an error.
-// HORIZONSTREAM_GD_COMPACT_WU = tf32x3 (default) | bf16x3: the compact transform's W and U
-// products for fp32 inputs (not with GD_FUSED_PREPARE32's in-op preparation) on bf16 pairs with
-// ldmatrix fragments (prep_body's kWU16, mma_lower16x3) instead of 3×TF32 from scalar loads.
-// W and U differ by rounding (within the split walk's precision class); everything else is the
-// same. Opt-in until timed (compiled, not yet run). Read at every forward call; anything else is
-// an error.
+// same values bit for bit (its test passed in runs 35 and 36, H100). Run 36 (H100, fp32 release
+// forward, ms, tiles → direct): 2.495 → 2.348, with GD_COMPACT_WU=bf16x3 2.376 → 2.190; fwd+bwd
+// 8.845 → 8.815. Read at every forward call; anything else is an error.
+// HORIZONSTREAM_GD_COMPACT_WU = bf16x3 (default) | tf32x3: the compact transform's W and U
+// products for fp32 inputs (with or without GD_FUSED_PREPARE32's in-op preparation) on bf16 pairs
+// with ldmatrix fragments (prep_body's kWU16, mma_lower16x3) instead of 3×TF32 from scalar loads.
+// W and U differ by rounding (within the split walk's precision class: its test bounds o and
+// every gradient against the fp64 recurrence); everything else is the same. Run 36 (H100, fp32,
+// ms, tf32x3 → bf16x3): release forward 2.495 → 2.376 (with the direct operands 2.348 → 2.190),
+// fwd+bwd 8.845 → 8.724; (8, 2048) forward 1.221 → 1.172, fwd+bwd 4.091 → 4.057. Read at every
+// forward call; anything else is an error.
 bool want_compact_wu16() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_WU", {"tf32x3", "bf16x3"}) == 1;
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_WU", {"bf16x3", "tf32x3"}) == 0;
 }
 bool want_split_direct() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SPLIT_OPERANDS", {"tiles", "direct"}) == 1;
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SPLIT_OPERANDS", {"direct", "tiles"}) == 0;
+}
+// HORIZONSTREAM_GD_L2_PREFETCH = off (default) | on: the compact transform (fp32 inputs, and
+// HORIZONSTREAM_GD_PREP=fp32's) requests every input row of its chunk (k, q, g, v) into L2 at its
+// start (prefetch_rows_l2), instead of meeting DRAM at each of its four tile loads in turn. Why:
+// run 36's trace (H100, fp32 release forward) has 21.6 µs of a 58 µs compact block in its loads
+// and gate scan, which hold no products; the loads are issued one tile at a time (each tile's 16
+// loads per thread in flight together, tile_stage.cuh, then stored before the next tile's). The
+// same values bit for bit (nothing but the cache is touched). Opt-in until timed. Read at every
+// call; anything else is an error.
+bool want_l2_prefetch() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_L2_PREFETCH", {"off", "on"}) == 1;
 }
 
 // HORIZONSTREAM_GD_OVERLAP = on (default) | off | force: where the fused output
@@ -1909,6 +1947,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool fused32_wanted = fused_o != nullptr && want_fused_output32();
   const bool split_direct_wanted = want_split_direct();
   const bool compact_wu16 = want_compact_wu16() && std::is_same<T, float>::value;
+  const bool l2_prefetch = want_l2_prefetch();
   const bool fused32 = std::is_same<T, float>::value && use16 && fused32_wanted && (!for_backward || saving);
   const auto bo = q.options().dtype(at::kBFloat16);
   if (bf16_wk_fits && (bf16_wk_wanted || fused)) {
@@ -2042,10 +2081,15 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   auto with_compact = [&](auto&& f) {
     if constexpr (std::is_same<T, float>::value) {
       if (prepared != nullptr) {
-        if (overlap) {
-          f(gd_prep_compact_kernel<T, kP, true, true>);
+        // (GD_COMPACT_WU as without the in-op preparation, so that the two are the same bit for bit)
+        if (overlap && compact_wu16) {
+          f(gd_prep_compact_kernel<T, kP, true, true, false, true>);
+        } else if (overlap) {
+          f(gd_prep_compact_kernel<T, kP, true, true, false, false>);
+        } else if (compact_wu16) {
+          f(gd_prep_compact_kernel<T, kP, false, true, false, true>);
         } else {
-          f(gd_prep_compact_kernel<T, kP, false, true>);
+          f(gd_prep_compact_kernel<T, kP, false, true, false, false>);
         }
         return;
       }
@@ -2138,7 +2182,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           for_backward ? sc.ke.data_ptr<float>() : nullptr, solve != Solve::kRows,
           overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, prepared ? prepared->A_log : nullptr,
           prepared ? prepared->dt_bias : nullptr, prepared != nullptr && prepared->l2norm,
-          prepared != nullptr && prepared->gate, trace_ptr(prep_trace));
+          prepared != nullptr && prepared->gate, trace_ptr(prep_trace), l2_prefetch);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if constexpr (std::is_same<T, at::BFloat16>::value) {
