@@ -26,7 +26,9 @@
 #                    `python -m horizonstream_kernels.profile --device cuda $HS_NCU_ARGS` runs
 #                    (e.g. HS_NCU=gd_prep16 HS_NCU_ARGS="--only chunk_gated_delta"), under
 #                    HS_NCU_TIMEOUT (default 180 s); step "ncu" of HS_ORDER (appended when
-#                    HS_NCU is set and HS_ORDER is not).
+#                    HS_NCU is set and HS_ORDER is not). HS_NCU_SOURCE=1: then the first such
+#                    launch's source page as well (SASS with per-instruction stall samples,
+#                    ncu_source.csv in the logs), under the same limit.
 #   HS_ACCURACY=1    the output error of chunk_gated_delta and of fla's chunk_kda against fp64
 #                    (benchmarks/gd_accuracy_vs_fla.py, fp32 and bf16, release flags), under
 #                    HS_ACCURACY_TIMEOUT (default 120 s), HS_ACCURACY_ARGS added (--T, --H);
@@ -205,6 +207,17 @@ run_ncu() {
   grep -E "^  [a-z_].*\(|Duration|Registers Per|Achieved Occupancy|Theoretical Occupancy|Block Limit|Warp Cycles Per Issued|Stall|No Eligible|Issued Warp|Compute \(SM\) Throughput|Memory Throughput|DRAM Throughput|L1/TEX Hit|L2 Hit|==ERROR|==WARNING" \
     "$LOGS/ncu.log" | head -80 >> "$SUMMARY"
   bundle
+  if [ "${HS_NCU_SOURCE:-0}" = 1 ]; then
+    # the same launch's per-instruction warp-state samples (SASS, CSV), for where a kernel waits
+    say "== ncu source page (SASS with stall samples): ncu_source.csv"
+    # shellcheck disable=SC2086
+    timeout "${HS_NCU_TIMEOUT:-180}" ncu --target-processes all -k "regex:$HS_NCU" -c 1 \
+      --section SourceCounters --section WarpStateStats --page source --print-source sass --csv \
+      python3 -m horizonstream_kernels.profile --device cuda ${HS_NCU_ARGS:-} > "$LOGS/ncu_source.csv" 2>&1
+    [ $? = 124 ] && say "   (cut by HS_NCU_TIMEOUT)"
+    say "   $(wc -l < "$LOGS/ncu_source.csv") lines"
+    bundle
+  fi
 }
 
 run_accuracy() {

@@ -1504,48 +1504,62 @@ def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
         hk.chunk_gated_delta(*xs[:5])
 
 
-# HORIZONSTREAM_GD_L2_PREFETCH=on (opt-in): the compact transform prefetches its chunk's input rows
-# into L2; nothing else changes, so o, the final state and every gradient are bit for bit off's:
-# the release width (overlapped and not), resets with V = 48 (rows that straddle a cache line),
-# K = 128 (two k tiles) and 32, packed, with and without the saved scratch (the backward's
-# recomputed transform), fp16 inputs through HORIZONSTREAM_GD_PREP=fp32 (128-byte rows), and the
+# HORIZONSTREAM_GD_L2_PREFETCH=on and HORIZONSTREAM_GD_COMPACT_LOADS=async (opt-in): the compact
+# transform prefetches its chunk's input rows into L2, or takes its k, q and g tiles by cp.async
+# and transforms them in place; nothing else changes, so o, the final state and every gradient
+# are bit for bit the default's: the release width (overlapped and not), resets with V = 48 (rows
+# that straddle a cache line), K = 128 (two k tiles) and 32, packed, q off 16-byte alignment (the
+# staged loads then), with and without the saved scratch (the backward's recomputed transform),
+# fp16 inputs through HORIZONSTREAM_GD_PREP=fp32 (128-byte rows; no cp.async there), and the
 # in-op preparation's transform; a bad value raises.
 PREFETCH = "HORIZONSTREAM_GD_L2_PREFETCH"
+LOADS = "HORIZONSTREAM_GD_COMPACT_LOADS"
 
 
-def test_l2_prefetch_is_bit_for_bit(monkeypatch):
+def _off_alignment(x):
+    """x's values in a tensor whose data starts one element past an allocation's start."""
+    buf = torch.empty(x.numel() + 1, dtype=x.dtype, device=x.device)
+    y = buf[1:].view_as(x)
+    y.copy_(x)
+    return y
+
+
+@pytest.mark.parametrize("knob,default,value", [(PREFETCH, "off", "on"), (LOADS, "sync", "async")])
+def test_compact_load_knobs_are_bit_for_bit(monkeypatch, knob, default, value):
     require_kernel("cuda")
     for var in ("HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_STATE16_STAGES", "HORIZONSTREAM_GD_OVERLAP32"):
         monkeypatch.delenv(var, raising=False)
     cu, packed = _packed(300, dtype=torch.float32)
     wide = _inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=301)
+    resets = _inputs(2, 301, 2, 64, 48, 0.5, torch.float32, seed=302, gate_mode="resets")
     cases = [(wide, None, {"HORIZONSTREAM_GD_OVERLAP": "on"}), (wide, None, {"HORIZONSTREAM_GD_OVERLAP": "off"}),
-             (_inputs(2, 301, 2, 64, 48, 0.5, torch.float32, seed=302, gate_mode="resets"), None, {}),
+             (resets, None, {}),
              (_inputs(1, 200, 2, 128, 64, 1.0, torch.float32, seed=303), None, {}),
              (_inputs(2, 150, 3, 32, 64, 1.5, torch.float32, seed=304), None, {}),
-             (packed, cu, {})]
-    half = [x.half() if i < 3 else x for i, x in enumerate(cases[2][0])]
-    cases.append((half, None, {"HORIZONSTREAM_GD_PREP": "fp32"}))
+             (packed, cu, {}), ([_off_alignment(resets[0])] + resets[1:], None, {}),
+             ([x.half() if i < 3 else x for i, x in enumerate(resets)], None, {"HORIZONSTREAM_GD_PREP": "fp32"})]
     for xs, cu_in, env in cases:
         for save in ("on", "off"):
-            want = _outputs_and_grads(monkeypatch, xs, cu_in, {PREFETCH: "off", SAVE: save, **env})
+            want = _outputs_and_grads(monkeypatch, xs, cu_in, {knob: default, SAVE: save, **env})
             got, names = _cuda_kernels_run(
-                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {PREFETCH: "on", SAVE: save, **env}))
+                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {knob: value, SAVE: save, **env}))
             assert any("gd_prep_compact_kernel" in n for n in names), (env, names)
             for a, b in zip(got, want):
                 assert torch.equal(a, b), (env, save)
             assert torch.isfinite(got[0]).all()
     raw = _raw_gate_inputs(1, 500, 4, 64, 64, torch.float32, torch.float32, seed=305)
-    with monkeypatch.context() as mp:
-        mp.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")
-        mp.setenv(PREFETCH, "off")
-        want = _release_forward(raw)
-        mp.setenv(PREFETCH, "on")
-        got, names = _cuda_kernels_run(lambda: _release_forward(raw))
-    assert not any("prepare_kernel" in n for n in names), names
-    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
-    monkeypatch.setenv(PREFETCH, "yes")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_L2_PREFETCH must be off or on, got 'yes'"):
+    for dt_too in (True, False):
+        xs = raw if dt_too else raw[:6] + (None,) + raw[7:]
+        with monkeypatch.context() as mp:
+            mp.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")
+            mp.setenv(knob, default)
+            want = _release_forward(xs)
+            mp.setenv(knob, value)
+            got, names = _cuda_kernels_run(lambda: _release_forward(xs))
+        assert not any("prepare_kernel" in n for n in names), names
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), dt_too
+    monkeypatch.setenv(knob, "yes")
+    with pytest.raises(RuntimeError, match=f"{knob} must be {default} or {value}, got 'yes'"):
         hk.chunk_gated_delta(*wide[:5])
 
 

@@ -154,6 +154,9 @@ __device__ void store_block(const float* tile, int rows, int cols, int r0, int c
 // kGate (the compact transform's in-op preparation, prep_body's kPrepared): g is the raw gate,
 // turned into the log decay as gated_delta_prepare does (when `gate`: −exp(A_log[h]) ·
 // softplus(g + dt_bias[h, c]), neg_a = −exp(A_log[h])) before the floor and the scan.
+template <typename Bt>
+__device__ void scan_gate_columns(Bt* b);
+
 template <typename Bt, bool kGate = false>
 __device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int H, int h, int K,
                             int k0, Bt* b, bool gate = false, float neg_a = 0.f,
@@ -174,6 +177,13 @@ __device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int 
       },
       [](float x) { return x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x); });  // NaN passes
   __syncthreads();
+  scan_gate_columns(b);
+}
+
+// The scan of gate_cumsum on a staged (floored) tile b: each column in 4 segments of 16 rows by
+// 4 × 64 threads, then the segment offsets. Starts after a barrier, ends with one.
+template <typename Bt>
+__device__ void scan_gate_columns(Bt* b) {
   const int j = threadIdx.x % kC, seg = threadIdx.x / kC, first = seg * 16;
   Bt run = 0;
   for (int i = first; i < first + 16; ++i) {
@@ -409,7 +419,7 @@ __device__ __forceinline__ void prep_body(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false) {
+    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false, bool async_loads = false) {
   extern __shared__ __align__(16) unsigned char smem[];
   constexpr bool kCompact = std::is_same<Bt, float>::value;
   Bt* sb = reinterpret_cast<Bt*>(smem);
@@ -453,7 +463,53 @@ __device__ __forceinline__ void prep_body(
   zero(am);
   zero(aa);
   for (int k0 = 0; k0 < K; k0 += kC) {
-    if constexpr (kPrepared) {
+    bool staged = false;
+    if constexpr (kCompact && std::is_same<T, float>::value) {
+      if (async_loads) {
+        // (HORIZONSTREAM_GD_COMPACT_LOADS=async; the host's test: K a multiple of 4, q, k and g
+        // 16-byte aligned) k, q and g by 16-byte cp.async, all in flight together and through
+        // no register, zero-filled outside the chunk's rows and K; then in place, element by
+        // element, what load_input and gate_cumsum's staging do on the way in (q times its
+        // multiplier, the raw gate turned into the log decay, the floor), so the tiles are the
+        // staged ones bit for bit
+        const int64_t at = (row.t0 * H + h) * K + k0, ld = static_cast<int64_t>(H) * K;
+        const int cols = K - k0 < kC ? K - k0 : kC;
+        gla16::stage_tile16<float, kThreads>(sy, kLd, k + at, ld, L, cols);
+        gla16::stage_tile16<float, kThreads>(sx, kLd, q + at, ld, L, cols);
+        gla16::stage_tile16<float, kThreads>(sb, kLd, g + at, ld, L, cols);
+        mma16::cp_async_commit();
+        mma16::cp_async_wait<0>();
+        __syncthreads();
+        const float q_mul = kPrepared && l2norm ? 1.f : scale;
+        const float neg_a = kPrepared && gate ? -expf(A_log[h]) : 0.f;
+        for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+          const int i = idx / kC, j = idx % kC;
+          if (!(i < L && k0 + j < K)) continue;  // (zero-filled: as the staging's 0, the floor keeps it)
+          float* qx = sx + i * kLd + j;
+          if (!(kPrepared && l2norm)) *qx = q_mul * *qx;
+          float x = sb[i * kLd + j];
+          if constexpr (kPrepared) {
+            if (gate) {
+              float u = x;
+              if (dt_bias != nullptr) u += dt_bias[h * K + k0 + j];
+              x = neg_a * gdprep16::softplus_as_prepare(u);
+            }
+          }
+          sb[i * kLd + j] = x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x);
+        }
+        __syncthreads();
+        scan_gate_columns(sb);
+        if constexpr (kPrepared) {
+          if (l2norm) {
+            normalize_rows32(sy, 1.f, L);
+            normalize_rows32(sx, scale, L);
+          }
+        }
+        staged = true;
+      }
+    }
+    if (staged) {
+    } else if constexpr (kPrepared) {
       // (K = 64, the host's test: one tile holds the whole rows the norm sums over)
       load_input(k, row.t0, L, H, h, K, k0, sy);
       load_input(q, row.t0, L, H, h, K, k0, sx, l2norm ? 1.f : scale);
@@ -651,8 +707,8 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false) {
-  // (ready … l2_prefetch: unused, the compact kernel's; one launch helper serves both)
+    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false, bool async_loads = false) {
+  // (ready … async_loads: unused, the compact kernel's; one launch helper serves both)
   prep_body<T, kP, double>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
                            Tinv_out, ke_out, tiled_solve);
 }
@@ -667,11 +723,11 @@ __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false) {
+    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false, bool async_loads = false) {
   prep_body<T, kP, float, kFlags, kPrepared, kTrace, kWU16>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec,
                                                             w, u, A_out, gamma, M_out, Tinv_out, ke_out,
                                                             tiled_solve, ready, ready_ld, A_log, dt_bias, l2norm,
-                                                            gate, trace, l2_prefetch);
+                                                            gate, trace, l2_prefetch, async_loads);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1600,6 +1656,18 @@ bool want_split_direct() {
 bool want_l2_prefetch() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_L2_PREFETCH", {"off", "on"}) == 1;
 }
+// HORIZONSTREAM_GD_COMPACT_LOADS = sync (default) | async: the compact transform (fp32 inputs,
+// with or without the in-op preparation) takes its k, q and g tiles by 16-byte cp.async, all
+// three in flight together and through no register, then scales q and floors (or turns the raw
+// gate into the log decay and floors) in place, instead of three register-staged loads in turn
+// (16 values a thread held across each). Where K is a multiple of 4 and q, k and g are 16-byte
+// aligned; else the staged loads. Why: run 37's L2 prefetch (the round trips to DRAM) did not
+// move the forward, so the suspect is the staging's registers at the 80-register bound (ptxas
+// spills 112–208 B a thread in these kernels). The same values bit for bit. Opt-in until timed.
+// Read at every call; anything else is an error.
+bool want_async_loads() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_LOADS", {"sync", "async"}) == 1;
+}
 
 // HORIZONSTREAM_GD_OVERLAP = on (default) | off | force: where the fused output
 // runs (above) and the state pass's blocks are fewer than the SMs (the release shape: 64 blocks
@@ -1948,6 +2016,9 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool split_direct_wanted = want_split_direct();
   const bool compact_wu16 = want_compact_wu16() && std::is_same<T, float>::value;
   const bool l2_prefetch = want_l2_prefetch();
+  // (the compact transform's cp.async loads: fp32 inputs, 16-byte pieces of whole rows)
+  const bool async_loads = want_async_loads() && std::is_same<T, float>::value && K % 4 == 0 &&
+                           aligned_to(q, 16) && aligned_to(k, 16) && aligned_to(g, 16);
   const bool fused32 = std::is_same<T, float>::value && use16 && fused32_wanted && (!for_backward || saving);
   const auto bo = q.options().dtype(at::kBFloat16);
   if (bf16_wk_fits && (bf16_wk_wanted || fused)) {
@@ -2182,7 +2253,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           for_backward ? sc.ke.data_ptr<float>() : nullptr, solve != Solve::kRows,
           overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, prepared ? prepared->A_log : nullptr,
           prepared ? prepared->dt_bias : nullptr, prepared != nullptr && prepared->l2norm,
-          prepared != nullptr && prepared->gate, trace_ptr(prep_trace), l2_prefetch);
+          prepared != nullptr && prepared->gate, trace_ptr(prep_trace), l2_prefetch, async_loads);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if constexpr (std::is_same<T, at::BFloat16>::value) {
