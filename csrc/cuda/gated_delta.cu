@@ -151,30 +151,28 @@ __device__ void store_block(const float* tile, int rows, int cols, int r0, int c
 // layout) for channels k0.. of the chunk; rows ≥ L repeat b_{L−1}, channels ≥ K are 0. All
 // inputs are staged first (loads in flight together), then each column is scanned in 4
 // segments of 16 rows by 4 × 64 threads. Ends with a barrier.
-// kGate (the compact transform's in-op preparation, prep_body's kPrepared): g is the raw gate,
-// turned into the log decay as gated_delta_prepare does (when `gate`: −exp(A_log[h]) ·
-// softplus(g + dt_bias[h, c]), neg_a = −exp(A_log[h])) before the floor and the scan.
+// (The compact transform's fp32 inputs take cp.async and scan_gate_columns instead, prep_body.)
 template <typename Bt>
 __device__ void scan_gate_columns(Bt* b);
 
-template <typename Bt, bool kGate = false>
+// dst[i][j] ← src[i·ld + j] for i < rows, j < cols, else 0 (a 64×64 fp32 tile, row stride kLd), by
+// 4-byte cp.async (16 a thread; the caller commits and waits): the compact transform's loads where
+// 16-byte pieces do not apply (a row stride or start off 16 bytes).
+__device__ __forceinline__ void stage_tile4(float* dst, const float* src, int64_t ld, int rows, int cols) {
+#pragma unroll
+  for (int r = 0; r < kStagePerThread; ++r) {
+    const int i = static_cast<int>(threadIdx.x) / kC + r * kStageRowStep, j = static_cast<int>(threadIdx.x) % kC;
+    const bool ok = i < rows && j < cols;
+    mma16::cp_async4(dst + i * kLd + j, ok ? src + i * ld + j : src, ok);
+  }
+}
+
+template <typename Bt>
 __device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int H, int h, int K,
-                            int k0, Bt* b, bool gate = false, float neg_a = 0.f,
-                            const float* __restrict__ dt_bias = nullptr) {
+                            int k0, Bt* b) {
   stage_tile<kLd>(
       b,
-      [&](int i, int jj) {
-        if (!(i < L && k0 + jj < K)) return 0.f;
-        const float x = g[((t0 + i) * H + h) * K + k0 + jj];
-        if constexpr (kGate) {
-          if (gate) {
-            float u = x;
-            if (dt_bias != nullptr) u += dt_bias[h * K + k0 + jj];
-            return neg_a * gdprep16::softplus_as_prepare(u);
-          }
-        }
-        return x;
-      },
+      [&](int i, int jj) { return (i < L && k0 + jj < K) ? g[((t0 + i) * H + h) * K + k0 + jj] : 0.f; },
       [](float x) { return x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x); });  // NaN passes
   __syncthreads();
   scan_gate_columns(b);
@@ -376,22 +374,6 @@ __device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
   }
 }
 
-// Requests into L2 (prefetch.global.L2: no register or shared memory is written, nothing waits)
-// every 128-byte line of the rows src[((t0 + i)·H + h)·D …+ D) for i < L, by the block's threads
-// in turn: 2 lines per row of 64 fp32 channels, ~2 per thread for each input at the release shape.
-template <typename T>
-__device__ __forceinline__ void prefetch_rows_l2(const T* src, int64_t t0, int L, int H, int h, int D) {
-  const int64_t bytes = static_cast<int64_t>(D) * sizeof(T);
-  const int lines = static_cast<int>((bytes + 127) / 128) + 1;  // (+1: a row that straddles a line)
-  for (int idx = threadIdx.x; idx < L * lines; idx += kThreads) {
-    const int i = idx / lines, l = idx % lines;
-    const char* first = reinterpret_cast<const char*>(src + ((t0 + i) * H + h) * D);
-    const uintptr_t line = (reinterpret_cast<uintptr_t>(first) & ~static_cast<uintptr_t>(127)) + 128u * l;
-    if (line < reinterpret_cast<uintptr_t>(first) + bytes)
-      asm volatile("prefetch.global.L2 [%0];\n" ::"l"(line));
-  }
-}
-
 // prep_body is the body of both kernels (they differ only in Bt and their launch bounds).
 // ready (HORIZONSTREAM_GD_OVERLAP32, the compact kernel): as gd_prep16_kernel's
 // (gated_delta_prep16.cuh): a 1-D grid of C·H blocks in chunk-major order, and each block sets
@@ -401,8 +383,10 @@ __device__ __forceinline__ void prefetch_rows_l2(const T* src, int64_t t0, int L
 // kPrepared (HORIZONSTREAM_GD_FUSED_PREPARE32, chunk_gated_delta_prepared_fwd; fp32 inputs, K =
 // 64): q, k and g are the raw inputs, L2-normalised here when l2norm and the gate turned into the
 // log decay here when gate (A_log [H], dt_bias [H·64] or nullptr), with gated_delta_prepare's
-// arithmetic operation for operation (as gd_prep16's kPrepared: normalize_rows32, gate_cumsum's
-// kGate), so the scratch is the two ops' bit for bit.
+// arithmetic operation for operation (as gd_prep16's kPrepared: normalize_rows32, the gate's
+// transform after its cp.async), so the scratch is the two ops' bit for bit.
+// rows16 (the compact kernel with fp32 inputs, which take k, q and g by cp.async): 16-byte pieces
+// (else 4-byte ones).
 // kTrace (HORIZONSTREAM_GD_TRACE, a diagnostic; the compact kernel at K = 64 only, separate
 // instantiations so that the default ones hold no more registers): trace [C·H][9] as
 // gd_prep16_kernel's (the SM with bit 32 for the tiled solve, the global ns timer at the start
@@ -419,7 +403,7 @@ __device__ __forceinline__ void prep_body(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false, bool async_loads = false) {
+    unsigned long long* __restrict__ trace = nullptr, bool rows16 = false) {
   extern __shared__ __align__(16) unsigned char smem[];
   constexpr bool kCompact = std::is_same<Bt, float>::value;
   Bt* sb = reinterpret_cast<Bt*>(smem);
@@ -445,15 +429,6 @@ __device__ __forceinline__ void prep_body(
   const ChunkRow row = chunk_row(chunks, c);
   const int L = static_cast<int>(row.len);
   const Frag f = frag();
-  if (l2_prefetch) {
-    // (HORIZONSTREAM_GD_L2_PREFETCH: every row this block will read from its inputs, k, q, g and
-    // v, requested into L2 at once, so that the tile loads below, one after the other with
-    // their products between, wait on L2 instead of DRAM after the first)
-    prefetch_rows_l2(k, row.t0, L, H, h, K);
-    prefetch_rows_l2(q, row.t0, L, H, h, K);
-    prefetch_rows_l2(g, row.t0, L, H, h, K);
-    prefetch_rows_l2(v, row.t0, L, H, h, V);
-  }
   if (threadIdx.x < kC)
     sbeta[threadIdx.x] = threadIdx.x < L ? beta[(row.t0 + threadIdx.x) * H + h] : 0.f;
   float* qe_c = qe + ch * kC * K;
@@ -463,62 +438,57 @@ __device__ __forceinline__ void prep_body(
   zero(am);
   zero(aa);
   for (int k0 = 0; k0 < K; k0 += kC) {
-    bool staged = false;
     if constexpr (kCompact && std::is_same<T, float>::value) {
-      if (async_loads) {
-        // (HORIZONSTREAM_GD_COMPACT_LOADS=async; the host's test: K a multiple of 4, q, k and g
-        // 16-byte aligned) k, q and g by 16-byte cp.async, all in flight together and through
-        // no register, zero-filled outside the chunk's rows and K; then in place, element by
-        // element, what load_input and gate_cumsum's staging do on the way in (q times its
-        // multiplier, the raw gate turned into the log decay, the floor), so the tiles are the
-        // staged ones bit for bit
-        const int64_t at = (row.t0 * H + h) * K + k0, ld = static_cast<int64_t>(H) * K;
-        const int cols = K - k0 < kC ? K - k0 : kC;
+      // fp32 inputs: k, q and g by cp.async, all three tiles in flight together and through no
+      // register (the staged loads below hold 16 values a thread beside the pair products'
+      // accumulators at the 80-register bound), zero-filled outside the chunk's rows and K: in
+      // 16-byte pieces where rows16 (the host's test: K a multiple of 4, q, k and g 16-byte
+      // aligned), else in 4-byte ones. Then in place, element by element, what load_input and
+      // gate_cumsum's staging do on the way in (q times its multiplier; with kPrepared the raw
+      // gate turned into the log decay as gated_delta_prepare does, −exp(A_log[h]) ·
+      // softplus(g + dt_bias[h, c]); the floor), so the tiles hold the same values bit for bit.
+      const int64_t at = (row.t0 * H + h) * K + k0, ld = static_cast<int64_t>(H) * K;
+      const int cols = K - k0 < kC ? K - k0 : kC;
+      if (rows16) {
         gla16::stage_tile16<float, kThreads>(sy, kLd, k + at, ld, L, cols);
         gla16::stage_tile16<float, kThreads>(sx, kLd, q + at, ld, L, cols);
         gla16::stage_tile16<float, kThreads>(sb, kLd, g + at, ld, L, cols);
-        mma16::cp_async_commit();
-        mma16::cp_async_wait<0>();
-        __syncthreads();
-        const float q_mul = kPrepared && l2norm ? 1.f : scale;
-        const float neg_a = kPrepared && gate ? -expf(A_log[h]) : 0.f;
-        for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
-          const int i = idx / kC, j = idx % kC;
-          if (!(i < L && k0 + j < K)) continue;  // (zero-filled: as the staging's 0, the floor keeps it)
-          float* qx = sx + i * kLd + j;
-          if (!(kPrepared && l2norm)) *qx = q_mul * *qx;
-          float x = sb[i * kLd + j];
-          if constexpr (kPrepared) {
-            if (gate) {
-              float u = x;
-              if (dt_bias != nullptr) u += dt_bias[h * K + k0 + j];
-              x = neg_a * gdprep16::softplus_as_prepare(u);
-            }
-          }
-          sb[i * kLd + j] = x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x);
-        }
-        __syncthreads();
-        scan_gate_columns(sb);
-        if constexpr (kPrepared) {
-          if (l2norm) {
-            normalize_rows32(sy, 1.f, L);
-            normalize_rows32(sx, scale, L);
-          }
-        }
-        staged = true;
+      } else {
+        stage_tile4(sy, k + at, ld, L, cols);
+        stage_tile4(sx, q + at, ld, L, cols);
+        stage_tile4(sb, g + at, ld, L, cols);
       }
-    }
-    if (staged) {
-    } else if constexpr (kPrepared) {
-      // (K = 64, the host's test: one tile holds the whole rows the norm sums over)
-      load_input(k, row.t0, L, H, h, K, k0, sy);
-      load_input(q, row.t0, L, H, h, K, k0, sx, l2norm ? 1.f : scale);
-      gate_cumsum<Bt, true>(g, row.t0, L, H, h, K, k0, sb, gate, gate ? -expf(A_log[h]) : 0.f, dt_bias);
-      if (l2norm) {  // (the tiles are complete: gate_cumsum's barriers; make_refs' orders these writes)
-        normalize_rows32(sy, 1.f, L);
-        normalize_rows32(sx, scale, L);
+      mma16::cp_async_commit();
+      mma16::cp_async_wait<0>();
+      __syncthreads();
+      const bool scale_q = !(kPrepared && l2norm);  // (with the in-op norm, the scale comes with it)
+      const float neg_a = kPrepared && gate ? -expf(A_log[h]) : 0.f;
+      for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+        const int i = idx / kC, j = idx % kC;
+        if (!(i < L && k0 + j < K)) continue;  // (zeros, as staged: the floor keeps them)
+        if (scale_q) sx[i * kLd + j] = scale * sx[i * kLd + j];
+        float x = sb[i * kLd + j];
+        if constexpr (kPrepared) {
+          if (gate) {
+            float u = x;
+            if (dt_bias != nullptr) u += dt_bias[h * K + k0 + j];
+            x = neg_a * gdprep16::softplus_as_prepare(u);
+          }
+        }
+        sb[i * kLd + j] = x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x);  // NaN passes
+      }
+      __syncthreads();
+      scan_gate_columns(sb);
+      if constexpr (kPrepared) {
+        // (K = 64, the host's test: one tile holds the whole rows the norm sums over; make_refs'
+        // barrier orders these writes before the element-wise pass reads them)
+        if (l2norm) {
+          normalize_rows32(sy, 1.f, L);
+          normalize_rows32(sx, scale, L);
+        }
       }
     } else {
+      static_assert(!kPrepared, "the in-op preparation is for fp32 inputs (the compact transform)");
       load_input(k, row.t0, L, H, h, K, k0, sy);
       load_input(q, row.t0, L, H, h, K, k0, sx, scale);
       gate_cumsum(g, row.t0, L, H, h, K, k0, sb);
@@ -707,8 +677,8 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false, bool async_loads = false) {
-  // (ready … async_loads: unused, the compact kernel's; one launch helper serves both)
+    unsigned long long* __restrict__ trace = nullptr, bool rows16 = false) {
+  // (ready … rows16: unused, the compact kernel's; one launch helper serves both)
   prep_body<T, kP, double>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
                            Tinv_out, ke_out, tiled_solve);
 }
@@ -723,11 +693,11 @@ __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool l2_prefetch = false, bool async_loads = false) {
+    unsigned long long* __restrict__ trace = nullptr, bool rows16 = false) {
   prep_body<T, kP, float, kFlags, kPrepared, kTrace, kWU16>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec,
                                                             w, u, A_out, gamma, M_out, Tinv_out, ke_out,
                                                             tiled_solve, ready, ready_ld, A_log, dt_bias, l2norm,
-                                                            gate, trace, l2_prefetch, async_loads);
+                                                            gate, trace, rows16);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1645,29 +1615,6 @@ bool want_compact_wu16() {
 bool want_split_direct() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SPLIT_OPERANDS", {"direct", "tiles"}) == 0;
 }
-// HORIZONSTREAM_GD_L2_PREFETCH = off (default) | on: the compact transform (fp32 inputs, and
-// HORIZONSTREAM_GD_PREP=fp32's) requests every input row of its chunk (k, q, g, v) into L2 at its
-// start (prefetch_rows_l2), instead of meeting DRAM at each of its four tile loads in turn. Why:
-// run 36's trace (H100, fp32 release forward) has 21.6 µs of a 58 µs compact block in its loads
-// and gate scan, which hold no products; the loads are issued one tile at a time (each tile's 16
-// loads per thread in flight together, tile_stage.cuh, then stored before the next tile's). The
-// same values bit for bit (nothing but the cache is touched). Opt-in until timed. Read at every
-// call; anything else is an error.
-bool want_l2_prefetch() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_L2_PREFETCH", {"off", "on"}) == 1;
-}
-// HORIZONSTREAM_GD_COMPACT_LOADS = sync (default) | async: the compact transform (fp32 inputs,
-// with or without the in-op preparation) takes its k, q and g tiles by 16-byte cp.async, all
-// three in flight together and through no register, then scales q and floors (or turns the raw
-// gate into the log decay and floors) in place, instead of three register-staged loads in turn
-// (16 values a thread held across each). Where K is a multiple of 4 and q, k and g are 16-byte
-// aligned; else the staged loads. Why: run 37's L2 prefetch (the round trips to DRAM) did not
-// move the forward, so the suspect is the staging's registers at the 80-register bound (ptxas
-// spills 112–208 B a thread in these kernels). The same values bit for bit. Opt-in until timed.
-// Read at every call; anything else is an error.
-bool want_async_loads() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_LOADS", {"sync", "async"}) == 1;
-}
 
 // HORIZONSTREAM_GD_OVERLAP = on (default) | off | force: where the fused output
 // runs (above) and the state pass's blocks are fewer than the SMs (the release shape: 64 blocks
@@ -2015,10 +1962,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool fused32_wanted = fused_o != nullptr && want_fused_output32();
   const bool split_direct_wanted = want_split_direct();
   const bool compact_wu16 = want_compact_wu16() && std::is_same<T, float>::value;
-  const bool l2_prefetch = want_l2_prefetch();
-  // (the compact transform's cp.async loads: fp32 inputs, 16-byte pieces of whole rows)
-  const bool async_loads = want_async_loads() && std::is_same<T, float>::value && K % 4 == 0 &&
-                           aligned_to(q, 16) && aligned_to(k, 16) && aligned_to(g, 16);
+  // (the compact transform's cp.async loads of fp32 inputs in 16-byte pieces: whole aligned rows)
+  const bool rows16 = K % 4 == 0 && aligned_to(q, 16) && aligned_to(k, 16) && aligned_to(g, 16);
   const bool fused32 = std::is_same<T, float>::value && use16 && fused32_wanted && (!for_backward || saving);
   const auto bo = q.options().dtype(at::kBFloat16);
   if (bf16_wk_fits && (bf16_wk_wanted || fused)) {
@@ -2253,7 +2198,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           for_backward ? sc.ke.data_ptr<float>() : nullptr, solve != Solve::kRows,
           overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, prepared ? prepared->A_log : nullptr,
           prepared ? prepared->dt_bias : nullptr, prepared != nullptr && prepared->l2norm,
-          prepared != nullptr && prepared->gate, trace_ptr(prep_trace), l2_prefetch, async_loads);
+          prepared != nullptr && prepared->gate, trace_ptr(prep_trace), rows16);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if constexpr (std::is_same<T, at::BFloat16>::value) {
