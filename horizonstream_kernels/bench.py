@@ -466,7 +466,8 @@ RECOMPUTING_BWD_ROW = "horizonstream (bwd: recomputed scratch)"  # fwd+bwd only:
 # the fp32 in-op preparation inside the compact transform (opt-in, HORIZONSTREAM_GD_FUSED_PREPARE32;
 # forward only: calls with gradients keep the prepare op)
 FUSED_PREPARE32_ROW = "horizonstream (fp32 fused prepare)"
-FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW)
+ASYNC_PREPARE32_ROW = "horizonstream (fp32 async loads + fused prepare)"
+FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW, ASYNC_PREPARE32_ROW)
 GD_CPU_REFERENCE_MAX_TOKENS = 2048
 
 
@@ -628,6 +629,12 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                                   ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "tiles")))
                     impls.append(("horizonstream (fp32 tf32x3 W and U)", call(chunk_gated_delta, fla_kw),
                                   lambda s: True, 3, ("HORIZONSTREAM_GD_COMPACT_WU", "tf32x3")))
+                    # the compact transform's k, q and g tiles by cp.async (opt-in,
+                    # HORIZONSTREAM_GD_COMPACT_LOADS), alone and with the in-op preparation
+                    impls.append(("horizonstream (fp32 async loads)", call(chunk_gated_delta, fla_kw),
+                                  lambda s: True, 3, ("HORIZONSTREAM_GD_COMPACT_LOADS", "async")))
+                    impls.append((ASYNC_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
+                                  ("HORIZONSTREAM_GD_COMPACT_LOADS", "async"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
                 # the fp32-gate transforms' solve along rows (auto's since run 28: by register
                 # tiles; the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,

@@ -1504,12 +1504,18 @@ def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
         hk.chunk_gated_delta(*xs[:5])
 
 
-# The compact transform's cp.async loads of fp32 inputs: 16-byte pieces where q, k and g are
-# 16-byte aligned and K is a multiple of 4, else 4-byte ones; the two give the same o and final
-# state bit for bit (q, k and g off alignment against the same values aligned): the release width
-# (overlapped and not), resets with V = 48, K = 128 (two k tiles), 32 and 36 (rows of 144 bytes:
-# 16-byte pieces only where aligned), packed, and the in-op preparation's transform with and
-# without dt_bias.
+# HORIZONSTREAM_GD_COMPACT_LOADS=async (opt-in): the compact transform takes its k, q and g tiles
+# by cp.async (16-byte pieces where q, k and g are 16-byte aligned and K is a multiple of 4, else
+# 4-byte ones) and transforms them in place; nothing else changes, so o, the final state and
+# every gradient are bit for bit the staged loads': the release width (overlapped and not),
+# resets with V = 48, K = 128 (two k tiles), 32 and 36 (rows of 144 bytes), packed, with and
+# without the saved scratch (the backward's recomputed transform), q, k and g off alignment
+# (4-byte pieces; forward only: the gradient helper copies its inputs), fp16 inputs through
+# HORIZONSTREAM_GD_PREP=fp32 (no cp.async there), and the in-op preparation's transform with and
+# without dt_bias, aligned and not; a bad value raises.
+LOADS = "HORIZONSTREAM_GD_COMPACT_LOADS"
+
+
 def _off_alignment(x):
     """x's values in a tensor whose data starts one element past an allocation's start."""
     buf = torch.empty(x.numel() + 1, dtype=x.dtype, device=x.device)
@@ -1518,18 +1524,20 @@ def _off_alignment(x):
     return y
 
 
-def test_compact_loads_in_4_and_16_byte_pieces_agree(monkeypatch):
+def test_compact_async_loads_are_bit_for_bit(monkeypatch):
     require_kernel("cuda")
     for var in ("HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_STATE16_STAGES", "HORIZONSTREAM_GD_OVERLAP32"):
         monkeypatch.delenv(var, raising=False)
     cu, packed = _packed(300, dtype=torch.float32)
     wide = _inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=301)
+    resets = _inputs(2, 301, 2, 64, 48, 0.5, torch.float32, seed=302, gate_mode="resets")
     cases = [(wide, None, {"HORIZONSTREAM_GD_OVERLAP": "on"}), (wide, None, {"HORIZONSTREAM_GD_OVERLAP": "off"}),
-             (_inputs(2, 301, 2, 64, 48, 0.5, torch.float32, seed=302, gate_mode="resets"), None, {}),
+             (resets, None, {}),
              (_inputs(1, 200, 2, 128, 64, 1.0, torch.float32, seed=303), None, {}),
              (_inputs(2, 150, 3, 32, 64, 1.5, torch.float32, seed=304), None, {}),
              (_inputs(1, 130, 2, 36, 64, 1.0, torch.float32, seed=306), None, {}),
-             (packed, cu, {})]
+             (packed, cu, {}),
+             ([x.half() if i < 3 else x for i, x in enumerate(resets)], None, {"HORIZONSTREAM_GD_PREP": "fp32"})]
 
     def forward(xs, cu_in, env):
         with monkeypatch.context() as mp:
@@ -1539,23 +1547,36 @@ def test_compact_loads_in_4_and_16_byte_pieces_agree(monkeypatch):
                 return hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu_in)
 
     for xs, cu_in, env in cases:
-        want, names = _cuda_kernels_run(lambda: forward(xs, cu_in, env))
-        assert any("gd_prep_compact_kernel" in n for n in names), (env, names)
-        off = [_off_alignment(x) if i in (0, 1, 3) else x for i, x in enumerate(xs)]
-        assert all(x.data_ptr() % 16 != 0 for x in off[:2])
-        got = forward(off, cu_in, env)
-        assert torch.isfinite(got[0]).all()
-        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), env
+        for save in ("on", "off"):
+            want = _outputs_and_grads(monkeypatch, xs, cu_in, {LOADS: "sync", SAVE: save, **env})
+            got, names = _cuda_kernels_run(
+                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {LOADS: "async", SAVE: save, **env}))
+            assert any("gd_prep_compact_kernel" in n for n in names), (env, names)
+            for a, b in zip(got, want):
+                assert torch.equal(a, b), (env, save)
+            assert torch.isfinite(got[0]).all()
+        if xs[0].dtype == torch.float32:
+            off = [_off_alignment(x) if i in (0, 1, 3) else x for i, x in enumerate(xs)]
+            assert all(x.data_ptr() % 16 != 0 for x in off[:2])
+            want = forward(off, cu_in, {LOADS: "sync", **env})
+            got = forward(off, cu_in, {LOADS: "async", **env})
+            assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), env
     raw = _raw_gate_inputs(1, 500, 4, 64, 64, torch.float32, torch.float32, seed=305)
     for dt_too in (True, False):
         xs = raw if dt_too else raw[:6] + (None,) + raw[7:]
         off = tuple(_off_alignment(x) if i in (0, 1, 3) else x for i, x in enumerate(xs))
-        with monkeypatch.context() as mp:
-            mp.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")
-            want = _release_forward(xs)
-            got, names = _cuda_kernels_run(lambda: _release_forward(off))
-        assert not any("prepare_kernel" in n for n in names), names
-        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), dt_too
+        for ys in (xs, off):
+            with monkeypatch.context() as mp:
+                mp.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")
+                mp.setenv(LOADS, "sync")
+                want = _release_forward(ys)
+                mp.setenv(LOADS, "async")
+                got, names = _cuda_kernels_run(lambda: _release_forward(ys))
+            assert not any("prepare_kernel" in n for n in names), names
+            assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), dt_too
+    monkeypatch.setenv(LOADS, "yes")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_COMPACT_LOADS must be sync or async, got 'yes'"):
+        hk.chunk_gated_delta(*wide[:5])
 
 
 # HORIZONSTREAM_GD_TRACE for fp32 inputs (the compact transform's traced instantiations and the

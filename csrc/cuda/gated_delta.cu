@@ -151,7 +151,8 @@ __device__ void store_block(const float* tile, int rows, int cols, int r0, int c
 // layout) for channels k0.. of the chunk; rows ≥ L repeat b_{L−1}, channels ≥ K are 0. All
 // inputs are staged first (loads in flight together), then each column is scanned in 4
 // segments of 16 rows by 4 × 64 threads. Ends with a barrier.
-// (The compact transform's fp32 inputs take cp.async and scan_gate_columns instead, prep_body.)
+// (HORIZONSTREAM_GD_COMPACT_LOADS=async: the compact transform's fp32 inputs by cp.async, then
+// scan_gate_columns, prep_body.)
 template <typename Bt>
 __device__ void scan_gate_columns(Bt* b);
 
@@ -167,12 +168,27 @@ __device__ __forceinline__ void stage_tile4(float* dst, const float* src, int64_
   }
 }
 
-template <typename Bt>
+// kGate (the compact transform's in-op preparation, prep_body's kPrepared, with the staged loads):
+// g is the raw gate, turned into the log decay as gated_delta_prepare does (when `gate`:
+// −exp(A_log[h]) · softplus(g + dt_bias[h, c]), neg_a = −exp(A_log[h])) before the floor and the scan.
+template <typename Bt, bool kGate = false>
 __device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int H, int h, int K,
-                            int k0, Bt* b) {
+                            int k0, Bt* b, bool gate = false, float neg_a = 0.f,
+                            const float* __restrict__ dt_bias = nullptr) {
   stage_tile<kLd>(
       b,
-      [&](int i, int jj) { return (i < L && k0 + jj < K) ? g[((t0 + i) * H + h) * K + k0 + jj] : 0.f; },
+      [&](int i, int jj) {
+        if (!(i < L && k0 + jj < K)) return 0.f;
+        const float x = g[((t0 + i) * H + h) * K + k0 + jj];
+        if constexpr (kGate) {
+          if (gate) {
+            float u = x;
+            if (dt_bias != nullptr) u += dt_bias[h * K + k0 + jj];
+            return neg_a * gdprep16::softplus_as_prepare(u);
+          }
+        }
+        return x;
+      },
       [](float x) { return x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x); });  // NaN passes
   __syncthreads();
   scan_gate_columns(b);
@@ -385,8 +401,8 @@ __device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
 // log decay here when gate (A_log [H], dt_bias [H·64] or nullptr), with gated_delta_prepare's
 // arithmetic operation for operation (as gd_prep16's kPrepared: normalize_rows32, the gate's
 // transform after its cp.async), so the scratch is the two ops' bit for bit.
-// rows16 (the compact kernel with fp32 inputs, which take k, q and g by cp.async): 16-byte pieces
-// (else 4-byte ones).
+// async_loads (HORIZONSTREAM_GD_COMPACT_LOADS=async; the compact kernel, fp32 inputs): k, q and g
+// by cp.async, in 16-byte pieces where rows16, else 4-byte ones.
 // kTrace (HORIZONSTREAM_GD_TRACE, a diagnostic; the compact kernel at K = 64 only, separate
 // instantiations so that the default ones hold no more registers): trace [C·H][9] as
 // gd_prep16_kernel's (the SM with bit 32 for the tiled solve, the global ns timer at the start
@@ -403,7 +419,7 @@ __device__ __forceinline__ void prep_body(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool rows16 = false) {
+    unsigned long long* __restrict__ trace = nullptr, bool async_loads = false, bool rows16 = false) {
   extern __shared__ __align__(16) unsigned char smem[];
   constexpr bool kCompact = std::is_same<Bt, float>::value;
   Bt* sb = reinterpret_cast<Bt*>(smem);
@@ -438,57 +454,71 @@ __device__ __forceinline__ void prep_body(
   zero(am);
   zero(aa);
   for (int k0 = 0; k0 < K; k0 += kC) {
+    bool staged = false;
     if constexpr (kCompact && std::is_same<T, float>::value) {
-      // fp32 inputs: k, q and g by cp.async, all three tiles in flight together and through no
-      // register (the staged loads below hold 16 values a thread beside the pair products'
-      // accumulators at the 80-register bound), zero-filled outside the chunk's rows and K: in
-      // 16-byte pieces where rows16 (the host's test: K a multiple of 4, q, k and g 16-byte
-      // aligned), else in 4-byte ones. Then in place, element by element, what load_input and
-      // gate_cumsum's staging do on the way in (q times its multiplier; with kPrepared the raw
-      // gate turned into the log decay as gated_delta_prepare does, −exp(A_log[h]) ·
-      // softplus(g + dt_bias[h, c]); the floor), so the tiles hold the same values bit for bit.
-      const int64_t at = (row.t0 * H + h) * K + k0, ld = static_cast<int64_t>(H) * K;
-      const int cols = K - k0 < kC ? K - k0 : kC;
-      if (rows16) {
-        gla16::stage_tile16<float, kThreads>(sy, kLd, k + at, ld, L, cols);
-        gla16::stage_tile16<float, kThreads>(sx, kLd, q + at, ld, L, cols);
-        gla16::stage_tile16<float, kThreads>(sb, kLd, g + at, ld, L, cols);
-      } else {
-        stage_tile4(sy, k + at, ld, L, cols);
-        stage_tile4(sx, q + at, ld, L, cols);
-        stage_tile4(sb, g + at, ld, L, cols);
-      }
-      mma16::cp_async_commit();
-      mma16::cp_async_wait<0>();
-      __syncthreads();
-      const bool scale_q = !(kPrepared && l2norm);  // (with the in-op norm, the scale comes with it)
-      const float neg_a = kPrepared && gate ? -expf(A_log[h]) : 0.f;
-      for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
-        const int i = idx / kC, j = idx % kC;
-        if (!(i < L && k0 + j < K)) continue;  // (zeros, as staged: the floor keeps them)
-        if (scale_q) sx[i * kLd + j] = scale * sx[i * kLd + j];
-        float x = sb[i * kLd + j];
+      if (async_loads) {
+        // (HORIZONSTREAM_GD_COMPACT_LOADS=async) fp32 inputs: k, q and g by cp.async, all three
+        // tiles in flight together and through no register (the staged loads below hold 16
+        // values a thread beside the pair products' accumulators at the 80-register bound),
+        // zero-filled outside the chunk's rows and K: in 16-byte pieces where rows16 (the host's
+        // test: K a multiple of 4, q, k and g 16-byte aligned), else in 4-byte ones. Then in
+        // place, element by element, what load_input and gate_cumsum's staging do on the way in (q times its multiplier; with kPrepared the raw
+        // gate turned into the log decay as gated_delta_prepare does, −exp(A_log[h]) ·
+        // softplus(g + dt_bias[h, c]); the floor), so the tiles hold the same values bit for bit.
+        const int64_t at = (row.t0 * H + h) * K + k0, ld = static_cast<int64_t>(H) * K;
+        const int cols = K - k0 < kC ? K - k0 : kC;
+        if (rows16) {
+          gla16::stage_tile16<float, kThreads>(sy, kLd, k + at, ld, L, cols);
+          gla16::stage_tile16<float, kThreads>(sx, kLd, q + at, ld, L, cols);
+          gla16::stage_tile16<float, kThreads>(sb, kLd, g + at, ld, L, cols);
+        } else {
+          stage_tile4(sy, k + at, ld, L, cols);
+          stage_tile4(sx, q + at, ld, L, cols);
+          stage_tile4(sb, g + at, ld, L, cols);
+        }
+        mma16::cp_async_commit();
+        mma16::cp_async_wait<0>();
+        __syncthreads();
+        const bool scale_q = !(kPrepared && l2norm);  // (with the in-op norm, the scale comes with it)
+        const float neg_a = kPrepared && gate ? -expf(A_log[h]) : 0.f;
+        for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+          const int i = idx / kC, j = idx % kC;
+          if (!(i < L && k0 + j < K)) continue;  // (zeros, as staged: the floor keeps them)
+          if (scale_q) sx[i * kLd + j] = scale * sx[i * kLd + j];
+          float x = sb[i * kLd + j];
+          if constexpr (kPrepared) {
+            if (gate) {
+              float u = x;
+              if (dt_bias != nullptr) u += dt_bias[h * K + k0 + j];
+              x = neg_a * gdprep16::softplus_as_prepare(u);
+            }
+          }
+          sb[i * kLd + j] = x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x);  // NaN passes
+        }
+        __syncthreads();
+        scan_gate_columns(sb);
         if constexpr (kPrepared) {
-          if (gate) {
-            float u = x;
-            if (dt_bias != nullptr) u += dt_bias[h * K + k0 + j];
-            x = neg_a * gdprep16::softplus_as_prepare(u);
+          // (K = 64, the host's test: one tile holds the whole rows the norm sums over; make_refs'
+          // barrier orders these writes before the element-wise pass reads them)
+          if (l2norm) {
+            normalize_rows32(sy, 1.f, L);
+            normalize_rows32(sx, scale, L);
           }
         }
-        sb[i * kLd + j] = x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x);  // NaN passes
+        staged = true;
       }
-      __syncthreads();
-      scan_gate_columns(sb);
-      if constexpr (kPrepared) {
-        // (K = 64, the host's test: one tile holds the whole rows the norm sums over; make_refs'
-        // barrier orders these writes before the element-wise pass reads them)
-        if (l2norm) {
-          normalize_rows32(sy, 1.f, L);
-          normalize_rows32(sx, scale, L);
-        }
+    }
+    if (staged) {
+    } else if constexpr (kPrepared) {
+      // (K = 64, the host's test: one tile holds the whole rows the norm sums over)
+      load_input(k, row.t0, L, H, h, K, k0, sy);
+      load_input(q, row.t0, L, H, h, K, k0, sx, l2norm ? 1.f : scale);
+      gate_cumsum<Bt, true>(g, row.t0, L, H, h, K, k0, sb, gate, gate ? -expf(A_log[h]) : 0.f, dt_bias);
+      if (l2norm) {  // (the tiles are complete: gate_cumsum's barriers; make_refs' orders these writes)
+        normalize_rows32(sy, 1.f, L);
+        normalize_rows32(sx, scale, L);
       }
     } else {
-      static_assert(!kPrepared, "the in-op preparation is for fp32 inputs (the compact transform)");
       load_input(k, row.t0, L, H, h, K, k0, sy);
       load_input(q, row.t0, L, H, h, K, k0, sx, scale);
       gate_cumsum(g, row.t0, L, H, h, K, k0, sb);
@@ -677,7 +707,7 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool rows16 = false) {
+    unsigned long long* __restrict__ trace = nullptr, bool async_loads = false, bool rows16 = false) {
   // (ready … rows16: unused, the compact kernel's; one launch helper serves both)
   prep_body<T, kP, double>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
                            Tinv_out, ke_out, tiled_solve);
@@ -693,11 +723,11 @@ __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool rows16 = false) {
+    unsigned long long* __restrict__ trace = nullptr, bool async_loads = false, bool rows16 = false) {
   prep_body<T, kP, float, kFlags, kPrepared, kTrace, kWU16>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec,
                                                             w, u, A_out, gamma, M_out, Tinv_out, ke_out,
                                                             tiled_solve, ready, ready_ld, A_log, dt_bias, l2norm,
-                                                            gate, trace, rows16);
+                                                            gate, trace, async_loads, rows16);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1615,6 +1645,19 @@ bool want_compact_wu16() {
 bool want_split_direct() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SPLIT_OPERANDS", {"direct", "tiles"}) == 0;
 }
+// HORIZONSTREAM_GD_COMPACT_LOADS = sync (default) | async: the compact transform (fp32 inputs,
+// with or without the in-op preparation) takes its k, q and g tiles by cp.async (16-byte pieces
+// where K is a multiple of 4 and q, k, g are 16-byte aligned, else 4-byte ones), all three in
+// flight together and through no register, then scales q and floors the gate (or turns the raw
+// gate into the log decay) in place, instead of three register-staged loads in turn (16 values a
+// thread held across each, beside the pair products' 32 accumulator registers, at the kernel's
+// 80-register bound: ptxas spills 130–210 B a thread). Why: run 37's trace puts ~20 µs of a 52
+// µs compact block in its loads and gate scan, and its L2 prefetch of the same rows (the DRAM
+// round trips; removed since) moved nothing. The same values bit for bit. Opt-in until timed
+// (compiled, not yet run). Read at every call; anything else is an error.
+bool want_async_loads() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_LOADS", {"sync", "async"}) == 1;
+}
 
 // HORIZONSTREAM_GD_OVERLAP = on (default) | off | force: where the fused output
 // runs (above) and the state pass's blocks are fewer than the SMs (the release shape: 64 blocks
@@ -1962,7 +2005,9 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool fused32_wanted = fused_o != nullptr && want_fused_output32();
   const bool split_direct_wanted = want_split_direct();
   const bool compact_wu16 = want_compact_wu16() && std::is_same<T, float>::value;
-  // (the compact transform's cp.async loads of fp32 inputs in 16-byte pieces: whole aligned rows)
+  // (HORIZONSTREAM_GD_COMPACT_LOADS: the compact transform's cp.async loads of fp32 inputs, in
+  // 16-byte pieces where the rows are whole and aligned)
+  const bool async_loads = want_async_loads() && std::is_same<T, float>::value;
   const bool rows16 = K % 4 == 0 && aligned_to(q, 16) && aligned_to(k, 16) && aligned_to(g, 16);
   const bool fused32 = std::is_same<T, float>::value && use16 && fused32_wanted && (!for_backward || saving);
   const auto bo = q.options().dtype(at::kBFloat16);
@@ -2198,7 +2243,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           for_backward ? sc.ke.data_ptr<float>() : nullptr, solve != Solve::kRows,
           overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, prepared ? prepared->A_log : nullptr,
           prepared ? prepared->dt_bias : nullptr, prepared != nullptr && prepared->l2norm,
-          prepared != nullptr && prepared->gate, trace_ptr(prep_trace), rows16);
+          prepared != nullptr && prepared->gate, trace_ptr(prep_trace), async_loads, rows16);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if constexpr (std::is_same<T, at::BFloat16>::value) {
