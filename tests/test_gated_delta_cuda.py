@@ -1438,7 +1438,12 @@ WU = "HORIZONSTREAM_GD_COMPACT_WU"
 
 def _compact_wu16_launched(names):
     """Whether a gd_prep_compact_kernel launch in `names` has kWU16 (its sixth template argument)."""
-    return any(_is_true(a[5]) for a in _template_args(names, "gd_prep_compact_kernel", 6))
+    return any(_is_true(a[5]) for a in _template_args(names, "gd_prep_compact_kernel", 7))
+
+
+def _compact_async_launched(names):
+    """Whether a gd_prep_compact_kernel launch in `names` has kAsync (its seventh template argument)."""
+    return any(_is_true(a[6]) for a in _template_args(names, "gd_prep_compact_kernel", 7))
 
 
 def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
@@ -1512,7 +1517,7 @@ def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
 # without the saved scratch (the backward's recomputed transform), q, k and g off alignment
 # (4-byte pieces; forward only: the gradient helper copies its inputs), fp16 inputs through
 # HORIZONSTREAM_GD_PREP=fp32 (no cp.async there), and the in-op preparation's transform with and
-# without dt_bias, aligned and not; a bad value raises.
+# without dt_bias, aligned and not; with tf32x3 W and U the staged loads; a bad value raises.
 LOADS = "HORIZONSTREAM_GD_COMPACT_LOADS"
 
 
@@ -1552,6 +1557,7 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch):
             got, names = _cuda_kernels_run(
                 lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {LOADS: "async", SAVE: save, **env}))
             assert any("gd_prep_compact_kernel" in n for n in names), (env, names)
+            assert _compact_async_launched(names) == (xs[0].dtype == torch.float32), (env, names)
             for a, b in zip(got, want):
                 assert torch.equal(a, b), (env, save)
             assert torch.isfinite(got[0]).all()
@@ -1559,7 +1565,8 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch):
             off = [_off_alignment(x) if i in (0, 1, 3) else x for i, x in enumerate(xs)]
             assert all(x.data_ptr() % 16 != 0 for x in off[:2])
             want = forward(off, cu_in, {LOADS: "sync", **env})
-            got = forward(off, cu_in, {LOADS: "async", **env})
+            got, names = _cuda_kernels_run(lambda: forward(off, cu_in, {LOADS: "async", **env}))
+            assert _compact_async_launched(names), (env, names)
             assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), env
     raw = _raw_gate_inputs(1, 500, 4, 64, 64, torch.float32, torch.float32, seed=305)
     for dt_too in (True, False):
@@ -1572,8 +1579,12 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch):
                 want = _release_forward(ys)
                 mp.setenv(LOADS, "async")
                 got, names = _cuda_kernels_run(lambda: _release_forward(ys))
-            assert not any("prepare_kernel" in n for n in names), names
+            assert not any("prepare_kernel" in n for n in names) and _compact_async_launched(names), names
             assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), dt_too
+    # with tf32x3 W and U, or traced, the staged loads (the async form is one instantiation each way)
+    xs = cases[2][0]
+    _, names = _cuda_kernels_run(lambda: forward(xs, None, {LOADS: "async", WU: "tf32x3"}))
+    assert not _compact_async_launched(names), names
     monkeypatch.setenv(LOADS, "yes")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_COMPACT_LOADS must be sync or async, got 'yes'"):
         hk.chunk_gated_delta(*wide[:5])

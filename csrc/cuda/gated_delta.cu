@@ -401,8 +401,8 @@ __device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
 // log decay here when gate (A_log [H], dt_bias [H·64] or nullptr), with gated_delta_prepare's
 // arithmetic operation for operation (as gd_prep16's kPrepared: normalize_rows32, the gate's
 // transform after its cp.async), so the scratch is the two ops' bit for bit.
-// async_loads (HORIZONSTREAM_GD_COMPACT_LOADS=async; the compact kernel, fp32 inputs): k, q and g
-// by cp.async, in 16-byte pieces where rows16, else 4-byte ones.
+// kAsync (HORIZONSTREAM_GD_COMPACT_LOADS=async; the compact kernel, fp32 inputs, with kWU16): k, q
+// and g by cp.async, in 16-byte pieces where rows16, else 4-byte ones.
 // kTrace (HORIZONSTREAM_GD_TRACE, a diagnostic; the compact kernel at K = 64 only, separate
 // instantiations so that the default ones hold no more registers): trace [C·H][9] as
 // gd_prep16_kernel's (the SM with bit 32 for the tiled solve, the global ns timer at the start
@@ -411,7 +411,7 @@ __device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
 // kWU16 (HORIZONSTREAM_GD_COMPACT_WU=bf16x3; the compact kernel, fp32 inputs): W and U by
 // mma_lower16x3 on split tiles (tinv_times_staged below says where they live).
 template <typename T, bool kP, typename Bt, bool kFlags = false, bool kPrepared = false, bool kTrace = false,
-          bool kWU16 = false>
+          bool kWU16 = false, bool kAsync = false>
 __device__ __forceinline__ void prep_body(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
@@ -419,7 +419,7 @@ __device__ __forceinline__ void prep_body(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool async_loads = false, bool rows16 = false) {
+    unsigned long long* __restrict__ trace = nullptr, bool rows16 = false) {
   extern __shared__ __align__(16) unsigned char smem[];
   constexpr bool kCompact = std::is_same<Bt, float>::value;
   Bt* sb = reinterpret_cast<Bt*>(smem);
@@ -455,8 +455,9 @@ __device__ __forceinline__ void prep_body(
   zero(aa);
   for (int k0 = 0; k0 < K; k0 += kC) {
     bool staged = false;
-    if constexpr (kCompact && std::is_same<T, float>::value) {
-      if (async_loads) {
+    if constexpr (kAsync) {
+      static_assert(kCompact && std::is_same<T, float>::value, "cp.async loads: the compact kernel, fp32 inputs");
+      {
         // (HORIZONSTREAM_GD_COMPACT_LOADS=async) fp32 inputs: k, q and g by cp.async, all three
         // tiles in flight together and through no register (the staged loads below hold 16
         // values a thread beside the pair products' accumulators at the 80-register bound),
@@ -707,7 +708,7 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool async_loads = false, bool rows16 = false) {
+    unsigned long long* __restrict__ trace = nullptr, bool rows16 = false) {
   // (ready … rows16: unused, the compact kernel's; one launch helper serves both)
   prep_body<T, kP, double>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec, w, u, A_out, gamma, M_out,
                            Tinv_out, ke_out, tiled_solve);
@@ -715,7 +716,8 @@ __global__ void __launch_bounds__(kThreads) gd_prep_kernel(
 
 // The compact layout (HORIZONSTREAM_GD_PREP=fp32): at most 80 registers, so that 3 blocks fit
 // an SM (ptxas: 80 registers and ~120 B of spills, against 128 registers for the default).
-template <typename T, bool kP, bool kFlags = false, bool kPrepared = false, bool kTrace = false, bool kWU16 = false>
+template <typename T, bool kP, bool kFlags = false, bool kPrepared = false, bool kTrace = false, bool kWU16 = false,
+          bool kAsync = false>
 __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     const T* __restrict__ q, const T* __restrict__ k, const T* __restrict__ v,
     const float* __restrict__ g, const float* __restrict__ beta, const int64_t* __restrict__ chunks,
@@ -723,11 +725,11 @@ __global__ void __launch_bounds__(kThreads, 3) gd_prep_compact_kernel(
     float* gamma, float* M_out, float* Tinv_out, float* ke_out, bool tiled_solve,
     unsigned char* __restrict__ ready = nullptr, int ready_ld = 0, const float* __restrict__ A_log = nullptr,
     const float* __restrict__ dt_bias = nullptr, bool l2norm = false, bool gate = false,
-    unsigned long long* __restrict__ trace = nullptr, bool async_loads = false, bool rows16 = false) {
-  prep_body<T, kP, float, kFlags, kPrepared, kTrace, kWU16>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec,
+    unsigned long long* __restrict__ trace = nullptr, bool rows16 = false) {
+  prep_body<T, kP, float, kFlags, kPrepared, kTrace, kWU16, kAsync>(q, k, v, g, beta, chunks, H, K, V, scale, qe, kdec,
                                                             w, u, A_out, gamma, M_out, Tinv_out, ke_out,
                                                             tiled_solve, ready, ready_ld, A_log, dt_bias, l2norm,
-                                                            gate, trace, async_loads, rows16);
+                                                            gate, trace, rows16);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1653,8 +1655,10 @@ bool want_split_direct() {
 // thread held across each, beside the pair products' 32 accumulator registers, at the kernel's
 // 80-register bound: ptxas spills 130–210 B a thread). Why: run 37's trace puts ~20 µs of a 52
 // µs compact block in its loads and gate scan, and its L2 prefetch of the same rows (the DRAM
-// round trips; removed since) moved nothing. The same values bit for bit. Opt-in until timed
-// (compiled, not yet run). Read at every call; anything else is an error.
+// round trips; removed since) moved nothing. Separate instantiations (prep_body's kAsync, with
+// GD_COMPACT_WU's bf16x3 and without the trace; else the staged loads), so that the default ones
+// compile as before. The same values bit for bit. Opt-in until timed (compiled, not yet run).
+// Read at every call; anything else is an error.
 bool want_async_loads() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_LOADS", {"sync", "async"}) == 1;
 }
@@ -2007,7 +2011,9 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool compact_wu16 = want_compact_wu16() && std::is_same<T, float>::value;
   // (HORIZONSTREAM_GD_COMPACT_LOADS: the compact transform's cp.async loads of fp32 inputs, in
   // 16-byte pieces where the rows are whole and aligned)
-  const bool async_loads = want_async_loads() && std::is_same<T, float>::value;
+  // (separate instantiations, with bf16x3 W and U and without the trace, so that the default
+  // ones compile as before: a runtime branch here raised their spills by ~25%)
+  const bool async_loads = want_async_loads() && std::is_same<T, float>::value && compact_wu16;
   const bool rows16 = K % 4 == 0 && aligned_to(q, 16) && aligned_to(k, 16) && aligned_to(g, 16);
   const bool fused32 = std::is_same<T, float>::value && use16 && fused32_wanted && (!for_backward || saving);
   const auto bo = q.options().dtype(at::kBFloat16);
@@ -2143,7 +2149,11 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     if constexpr (std::is_same<T, float>::value) {
       if (prepared != nullptr) {
         // (GD_COMPACT_WU as without the in-op preparation, so that the two are the same bit for bit)
-        if (overlap && compact_wu16) {
+        if (async_loads && overlap) {
+          f(gd_prep_compact_kernel<T, kP, true, true, false, true, true>);
+        } else if (async_loads) {
+          f(gd_prep_compact_kernel<T, kP, false, true, false, true, true>);
+        } else if (overlap && compact_wu16) {
           f(gd_prep_compact_kernel<T, kP, true, true, false, true>);
         } else if (overlap) {
           f(gd_prep_compact_kernel<T, kP, true, true, false, false>);
@@ -2159,7 +2169,11 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       // (the flags when overlapped; HORIZONSTREAM_GD_TRACE's traced forms; GD_COMPACT_WU's)
       auto pick = [&](auto wu_tag) {
         constexpr bool kW = decltype(wu_tag)::value;
-        if (tracing && overlap) {
+        if (kW && async_loads && !tracing && overlap) {
+          f(gd_prep_compact_kernel<T, kP, true, false, false, true, true>);
+        } else if (kW && async_loads && !tracing) {
+          f(gd_prep_compact_kernel<T, kP, false, false, false, true, true>);
+        } else if (tracing && overlap) {
           f(gd_prep_compact_kernel<T, kP, true, false, true, kW>);
         } else if (tracing) {
           f(gd_prep_compact_kernel<T, kP, false, false, true, kW>);
@@ -2243,7 +2257,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
           for_backward ? sc.ke.data_ptr<float>() : nullptr, solve != Solve::kRows,
           overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, prepared ? prepared->A_log : nullptr,
           prepared ? prepared->dt_bias : nullptr, prepared != nullptr && prepared->l2norm,
-          prepared != nullptr && prepared->gate, trace_ptr(prep_trace), async_loads, rows16);
+          prepared != nullptr && prepared->gate, trace_ptr(prep_trace), rows16);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if constexpr (std::is_same<T, at::BFloat16>::value) {
