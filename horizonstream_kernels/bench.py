@@ -624,7 +624,7 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                     impls.append(("horizonstream (fp32 fused output)", call(chunk_gated_delta, fla_kw), splits, 3,
                                   ("HORIZONSTREAM_GD_FUSED_OUTPUT32", "on")))
                     # the split walk's W and kdec through bf16 tiles, and the compact transform's W
-                    # and U by 3xTF32 (the defaults until run 36: direct operands and bf16x3 W and U)
+                    # and U by 3xTF32 (the defaults until run 36; since: direct operands, bf16x3 W and U)
                     impls.append(("horizonstream (fp32 tiled operands)", call(chunk_gated_delta, fla_kw), splits, 3,
                                   ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "tiles")))
                     impls.append(("horizonstream (fp32 tf32x3 W and U)", call(chunk_gated_delta, fla_kw),

@@ -389,7 +389,8 @@ def test_compact_prep_varlen_against_the_default_and_bad_value(monkeypatch):
     assert rel_err(o32, o64) < 1e-3 and rel_err(h32, h64) < 1e-4
     assert not torch.equal(h32, h64)  # the variable did select the other kernel
     # fp32 inputs take it too (since 2026-12-14): against the fp64 layout, to fp32 rounding of
-    # the cumulative gates (the emulation: ~3e-7 at the release length), and it did run
+    # the cumulative gates (the emulation: ~3e-7 at the release length) and, since run 36, the
+    # bf16x3 W and U (within ~2e-6 of 3×TF32's), and it did run
     xf = [x.float() if x.is_floating_point() else x for x in xs]
     monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp32")
     a, names = _cuda_kernels_run(
@@ -1027,6 +1028,10 @@ def test_the_defaults_fp32_and_fp16(monkeypatch, dtype):
     # fp32: the split walk beside the flagged compact transform (GD_OVERLAP32, on since run 31)
     flags = any("FillFunctor<unsigned char>" in n for n in names)
     assert flags == (dtype == torch.float32), names
+    # since run 36: the split forward walk's direct operands (fp32 and fp16), the compact
+    # transform's bf16x3 W and U (fp32)
+    assert _state16_direct(names), names
+    assert _compact_wu16_launched(names) == (dtype == torch.float32), names
     cu, packed = _packed(104, dtype=dtype)
     _check(dtype, *packed, cu=cu)
     _check(dtype, *_inputs(2, 300, 2, 64, 64, 0.5, dtype, seed=105, gate_mode="resets"))
@@ -1158,7 +1163,12 @@ def test_fused_prepare32_is_the_two_op_forward(monkeypatch, l2norm, gate, dt_too
 
     for xs, cu_in in ((dense, None), (packed, cu), (wide, None)):
         for env in ({}, {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_OVERLAP32": "on"},
-                    {"HORIZONSTREAM_GD_COMPACT_WU": "tf32x3"}):
+                    {"HORIZONSTREAM_GD_COMPACT_WU": "tf32x3"},
+                    {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_OVERLAP32": "on",
+                     "HORIZONSTREAM_GD_COMPACT_WU": "tf32x3"},
+                    {"HORIZONSTREAM_GD_COMPACT_LOADS": "async"},
+                    {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_OVERLAP32": "on",
+                     "HORIZONSTREAM_GD_COMPACT_LOADS": "async"}):
             off = run("off", xs, cu_in, **env)
             on, names = _cuda_kernels_run(lambda: run("on", xs, cu_in, **env))
             assert torch.equal(on[0], off[0]) and torch.equal(on[1], off[1]), env
@@ -1406,8 +1416,8 @@ def test_overlap32_is_the_forward_without_it(monkeypatch):
             assert flags(names), (save, names)
             for a, b in zip(got, want):
                 assert torch.equal(a, b), save
-    # 3 or 4 copy stages (no compact block would fit beside a walk block): not overlapped, the
-    # same values
+    # 3 or 4 copy stages (the overlap is for 2 stages only: with the tiled operands no compact
+    # block would fit beside a walk block): not overlapped, the same values
     xs = cases[1][0]
     for stages in ("3", "4"):
         off = forward("off", xs, None, HORIZONSTREAM_GD_STATE16_STAGES=stages)
@@ -1451,7 +1461,8 @@ def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
     for var in ("HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_STATE16_STAGES", "HORIZONSTREAM_GD_OVERLAP32"):
         monkeypatch.delenv(var, raising=False)
     cu, packed = _packed(290, dtype=torch.float32)
-    cases = [(_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=291), None, {"HORIZONSTREAM_GD_OVERLAP": "on"}),
+    cases = [(_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=291), None,
+              {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_STATE32": "bf16x3"}),
              (_inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=291), None, {}),
              (_inputs(2, 301, 2, 64, 48, 0.5, torch.float32, seed=292, gate_mode="resets"), None,
               {"HORIZONSTREAM_GD_STATE32": "bf16x3"}),
@@ -1529,20 +1540,24 @@ def _off_alignment(x):
     return y
 
 
-def test_compact_async_loads_are_bit_for_bit(monkeypatch):
+def test_compact_async_loads_are_bit_for_bit(monkeypatch, tmp_path):
     require_kernel("cuda")
     for var in ("HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_STATE16_STAGES", "HORIZONSTREAM_GD_OVERLAP32"):
         monkeypatch.delenv(var, raising=False)
     cu, packed = _packed(300, dtype=torch.float32)
     wide = _inputs(1, 3000, 16, 64, 64, 0.3, torch.float32, seed=301)
     resets = _inputs(2, 301, 2, 64, 48, 0.5, torch.float32, seed=302, gate_mode="resets")
-    cases = [(wide, None, {"HORIZONSTREAM_GD_OVERLAP": "on"}), (wide, None, {"HORIZONSTREAM_GD_OVERLAP": "off"}),
+    # (the overlap needs the split walk: GD_STATE32=bf16x3, which the module's fixture pins to tf32)
+    beside = {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_STATE32": "bf16x3"}
+    cases = [(wide, None, beside), (wide, None, {"HORIZONSTREAM_GD_OVERLAP": "off"}),
              (resets, None, {}),
              (_inputs(1, 200, 2, 128, 64, 1.0, torch.float32, seed=303), None, {}),
              (_inputs(2, 150, 3, 32, 64, 1.5, torch.float32, seed=304), None, {}),
              (_inputs(1, 130, 2, 36, 64, 1.0, torch.float32, seed=306), None, {}),
              (packed, cu, {}),
              ([x.half() if i < 3 else x for i, x in enumerate(resets)], None, {"HORIZONSTREAM_GD_PREP": "fp32"})]
+    monkeypatch.setenv(WU, "bf16x3")  # (the async loads' instantiations have bf16x3 W and U)
+    flags = lambda names: any("FillFunctor<unsigned char>" in n for n in names)  # noqa: E731
 
     def forward(xs, cu_in, env):
         with monkeypatch.context() as mp:
@@ -1558,6 +1573,7 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch):
                 lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {LOADS: "async", SAVE: save, **env}))
             assert any("gd_prep_compact_kernel" in n for n in names), (env, names)
             assert _compact_async_launched(names) == (xs[0].dtype == torch.float32), (env, names)
+            assert flags(names) == (env is beside), (env, names)
             for a, b in zip(got, want):
                 assert torch.equal(a, b), (env, save)
             assert torch.isfinite(got[0]).all()
@@ -1572,19 +1588,24 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch):
     for dt_too in (True, False):
         xs = raw if dt_too else raw[:6] + (None,) + raw[7:]
         off = tuple(_off_alignment(x) if i in (0, 1, 3) else x for i, x in enumerate(xs))
-        for ys in (xs, off):
+        for ys, env in ((xs, {}), (off, {}), (xs, beside)):
             with monkeypatch.context() as mp:
-                mp.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")
-                mp.setenv(LOADS, "sync")
+                for key, val in {"HORIZONSTREAM_GD_FUSED_PREPARE32": "on", LOADS: "sync", **env}.items():
+                    mp.setenv(key, val)
                 want = _release_forward(ys)
                 mp.setenv(LOADS, "async")
                 got, names = _cuda_kernels_run(lambda: _release_forward(ys))
             assert not any("prepare_kernel" in n for n in names) and _compact_async_launched(names), names
+            assert flags(names) == (env is beside), (env, names)
             assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), dt_too
     # with tf32x3 W and U, or traced, the staged loads (the async form is one instantiation each way)
     xs = cases[2][0]
     _, names = _cuda_kernels_run(lambda: forward(xs, None, {LOADS: "async", WU: "tf32x3"}))
     assert not _compact_async_launched(names), names
+    path = tmp_path / "async.bin"
+    _, names = _cuda_kernels_run(lambda: forward(wide, None, {LOADS: "async", **beside,
+                                                              "HORIZONSTREAM_GD_TRACE": str(path)}))
+    assert path.exists() and not _compact_async_launched(names), names
     monkeypatch.setenv(LOADS, "yes")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_COMPACT_LOADS must be sync or async, got 'yes'"):
         hk.chunk_gated_delta(*wide[:5])
@@ -1639,7 +1660,7 @@ def test_fp32_trace_at_the_release_width(monkeypatch, tmp_path):
 
 # HORIZONSTREAM_GD_FUSED_OUTPUT32=on (opt-in): fp32 inputs' split walk computes O itself (bf16x3
 # products, written in fp32) and no gd_output_kernel runs; HORIZONSTREAM_GD_SPLIT_OPERANDS=direct
-# (opt-in): the split forward walk's W and kdec fragments straight from its fp32 stage, with or
+# (the default since run 36): the split forward walk's W and kdec fragments straight from its fp32 stage, with or
 # without the fused output. The fused output: O within the fp32 bound of the fp64 recurrence
 # (gradients too) and close to off's, the final state and every gradient bit for bit off's (the
 # recurrence's products are the same instructions; the backward reads the same saved scratch, or

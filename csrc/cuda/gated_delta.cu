@@ -400,7 +400,8 @@ __device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
 // 64): q, k and g are the raw inputs, L2-normalised here when l2norm and the gate turned into the
 // log decay here when gate (A_log [H], dt_bias [H·64] or nullptr), with gated_delta_prepare's
 // arithmetic operation for operation (as gd_prep16's kPrepared: normalize_rows32, the gate's
-// transform after its cp.async), so the scratch is the two ops' bit for bit.
+// transform in gate_cumsum<…, kGate>'s staging, or after the cp.async under kAsync), so the
+// scratch is the two ops' bit for bit.
 // kAsync (HORIZONSTREAM_GD_COMPACT_LOADS=async; the compact kernel, fp32 inputs, with kWU16): k, q
 // and g by cp.async, in 16-byte pieces where rows16, else 4-byte ones.
 // kTrace (HORIZONSTREAM_GD_TRACE, a diagnostic; the compact kernel at K = 64 only, separate
@@ -454,62 +455,56 @@ __device__ __forceinline__ void prep_body(
   zero(am);
   zero(aa);
   for (int k0 = 0; k0 < K; k0 += kC) {
-    bool staged = false;
     if constexpr (kAsync) {
       static_assert(kCompact && std::is_same<T, float>::value, "cp.async loads: the compact kernel, fp32 inputs");
-      {
-        // (HORIZONSTREAM_GD_COMPACT_LOADS=async) fp32 inputs: k, q and g by cp.async, all three
-        // tiles in flight together and through no register (the staged loads below hold 16
-        // values a thread beside the pair products' accumulators at the 80-register bound),
-        // zero-filled outside the chunk's rows and K: in 16-byte pieces where rows16 (the host's
-        // test: K a multiple of 4, q, k and g 16-byte aligned), else in 4-byte ones. Then in
-        // place, element by element, what load_input and gate_cumsum's staging do on the way in (q times its multiplier; with kPrepared the raw
-        // gate turned into the log decay as gated_delta_prepare does, −exp(A_log[h]) ·
-        // softplus(g + dt_bias[h, c]); the floor), so the tiles hold the same values bit for bit.
-        const int64_t at = (row.t0 * H + h) * K + k0, ld = static_cast<int64_t>(H) * K;
-        const int cols = K - k0 < kC ? K - k0 : kC;
-        if (rows16) {
-          gla16::stage_tile16<float, kThreads>(sy, kLd, k + at, ld, L, cols);
-          gla16::stage_tile16<float, kThreads>(sx, kLd, q + at, ld, L, cols);
-          gla16::stage_tile16<float, kThreads>(sb, kLd, g + at, ld, L, cols);
-        } else {
-          stage_tile4(sy, k + at, ld, L, cols);
-          stage_tile4(sx, q + at, ld, L, cols);
-          stage_tile4(sb, g + at, ld, L, cols);
-        }
-        mma16::cp_async_commit();
-        mma16::cp_async_wait<0>();
-        __syncthreads();
-        const bool scale_q = !(kPrepared && l2norm);  // (with the in-op norm, the scale comes with it)
-        const float neg_a = kPrepared && gate ? -expf(A_log[h]) : 0.f;
-        for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
-          const int i = idx / kC, j = idx % kC;
-          if (!(i < L && k0 + j < K)) continue;  // (zeros, as staged: the floor keeps them)
-          if (scale_q) sx[i * kLd + j] = scale * sx[i * kLd + j];
-          float x = sb[i * kLd + j];
-          if constexpr (kPrepared) {
-            if (gate) {
-              float u = x;
-              if (dt_bias != nullptr) u += dt_bias[h * K + k0 + j];
-              x = neg_a * gdprep16::softplus_as_prepare(u);
-            }
-          }
-          sb[i * kLd + j] = x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x);  // NaN passes
-        }
-        __syncthreads();
-        scan_gate_columns(sb);
-        if constexpr (kPrepared) {
-          // (K = 64, the host's test: one tile holds the whole rows the norm sums over; make_refs'
-          // barrier orders these writes before the element-wise pass reads them)
-          if (l2norm) {
-            normalize_rows32(sy, 1.f, L);
-            normalize_rows32(sx, scale, L);
-          }
-        }
-        staged = true;
+      // (HORIZONSTREAM_GD_COMPACT_LOADS=async) fp32 inputs: k, q and g by cp.async, all three
+      // tiles in flight together and through no register (the staged loads below hold 16
+      // values a thread beside the pair products' accumulators at the 80-register bound),
+      // zero-filled outside the chunk's rows and K: in 16-byte pieces where rows16 (the host's
+      // test: K a multiple of 4, q, k and g 16-byte aligned), else in 4-byte ones. Then in
+      // place, element by element, what load_input and gate_cumsum's staging do on the way in (q times its multiplier; with kPrepared the raw
+      // gate turned into the log decay as gated_delta_prepare does, −exp(A_log[h]) ·
+      // softplus(g + dt_bias[h, c]); the floor), so the tiles hold the same values bit for bit.
+      const int64_t at = (row.t0 * H + h) * K + k0, ld = static_cast<int64_t>(H) * K;
+      const int cols = K - k0 < kC ? K - k0 : kC;
+      if (rows16) {
+        gla16::stage_tile16<float, kThreads>(sy, kLd, k + at, ld, L, cols);
+        gla16::stage_tile16<float, kThreads>(sx, kLd, q + at, ld, L, cols);
+        gla16::stage_tile16<float, kThreads>(sb, kLd, g + at, ld, L, cols);
+      } else {
+        stage_tile4(sy, k + at, ld, L, cols);
+        stage_tile4(sx, q + at, ld, L, cols);
+        stage_tile4(sb, g + at, ld, L, cols);
       }
-    }
-    if (staged) {
+      mma16::cp_async_commit();
+      mma16::cp_async_wait<0>();
+      __syncthreads();
+      const bool scale_q = !(kPrepared && l2norm);  // (with the in-op norm, the scale comes with it)
+      const float neg_a = kPrepared && gate ? -expf(A_log[h]) : 0.f;
+      for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) {
+        const int i = idx / kC, j = idx % kC;
+        if (!(i < L && k0 + j < K)) continue;  // (zeros, as staged: the floor keeps them)
+        if (scale_q) sx[i * kLd + j] = scale * sx[i * kLd + j];
+        float x = sb[i * kLd + j];
+        if constexpr (kPrepared) {
+          if (gate) {
+            float u = x;
+            if (dt_bias != nullptr) u += dt_bias[h * K + k0 + j];
+            x = neg_a * gdprep16::softplus_as_prepare(u);
+          }
+        }
+        sb[i * kLd + j] = x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x);  // NaN passes
+      }
+      __syncthreads();
+      scan_gate_columns(sb);
+      if constexpr (kPrepared) {
+        // (K = 64, the host's test: one tile holds the whole rows the norm sums over; make_refs'
+        // barrier orders these writes before the element-wise pass reads them)
+        if (l2norm) {
+          normalize_rows32(sy, 1.f, L);
+          normalize_rows32(sx, scale, L);
+        }
+      }
     } else if constexpr (kPrepared) {
       // (K = 64, the host's test: one tile holds the whole rows the norm sums over)
       load_input(k, row.t0, L, H, h, K, k0, sy);
@@ -1713,9 +1708,11 @@ Overlap want_overlap() {
 // first on the high-priority stream, following the flags; the output kernel after it. Where
 // GD_OVERLAP is not off and would overlap (fewer walk blocks than SMs, no graph capture, …: the
 // same tests). Why: the fp32 release forward is the compact transform (~1.3 ms) and the split
-// pass (~1.2 ms) one after the other (runs 23–30). Residency: a split walk block takes 124 KB
-// of shared memory at 2 copy stages, so one compact block (69 KB) fits beside it (three
-// elsewhere; with 3 or 4 stages none would, so the overlap is off there). The same values bit
+// pass (~1.2 ms) one after the other (runs 23–30). Residency: a split walk block takes 82.5 KB
+// of shared memory at 2 copy stages with the direct operands (the default; 120.5 KB with the
+// tiled ones), so two compact blocks (69 KB each) fit beside it (one with the tiled operands;
+// three elsewhere). The overlap is for 2 copy stages only (with 3 or 4 and the tiled operands
+// no compact block would fit; 3 stages with the direct ones are untried). The same values bit
 // for bit. Run 31 (H200, fp32, ms, off → on): release forward 2.972 → 2.415 (predicted ~2.5),
 // fwd+bwd 8.892 → 8.386; its test passed (the same values bit for bit as off). Read at every
 // forward call; anything else is an error.
@@ -2131,8 +2128,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool serial = overlap_choice == Overlap::kSerial;
   // the split walk beside the compact transform (fp32 inputs, HORIZONSTREAM_GD_OVERLAP32)
   const bool overlap32_wanted = want_overlap32();
-  // (fp32 inputs only, and 2 copy stages: only then does a compact block fit beside a split walk
-  // block, the static_assert above)
+  // (fp32 inputs only, and 2 copy stages: with the tiled operands only then does a compact block
+  // fit beside a split walk block, the static_asserts above)
   const bool split_overlap = overlap32_wanted && std::is_same<T, float>::value && use16 &&
                              which == PrepKernel::kCompact && !sc.bf16_wk() && state16_stages() == 2;
   bool overlap = overlap_choice != Overlap::kOff && (fused || split_overlap) && C > 0 &&
