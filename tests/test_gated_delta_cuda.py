@@ -104,6 +104,16 @@ def _release_forward(raw):
                                     use_qk_l2norm_in_kernel=True, A_log=A_log, dt_bias=dt_bias)
 
 
+def _forward_with(monkeypatch, inputs, cu, env):
+    """chunk_gated_delta's (o, final state) without gradients on inputs = [q, k, v, g, beta, h0],
+    with the environment variables `env` (a dict) set for this call only."""
+    with monkeypatch.context() as mp:
+        for key, val in env.items():
+            mp.setenv(key, val)
+        with torch.no_grad():
+            return hk.chunk_gated_delta(*inputs[:5], initial_state=inputs[5], output_final_state=True, cu_seqlens=cu)
+
+
 def _outputs_and_grads(monkeypatch, inputs, cu=None, env=None):
     """chunk_gated_delta's o and final state on inputs = [q, k, v, g, beta, h0], and the
     gradients of o.sum() + ‖ht‖² for all six, with the environment variables `env` (a dict)
@@ -1396,11 +1406,7 @@ def test_overlap32_is_the_forward_without_it(monkeypatch):
              (packed, cu), (long_pack, cu_long)]
 
     def forward(choice, xs, cu_in, **env):
-        with monkeypatch.context() as mp:
-            for key, val in {OV32: choice, **env}.items():
-                mp.setenv(key, val)
-            with torch.no_grad():
-                return hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu_in)
+        return _forward_with(monkeypatch, xs, cu_in, {OV32: choice, **env})
 
     flags = lambda names: any("FillFunctor<unsigned char>" in n for n in names)  # noqa: E731
     for xs, cu_in in cases:
@@ -1471,11 +1477,7 @@ def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
              (packed, cu, {"HORIZONSTREAM_GD_STATE32": "bf16x3"})]
 
     def forward(choice, xs, cu_in, **env):
-        with monkeypatch.context() as mp:
-            for key, val in {WU: choice, **env}.items():
-                mp.setenv(key, val)
-            with torch.no_grad():
-                return hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu_in)
+        return _forward_with(monkeypatch, xs, cu_in, {WU: choice, **env})
 
     for xs, cu_in, env in cases:
         want = forward("tf32x3", xs, cu_in, **env)
@@ -1560,11 +1562,7 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch, tmp_path):
     flags = lambda names: any("FillFunctor<unsigned char>" in n for n in names)  # noqa: E731
 
     def forward(xs, cu_in, env):
-        with monkeypatch.context() as mp:
-            for key, val in env.items():
-                mp.setenv(key, val)
-            with torch.no_grad():
-                return hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu_in)
+        return _forward_with(monkeypatch, xs, cu_in, env)
 
     for xs, cu_in, env in cases:
         for save in ("on", "off"):
@@ -1688,11 +1686,7 @@ def test_fused_output32_and_direct_operands(monkeypatch):
              (packed, cu), (long_pack, cu_long)]
 
     def forward(choice, operands, xs, cu_in, **env):
-        with monkeypatch.context() as mp:
-            for key, val in {FO32: choice, OPERANDS: operands, **env}.items():
-                mp.setenv(key, val)
-            with torch.no_grad():
-                return hk.chunk_gated_delta(*xs[:5], initial_state=xs[5], output_final_state=True, cu_seqlens=cu_in)
+        return _forward_with(monkeypatch, xs, cu_in, {FO32: choice, OPERANDS: operands, **env})
 
     output_kernel = lambda names: any("gd_output_kernel" in n for n in names)  # noqa: E731
     envs = ({"HORIZONSTREAM_GD_OVERLAP": "off"}, {"HORIZONSTREAM_GD_OVERLAP": "on"},

@@ -168,6 +168,20 @@ __device__ __forceinline__ void stage_tile4(float* dst, const float* src, int64_
   }
 }
 
+// The in-op gate's log decay of one raw gate value x at channel index hc = h·K + c, as
+// gated_delta_prepare computes it: neg_a · softplus(x + dt_bias[hc]) (neg_a = −exp(A_log[h]);
+// no bias where dt_bias is nullptr).
+__device__ __forceinline__ float raw_gate_decay(float x, float neg_a, const float* __restrict__ dt_bias, int hc) {
+  if (dt_bias != nullptr) x += dt_bias[hc];
+  return neg_a * gdprep16::softplus_as_prepare(x);
+}
+
+// The log decay floored at kGateFloor, in Bt (NaN passes).
+template <typename Bt>
+__device__ __forceinline__ Bt floor_gate(float x) {
+  return x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x);
+}
+
 // kGate (the compact transform's in-op preparation, prep_body's kPrepared, with the staged loads):
 // g is the raw gate, turned into the log decay as gated_delta_prepare does (when `gate`:
 // −exp(A_log[h]) · softplus(g + dt_bias[h, c]), neg_a = −exp(A_log[h])) before the floor and the scan.
@@ -181,15 +195,11 @@ __device__ void gate_cumsum(const float* __restrict__ g, int64_t t0, int L, int 
         if (!(i < L && k0 + jj < K)) return 0.f;
         const float x = g[((t0 + i) * H + h) * K + k0 + jj];
         if constexpr (kGate) {
-          if (gate) {
-            float u = x;
-            if (dt_bias != nullptr) u += dt_bias[h * K + k0 + jj];
-            return neg_a * gdprep16::softplus_as_prepare(u);
-          }
+          if (gate) return raw_gate_decay(x, neg_a, dt_bias, h * K + k0 + jj);
         }
         return x;
       },
-      [](float x) { return x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x); });  // NaN passes
+      [](float x) { return floor_gate<Bt>(x); });
   __syncthreads();
   scan_gate_columns(b);
 }
@@ -462,9 +472,9 @@ __device__ __forceinline__ void prep_body(
       // values a thread beside the pair products' accumulators at the 80-register bound),
       // zero-filled outside the chunk's rows and K: in 16-byte pieces where rows16 (the host's
       // test: K a multiple of 4, q, k and g 16-byte aligned), else in 4-byte ones. Then in
-      // place, element by element, what load_input and gate_cumsum's staging do on the way in (q times its multiplier; with kPrepared the raw
-      // gate turned into the log decay as gated_delta_prepare does, −exp(A_log[h]) ·
-      // softplus(g + dt_bias[h, c]); the floor), so the tiles hold the same values bit for bit.
+      // place, element by element, what load_input and gate_cumsum's staging do on the way in
+      // (q times its multiplier; with kPrepared the raw gate's raw_gate_decay; floor_gate), so
+      // the tiles hold the same values bit for bit.
       const int64_t at = (row.t0 * H + h) * K + k0, ld = static_cast<int64_t>(H) * K;
       const int cols = K - k0 < kC ? K - k0 : kC;
       if (rows16) {
@@ -487,13 +497,9 @@ __device__ __forceinline__ void prep_body(
         if (scale_q) sx[i * kLd + j] = scale * sx[i * kLd + j];
         float x = sb[i * kLd + j];
         if constexpr (kPrepared) {
-          if (gate) {
-            float u = x;
-            if (dt_bias != nullptr) u += dt_bias[h * K + k0 + j];
-            x = neg_a * gdprep16::softplus_as_prepare(u);
-          }
+          if (gate) x = raw_gate_decay(x, neg_a, dt_bias, h * K + k0 + j);
         }
-        sb[i * kLd + j] = x < static_cast<float>(kGateFloor) ? static_cast<Bt>(kGateFloor) : static_cast<Bt>(x);  // NaN passes
+        sb[i * kLd + j] = floor_gate<Bt>(x);
       }
       __syncthreads();
       scan_gate_columns(sb);
