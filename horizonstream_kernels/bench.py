@@ -463,11 +463,13 @@ GD_CPU_SHAPES = [(1, 2048, 4, 64, 64), (1, 8192, 4, 64, 64)]
 TWO_OP_PREPARE_ROW = "horizonstream (two-op prepare)"  # forward only: the backward is the default's
 PREPARE_BWD_ROW = "horizonstream (bwd: scalar prepare backward)"  # fwd+bwd only: the forward is the default's
 RECOMPUTING_BWD_ROW = "horizonstream (bwd: recomputed scratch)"  # fwd+bwd only: the forward is the default's
-# the fp32 in-op preparation inside the compact transform (opt-in, HORIZONSTREAM_GD_FUSED_PREPARE32;
-# forward only: calls with gradients keep the prepare op)
-FUSED_PREPARE32_ROW = "horizonstream (fp32 fused prepare)"
-ASYNC_PREPARE32_ROW = "horizonstream (fp32 async loads + fused prepare)"
-FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, FUSED_PREPARE32_ROW, ASYNC_PREPARE32_ROW)
+# fp32: the in-op preparation as its own pass before the compact transform
+# (HORIZONSTREAM_GD_FUSED_PREPARE32=off; the default since run 38 does it inside the transform;
+# forward only: calls with gradients keep the prepare op), and that with the staged loads too
+# (the default until run 38)
+SEPARATE_PREPARE32_ROW = "horizonstream (fp32 separate prepare)"
+STAGED_SEPARATE32_ROW = "horizonstream (fp32 staged loads + separate prepare)"
+FORWARD_ONLY_ROWS = (TWO_OP_PREPARE_ROW, SEPARATE_PREPARE32_ROW, STAGED_SEPARATE32_ROW)
 GD_CPU_REFERENCE_MAX_TOKENS = 2048
 
 
@@ -612,14 +614,15 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                               lambda s: fits_split(s) and auto_narrow(s), 3, ("HORIZONSTREAM_GD_STATE32", "tf32")))
                 # fp32 inputs: the split state pass after the compact transform instead of beside
                 # it on flags (HORIZONSTREAM_GD_OVERLAP32, on by default since run 31, where the split
-                # pass runs and its blocks are fewer than the SMs); the in-op preparation inside
-                # the transform and the split walk's fused output (opt-in)
+                # pass runs and its blocks are fewer than the SMs); the in-op preparation as its
+                # own pass (inside the transform by default since run 38) and the split walk's
+                # fused output (opt-in)
                 if dtype == torch.float32:
                     overlaps32 = lambda s: fits_split(s) and auto_narrow(s) and s[0] * s[2] * s[4] // 16 < sms  # noqa: E731
                     impls.append(("horizonstream (fp32 no overlap)", call(chunk_gated_delta, fla_kw), overlaps32, 3,
                                   ("HORIZONSTREAM_GD_OVERLAP32", "off")))
-                    impls.append((FUSED_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
-                                  ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
+                    impls.append((SEPARATE_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
+                                  ("HORIZONSTREAM_GD_FUSED_PREPARE32", "off")))
                     splits = lambda s: fits_split(s) and auto_narrow(s)  # noqa: E731
                     impls.append(("horizonstream (fp32 fused output)", call(chunk_gated_delta, fla_kw), splits, 3,
                                   ("HORIZONSTREAM_GD_FUSED_OUTPUT32", "on")))
@@ -629,12 +632,13 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                                   ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "tiles")))
                     impls.append(("horizonstream (fp32 tf32x3 W and U)", call(chunk_gated_delta, fla_kw),
                                   lambda s: True, 3, ("HORIZONSTREAM_GD_COMPACT_WU", "tf32x3")))
-                    # the compact transform's k, q and g tiles by cp.async (opt-in,
-                    # HORIZONSTREAM_GD_COMPACT_LOADS), alone and with the in-op preparation
-                    impls.append(("horizonstream (fp32 async loads)", call(chunk_gated_delta, fla_kw),
-                                  lambda s: True, 3, ("HORIZONSTREAM_GD_COMPACT_LOADS", "async")))
-                    impls.append((ASYNC_PREPARE32_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
-                                  ("HORIZONSTREAM_GD_COMPACT_LOADS", "async"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "on")))
+                    # the compact transform's k, q and g tiles through registers instead of by
+                    # cp.async (HORIZONSTREAM_GD_COMPACT_LOADS=sync; async is the default since run
+                    # 38), alone and with the preparation's own pass (the default before run 38)
+                    impls.append(("horizonstream (fp32 staged loads)", call(chunk_gated_delta, fla_kw),
+                                  lambda s: True, 3, ("HORIZONSTREAM_GD_COMPACT_LOADS", "sync")))
+                    impls.append((STAGED_SEPARATE32_ROW, call(chunk_gated_delta, fla_kw), lambda s: s[3] == 64, 3,
+                                  ("HORIZONSTREAM_GD_COMPACT_LOADS", "sync"), ("HORIZONSTREAM_GD_FUSED_PREPARE32", "off")))
                 # the fp32-gate transforms' solve along rows (auto's since run 28: by register
                 # tiles; the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw), lambda s: True, 3,

@@ -1042,6 +1042,13 @@ def test_the_defaults_fp32_and_fp16(monkeypatch, dtype):
     # transform's bf16x3 W and U (fp32)
     assert _state16_direct(names), names
     assert _compact_wu16_launched(names) == (dtype == torch.float32), names
+    # since run 38: the compact transform's loads by cp.async (fp32), and for calls without
+    # gradients the in-op norm and gate inside it (no prepare kernel; fp16 keeps the two ops)
+    assert _compact_async_launched(names) == (dtype == torch.float32), names
+    raw = _raw_gate_inputs(1, 300, 2, 64, 64, dtype, dtype, seed=106)
+    _, names = _cuda_kernels_run(lambda: _release_forward(raw))
+    assert any("prepare_kernel" in n for n in names) == (dtype != torch.float32), names
+    assert _compact_async_launched(names) == (dtype == torch.float32), names
     cu, packed = _packed(104, dtype=dtype)
     _check(dtype, *packed, cu=cu)
     _check(dtype, *_inputs(2, 300, 2, 64, 64, 0.5, dtype, seed=105, gate_mode="resets"))
@@ -1051,8 +1058,9 @@ def test_the_defaults_fp32_and_fp16(monkeypatch, dtype):
 # chunk_gated_delta_prepared_fwd, whose bf16 transform does the in-op L2 norm and gate itself
 # with gated_delta_prepare's arithmetic: the output and final state bit for bit those of the
 # two ops, for each combination of norm and gate, a bf16 and an fp32 raw gate, no dt_bias,
-# a packed batch with initial states, T off the chunk grid; inputs the fused kernel does not
-# cover (fp16, fp32, K = 128) take the two ops inside the same op (again bit for bit). Calls
+# a packed batch with initial states, T off the chunk grid; inputs the bf16 kernel does not
+# cover take the two ops inside the same op (fp16, K = 128) or the compact transform's own
+# in-op preparation (fp32 with an fp32 gate, GD_FUSED_PREPARE32), again bit for bit. Calls
 # that need gradients keep the autograd path; a bad value raises.
 def _raw_gate_inputs(B, T, H, K, V, dtype, g_dtype, seed, n_states=None):
     gen = torch.Generator(device="cuda").manual_seed(seed)
@@ -1139,8 +1147,8 @@ def test_fused_prepare_forward_is_the_two_op_forward(monkeypatch, l2norm, gate, 
             hk.chunk_gated_delta(q, k, v, graw, beta, use_qk_l2norm_in_kernel=True, A_log=A_log)
 
 
-# HORIZONSTREAM_GD_FUSED_PREPARE32=on (opt-in): for fp32 inputs with K = 64 and an fp32 gate, the
-# in-op norm and gate inside the compact transform: the output and final state bit for bit the
+# HORIZONSTREAM_GD_FUSED_PREPARE32=on (the default since run 38): for fp32 inputs with K = 64 and
+# an fp32 gate, the in-op norm and gate inside the compact transform: the output and final state bit for bit the
 # two ops' (each combination of norm and gate, a packed batch with initial states, T off the
 # chunk grid, the release width, also beside the overlapped split walk of GD_OVERLAP32), with
 # no prepare kernel; inputs it does not cover (a bf16 gate, K = 128, fp16) keep the two ops; a
@@ -1195,7 +1203,7 @@ def test_fused_prepare32_is_the_two_op_forward(monkeypatch, l2norm, gate, dt_too
         assert any("prepare_kernel" in n for n in names), names
     q, k, v, graw, beta, A_log, dt_bias, h0 = dense
     monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "yes")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_FUSED_PREPARE32 must be off or on, got 'yes'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_FUSED_PREPARE32 must be on or off, got 'yes'"):
         with torch.no_grad():
             hk.chunk_gated_delta(q, k, v, graw, beta, use_qk_l2norm_in_kernel=True, A_log=A_log)
 
@@ -1522,7 +1530,7 @@ def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
         hk.chunk_gated_delta(*xs[:5])
 
 
-# HORIZONSTREAM_GD_COMPACT_LOADS=async (opt-in): the compact transform takes its k, q and g tiles
+# HORIZONSTREAM_GD_COMPACT_LOADS=async (the default since run 38): the compact transform takes its k, q and g tiles
 # by cp.async (16-byte pieces where q, k and g are 16-byte aligned and K is a multiple of 4, else
 # 4-byte ones) and transforms them in place; nothing else changes, so o, the final state and
 # every gradient are bit for bit the staged loads': the release width (overlapped and not),
@@ -1605,7 +1613,7 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch, tmp_path):
                                                               "HORIZONSTREAM_GD_TRACE": str(path)}))
     assert path.exists() and not _compact_async_launched(names), names
     monkeypatch.setenv(LOADS, "yes")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_COMPACT_LOADS must be sync or async, got 'yes'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_COMPACT_LOADS must be async or sync, got 'yes'"):
         hk.chunk_gated_delta(*wide[:5])
 
 
@@ -1625,6 +1633,9 @@ def test_fp32_trace_at_the_release_width(monkeypatch, tmp_path):
     for var in ("HORIZONSTREAM_GD_STATE32", "HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_SOLVE",
                 "HORIZONSTREAM_GD_STATE16_STAGES", "HORIZONSTREAM_GD_OVERLAP32"):
         monkeypatch.delenv(var, raising=False)
+    # (the traced transform is the one with the preparation's own pass before it: the in-op
+    # preparation inside it, the default since run 38, has no traced form)
+    monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_PREPARE32", "off")
     raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.float32, torch.float32, seed=281)
     o1, h1 = _release_forward(raw)
 

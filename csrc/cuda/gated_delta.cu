@@ -1648,7 +1648,7 @@ bool want_compact_wu16() {
 bool want_split_direct() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SPLIT_OPERANDS", {"direct", "tiles"}) == 0;
 }
-// HORIZONSTREAM_GD_COMPACT_LOADS = sync (default) | async: the compact transform (fp32 inputs,
+// HORIZONSTREAM_GD_COMPACT_LOADS = async (default) | sync: the compact transform (fp32 inputs,
 // with or without the in-op preparation) takes its k, q and g tiles by cp.async (16-byte pieces
 // where K is a multiple of 4 and q, k, g are 16-byte aligned, else 4-byte ones), all three in
 // flight together and through no register, then scales q and floors the gate (or turns the raw
@@ -1658,10 +1658,13 @@ bool want_split_direct() {
 // µs compact block in its loads and gate scan, and its L2 prefetch of the same rows (the DRAM
 // round trips; removed since) moved nothing. Separate instantiations (prep_body's kAsync, with
 // GD_COMPACT_WU's bf16x3 and without the trace; else the staged loads), so that the default ones
-// compile as before. The same values bit for bit. Opt-in until timed (compiled, not yet run).
-// Read at every call; anything else is an error.
+// compile as before. The same values bit for bit. Run 38 (H200, fp32, ms, sync → async):
+// release forward 2.142 → 2.109, with GD_FUSED_PREPARE32 2.157 → 1.975 (fla 2.778); (8, 2048)
+// 1.119 → 1.083, with the in-op preparation 1.087 → 1.013; its test passed. The default since.
+// (tf32x3 W and U and the trace keep the staged loads.) Read at every call; anything else is an
+// error.
 bool want_async_loads() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_LOADS", {"sync", "async"}) == 1;
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_LOADS", {"async", "sync"}) == 0;
 }
 
 // HORIZONSTREAM_GD_OVERLAP = on (default) | off | force: where the fused output
@@ -1722,14 +1725,17 @@ Overlap want_overlap() {
 // for bit. Run 31 (H200, fp32, ms, off → on): release forward 2.972 → 2.415 (predicted ~2.5),
 // fwd+bwd 8.892 → 8.386; its test passed (the same values bit for bit as off). Read at every
 // forward call; anything else is an error.
-// HORIZONSTREAM_GD_FUSED_PREPARE32 = off (default) | on: chunk_gated_delta_prepared_fwd (calls
+// HORIZONSTREAM_GD_FUSED_PREPARE32 = on (default) | off: chunk_gated_delta_prepared_fwd (calls
 // without gradients, GD_FUSED_PREPARE) for fp32 inputs with K = 64 and an fp32 gate does the in-op
 // norm and gate inside the compact transform (prep_body's kPrepared) instead of as
 // gated_delta_prepare's pass before it: the same values bit for bit, one pass over q, k and g
-// (3 × 145 MB read and written at the release shape) fewer. Opt-in until timed (compiled, not
-// yet run). Read at every such call; anything else is an error.
+// (3 × 145 MB read and written at the release shape) fewer. With the staged loads it was neutral
+// (run 37, H200: 2.168 → 2.177 ms; the pass saved, its work moved onto the transform, the
+// critical path); with the async loads it gains (run 38, H200, fp32 release forward: 2.109 →
+// 1.975 ms; (8, 2048) 1.083 → 1.013): the default since. Read at every such call; anything else
+// is an error.
 bool want_fused_prepare32() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_PREPARE32", {"off", "on"}) == 1;
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FUSED_PREPARE32", {"on", "off"}) == 0;
 }
 
 bool want_overlap32() {
