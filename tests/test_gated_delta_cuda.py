@@ -1538,7 +1538,8 @@ def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
 # without the saved scratch (the backward's recomputed transform), q, k and g off alignment
 # (4-byte pieces; forward only: the gradient helper copies its inputs), fp16 inputs through
 # HORIZONSTREAM_GD_PREP=fp32 (no cp.async there), and the in-op preparation's transform with and
-# without dt_bias, aligned and not; with tf32x3 W and U the staged loads; a bad value raises.
+# without dt_bias, aligned and not; traced (its own traced instantiations, overlapped and not);
+# with tf32x3 W and U the staged loads; a bad value raises.
 LOADS = "HORIZONSTREAM_GD_COMPACT_LOADS"
 
 
@@ -1604,14 +1605,23 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch, tmp_path):
             assert not any("prepare_kernel" in n for n in names) and _compact_async_launched(names), names
             assert flags(names) == (env is beside), (env, names)
             assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), dt_too
-    # with tf32x3 W and U, or traced, the staged loads (the async form is one instantiation each way)
+    # with tf32x3 W and U the staged loads (the async form has bf16x3 W and U only); traced, the
+    # async form's traced instantiations: the same values, every phase recorded
     xs = cases[2][0]
     _, names = _cuda_kernels_run(lambda: forward(xs, None, {LOADS: "async", WU: "tf32x3"}))
     assert not _compact_async_launched(names), names
-    path = tmp_path / "async.bin"
-    _, names = _cuda_kernels_run(lambda: forward(wide, None, {LOADS: "async", **beside,
-                                                              "HORIZONSTREAM_GD_TRACE": str(path)}))
-    assert path.exists() and not _compact_async_launched(names), names
+    # (the trace needs the split walk: GD_STATE32=bf16x3 in both)
+    for name, env in (("beside", beside), ("after", {"HORIZONSTREAM_GD_STATE32": "bf16x3"})):
+        path = tmp_path / f"async_{name}.bin"
+        want = forward(wide, None, {LOADS: "async", **env})
+        got, names = _cuda_kernels_run(lambda: forward(wide, None, {LOADS: "async", **env,
+                                                                    "HORIZONSTREAM_GD_TRACE": str(path)}))
+        traced_async = [a for a in _template_args(names, "gd_prep_compact_kernel", 7)
+                        if _is_true(a[4]) and _is_true(a[6])]
+        assert traced_async, names
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), env
+        trace = gd_trace.read_trace(path)
+        assert trace.overlapped == (env is beside) and (trace.prep[:, 3:] > 0).all(), env
     monkeypatch.setenv(LOADS, "yes")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_COMPACT_LOADS must be async or sync, got 'yes'"):
         hk.chunk_gated_delta(*wide[:5])

@@ -1657,12 +1657,12 @@ bool want_split_direct() {
 // 80-register bound: ptxas spills 130–210 B a thread). Why: run 37's trace puts ~20 µs of a 52
 // µs compact block in its loads and gate scan, and its L2 prefetch of the same rows (the DRAM
 // round trips; removed since) moved nothing. Separate instantiations (prep_body's kAsync, with
-// GD_COMPACT_WU's bf16x3 and without the trace; else the staged loads), so that the default ones
+// GD_COMPACT_WU's bf16x3, traced or not; else the staged loads), so that the default ones
 // compile as before. The same values bit for bit. Run 38 (H200, fp32, ms, sync → async):
 // release forward 2.142 → 2.109, with GD_FUSED_PREPARE32 2.157 → 1.975 (fla 2.778); (8, 2048)
 // 1.119 → 1.083, with the in-op preparation 1.087 → 1.013; its test passed. The default since.
-// (tf32x3 W and U and the trace keep the staged loads.) Read at every call; anything else is an
-// error.
+// (tf32x3 W and U keep the staged loads; since run 38 the trace has async forms too.) Read at
+// every call; anything else is an error.
 bool want_async_loads() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_LOADS", {"async", "sync"}) == 0;
 }
@@ -2020,8 +2020,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool compact_wu16 = want_compact_wu16() && std::is_same<T, float>::value;
   // (HORIZONSTREAM_GD_COMPACT_LOADS: the compact transform's cp.async loads of fp32 inputs, in
   // 16-byte pieces where the rows are whole and aligned)
-  // (separate instantiations, with bf16x3 W and U and without the trace, so that the default
-  // ones compile as before: a runtime branch here raised their spills by ~25%)
+  // (separate instantiations, with bf16x3 W and U, so that the staged ones compile as before: a
+  // runtime branch in prep_body raised their spills by ~25%)
   const bool async_loads = want_async_loads() && std::is_same<T, float>::value && compact_wu16;
   const bool rows16 = K % 4 == 0 && aligned_to(q, 16) && aligned_to(k, 16) && aligned_to(g, 16);
   const bool fused32 = std::is_same<T, float>::value && use16 && fused32_wanted && (!for_backward || saving);
@@ -2178,9 +2178,13 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
       // (the flags when overlapped; HORIZONSTREAM_GD_TRACE's traced forms; GD_COMPACT_WU's)
       auto pick = [&](auto wu_tag) {
         constexpr bool kW = decltype(wu_tag)::value;
-        if (kW && async_loads && !tracing && overlap) {
+        if (kW && async_loads && tracing && overlap) {
+          f(gd_prep_compact_kernel<T, kP, true, false, true, true, true>);
+        } else if (kW && async_loads && tracing) {
+          f(gd_prep_compact_kernel<T, kP, false, false, true, true, true>);
+        } else if (kW && async_loads && overlap) {
           f(gd_prep_compact_kernel<T, kP, true, false, false, true, true>);
-        } else if (kW && async_loads && !tracing) {
+        } else if (kW && async_loads) {
           f(gd_prep_compact_kernel<T, kP, false, false, false, true, true>);
         } else if (tracing && overlap) {
           f(gd_prep_compact_kernel<T, kP, true, false, true, kW>);
