@@ -632,6 +632,10 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                                   ("HORIZONSTREAM_GD_SPLIT_OPERANDS", "tiles")))
                     impls.append(("horizonstream (fp32 tf32x3 W and U)", call(chunk_gated_delta, fla_kw),
                                   lambda s: True, 3, ("HORIZONSTREAM_GD_COMPACT_WU", "tf32x3")))
+                    # the output kernel's products by 3xTF32 from scalar loads instead of bf16x3
+                    # from split tiles (HORIZONSTREAM_GD_OUTPUT32; K = 64, V a multiple of 4)
+                    impls.append(("horizonstream (fp32 tf32x3 output)", call(chunk_gated_delta, fla_kw),
+                                  lambda s: s[3] == 64 and s[4] % 4 == 0, 3, ("HORIZONSTREAM_GD_OUTPUT32", "tf32x3")))
                     # the compact transform's k, q and g tiles through registers instead of by
                     # cp.async (HORIZONSTREAM_GD_COMPACT_LOADS=sync; async is the default since run
                     # 38), alone and with the preparation's own pass (the default before run 38)

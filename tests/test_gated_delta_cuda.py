@@ -1627,6 +1627,55 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch, tmp_path):
         hk.chunk_gated_delta(*wide[:5])
 
 
+# HORIZONSTREAM_GD_OUTPUT32=bf16x3 (the default): the output kernel for fp32 inputs at K = 64 and V
+# a multiple of 4 splits its four tiles into bf16 pairs on the way into shared memory and runs both
+# products in bf16x3 (gd_output_kernel16x3) instead of 3xTF32: O within 3e-5 of tf32x3's and within
+# the fp32 bound of the fp64 recurrence (gradients too); the final state and every gradient of a
+# loss that does not weigh O by O bit for bit tf32x3's. The release width (overlapped and not),
+# resets with V = 48, V = 36 (a V tile of 36 columns), two V tiles (V = 128), packed, with and
+# without the saved scratch; K = 128, V = 30 and fp16 inputs keep gd_output_kernel; a bad value
+# raises.
+OUT32 = "HORIZONSTREAM_GD_OUTPUT32"
+
+
+def test_output16x3_against_tf32x3_and_the_recurrence(monkeypatch):
+    require_kernel("cuda")
+    for var in ("HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_STATE16_STAGES", "HORIZONSTREAM_GD_OVERLAP32"):
+        monkeypatch.delenv(var, raising=False)
+    f32 = torch.float32
+    cu, packed = _packed(310, dtype=f32)
+    wide = _inputs(1, 3000, 16, 64, 64, 0.3, f32, seed=311)
+    beside = {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_STATE32": "bf16x3"}
+    cases = [(wide, None, beside), (wide, None, {}),
+             (_inputs(2, 301, 2, 64, 48, 0.5, f32, seed=312, gate_mode="resets"), None, {}),
+             (_inputs(1, 190, 3, 64, 36, 1.0, f32, seed=313), None, {}),
+             (_inputs(1, 200, 2, 64, 128, 1.0, f32, seed=314), None, {"HORIZONSTREAM_GD_STATE32": "bf16x3"}),
+             (packed, cu, {})]
+    split16x3 = lambda names: any("gd_output_kernel16x3" in n for n in names)  # noqa: E731
+    for xs, cu_in, env in cases:
+        for save in ("on", "off"):
+            want = _outputs_and_grads(monkeypatch, xs, cu_in, {OUT32: "tf32x3", SAVE: save, **env})
+            got, names = _cuda_kernels_run(
+                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {OUT32: "bf16x3", SAVE: save, **env}))
+            assert split16x3(names), (env, names)
+            assert rel_err(got[0], want[0]) < 3e-5, (env, rel_err(got[0], want[0]))
+            assert torch.isfinite(got[0]).all()
+            for a, b in zip(got[1:], want[1:]):
+                assert torch.equal(a, b), (env, save)
+        with monkeypatch.context() as mp:
+            for key, val in {OUT32: "bf16x3", **env}.items():
+                mp.setenv(key, val)
+            _check(f32, *xs, cu=cu_in)
+    others = [_inputs(1, 150, 2, 128, 64, 1.0, f32, seed=315), _inputs(1, 150, 2, 64, 30, 1.0, f32, seed=316),
+              [x.half() if i < 3 else x for i, x in enumerate(_inputs(1, 150, 2, 64, 64, 1.0, f32, seed=317))]]
+    for xs in others:
+        _, names = _cuda_kernels_run(lambda: _forward_with(monkeypatch, xs, None, {OUT32: "bf16x3"}))
+        assert not split16x3(names) and any("gd_output_kernel<" in n for n in names), names
+    monkeypatch.setenv(OUT32, "tf16")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OUTPUT32 must be bf16x3 or tf32x3, got 'tf16'"):
+        hk.chunk_gated_delta(*wide[:5])
+
+
 # HORIZONSTREAM_GD_TRACE for fp32 inputs (the compact transform's traced instantiations and the
 # split walk) at the release width: the same values as untraced, one record per transform block
 # with every phase's cycles, and the walk beside the transform (on) or after it (serial, off);

@@ -336,12 +336,14 @@ __device__ __forceinline__ void split_tile16(const float* src, E16* dst, const f
 // of gated_delta_tiles.cuh (warp w: rows 16·(w/2)…, columns 32·(w%2)…; acc[n][r] its n-tile n
 // in the m16n8 C order, which is the m16n8k16 one). The three products go into acc small terms
 // first, as mma_pre does.
-__device__ __forceinline__ void mma_lower16x3(Acc& acc, const E16* A, const E16* B) {
+// (mma16x3<false>: A full, every k-step.)
+template <bool kLower>
+__device__ __forceinline__ void mma16x3(Acc& acc, const E16* A, const E16* B) {
   const int warp = static_cast<int>(threadIdx.x) >> 5, lane = static_cast<int>(threadIdx.x) & 31;
   const int r0 = (warp >> 1) * 16, c0 = (warp & 1) * 32;
   const int a_row = r0 + (lane & 15), a_col = (lane >> 4) << 3;
   const int b_row = lane & 15, b_col = (lane >> 4) << 3;
-  for (int ks = 0; ks <= (warp >> 1); ++ks) {  // (warp-uniform)
+  for (int ks = 0; ks <= (kLower ? (warp >> 1) : kC / 16 - 1); ++ks) {  // (warp-uniform)
     uint32_t ah[4], al[4];
     mma16::ldsm_x4(ah, A + a_row * kLd16 + ks * 16 + a_col);
     mma16::ldsm_x4(al, A + kC * kLd16 + a_row * kLd16 + ks * 16 + a_col);
@@ -360,6 +362,7 @@ __device__ __forceinline__ void mma_lower16x3(Acc& acc, const E16* A, const E16*
     }
   }
 }
+__device__ __forceinline__ void mma_lower16x3(Acc& acc, const E16* A, const E16* B) { mma16x3<true>(acc, A, B); }
 
 // ---------------------------------------------------------------------------------------
 // 1. Per-chunk preparation. Scratch layout per (chunk c, head h), ch = c·H + h:
@@ -981,6 +984,77 @@ __global__ void __launch_bounds__(kThreads) gd_output_kernel(
     for (int r = 0; r < 4; ++r) {
       const int i = acc_row(f, r), j = acc_col(f, n, r);
       if (i < row.len && v0 + j < V) o[((row.t0 + i) * H + h) * V + v0 + j] = static_cast<T>(acc[n][r]);
+    }
+}
+
+// 3'. The same for fp32 inputs at K = 64 (HORIZONSTREAM_GD_OUTPUT32=bf16x3, the host's test: also
+// V a multiple of 4): the four fp32 tiles (qe, S_c's 64 columns, A, new_v's) by float4 loads, two
+// tiles in flight at a time, each split into a bf16 pair (hi = RN(x), lo = RN(x − hi), as
+// split_tile16) on its way into shared memory, and both products in bf16x3 by ldmatrix fragments
+// (mma16x3; A·new_v over A's lower block triangle only, A being causal) instead of 3×TF32 on
+// m16n8k8 from scalar shared loads with two TF32 conversions per element and use (per block 3,072
+// m16n8k8 mma against 1,152 m16n8k16: the 3×TF32 kernel's products are most of its time at the
+// release shape, 8,880 blocks). O is then in the split walk's precision class (a product within
+// ~2⁻¹⁵ relative), as GD_FUSED_OUTPUT32's is; nothing else reads these products. 73.7 KB of
+// shared memory: 3 blocks an SM.
+constexpr size_t kOutput16x3Smem = 4 * kSplitTileBytes;
+
+// dst (hi) and dst + kC·kLd16 (lo) ← the bf16 pairs of v's four values (8-byte aligned)
+__device__ __forceinline__ void split4_16(const float4 v, E16* dst) {
+  const uint32_t h0 = mma16::pack2<E16>(v.x, v.y), h1 = mma16::pack2<E16>(v.z, v.w);
+  const float2 f0 = mma16::unpack2<E16>(h0), f1 = mma16::unpack2<E16>(h1);  // (x − hi exact: Sterbenz)
+  *reinterpret_cast<uint2*>(dst) = make_uint2(h0, h1);
+  *reinterpret_cast<uint2*>(dst + kC * kLd16) =
+      make_uint2(mma16::pack2<E16>(v.x - f0.x, v.y - f0.y), mma16::pack2<E16>(v.z - f1.x, v.w - f1.y));
+}
+
+template <typename T>
+__global__ void __launch_bounds__(kThreads, 3) gd_output_kernel16x3(
+    const float* __restrict__ qe, const float* __restrict__ A, const float* __restrict__ nv,
+    const float* __restrict__ states, const int64_t* __restrict__ chunks, int H, int V, T* __restrict__ o) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  E16* sq = reinterpret_cast<E16*>(smem);
+  E16* ss = sq + 2 * kC * kLd16;
+  E16* sa = ss + 2 * kC * kLd16;
+  E16* sn = sa + 2 * kC * kLd16;
+  const int64_t c = blockIdx.x;
+  const int h = blockIdx.y;
+  const int v0 = blockIdx.z * kC;
+  const int64_t ch = c * H + h;
+  const int cols = V - v0 < kC ? V - v0 : kC;  // (a multiple of 4: V is)
+  // the split tiles dx, dy of the [64][64] fp32 tiles x, y (rows ldx, ldy floats apart; columns ≥
+  // cx, cy as 0): 4 float4 of each a thread, all 8 loads in flight before the first split
+  auto split_two = [&](const float* x, int64_t ldx, int cx, E16* dx, const float* y, int64_t ldy, int cy,
+                       E16* dy) {
+    float4 a[4], b[4];
+    #pragma unroll
+    for (int it = 0; it < 4; ++it) {
+      const int idx = static_cast<int>(threadIdx.x) + it * kThreads, i = idx >> 4, j = (idx & 15) << 2;
+      a[it] = j < cx ? *reinterpret_cast<const float4*>(x + i * ldx + j) : make_float4(0.f, 0.f, 0.f, 0.f);
+      b[it] = j < cy ? *reinterpret_cast<const float4*>(y + i * ldy + j) : make_float4(0.f, 0.f, 0.f, 0.f);
+    }
+    #pragma unroll
+    for (int it = 0; it < 4; ++it) {
+      const int idx = static_cast<int>(threadIdx.x) + it * kThreads, i = idx >> 4, j = (idx & 15) << 2;
+      split4_16(a[it], dx + i * kLd16 + j);
+      split4_16(b[it], dy + i * kLd16 + j);
+    }
+  };
+  split_two(qe + ch * kC * kC, kC, kC, sq, states + ch * kC * V + v0, V, cols, ss);
+  split_two(A + ch * kC * kC, kC, kC, sa, nv + ch * kC * V + v0, V, cols, sn);
+  __syncthreads();
+  Acc acc;
+  zero(acc);
+  mma16x3<false>(acc, sq, ss);
+  mma16x3<true>(acc, sa, sn);
+  const ChunkRow row = chunk_row(chunks, c);
+  const Frag f = frag();
+  #pragma unroll
+  for (int n = 0; n < 4; ++n)
+    #pragma unroll
+    for (int r = 0; r < 4; ++r) {
+      const int i = acc_row(f, r), j = acc_col(f, n, r);
+      if (i < row.len && j < cols) o[((row.t0 + i) * H + h) * V + v0 + j] = static_cast<T>(acc[n][r]);
     }
 }
 
@@ -1663,6 +1737,16 @@ bool want_split_direct() {
 // 1.119 → 1.083, with the in-op preparation 1.087 → 1.013; its test passed. The default since.
 // (tf32x3 W and U keep the staged loads; since run 38 the trace has async forms too.) Read at
 // every call; anything else is an error.
+// HORIZONSTREAM_GD_OUTPUT32 = bf16x3 (default) | tf32x3: the output kernel for fp32 inputs at K = 64
+// and V a multiple of 4 (gd_output_kernel16x3: its four tiles split into bf16 pairs on the way into
+// shared memory, both products in bf16x3 from ldmatrix fragments) or gd_output_kernel's 3×TF32.
+// O differs by rounding (the split walk's precision class; its test bounds O and every gradient
+// against the fp64 recurrence, and O against tf32x3's); the final state and the saved scratch are
+// the same bit for bit (nothing else reads O's products). Written 17:40 (compiled, not yet run).
+// Read at every forward call; anything else is an error.
+bool want_output16x3() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OUTPUT32", {"bf16x3", "tf32x3"}) == 0;
+}
 bool want_async_loads() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_LOADS", {"async", "sync"}) == 0;
 }
@@ -2365,10 +2449,22 @@ std::tuple<at::Tensor, at::Tensor> chunked_forward(const char* op, const Shapes&
   const bool o_written = run_forward_passes<T>(q, k, v, g, beta, scale, plan, s, h0, final_state, sc, saving, false,
                                                {}, prepared, true, &o, saving);
   if (plan.n_chunks > 0 && !o_written) {
-    gd_output_kernel<T, kPreciseFor<T>><<<dim3(plan.n_chunks, s.H, (s.V + kC - 1) / kC), kThreads, kPairSmem,
-                                          c10::cuda::getCurrentCUDAStream()>>>(
-        sc.qe.data_ptr<float>(), sc.A.data_ptr<float>(), sc.u.data_ptr<float>(), sc.states.data_ptr<float>(),
-        plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, o.data_ptr<T>());
+    const dim3 grid(plan.n_chunks, s.H, (s.V + kC - 1) / kC);
+    bool split16x3 = false;  // (HORIZONSTREAM_GD_OUTPUT32: fp32 inputs only)
+    if constexpr (std::is_same<T, float>::value) {
+      split16x3 = s.K == kC && s.V % 4 == 0 && want_output16x3();
+      if (split16x3) {
+        allow_smem(gd_output_kernel16x3<T>, kOutput16x3Smem);
+        gd_output_kernel16x3<T><<<grid, kThreads, kOutput16x3Smem, c10::cuda::getCurrentCUDAStream()>>>(
+            sc.qe.data_ptr<float>(), sc.A.data_ptr<float>(), sc.u.data_ptr<float>(), sc.states.data_ptr<float>(),
+            plan.chunks.data_ptr<int64_t>(), s.H, s.V, o.data_ptr<T>());
+      }
+    }
+    if (!split16x3) {
+      gd_output_kernel<T, kPreciseFor<T>><<<grid, kThreads, kPairSmem, c10::cuda::getCurrentCUDAStream()>>>(
+          sc.qe.data_ptr<float>(), sc.A.data_ptr<float>(), sc.u.data_ptr<float>(), sc.states.data_ptr<float>(),
+          plan.chunks.data_ptr<int64_t>(), s.H, s.K, s.V, o.data_ptr<T>());
+    }
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
   return {o, final_state};
