@@ -993,8 +993,8 @@ __global__ void __launch_bounds__(kThreads) gd_output_kernel(
 // split_tile16) on its way into shared memory, and both products in bf16x3 by ldmatrix fragments
 // (mma16x3; A·new_v over A's lower block triangle only, A being causal) instead of 3×TF32 on
 // m16n8k8 from scalar shared loads with two TF32 conversions per element and use (per block 3,072
-// m16n8k8 mma against 1,152 m16n8k16: the 3×TF32 kernel's products are most of its time at the
-// release shape, 8,880 blocks). O is then in the split walk's precision class (a product within
+// m16n8k8 mma against 624 m16n8k16; at the release shape's 8,880 blocks the 3×TF32 products alone
+// are ~0.1 ms of the kernel's ~0.25 at one m16n8k8 an SM a cycle). O is then in the split walk's precision class (a product within
 // ~2⁻¹⁵ relative), as GD_FUSED_OUTPUT32's is; nothing else reads these products. 73.7 KB of
 // shared memory: 3 blocks an SM.
 constexpr size_t kOutput16x3Smem = 4 * kSplitTileBytes;
