@@ -994,9 +994,9 @@ __global__ void __launch_bounds__(kThreads) gd_output_kernel(
 // (mma16x3; A·new_v over A's lower block triangle only, A being causal) instead of 3×TF32 on
 // m16n8k8 from scalar shared loads with two TF32 conversions per element and use (per block 3,072
 // m16n8k8 mma against 624 m16n8k16; at the release shape's 8,880 blocks the 3×TF32 products alone
-// are ~0.1 ms of the kernel's ~0.25 at one m16n8k8 an SM a cycle). O is then in the split walk's precision class (a product within
-// ~2⁻¹⁵ relative), as GD_FUSED_OUTPUT32's is; nothing else reads these products. 73.7 KB of
-// shared memory: 3 blocks an SM.
+// are ~0.1 ms of the kernel's ~0.25 at one m16n8k8 an SM a cycle). O is then in the split walk's
+// precision class (a product within ~2⁻¹⁵ relative), as GD_FUSED_OUTPUT32's is; nothing else
+// reads these products. 73.7 KB of shared memory: 3 blocks an SM.
 constexpr size_t kOutput16x3Smem = 4 * kSplitTileBytes;
 
 // dst (hi) and dst + kC·kLd16 (lo) ← the bf16 pairs of v's four values (8-byte aligned)
@@ -1737,18 +1737,18 @@ bool want_split_direct() {
 // 1.119 → 1.083, with the in-op preparation 1.087 → 1.013; its test passed. The default since.
 // (tf32x3 W and U keep the staged loads; since run 38 the trace has async forms too.) Read at
 // every call; anything else is an error.
+bool want_async_loads() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_LOADS", {"async", "sync"}) == 0;
+}
 // HORIZONSTREAM_GD_OUTPUT32 = bf16x3 (default) | tf32x3: the output kernel for fp32 inputs at K = 64
 // and V a multiple of 4 (gd_output_kernel16x3: its four tiles split into bf16 pairs on the way into
 // shared memory, both products in bf16x3 from ldmatrix fragments) or gd_output_kernel's 3×TF32.
 // O differs by rounding (the split walk's precision class; its test bounds O and every gradient
 // against the fp64 recurrence, and O against tf32x3's); the final state and the saved scratch are
-// the same bit for bit (nothing else reads O's products). Written 17:40 (compiled, not yet run).
+// the same bit for bit (nothing else reads O's products). Written 17:20 (compiled, not yet run).
 // Read at every forward call; anything else is an error.
 bool want_output16x3() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OUTPUT32", {"bf16x3", "tf32x3"}) == 0;
-}
-bool want_async_loads() {
-  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_COMPACT_LOADS", {"async", "sync"}) == 0;
 }
 
 // HORIZONSTREAM_GD_OVERLAP = on (default) | off | force: where the fused output
