@@ -1745,8 +1745,10 @@ bool want_async_loads() {
 // shared memory, both products in bf16x3 from ldmatrix fragments) or gd_output_kernel's 3×TF32.
 // O differs by rounding (the split walk's precision class; its test bounds O and every gradient
 // against the fp64 recurrence, and O against tf32x3's); the final state and the saved scratch are
-// the same bit for bit (nothing else reads O's products). Written 17:20 (compiled, not yet run).
-// Read at every forward call; anything else is an error.
+// the same bit for bit (nothing else reads O's products). Run 39 (H100, fp32, ms, tf32x3 →
+// bf16x3): release forward 2.004 → 1.877 (fla 3.111: 1.66×), (8, 2048) 1.032 → 0.975; its test
+// and the whole gated delta CUDA file passed (245). Read at every forward call; anything else is
+// an error.
 bool want_output16x3() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OUTPUT32", {"bf16x3", "tf32x3"}) == 0;
 }
