@@ -2,7 +2,8 @@
 same inputs, with the release's flags (in-op L2 norm, in-op gate from A_log / dt_bias).
 
 Why: the contract asks fp32 results well under 1e-3 relative error (‖out − ref‖ / ‖ref‖ against
-fp64), so our fp32 path runs its products as 3×TF32 (split operands), where fla's Triton dots
+fp64), so our fp32 path runs its products on split operands (each a hi and a lo part: 3×TF32,
+or bf16x3 since runs 36–39 for the state pass, W and U and the output), where fla's Triton dots
 use one TF32 product. This script puts a number on fla's fp32 error beside ours, on a GPU:
 
     python benchmarks/gd_accuracy_vs_fla.py [--T 4096] [--H 4] [--json out.json]
