@@ -1026,7 +1026,9 @@ def test_the_defaults_bf16(monkeypatch):
 def test_the_defaults_fp32_and_fp16(monkeypatch, dtype):
     require_kernel("cuda")
     for var in ("HORIZONSTREAM_GD_FUSED_OUTPUT", "HORIZONSTREAM_GD_OVERLAP", "HORIZONSTREAM_GD_STATE32",
-                "HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_OVERLAP32"):
+                "HORIZONSTREAM_GD_PREP", "HORIZONSTREAM_GD_OVERLAP32", "HORIZONSTREAM_GD_COMPACT_WU",
+                "HORIZONSTREAM_GD_SPLIT_OPERANDS", "HORIZONSTREAM_GD_COMPACT_LOADS",
+                "HORIZONSTREAM_GD_FUSED_PREPARE32", "HORIZONSTREAM_GD_OUTPUT32", "HORIZONSTREAM_GD_FUSED_OUTPUT32"):
         monkeypatch.delenv(var, raising=False)
     xs = _inputs(1, 300, 2, 64, 64, 1.0, dtype, seed=103)
     _, names = _cuda_kernels_run(lambda: _check(dtype, *xs))
@@ -1045,6 +1047,9 @@ def test_the_defaults_fp32_and_fp16(monkeypatch, dtype):
     # since run 38: the compact transform's loads by cp.async (fp32), and for calls without
     # gradients the in-op norm and gate inside it (no prepare kernel; fp16 keeps the two ops)
     assert _compact_async_launched(names) == (dtype == torch.float32), names
+    # since run 39: fp32's output kernel in bf16x3 (gd_output_kernel16x3), fp16's the 3xTF32 one
+    assert any("gd_output_kernel16x3" in n for n in names) == (dtype == torch.float32), names
+    assert any("gd_output_kernel<" in n for n in names) == (dtype != torch.float32), names
     raw = _raw_gate_inputs(1, 300, 2, 64, 64, dtype, dtype, seed=106)
     _, names = _cuda_kernels_run(lambda: _release_forward(raw))
     assert any("prepare_kernel" in n for n in names) == (dtype != torch.float32), names
@@ -1184,9 +1189,9 @@ def test_fused_prepare32_is_the_two_op_forward(monkeypatch, l2norm, gate, dt_too
                     {"HORIZONSTREAM_GD_COMPACT_WU": "tf32x3"},
                     {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_OVERLAP32": "on",
                      "HORIZONSTREAM_GD_COMPACT_WU": "tf32x3"},
-                    {"HORIZONSTREAM_GD_COMPACT_LOADS": "async"},
+                    {"HORIZONSTREAM_GD_COMPACT_LOADS": "sync"},
                     {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_OVERLAP32": "on",
-                     "HORIZONSTREAM_GD_COMPACT_LOADS": "async"}):
+                     "HORIZONSTREAM_GD_COMPACT_LOADS": "sync"}):
             off = run("off", xs, cu_in, **env)
             on, names = _cuda_kernels_run(lambda: run("on", xs, cu_in, **env))
             assert torch.equal(on[0], off[0]) and torch.equal(on[1], off[1]), env
@@ -1498,12 +1503,15 @@ def test_compact_wu16_against_the_recurrence(monkeypatch, tmp_path):
             for save in ("on", "off"):
                 mp.setenv(SAVE, save)
                 _check(torch.float32, *xs, cu=cu_in)
-    # traced (the traced instantiations with kWU16)
+    # traced (the staged loads' traced instantiations with kWU16; the async loads, the default
+    # since run 38, have their own, tested in test_compact_async_loads_are_bit_for_bit)
     xs = cases[0][0]
     path = tmp_path / "wu16.bin"
-    got = forward("bf16x3", xs, None, HORIZONSTREAM_GD_OVERLAP="on", HORIZONSTREAM_GD_STATE32="bf16x3",
-                  HORIZONSTREAM_GD_TRACE=str(path))
-    want = forward("bf16x3", xs, None, HORIZONSTREAM_GD_OVERLAP="on", HORIZONSTREAM_GD_STATE32="bf16x3")
+    staged = {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_STATE32": "bf16x3",
+              "HORIZONSTREAM_GD_COMPACT_LOADS": "sync"}
+    got, names = _cuda_kernels_run(lambda: forward("bf16x3", xs, None, **staged, HORIZONSTREAM_GD_TRACE=str(path)))
+    assert not _compact_async_launched(names) and _compact_wu16_launched(names), names
+    want = forward("bf16x3", xs, None, **staged)
     assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
     trace = gd_trace.read_trace(path)
     assert trace.overlapped and (trace.prep[:, 3:] > 0).all()
@@ -1632,7 +1640,8 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch, tmp_path):
 # products in bf16x3 (gd_output_kernel16x3) instead of 3xTF32: O within 3e-5 of tf32x3's and within
 # the fp32 bound of the fp64 recurrence (gradients too); the final state and every gradient of a
 # loss that does not weigh O by O bit for bit tf32x3's. The release width (overlapped and not),
-# resets with V = 48, V = 36 (a V tile of 36 columns), two V tiles (V = 128), packed, with and
+# resets with V = 48, V = 36 (a V tile of 36 columns), two V tiles (V = 128; V = 96, the second
+# of 32 columns), packed, with and
 # without the saved scratch; K = 128, V = 30 and fp16 inputs keep gd_output_kernel; a bad value
 # raises.
 OUT32 = "HORIZONSTREAM_GD_OUTPUT32"
@@ -1650,15 +1659,19 @@ def test_output16x3_against_tf32x3_and_the_recurrence(monkeypatch):
              (_inputs(2, 301, 2, 64, 48, 0.5, f32, seed=312, gate_mode="resets"), None, {}),
              (_inputs(1, 190, 3, 64, 36, 1.0, f32, seed=313), None, {}),
              (_inputs(1, 200, 2, 64, 128, 1.0, f32, seed=314), None, {"HORIZONSTREAM_GD_STATE32": "bf16x3"}),
+             (_inputs(1, 150, 2, 64, 96, 1.0, f32, seed=318), None, {}),  # a second V tile of 32 columns
              (packed, cu, {})]
     split16x3 = lambda names: any("gd_output_kernel16x3" in n for n in names)  # noqa: E731
     for xs, cu_in, env in cases:
         for save in ("on", "off"):
-            want = _outputs_and_grads(monkeypatch, xs, cu_in, {OUT32: "tf32x3", SAVE: save, **env})
+            want, names = _cuda_kernels_run(
+                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {OUT32: "tf32x3", SAVE: save, **env}))
+            assert not split16x3(names) and any("gd_output_kernel<" in n for n in names), (env, names)
             got, names = _cuda_kernels_run(
                 lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {OUT32: "bf16x3", SAVE: save, **env}))
             assert split16x3(names), (env, names)
             assert rel_err(got[0], want[0]) < 3e-5, (env, rel_err(got[0], want[0]))
+            assert not torch.equal(got[0], want[0]), env  # (two roundings: the knob took effect)
             assert torch.isfinite(got[0]).all()
             for a, b in zip(got[1:], want[1:]):
                 assert torch.equal(a, b), (env, save)

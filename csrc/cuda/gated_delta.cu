@@ -41,11 +41,12 @@
 // pairwise path (an exp per pair and channel) instead. Weak and moderate decays, including
 // the release's A_log/dt_bias gates, stay on the tensor cores.
 //
-// Numerics: cumulative gates in fp64 (fp32 in the opt-in compact prep layout; gates clamped
-// at −200, below which exp is 0 in fp32 anyway, so −inf resets stay finite); fp32 state,
-// accumulation and intermediates; TF32 tensor-core products, split into hi + lo (3 products,
-// ≈ fp32 accuracy) for fp32 and fp16 inputs, one product for bf16. No atomics: results are
-// deterministic.
+// Numerics: cumulative gates in fp64 (fp32 in the compact prep layout, auto's for fp32 inputs;
+// gates clamped at −200, below which exp is 0 in fp32 anyway, so −inf resets stay finite); fp32
+// state, accumulation and intermediates; for fp32 and fp16 inputs tensor-core products on split
+// operands, hi + lo (3 products: 3×TF32, or bf16x3 in the split state passes and, for fp32, the
+// compact transform's W and U and the output kernel), one bf16 product for bf16 inputs. No
+// atomics: results are deterministic.
 #include <ATen/ATen.h>
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <c10/cuda/CUDAException.h>
@@ -147,8 +148,8 @@ __device__ void store_block(const float* tile, int rows, int cols, int r0, int c
   }
 }
 
-// b[i][j] = Σ_{s ≤ i} max(g_s, floor) (Bt: fp64, or fp32 for gd_prep_kernel's opt-in compact
-// layout) for channels k0.. of the chunk; rows ≥ L repeat b_{L−1}, channels ≥ K are 0. All
+// b[i][j] = Σ_{s ≤ i} max(g_s, floor) (Bt: fp64, or fp32 for the compact layout, auto's for fp32
+// inputs) for channels k0.. of the chunk; rows ≥ L repeat b_{L−1}, channels ≥ K are 0. All
 // inputs are staged first (loads in flight together), then each column is scanned in 4
 // segments of 16 rows by 4 × 64 threads. Ends with a barrier.
 // (HORIZONSTREAM_GD_COMPACT_LOADS=async: the compact transform's fp32 inputs by cp.async, then
@@ -992,9 +993,10 @@ __global__ void __launch_bounds__(kThreads) gd_output_kernel(
 // tiles in flight at a time, each split into a bf16 pair (hi = RN(x), lo = RN(x − hi), as
 // split_tile16) on its way into shared memory, and both products in bf16x3 by ldmatrix fragments
 // (mma16x3; A·new_v over A's lower block triangle only, A being causal) instead of 3×TF32 on
-// m16n8k8 from scalar shared loads with two TF32 conversions per element and use (per block 3,072
-// m16n8k8 mma against 624 m16n8k16; at the release shape's 8,880 blocks the 3×TF32 products alone
-// are ~0.1 ms of the kernel's ~0.25 at one m16n8k8 an SM a cycle). O is then in the split walk's
+// m16n8k8 from scalar shared loads with two TF32 conversions per element and use (per block 1,536
+// m16n8k8 mma against 624 m16n8k16; at the release shape's 8,880 blocks the 3×TF32 mma alone are
+// ~0.06 ms of the kernel's ~0.25 at one m16n8k8 an SM a cycle, the scalar fragment loads and
+// conversions more; run 39 measured the whole step at −0.127 ms). O is then in the split walk's
 // precision class (a product within ~2⁻¹⁵ relative), as GD_FUSED_OUTPUT32's is; nothing else
 // reads these products. 73.7 KB of shared memory: 3 blocks an SM.
 constexpr size_t kOutput16x3Smem = 4 * kSplitTileBytes;
@@ -1692,8 +1694,8 @@ bool want_fused_output() {
 // bf16x3 precision (gated_delta_state16.cuh, kOut with kSplit, says why), written in fp32, and
 // gd_output_kernel goes, with the fp32 states and new_v it read (they are still written when the
 // forward keeps its scratch for the backward, GD_SAVE_SCRATCH). The final state and the saved
-// scratch are the same bit for bit; O is rounded differently (bf16x3 products instead of
-// gd_output_kernel's 3×TF32 ones). Independent of GD_FUSED_OUTPUT (bf16 inputs). Run 34 (H200,
+// scratch are the same bit for bit; O is rounded differently (bf16x3 products, as
+// gd_output_kernel16x3's, in another order and place). Independent of GD_FUSED_OUTPUT (bf16 inputs). Run 34 (H200,
 // fp32 release forward, ms): off 2.420, on 2.696 (fwd+bwd 8.444 → 8.792): with the output
 // products and the qe / A loads in each step, the walk outlasts the transform it followed (it was
 // ~0.6 ms under its pace), so it stays off. Read at every forward call; anything else is an error.
@@ -1731,7 +1733,7 @@ bool want_split_direct() {
 // 80-register bound: ptxas spills 130–210 B a thread). Why: run 37's trace puts ~20 µs of a 52
 // µs compact block in its loads and gate scan, and its L2 prefetch of the same rows (the DRAM
 // round trips; removed since) moved nothing. Separate instantiations (prep_body's kAsync, with
-// GD_COMPACT_WU's bf16x3, traced or not; else the staged loads), so that the default ones
+// GD_COMPACT_WU's bf16x3, traced or not; else the staged loads), so that the staged ones
 // compile as before. The same values bit for bit. Run 38 (H200, fp32, ms, sync → async):
 // release forward 2.142 → 2.109, with GD_FUSED_PREPARE32 2.157 → 1.975 (fla 2.778); (8, 2048)
 // 1.119 → 1.083, with the in-op preparation 1.087 → 1.013; its test passed. The default since.
@@ -1745,7 +1747,8 @@ bool want_async_loads() {
 // shared memory, both products in bf16x3 from ldmatrix fragments) or gd_output_kernel's 3×TF32.
 // O differs by rounding (the split walk's precision class; its test bounds O and every gradient
 // against the fp64 recurrence, and O against tf32x3's); the final state and the saved scratch are
-// the same bit for bit (nothing else reads O's products). Run 39 (H100, fp32, ms, tf32x3 →
+// the same bit for bit (nothing else reads O's products). Read by chunked_forward whatever the
+// inputs, so that a bad value raises on every call. Run 39 (H100, fp32, ms, tf32x3 →
 // bf16x3): release forward 2.004 → 1.877 (fla 3.111: 1.66×), (8, 2048) 1.032 → 0.975; its test
 // and the whole gated delta CUDA file passed (245). Read at every forward call; anything else is
 // an error.
@@ -2444,6 +2447,8 @@ std::tuple<at::Tensor, at::Tensor> chunked_forward(const char* op, const Shapes&
   const at::Tensor h0 = state_or_zeros(op, "initial_state", h0_, plan.n_seqs, s, q);
   at::Tensor final_state = at::empty({plan.n_seqs, s.H, s.K, s.V}, q.options().dtype(at::kFloat));
   at::Tensor o = at::empty({s.B, s.T, s.H, s.V}, v.options());
+  // (read before any launch and on every call, whatever the inputs: a bad value raises)
+  [[maybe_unused]] const bool output16x3 = want_output16x3();
   if (plan.n_seqs * s.H == 0) return {o, final_state};
   Scratch local;
   Scratch& sc = keep != nullptr ? *keep : local;
@@ -2454,7 +2459,7 @@ std::tuple<at::Tensor, at::Tensor> chunked_forward(const char* op, const Shapes&
     const dim3 grid(plan.n_chunks, s.H, (s.V + kC - 1) / kC);
     bool split16x3 = false;  // (HORIZONSTREAM_GD_OUTPUT32: fp32 inputs only)
     if constexpr (std::is_same<T, float>::value) {
-      split16x3 = s.K == kC && s.V % 4 == 0 && want_output16x3();
+      split16x3 = s.K == kC && s.V % 4 == 0 && output16x3;
       if (split16x3) {
         allow_smem(gd_output_kernel16x3<T>, kOutput16x3Smem);
         gd_output_kernel16x3<T><<<grid, kThreads, kOutput16x3Smem, c10::cuda::getCurrentCUDAStream()>>>(
