@@ -15,8 +15,10 @@ transform (``off``)::
     python -m horizonstream_kernels.gd_trace [--T 35490] [--dtype float32] [--json out.json]
 
 What it answers: whether the transform's blocks run slower beside a walk block (the SMs that
-hold one) or everywhere (memory), how many of them an SM holds at a time, and in which phase a
-block's time goes.
+hold one) or everywhere (memory), how many of them an SM holds at a time, in which phase a
+block's time goes, and (from the walk's timer at every 16th step) how far the walk trails the
+transform along the sequence and at what pace each goes: whether the walk waits on the
+transform or the transform's end waits on the walk.
 """
 
 from __future__ import annotations
@@ -31,6 +33,9 @@ import torch
 
 MAGIC = 0x48534754
 PREP_PHASES = ("loads + scan", "pair products", "solve", "W and U", "flag")
+# a walk block's record: 4 values, then the timer at every 16th step (gd16::kWalkTraceSteps)
+WALK_STEP_SAMPLES = 60
+WALK_STEP_STRIDE = 16
 
 
 @dataclass
@@ -39,7 +44,9 @@ class Trace:
     cycles of PREP_PHASES; the file has the SM's cycle counter at the phases' bounds);
     prep_tiled: [C·H] bool, whether the block solved by register tiles (HORIZONSTREAM_GD_SOLVE);
     walk: [blocks, 4] int64 per walk block (SM, start ns, end ns, cycles polling flags);
-    overlapped: whether the walk ran beside the transform; clock_khz: the SM clock the device
+    walk_steps: [blocks, WALK_STEP_SAMPLES] int64, the global ns timer at the top of the walk's
+    steps 0, 16, 32, … (0 where a block has fewer steps; [blocks, 0] in files written before the
+    samples existed); overlapped: whether the walk ran beside the transform; clock_khz: the SM clock the device
     reports, its maximum (cycles → time at that clock: a lower bound of the real time when
     the SMs ran slower)."""
 
@@ -48,6 +55,7 @@ class Trace:
     walk: torch.Tensor
     overlapped: bool
     clock_khz: int
+    walk_steps: torch.Tensor = None
 
 
 def read_trace(path) -> Trace:
@@ -60,21 +68,32 @@ def read_trace(path) -> Trace:
     if int(data[0]) != MAGIC:
         raise ValueError(f"{path}: not a HORIZONSTREAM_GD_TRACE file")
     n_prep, n_walk, overlapped, khz = (int(x) for x in data[1:5])
-    if data.numel() != 5 + 9 * n_prep + 4 * n_walk:
-        raise ValueError(f"{path}: {data.numel()} values, the header announces {5 + 9 * n_prep + 4 * n_walk}")
+    # (walk records of 4 values, or 4 + the step samples since run 41's session)
+    sizes = {5 + 9 * n_prep + width * n_walk: width for width in (4, 4 + WALK_STEP_SAMPLES)}
+    if data.numel() not in sizes:
+        raise ValueError(f"{path}: {data.numel()} values, the header announces "
+                         + " or ".join(str(n) for n in sorted(sizes)))
+    width = sizes[data.numel()]
     raw = data[5:5 + 9 * n_prep].view(n_prep, 9)
     sm = raw[:, :1] & 0xFFFFFFFF
     tiled = (raw[:, 0] >> 32) & 1 == 1
     prep = torch.cat([sm, raw[:, 1:3], raw[:, 4:] - raw[:, 3:-1]], dim=1)  # cycle counter → phase cycles
-    walk = data[5 + 9 * n_prep:].view(n_walk, 4).clone()
-    return Trace(prep, tiled, walk, bool(overlapped), khz)
+    records = data[5 + 9 * n_prep:].view(n_walk, width)
+    return Trace(prep, tiled, records[:, :4].clone(), bool(overlapped), khz, records[:, 4:].clone())
 
 
-def summarize(trace: Trace) -> dict:
+def summarize(trace: Trace, heads: int | None = None) -> dict:
     """Times in µs. The transform's blocks split into those on SMs that held a walk block and
     the others: per group the SMs, the blocks, a block's mean duration, the mean number resident
     at a time per SM (Σ durations / the transform's span) and the mean µs of each phase (cycles
-    at the reported clock); the spans of both kernels and the walk's mean µs polling."""
+    at the reported clock); the spans of both kernels and the walk's mean µs polling. With
+    `heads` (a trace of one sequence of that many heads, whose walk has step samples): how far
+    the walk trails the transform along the sequence, walk_lag_us ({chunk: the mean over walk
+    blocks of the time the block reached the chunk's step minus the time the transform finished
+    that (chunk, head)}, at the first chunk, a quarter, half, three quarters and the last sample),
+    and the pace of each, µs per chunk over the first and the second half of the samples
+    (walk_chunk_us: the walk's steps; prep_chunk_us: the transform's completions, by the time the
+    last head's block of a chunk ended)."""
     if trace.prep.shape[0] == 0:
         raise ValueError("the trace has no transform blocks (a forward over no chunks)")
     prep, walk = trace.prep.double(), trace.walk.double()
@@ -109,6 +128,35 @@ def summarize(trace: Trace) -> dict:
         out["walk_end_after_prep_us"] = (walk[:, 2].max() - prep[:, 2].max()).item() / 1e3
         out["walk_poll_us"] = (walk[:, 3].mean() / cyc_per_us).item()
         out["walk_sms"] = len(set(int(s) for s in trace.walk[:, 0].tolist()))
+    if heads and trace.walk_steps is not None and trace.walk_steps.shape[1] > 1 and walk.numel():
+        out.update(_walk_lag(trace, heads))
+    return out
+
+
+def _walk_lag(trace: Trace, heads: int) -> dict:
+    """summarize's walk_lag_us, walk_chunk_us and prep_chunk_us (see there)."""
+    n_prep, n_walk = trace.prep.shape[0], trace.walk.shape[0]
+    if n_prep % heads or n_walk % heads:
+        raise ValueError(f"{n_prep} transform and {n_walk} walk blocks: not one sequence of {heads} heads")
+    chunks = n_prep // heads
+    end = trace.prep[:, 2].double().view(chunks, heads)  # [chunk][head]: when its transform block ended
+    steps = trace.walk_steps.double()
+    n_samples = min(steps.shape[1], (chunks - 1) // WALK_STEP_STRIDE + 1)
+    sample_chunks = [WALK_STEP_STRIDE * i for i in range(n_samples)]
+    block_heads = torch.arange(n_walk) % heads  # (record b: column slice b // heads, head b % heads)
+    lag = torch.stack([(steps[:, i] - end[c, block_heads]) for i, c in enumerate(sample_chunks)], dim=1) / 1e3
+    mean_lag = lag.mean(0)
+    picks = sorted({0, n_samples // 4, n_samples // 2, 3 * n_samples // 4, n_samples - 1})
+    half = n_samples // 2
+    out = {"walk_lag_us": {sample_chunks[i]: mean_lag[i].item() for i in picks}}
+    if half >= 1:
+        walk_t = steps[:, :n_samples].mean(0) / 1e3
+        prep_t = end.max(1).values[sample_chunks] / 1e3
+        pace = lambda t, a, b: ((t[b] - t[a]) / (sample_chunks[b] - sample_chunks[a])).item()  # noqa: E731
+        out["walk_chunk_us"] = [pace(walk_t, 0, half), pace(walk_t, half, n_samples - 1)] if n_samples - 1 > half \
+            else [pace(walk_t, 0, half)]
+        out["prep_chunk_us"] = [pace(prep_t, 0, half), pace(prep_t, half, n_samples - 1)] if n_samples - 1 > half \
+            else [pace(prep_t, 0, half)]
     return out
 
 
@@ -121,6 +169,14 @@ def _print(mode: str, s: dict) -> None:
         phases = ", ".join(f"{p} {us:.2f}" for p, us in g["phases_us"].items())
         print(f"   transform blocks {name}: {g['sms']} SMs, {g['blocks']} blocks, {g['block_us']:.2f} µs each, "
               f"{g['resident_per_sm']:.2f} resident per SM; phases (µs at the reported maximum clock): {phases}")
+    if "walk_lag_us" in s:
+        lags = ", ".join(f"chunk {c}: {us:.1f}" for c, us in s["walk_lag_us"].items())
+        pace = ""
+        if "walk_chunk_us" in s:
+            fmt = lambda xs: " / ".join(f"{x:.2f}" for x in xs)  # noqa: E731
+            pace = (f"; µs per chunk (first / second half): walk {fmt(s['walk_chunk_us'])}, "
+                    f"transform {fmt(s['prep_chunk_us'])}")
+        print(f"   the walk reaches a chunk this many µs after its transform block ended: {lags}{pace}")
 
 
 def main(argv=None) -> None:
@@ -159,7 +215,7 @@ def main(argv=None) -> None:
                         os.environ.pop(var, None)
                     else:
                         os.environ[var] = value
-            results[mode] = summarize(read_trace(path))
+            results[mode] = summarize(read_trace(path), heads=args.H)
             _print(mode, results[mode])
     if args.json:
         with open(args.json, "w") as f:

@@ -963,6 +963,7 @@ def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
         trace = traced_release(mode)
         assert trace.overlapped == (mode == "on") and trace.prep.shape == (chunks * 16, 8), mode
         assert trace.walk.shape == (16 * 4, 4)
+        _check_walk_steps(trace, chunks)
         for rec in (trace.prep, trace.walk):
             # (SM ids need not be contiguous: only their count is bounded)
             assert len(set(rec[:, 0].tolist())) <= sms and (rec[:, 2] > rec[:, 1]).all() and (rec[:, 1] > 0).all()
@@ -987,6 +988,19 @@ def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "maybe")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OVERLAP must be on, off, force or serial, got 'maybe'"):
         release()
+
+
+def _check_walk_steps(trace, chunks, heads=16):
+    """The walk's step samples (the timer at its steps 0, 16, …): one per 16 chunks, increasing,
+    after the block's start, zero past the walk's steps; and summarize's lag along the sequence."""
+    n = (chunks - 1) // 16 + 1
+    steps = trace.walk_steps
+    assert steps.shape == (trace.walk.shape[0], gd_trace.WALK_STEP_SAMPLES), steps.shape
+    assert (steps[:, :n] > 0).all() and (steps[:, n:] == 0).all()
+    assert (steps[:, 0] >= trace.walk[:, 1]).all() and (steps[:, n - 1] <= trace.walk[:, 2]).all()
+    assert (steps[:, 1:n] > steps[:, :n - 1]).all()
+    s = gd_trace.summarize(trace, heads=heads)
+    assert list(s["walk_lag_us"])[0] == 0 and list(s["walk_lag_us"])[-1] == 16 * (n - 1)
 
 
 # The defaults since run 23, unpinned (the autouse fixture leaves test_the_defaults_* alone):
@@ -1732,7 +1746,7 @@ def test_fp32_trace_at_the_release_width(monkeypatch, tmp_path):
             assert trace.walk[:, 1].min() < trace.prep[:, 2].max()
         else:
             assert trace.walk[:, 1].min() >= trace.prep[:, 2].max(), mode
-        gd_trace.summarize(trace)
+        _check_walk_steps(trace, chunks)
     trace = gd_trace.read_trace(traced("rows", HORIZONSTREAM_GD_OVERLAP="on", HORIZONSTREAM_GD_SOLVE="rows"))
     assert not trace.prep_tiled.any()
     path = traced("prepared", HORIZONSTREAM_GD_OVERLAP="on", HORIZONSTREAM_GD_FUSED_PREPARE32="on")

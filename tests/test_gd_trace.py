@@ -58,7 +58,7 @@ def test_bad_files(tmp_path):
     with pytest.raises(ValueError, match="not a HORIZONSTREAM_GD_TRACE file"):
         gd_trace.read_trace(path)
     _write(path, prep, walk, True, 1, extra=3)
-    with pytest.raises(ValueError, match="30 values, the header announces 27"):
+    with pytest.raises(ValueError, match="30 values, the header announces 27 or 87"):
         gd_trace.read_trace(path)
     path.write_bytes(b"\0" * 44)
     with pytest.raises(ValueError, match="44 bytes"):
@@ -66,3 +66,36 @@ def test_bad_files(tmp_path):
     _write(path, torch.zeros(0, 8, dtype=torch.int64), walk, True, 1)
     with pytest.raises(ValueError, match="no transform blocks"):
         gd_trace.summarize(gd_trace.read_trace(path))
+
+
+def test_walk_step_samples(tmp_path):
+    # one sequence of 2 heads, 40 chunks; transform block (c, h) ends at 1000 (c + 1) + 10 h ns;
+    # walk block b (head b % 2) reaches chunk c's step 500 + 100 c ns after that
+    heads, chunks = 2, 40
+    end = torch.tensor([[1000 * (c + 1) + 10 * h for h in range(heads)] for c in range(chunks)])
+    prep = torch.zeros(chunks * heads, 8, dtype=torch.int64)
+    prep[:, 1] = end.reshape(-1) - 900
+    prep[:, 2] = end.reshape(-1)
+    prep[:, 3:] = 100
+    walk = torch.zeros(heads, 4 + gd_trace.WALK_STEP_SAMPLES, dtype=torch.int64)
+    walk[:, 0] = torch.tensor([5, 6])
+    walk[:, 1] = 50
+    walk[:, 2] = 60000
+    for b in range(heads):
+        for i, c in enumerate((0, 16, 32)):
+            walk[b, 4 + i] = end[c, b] + 500 + 100 * c
+    path = tmp_path / "steps.bin"
+    _write(path, prep, walk, True, 1_000_000)
+    t = gd_trace.read_trace(path)
+    assert torch.equal(t.walk, walk[:, :4]) and torch.equal(t.walk_steps, walk[:, 4:])
+    s = gd_trace.summarize(t, heads=heads)
+    assert list(s["walk_lag_us"]) == [0, 16, 32]
+    assert [s["walk_lag_us"][c] for c in (0, 16, 32)] == pytest.approx([0.5, 2.1, 3.7])
+    assert s["walk_chunk_us"] == pytest.approx([1.1, 1.1]) and s["prep_chunk_us"] == pytest.approx([1.0, 1.0])
+    assert "walk_lag_us" not in gd_trace.summarize(t)  # (without heads: no per-head mapping)
+    with pytest.raises(ValueError, match="not one sequence of 3 heads"):
+        gd_trace.summarize(t, heads=3)
+    # a file without the step samples (4 values a walk block) reads as before, without the lag
+    _write(path, prep, walk[:, :4], True, 1_000_000)
+    t = gd_trace.read_trace(path)
+    assert t.walk_steps.shape == (heads, 0) and "walk_lag_us" not in gd_trace.summarize(t, heads=heads)

@@ -2163,7 +2163,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   at::Tensor prep_trace, walk_trace;
   if (tracing) {
     prep_trace = at::zeros({C * H, 9}, q.options().dtype(at::kLong));
-    walk_trace = at::zeros({plan.n_seqs * H * (V / gd16::kCols), 4}, q.options().dtype(at::kLong));
+    walk_trace = at::zeros({plan.n_seqs * H * (V / gd16::kCols), gd16::kWalkTraceWidth}, q.options().dtype(at::kLong));
   }
   auto trace_ptr = [](at::Tensor& x) {
     return x.defined() ? reinterpret_cast<unsigned long long*>(x.data_ptr<int64_t>()) : nullptr;

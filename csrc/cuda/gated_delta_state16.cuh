@@ -309,9 +309,13 @@ __device__ __forceinline__ void wait_group() {
 // few chunks instead of at every step. Only where the
 // pass's blocks are fewer than the SMs (the host's test): an SM without one is always left to
 // the transform, so the waits cannot hold the transform out.
-// trace (HORIZONSTREAM_GD_TRACE, a diagnostic): [blocks][4] by thread 0 (block blockIdx.y ·
-// gridDim.x + blockIdx.x): the SM, the global ns timer at the start and the end, and the SM
-// cycles spent polling flags.
+// trace (HORIZONSTREAM_GD_TRACE, a diagnostic): [blocks][kWalkTraceWidth] by thread 0 (block
+// blockIdx.y · gridDim.x + blockIdx.x): the SM, the global ns timer at the start and the end, the
+// SM cycles spent polling flags, then the global ns timer at the top of steps 0, 16, 32, … (the
+// first kWalkTraceSteps of them; 0 where the walk has fewer steps): how far the walk trails the
+// transform along the sequence, not only at its end.
+constexpr int kWalkTraceSteps = 60;                  // step samples (every 16th step)
+constexpr int kWalkTraceWidth = 4 + kWalkTraceSteps;  // int64 values per walk block's record
 template <bool kReverse = false, int kStages = 2, bool kSplit = false, bool kW16 = false, bool kOut = false,
           bool kDirect = false>
 __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict__ P_, const void* __restrict__ Qm_,
@@ -432,7 +436,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
 
   const bool tracing = trace != nullptr && threadIdx.x == 0;
   unsigned long long* rec =
-      tracing ? trace + 4 * (static_cast<int64_t>(blockIdx.y) * gridDim.x + blockIdx.x) : nullptr;
+      tracing ? trace + kWalkTraceWidth * (static_cast<int64_t>(blockIdx.y) * gridDim.x + blockIdx.x) : nullptr;
   if (tracing) rec[1] = m16::global_ns();
   unsigned long long wait_cycles = 0;
   int64_t known_ready = -1;  // thread 0: the flags of chunks chunk_at(it) … known_ready were seen set
@@ -488,6 +492,9 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   };
   if (kUReg && count > 0) load_u(0, u_cur);
   for (int64_t it = 0; it < count; ++it) {
+    if constexpr (!kReverse) {  // (the reverse walk is never traced)
+      if (tracing && (it & 15) == 0 && (it >> 4) < kWalkTraceSteps) rec[4 + (it >> 4)] = m16::global_ns();
+    }
     const int st = static_cast<int>(it % kStages);
     const int64_t ahead = it + kStages - 1;
     if constexpr (kW16) {
