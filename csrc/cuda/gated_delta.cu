@@ -325,10 +325,10 @@ __device__ __forceinline__ void split_tile16(const float* src, E16* dst, const f
       a *= row_mul[i];
       b *= row_mul[i];
     }
-    const uint32_t hi = mma16::pack2<E16>(a, b);
-    const float2 h = mma16::unpack2<E16>(hi);  // (a − h.x is exact: Sterbenz)
+    uint32_t hi, lo;
+    gd16::pack_split<true>(a, b, hi, lo);  // (the split walk's split: lo = RN(x − hi), exact x − hi)
     *reinterpret_cast<uint32_t*>(dst + i * kLd16 + j) = hi;
-    *reinterpret_cast<uint32_t*>(dst + kC * kLd16 + i * kLd16 + j) = mma16::pack2<E16>(a - h.x, b - h.y);
+    *reinterpret_cast<uint32_t*>(dst + kC * kLd16 + i * kLd16 + j) = lo;
   }
 }
 
@@ -951,6 +951,20 @@ __global__ void __launch_bounds__(kThreads) gd_state_kernel(
   save_state(finish + nh * KV);
 }
 
+// o's rows t0 … t0 + len − 1 (head h, columns v0 …, those < V) ← the 64×64 tile acc
+template <typename T>
+__device__ __forceinline__ void store_output_tile(const Acc& acc, const ChunkRow& row, int H, int h, int V, int v0,
+                                                  T* __restrict__ o) {
+  const Frag f = frag();
+  #pragma unroll
+  for (int n = 0; n < 4; ++n)
+    #pragma unroll
+    for (int r = 0; r < 4; ++r) {
+      const int i = acc_row(f, r), j = acc_col(f, n, r);
+      if (i < row.len && v0 + j < V) o[((row.t0 + i) * H + h) * V + v0 + j] = static_cast<T>(acc[n][r]);
+    }
+}
+
 // 3. O = qe S_c + A new_v for one V tile of one chunk.
 template <typename T, bool kP>
 __global__ void __launch_bounds__(kThreads) gd_output_kernel(
@@ -979,13 +993,7 @@ __global__ void __launch_bounds__(kThreads) gd_output_kernel(
   load_scratch(nv + ch * kC * V, V, v0, V, sY);
   __syncthreads();
   mma_tile<false, false, kP>(acc, sX, sY);
-  #pragma unroll
-  for (int n = 0; n < 4; ++n)
-    #pragma unroll
-    for (int r = 0; r < 4; ++r) {
-      const int i = acc_row(f, r), j = acc_col(f, n, r);
-      if (i < row.len && v0 + j < V) o[((row.t0 + i) * H + h) * V + v0 + j] = static_cast<T>(acc[n][r]);
-    }
+  store_output_tile(acc, row, H, h, V, v0, o);
 }
 
 // 3'. The same for fp32 inputs at K = 64 (HORIZONSTREAM_GD_OUTPUT32=bf16x3, the host's test: also
@@ -1001,13 +1009,14 @@ __global__ void __launch_bounds__(kThreads) gd_output_kernel(
 // reads these products. 73.7 KB of shared memory: 3 blocks an SM.
 constexpr size_t kOutput16x3Smem = 4 * kSplitTileBytes;
 
-// dst (hi) and dst + kC·kLd16 (lo) ← the bf16 pairs of v's four values (8-byte aligned)
+// dst (hi) and dst + kC·kLd16 (lo) ← the bf16 pairs of v's four values (8-byte aligned), split
+// as split_tile16 does
 __device__ __forceinline__ void split4_16(const float4 v, E16* dst) {
-  const uint32_t h0 = mma16::pack2<E16>(v.x, v.y), h1 = mma16::pack2<E16>(v.z, v.w);
-  const float2 f0 = mma16::unpack2<E16>(h0), f1 = mma16::unpack2<E16>(h1);  // (x − hi exact: Sterbenz)
+  uint32_t h0, l0, h1, l1;
+  gd16::pack_split<true>(v.x, v.y, h0, l0);
+  gd16::pack_split<true>(v.z, v.w, h1, l1);
   *reinterpret_cast<uint2*>(dst) = make_uint2(h0, h1);
-  *reinterpret_cast<uint2*>(dst + kC * kLd16) =
-      make_uint2(mma16::pack2<E16>(v.x - f0.x, v.y - f0.y), mma16::pack2<E16>(v.z - f1.x, v.w - f1.y));
+  *reinterpret_cast<uint2*>(dst + kC * kLd16) = make_uint2(l0, l1);
 }
 
 template <typename T>
@@ -1049,15 +1058,7 @@ __global__ void __launch_bounds__(kThreads, 3) gd_output_kernel16x3(
   zero(acc);
   mma16x3<false>(acc, sq, ss);
   mma16x3<true>(acc, sa, sn);
-  const ChunkRow row = chunk_row(chunks, c);
-  const Frag f = frag();
-  #pragma unroll
-  for (int n = 0; n < 4; ++n)
-    #pragma unroll
-    for (int r = 0; r < 4; ++r) {
-      const int i = acc_row(f, r), j = acc_col(f, n, r);
-      if (i < row.len && j < cols) o[((row.t0 + i) * H + h) * V + v0 + j] = static_cast<T>(acc[n][r]);
-    }
+  store_output_tile(acc, chunk_row(chunks, c), H, h, V, v0, o);
 }
 
 // 4. G = Aᵀ dO ([ch][64][V]) and C = qeᵀ dO ([ch][K][V]) for one V tile of one chunk.
@@ -1747,11 +1748,10 @@ bool want_async_loads() {
 // shared memory, both products in bf16x3 from ldmatrix fragments) or gd_output_kernel's 3×TF32.
 // O differs by rounding (the split walk's precision class; its test bounds O and every gradient
 // against the fp64 recurrence, and O against tf32x3's); the final state and the saved scratch are
-// the same bit for bit (nothing else reads O's products). Read by chunked_forward whatever the
-// inputs, so that a bad value raises on every call. Run 39 (H100, fp32, ms, tf32x3 →
+// the same bit for bit (nothing else reads O's products). Run 39 (H100, fp32, ms, tf32x3 →
 // bf16x3): release forward 2.004 → 1.877 (fla 3.111: 1.66×), (8, 2048) 1.032 → 0.975; its test
-// and the whole gated delta CUDA file passed (245). Read at every forward call; anything else is
-// an error.
+// and the whole gated delta CUDA file passed (245). Read at every forward call whatever the
+// inputs (chunked_forward, before any launch); anything else is an error.
 bool want_output16x3() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OUTPUT32", {"bf16x3", "tf32x3"}) == 0;
 }
@@ -2245,51 +2245,40 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   // the in-op preparation with `prepared`, fp32 inputs only)
   auto with_compact = [&](auto&& f) {
     if constexpr (std::is_same<T, float>::value) {
-      if (prepared != nullptr) {
-        // (GD_COMPACT_WU as without the in-op preparation, so that the two are the same bit for bit)
-        if (async_loads && overlap) {
-          f(gd_prep_compact_kernel<T, kP, true, true, false, true, true>);
-        } else if (async_loads) {
-          f(gd_prep_compact_kernel<T, kP, false, true, false, true, true>);
-        } else if (overlap && compact_wu16) {
-          f(gd_prep_compact_kernel<T, kP, true, true, false, true>);
-        } else if (overlap) {
-          f(gd_prep_compact_kernel<T, kP, true, true, false, false>);
-        } else if (compact_wu16) {
-          f(gd_prep_compact_kernel<T, kP, false, true, false, true>);
+      // b as std::true_type / std::false_type to g
+      auto as_tag = [](bool b, auto&& g) {
+        if (b) {
+          g(std::true_type{});
         } else {
-          f(gd_prep_compact_kernel<T, kP, false, true, false, false>);
-        }
-        return;
-      }
-    }
-    if constexpr (std::is_same<T, float>::value) {
-      // (the flags when overlapped; HORIZONSTREAM_GD_TRACE's traced forms; GD_COMPACT_WU's)
-      auto pick = [&](auto wu_tag) {
-        constexpr bool kW = decltype(wu_tag)::value;
-        if (kW && async_loads && tracing && overlap) {
-          f(gd_prep_compact_kernel<T, kP, true, false, true, true, true>);
-        } else if (kW && async_loads && tracing) {
-          f(gd_prep_compact_kernel<T, kP, false, false, true, true, true>);
-        } else if (kW && async_loads && overlap) {
-          f(gd_prep_compact_kernel<T, kP, true, false, false, true, true>);
-        } else if (kW && async_loads) {
-          f(gd_prep_compact_kernel<T, kP, false, false, false, true, true>);
-        } else if (tracing && overlap) {
-          f(gd_prep_compact_kernel<T, kP, true, false, true, kW>);
-        } else if (tracing) {
-          f(gd_prep_compact_kernel<T, kP, false, false, true, kW>);
-        } else if (overlap) {
-          f(gd_prep_compact_kernel<T, kP, true, false, false, kW>);
-        } else {
-          f(gd_prep_compact_kernel<T, kP, false, false, false, kW>);
+          g(std::false_type{});
         }
       };
-      if (compact_wu16) {
-        pick(std::true_type{});
-      } else {
-        pick(std::false_type{});
-      }
+      // (async_loads implies compact_wu16: the async instantiations have bf16x3 W and U; the
+      // in-op preparation's are untraced, `tracing` being false there; GD_COMPACT_WU as without
+      // the in-op preparation, so that the two are the same bit for bit)
+      as_tag(overlap, [&](auto flags_tag) {
+        constexpr bool kF = decltype(flags_tag)::value;
+        if (prepared != nullptr) {
+          if (async_loads) {
+            f(gd_prep_compact_kernel<T, kP, kF, true, false, true, true>);
+          } else if (compact_wu16) {
+            f(gd_prep_compact_kernel<T, kP, kF, true, false, true>);
+          } else {
+            f(gd_prep_compact_kernel<T, kP, kF, true, false, false>);
+          }
+          return;
+        }
+        as_tag(tracing, [&](auto trace_tag) {
+          constexpr bool kTr = decltype(trace_tag)::value;
+          if (async_loads) {
+            f(gd_prep_compact_kernel<T, kP, kF, false, kTr, true, true>);
+          } else if (compact_wu16) {
+            f(gd_prep_compact_kernel<T, kP, kF, false, kTr, true>);
+          } else {
+            f(gd_prep_compact_kernel<T, kP, kF, false, kTr, false>);
+          }
+        });
+      });
       return;
     }
     f(gd_prep_compact_kernel<T, kP>);  // (not overlapped: split_overlap is for fp32 only)
