@@ -41,6 +41,9 @@
 #   HS_ORDER         the steps in order, from "tests profile bench model ncu accuracy trace" (the default;
 #                    "bench tests ..." when timings matter most).
 #   HS_SKIP_TESTS=1  runs no tests.
+#   HS_PREBUILT=1    no build: the extension that benchmarks/prebuild_for_gpu.sh built on the CPU
+#                    machine, carried with its stamp, when the stamp matches the sources sent
+#                    (else it builds as usual and says why).
 #   HORIZONSTREAM_CUDA_SOURCES=gla (setup.py) builds only those CUDA files: a quicker call
 #                    when one kernel is under work (the other ops then have no CUDA kernels).
 # Baseline wheels (fla) are taken from .whl/ when present (../shared/tools/baseline-wheels.sh).
@@ -119,12 +122,26 @@ if ls .whl/*.whl > /dev/null 2>&1; then
     && export PYTHONPATH=/tmp/site
 fi
 start=$(date +%s)
-if ! MAX_JOBS=16 TORCH_CUDA_ARCH_LIST=9.0 python3 setup.py build_ext --inplace > "$LOGS/build.log" 2>&1; then
+prebuilt=horizonstream_kernels/_C.cpython-"$(python3 -c 'import sys; print(f"{sys.version_info[0]}{sys.version_info[1]}")')"-x86_64-linux-gnu.so
+use_prebuilt=0
+if [ "${HS_PREBUILT:-0}" = 1 ]; then
+  if [ ! -f "$prebuilt" ] || [ ! -f horizonstream_kernels/_C.prebuilt.sha256 ]; then
+    say "HS_PREBUILT=1 but no carried $prebuilt and stamp: building"
+  elif [ "$(bash benchmarks/prebuild_for_gpu.sh --stamp)" != "$(cat horizonstream_kernels/_C.prebuilt.sha256)" ]; then
+    say "HS_PREBUILT=1 but the carried module was built from other sources (stamp differs): building"
+  else
+    use_prebuilt=1
+  fi
+fi
+if [ $use_prebuilt = 1 ]; then
+  say "build: none, the carried $prebuilt (HS_PREBUILT=1, its stamp matches the sources)"
+elif ! MAX_JOBS=16 TORCH_CUDA_ARCH_LIST=9.0 python3 setup.py build_ext --inplace > "$LOGS/build.log" 2>&1; then
   tail -60 "$LOGS/build.log" | tee -a "$SUMMARY"
   bundle
   exit 1
+else
+  say "build: $(( $(date +%s) - start )) s"
 fi
-say "build: $(( $(date +%s) - start )) s"
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 say "$(python3 -c "import horizonstream_kernels as hk, torch; print('cuda kernels built:', hk.has_cuda_kernels(), '| torch', torch.__version__)" 2>&1)"
 bundle
