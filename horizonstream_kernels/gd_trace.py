@@ -152,11 +152,14 @@ def _walk_lag(trace: Trace, heads: int) -> dict:
     if half >= 1:
         walk_t = steps[:, :n_samples].mean(0) / 1e3
         prep_t = end.max(1).values[sample_chunks] / 1e3
-        pace = lambda t, a, b: ((t[b] - t[a]) / (sample_chunks[b] - sample_chunks[a])).item()  # noqa: E731
-        out["walk_chunk_us"] = [pace(walk_t, 0, half), pace(walk_t, half, n_samples - 1)] if n_samples - 1 > half \
-            else [pace(walk_t, 0, half)]
-        out["prep_chunk_us"] = [pace(prep_t, 0, half), pace(prep_t, half, n_samples - 1)] if n_samples - 1 > half \
-            else [pace(prep_t, 0, half)]
+        # sample bounds of the halves (only the first where the second would hold no interval)
+        bounds = [0, half] + ([n_samples - 1] if n_samples - 1 > half else [])
+
+        def pace(t):
+            return [((t[b] - t[a]) / (sample_chunks[b] - sample_chunks[a])).item() for a, b in zip(bounds, bounds[1:])]
+
+        out["walk_chunk_us"] = pace(walk_t)
+        out["prep_chunk_us"] = pace(prep_t)
     return out
 
 

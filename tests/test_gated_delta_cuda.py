@@ -1592,9 +1592,6 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch, tmp_path):
     monkeypatch.setenv(WU, "bf16x3")  # (the async loads' instantiations have bf16x3 W and U)
     flags = lambda names: any("FillFunctor<unsigned char>" in n for n in names)  # noqa: E731
 
-    def forward(xs, cu_in, env):
-        return _forward_with(monkeypatch, xs, cu_in, env)
-
     for xs, cu_in, env in cases:
         for save in ("on", "off"):
             want = _outputs_and_grads(monkeypatch, xs, cu_in, {LOADS: "sync", SAVE: save, **env})
@@ -1609,8 +1606,8 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch, tmp_path):
         if xs[0].dtype == torch.float32:
             off = [_off_alignment(x) if i in (0, 1, 3) else x for i, x in enumerate(xs)]
             assert all(x.data_ptr() % 16 != 0 for x in off[:2])
-            want = forward(off, cu_in, {LOADS: "sync", **env})
-            got, names = _cuda_kernels_run(lambda: forward(off, cu_in, {LOADS: "async", **env}))
+            want = _forward_with(monkeypatch, off, cu_in, {LOADS: "sync", **env})
+            got, names = _cuda_kernels_run(lambda: _forward_with(monkeypatch, off, cu_in, {LOADS: "async", **env}))
             assert _compact_async_launched(names), (env, names)
             assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), env
     raw = _raw_gate_inputs(1, 500, 4, 64, 64, torch.float32, torch.float32, seed=305)
@@ -1630,14 +1627,14 @@ def test_compact_async_loads_are_bit_for_bit(monkeypatch, tmp_path):
     # with tf32x3 W and U the staged loads (the async form has bf16x3 W and U only); traced, the
     # async form's traced instantiations: the same values, every phase recorded
     xs = cases[2][0]
-    _, names = _cuda_kernels_run(lambda: forward(xs, None, {LOADS: "async", WU: "tf32x3"}))
+    _, names = _cuda_kernels_run(lambda: _forward_with(monkeypatch, xs, None, {LOADS: "async", WU: "tf32x3"}))
     assert not _compact_async_launched(names), names
     # (the trace needs the split walk: GD_STATE32=bf16x3 in both)
     for name, env in (("beside", beside), ("after", {"HORIZONSTREAM_GD_STATE32": "bf16x3"})):
         path = tmp_path / f"async_{name}.bin"
-        want = forward(wide, None, {LOADS: "async", **env})
-        got, names = _cuda_kernels_run(lambda: forward(wide, None, {LOADS: "async", **env,
-                                                                    "HORIZONSTREAM_GD_TRACE": str(path)}))
+        want = _forward_with(monkeypatch, wide, None, {LOADS: "async", **env})
+        got, names = _cuda_kernels_run(lambda: _forward_with(
+            monkeypatch, wide, None, {LOADS: "async", **env, "HORIZONSTREAM_GD_TRACE": str(path)}))
         traced_async = [a for a in _template_args(names, "gd_prep_compact_kernel", 7)
                         if _is_true(a[4]) and _is_true(a[6])]
         assert traced_async, names

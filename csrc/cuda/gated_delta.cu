@@ -332,12 +332,11 @@ __device__ __forceinline__ void split_tile16(const float* src, E16* dst, const f
   }
 }
 
-// acc += A · B in bf16x3 from split tiles, A lower triangular [64][kLd16] row-major (the k-steps
-// past the warp's row block are zero and skipped), B in [k][n] storage; acc in the 64×64 layout
-// of gated_delta_tiles.cuh (warp w: rows 16·(w/2)…, columns 32·(w%2)…; acc[n][r] its n-tile n
-// in the m16n8 C order, which is the m16n8k16 one). The three products go into acc small terms
-// first, as mma_pre does.
-// (mma16x3<false>: A full, every k-step.)
+// acc += A · B in bf16x3 from split tiles, A [64][kLd16] row-major (kLower: A lower triangular,
+// the k-steps past the warp's row block are zero and skipped; else every k-step), B in [k][n]
+// storage; acc in the 64×64 layout of gated_delta_tiles.cuh (warp w: rows 16·(w/2)…, columns
+// 32·(w%2)…; acc[n][r] its n-tile n in the m16n8 C order, which is the m16n8k16 one). The three
+// products go into acc small terms first, as mma_pre does.
 template <bool kLower>
 __device__ __forceinline__ void mma16x3(Acc& acc, const E16* A, const E16* B) {
   const int warp = static_cast<int>(threadIdx.x) >> 5, lane = static_cast<int>(threadIdx.x) & 31;
@@ -363,7 +362,6 @@ __device__ __forceinline__ void mma16x3(Acc& acc, const E16* A, const E16* B) {
     }
   }
 }
-__device__ __forceinline__ void mma_lower16x3(Acc& acc, const E16* A, const E16* B) { mma16x3<true>(acc, A, B); }
 
 // ---------------------------------------------------------------------------------------
 // 1. Per-chunk preparation. Scratch layout per (chunk c, head h), ch = c·H + h:
@@ -424,7 +422,7 @@ __device__ __forceinline__ void normalize_rows32(float* s, float mul, int L) {
 // and the end, the SM cycle counter at the start and after each phase: the loads with the gate
 // scan and the element-wise outputs, the pair products, the solve, W and U, the flag).
 // kWU16 (HORIZONSTREAM_GD_COMPACT_WU=bf16x3; the compact kernel, fp32 inputs): W and U by
-// mma_lower16x3 on split tiles (tinv_times_staged below says where they live).
+// mma16x3<true> on split tiles (tinv_times_staged below says where they live).
 template <typename T, bool kP, typename Bt, bool kFlags = false, bool kPrepared = false, bool kTrace = false,
           bool kWU16 = false, bool kAsync = false>
 __device__ __forceinline__ void prep_body(
@@ -650,7 +648,7 @@ __device__ __forceinline__ void prep_body(
     if constexpr (kWU16) {
       split_tile16(sx, x16, kBeta ? sbeta : nullptr);  // (after Tinv's fp32 tile was last read)
       __syncthreads();
-      mma_lower16x3(acc, t16, x16);
+      mma16x3<true>(acc, t16, x16);
     } else {
       if constexpr (kBeta) {
         for (int idx = threadIdx.x; idx < kC * kC; idx += kThreads) sx[(idx / kC) * kLd + idx % kC] *= sbeta[idx / kC];
@@ -1713,7 +1711,7 @@ bool want_fused_output32() {
 // 8.845 → 8.815. Read at every forward call; anything else is an error.
 // HORIZONSTREAM_GD_COMPACT_WU = bf16x3 (default) | tf32x3: the compact transform's W and U
 // products for fp32 inputs (with or without GD_FUSED_PREPARE32's in-op preparation) on bf16 pairs
-// with ldmatrix fragments (prep_body's kWU16, mma_lower16x3) instead of 3×TF32 from scalar loads.
+// with ldmatrix fragments (prep_body's kWU16, mma16x3<true>) instead of 3×TF32 from scalar loads.
 // W and U differ by rounding (within the split walk's precision class: its test bounds o and
 // every gradient against the fp64 recurrence); everything else is the same. Run 36 (H100, fp32,
 // ms, tf32x3 → bf16x3): release forward 2.495 → 2.376 (with the direct operands 2.348 → 2.190),
