@@ -274,6 +274,10 @@ __device__ __forceinline__ void products_split_out(float (&acc)[2][4], LoadA&& l
 __device__ __forceinline__ void cp16(void* dst, const void* src) {
   asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(m16::smem_addr(dst)), "l"(src) : "memory");
 }
+// (dst a shared-window address: the kW16 copies compute theirs once, outside the walk)
+__device__ __forceinline__ void cp16_at(uint32_t dst, const void* src) {
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(dst), "l"(src) : "memory");
+}
 __device__ __forceinline__ void commit() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
 template <int N>
 __device__ __forceinline__ void wait_group() {
@@ -391,18 +395,35 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
     }
   };
   auto chunk_at = [&](int64_t it) { return kReverse ? first + count - 1 - it : first + it; };
+  // kW16: a thread's 16-byte pieces of each [64][64] bf16 tile are the 8 values at row
+  // threadIdx.x / 8 + 16 r, column 8 (threadIdx.x % 8), r = 0 … 3 (128 threads copy 16 rows a
+  // pass): source offset 8 threadIdx.x + 1024 r values, destination in the [64][72] slot
+  // cp_dst + 2304 r bytes. Loop-invariant, so a step's copies are 16 cp.async at fixed offsets
+  // from 4 chunk bases instead of a generic loop's index arithmetic (~180 instructions a step,
+  // on the walk's one warp per scheduler: Nsight Compute, run 20)
+  static_assert(!kW16 || kC * kC / 8 % kNT == 0, "whole passes of 16-byte pieces");
+  constexpr int kCopyPasses = kC * kC / 8 / kNT, kPassRows = kNT / (kC / 8);
+  const uint32_t cp_dst = m16::smem_addr(stage_base) +
+                          static_cast<uint32_t>(sizeof(E) * ((threadIdx.x / (kC / 8)) * kLdK + 8 * (threadIdx.x % (kC / 8))));
   auto prefetch = [&](int64_t it, int st) {
     const int64_t ch = chunk_at(it) * H + h;
     if constexpr (kW16) {
-      const E* w = static_cast<const E*>(P_) + ch * kC * kC;
-      const E* kd = static_cast<const E*>(Qm_) + ch * kC * kC;
-      for (int idx = threadIdx.x; idx < kC * kC / 8; idx += kNT) {  // 16 bytes = 8 values
-        const int i = idx / (kC / 8), j = 8 * (idx % (kC / 8));
-        cp16(st_w16(st) + i * kLdK + j, w + i * kC + j);
-        cp16(st_k16(st) + i * kLdK + j, kd + i * kC + j);
+      const int64_t at = ch * kC * kC + 8 * threadIdx.x;
+      const E* w = static_cast<const E*>(P_) + at;
+      const E* kd = static_cast<const E*>(Qm_) + at;
+      const uint32_t dst = cp_dst + static_cast<uint32_t>(sizeof(float) * st * kStage);
+      // byte offsets of the stage's kdec16, qe16 and A16 slots from its W16 slot
+      constexpr uint32_t kToK = sizeof(float) * (wk_floats<true>() / 2);
+      constexpr uint32_t kToQ = sizeof(float) * (wk_floats<true>() + (kUReg ? 0 : kC * kCols) + kC);
+      constexpr uint32_t kToA = kToQ + sizeof(E) * kC * kLdK;
+#pragma unroll
+      for (int r = 0; r < kCopyPasses; ++r) {
+        constexpr uint32_t kPass = sizeof(E) * kPassRows * kLdK;
+        cp16_at(dst + r * kPass, w + r * kNT * 8);
+        cp16_at(dst + kToK + r * kPass, kd + r * kNT * 8);
         if constexpr (kOut16) {
-          cp16(st_q16(st) + i * kLdK + j, qe16 + ch * kC * kC + i * kC + j);
-          cp16(st_a16(st) + i * kLdK + j, A16 + ch * kC * kC + i * kC + j);
+          cp16_at(dst + kToQ + r * kPass, qe16 + at + r * kNT * 8);
+          cp16_at(dst + kToA + r * kPass, A16 + at + r * kNT * 8);
         }
       }
     } else {
@@ -491,6 +512,19 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
     }
   };
   if (kUReg && count > 0) load_u(0, u_cur);
+  // S to its bf16 tile (kSplit: and the lo half). kW16: at the end of each step, after the
+  // second product, which does not read S16 (every warp is past the first product's reads of it:
+  // the barrier before the second), so that one barrier at the top of the next step covers S16
+  // and the chunk's copies: two barriers a step instead of three
+  auto store_s16 = [&] {
+#pragma unroll
+    for (int nt = 0; nt < 2; ++nt) {
+      const int c = 8 * nt + 2 * t;
+      store_split<kSplit, kLoT>(sS, r_lo * kLdN + c, S[nt][0], S[nt][1]);
+      store_split<kSplit, kLoT>(sS, r_hi * kLdN + c, S[nt][2], S[nt][3]);
+    }
+  };
+  if constexpr (kW16) store_s16();
   for (int64_t it = 0; it < count; ++it) {
     if constexpr (!kReverse) {  // (the reverse walk is never traced)
       if (tracing && (it & 15) == 0 && (it >> 4) < kWalkTraceSteps) rec[4 + (it >> 4)] = m16::global_ns();
@@ -508,12 +542,10 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       } else {
         wait_group<0>();
       }
-      __syncthreads();  // this chunk's copies visible; every warp past the last chunk's products
-      // stage ahead % kStages = (it − 1) % kStages: its bf16 tiles were read by the last
-      // chunk's products, which every warp has left (the barrier above)
-      if (ahead < count) prefetch(ahead, static_cast<int>(ahead % kStages));
-      // (chunk it + 1's flag was waited for at this step or before, ahead of a barrier)
-      if (kOut16 && it + 1 < count) load_u(it + 1, u_nxt);
+      // this chunk's copies and S16 (stored at the end of the last step) visible; every warp past
+      // the last chunk's products. The next chunk's copies are issued after this step's first
+      // product, below: off the chain from S to that product
+      __syncthreads();
     } else if (ahead < count) {
       // (ready, the split forward pass of HORIZONSTREAM_GD_OVERLAP32: thread 0 waits for the
       // chunk's flag, the barrier orders that before every thread's copies; kDirect: the stage's
@@ -582,12 +614,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       store4(sW, w);
       store4(sKd, kd);
     }
-#pragma unroll
-    for (int nt = 0; nt < 2; ++nt) {
-      const int c = 8 * nt + 2 * t;
-      store_split<kSplit, kLoT>(sS, r_lo * kLdN + c, S[nt][0], S[nt][1]);
-      store_split<kSplit, kLoT>(sS, r_hi * kLdN + c, S[nt][2], S[nt][3]);
-    }
+    if constexpr (!kW16) store_s16();
     if (!kOut || saved != nullptr) store_state(saved + ch * KV);
     const float g_lo = st_g(st)[r_lo], g_hi = st_g(st)[r_hi];  // read before the stage is reused
     float y[2][4] = {};  // reverse: this lane's elements of C, likewise read now
@@ -601,7 +628,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
         y[nt][3] = st_y(st)[r_hi * kCols + c + 1];
       }
     }
-    __syncthreads();  // W16, kdec16, S16 complete
+    if constexpr (!kW16) __syncthreads();  // W16, kdec16, S16 complete (kW16: at the step's first barrier)
     // new_v[16·warp + ·][16 columns] = U − W · S (reverse: dU = G + kdec · dS)
     float acc[2][4] = {};
     float oacc[2][4] = {};  // kOut: this warp's 16 rows of O at the block's columns
@@ -642,6 +669,13 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       product_k64<kSplit>(
           acc, [&](uint32_t(&f)[4], int ks, int off) { m16::ldsm_x4(f, tW + off + a_row * kLdK + ks * 16 + a_col); },
           sS, b_row, b_col);
+    }
+    if constexpr (kW16) {
+      // stage ahead % kStages = (it − 1) % kStages: its bf16 tiles were read by the last
+      // chunk's products, which every warp has left (the step's first barrier)
+      if (ahead < count) prefetch(ahead, static_cast<int>(ahead % kStages));
+      // (chunk it + 1's flag was waited for at this step or before, ahead of a barrier)
+      if (kOut16 && it + 1 < count) load_u(it + 1, u_nxt);
     }
     float* Xc = X + ch * KV;
 #pragma unroll
@@ -732,6 +766,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
           S, [&](uint32_t(&f)[4], int ks) { m16::ldsm_x4_trans(f, tK + (ks * 16 + at_k) * kLdK + at_m); }, oacc,
           [&](uint32_t(&f)[4], int ks) { m16::ldsm_x4(f, st_a16(st) + a_row * kLdK + ks * 16 + a_col); }, sN, b_row,
           b_col);
+      store_s16();  // the next step's S16, first: its first product waits on it
       // O's rows of this chunk (rows ≥ its length belong to the next chunk or sequence); the
       // chunk table's loads are off the chain (nothing below feeds the next step)
       const int64_t c_global = chunk_at(it), t0 = chunks[4 * c_global + 1];
@@ -755,6 +790,7 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
           S,
           [&](uint32_t(&f)[4], int ks, int off) { m16::ldsm_x4_trans(f, tK + off + (ks * 16 + at_k) * kLdK + at_m); },
           sN, b_row, b_col);
+      if constexpr (kW16) store_s16();
     }
   }
   store_state(finish + nh * KV);
