@@ -498,9 +498,12 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
     __syncthreads();
   }
   for (int64_t it = 0; it < kStages - 1 && it < count; ++it) prefetch(it, static_cast<int>(it));
-  // kOut: this lane's elements of U (rows r_lo, r_hi; columns v0 + 8·nt + 2t, +1) for the chunk
-  // being walked and the next, loaded a step ahead (.cg: from L2, after the chunk's flag)
-  float u_cur[2][4] = {}, u_nxt[2][4] = {};
+  // kOut16, kDirect: this lane's elements of U (rows r_lo, r_hi; columns v0 + 8·nt + 2t, +1) for
+  // the chunk being walked (.cg: from L2, after the chunk's flag). As soon as its new_v is formed,
+  // the next chunk's are loaded into the same registers, a step ahead of their use: no copy
+  // between two sets at the step's end, whose moves would wait there for the load (in-order
+  // issue: ~an L2 round trip less the step's second half, on the walk's serial path)
+  float u_cur[2][4] = {};
   auto load_u = [&](int64_t it, float (&dst)[2][4]) {
     const float* Xc = X + (chunk_at(it) * H + h) * KV;
 #pragma unroll
@@ -570,8 +573,6 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
         wait_group<0>();
       }
     }
-    // kDirect: the next chunk's U (its flag was waited for before a barrier already passed)
-    if (kDirect && it + 1 < count) load_u(it + 1, u_nxt);
     if constexpr (!kW16) __syncthreads();  // this chunk's copies visible; every warp past the last chunk's products
     const int64_t ch = chunk_at(it) * H + h;
     // kOut32: this lane's A-fragment values of the chunk's fp32 qe and A (the chunk's flag was
@@ -674,8 +675,6 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       // stage ahead % kStages = (it − 1) % kStages: its bf16 tiles were read by the last
       // chunk's products, which every warp has left (the step's first barrier)
       if (ahead < count) prefetch(ahead, static_cast<int>(ahead % kStages));
-      // (chunk it + 1's flag was waited for at this step or before, ahead of a barrier)
-      if (kOut16 && it + 1 < count) load_u(it + 1, u_nxt);
     }
     float* Xc = X + ch * KV;
 #pragma unroll
@@ -702,6 +701,9 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
       store_split<kSplit, kLoT>(sN, r_lo * kLdN + c, sgn * n0, sgn * n1);
       store_split<kSplit, kLoT>(sN, r_hi * kLdN + c, sgn * n2, sgn * n3);
     }
+    // the next chunk's U over this one's, now read (its flag was waited for at this step or
+    // before, ahead of a barrier already passed)
+    if (kUReg && it + 1 < count) load_u(it + 1, u_cur);
     // new_v16 complete; the stage's W, kdec, U, γ (reverse: C) no longer read (kDirect: kdec is,
     // by the product below, so its next copy waits for the next step's first barrier)
     __syncthreads();
@@ -754,12 +756,6 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
                 make_float2(oacc[nt][2], oacc[nt][3]);
         }
       }
-      if constexpr (kDirect) {
-#pragma unroll
-        for (int nt = 0; nt < 2; ++nt)
-#pragma unroll
-          for (int j = 0; j < 4; ++j) u_cur[nt][j] = u_nxt[nt][j];
-      }
     } else if constexpr (kOut16) {
       // and O += A · new_v, on the same B fragments of nv16
       products_shared_b(
@@ -781,10 +777,6 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
           *reinterpret_cast<uint32_t*>(o + ((t0 + r_hi) * H + h) * static_cast<int64_t>(V) + col) =
               m16::pack2<E>(oacc[nt][2], oacc[nt][3]);
       }
-#pragma unroll
-      for (int nt = 0; nt < 2; ++nt)
-#pragma unroll
-        for (int j = 0; j < 4; ++j) u_cur[nt][j] = u_nxt[nt][j];
     } else {
       product_k64<kSplit>(
           S,
