@@ -14,19 +14,29 @@
 #   bash benchmarks/prebuild_for_gpu.sh           build (HORIZONSTREAM_CUDA_SOURCES as for setup.py,
 #                                                 e.g. gated_delta; MAX_JOBS, default 2)
 #   bash benchmarks/prebuild_for_gpu.sh --stamp   print the stamp of the tree here (run_gpu.sh)
+#   bash benchmarks/prebuild_for_gpu.sh --stamp-input   what it hashes
 # HS_PREBUILD_VENV: the venv of torch 2.11.0+cu130 (default /tmp/hs-py312-cu130, ~5 GB, made once).
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 cd "$ROOT"
 
 # What decides the module: setup.py, csrc/ and the choice of CUDA sources (not git: the device's
-# copy of the tree need not be a repository)
+# copy of the tree need not be a repository). The files in C order: the locale's collation would
+# order them differently elsewhere (local_attention.cu against local_attention_bf16.cu), and run
+# 43's stamp differed on the GPU machine with the same sources.
+stamp_input() {
+  echo "sources=${HORIZONSTREAM_CUDA_SOURCES:-all}"
+  find setup.py csrc -type f -print0 | LC_ALL=C sort -z | xargs -0 sha256sum
+}
 stamp() {
-  { echo "sources=${HORIZONSTREAM_CUDA_SOURCES:-all}"; find setup.py csrc -type f -print0 | sort -z | xargs -0 sha256sum; } \
-    | sha256sum | cut -d' ' -f1
+  stamp_input | sha256sum | cut -d' ' -f1
 }
 if [ "${1:-}" = --stamp ]; then
   stamp
+  exit 0
+fi
+if [ "${1:-}" = --stamp-input ]; then  # what the stamp hashes (run_gpu.sh logs it when they differ)
+  stamp_input
   exit 0
 fi
 

@@ -129,6 +129,7 @@ if [ "${HS_PREBUILT:-0}" = 1 ]; then
     say "HS_PREBUILT=1 but no carried $prebuilt and stamp: building"
   elif [ "$(bash benchmarks/prebuild_for_gpu.sh --stamp)" != "$(cat horizonstream_kernels/_C.prebuilt.sha256)" ]; then
     say "HS_PREBUILT=1 but the carried module was built from other sources (stamp differs): building"
+    bash benchmarks/prebuild_for_gpu.sh --stamp-input > "$LOGS/stamp_input.txt"  # (to compare with the one here)
   elif ! err=$(PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} python3 -c \
       "import horizonstream_kernels as hk; assert hk.has_cuda_kernels(), 'no CUDA kernels in it'" 2>&1); then
     # (e.g. a C library older than the one it was linked against)
