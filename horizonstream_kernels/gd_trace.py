@@ -182,6 +182,14 @@ def _print(mode: str, s: dict) -> None:
         print(f"   the walk reaches a chunk this many µs after its transform block ended: {lags}{pace}")
 
 
+def _env_setting(text: str) -> tuple[str, str]:
+    """--env's NAME=VALUE as (NAME, VALUE)."""
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    return name, value
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--T", type=int, default=35490)
@@ -189,6 +197,9 @@ def main(argv=None) -> None:
     ap.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
     ap.add_argument("--reps", type=int, default=3, help="traced forwards per mode (the last is kept)")
     ap.add_argument("--json", help="write the summaries here")
+    ap.add_argument("--env", type=_env_setting, action="append", default=[], metavar="NAME=VALUE",
+                    help="an environment variable for the traced calls only (repeatable), e.g. "
+                         "HORIZONSTREAM_GD_WALK_COLUMNS=32")
     args = ap.parse_args(argv)
     import horizonstream_kernels as hk
     from horizonstream_kernels.bench import _gated_delta_inputs
@@ -198,8 +209,9 @@ def main(argv=None) -> None:
     dtype = getattr(torch, args.dtype)
     q, k, v, g, beta, A_log, dt_bias = _gated_delta_inputs((1, args.T, args.H, 64, 64), dtype, "cuda")
     results = {}
+    extra = dict(args.env)
     saved = {var: os.environ.get(var) for var in ("HORIZONSTREAM_GD_OVERLAP", "HORIZONSTREAM_GD_TRACE",
-                                                   "HORIZONSTREAM_GD_FUSED_PREPARE32")}
+                                                   "HORIZONSTREAM_GD_FUSED_PREPARE32", *extra)}
     with tempfile.TemporaryDirectory() as tmp:
         for mode in ("on", "serial", "off"):
             path = os.path.join(tmp, f"{mode}.bin")
@@ -207,6 +219,7 @@ def main(argv=None) -> None:
             os.environ["HORIZONSTREAM_GD_TRACE"] = path
             # (fp32: the traced transform is the one without the in-op preparation inside it)
             os.environ["HORIZONSTREAM_GD_FUSED_PREPARE32"] = "off"
+            os.environ.update(extra)
             try:
                 for _ in range(args.reps):
                     with torch.no_grad():
@@ -223,7 +236,7 @@ def main(argv=None) -> None:
     if args.json:
         with open(args.json, "w") as f:
             summary = {"device": torch.cuda.get_device_name(), "dtype": args.dtype, "T": args.T, "H": args.H,
-                       "modes": results}
+                       "env": extra, "modes": results}
             json.dump(summary, f, indent=2)
 
 

@@ -99,3 +99,12 @@ def test_walk_step_samples(tmp_path):
     _write(path, prep, walk[:, :4], True, 1_000_000)
     t = gd_trace.read_trace(path)
     assert t.walk_steps.shape == (heads, 0) and "walk_lag_us" not in gd_trace.summarize(t, heads=heads)
+
+
+def test_env_option():
+    # NAME=VALUE for the traced calls; anything else is refused before CUDA is looked for
+    assert gd_trace._env_setting("HORIZONSTREAM_GD_WALK_COLUMNS=32") == ("HORIZONSTREAM_GD_WALK_COLUMNS", "32")
+    assert gd_trace._env_setting("A=b=c") == ("A", "b=c") and gd_trace._env_setting("A=") == ("A", "")
+    for bad in ("NOEQUALS", "=32"):
+        with pytest.raises(SystemExit):
+            gd_trace.main(["--env", bad])
