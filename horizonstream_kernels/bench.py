@@ -601,6 +601,11 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                 # the same values)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw),
                               lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_SOLVE", "rows")))
+                # the fused walk with 32 value columns a block (two groups of 4 warps sharing the
+                # chunk's tiles: half the walk's SMs and copies; V a multiple of 32)
+                impls.append(("horizonstream (32-column walk)", call(chunk_gated_delta, fla_kw),
+                              lambda s: fits16(s) and auto_narrow(s) and s[4] % 32 == 0, 3,
+                              ("HORIZONSTREAM_GD_WALK_COLUMNS", "32")))
                 # the bf16 state passes with more copy stages in flight (where auto takes them)
                 for stages in ("3", "4"):
                     impls.append((f"horizonstream (bf16 state passes: {stages} stages)",

@@ -650,8 +650,8 @@ def _is_true(arg):
 
 def _state16_kinds(names):
     """The (kSplit, kW16) template arguments of every gd_state16_kernel launch in profiler
-    kernel names (gd_state16_kernel<kReverse, kStages, kSplit, kW16, kOut, kDirect>)."""
-    return [(_is_true(a[2]), _is_true(a[3])) for a in _template_args(names, "gd_state16_kernel", 6)]
+    kernel names (gd_state16_kernel<kReverse, kStages, kSplit, kW16, kOut, kDirect, kGroups>)."""
+    return [(_is_true(a[2]), _is_true(a[3])) for a in _template_args(names, "gd_state16_kernel", 7)]
 
 
 def _state16_fused_outputs(names):
@@ -988,6 +988,63 @@ def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "maybe")
     with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_OVERLAP must be on, off, force or serial, got 'maybe'"):
         release()
+
+
+# HORIZONSTREAM_GD_WALK_COLUMNS=32: the fused bf16 forward walk with two groups of 16 columns per
+# block (256 threads sharing one stage of the chunk's tiles). Every column's arithmetic is the
+# 16-column block's, so outputs, final states and (through the forward that keeps its scratch)
+# gradients are the same bit for bit, alone, beside the transform, after it, at 3 and 4 stages;
+# V not a multiple of 32 keeps 16-column blocks; at the release width the overlapped walk has 32
+# blocks and is traced; a bad value raises.
+def test_walk_columns_32_change_nothing(monkeypatch, tmp_path):
+    require_kernel("cuda")
+    monkeypatch.setenv("HORIZONSTREAM_GD_STATE", "bf16")
+    monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_OUTPUT", "on")
+    cu, packed = _packed(301)
+    cases = [(_inputs(1, 40, 2, 64, 32, 1.0, torch.bfloat16, seed=302), None, 2),
+             (_inputs(2, 300, 2, 64, 64, 0.5, torch.bfloat16, seed=303, gate_mode="resets"), None, 2),
+             (_inputs(1, 1500, 3, 64, 96, 0.3, torch.bfloat16, seed=304), None, 2),
+             (_inputs(1, 200, 2, 64, 48, 1.0, torch.bfloat16, seed=305), None, 1),  # (V = 48: 16 columns)
+             (packed, cu, 2)]
+
+    def forward(columns, xs, cu_in, **env):
+        return _forward_with(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_WALK_COLUMNS": columns, **env})
+
+    for xs, cu_in, groups in cases:
+        ref, names = _cuda_kernels_run(lambda: forward("16", xs, cu_in))
+        assert _state16_groups(names) == [1], names
+        for env in ({}, {"HORIZONSTREAM_GD_OVERLAP": "on"}, {"HORIZONSTREAM_GD_OVERLAP": "serial"},
+                    {"HORIZONSTREAM_GD_STATE16_STAGES": "3"},
+                    {"HORIZONSTREAM_GD_OVERLAP": "on", "HORIZONSTREAM_GD_STATE16_STAGES": "4"}):
+            got, names = _cuda_kernels_run(lambda: forward("32", xs, cu_in, **env))
+            assert _state16_groups(names) == [groups], (env, names)
+            assert all(torch.equal(a, b) for a, b in zip(got, ref)), env
+        # the forward that keeps its scratch for the backward (saved states, new_v written back)
+        with_16 = _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_WALK_COLUMNS": "16"})
+        with_32 = _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_WALK_COLUMNS": "32"})
+        for a, b in zip(with_32, with_16):
+            assert torch.equal(a, b)
+    # the release width: 16 heads × 2 column blocks, beside the transform on its flags, traced
+    if torch.cuda.get_device_properties(0).multi_processor_count > 32:
+        raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.bfloat16, torch.bfloat16, seed=306)
+        monkeypatch.setenv("HORIZONSTREAM_GD_WALK_COLUMNS", "16")
+        o16, h16 = _release_forward(raw)
+        monkeypatch.setenv("HORIZONSTREAM_GD_WALK_COLUMNS", "32")
+        chunks = -(-3000 // 64)
+        for mode in ("on", "serial", "off"):
+            monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", mode)
+            path = tmp_path / f"trace32_{mode}.bin"
+            monkeypatch.setenv("HORIZONSTREAM_GD_TRACE", str(path))
+            (o32, h32), names = _cuda_kernels_run(lambda: _release_forward(raw))
+            monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
+            assert torch.equal(o32, o16) and torch.equal(h32, h16), mode
+            assert _state16_groups(names) == [2], names
+            trace = gd_trace.read_trace(path)
+            assert trace.overlapped == (mode == "on") and trace.walk.shape == (16 * 2, 4), mode
+            _check_walk_steps(trace, chunks)
+        monkeypatch.delenv("HORIZONSTREAM_GD_OVERLAP")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_WALK_COLUMNS must be 16 or 32, got '64'"):
+        forward("64", cases[1][0], None)
 
 
 def _check_walk_steps(trace, chunks, heads=16):
@@ -1766,7 +1823,13 @@ OPERANDS = "HORIZONSTREAM_GD_SPLIT_OPERANDS"
 
 def _state16_direct(names):
     """Whether a gd_state16_kernel launch in `names` has kDirect (its sixth template argument)."""
-    return any(_is_true(a[5]) for a in _template_args(names, "gd_state16_kernel", 6))
+    return any(_is_true(a[5]) for a in _template_args(names, "gd_state16_kernel", 7))
+
+
+def _state16_groups(names):
+    """The kGroups template argument (column groups of 16 per block) of every gd_state16_kernel
+    launch in profiler kernel names."""
+    return [int(a[6]) for a in _template_args(names, "gd_state16_kernel", 7)]
 
 
 def test_fused_output32_and_direct_operands(monkeypatch):

@@ -1778,6 +1778,10 @@ bool want_output16x3() {
 static_assert(gd16::smem_bytes<false, 2, false, true, true>() + 1024 + 2 * (gdprep16::Smem::kBytes + 1024) <=
                   228 * 1024,
               "two gd_prep16 blocks beside a fused walk block");
+// (HORIZONSTREAM_GD_WALK_COLUMNS=32: one beside a 32-column walk block, and not two)
+static_assert(gd16::smem_bytes<false, 2, false, true, true, false, 2>() + 1024 + (gdprep16::Smem::kBytes + 1024) <=
+                  228 * 1024,
+              "a gd_prep16 block beside a 32-column fused walk block");
 // force: also under an injected CUDA tool (for an Nsight Systems timeline of the overlap; never
 // under Nsight Compute, which serialises kernels: the walk would trap).
 // serial (a diagnostic, HORIZONSTREAM_GD_TRACE's companion): the overlap's transform, with its
@@ -1871,6 +1875,20 @@ bool want_bwd_two_streams() {
 int state16_stages() {
   return 2 + env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_STATE16_STAGES", {"2", "3", "4"});
 }
+// HORIZONSTREAM_GD_WALK_COLUMNS = 16 (default) | 32: the value columns of one block of the fused
+// bf16 forward walk (gd_state16_kernel<kW16, kOut>'s kGroups): 32 = two groups of 4 warps (256
+// threads), each its own 16 columns as the 16-column block does them, sharing the stage (the
+// chunk's W, kdec, qe and A tiles, copied once for both). Where V is a multiple of 32; else 16.
+// Why 32 may pay: since runs 43–44 the overlapped bf16 release forward is set by the transform
+// beside the walk (span 1155 µs on the H200 against 790 alone), and the walk's 64 blocks take 64
+// SMs, on each of which the transform runs 1.72 blocks at 41 µs instead of 2.64 at 31: with 32
+// blocks the walk takes half the SMs (one transform block beside each: 84 KB + 75 KB of shared
+// memory) and copies half the bytes. Each column's arithmetic is the 16-column block's, in the
+// same order: the same states and O bit for bit. Not yet run on a GPU. Read at every forward
+// call; anything else is an error.
+int walk_column_groups() {
+  return 1 + env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_WALK_COLUMNS", {"16", "32"});
+}
 template <typename F>
 void with_state16_stages(F&& launch) {
   switch (state16_stages()) {
@@ -1892,14 +1910,15 @@ void with_state16_stages(F&& launch) {
 // with w16, sc's bf16 qe16 and A16 and a bf16 o; with split, the fp32 qe and A and an fp32 o;
 // the plan's chunk table). carveout: the kernel's preferred
 // shared-memory carveout (overlap_carveout when overlapped, else the driver's choice). trace:
-// HORIZONSTREAM_GD_TRACE's per-block record (gd_state16_kernel), or nullptr.
+// HORIZONSTREAM_GD_TRACE's per-block record (gd_state16_kernel), or nullptr. groups: the column
+// groups of 16 per block (walk_groups: 2 only for the fused bf16 forward walk, V a multiple of 32).
 template <bool kReverse>
 void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, const void* P, const void* Qm,
                     float* X, const float* Y, const float* gamma, const float* start, float* saved, float* finish,
                     bool split = false, bool w16 = false, const void* qe_out = nullptr, const void* A_out = nullptr,
                     void* o = nullptr, const unsigned char* ready = nullptr, int ready_ld = 0,
                     int carveout = cudaSharedmemCarveoutDefault, unsigned long long* trace = nullptr,
-                    bool direct = false) {
+                    bool direct = false, int groups = 1) {
   TORCH_CHECK(!direct || (split && !kReverse),
               "chunk_gated_delta: internal error: the direct operands are the split forward pass's");
   TORCH_CHECK(!(split && w16), "chunk_gated_delta: internal error: the split state pass takes fp32 W and kdec");
@@ -1908,35 +1927,46 @@ void launch_state16(const Plan& plan, int64_t H, int64_t V, cudaStream_t on, con
               "chunk_gated_delta: internal error: the fused output needs the bf16-W or split forward pass");
   TORCH_CHECK(ready == nullptr || (!kReverse && (fused || split)),
               "chunk_gated_delta: internal error: the overlapped walk is the fused or the split forward one");
-  const dim3 grid(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / gd16::kCols));
-  auto launch = [&](auto stages, auto split_tag, auto w16_tag, auto out_tag, auto direct_tag) {
+  TORCH_CHECK(groups == 1 || (groups == 2 && w16 && fused && !kReverse && V % (2 * gd16::kCols) == 0),
+              "chunk_gated_delta: internal error: two column groups are the fused bf16 forward walk's, V a "
+              "multiple of 32");
+  const dim3 grid(static_cast<unsigned>(plan.n_seqs * H), static_cast<unsigned>(V / (gd16::kCols * groups)));
+  auto launch = [&](auto stages, auto split_tag, auto w16_tag, auto out_tag, auto direct_tag, auto groups_tag) {
     constexpr int kS = decltype(stages)::value;
     constexpr bool kSplit = decltype(split_tag)::value, kW16 = decltype(w16_tag)::value;
     constexpr bool kOut = decltype(out_tag)::value && !kReverse;
     constexpr bool kDirect = decltype(direct_tag)::value && kSplit && !kReverse;
-    constexpr size_t bytes = gd16::smem_bytes<kReverse, kS, kSplit, kW16, kOut, kDirect>();
-    allow_smem(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect>, bytes);
-    prefer_carveout(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect>, carveout);
-    gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect><<<grid, gd16::kNT, bytes, on>>>(
+    constexpr int kG = decltype(groups_tag)::value;
+    constexpr size_t bytes = gd16::smem_bytes<kReverse, kS, kSplit, kW16, kOut, kDirect, kG>();
+    allow_smem(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect, kG>, bytes);
+    prefer_carveout(gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect, kG>, carveout);
+    gd16::gd_state16_kernel<kReverse, kS, kSplit, kW16, kOut, kDirect, kG><<<grid, gd16::kNT * kG, bytes, on>>>(
         P, Qm, X, Y, gamma, plan.seqs.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), start, saved,
         finish, qe_out, A_out, kOut ? plan.chunks.data_ptr<int64_t>() : nullptr, o, ready, ready_ld, trace);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
+  // (the template flags as tags: kYes / kNo; one column group, or two for the fused bf16 walk)
+  constexpr std::true_type kYes{};
+  constexpr std::false_type kNo{};
+  constexpr std::integral_constant<int, 1> kOneGroup{};
+  constexpr std::integral_constant<int, 2> kTwoGroups{};
   with_state16_stages([&](auto stages) {
     if (split && fused && direct) {
-      if constexpr (!kReverse) launch(stages, std::true_type{}, std::false_type{}, std::true_type{}, std::true_type{});
+      if constexpr (!kReverse) launch(stages, kYes, kNo, kYes, kYes, kOneGroup);
     } else if (split && fused) {
-      if constexpr (!kReverse) launch(stages, std::true_type{}, std::false_type{}, std::true_type{}, std::false_type{});
+      if constexpr (!kReverse) launch(stages, kYes, kNo, kYes, kNo, kOneGroup);
     } else if (split && direct) {
-      if constexpr (!kReverse) launch(stages, std::true_type{}, std::false_type{}, std::false_type{}, std::true_type{});
+      if constexpr (!kReverse) launch(stages, kYes, kNo, kNo, kYes, kOneGroup);
     } else if (split) {
-      launch(stages, std::true_type{}, std::false_type{}, std::false_type{}, std::false_type{});
+      launch(stages, kYes, kNo, kNo, kNo, kOneGroup);
+    } else if (w16 && fused && groups == 2) {
+      if constexpr (!kReverse) launch(stages, kNo, kYes, kYes, kNo, kTwoGroups);
     } else if (w16 && fused) {
-      if constexpr (!kReverse) launch(stages, std::false_type{}, std::true_type{}, std::true_type{}, std::false_type{});
+      if constexpr (!kReverse) launch(stages, kNo, kYes, kYes, kNo, kOneGroup);
     } else if (w16) {
-      launch(stages, std::false_type{}, std::true_type{}, std::false_type{}, std::false_type{});
+      launch(stages, kNo, kYes, kNo, kNo, kOneGroup);
     } else {
-      launch(stages, std::false_type{}, std::false_type{}, std::false_type{}, std::false_type{});
+      launch(stages, kNo, kNo, kNo, kNo, kOneGroup);
     }
   });
 }
@@ -2100,6 +2130,10 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool bf16_wk_fits =
       std::is_same<T, at::BFloat16>::value && which == PrepKernel::kBf16 && use16 && reverse16_fits;
   const bool fused = bf16_wk_fits && fused_wanted && (!for_backward || saving);
+  // the fused walk's column groups per block (HORIZONSTREAM_GD_WALK_COLUMNS, read at every call)
+  const int groups_wanted = walk_column_groups();
+  const int walk_groups = fused && V % (2 * gd16::kCols) == 0 ? groups_wanted : 1;
+  const int64_t walk_blocks = plan.n_seqs * H * (V / (gd16::kCols * walk_groups));
   // the split walk's fused output (fp32 inputs, HORIZONSTREAM_GD_FUSED_OUTPUT32): qe and A stay
   // fp32 (the walk reads them from L2), no saved states unless saving
   const bool fused32_wanted = fused_o != nullptr && want_fused_output32();
@@ -2161,7 +2195,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   at::Tensor prep_trace, walk_trace;
   if (tracing) {
     prep_trace = at::zeros({C * H, 9}, q.options().dtype(at::kLong));
-    walk_trace = at::zeros({plan.n_seqs * H * (V / gd16::kCols), gd16::kWalkTraceWidth}, q.options().dtype(at::kLong));
+    walk_trace = at::zeros({walk_blocks, gd16::kWalkTraceWidth}, q.options().dtype(at::kLong));
   }
   auto trace_ptr = [](at::Tensor& x) {
     return x.defined() ? reinterpret_cast<unsigned long long*>(x.data_ptr<int64_t>()) : nullptr;
@@ -2193,7 +2227,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
                           fused ? static_cast<const void*>(bf16_ptr(sc.qe16)) : fused32 ? sc.qe.data_ptr() : nullptr,
                           fused ? static_cast<const void*>(bf16_ptr(sc.A16)) : fused32 ? sc.A.data_ptr() : nullptr,
                           fused || fused32 ? fused_o->data_ptr() : nullptr, ready, ready_ld, carveout,
-                          trace_ptr(walk_trace), split_direct_wanted && !std::is_same<T, at::BFloat16>::value);
+                          trace_ptr(walk_trace), split_direct_wanted && !std::is_same<T, at::BFloat16>::value,
+                          walk_groups);
   };
   // f(kernel, gate): gd_prep16's instantiation for these inputs (the fp32 log decay, or with
   // `prepared` the raw bf16 or fp32 gate) and its gate pointer (bf16 inputs only)
@@ -2232,7 +2267,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   const bool split_overlap = overlap32_wanted && std::is_same<T, float>::value && use16 &&
                              which == PrepKernel::kCompact && !sc.bf16_wk() && state16_stages() == 2;
   bool overlap = overlap_choice != Overlap::kOff && (fused || split_overlap) && C > 0 &&
-                 plan.n_seqs * H * (V / gd16::kCols) < sm_count(q.device().index()) && after_prep == nullptr;
+                 walk_blocks < sm_count(q.device().index()) && after_prep == nullptr;
   if (overlap && !serial) {
     const char* blocking = std::getenv("CUDA_LAUNCH_BLOCKING");
     const char* injected = std::getenv("CUDA_INJECTION64_PATH");

@@ -138,10 +138,11 @@ constexpr int stage_floats() {
   return wk_floats<kW16>() + (kStagedOut ? 0 : kC * kCols) + kC + (kReverse ? kC * kCols : 0) +
          (kStagedOut ? wk_floats<true>() : 0);
 }
-template <bool kReverse, int kStages, bool kSplit = false, bool kW16 = false, bool kOut = false, bool kDirect = false>
+template <bool kReverse, int kStages, bool kSplit = false, bool kW16 = false, bool kOut = false, bool kDirect = false,
+          int kGroups = 1>
 constexpr size_t smem_bytes() {
   const size_t tiles = kDirect ? 2 * sizeof(E) * 2 * kC * kLdN
-                               : (kW16 ? sizeof(E) * 2 * kC * kLdN : (kSplit ? 2 : 1) * kTiles16);
+                               : (kW16 ? kGroups * sizeof(E) * 2 * kC * kLdN : (kSplit ? 2 : 1) * kTiles16);
   return sizeof(float) * kStages * stage_floats<kReverse, kW16, kOut, kDirect>() + tiles;
 }
 static_assert(smem_bytes<false, 4, false, true, true>() <= 227 * 1024, "four fused-output stages fit one SM's shared memory");
@@ -321,8 +322,8 @@ __device__ __forceinline__ void wait_group() {
 constexpr int kWalkTraceSteps = 60;                  // step samples (every 16th step)
 constexpr int kWalkTraceWidth = 4 + kWalkTraceSteps;  // int64 values per walk block's record
 template <bool kReverse = false, int kStages = 2, bool kSplit = false, bool kW16 = false, bool kOut = false,
-          bool kDirect = false>
-__global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict__ P_, const void* __restrict__ Qm_,
+          bool kDirect = false, int kGroups = 1>
+__global__ void __launch_bounds__(kNT * kGroups) gd_state16_kernel(const void* __restrict__ P_, const void* __restrict__ Qm_,
                                                          float* X, const float* __restrict__ Y,
                                                          const float* __restrict__ gamma,
                                                          const int64_t* __restrict__ seqs, int H, int V,
@@ -340,6 +341,10 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   static_assert(!kDirect || (kSplit && !kReverse), "the direct operands are the split forward pass's form");
   constexpr bool kUReg = kOut16 || kDirect;  // U a step ahead in registers, not in the stage
   constexpr int kLoT = lo_offset<kDirect>();  // the lo halves of the bf16 tiles
+  // kGroups (HORIZONSTREAM_GD_WALK_COLUMNS): column groups of 16 per block, each of 4 warps
+  static_assert(kGroups == 1 || (kGroups == 2 && kOut16), "two column groups: the fused bf16 forward walk only");
+  constexpr int kThreads = kNT * kGroups;
+  const int grp = kGroups > 1 ? static_cast<int>(threadIdx.x) / kNT : 0;  // this thread's column group
   const E* qe16 = static_cast<const E*>(qe_);
   const E* A16 = static_cast<const E*>(A_);
   E* o = static_cast<E*>(o_);
@@ -352,7 +357,8 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   float* stage_base = reinterpret_cast<float*>(smem);
   E* sW = reinterpret_cast<E*>(stage_base + kStages * kStage);  // (kW16, kDirect: unused)
   E* sKd = sW + kC * kLdK;
-  E* sS = kW16 || kDirect ? sW : sKd + kC * kLdK;
+  // (kGroups: each group's S16 and nv16, one after the other)
+  E* sS = (kW16 || kDirect ? sW : sKd + kC * kLdK) + (kW16 ? grp * 2 * kC * kLdN : 0);
   E* sN = sS + kC * kLdN;
   auto st_w = [&](int st) { return stage_base + st * kStage; };
   auto st_k = [&](int st) { return st_w(st) + (kDirect ? kC * kLdWd : wk_floats<kW16>() / 2); };
@@ -365,8 +371,9 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   auto st_a16 = [&](int st) { return st_q16(st) + kC * kLdK; };
 
   const int nh = blockIdx.x, n = nh / H, h = nh % H;
-  const int v0 = blockIdx.y * kCols;
-  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, g = lane >> 2, t = lane & 3;
+  const int v0 = kGroups > 1 ? (blockIdx.y * kGroups + grp) * kCols : blockIdx.y * kCols;  // this group's first column
+  const int lane = threadIdx.x % 32, g = lane >> 2, t = lane & 3;
+  const int warp = kGroups > 1 ? (threadIdx.x / 32) % kWarps : threadIdx.x / 32;  // (within the group)
   const int64_t KV = static_cast<int64_t>(kC) * V;
   const int64_t first = seqs[2 * n], count = seqs[2 * n + 1];
 
@@ -400,9 +407,10 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
   // pass): source offset 8 threadIdx.x + 1024 r values, destination in the [64][72] slot
   // cp_dst + 2304 r bytes. Loop-invariant, so a step's copies are 16 cp.async at fixed offsets
   // from 4 chunk bases instead of a generic loop's index arithmetic (~180 instructions a step,
-  // on the walk's one warp per scheduler: Nsight Compute, run 20)
-  static_assert(!kW16 || kC * kC / 8 % kNT == 0, "whole passes of 16-byte pieces");
-  constexpr int kCopyPasses = kC * kC / 8 / kNT, kPassRows = kNT / (kC / 8);
+  // on the walk's one warp per scheduler: Nsight Compute, run 20). kGroups = 2: 256 threads, 32
+  // rows a pass, 2 passes (the groups share the chunk's tiles)
+  static_assert(!kW16 || kC * kC / 8 % kThreads == 0, "whole passes of 16-byte pieces");
+  constexpr int kCopyPasses = kC * kC / 8 / kThreads, kPassRows = kThreads / (kC / 8);
   const uint32_t cp_dst = m16::smem_addr(stage_base) +
                           static_cast<uint32_t>(sizeof(E) * ((threadIdx.x / (kC / 8)) * kLdK + 8 * (threadIdx.x % (kC / 8))));
   auto prefetch = [&](int64_t it, int st) {
@@ -419,11 +427,11 @@ __global__ void __launch_bounds__(kNT) gd_state16_kernel(const void* __restrict_
 #pragma unroll
       for (int r = 0; r < kCopyPasses; ++r) {
         constexpr uint32_t kPass = sizeof(E) * kPassRows * kLdK;
-        cp16_at(dst + r * kPass, w + r * kNT * 8);
-        cp16_at(dst + kToK + r * kPass, kd + r * kNT * 8);
+        cp16_at(dst + r * kPass, w + r * kThreads * 8);
+        cp16_at(dst + kToK + r * kPass, kd + r * kThreads * 8);
         if constexpr (kOut16) {
-          cp16_at(dst + kToQ + r * kPass, qe16 + at + r * kNT * 8);
-          cp16_at(dst + kToA + r * kPass, A16 + at + r * kNT * 8);
+          cp16_at(dst + kToQ + r * kPass, qe16 + at + r * kThreads * 8);
+          cp16_at(dst + kToA + r * kPass, A16 + at + r * kThreads * 8);
         }
       }
     } else {
