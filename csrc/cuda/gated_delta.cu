@@ -1884,8 +1884,10 @@ int state16_stages() {
 // SMs, on each of which the transform runs 1.72 blocks at 41 µs instead of 2.64 at 31: with 32
 // blocks the walk takes half the SMs (one transform block beside each: 84 KB + 75 KB of shared
 // memory) and copies half the bytes. Each column's arithmetic is the 16-column block's, in the
-// same order: the same states and O bit for bit. Not yet run on a GPU. Read at every forward
-// call; anything else is an error.
+// same order: the same states and O bit for bit. Run 46 (H100, bf16 release forward): 1.200 →
+// 1.806 ms, slower: the transform's span fell as expected (1156 → 1089 µs), but with 8 warps a
+// block the walk's step beside it grew to 2.0–2.3 µs a chunk and the walk set the end again.
+// Read at every forward call; anything else is an error.
 int walk_column_groups() {
   return 1 + env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_WALK_COLUMNS", {"16", "32"});
 }
