@@ -182,11 +182,17 @@ def _print(mode: str, s: dict) -> None:
         print(f"   the walk reaches a chunk this many µs after its transform block ended: {lags}{pace}")
 
 
+# the variables gd_trace sets itself for each mode (an --env of one would mislabel the modes)
+_OWN_ENV = ("HORIZONSTREAM_GD_OVERLAP", "HORIZONSTREAM_GD_TRACE", "HORIZONSTREAM_GD_FUSED_PREPARE32")
+
+
 def _env_setting(text: str) -> tuple[str, str]:
     """--env's NAME=VALUE as (NAME, VALUE)."""
     name, sep, value = text.partition("=")
     if not sep or not name:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    if name in _OWN_ENV:
+        raise argparse.ArgumentTypeError(f"{name} is set by gd_trace itself, for each mode")
     return name, value
 
 
@@ -210,8 +216,7 @@ def main(argv=None) -> None:
     q, k, v, g, beta, A_log, dt_bias = _gated_delta_inputs((1, args.T, args.H, 64, 64), dtype, "cuda")
     results = {}
     extra = dict(args.env)
-    saved = {var: os.environ.get(var) for var in ("HORIZONSTREAM_GD_OVERLAP", "HORIZONSTREAM_GD_TRACE",
-                                                   "HORIZONSTREAM_GD_FUSED_PREPARE32", *extra)}
+    saved = {var: os.environ.get(var) for var in (*_OWN_ENV, *extra)}
     with tempfile.TemporaryDirectory() as tmp:
         for mode in ("on", "serial", "off"):
             path = os.path.join(tmp, f"{mode}.bin")

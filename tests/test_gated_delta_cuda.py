@@ -656,7 +656,7 @@ def _state16_kinds(names):
 
 def _state16_fused_outputs(names):
     """The kOut template argument of every gd_state16_kernel launch in profiler kernel names
-    (gd_state16_kernel<kReverse, kStages, kSplit, kW16, kOut>)."""
+    (gd_state16_kernel<kReverse, kStages, kSplit, kW16, kOut, kDirect, kGroups>)."""
     return [m.group(1).split(",")[4].strip() in ("true", "1")
             for m in (re.search(r"gd_state16_kernel<([^>]*)>", n) for n in names) if m]
 
@@ -1019,9 +1019,14 @@ def test_walk_columns_32_change_nothing(monkeypatch, tmp_path):
             got, names = _cuda_kernels_run(lambda: forward("32", xs, cu_in, **env))
             assert _state16_groups(names) == [groups], (env, names)
             assert all(torch.equal(a, b) for a, b in zip(got, ref)), env
-        # the forward that keeps its scratch for the backward (saved states, new_v written back)
-        with_16 = _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_WALK_COLUMNS": "16"})
-        with_32 = _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_WALK_COLUMNS": "32"})
+        # with gradients: the forward that keeps its scratch for the backward (saved states, new_v
+        # written back; not for the pack, whose sequences average under 512 tokens: there the
+        # recomputing pair, whose forward walk is never the fused one)
+        saving = {"HORIZONSTREAM_GD_SAVE_SCRATCH": "on"}
+        with_16 = _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_WALK_COLUMNS": "16", **saving})
+        with_32, names = _cuda_kernels_run(lambda: _outputs_and_grads(
+            monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_WALK_COLUMNS": "32", **saving}))
+        assert (2 in _state16_groups(names)) == (groups == 2 and cu_in is None), names
         for a, b in zip(with_32, with_16):
             assert torch.equal(a, b)
     # the release width: 16 heads × 2 column blocks, beside the transform on its flags, traced

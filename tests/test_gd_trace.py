@@ -105,6 +105,6 @@ def test_env_option():
     # NAME=VALUE for the traced calls; anything else is refused before CUDA is looked for
     assert gd_trace._env_setting("HORIZONSTREAM_GD_WALK_COLUMNS=32") == ("HORIZONSTREAM_GD_WALK_COLUMNS", "32")
     assert gd_trace._env_setting("A=b=c") == ("A", "b=c") and gd_trace._env_setting("A=") == ("A", "")
-    for bad in ("NOEQUALS", "=32"):
+    for bad in ("NOEQUALS", "=32", "HORIZONSTREAM_GD_OVERLAP=off"):
         with pytest.raises(SystemExit):
             gd_trace.main(["--env", bad])
