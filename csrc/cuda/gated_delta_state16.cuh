@@ -371,9 +371,11 @@ __global__ void __launch_bounds__(kNT * kGroups) gd_state16_kernel(const void* _
   auto st_a16 = [&](int st) { return st_q16(st) + kC * kLdK; };
 
   const int nh = blockIdx.x, n = nh / H, h = nh % H;
-  const int v0 = kGroups > 1 ? (blockIdx.y * kGroups + grp) * kCols : blockIdx.y * kCols;  // this group's first column
+  // this group's first column and the warp within the group (for one group the plain expressions,
+  // which keep its SASS that of the runs 43–44 tested: the general ones alter its register use)
+  const int v0 = kGroups > 1 ? (blockIdx.y * kGroups + grp) * kCols : blockIdx.y * kCols;
   const int lane = threadIdx.x % 32, g = lane >> 2, t = lane & 3;
-  const int warp = kGroups > 1 ? (threadIdx.x / 32) % kWarps : threadIdx.x / 32;  // (within the group)
+  const int warp = kGroups > 1 ? (threadIdx.x / 32) % kWarps : threadIdx.x / 32;
   const int64_t KV = static_cast<int64_t>(kC) * V;
   const int64_t first = seqs[2 * n], count = seqs[2 * n + 1];
 
