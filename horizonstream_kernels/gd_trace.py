@@ -33,6 +33,8 @@ import torch
 
 MAGIC = 0x48534754
 PREP_PHASES = ("loads + scan", "pair products", "solve", "W and U", "flag")
+# the transform's forms of the solve, by the value in bits 32–33 of a record's SM word
+SOLVE_FORMS = ("rows", "tiled", "mma")
 # a walk block's record: 4 values, then the timer at every 16th step (gd16::kWalkTraceSteps)
 WALK_STEP_SAMPLES = 60
 WALK_STEP_STRIDE = 16
@@ -43,6 +45,7 @@ class Trace:
     """One traced forward. prep: [C·H, 8] int64 per transform block (SM, start ns, end ns, the
     cycles of PREP_PHASES; the file has the SM's cycle counter at the phases' bounds);
     prep_tiled: [C·H] bool, whether the block solved by register tiles (HORIZONSTREAM_GD_SOLVE);
+    prep_solve: [C·H] int64, the block's form of the solve (SOLVE_FORMS: 0 rows, 1 tiled, 2 mma);
     walk: [blocks, 4] int64 per walk block (SM, start ns, end ns, cycles polling flags);
     walk_steps: [blocks, WALK_STEP_SAMPLES] int64, the global ns timer at the top of the walk's
     steps 0, 16, 32, … (0 where a block has fewer steps; [blocks, 0] in files written before the
@@ -56,6 +59,7 @@ class Trace:
     overlapped: bool
     clock_khz: int
     walk_steps: torch.Tensor = None
+    prep_solve: torch.Tensor = None
 
 
 def read_trace(path) -> Trace:
@@ -76,10 +80,11 @@ def read_trace(path) -> Trace:
     width = sizes[data.numel()]
     raw = data[5:5 + 9 * n_prep].view(n_prep, 9)
     sm = raw[:, :1] & 0xFFFFFFFF
-    tiled = (raw[:, 0] >> 32) & 1 == 1
+    solve = (raw[:, 0] >> 32) & 3  # (gdprep16::kSolve*; the fp32 transforms set bit 32 alone, tiled)
+    tiled = solve == 1
     prep = torch.cat([sm, raw[:, 1:3], raw[:, 4:] - raw[:, 3:-1]], dim=1)  # cycle counter → phase cycles
     records = data[5 + 9 * n_prep:].view(n_walk, width)
-    return Trace(prep, tiled, records[:, :4].clone(), bool(overlapped), khz, records[:, 4:].clone())
+    return Trace(prep, tiled, records[:, :4].clone(), bool(overlapped), khz, records[:, 4:].clone(), solve.clone())
 
 
 def summarize(trace: Trace, heads: int | None = None) -> dict:

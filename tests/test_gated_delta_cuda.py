@@ -978,6 +978,7 @@ def test_overlapped_walk_at_the_release_width(monkeypatch, tmp_path):
     for choice in ("rows", "tiled"):
         monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", choice)
         assert (traced_release(choice).prep_tiled == (choice == "tiled")).all(), choice
+    monkeypatch.delenv("HORIZONSTREAM_GD_SOLVE")
     for var, bad in (("HORIZONSTREAM_GD_SOLVE", "blocks"), ("HORIZONSTREAM_GD_CARVEOUT", "most")):
         monkeypatch.setenv(var, bad)
         with pytest.raises(RuntimeError, match=f"{var} must be"):
@@ -1020,13 +1021,13 @@ def test_walk_columns_32_change_nothing(monkeypatch, tmp_path):
             assert _state16_groups(names) == [groups], (env, names)
             assert all(torch.equal(a, b) for a, b in zip(got, ref)), env
         # with gradients: the forward that keeps its scratch for the backward (saved states, new_v
-        # written back; not for the pack, whose sequences average under 512 tokens: there the
-        # recomputing pair, whose forward walk is never the fused one)
+        # written back; for the pack, whose sequences average under 512 tokens, the recomputing
+        # pair, whose forward is the fused walk too under GD_FUSED_OUTPUT=on, as run 47 showed)
         saving = {"HORIZONSTREAM_GD_SAVE_SCRATCH": "on"}
         with_16 = _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_WALK_COLUMNS": "16", **saving})
         with_32, names = _cuda_kernels_run(lambda: _outputs_and_grads(
             monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_WALK_COLUMNS": "32", **saving}))
-        assert (2 in _state16_groups(names)) == (groups == 2 and cu_in is None), names
+        assert (2 in _state16_groups(names)) == (groups == 2), names
         for a, b in zip(with_32, with_16):
             assert torch.equal(a, b)
     # the release width: 16 heads × 2 column blocks, beside the transform on its flags, traced
@@ -1203,9 +1204,9 @@ def test_fused_prepare_forward_is_the_two_op_forward(monkeypatch, l2norm, gate, 
     for xs, cu_in in ((dense, None), (packed, cu)):
         on, off = kernels("on", xs, cu_in), kernels("off", xs, cu_in)
         assert kernels("", xs, cu_in) == on  # unset: the default, on
-        assert any("gd_prep16_kernel" in n and "true>" in n for n in on), on
-        assert not any("prepare_kernel" in n for n in on), on
-        assert any("prepare_kernel" in n for n in off) and not any("true>" in n and "gd_prep16" in n for n in off)
+        # (kPrepared: gd_prep16_kernel's second template argument)
+        assert True in _prep16_prepared(on) and not any("prepare_kernel" in n for n in on), on
+        assert any("prepare_kernel" in n for n in off) and True not in _prep16_prepared(off), off
     monkeypatch.setenv("HORIZONSTREAM_GD_PREP", "fp64")
     forced = kernels("on", dense)
     assert any("prepare_kernel" in n for n in forced) and not any("gd_prep16" in n for n in forced), forced
@@ -2182,5 +2183,124 @@ def test_tiled_solve_is_the_row_solve(monkeypatch, dtype, prep):
     o1, h1 = _release_forward(raw)
     assert torch.equal(o0, o1) and torch.equal(h0_, h1)
     monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "blocks")
-    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_SOLVE must be auto, tiled or rows, got 'blocks'"):
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_SOLVE must be auto, tiled, rows or mma, got 'blocks'"):
         _release_forward(raw)
+
+
+# HORIZONSTREAM_GD_SOLVE=mma (opt-in): gd_prep16's off-diagonal blocks of the solve on tensor cores
+# (3xTF32 products, fp32 accumulation), so not the row solve's bits: every output and gradient
+# within the bf16 bounds of the fp64 recurrence, and close to the row solve's (a few bf16 roundings
+# of W, U and the outputs may go the other way: far inside the bounds), through the plain and the
+# exact (reset gates) paths, a packed batch, the overlapped fused forward and the saved scratch;
+# the traced release forward runs the mma form; the other transforms (fp32, fp16 inputs) keep
+# the tiled solve there, bit for bit.
+MMA_CLOSE = 2e-3
+
+
+def test_mma_solve(monkeypatch, tmp_path):
+    require_kernel("cuda")
+    monkeypatch.delenv("HORIZONSTREAM_GD_PREP", raising=False)
+    cu, packed = _packed(121)
+    cases = [(_inputs(2, 300, 2, 64, 64, 1.0, torch.bfloat16, seed=122), None),
+             (_inputs(1, 500, 3, 64, 32, 0.5, torch.bfloat16, seed=123, gate_mode="resets"), None),
+             (_inputs(1, 400, 2, 64, 64, 8.0, torch.bfloat16, seed=124), None),
+             (packed, cu)]
+    for xs, cu_in in cases:
+        for env in ({}, {"HORIZONSTREAM_GD_FUSED_OUTPUT": "on", "HORIZONSTREAM_GD_OVERLAP": "on"},
+                    {"HORIZONSTREAM_GD_SAVE_SCRATCH": "on"}):
+            rows = _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": "rows", **env})
+            mma, names = _cuda_kernels_run(
+                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": "mma", **env}))
+            assert any("gd_prep16_kernel" in n for n in names), names
+            for i, (a, b) in enumerate(zip(rows, mma)):
+                assert torch.isfinite(b).all(), (i, env)
+                assert rel_err(b, a) < MMA_CLOSE, (i, env, rel_err(b, a))
+        with monkeypatch.context() as mp:
+            mp.setenv("HORIZONSTREAM_GD_SOLVE", "mma")
+            _check(torch.bfloat16, *xs, cu=cu_in)
+    # the release forward (the fused preparation, the overlap where the GPU has the SMs), traced
+    raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.bfloat16, torch.bfloat16, seed=125)
+    monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "rows")
+    o0, h0_ = _release_forward(raw)
+    monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "mma")
+    o1, h1 = _release_forward(raw)
+    assert rel_err(o1, o0) < MMA_CLOSE and rel_err(h1, h0_) < MMA_CLOSE
+    path = tmp_path / "trace_mma.bin"
+    monkeypatch.setenv("HORIZONSTREAM_GD_TRACE", str(path))
+    o2, h2 = _release_forward(raw)
+    monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
+    assert torch.equal(o2, o1) and torch.equal(h2, h1)
+    assert (gd_trace.read_trace(path).prep_solve == 2).all()
+    # fp32 and fp16 inputs: mma is the tiled solve there
+    for dtype in (torch.float32, torch.float16):
+        xs = _inputs(1, 300, 2, 64, 64, 1.0, dtype, seed=126)
+        tiled = _outputs_and_grads(monkeypatch, xs, None, {"HORIZONSTREAM_GD_SOLVE": "tiled"})
+        mma = _outputs_and_grads(monkeypatch, xs, None, {"HORIZONSTREAM_GD_SOLVE": "mma"})
+        for a, b in zip(tiled, mma):
+            assert torch.equal(a, b), dtype
+
+
+def _prep16_args(names):
+    """The template arguments of every gd_prep16_kernel launch in `names` (lists of strings)."""
+    return [[a.strip() for a in m.group(1).split(",")] for n in names
+            for m in [re.search(r"gd_prep16_kernel<([^>]*)>", n)] if m]
+
+
+def _prep16_prepared(names):
+    """The kPrepared template argument (the second) of every gd_prep16_kernel launch in `names`."""
+    return {args[1] == "true" for args in _prep16_args(names)}
+
+
+def _prep16_slims(names):
+    """The kSlim template argument (the last) of every gd_prep16_kernel launch in `names`."""
+    return {args[-1] == "true" for args in _prep16_args(names)}
+
+
+# HORIZONSTREAM_GD_PREP16_BLOCKS=4 (opt-in): gd_prep16 in 56.6 KB and ≤ 128 registers (4 blocks per
+# SM), the solve's level-2 X parked in Tinv's upper triangle: the mma solve's arithmetic at other
+# addresses, so every output and gradient is the 3-block kernel's under HORIZONSTREAM_GD_SOLVE=mma,
+# bit for bit (plain, resets, packed; overlapped fused; saved scratch, whose backward reads the
+# copied Tinv with its upper triangle zeroed again; the release forward, traced); with 4 the solve
+# must be auto or mma, and other values raise before anything launches.
+def test_prep16_four_blocks(monkeypatch, tmp_path):
+    require_kernel("cuda")
+    monkeypatch.delenv("HORIZONSTREAM_GD_PREP", raising=False)
+    cu, packed = _packed(131)
+    cases = [(_inputs(2, 300, 2, 64, 64, 1.0, torch.bfloat16, seed=132), None),
+             (_inputs(1, 500, 3, 64, 32, 0.5, torch.bfloat16, seed=133, gate_mode="resets"), None),
+             (packed, cu)]
+    for xs, cu_in in cases:
+        for env in ({}, {"HORIZONSTREAM_GD_FUSED_OUTPUT": "on", "HORIZONSTREAM_GD_OVERLAP": "on"},
+                    {"HORIZONSTREAM_GD_SAVE_SCRATCH": "on"}):
+            three, names3 = _cuda_kernels_run(
+                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": "mma", **env}))
+            four, names4 = _cuda_kernels_run(
+                lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_PREP16_BLOCKS": "4", **env}))
+            assert _prep16_slims(names3) == {False} and _prep16_slims(names4) == {True}, (names3, names4)
+            for i, (a, b) in enumerate(zip(three, four)):
+                assert torch.equal(a, b), (i, env)
+    raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.bfloat16, torch.bfloat16, seed=134)
+    monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "mma")
+    o0, h0_ = _release_forward(raw)
+    monkeypatch.delenv("HORIZONSTREAM_GD_SOLVE")
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP16_BLOCKS", "4")
+    o1, h1 = _release_forward(raw)
+    assert torch.equal(o1, o0) and torch.equal(h1, h0_)
+    path = tmp_path / "trace_slim.bin"
+    monkeypatch.setenv("HORIZONSTREAM_GD_TRACE", str(path))
+    o2, h2 = _release_forward(raw)
+    monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
+    assert torch.equal(o2, o0) and torch.equal(h2, h0_)
+    assert (gd_trace.read_trace(path).prep_solve == 2).all()
+    monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
+    for solve in ("rows", "tiled"):
+        monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", solve)
+        with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREP16_BLOCKS=4 takes the mma solve"):
+            _release_forward(raw)
+    monkeypatch.delenv("HORIZONSTREAM_GD_SOLVE")
+    monkeypatch.setenv("HORIZONSTREAM_GD_PREP16_BLOCKS", "5")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREP16_BLOCKS must be 3 or 4, got '5'"):
+        _release_forward(raw)
+    monkeypatch.delenv("HORIZONSTREAM_GD_PREP16_BLOCKS")
+    o3, h3 = _release_forward(raw)  # (the calls after the errors run)
+    assert torch.isfinite(o3).all() and torch.isfinite(h3).all()

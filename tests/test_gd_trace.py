@@ -7,14 +7,17 @@ import torch
 from horizonstream_kernels import gd_trace
 
 
-def _write(path, prep, walk, overlapped, khz, magic=gd_trace.MAGIC, extra=0, tiled=None):
+def _write(path, prep, walk, overlapped, khz, magic=gd_trace.MAGIC, extra=0, tiled=None, solve=None):
     """prep as read_trace returns it (phase cycles); the file holds the cycle counter at the
-    phases' bounds (from an arbitrary origin), and the tiled-solve bit above the SM."""
+    phases' bounds (from an arbitrary origin), and the tiled-solve bit (or the solve's form,
+    `solve`: gd_trace.SOLVE_FORMS' index) above the SM."""
     header = torch.tensor([magic, prep.shape[0], walk.shape[0], int(overlapped), khz], dtype=torch.int64)
     counter = torch.cat([torch.full((prep.shape[0], 1), 12345, dtype=torch.int64), prep[:, 3:]], dim=1).cumsum(1)
     raw = torch.cat([prep[:, :3], counter], dim=1)
     if tiled is not None:
         raw[:, 0] |= tiled.long() << 32
+    if solve is not None:
+        raw[:, 0] |= solve.long() << 32
     data = torch.cat([header, raw.reshape(-1), walk.reshape(-1), torch.zeros(extra, dtype=torch.int64)])
     path.write_bytes(data.numpy().tobytes())
 
@@ -108,3 +111,15 @@ def test_env_option():
     for bad in ("NOEQUALS", "=32", "HORIZONSTREAM_GD_OVERLAP=off"):
         with pytest.raises(SystemExit):
             gd_trace.main(["--env", bad])
+
+
+def test_solve_forms(tmp_path):
+    """Bits 32-33 of the SM word: the transform's form of the solve (rows, tiled, mma), the SM below."""
+    prep = torch.tensor([[3, 1000, 2000, 1, 1, 1, 1, 1]] * 3, dtype=torch.int64)
+    walk = torch.tensor([[0, 500, 3000, 10]], dtype=torch.int64)
+    path = tmp_path / "t.bin"
+    _write(path, prep, walk, False, 1_000_000, solve=torch.tensor([0, 1, 2]))
+    t = gd_trace.read_trace(path)
+    assert t.prep_solve.tolist() == [0, 1, 2] and t.prep_tiled.tolist() == [False, True, False]
+    assert t.prep[:, 0].tolist() == [3, 3, 3]
+    assert [gd_trace.SOLVE_FORMS[i] for i in t.prep_solve.tolist()] == ["rows", "tiled", "mma"]

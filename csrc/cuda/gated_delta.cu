@@ -1778,6 +1778,9 @@ bool want_output16x3() {
 static_assert(gd16::smem_bytes<false, 2, false, true, true>() + 1024 + 2 * (gdprep16::Smem::kBytes + 1024) <=
                   228 * 1024,
               "two gd_prep16 blocks beside a fused walk block");
+static_assert(gd16::smem_bytes<false, 2, false, true, true>() + 1024 + 2 * (gdprep16::SmemSlim::kBytes + 1024) <=
+                  228 * 1024,
+              "two slim gd_prep16 blocks beside a fused walk block (not three: 80.4 + 3 × 57.6 KB)");
 // (HORIZONSTREAM_GD_WALK_COLUMNS=32: one beside a 32-column walk block, and not two)
 static_assert(gd16::smem_bytes<false, 2, false, true, true, false, 2>() + 1024 + (gdprep16::Smem::kBytes + 1024) <=
                   228 * 1024,
@@ -1792,7 +1795,7 @@ Overlap want_overlap() {
       env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP", {"on", "off", "force", "serial"}));
 }
 
-// HORIZONSTREAM_GD_SOLVE = auto (default) | tiled | rows: the UT transform's triangular solve
+// HORIZONSTREAM_GD_SOLVE = auto (default) | tiled | rows | mma: the UT transform's triangular solve
 // with each thread's block-row outputs as a register tile (block_row_tiled, gated_delta_tiles.cuh:
 // gd_prep16 2 rows × bi columns, 2 + bi shared loads per 2 bi fma; the fp32-gate kernels 1 row ×
 // bi columns, 1 + bi loads per bi fma) or along a row (2 loads per fma). The same
@@ -1800,8 +1803,11 @@ Overlap want_overlap() {
 // release forward 1.362 → 1.328 ms, fwd+bwd 7.425 → 7.271; (8, 2048) 0.843 → 0.809, 3.847 →
 // 3.743 (its trace: the solve was 42% of a transform block, 14.3 of 33.9 µs). Run 28 (H200,
 // fp32 inputs, the compact transform rows → tiled): release forward 3.081 → 3.001 ms, fwd+bwd
-// 10.394 → 10.290; (8, 2048) 1.211 → 1.173, 4.749 → 4.667. Read at every call; anything else
-// is an error.
+// 10.394 → 10.290; (8, 2048) 1.211 → 1.173, 4.749 → 4.667.
+// mma (opt-in, gd_prep16 only: bf16 inputs): the four diagonal blocks as before, the off-diagonal
+// ones by doubling on the tensor cores (3xTF32 products; gdprep16::off_diagonal_mma), values
+// within fp32 rounding of the others'; the other transforms take the tiled solve under mma. Read
+// at every call; anything else is an error.
 // HORIZONSTREAM_GD_OVERLAP32 = on (default) | off: GD_OVERLAP's walk beside the transform for
 // fp32 inputs: the compact transform (gd_prep_compact_kernel, auto's for fp32) in a 1-D
 // chunk-major grid setting byte flags, and the split state pass (bf16x3, GD_STATE32) launched
@@ -1833,9 +1839,24 @@ bool want_overlap32() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_OVERLAP32", {"on", "off"}) == 0;
 }
 
-enum class Solve { kAuto, kTiled, kRows };
+enum class Solve { kAuto, kTiled, kRows, kMma };
 Solve want_solve() {
-  return static_cast<Solve>(env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SOLVE", {"auto", "tiled", "rows"}));
+  return static_cast<Solve>(
+      env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_SOLVE", {"auto", "tiled", "rows", "mma"}));
+}
+// HORIZONSTREAM_GD_PREP16_BLOCKS = 3 (default) | 4: gd_prep16's instantiation with 74 KB of shared
+// memory and ≤ 168 registers (3 blocks per SM), or kSlim's 56.6 KB and ≤ 128 registers (4 blocks;
+// 20–28 B of spills), which takes the mma solve (its layout parks the solve's X in Tinv's upper
+// triangle): with 4, HORIZONSTREAM_GD_SOLVE must be auto or mma. Why: run 47's trace (H100) had
+// the mma solve leave the transform's blocks as long as before (the solve phase 11.5 → 11.2 µs
+// of 31), so a block's time is latency that 2.6 resident blocks do not hide. Read at every call;
+// anything else is an error.
+bool want_prep16_slim() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_PREP16_BLOCKS", {"3", "4"}) == 1;
+}
+// gd_prep16_kernel's `solve` for a choice: auto is tiled (runs 26–28)
+int prep16_solve(Solve solve) {
+  return solve == Solve::kRows ? gdprep16::kSolveRows : solve == Solve::kMma ? gdprep16::kSolveMma : gdprep16::kSolveTiled;
 }
 
 // HORIZONSTREAM_GD_CARVEOUT = max (default) | driver: the shared-memory carveout of the two
@@ -2232,16 +2253,31 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
                           trace_ptr(walk_trace), split_direct_wanted && !std::is_same<T, at::BFloat16>::value,
                           walk_groups);
   };
+  // the solve's knobs (read before anything launches, as the others below)
+  const Solve solve = want_solve();
+  const bool slim16 = want_prep16_slim();
+  TORCH_CHECK(!slim16 || solve == Solve::kAuto || solve == Solve::kMma,
+              "chunk_gated_delta: HORIZONSTREAM_GD_PREP16_BLOCKS=4 takes the mma solve; HORIZONSTREAM_GD_SOLVE "
+              "must be auto or mma with it");
+  const size_t prep16_smem = slim16 ? gdprep16::SmemSlim::kBytes : gdprep16::Smem::kBytes;
   // f(kernel, gate): gd_prep16's instantiation for these inputs (the fp32 log decay, or with
   // `prepared` the raw bf16 or fp32 gate) and its gate pointer (bf16 inputs only)
   auto with_prep16 = [&](auto&& f) {
     using gdprep16::E;
-    if (prepared == nullptr) {
-      f(gdprep16::gd_prep16_kernel<float, false>, g.data_ptr<float>());
-    } else if (g.scalar_type() == at::kBFloat16) {
-      f(gdprep16::gd_prep16_kernel<E, true>, reinterpret_cast<const E*>(g.data_ptr<at::BFloat16>()));
+    auto pick = [&](auto slim) {
+      constexpr bool kSlim = decltype(slim)::value;
+      if (prepared == nullptr) {
+        f(gdprep16::gd_prep16_kernel<float, false, kSlim>, g.data_ptr<float>());
+      } else if (g.scalar_type() == at::kBFloat16) {
+        f(gdprep16::gd_prep16_kernel<E, true, kSlim>, reinterpret_cast<const E*>(g.data_ptr<at::BFloat16>()));
+      } else {
+        f(gdprep16::gd_prep16_kernel<float, true, kSlim>, g.data_ptr<float>());
+      }
+    };
+    if (slim16) {
+      pick(std::true_type{});
     } else {
-      f(gdprep16::gd_prep16_kernel<float, true>, g.data_ptr<float>());
+      pick(std::false_type{});
     }
   };
   // HORIZONSTREAM_GD_OVERLAP: the state pass first, on a high-priority side stream, waiting on
@@ -2259,7 +2295,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   // the knobs read (and checked) here, before anything is launched: an error between the
   // overlapped walk's launch and the transform's would leave the walk waiting on flags that
   // never come (it traps, and the CUDA context is lost)
-  const Solve solve = want_solve();
+  // (solve, slim16, prep16_smem: read with the knobs above, before with_prep16)
   const int carveout_wanted = overlap_carveout();
   const bool serial = overlap_choice == Overlap::kSerial;
   // the split walk beside the compact transform (fp32 inputs, HORIZONSTREAM_GD_OVERLAP32)
@@ -2349,7 +2385,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
     carveout = serial ? static_cast<int>(cudaSharedmemCarveoutDefault) : carveout_wanted;
     if constexpr (std::is_same<T, at::BFloat16>::value)
       with_prep16([&](auto kernel, const auto*) {
-        allow_smem(kernel, gdprep16::Smem::kBytes);
+        allow_smem(kernel, prep16_smem);
         prefer_carveout(kernel, carveout);
       });
     if (which == PrepKernel::kCompact)
@@ -2391,13 +2427,13 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         using gdprep16::E;
         // g is contiguous (kernel_inputs; the prepared op's raw gate likewise), so its rows of
         // 64 are 128- or 256-byte aligned
-        const bool tiled_solve = solve != Solve::kRows;
+        const int solve16 = slim16 ? gdprep16::kSolveMma : prep16_solve(solve);
         auto launch16 = [&](auto kernel, const auto* gate_in) {
-          allow_smem(kernel, gdprep16::Smem::kBytes);
+          allow_smem(kernel, prep16_smem);
           prefer_carveout(kernel, carveout);
           // (overlapped: a 1-D grid in chunk-major order, see gd_prep16_kernel's `ready`)
           const dim3 grid = overlap ? dim3(static_cast<unsigned>(C * H)) : dim3(C, H);
-          kernel<<<grid, gdprep16::kNT, gdprep16::Smem::kBytes, stream>>>(
+          kernel<<<grid, gdprep16::kNT, prep16_smem, stream>>>(
               reinterpret_cast<const E*>(q.data_ptr<T>()), reinterpret_cast<const E*>(k.data_ptr<T>()),
               reinterpret_cast<const E*>(v.data_ptr<T>()), gate_in, beta.data_ptr<float>(),
               plan.chunks.data_ptr<int64_t>(), static_cast<int>(H), static_cast<int>(V), static_cast<float>(scale),
@@ -2410,7 +2446,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
               sc.bf16_wk() ? reinterpret_cast<E*>(sc.kdec16.data_ptr<at::BFloat16>()) : nullptr,
               sc.fused_output() ? reinterpret_cast<E*>(sc.qe16.data_ptr<at::BFloat16>()) : nullptr,
               sc.fused_output() ? reinterpret_cast<E*>(sc.A16.data_ptr<at::BFloat16>()) : nullptr,
-              overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, trace_ptr(prep_trace), tiled_solve);
+              overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, trace_ptr(prep_trace), solve16);
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         };
         with_prep16(launch16);

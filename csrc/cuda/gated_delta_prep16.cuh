@@ -72,6 +72,24 @@ struct Smem {
   static constexpr size_t kBytes = kBeta + sizeof(float) * kC;
 };
 static_assert(3 * (Smem::kBytes + 1024) <= 228 * 1024, "three blocks per SM");
+// The 4-blocks-per-SM layout (kSlim, HORIZONSTREAM_GD_PREP16_BLOCKS=4; the mma solve only):
+//   R1: the gate, scanned in place into b; then Tinv (fp32 [64][68]), its rows 0–31 × columns 32–63
+//       (the upper triangle, zero at the end) holding the solve's level-2 X meanwhile;
+//   k, v: as above;
+//   R4: q (bf16 [64][72]) beside the raw bf16 gate (the second [64][72]) for the loads and the pair
+//       products; then P' (fp32 [64][68]); then Tinv diag(β) as bf16 hi, lo ([64][72] each);
+//   the segment totals, the references, β as above.
+// 56.6 KB: four blocks (and their 1 KB reservations) fit an SM's 228 KB, where Smem's 74 KB fit
+// three; the register bound of __launch_bounds__(128, 4) is 128 (160 are used at 3).
+struct SmemSlim {
+  static constexpr size_t kR1 = 0, kK = kR1 + Smem::kTileF, kV = kK + Smem::kTileE, kR4 = kV + Smem::kTileE;
+  static constexpr size_t kR4Bytes = 2 * Smem::kTileE, kT = kR1, kRaw = kR4 + Smem::kTileE;
+  static constexpr size_t kTot = kR4 + kR4Bytes, kRef = kTot + sizeof(float) * 4 * kC;
+  static constexpr size_t kBeta = kRef + sizeof(float) * 4 * kC;
+  static constexpr size_t kBytes = kBeta + sizeof(float) * kC;
+};
+static_assert(4 * (SmemSlim::kBytes + 1024) <= 228 * 1024, "four blocks per SM");
+static_assert(Smem::kTileF <= SmemSlim::kR4Bytes, "P' fits R4");
 static_assert(16 * kLdB * sizeof(float) <= Smem::kR1Bytes, "X fits R1");
 static_assert(kLdB == gd::kLd, "the fp32 tiles' stride is the one gd::block_row_tiled assumes");
 
@@ -158,6 +176,95 @@ __device__ __forceinline__ void pair_products(float (&am)[8][4], float (&aa)[8][
   }
 }
 
+// The solve's forms (HORIZONSTREAM_GD_SOLVE, the kernel's `solve` argument and bits 32–33 of the
+// trace's SM word): along rows, by register tiles (the same values), or the off-diagonal blocks
+// on tensor cores (off_diagonal_mma; values within fp32 rounding of the others).
+constexpr int kSolveRows = 0, kSolveTiled = 1, kSolveMma = 2;
+
+// One warp: acc[n] (the m16n8 C fragments of rows ra…ra+15, columns cb + 8n…) += A[ra + i][ka + p]
+// · B[kb + p][cb + j] over p < 8·steps, fp32 tiles of row stride kLdB, as 3xTF32 products
+// (gd::mma_pre<true>: hi·hi + hi·lo + lo·hi, ≈ fp32; lo·lo is below fp32's rounding).
+// (B's fragment reads, rows tig and columns grp, meet 2-way bank conflicts at stride 68; A's are
+// conflict-free. Few enough here not to matter: ≤ 4 k-steps of 2 n-tiles per warp and level.)
+template <int kN>
+__device__ __forceinline__ void warp_mma3(float (&acc)[kN][4], const float* A, int ra, int ka, const float* B, int kb,
+                                          int cb, int steps) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, grp = lane >> 2, tig = lane & 3;
+  const float* a0 = A + (ra + grp) * kLdB + ka + tig;
+  const float* b0 = B + (kb + tig) * kLdB + cb + grp;
+#pragma unroll 2
+  for (int s = 0; s < steps; ++s, a0 += 8, b0 += 8 * kLdB) {
+    const float af[4] = {a0[0], a0[8 * kLdB], a0[4], a0[8 * kLdB + 4]};
+    uint32_t ah[4], al[4];
+    gd::split_tf32<true>(af, ah, al);
+#pragma unroll
+    for (int n = 0; n < kN; ++n) {
+      const float bf[2] = {b0[8 * n], b0[4 * kLdB + 8 * n]};
+      uint32_t bh[2], bl[2];
+      gd::split_tf32<true>(bf, bh, bl);
+      gd::mma_pre<true>(acc[n], ah, al, bh, bl);
+    }
+  }
+}
+
+// acc's C fragments (rows r…r+15, columns c + 8n…) stored into a fp32 tile of stride kLdB, times sign.
+template <int kN>
+__device__ __forceinline__ void store_c_frags(float* dst, const float (&acc)[kN][4], int r, int c, float sign) {
+  const int lane = static_cast<int>(threadIdx.x) % 32, grp = lane >> 2, tig = lane & 3;
+#pragma unroll
+  for (int n = 0; n < kN; ++n) {
+    float* d = dst + (r + grp) * kLdB + c + 8 * n + 2 * tig;
+    *reinterpret_cast<float2*>(d) = make_float2(sign * acc[n][0], sign * acc[n][1]);
+    *reinterpret_cast<float2*>(d + 8 * kLdB) = make_float2(sign * acc[n][2], sign * acc[n][3]);
+  }
+}
+
+// The off-diagonal blocks of Tinv = (I + P')⁻¹ once its four 16×16 diagonal blocks are in sT, by
+// doubling (HORIZONSTREAM_GD_SOLVE=mma): for a block lower-triangular L = [[L00, 0], [L10, L11]]
+// the inverse's lower block is −L11⁻¹ L10 L00⁻¹, and L10 is P''s block (I has none there). So
+//   level 1, 16 → 32: Tinv[16:32, 0:16] and Tinv[48:64, 32:48], each −T_dd (P'_blk T_cc);
+//   level 2, 32 → 64: Tinv[32:64, 0:32] = −Tinv[32:64, 32:64] (P'[32:64, 0:32] Tinv[0:32, 0:32]),
+// two levels of two dependent products each on the tensor cores, where the block-row forms run
+// three levels of scalar fma chains from shared memory (run 43's trace: the solve is 11.5–15 µs of a
+// block's 31–41). Products skip the k-steps where the lower-triangular right factor is zero.
+// Warps: level 1, warp w takes block (w / 2) and its 8 columns w % 2 (X parked in the output's own
+// cells of sT, zero until then; only this warp touches them); level 2, warp w the 16×16 tile
+// (rows 32 + 16 (w / 2), columns 16 (w % 2)), X through sX ([32][kLdB]: the tile below needs the
+// one above). Values: 3xTF32 products accumulated in fp32 on the tensor cores, so within fp32
+// rounding of the row form's, not bit for bit. Ends with a barrier.
+// kParked (the slim layout): sX is Tinv's own upper-right 32×32 quarter (sT + 32), zeroed again
+// once level 2 has read it.
+template <bool kParked = false>
+__device__ __forceinline__ void off_diagonal_mma(const float* sP, float* sT, float* sX) {
+  const int warp = static_cast<int>(threadIdx.x) / 32;
+  {
+    const int blk = warp >> 1, rr = 16 + 32 * blk, cb = 32 * blk + 8 * (warp & 1);
+    float x[1][4] = {}, y[1][4] = {};
+    // X = P'[rr.., cb..32 blk + 16) Tinv[.., cb..cb + 8): Tinv[k][c] = 0 for k < c
+    warp_mma3<1>(x, sP, rr, cb, sT, cb, cb, (32 * blk + 16 - cb) / 8);
+    store_c_frags<1>(sT, x, rr, cb, 1.f);
+    __syncwarp();
+    warp_mma3<1>(y, sT, rr, rr, sT, rr, cb, 2);  // Tinv[rr.., rr..rr + 16) X
+    __syncwarp();                                // every lane's reads of X done
+    store_c_frags<1>(sT, y, rr, cb, -1.f);
+  }
+  __syncthreads();
+  {
+    const int rt = warp >> 1, rr = 32 + 16 * rt, cb = 16 * (warp & 1);
+    float x[2][4] = {}, y[2][4] = {};
+    warp_mma3<2>(x, sP, rr, cb, sT, cb, cb, (32 - cb) / 8);  // P'[rr.., cb..32) Tinv[cb..32, cb..cb + 16)
+    store_c_frags<2>(sX, x, 16 * rt, cb, 1.f);
+    __syncthreads();
+    warp_mma3<2>(y, sT, rr, 32, sX, 0, cb, 2 + 2 * rt);  // Tinv[rr.., 32..rr + 16) X[0..rr − 16, ..]
+    if constexpr (kParked) {
+      __syncthreads();  // every read of X done: the upper triangle back to zero
+      for (int idx = static_cast<int>(threadIdx.x); idx < 32 * 32; idx += kNT) sX[(idx / 32) * kLdB + idx % 32] = 0.f;
+    }
+    store_c_frags<2>(sT, y, rr, cb, -1.f);
+  }
+  __syncthreads();
+}
+
 // sT ← (I + P')⁻¹ for the strictly lower P' in sP (fp32 [64][68]), by 16×16 blocks:
 // gd_prep_kernel's solve for 128 threads (see there), with the block-row products in the
 // 16-row buffer sX. Ends with a barrier.
@@ -169,7 +276,9 @@ __device__ __forceinline__ void pair_products(float (&am)[8][4], float (&aa)[8][
 //   independent chains instead of one after another).
 // Every output keeps its order of summation, so the values are bit for bit those of the
 // one-at-a-time loops.
-__device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, float* sX, bool tiled = false) {
+// kParked: the slim layout's X (off_diagonal_mma), the mma form only.
+template <bool kParked = false>
+__device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, float* sX, int form = kSolveRows) {
   const int tid = static_cast<int>(threadIdx.x);
   for (int idx = tid; idx < kC * kC; idx += kNT) {
     const int i = idx / kC, j = idx % kC;
@@ -201,7 +310,11 @@ __device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, fl
     }
   }
   __syncthreads();
-  if (tiled) {  // (HORIZONSTREAM_GD_SOLVE: by register tiles, the same values; gated_delta_tiles.cuh)
+  if (kParked || form == kSolveMma) {  // (HORIZONSTREAM_GD_SOLVE=mma: the off-diagonal blocks on tensor cores)
+    off_diagonal_mma<kParked>(sP, sT, sX);
+    return;
+  }
+  if (form == kSolveTiled) {  // (HORIZONSTREAM_GD_SOLVE: by register tiles, the same values; gated_delta_tiles.cuh)
     gd::block_row_tiled<1, kNT>(sP, sT, sX);
     gd::block_row_tiled<2, kNT>(sP, sT, sX);
     gd::block_row_tiled<3, kNT>(sP, sT, sX);
@@ -323,15 +436,17 @@ __device__ __forceinline__ void normalize_rows(E* s) {
 // waiting walk.) The forward state pass, running
 // at the same time on another stream, waits on these flags (gated_delta_state16.cuh).
 // trace (HORIZONSTREAM_GD_TRACE, a diagnostic): [C·H][9] per block, by thread 0: the SM (with
-// bit 32 set for the tiled solve), the
+// the solve's form, kSolve*, in bits 32–33), the
 // global ns timer at the block's start and end, and the SM cycle counter (clock64) at the start
 // and after each phase: the loads with the gate scan and element-wise outputs, the pair
 // products, the solve with Tinv's split, W and U, the flag. (Each value is stored when taken,
 // so that the trace holds no registers across the kernel.)
-// tiled_solve (HORIZONSTREAM_GD_SOLVE=tiled): the solve's block-row products by register tiles
-// (gd::block_row_tiled), the same values.
-template <typename GRaw = float, bool kPrepared = false>
-__global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
+// solve (HORIZONSTREAM_GD_SOLVE): kSolveRows, kSolveTiled (the block-row products by register
+// tiles, gd::block_row_tiled: the same values) or kSolveMma (off_diagonal_mma: fp32 rounding apart).
+// kSlim (HORIZONSTREAM_GD_PREP16_BLOCKS=4): the SmemSlim layout, 4 blocks per SM, the mma
+// solve whatever `solve` says (the host passes kSolveMma).
+template <typename GRaw = float, bool kPrepared = false, bool kSlim = false>
+__global__ void __launch_bounds__(kNT, kSlim ? 4 : 3) gd_prep16_kernel(
     const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v, const GRaw* __restrict__ g,
     const float* __restrict__ beta, const int64_t* __restrict__ chunks, int H, int V, float scale,
     float* __restrict__ qe, float* __restrict__ kdec, float* __restrict__ w, float* __restrict__ u,
@@ -339,21 +454,22 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
     float* __restrict__ ke_out, const float* __restrict__ A_log = nullptr, const float* __restrict__ dt_bias = nullptr,
     bool l2norm = false, bool gate = false, E* __restrict__ w16 = nullptr, E* __restrict__ kdec16 = nullptr,
     E* __restrict__ qe16 = nullptr, E* __restrict__ A16 = nullptr, unsigned char* __restrict__ ready = nullptr,
-    int ready_ld = 0, unsigned long long* __restrict__ trace = nullptr, bool tiled_solve = false) {
+    int ready_ld = 0, unsigned long long* __restrict__ trace = nullptr, int solve = kSolveRows) {
   static_assert(kPrepared || std::is_same<GRaw, float>::value, "an unprepared gate is the fp32 log decay");
   extern __shared__ __align__(16) unsigned char smem[];
-  float* sb = reinterpret_cast<float*>(smem + Smem::kR1);
-  float* sX = sb;                                          // after b is dead
-  E* sThi = reinterpret_cast<E*>(smem + Smem::kR1);        // after the solve
+  using Lay = std::conditional_t<kSlim, SmemSlim, Smem>;
+  float* sb = reinterpret_cast<float*>(smem + Lay::kR1);
+  float* sT = reinterpret_cast<float*>(smem + Lay::kT);     // (slim: R1, after b is dead)
+  float* sX = kSlim ? sT + 32 : sb;                          // after b is dead
+  E* sThi = reinterpret_cast<E*>(smem + (kSlim ? Lay::kR4 : Lay::kR1));  // after the solve
   E* sTlo = sThi + kC * kLd;
-  E* sk = reinterpret_cast<E*>(smem + Smem::kK);
-  E* sv = reinterpret_cast<E*>(smem + Smem::kV);
-  E* sq = reinterpret_cast<E*>(smem + Smem::kR4);
-  float* sP = reinterpret_cast<float*>(smem + Smem::kR4);  // after the pair products
-  float* sT = reinterpret_cast<float*>(smem + Smem::kT);
-  float* tot = reinterpret_cast<float*>(smem + Smem::kTot);
-  float* rref = reinterpret_cast<float*>(smem + Smem::kRef);
-  float* sbeta = reinterpret_cast<float*>(smem + Smem::kBeta);
+  E* sk = reinterpret_cast<E*>(smem + Lay::kK);
+  E* sv = reinterpret_cast<E*>(smem + Lay::kV);
+  E* sq = reinterpret_cast<E*>(smem + Lay::kR4);
+  float* sP = reinterpret_cast<float*>(smem + Lay::kR4);  // after the pair products
+  float* tot = reinterpret_cast<float*>(smem + Lay::kTot);
+  float* rref = reinterpret_cast<float*>(smem + Lay::kRef);
+  float* sbeta = reinterpret_cast<float*>(smem + Lay::kBeta);
 
   const int64_t c = ready != nullptr ? blockIdx.x / H : blockIdx.x;
   const int h = ready != nullptr ? static_cast<int>(blockIdx.x % H) : static_cast<int>(blockIdx.y);
@@ -372,7 +488,8 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
 
   // group 0: the gate; group 1: k, q and the first V tile (rows ≥ L and columns ≥ V zero-filled).
   // A bf16 raw gate lands in T, which is free until the solve.
-  E* sraw = reinterpret_cast<E*>(smem + Smem::kT);
+  // (slim: beside q in R4)
+  E* sraw = reinterpret_cast<E*>(smem + (kSlim ? SmemSlim::kRaw : Smem::kT));
   if constexpr (std::is_same<GRaw, float>::value) {
     t16::stage_tile16<float, kNT>(sb, kLdB, g + (t0 * H + h) * kC, ldk, L, kC);
   } else {
@@ -482,7 +599,7 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
   }
   __syncthreads();  // P' and K ⊙ e^b complete; b dead (R1 becomes X)
 
-  invert_unit_lower(sP, sT, sX, tiled_solve);
+  invert_unit_lower<kSlim>(sP, sT, sX, kSlim ? kSolveMma : solve);
   if (Tinv_out)
     for (int idx = tid; idx < kC * kC; idx += kNT)
       Tinv_out[ch * kC * kC + idx] = sT[(idx / kC) * kLdB + idx % kC];
@@ -533,7 +650,7 @@ __global__ void __launch_bounds__(kNT, 3) gd_prep16_kernel(
   }
   if (tracing) {
     rec[8] = clock64();
-    rec[0] = m16::sm_id() | (tiled_solve ? 1ull << 32 : 0ull);  // (the variant above the SM)
+    rec[0] = m16::sm_id() | static_cast<unsigned long long>(solve) << 32;  // (the solve's form above the SM)
     rec[2] = m16::global_ns();
   }
 }
