@@ -2191,9 +2191,10 @@ def test_tiled_solve_is_the_row_solve(monkeypatch, dtype, prep):
 # (3xTF32 products, fp32 accumulation), so not the row solve's bits: every output and gradient
 # within the bf16 bounds of the fp64 recurrence, and close to the row solve's (a few bf16 roundings
 # of W, U and the outputs may go the other way: far inside the bounds), through the plain and the
-# exact (reset gates) paths, a packed batch, the overlapped fused forward and the saved scratch;
-# the traced release forward runs the mma form; the other transforms (fp32, fp16 inputs) keep
-# the tiled solve there, bit for bit.
+# exact (reset gates) paths, a packed batch, the overlapped fused forward and the saved scratch,
+# and not all of them equal to it bit for bit (the knob reaches the kernel); the release forward
+# (fused output, beside the walk where the GPU has the SMs), traced, runs the mma form; fp32 and
+# fp16 inputs' transforms have no mma form: their values under mma are those under tiled.
 MMA_CLOSE = 2e-3
 
 
@@ -2205,6 +2206,7 @@ def test_mma_solve(monkeypatch, tmp_path):
              (_inputs(1, 500, 3, 64, 32, 0.5, torch.bfloat16, seed=123, gate_mode="resets"), None),
              (_inputs(1, 400, 2, 64, 64, 8.0, torch.bfloat16, seed=124), None),
              (packed, cu)]
+    differ = 0
     for xs, cu_in in cases:
         for env in ({}, {"HORIZONSTREAM_GD_FUSED_OUTPUT": "on", "HORIZONSTREAM_GD_OVERLAP": "on"},
                     {"HORIZONSTREAM_GD_SAVE_SCRATCH": "on"}):
@@ -2215,10 +2217,16 @@ def test_mma_solve(monkeypatch, tmp_path):
             for i, (a, b) in enumerate(zip(rows, mma)):
                 assert torch.isfinite(b).all(), (i, env)
                 assert rel_err(b, a) < MMA_CLOSE, (i, env, rel_err(b, a))
+                differ += not torch.equal(a, b)
         with monkeypatch.context() as mp:
             mp.setenv("HORIZONSTREAM_GD_SOLVE", "mma")
             _check(torch.bfloat16, *xs, cu=cu_in)
-    # the release forward (the fused preparation, the overlap where the GPU has the SMs), traced
+    assert differ > 0  # (mma's products round otherwise than the rows' fma chains somewhere)
+    # the release forward (the fused preparation and output, the overlap where the GPU has the
+    # SMs: the file's fixture pins the output off), traced
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
+    monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_OUTPUT", "on")
+    monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
     raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.bfloat16, torch.bfloat16, seed=125)
     monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "rows")
     o0, h0_ = _release_forward(raw)
@@ -2230,8 +2238,12 @@ def test_mma_solve(monkeypatch, tmp_path):
     o2, h2 = _release_forward(raw)
     monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
     assert torch.equal(o2, o1) and torch.equal(h2, h1)
-    assert (gd_trace.read_trace(path).prep_solve == 2).all()
-    # fp32 and fp16 inputs: mma is the tiled solve there
+    trace = gd_trace.read_trace(path)
+    assert (trace.prep_solve == 2).all() and trace.overlapped == (sms > 64)
+    monkeypatch.delenv("HORIZONSTREAM_GD_FUSED_OUTPUT")
+    monkeypatch.delenv("HORIZONSTREAM_GD_OVERLAP")
+    # fp32 and fp16 inputs: their transforms have no mma form (the values are tiled's, which are
+    # also rows': what this shows is that mma changes nothing there)
     for dtype in (torch.float32, torch.float16):
         xs = _inputs(1, 300, 2, 64, 64, 1.0, dtype, seed=126)
         tiled = _outputs_and_grads(monkeypatch, xs, None, {"HORIZONSTREAM_GD_SOLVE": "tiled"})
@@ -2241,27 +2253,29 @@ def test_mma_solve(monkeypatch, tmp_path):
 
 
 def _prep16_args(names):
-    """The template arguments of every gd_prep16_kernel launch in `names` (lists of strings)."""
-    return [[a.strip() for a in m.group(1).split(",")] for n in names
-            for m in [re.search(r"gd_prep16_kernel<([^>]*)>", n)] if m]
+    """The template arguments (GRaw, kPrepared, kSlim) of every gd_prep16_kernel launch in
+    `names`, the two flags as bools."""
+    return [(a[0], _is_true(a[1]), _is_true(a[2])) for a in _template_args(names, "gd_prep16_kernel", 3)]
 
 
 def _prep16_prepared(names):
-    """The kPrepared template argument (the second) of every gd_prep16_kernel launch in `names`."""
-    return {args[1] == "true" for args in _prep16_args(names)}
+    """The kPrepared template argument of every gd_prep16_kernel launch in `names`."""
+    return {prepared for _, prepared, _ in _prep16_args(names)}
 
 
 def _prep16_slims(names):
-    """The kSlim template argument (the last) of every gd_prep16_kernel launch in `names`."""
-    return {args[-1] == "true" for args in _prep16_args(names)}
+    """The kSlim template argument of every gd_prep16_kernel launch in `names`."""
+    return {slim for _, _, slim in _prep16_args(names)}
 
 
 # HORIZONSTREAM_GD_PREP16_BLOCKS=4 (opt-in): gd_prep16 in 56.6 KB and ≤ 128 registers (4 blocks per
 # SM), the solve's level-2 X parked in Tinv's upper triangle: the mma solve's arithmetic at other
 # addresses, so every output and gradient is the 3-block kernel's under HORIZONSTREAM_GD_SOLVE=mma,
 # bit for bit (plain, resets, packed; overlapped fused; saved scratch, whose backward reads the
-# copied Tinv with its upper triangle zeroed again; the release forward, traced); with 4 the solve
-# must be auto or mma, and other values raise before anything launches.
+# copied Tinv with its upper triangle zeroed again; the release forward with a bf16 and with an
+# fp32 raw gate, the slim prepared instantiations, beside the walk where the GPU has the SMs,
+# traced); with 4 the solve must be auto or mma, and other values raise before the overlapped
+# walk is launched (the calls after them run).
 def test_prep16_four_blocks(monkeypatch, tmp_path):
     require_kernel("cuda")
     monkeypatch.delenv("HORIZONSTREAM_GD_PREP", raising=False)
@@ -2279,20 +2293,27 @@ def test_prep16_four_blocks(monkeypatch, tmp_path):
             assert _prep16_slims(names3) == {False} and _prep16_slims(names4) == {True}, (names3, names4)
             for i, (a, b) in enumerate(zip(three, four)):
                 assert torch.equal(a, b), (i, env)
-    raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.bfloat16, torch.bfloat16, seed=134)
-    monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "mma")
-    o0, h0_ = _release_forward(raw)
-    monkeypatch.delenv("HORIZONSTREAM_GD_SOLVE")
-    monkeypatch.setenv("HORIZONSTREAM_GD_PREP16_BLOCKS", "4")
-    o1, h1 = _release_forward(raw)
-    assert torch.equal(o1, o0) and torch.equal(h1, h0_)
-    path = tmp_path / "trace_slim.bin"
-    monkeypatch.setenv("HORIZONSTREAM_GD_TRACE", str(path))
-    o2, h2 = _release_forward(raw)
-    monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
-    assert torch.equal(o2, o0) and torch.equal(h2, h0_)
-    assert (gd_trace.read_trace(path).prep_solve == 2).all()
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
+    monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_OUTPUT", "on")  # (the file's fixture pins it off)
     monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
+    for g_dtype, seed in ((torch.bfloat16, 134), (torch.float32, 135)):
+        raw = _raw_gate_inputs(1, 3000, 16, 64, 64, torch.bfloat16, g_dtype, seed=seed)
+        monkeypatch.delenv("HORIZONSTREAM_GD_PREP16_BLOCKS", raising=False)
+        monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", "mma")
+        o0, h0_ = _release_forward(raw)
+        monkeypatch.delenv("HORIZONSTREAM_GD_SOLVE")
+        monkeypatch.setenv("HORIZONSTREAM_GD_PREP16_BLOCKS", "4")
+        (o1, h1), names = _cuda_kernels_run(lambda: _release_forward(raw))
+        assert torch.equal(o1, o0) and torch.equal(h1, h0_), g_dtype
+        graw = "__nv_bfloat16" if g_dtype == torch.bfloat16 else "float"
+        assert (graw, True, True) in _prep16_args(names), names
+        path = tmp_path / f"trace_slim_{seed}.bin"
+        monkeypatch.setenv("HORIZONSTREAM_GD_TRACE", str(path))
+        o2, h2 = _release_forward(raw)
+        monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
+        assert torch.equal(o2, o0) and torch.equal(h2, h0_)
+        trace = gd_trace.read_trace(path)
+        assert (trace.prep_solve == 2).all() and trace.overlapped == (sms > 64), g_dtype
     for solve in ("rows", "tiled"):
         monkeypatch.setenv("HORIZONSTREAM_GD_SOLVE", solve)
         with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_PREP16_BLOCKS=4 takes the mma solve"):

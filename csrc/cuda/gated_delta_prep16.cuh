@@ -22,7 +22,7 @@
 //   - W = Tinv diag(β) (K ⊙ e^b) and U = Tinv diag(β) V as bf16 products with Tinv diag(β)
 //     split into bf16 hi + lo (two products: Tinv keeps ~16 bits, the other operand is K ⊙ e^b
 //     rounded to bf16 once, or V, exact);
-//   - 73 KB of shared memory, so 3 blocks per SM.
+//   - 74 KB of shared memory (73,984 B), so 3 blocks per SM.
 // Chunks whose factors would leave e^{60} (or are NaN) take the exact pairwise form of M and A
 // (an exp per pair and channel, fp32), as in gd_prep_kernel.
 //
@@ -55,8 +55,9 @@ constexpr int kLdB = t16::kLdB;   // fp32 row stride (68)
 constexpr float kMaxFactorExp = 60.f;
 
 // Shared memory (bytes), regions reused as the kernel goes:
-//   R1: the gate, scanned in place into b (fp32 [64][68]); then the 16-row block-row buffer X
-//       of the Tinv solve (fp32 [16][68]); then Tinv diag(β) as bf16 hi, lo ([64][72] each);
+//   R1: the gate, scanned in place into b (fp32 [64][68]); then the solve's buffer X (the
+//       block-row forms' 16 rows, the mma form's 32: fp32 [32][68]); then Tinv diag(β) as bf16
+//       hi, lo ([64][72] each);
 //   k: bf16 [64][72], raw for the pair products, then K ⊙ e^b for W;
 //   v: bf16 [64][72], one 64-column tile of V at a time;
 //   R4: q (bf16 [64][72]) for the pair products, then P' = diag(β) M (fp32 [64][68]);
@@ -90,7 +91,7 @@ struct SmemSlim {
 };
 static_assert(4 * (SmemSlim::kBytes + 1024) <= 228 * 1024, "four blocks per SM");
 static_assert(Smem::kTileF <= SmemSlim::kR4Bytes, "P' fits R4");
-static_assert(16 * kLdB * sizeof(float) <= Smem::kR1Bytes, "X fits R1");
+static_assert(32 * kLdB * sizeof(float) <= Smem::kR1Bytes, "X (the mma form's 32 rows) fits R1");
 static_assert(kLdB == gd::kLd, "the fp32 tiles' stride is the one gd::block_row_tiled assumes");
 
 // acc[nt][j] (this warp's 16 × 64 fragments) += Σ_c x_ic k_jc e^{b_ic − b_jc} for j ≤ i (the
@@ -226,7 +227,9 @@ __device__ __forceinline__ void store_c_frags(float* dst, const float (&acc)[kN]
 //   level 2, 32 → 64: Tinv[32:64, 0:32] = −Tinv[32:64, 32:64] (P'[32:64, 0:32] Tinv[0:32, 0:32]),
 // two levels of two dependent products each on the tensor cores, where the block-row forms run
 // three levels of scalar fma chains from shared memory (run 43's trace: the solve is 11.5–15 µs of a
-// block's 31–41). Products skip the k-steps where the lower-triangular right factor is zero.
+// block's 31–41). The products skip the k-steps where a triangular factor is zero (level 1's
+// first, by Tinv's diagonal block on the right; level 2's first by Tinv[0:32, 0:32] on the right,
+// its second by Tinv[32:64, 32:64] on the left; level 1's second skips none).
 // Warps: level 1, warp w takes block (w / 2) and its 8 columns w % 2 (X parked in the output's own
 // cells of sT, zero until then; only this warp touches them); level 2, warp w the 16×16 tile
 // (rows 32 + 16 (w / 2), columns 16 (w % 2)), X through sX ([32][kLdB]: the tile below needs the
@@ -267,15 +270,16 @@ __device__ __forceinline__ void off_diagonal_mma(const float* sP, float* sT, flo
 
 // sT ← (I + P')⁻¹ for the strictly lower P' in sP (fp32 [64][68]), by 16×16 blocks:
 // gd_prep_kernel's solve for 128 threads (see there), with the block-row products in the
-// 16-row buffer sX. Ends with a barrier.
+// 16-row buffer sX (form rows or tiled), or the off-diagonal blocks by off_diagonal_mma (form
+// kSolveMma, X in sX's 32 rows). Ends with a barrier.
 // Latency, not arithmetic, is what this costs per block (each chunk's solve is on the block's
 // critical path). So:
 // - the diagonal blocks' substitution keeps each column in registers (t[], fully unrolled), where
 //   a shared-memory version waits on a load of the previous row's result at every step;
 // - each thread's outputs of the block-row products are accumulated side by side (2, 4 or 6
 //   independent chains instead of one after another).
-// Every output keeps its order of summation, so the values are bit for bit those of the
-// one-at-a-time loops.
+// In the row and tiled forms every output keeps its order of summation, so the values are bit
+// for bit those of the one-at-a-time loops (the mma form's are not: fp32 rounding apart).
 // kParked: the slim layout's X (off_diagonal_mma), the mma form only.
 template <bool kParked = false>
 __device__ __forceinline__ void invert_unit_lower(const float* sP, float* sT, float* sX, int form = kSolveRows) {
@@ -412,7 +416,7 @@ __device__ __forceinline__ void normalize_rows(E* s) {
   }
 }
 
-// Grid (chunks, H); kNT threads; Smem::kBytes of dynamic shared memory. Inputs: q, k [B·T][H][64]
+// Grid (chunks, H); kNT threads; Smem::kBytes (kSlim: SmemSlim::kBytes) of dynamic shared memory. Inputs: q, k [B·T][H][64]
 // and v [B·T][H][V] (bf16, rows 16-byte aligned), g [B·T][H][64] fp32 (the log decay), β
 // [B·T][H] fp32, the chunk table. Outputs as gd_prep_kernel's (fp32): qe, kdec, w, ke
 // [ch][64][64], u [ch][64][V], A, M, Tinv [ch][64][64], γ [ch][64], ch = chunk·H + h; M, Tinv
@@ -597,13 +601,13 @@ __global__ void __launch_bounds__(kNT, kSlim ? 4 : 3) gd_prep16_kernel(
     const float2 kk = t16::load_pair(sk + r * kLd + cc);
     t16::store_pair(sk + r * kLd + cc, kk.x * __expf(bb.x), kk.y * __expf(bb.y));
   }
-  __syncthreads();  // P' and K ⊙ e^b complete; b dead (R1 becomes X)
+  __syncthreads();  // P' and K ⊙ e^b complete; b dead (R1 becomes X, or in the slim layout Tinv)
 
   invert_unit_lower<kSlim>(sP, sT, sX, kSlim ? kSolveMma : solve);
   if (Tinv_out)
     for (int idx = tid; idx < kC * kC; idx += kNT)
       Tinv_out[ch * kC * kC + idx] = sT[(idx / kC) * kLdB + idx % kC];
-  // Tinv diag(β) as bf16 hi + lo (R1: X is dead after the solve's last barrier)
+  // Tinv diag(β) as bf16 hi + lo (R1: X is dead after the solve's last barrier; slim: R4, P' dead)
   for (int idx = tid; idx < kC * kC / 2; idx += kNT) {
     const int r = idx / (kC / 2), cc = 2 * (idx % (kC / 2));
     const float x = sT[r * kLdB + cc] * sbeta[cc], y = sT[r * kLdB + cc + 1] * sbeta[cc + 1];

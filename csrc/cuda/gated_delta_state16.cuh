@@ -114,7 +114,7 @@ constexpr int kLdWd = kC + 8, kLdKd = kC + 4;
 // operand tiles themselves, followed by S16 and nv16 only. kOut: each stage also holds the bf16
 // qe16 and A16 [64][72] tiles, after γ, and not U: each thread loads its 8 values of the next
 // chunk's U into registers a step ahead instead (80.4 KB at 2 stages instead of 88.6, so that
-// two gd_prep16 blocks, 75 KB each, fit beside a walk block: HORIZONSTREAM_GD_OVERLAP).
+// two gd_prep16 blocks, 74 KB each and 1 KB reserved, fit beside a walk block: HORIZONSTREAM_GD_OVERLAP).
 //
 // Stages (HORIZONSTREAM_GD_STATE16_STAGES = 2 (default) | 3 | 4): the chunks whose copies are
 // in flight ahead of the one being walked, minus one. Why more than 2 may pay: at the release
