@@ -607,6 +607,9 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                 # the bf16 transform in 56.6 KB and 128 registers: 4 blocks per SM (the mma solve)
                 impls.append(("horizonstream (4-block transform)", call(chunk_gated_delta, fla_kw),
                               lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_PREP16_BLOCKS", "4")))
+                # the overlap's flags ordered by one release after the barrier (no fence a thread)
+                impls.append(("horizonstream (one flag fence)", call(chunk_gated_delta, fla_kw),
+                              overlaps, 3, ("HORIZONSTREAM_GD_FLAG_FENCE", "block")))
                 # the fused walk with 32 value columns a block (two groups of 4 warps sharing the
                 # chunk's tiles: half the walk's SMs and copies; V a multiple of 32)
                 impls.append(("horizonstream (32-column walk)", call(chunk_gated_delta, fla_kw),

@@ -2325,3 +2325,42 @@ def test_prep16_four_blocks(monkeypatch, tmp_path):
     monkeypatch.delenv("HORIZONSTREAM_GD_PREP16_BLOCKS")
     o3, h3 = _release_forward(raw)  # (the calls after the errors run)
     assert torch.isfinite(o3).all() and torch.isfinite(h3).all()
+
+
+# HORIZONSTREAM_GD_FLAG_FENCE=block (opt-in): gd_prep16 orders its scratch before its ready flag by
+# the barrier and thread 0's release alone. A wrong ordering would let the overlapped walk copy
+# tiles before their stores land: so the release forward beside the walk (fused output, where the
+# GPU has the SMs), a few times over, and an overlapped fused forward with gradients, each equal
+# bit for bit to the default fences' values; traced (the flag phase recorded); a bad value raises
+# before the overlapped walk is launched.
+def test_flag_fence_block(monkeypatch, tmp_path):
+    require_kernel("cuda")
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
+    monkeypatch.setenv("HORIZONSTREAM_GD_FUSED_OUTPUT", "on")  # (the file's fixture pins it off)
+    monkeypatch.setenv("HORIZONSTREAM_GD_OVERLAP", "on")
+    raw = _raw_gate_inputs(1, 5000, 16, 64, 64, torch.bfloat16, torch.bfloat16, seed=141)
+    o0, h0_ = _release_forward(raw)
+    monkeypatch.setenv("HORIZONSTREAM_GD_FLAG_FENCE", "block")
+    for _ in range(3):
+        o1, h1 = _release_forward(raw)
+        assert torch.equal(o1, o0) and torch.equal(h1, h0_)
+    path = tmp_path / "trace_fence.bin"
+    monkeypatch.setenv("HORIZONSTREAM_GD_TRACE", str(path))
+    o2, h2 = _release_forward(raw)
+    monkeypatch.delenv("HORIZONSTREAM_GD_TRACE")
+    assert torch.equal(o2, o0) and torch.equal(h2, h0_)
+    trace = gd_trace.read_trace(path)
+    assert trace.overlapped == (sms > 64) and (trace.prep[:, 3:] > 0).all()
+    xs = _inputs(1, 2000, 16, 64, 64, 0.5, torch.bfloat16, seed=142)
+    monkeypatch.setenv("HORIZONSTREAM_GD_FLAG_FENCE", "threads")
+    want = _outputs_and_grads(monkeypatch, xs, None, {"HORIZONSTREAM_GD_SAVE_SCRATCH": "on"})
+    monkeypatch.setenv("HORIZONSTREAM_GD_FLAG_FENCE", "block")
+    got = _outputs_and_grads(monkeypatch, xs, None, {"HORIZONSTREAM_GD_SAVE_SCRATCH": "on"})
+    for a, b in zip(want, got):
+        assert torch.equal(a, b)
+    monkeypatch.setenv("HORIZONSTREAM_GD_FLAG_FENCE", "none")
+    with pytest.raises(RuntimeError, match="HORIZONSTREAM_GD_FLAG_FENCE must be threads or block, got 'none'"):
+        _release_forward(raw)
+    monkeypatch.delenv("HORIZONSTREAM_GD_FLAG_FENCE")
+    o3, h3 = _release_forward(raw)  # (the calls after the error run)
+    assert torch.equal(o3, o0) and torch.equal(h3, h0_)

@@ -1854,6 +1854,16 @@ Solve want_solve() {
 bool want_prep16_slim() {
   return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_PREP16_BLOCKS", {"3", "4"}) == 1;
 }
+// HORIZONSTREAM_GD_FLAG_FENCE = threads (default) | block: how gd_prep16 orders its scratch
+// before its ready flag under the overlap: every thread's __threadfence, the barrier, thread 0's
+// release (threads), or the barrier and thread 0's release alone (block: a release is
+// cumulative over what the barrier ordered before it, CUTLASS's semaphore pattern). Why: the
+// flag phase is 1.4–2.4 µs of a transform block beside the walk (runs 43–49's traces), against
+// 0.1 without flags, and the transform sets the H200's bf16 forward. The fp32 compact transform
+// keeps its fences. Read at every call; anything else is an error.
+bool want_one_flag_fence() {
+  return env_choice("chunk_gated_delta", "HORIZONSTREAM_GD_FLAG_FENCE", {"threads", "block"}) == 1;
+}
 // gd_prep16_kernel's `solve` for a choice: auto is tiled (runs 26–28)
 int prep16_solve(Solve solve) {
   return solve == Solve::kRows ? gdprep16::kSolveRows : solve == Solve::kMma ? gdprep16::kSolveMma : gdprep16::kSolveTiled;
@@ -2256,6 +2266,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
   // the solve's knobs (read before anything launches, as the others below)
   const Solve solve = want_solve();
   const bool slim16 = want_prep16_slim();
+  const bool one_fence16 = want_one_flag_fence();
   TORCH_CHECK(!slim16 || solve == Solve::kAuto || solve == Solve::kMma,
               "chunk_gated_delta: HORIZONSTREAM_GD_PREP16_BLOCKS=4 takes the mma solve; HORIZONSTREAM_GD_SOLVE "
               "must be auto or mma with it");
@@ -2446,7 +2457,8 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
               sc.bf16_wk() ? reinterpret_cast<E*>(sc.kdec16.data_ptr<at::BFloat16>()) : nullptr,
               sc.fused_output() ? reinterpret_cast<E*>(sc.qe16.data_ptr<at::BFloat16>()) : nullptr,
               sc.fused_output() ? reinterpret_cast<E*>(sc.A16.data_ptr<at::BFloat16>()) : nullptr,
-              overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, trace_ptr(prep_trace), solve16);
+              overlap ? ready.data_ptr<uint8_t>() : nullptr, ready_ld, trace_ptr(prep_trace), solve16,
+              one_fence16);
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         };
         with_prep16(launch16);

@@ -445,6 +445,8 @@ __device__ __forceinline__ void normalize_rows(E* s) {
 // and after each phase: the loads with the gate scan and element-wise outputs, the pair
 // products, the solve with Tinv's split, W and U, the flag. (Each value is stored when taken,
 // so that the trace holds no registers across the kernel.)
+// one_fence (HORIZONSTREAM_GD_FLAG_FENCE=block): the flag's ordering by thread 0's release after
+// the barrier alone (see the end of the kernel).
 // solve (HORIZONSTREAM_GD_SOLVE): kSolveRows, kSolveTiled (the block-row products by register
 // tiles, gd::block_row_tiled: the same values) or kSolveMma (off_diagonal_mma: fp32 rounding apart).
 // kSlim (HORIZONSTREAM_GD_PREP16_BLOCKS=4): the SmemSlim layout, 4 blocks per SM, the mma
@@ -458,7 +460,8 @@ __global__ void __launch_bounds__(kNT, kSlim ? 4 : 3) gd_prep16_kernel(
     float* __restrict__ ke_out, const float* __restrict__ A_log = nullptr, const float* __restrict__ dt_bias = nullptr,
     bool l2norm = false, bool gate = false, E* __restrict__ w16 = nullptr, E* __restrict__ kdec16 = nullptr,
     E* __restrict__ qe16 = nullptr, E* __restrict__ A16 = nullptr, unsigned char* __restrict__ ready = nullptr,
-    int ready_ld = 0, unsigned long long* __restrict__ trace = nullptr, int solve = kSolveRows) {
+    int ready_ld = 0, unsigned long long* __restrict__ trace = nullptr, int solve = kSolveRows,
+    bool one_fence = false) {
   static_assert(kPrepared || std::is_same<GRaw, float>::value, "an unprepared gate is the fp32 log decay");
   extern __shared__ __align__(16) unsigned char smem[];
   using Lay = std::conditional_t<kSlim, SmemSlim, Smem>;
@@ -647,8 +650,12 @@ __global__ void __launch_bounds__(kNT, kSlim ? 4 : 3) gd_prep16_kernel(
   if (tracing) rec[7] = clock64();
   if (ready != nullptr) {
     // every thread's stores ordered before the flag at GPU scope (each thread's fence, then the
-    // barrier, then one release store): the consumer acquires the flag and then copies
-    __threadfence();
+    // barrier, then one release store): the consumer acquires the flag and then copies.
+    // one_fence (HORIZONSTREAM_GD_FLAG_FENCE=block): no fence of each thread, the barrier and
+    // thread 0's release alone: a release is cumulative (PTX memory model) over the writes that
+    // precede it in causality order, which the barrier makes every thread's earlier stores (the
+    // pattern of CUTLASS's semaphore release: __syncthreads, then one thread's st.release.gpu)
+    if (!one_fence) __threadfence();
     __syncthreads();
     if (tid == 0) m16::set_flag_byte_release_gpu(ready + static_cast<int64_t>(h) * ready_ld + c);
   }
