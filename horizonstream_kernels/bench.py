@@ -599,14 +599,15 @@ def _run_gated_delta(report, device, dtype, bw, itemsize, full, progress, checkp
                               overlaps, 3, ("HORIZONSTREAM_GD_OVERLAP", "serial")))
                 # the bf16 transform's solve along rows (auto's since run 26: by register tiles;
                 # the same values)
+                prep16 = lambda s: s[3] == 64 and s[4] % 8 == 0  # noqa: E731  (the bf16 transform's shapes)
                 impls.append(("horizonstream (row solve)", call(chunk_gated_delta, fla_kw),
-                              lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_SOLVE", "rows")))
+                              prep16, 3, ("HORIZONSTREAM_GD_SOLVE", "rows")))
                 # the bf16 transform's off-diagonal solve blocks on tensor cores (not the same bits)
                 impls.append(("horizonstream (mma solve)", call(chunk_gated_delta, fla_kw),
-                              lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_SOLVE", "mma")))
+                              prep16, 3, ("HORIZONSTREAM_GD_SOLVE", "mma")))
                 # the bf16 transform in 56.6 KB and 128 registers: 4 blocks per SM (the mma solve)
                 impls.append(("horizonstream (4-block transform)", call(chunk_gated_delta, fla_kw),
-                              lambda s: s[3] == 64 and s[4] % 8 == 0, 3, ("HORIZONSTREAM_GD_PREP16_BLOCKS", "4")))
+                              prep16, 3, ("HORIZONSTREAM_GD_PREP16_BLOCKS", "4")))
                 # the overlap's flags ordered by one release after the barrier (no fence a thread)
                 impls.append(("horizonstream (one flag fence)", call(chunk_gated_delta, fla_kw),
                               overlaps, 3, ("HORIZONSTREAM_GD_FLAG_FENCE", "block")))

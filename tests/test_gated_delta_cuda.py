@@ -2196,20 +2196,28 @@ def test_tiled_solve_is_the_row_solve(monkeypatch, dtype, prep):
 # (fused output, beside the walk where the GPU has the SMs), traced, runs the mma form; fp32 and
 # fp16 inputs' transforms have no mma form: their values under mma are those under tiled.
 MMA_CLOSE = 2e-3
+# the forward forms the solve tests run: plain, overlapped with the fused output, saving the scratch
+SOLVE_ENVS = ({}, {"HORIZONSTREAM_GD_FUSED_OUTPUT": "on", "HORIZONSTREAM_GD_OVERLAP": "on"},
+              {"HORIZONSTREAM_GD_SAVE_SCRATCH": "on"})
+
+
+def _solve_cases(seed, strong=False):
+    """bf16 (inputs, cu_seqlens) for the solve tests: plain, reset gates, (strong decay,) packed;
+    seeds seed + 1, + 2, (+ 3,) and seed for the pack."""
+    cu, packed = _packed(seed)
+    cases = [(_inputs(2, 300, 2, 64, 64, 1.0, torch.bfloat16, seed=seed + 1), None),
+             (_inputs(1, 500, 3, 64, 32, 0.5, torch.bfloat16, seed=seed + 2, gate_mode="resets"), None)]
+    if strong:
+        cases.append((_inputs(1, 400, 2, 64, 64, 8.0, torch.bfloat16, seed=seed + 3), None))
+    return cases + [(packed, cu)]
 
 
 def test_mma_solve(monkeypatch, tmp_path):
     require_kernel("cuda")
     monkeypatch.delenv("HORIZONSTREAM_GD_PREP", raising=False)
-    cu, packed = _packed(121)
-    cases = [(_inputs(2, 300, 2, 64, 64, 1.0, torch.bfloat16, seed=122), None),
-             (_inputs(1, 500, 3, 64, 32, 0.5, torch.bfloat16, seed=123, gate_mode="resets"), None),
-             (_inputs(1, 400, 2, 64, 64, 8.0, torch.bfloat16, seed=124), None),
-             (packed, cu)]
     differ = 0
-    for xs, cu_in in cases:
-        for env in ({}, {"HORIZONSTREAM_GD_FUSED_OUTPUT": "on", "HORIZONSTREAM_GD_OVERLAP": "on"},
-                    {"HORIZONSTREAM_GD_SAVE_SCRATCH": "on"}):
+    for xs, cu_in in _solve_cases(121, strong=True):
+        for env in SOLVE_ENVS:
             rows = _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": "rows", **env})
             mma, names = _cuda_kernels_run(
                 lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": "mma", **env}))
@@ -2279,13 +2287,8 @@ def _prep16_slims(names):
 def test_prep16_four_blocks(monkeypatch, tmp_path):
     require_kernel("cuda")
     monkeypatch.delenv("HORIZONSTREAM_GD_PREP", raising=False)
-    cu, packed = _packed(131)
-    cases = [(_inputs(2, 300, 2, 64, 64, 1.0, torch.bfloat16, seed=132), None),
-             (_inputs(1, 500, 3, 64, 32, 0.5, torch.bfloat16, seed=133, gate_mode="resets"), None),
-             (packed, cu)]
-    for xs, cu_in in cases:
-        for env in ({}, {"HORIZONSTREAM_GD_FUSED_OUTPUT": "on", "HORIZONSTREAM_GD_OVERLAP": "on"},
-                    {"HORIZONSTREAM_GD_SAVE_SCRATCH": "on"}):
+    for xs, cu_in in _solve_cases(131):
+        for env in SOLVE_ENVS:
             three, names3 = _cuda_kernels_run(
                 lambda: _outputs_and_grads(monkeypatch, xs, cu_in, {"HORIZONSTREAM_GD_SOLVE": "mma", **env}))
             four, names4 = _cuda_kernels_run(

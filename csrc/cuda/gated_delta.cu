@@ -2438,7 +2438,7 @@ bool run_forward_passes(const at::Tensor& q, const at::Tensor& k, const at::Tens
         using gdprep16::E;
         // g is contiguous (kernel_inputs; the prepared op's raw gate likewise), so its rows of
         // 64 are 128- or 256-byte aligned
-        const int solve16 = slim16 ? gdprep16::kSolveMma : prep16_solve(solve);
+        const int solve16 = prep16_solve(solve);  // (the slim kernel takes mma whatever this says)
         auto launch16 = [&](auto kernel, const auto* gate_in) {
           allow_smem(kernel, prep16_smem);
           prefer_carveout(kernel, carveout);

@@ -450,7 +450,7 @@ __device__ __forceinline__ void normalize_rows(E* s) {
 // solve (HORIZONSTREAM_GD_SOLVE): kSolveRows, kSolveTiled (the block-row products by register
 // tiles, gd::block_row_tiled: the same values) or kSolveMma (off_diagonal_mma: fp32 rounding apart).
 // kSlim (HORIZONSTREAM_GD_PREP16_BLOCKS=4): the SmemSlim layout, 4 blocks per SM, the mma
-// solve whatever `solve` says (the host passes kSolveMma).
+// solve whatever `solve` says (and so in the trace).
 template <typename GRaw = float, bool kPrepared = false, bool kSlim = false>
 __global__ void __launch_bounds__(kNT, kSlim ? 4 : 3) gd_prep16_kernel(
     const E* __restrict__ q, const E* __restrict__ k, const E* __restrict__ v, const GRaw* __restrict__ g,
@@ -482,6 +482,7 @@ __global__ void __launch_bounds__(kNT, kSlim ? 4 : 3) gd_prep16_kernel(
   const int h = ready != nullptr ? static_cast<int>(blockIdx.x % H) : static_cast<int>(blockIdx.y);
   const int64_t ch = c * H + h;
   const int tid = static_cast<int>(threadIdx.x), lane = tid % 32, warp = tid / 32, c2 = 2 * lane;
+  const int form = kSlim ? kSolveMma : solve;  // (the slim layout has the mma form only)
   const bool tracing = trace != nullptr && tid == 0;
   unsigned long long* rec = tracing ? trace + 9 * ch : nullptr;
   if (tracing) {
@@ -606,7 +607,7 @@ __global__ void __launch_bounds__(kNT, kSlim ? 4 : 3) gd_prep16_kernel(
   }
   __syncthreads();  // P' and K ⊙ e^b complete; b dead (R1 becomes X, or in the slim layout Tinv)
 
-  invert_unit_lower<kSlim>(sP, sT, sX, kSlim ? kSolveMma : solve);
+  invert_unit_lower<kSlim>(sP, sT, sX, form);
   if (Tinv_out)
     for (int idx = tid; idx < kC * kC; idx += kNT)
       Tinv_out[ch * kC * kC + idx] = sT[(idx / kC) * kLdB + idx % kC];
@@ -661,7 +662,7 @@ __global__ void __launch_bounds__(kNT, kSlim ? 4 : 3) gd_prep16_kernel(
   }
   if (tracing) {
     rec[8] = clock64();
-    rec[0] = m16::sm_id() | static_cast<unsigned long long>(solve) << 32;  // (the solve's form above the SM)
+    rec[0] = m16::sm_id() | static_cast<unsigned long long>(form) << 32;  // (the solve's form above the SM)
     rec[2] = m16::global_ns();
   }
 }
